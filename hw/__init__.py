@@ -1,0 +1,1 @@
+"""espin hardware: Dynamixel protocol, serial transport, MX-28 emulator, rig config, executor."""

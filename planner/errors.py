@@ -1,0 +1,62 @@
+"""Errors a user can cause, with the exit code the CLI returns for each.
+
+Every message is one line that says what is wrong and what to do about it.
+"""
+
+from __future__ import annotations
+
+
+class EspinError(Exception):
+    """Base for every user-facing error. ``exit_code`` is what ``espin`` returns."""
+
+    exit_code = 2
+    reason = "error"
+
+    def __init__(self, message: str, **details):
+        super().__init__(message)
+        self.details = details
+
+
+class ConfigError(EspinError):
+    """A settings file (robot.toml, rig.toml) or option has a bad or missing value."""
+
+    exit_code = 2
+    reason = "config"
+
+
+class MeshError(EspinError):
+    """A phantom mesh cannot be used (empty, not a surface, no lumen, ...)."""
+
+    exit_code = 3
+    reason = "mesh"
+
+
+class PlanFileError(EspinError):
+    """A plan file is missing, unreadable, or does not match the espin.plan/1 schema."""
+
+    exit_code = 4
+    reason = "plan_file"
+
+
+class InfeasibleError(EspinError):
+    """Planning found no admissible motion; ``reason`` names why (contract for --json)."""
+
+    exit_code = 5
+
+    def __init__(self, message: str, reason: str, **details):
+        super().__init__(message, **details)
+        self.reason = reason
+
+
+class CertificationError(EspinError):
+    """A motion failed exact collision certification."""
+
+    exit_code = 6
+    reason = "certification"
+
+
+class HardwareError(EspinError):
+    """The serial port or a servo failed; the rig was brought to a safe stop."""
+
+    exit_code = 7
+    reason = "hardware"

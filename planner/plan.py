@@ -1,0 +1,186 @@
+"""The plan file (contract ``espin.plan/1``): types, JSON schema validation, atomic load/save.
+
+A plan is a list of segments (``insertion`` then ``sweep``), each a table of equal-length knot
+columns (``t_s``, ``depth_mm``, ``roll_rad``, ``theta1_rad``, ``theta2_rad``, ``ticks1``,
+``ticks2``, plus ``tip_mm``/``base2phantom`` for insertion and ``footprint_mm`` for sweep), and the
+certificate that exact FCL collision checking gave it. JSON only, never pickle.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from planner import __version__
+from planner.atomic import atomic_write_json
+from planner.errors import PlanFileError
+
+FORMAT = "espin.plan/1"
+SCALAR_COLUMNS = ("t_s", "depth_mm", "roll_rad", "theta1_rad", "theta2_rad")
+INT_COLUMNS = ("ticks1", "ticks2")
+REQUIRED_COLUMNS = SCALAR_COLUMNS + INT_COLUMNS
+KIND_COLUMNS = {"insertion": ("tip_mm", "base2phantom"), "sweep": ("footprint_mm",)}
+
+
+@lru_cache(maxsize=1)
+def plan_schema() -> dict:
+    """The JSON Schema of espin.plan/1 (planner/data/plan.schema.json)."""
+    return json.loads(resources.files("planner").joinpath("data").joinpath("plan.schema.json").read_text())
+
+
+@dataclass
+class Segment:
+    """One motion segment. ``knots`` maps column name -> numpy array with the knot index first:
+    scalars (K,), ``tip_mm`` (K, 3), ``base2phantom`` (K, 4, 4), ``footprint_mm`` (K, 2)."""
+
+    kind: str
+    knots: dict[str, np.ndarray]
+
+    def __post_init__(self):
+        if self.kind not in KIND_COLUMNS:
+            raise PlanFileError(f"segment kind must be 'insertion' or 'sweep', got {self.kind!r}")
+        missing = [c for c in REQUIRED_COLUMNS + KIND_COLUMNS[self.kind] if c not in self.knots]
+        if missing:
+            raise PlanFileError(f"{self.kind} segment lacks knot columns {missing}")
+        self.knots = {k: np.asarray(v) for k, v in self.knots.items()}
+        lengths = {k: len(v) for k, v in self.knots.items()}
+        if len(set(lengths.values())) != 1:
+            raise PlanFileError(f"{self.kind} segment columns differ in length: {lengths}")
+        if self.kind == "insertion":
+            self.knots["base2phantom"] = self.knots["base2phantom"].reshape(-1, 4, 4)
+
+    def __len__(self) -> int:
+        return len(self.knots["t_s"])
+
+    def to_dict(self) -> dict:
+        out = {}
+        for k, v in self.knots.items():
+            if k in INT_COLUMNS:
+                out[k] = [int(x) for x in v]
+            elif k == "base2phantom":
+                out[k] = np.asarray(v, float).reshape(len(v), 16).tolist()
+            else:
+                out[k] = np.asarray(v, float).tolist()
+        return {"kind": self.kind, "knots": out}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Segment:
+        knots = {}
+        for k, v in d["knots"].items():
+            arr = np.asarray(v, dtype=np.int64 if k in INT_COLUMNS else float)
+            if k == "base2phantom":
+                arr = arr.reshape(-1, 4, 4)
+            knots[k] = arr
+        return cls(kind=d["kind"], knots=knots)
+
+
+@dataclass
+class Plan:
+    """A whole plan. ``robot`` = {sha256, parameters, source}; ``phantom`` = {path, sha256, units,
+    entry2phantom} or ``bench`` = {standoff_mm}; ``certificate`` = {ok, checker, min_clearance_mm,
+    samples, ...}."""
+
+    robot: dict
+    target: dict
+    segments: list[Segment]
+    certificate: dict
+    metrics: dict = field(default_factory=dict)
+    solver: dict = field(default_factory=dict)
+    phantom: dict | None = None
+    bench: dict | None = None
+    calibration: dict | None = None
+    created_utc: str = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+
+    def segment(self, kind: str) -> Segment | None:
+        """The first segment of ``kind`` or None."""
+        return next((s for s in self.segments if s.kind == kind), None)
+
+    def to_dict(self) -> dict:
+        d = {
+            "format": FORMAT,
+            "espin_version": __version__,
+            "created_utc": self.created_utc,
+            "robot": self.robot,
+            "target": self.target,
+            "segments": [s.to_dict() for s in self.segments],
+            "certificate": self.certificate,
+            "metrics": self.metrics,
+            "solver": self.solver,
+        }
+        for k in ("phantom", "bench", "calibration"):
+            if getattr(self, k) is not None:
+                d[k] = getattr(self, k)
+        return _plain(d)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Plan:
+        validate_plan_dict(d)
+        return cls(
+            robot=d["robot"], target=d["target"], segments=[Segment.from_dict(s) for s in d["segments"]],
+            certificate=d["certificate"], metrics=d.get("metrics", {}), solver=d.get("solver", {}),
+            phantom=d.get("phantom"), bench=d.get("bench"), calibration=d.get("calibration"),
+            created_utc=d.get("created_utc", ""),
+        )
+
+
+def _plain(x):
+    """numpy -> JSON-ready Python; NaN/inf -> None (JSON has no NaN)."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+def validate_plan_dict(d: dict) -> None:
+    """Raise PlanFileError (one line: where and what) unless ``d`` follows espin.plan/1."""
+    import jsonschema
+
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        got = d.get("format") if isinstance(d, dict) else type(d).__name__
+        raise PlanFileError(f"not an espin plan: format is {got!r}, expected {FORMAT!r}")
+    validator = jsonschema.Draft202012Validator(plan_schema())
+    err = jsonschema.exceptions.best_match(validator.iter_errors(d))
+    if err is not None:
+        where = "/".join(str(p) for p in err.absolute_path) or "<top>"
+        raise PlanFileError(f"plan does not match {FORMAT} at {where}: {err.message[:200]}")
+    for i, s in enumerate(d["segments"]):
+        lengths = {k: len(v) for k, v in s["knots"].items()}
+        if len(set(lengths.values())) != 1:
+            raise PlanFileError(f"plan segment {i} ({s['kind']}): knot columns differ in length {lengths}")
+
+
+def save_plan(plan: Plan, path: str | Path) -> Path:
+    """Validate and write atomically (temporary file + rename)."""
+    d = plan.to_dict()
+    validate_plan_dict(d)
+    return atomic_write_json(path, d)
+
+
+def load_plan(path: str | Path) -> Plan:
+    """Read and validate a plan file; PlanFileError with a one-line reason otherwise."""
+    p = Path(path)
+    if not p.is_file():
+        raise PlanFileError(f"plan file not found: {p}; make one with 'espin plan'")
+    try:
+        d = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise PlanFileError(f"{p}: not valid JSON ({e}); the file is damaged, plan again") from None
+    return Plan.from_dict(d)
+
+
+def robot_block(robot) -> dict:
+    """The ``robot`` block of a plan for a planner.robot.Robot."""
+    return {"sha256": robot.sha256, "parameters": robot.to_dict(), "source": robot.source}
