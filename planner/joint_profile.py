@@ -227,6 +227,17 @@ class JointProfile:
         """True when the traces of P_L and P_R meet within the rotation range (N <= critical N)."""
         return self.closing_angle_rad <= self.rotation_limit_rad
 
+    @property
+    def dome_height_mm(self) -> float:
+        """How far the contour rises above the straight joint's contact line y = L, mm.
+
+        The next segment carries the same contour mirrored across the contact line (that mirror
+        symmetry is what keeps the centreline at 2 L), so two segments cut to this contour overlap
+        by twice this height between the contact points of the straight joint; see
+        docs/joint-profile.md.
+        """
+        return float(self.contour_mm()[:, 1].max() - self.L_mm)
+
     def trace(self, samples: int = 721, limit_rad: float | None = None) -> ContourTrace:
         """Contact points sampled over [-limit, limit] (default: the rotation range)."""
         lim = self.rotation_limit_rad if limit_rad is None else float(limit_rad)
