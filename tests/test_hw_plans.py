@@ -1,0 +1,161 @@
+"""Plan builders shared by the hw tests (imported by the other test_hw_* files), and the tests of
+how plan knots become goal ticks: resampling, the rig's calibration, limits, backlash."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hw.executor import (LimitError, build_setpoints, check_commands, check_plan_for_rig, compensate_backlash,
+                         resample, Executor)
+from hw.rig import load_rig
+from planner.actuation import default_tick_maps
+from planner.errors import CertificationError, ConfigError, PlanFileError
+from planner.plan import Plan, Segment, robot_block
+
+
+def make_plan(robot, kinds=("sweep",), duration_s=0.4, amp_deg=(8.0, 6.0), knots=21, certified=True,
+              sha=None, depth_mm=(0.0, 20.0), tick_maps=None) -> Plan:
+    """A small plan: each segment bends both sections along sin/cos of amplitude ``amp_deg`` over
+    ``duration_s``; ticks filled with ``tick_maps`` (default: the nominal maps)."""
+    maps = tick_maps or default_tick_maps(robot)
+    segs = []
+    for kind in kinds:
+        t = np.linspace(0.0, duration_s, knots)
+        ph = 2 * np.pi * t / duration_s
+        th1 = math.radians(amp_deg[0]) * np.sin(ph)
+        th2 = math.radians(amp_deg[1]) * (1 - np.cos(ph)) / 2
+        kn = {"t_s": t, "depth_mm": np.linspace(*depth_mm, knots) if kind == "insertion" else np.full(knots, depth_mm[1]),
+              "roll_rad": np.zeros(knots), "theta1_rad": th1, "theta2_rad": th2,
+              "ticks1": maps[0].to_ticks(th1), "ticks2": maps[1].to_ticks(th2)}
+        if kind == "insertion":
+            kn["tip_mm"] = np.zeros((knots, 3))
+            kn["base2phantom"] = np.tile(np.eye(4), (knots, 1, 1))
+        else:
+            kn["footprint_mm"] = np.zeros((knots, 2))
+        segs.append(Segment(kind, kn))
+    rb = robot_block(robot)
+    if sha is not None:
+        rb["sha256"] = sha
+    cal = {"section1": maps[0].to_dict(), "section2": maps[1].to_dict()} if tick_maps else None
+    return Plan(robot=rb, target={"name": "test"}, segments=segs,
+                certificate={"ok": certified, "checker": "test", "min_clearance_mm": 1.0, "samples": knots},
+                bench={"standoff_mm": 120.0}, calibration=cal)
+
+
+def test_refuses_uncertified_plan(robot):
+    with pytest.raises(CertificationError, match="not certified"):
+        check_plan_for_rig(make_plan(robot, certified=False), load_rig(), robot)
+
+
+def test_refuses_plan_for_another_robot(robot):
+    with pytest.raises(ConfigError, match="made for robot 000000000000"):
+        check_plan_for_rig(make_plan(robot, sha="0" * 64), load_rig(), robot)
+
+
+def test_refuses_rig_calibrated_for_another_robot(robot):
+    rig = load_rig().with_changes(robot_sha256="f" * 64)
+    plan = make_plan(robot, sha="f" * 64)
+    with pytest.raises(ConfigError, match="calibrated for robot ffffffffffff"):
+        check_plan_for_rig(plan, rig, robot)
+
+
+def test_resample_hits_knots_and_ends_on_last():
+    t = np.array([0.0, 0.1, 0.35])
+    v = np.array([[0.0], [1.0], [0.0]])
+    tg, vg = resample(t, v, 100.0)
+    assert tg[0] == 0 and tg[-1] == pytest.approx(0.35)
+    assert np.all(np.diff(tg) > 0) and np.max(np.diff(tg)) <= 0.01 + 1e-12
+    i = int(np.argmin(np.abs(tg - 0.1)))
+    assert vg[i, 0] == pytest.approx(1.0)
+
+
+def test_resample_refuses_non_increasing_times():
+    with pytest.raises(PlanFileError, match="must increase"):
+        resample(np.array([0.0, 0.2, 0.2]), np.zeros((3, 1)), 100.0)
+
+
+def test_goal_ticks_use_the_rig_calibration_and_warn(robot):
+    rig = load_rig()
+    s1 = rig.servos[0]
+    rig2 = rig.with_changes(servos=(type(s1)(**{**s1.__dict__, "zero_ticks": 2060, "max_ticks": 2170}), rig.servos[1]))
+    plan = make_plan(robot)
+    sps, warnings = build_setpoints(plan, rig2, robot)
+    m = rig2.tick_map(robot, 0)
+    assert np.array_equal(sps[0].goal_ticks[:, 0], m.to_ticks(sps[0].theta_rad[:, 0]))
+    assert any("another calibration" in w and "ticks1" in w for w in warnings)
+    assert not any("ticks2" in w for w in warnings)
+
+
+def test_inconsistent_plan_ticks_are_refused(robot):
+    plan = make_plan(robot)
+    plan.segments[0].knots["ticks1"] = plan.segments[0].knots["ticks1"] + 5
+    with pytest.raises(PlanFileError, match="ticks1 disagree"):
+        build_setpoints(plan, load_rig(), robot)
+
+
+def test_out_of_limit_bend_is_a_fault_not_clamped(robot):
+    plan = make_plan(robot, amp_deg=(31.0, 5.0))
+    with pytest.raises(LimitError, match="beyond its bend limit"):
+        Executor(plan, load_rig(), robot, yes=True)
+
+
+def test_too_fast_plan_is_refused(robot):
+    plan = make_plan(robot, duration_s=0.1, amp_deg=(20.0, 5.0))  # ~1300 deg/s
+    with pytest.raises(LimitError, match="faster than max_bend_rate"):
+        Executor(plan, load_rig(), robot, yes=True)
+
+
+def test_backlash_compensation_on_reversal():
+    g = np.array([10, 12, 14, 14, 13, 11, 11, 15])
+    out = compensate_backlash(g, 4.0, start_ticks=8)
+    assert np.array_equal(out - g, [2, 2, 2, 2, -2, -2, -2, 2])
+    assert np.array_equal(compensate_backlash(g, 0.0), g)
+
+
+def test_backlash_pushing_past_the_tick_limit_is_refused(robot):
+    rig = load_rig()
+    s1 = rig.servos[0]
+    rig2 = rig.with_changes(servos=(type(s1)(**{**s1.__dict__, "backlash_ticks": 40.0}), rig.servos[1]))
+    plan = make_plan(robot, amp_deg=(29.5, 5.0), duration_s=2.0)
+    with pytest.raises(LimitError, match="outside"):
+        Executor(plan, rig2, robot, yes=True)
+
+
+@settings(max_examples=60, deadline=None)
+@given(amp1=st.floats(-40, 40), amp2=st.floats(-40, 40), duration=st.floats(0.05, 3.0),
+       knots=st.integers(2, 40), backlash=st.floats(0, 30), zero=st.integers(1990, 2100), seed=st.integers(0, 2**16))
+def test_random_plans_never_produce_an_out_of_limit_goal(robot, amp1, amp2, duration, knots, backlash, zero, seed):
+    """Property: whatever the plan, either the executor refuses it before anything moves, or
+    every tick it would send lies inside the rig's limits, every bend inside the robot's and
+    every bend rate below the rig's maximum."""
+    rng = np.random.default_rng(seed)
+    rig = load_rig()
+    s1 = rig.servos[0]
+    rig = rig.with_changes(servos=(type(s1)(**{**s1.__dict__, "zero_ticks": zero, "backlash_ticks": backlash}),
+                                   rig.servos[1]))
+    t = np.sort(rng.uniform(0, duration, knots))
+    t[0] = 0.0
+    t = np.maximum.accumulate(t + np.arange(knots) * 1e-3)
+    th = rng.uniform(-1, 1, (knots, 2)) * np.radians([amp1, amp2])
+    maps = default_tick_maps(robot)
+    kn = {"t_s": t, "depth_mm": np.zeros(knots), "roll_rad": np.zeros(knots), "theta1_rad": th[:, 0],
+          "theta2_rad": th[:, 1], "ticks1": maps[0].to_ticks(th[:, 0]), "ticks2": maps[1].to_ticks(th[:, 1]),
+          "footprint_mm": np.zeros((knots, 2))}
+    plan = Plan(robot=robot_block(robot), target={}, segments=[Segment("sweep", kn)],
+                certificate={"ok": True, "checker": "t", "min_clearance_mm": 1.0, "samples": 1}, bench={"standoff_mm": 120.0})
+    try:
+        ex = Executor(plan, rig, robot, yes=True)
+    except LimitError:
+        return
+    for sp in ex.setpoints:
+        for k, servo in enumerate(rig.servos):
+            assert np.all(sp.sent_ticks[:, k] >= servo.min_ticks) and np.all(sp.sent_ticks[:, k] <= servo.max_ticks)
+            assert np.all(np.abs(sp.theta_rad[:, k]) <= robot.sections[k].bend_limit_rad + 1e-9)
+        rate = np.abs(np.diff(sp.theta_rad, axis=0)) / np.diff(sp.t_s)[:, None]
+        assert np.all(rate <= rig.max_bend_rate_rad_s * (1 + 1e-6) + 1e-9)
+        check_commands(sp, rig, robot)  # the same check the executor repeats must pass
