@@ -56,7 +56,7 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
     """Fig. 5-like figure: the contact-point traces and closure (left), a segment outline with the
     next segment deflected by ``show_theta_rad`` (default: half the rotation limit) (right)."""
     lim, tc = profile.rotation_limit_rad, profile.closing_angle_rad
-    fig = Figure(figsize=(11, 5.2), layout="constrained")
+    fig = Figure(figsize=(11, 6.2), layout="constrained")
     ax, ax2 = fig.subplots(1, 2)
 
     tr = profile.trace(721)
@@ -68,13 +68,18 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
         _, pr = contact_points_mm(-ext, profile.L_mm, profile.N)
         ax.plot(*pl.T, ":", color="tab:blue", lw=1.5)
         ax.plot(*pr.T, ":", color="tab:red", lw=1.5, label=f"extension to closure (±{math.degrees(tc):.1f}°)")
+    if abs(profile.N - profile.critical_N) > 1e-9:  # show the other reading: the critical N
+        crit = JointProfile(L_mm=profile.L_mm, N=profile.critical_N, rotation_limit_rad=lim).trace(361)
+        ax.plot(*crit.left_mm.T, "-.", color="tab:olive", lw=1.3)
+        ax.plot(*crit.right_mm.T, "-.", color="tab:olive", lw=1.3,
+                label=f"critical N = {profile.critical_N:.4f}: closes at ±{math.degrees(lim):.0f}°")
     pc, _ = contact_points_mm(-tc, profile.L_mm, profile.N)
     ax.plot(*pc, "k*", ms=11, label=rf"traces meet at $\theta_c$ = ±{math.degrees(tc):.1f}°")
     for th in (-lim, 0.0, lim / 2, lim):
         pl, pr = contact_points_mm(th, profile.L_mm, profile.N)
         pm = contact_midpoint_mm(th, profile.L_mm)
-        ax.plot([pl[0], pr[0]], [pl[1], pr[1]], "-", color="0.45", lw=1)
-        ax.plot(*pm, "o", color="0.45", ms=3)
+        ax.plot([pl[0], pr[0]], [pl[1], pr[1]], "-", color="0.7", lw=0.8)
+        ax.plot(*pm, "o", color="0.6", ms=2.5)
     # Deflected centreline at +theta_max: arc of length 2L through Pm, lower origin to upper origin.
     s = np.linspace(0, 1, 60)[:, None]
     arc = upper2base(lim * s[:, 0], profile.L_mm * s[:, 0])[:, :2, 2]  # partial arcs = points on it
@@ -87,7 +92,7 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
     state = "closed" if profile.closed else "open"
     ax.set_title(f"contact-point traces: L = {profile.L_mm:g} mm, N = {profile.N:g}, S = {profile.contact_distance_mm:.3g} mm\n"
                  f"{state} over ±{math.degrees(lim):.0f}°; critical N = {profile.critical_N:.4f}", fontsize=10)
-    ax.legend(fontsize=7.5, loc="lower center")
+    ax.legend(fontsize=7.5, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
 
     # Segment outline and the next segment deflected.
     th = lim / 2 if show_theta_rad is None else float(show_theta_rad)
@@ -101,11 +106,15 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
         ax2.plot([sign * r, sign * r], [out[:, 1].min(), out[:, 1].max()], ":", color="k", lw=0.8)
     pl, pr = contact_points_mm(th, profile.L_mm, profile.N)
     ax2.plot([pl[0], pr[0]], [pl[1], pr[1]], "o-", color="tab:orange", ms=4, label=r"contact line $P_L P_R$")
+    # Both segments carry the contour; mirrored across the contact line they overlap (docs).
     ax2.set_aspect("equal")
     ax2.grid(alpha=0.3)
     ax2.set_xlabel("x (mm)")
-    ax2.set_title(f"segment outline, OD {outer_diameter_mm:g} mm, lumen {lumen_diameter_mm:g} mm (dotted)", fontsize=10)
-    ax2.legend(fontsize=7.5, loc="lower center")
+    # Both segments carry the contour; mirrored across the contact line they overlap (docs).
+    ax2.set_title(f"segment outline, OD {outer_diameter_mm:g} mm, lumen {lumen_diameter_mm:g} mm (dotted)\n"
+                  f"dome {profile.dome_height_mm:.2f} mm above the contact line: two segments overlap by up to "
+                  f"{2 * profile.dome_height_mm:.2f} mm", fontsize=9)
+    ax2.legend(fontsize=7.5, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
     return _save(fig, Path(path))
 
 
