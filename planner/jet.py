@@ -1,0 +1,160 @@
+"""The electrospinning jet at the bench: a straight jet along the needle axis, and where it lands.
+
+Model (issue 5): the cone at the tip restrains the jet, so it leaves the needle tip along the needle
+axis and flies straight. The target plane (*contract*) is perpendicular to the *straight* robot's
+axis, ``standoff_mm`` beyond the straight needle tip, i.e. the plane ``z = total_length_mm +
+standoff_mm`` of the base frame. Plane coordinates (*contract*): ``u`` along base x, ``v`` along
+base y, origin on the straight axis. The footprint is the jet's intersection with that plane.
+
+Everything here is built on :mod:`planner.kinematics` as CasADi expressions, so the same
+``casadi.Function`` serves the optimiser (symbols) and the numbers (arrays).
+
+To first order the map is diagonal: section 2 bends towards +x, so ``u`` follows ``theta2``; section
+1 towards +y, so ``v`` follows ``theta1`` with a longer lever (the whole distal part swings).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from planner.errors import InfeasibleError
+from planner.kinematics import Kinematics, kinematics_for
+from planner.robot import Robot
+
+
+class Jet:
+    """The jet of one robot at the bench. Build with :func:`jet_for` (cached per robot).
+
+    CasADi Functions (``theta`` = [theta1, theta2] rad, ``standoff`` mm, a scalar):
+
+    - ``footprint_fn(theta, standoff) -> (footprint_mm (2,), dir (3,), jet_length_mm (1,))``:
+      where the jet meets the plane (u, v), the unit jet direction in the base frame, and the
+      flight distance from the needle tip to the footprint.
+    - ``footprint_jac_fn(theta, standoff) -> J (2, 2)``: d(u, v)/d(theta1, theta2), mm/rad.
+    """
+
+    def __init__(self, kin: Kinematics):
+        self.kin = kin
+        self.robot = kin.robot
+        th = ca.SX.sym("theta", 2)
+        standoff = ca.SX.sym("standoff_mm")
+        p, d = kin.tip_fn(th)
+        z_plane = self.robot.total_length_mm + standoff
+        # Ray p + s d meets z = z_plane at s = (z_plane - p_z) / d_z. With bends <= 90 deg in total
+        # d_z > 0; the bend limits keep it far from 0 (cos 60 deg = 0.5 for the default robot).
+        s = (z_plane - p[2]) / d[2]
+        uv = p[:2] + s * d[:2]
+        self.footprint_fn = ca.Function(
+            "footprint", [th, standoff], [uv, d, s], ["theta", "standoff_mm"], ["footprint_mm", "dir", "jet_length_mm"]
+        )
+        self.footprint_jac_fn = ca.Function(
+            "footprint_jac", [th, standoff], [ca.jacobian(uv, th)], ["theta", "standoff_mm"], ["J"]
+        )
+        self._maps: dict[int, tuple[ca.Function, ca.Function]] = {}
+
+    def _mapped(self, n: int):
+        if n not in self._maps:
+            self._maps[n] = (self.footprint_fn.map(n), self.footprint_jac_fn.map(n))
+        return self._maps[n]
+
+    # ---- numeric wrappers ------------------------------------------------------------
+    def footprint(self, theta_rad, standoff_mm: float):
+        """Footprints of bends ``theta_rad (N, 2)``: returns ``footprint_mm (N, 2)``,
+        ``dir (N, 3)`` (unit, base frame) and ``jet_length_mm (N,)``."""
+        th = np.atleast_2d(np.asarray(theta_rad, float))
+        f, _ = self._mapped(len(th))
+        uv, d, s = f(th.T, standoff_mm)
+        return np.asarray(uv).T, np.asarray(d).T, np.asarray(s).ravel()
+
+    def jacobian(self, theta_rad, standoff_mm: float) -> np.ndarray:
+        """d(u, v)/d(theta1, theta2) at bends ``theta_rad (N, 2)``: ``(N, 2, 2)`` mm/rad."""
+        th = np.atleast_2d(np.asarray(theta_rad, float))
+        _, j = self._mapped(len(th))
+        J = np.asarray(j(th.T, standoff_mm))  # (2, 2N), blocks side by side
+        return J.reshape(2, len(th), 2).transpose(1, 0, 2)
+
+    def bend_for_footprint(self, uv_mm, standoff_mm: float, theta0_rad=None, iterations: int = 30):
+        """Bends ``theta_rad (N, 2)`` whose footprints are ``uv_mm (N, 2)`` (Newton on the exact map,
+        no bend limits). Returns ``(theta_rad, residual_mm (N,))``; points that leave the region the
+        robot can reach at all keep a large residual (callers check it)."""
+        uv = np.atleast_2d(np.asarray(uv_mm, float))
+        if theta0_rad is None:
+            g_u, g_v = small_angle_gains_mm_per_rad(self.robot, standoff_mm)
+            th = np.column_stack([uv[:, 1] / g_v, uv[:, 0] / g_u])
+        else:
+            th = np.array(np.atleast_2d(theta0_rad), float)
+        for _ in range(iterations):
+            f, _, _ = self.footprint(th, standoff_mm)
+            r = uv - f
+            if np.max(np.abs(r)) < 1e-10:
+                break
+            J = self.jacobian(th, standoff_mm)
+            step = np.linalg.solve(J, r[:, :, None])[:, :, 0]
+            # Damp steps so a far guess cannot jump past +-90 deg where the plane is not hit.
+            step = np.clip(step, -0.2, 0.2)
+            th = th + step
+        f, _, _ = self.footprint(th, standoff_mm)
+        return th, np.linalg.norm(uv - f, axis=1)
+
+    def reachable_boundary_mm(self, standoff_mm: float, limits_rad=None, n_side: int = 60) -> np.ndarray:
+        """Closed polygon ``(4 * n_side, 2)`` (u, v) mm: the image of the boundary of the bend box
+        ``|theta_i| <= limits_rad[i]``. The map is one-to-one on the box, so this is the boundary of
+        the region the footprint can reach."""
+        l1, l2 = self.robot.bend_limits_rad if limits_rad is None else limits_rad
+        s = np.linspace(-1.0, 1.0, n_side, endpoint=False)
+        edges = [
+            np.column_stack([np.full_like(s, -l1), s * l2]),
+            np.column_stack([s * l1, np.full_like(s, l2)]),
+            np.column_stack([np.full_like(s, l1), -s * l2]),
+            np.column_stack([-s * l1, np.full_like(s, -l2)]),
+        ]
+        uv, _, _ = self.footprint(np.vstack(edges), standoff_mm)
+        return uv
+
+
+def small_angle_gains_mm_per_rad(robot: Robot, standoff_mm: float) -> tuple[float, float]:
+    """First-order footprint gains ``(du/dtheta2, dv/dtheta1)`` at the straight pose, mm/rad.
+
+    Section 2 (arc a2, then the needle n) tilts the jet by theta2 about its own base: its arc
+    midpoint moves like a2/2, the needle and the flight to the plane like n + standoff. Section 1
+    swings everything after its arc midpoint: a1/2 + connector + a2 + n + standoff. Used for
+    initial guesses and as the closed form the tests compare the exact map with.
+    """
+    s1, s2 = robot.sections
+    g_u = s2.arc_length_mm / 2 + robot.needle_length_mm + standoff_mm
+    g_v = s1.arc_length_mm / 2 + robot.connector_length_mm + s2.arc_length_mm + robot.needle_length_mm + standoff_mm
+    return g_u, g_v
+
+
+def tick_footprint_mm(jet: Jet, theta_rad, standoff_mm: float, bend_per_tick_rad: tuple[float, float]) -> float:
+    """The footprint resolution of one servo tick: the largest footprint displacement (mm) one
+    tick of either section causes at any of the bends ``theta_rad (N, 2)``."""
+    J = jet.jacobian(theta_rad, standoff_mm)  # (N, 2, 2): columns are d/dtheta1, d/dtheta2
+    col = np.linalg.norm(J, axis=1) * np.asarray(bend_per_tick_rad)[None, :]
+    return float(col.max())
+
+
+def check_reachable(jet: Jet, uv_mm, standoff_mm: float, tol_mm: float = 1e-6):
+    """Bends ``(N, 2)`` for footprints ``uv_mm (N, 2)``, or InfeasibleError(reason='unreachable')
+    if any needs more than the bend limits (the message names the first offending point)."""
+    th, res = jet.bend_for_footprint(uv_mm, standoff_mm)
+    lim = np.asarray(jet.robot.bend_limits_rad)
+    bad = (res > tol_mm) | np.any(np.abs(th) > lim + 1e-12, axis=1)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        u, v = np.atleast_2d(uv_mm)[i]
+        raise InfeasibleError(
+            f"footprint ({u:.1f}, {v:.1f}) mm at standoff {standoff_mm:g} mm needs bends beyond the "
+            f"+-{np.degrees(lim[0]):.0f}/+-{np.degrees(lim[1]):.0f} deg limits; move it towards the axis",
+            reason="unreachable",
+        )
+    return th
+
+
+@lru_cache(maxsize=8)
+def jet_for(robot: Robot) -> Jet:
+    """The (cached) Jet of ``robot``."""
+    return Jet(kinematics_for(robot))
