@@ -289,6 +289,10 @@ def test_cli_profile_json_and_figures(tmp_path, capsys):
     for path in d["figures"].values():
         with open(path, "rb") as f:
             assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    pts = np.loadtxt(d["contour_csv"], delimiter=",", skiprows=2)
+    np.testing.assert_allclose(pts, JointProfile().contour_mm(361), atol=1e-6)
+    summary = json.loads(open(d["summary_json"]).read())
+    assert summary["critical_N"] == d["critical_N"] and "joint_contour.csv" in summary["files"]
     assert main(["robot", "profile", "--json", "--no-figures", "--N", "0.4", "--L-mm", "7"]) == 0
     d = json.loads(capsys.readouterr().out)
     assert d["closed"] is True and d["contact_distance_mm"] == pytest.approx(2.8) and "figures" not in d
@@ -300,3 +304,20 @@ def test_cli_profile_bad_value_is_one_line_and_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "N = -0.5" in err[0]
     assert not out.exists()
+
+
+def test_committed_results_match_the_model(capsys):
+    """Golden file: results/paper/joint_profile.json is what ``espin robot profile --out
+    results/paper`` writes today (regenerate it when the model changes on purpose)."""
+    from pathlib import Path
+
+    golden = json.loads((Path(__file__).resolve().parents[1] / "results/paper/joint_profile.json").read_text())
+    assert main(["robot", "profile", "--json", "--no-figures"]) == 0
+    fresh = json.loads(capsys.readouterr().out)
+    for key, value in golden.items():
+        if key == "files":
+            continue
+        if isinstance(value, float):
+            assert fresh[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+        else:
+            assert fresh[key] == value, key

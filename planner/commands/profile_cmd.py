@@ -4,7 +4,9 @@ length change of circular vs non-circular joints, with figures."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+from planner.atomic import atomic_write_json, atomic_write_text
 from planner.commands.common import add_command, add_robot_option, print_json, robot_from_args
 from planner.joint_profile import (
     PAPER_N,
@@ -14,6 +16,8 @@ from planner.joint_profile import (
 )
 
 DEFAULT_OUT = "results/paper"
+CONTOUR_CSV = "joint_contour.csv"
+SUMMARY_JSON = "joint_profile.json"
 
 
 def register(robot_subparsers) -> None:
@@ -59,6 +63,16 @@ def profile_report(robot, profile: JointProfile) -> dict:
     }
 
 
+def write_contour_csv(profile: JointProfile, path: Path, samples: int = 361) -> Path:
+    """The lower segment's contour (the part a CAD sketch needs), segment frame, mm."""
+    pts = profile.contour_mm(samples)
+    lines = [f"# joint contour, eqs (5)-(9): L = {profile.L_mm:g} mm, N = {profile.N:g}, "
+             f"{'closed' if profile.closed else 'open (gap at x = 0)'} over +-{math.degrees(profile.rotation_limit_rad):g} deg; "
+             "segment origin at (0, 0), y along its axis",
+             "x_mm,y_mm"] + [f"{x:.6f},{y:.6f}" for x, y in pts]
+    return atomic_write_text(path, "\n".join(lines) + "\n")
+
+
 def run_profile(args) -> int:
     robot = robot_from_args(args)
     profile = JointProfile.for_robot(robot, L_mm=args.L_mm, N=args.N)
@@ -67,9 +81,14 @@ def run_profile(args) -> int:
         from planner.profile_figures import write_profile_figures  # matplotlib only when drawing
 
         sec = robot.sections[1]
+        out_dir = Path(args.out)
         out["figures"] = write_profile_figures(
-            profile, args.out, outer_diameter_mm=robot.outer_diameter_mm, lumen_diameter_mm=robot.lumen_diameter_mm,
+            profile, out_dir, outer_diameter_mm=robot.outer_diameter_mm, lumen_diameter_mm=robot.lumen_diameter_mm,
             pitch_mm=profile.L_mm, joints=sec.joints, section_limit_rad=sec.bend_limit_rad)
+        out["contour_csv"] = str(write_contour_csv(profile, out_dir / CONTOUR_CSV))
+        summary = {k: v for k, v in out.items() if k not in ("figures", "contour_csv")}
+        summary["files"] = sorted([Path(v).name for v in out["figures"].values()] + [CONTOUR_CSV])
+        out["summary_json"] = str(atomic_write_json(out_dir / SUMMARY_JSON, summary))
     if args.json:
         print_json(out)
         return 0
@@ -83,4 +102,6 @@ def run_profile(args) -> int:
           f"non-circular {out['max_centreline_change_noncircular_mm']:.2g} mm")
     for name, path in out.get("figures", {}).items():
         print(f"  figure ({name}): {path}")
+    if "contour_csv" in out:
+        print(f"  contour points: {out['contour_csv']}; summary: {out['summary_json']}")
     return 0
