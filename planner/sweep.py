@@ -371,6 +371,10 @@ class SweepResult:
     metrics: dict
     solver: dict
     violations: list[str]
+    """Limit violations of the held knots (empty for every result :meth:`SweepProblem.solve` returns
+    without error in normal use; the plan is certified only if it is empty)."""
+    limits: Limits
+    """The limits the knots were checked against."""
 
 
 # ---- the problem ---------------------------------------------------------------------------
@@ -710,4 +714,4 @@ class SweepProblem:
             raise InfeasibleError(f"the sweep solver failed ({solver['status']}); try a lower --speed-mm-s or a smaller ellipse",
                                   reason="solver")
         return SweepResult(settings, np.asarray(t_s, float), held, ticks, uv, ref_uv, np.asarray(theta_cont),
-                           grid, rho, metrics, solver, viol)
+                           grid, rho, metrics, solver, viol, self.limits)
