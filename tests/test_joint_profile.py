@@ -321,3 +321,11 @@ def test_committed_results_match_the_model(capsys):
             assert fresh[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
         else:
             assert fresh[key] == value, key
+
+
+def test_cli_profile_out_under_a_file_is_a_clear_error(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    assert main(["robot", "profile", "--out", str(blocker / "figs")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--out" in err[0] and "writable" in err[0]

@@ -4,10 +4,12 @@ length change of circular vs non-circular joints, with figures."""
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 from planner.atomic import atomic_write_json, atomic_write_text
 from planner.commands.common import add_command, add_robot_option, print_json, robot_from_args
+from planner.errors import ConfigError
 from planner.joint_profile import (
     PAPER_N,
     JointProfile,
@@ -23,8 +25,7 @@ SUMMARY_JSON = "joint_profile.json"
 def register(robot_subparsers) -> None:
     """Add ``profile`` to the ``espin robot`` subcommands."""
     p = add_command(robot_subparsers, "profile",
-                    "joint contour of eqs (5)-(10), its closure and critical N, and the centreline change "
-                    "of circular vs non-circular joints; writes figures",
+                    "joint contour (eqs 5-10), closure and critical N, centreline change; writes figures",
                     "espin robot profile --N 0.6 --L-mm 3.5 --out figs/ --json")
     add_robot_option(p)
     p.add_argument("--N", type=float, default=None, metavar="N",
@@ -82,6 +83,12 @@ def run_profile(args) -> int:
 
         sec = robot.sections[1]
         out_dir = Path(args.out)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ConfigError(f"cannot create --out {out_dir} ({e.strerror}); pass a writable folder") from None
+        if not os.access(out_dir, os.W_OK):
+            raise ConfigError(f"--out {out_dir} is not writable; pass a writable folder")
         out["figures"] = write_profile_figures(
             profile, out_dir, outer_diameter_mm=robot.outer_diameter_mm, lumen_diameter_mm=robot.lumen_diameter_mm,
             pitch_mm=profile.L_mm, joints=sec.joints, section_limit_rad=sec.bend_limit_rad)
