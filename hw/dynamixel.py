@@ -291,9 +291,22 @@ class PacketParser:
                 return None
             if i:
                 self._skip(i)
-            pkt, used = (self._try_p1() if self.protocol == 1 else self._try_p2())
+            pkt, used = self._try(buf)
             if used == 0:
-                return None  # incomplete: wait for more bytes
+                # Incomplete. Garbage that happens to look like a header (e.g. FF FF 00 FF) would
+                # make us wait for a length that never comes: if a complete, valid packet starts
+                # later in the buffer, the candidate was noise.
+                j = buf.find(header, 1)
+                while j > 0:
+                    later, n = self._try(buf[j:])
+                    if later is not None and n > 0:
+                        self.bad_packets += 1
+                        self._skip(j)
+                        break
+                    j = buf.find(header, j + 1)
+                else:
+                    return None  # wait for more bytes
+                continue
             if pkt is None:
                 self.bad_packets += 1
                 self._skip(1)
@@ -301,8 +314,11 @@ class PacketParser:
             del buf[:used]
             return pkt
 
-    def _try_p1(self) -> tuple[Packet | None, int]:
-        buf = self.buffer
+    def _try(self, buf) -> tuple[Packet | None, int]:
+        """(packet, bytes used) for a header at buf[0]; (None, 0) incomplete; (None, -1) invalid."""
+        return self._try_p1(buf) if self.protocol == 1 else self._try_p2(buf)
+
+    def _try_p1(self, buf) -> tuple[Packet | None, int]:
         if len(buf) < 4:
             return None, 0
         if buf[2] == 0xFF:  # FF FF FF ...: the first FF is noise
@@ -320,8 +336,7 @@ class PacketParser:
         # A P1 packet does not say whether it is an instruction or a status; the reader knows.
         return Packet(1, sid, code, body[3:]), total
 
-    def _try_p2(self) -> tuple[Packet | None, int]:
-        buf = self.buffer
+    def _try_p2(self, buf) -> tuple[Packet | None, int]:
         if len(buf) < 7:
             return None, 0
         length = buf[5] | (buf[6] << 8)

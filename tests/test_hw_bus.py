@@ -1,0 +1,184 @@
+"""Our pyserial driver against our MX-28 emulator, over real pseudo-terminals, both protocols."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from hw import dynamixel as dx
+from hw import mx28
+from hw.bus import Bus, BusChecksumError, BusTimeout, PortError, PortVanished, ftdi_latency_ms, probe
+from hw.emulator import Emulator
+from planner.errors import HardwareError
+
+
+@pytest.fixture(params=[1, 2], ids=["P1", "P2"])
+def emu(request):
+    with Emulator(request.param, ids=(1, 2), return_delay_us=0) as e:
+        yield e
+
+
+def test_ping_reports_the_mx28_model(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        assert bus.ping(1) == bus.ping(2) == mx28.MODEL_NUMBER[emu.protocol]
+        with pytest.raises(BusTimeout, match="no answer"):
+            bus.ping(7, retries=0)
+
+
+def test_read_write_round_trip_and_sync_write(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        assert bus.read_field(1, "max_position") == 4095 and bus.read_field(2, "return_delay") == 0
+        bus.write_field(1, "led", 1)
+        assert bus.read_field(1, "led") == 1 and bus.read_field(2, "led") == 0
+        for i in (1, 2):
+            bus.write_field(i, "torque_enable", 1)
+        g = bus.table["goal_position"]
+        n = bus.sync_write(g.address, g.size, {1: 2100, 2: 1990})
+        assert n == len(dx.encode_instruction(emu.protocol, 0xFE, dx.SYNC_WRITE,
+                                              dx.sync_write_params(emu.protocol, g.address, g.size, {1: 0, 2: 0})))
+        assert bus.read_field(1, "goal_position") == 2100 and bus.read_field(2, "goal_position") == 1990
+
+
+def test_bulk_or_sync_read_returns_positions_in_id_order(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        emu.servos[1].position, emu.servos[2].position = 1000.0, 3000.0
+        p = bus.table["present_position"]
+        pk = bus.read_many(p.address, p.size, [2, 1])
+        assert [(x.id, dx.from_le(x.params)) for x in pk] == [(2, 3000), (1, 1000)]
+
+
+def test_motion_is_limited_by_the_moving_speed(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        bus.write_field(1, "speed", 50)  # P1: 5.7 rpm, P2: 11.45 rpm
+        bus.write_field(1, "torque_enable", 1)
+        t0 = time.monotonic()
+        bus.write_field(1, "goal_position", 2600)
+        time.sleep(0.05)
+        pos = bus.read_field(1, "present_position")
+        elapsed = time.monotonic() - t0
+        speed = mx28.speed_ticks_per_s(emu.protocol, 50)
+        assert 2048 < pos <= 2048 + speed * elapsed + 1  # moving, never faster than the speed allows
+        assert bus.read_field(1, "moving") == 1
+
+
+def test_goal_outside_the_angle_limits_is_refused_by_the_servo(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        bus.write_field(1, "min_position", 1900)
+        bus.write_field(1, "max_position", 2200)
+        with pytest.raises(HardwareError, match="angle_limit|data_limit"):
+            bus.write_field(1, "goal_position", 2300)
+        assert emu.servos[1].rejected_goals == [2300]
+        assert bus.read_field(1, "goal_position") == 2048
+
+
+def test_p2_eeprom_is_locked_while_torque_is_on():
+    with Emulator(2, ids=(1,), return_delay_us=0) as emu, Bus(emu.port, 1_000_000, 2) as bus:
+        bus.write_field(1, "torque_enable", 1)
+        with pytest.raises(HardwareError, match="access"):
+            bus.write_field(1, "max_position", 3000)
+        bus.write_field(1, "torque_enable", 0)
+        bus.write_field(1, "max_position", 3000)
+        assert bus.read_field(1, "max_position") == 3000
+
+
+def test_status_return_level_zero_answers_only_ping(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        f = bus.table["status_return_level"]
+        bus.sync_write(f.address, f.size, {1: 0})  # no reply expected, whatever the level
+        (st,) = bus.transact(1, dx.PING, retries=0)  # PING always answers
+        assert st.id == 1 and st.error == 0
+        with pytest.raises(BusTimeout):
+            bus.read_field(1, "led", retries=0)
+
+
+def test_overload_shows_in_every_status(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        emu.inject("overload", 2)
+        p = bus.table["present_position"]
+        pk = bus.read_many(p.address, p.size, [1, 2])
+        assert pk[0].faults() == []
+        assert ("overload" in pk[1].faults()) if emu.protocol == 1 else (pk[1].faults() == ["hardware_alert"])
+        if emu.protocol == 2:
+            assert dx.hardware_error_faults(bus.read_field(2, "hardware_error")) == ["overload"]
+            bus.reboot(2)
+            assert bus.read_field(2, "hardware_error") == 0
+
+
+def test_corrupted_answers_raise_checksum_error_and_retries_recover(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol, retries=1) as bus:
+        emu.inject("corrupt", 1, count=1)
+        assert bus.read_field(1, "id") == 1  # the retry gets a clean answer
+        assert bus.stats.retries == 1
+        emu.inject("corrupt", 1, count=-1)
+        with pytest.raises(BusChecksumError, match="corrupted"):
+            bus.read_field(1, "id", retries=0)
+
+
+def test_muted_servo_breaks_the_bulk_read_chain(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        emu.inject("mute", 1)
+        p = bus.table["present_position"]
+        with pytest.raises(BusTimeout, match="2 status packets|did not answer"):
+            bus.read_many(p.address, p.size, [1, 2], retries=0)
+
+
+def test_slow_answer_times_out_and_the_late_bytes_do_not_confuse_the_next_read(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.01, retries=0) as bus:
+        emu.inject("slow", 1, delay_s=0.03)
+        with pytest.raises(BusTimeout):
+            bus.read_field(1, "id")
+        emu.clear(1)
+        time.sleep(0.04)  # the late answer arrives now and must be discarded
+        assert bus.read_field(1, "led") == 0 and bus.read_field(2, "id") == 2
+
+
+def test_banner_before_an_answer_is_skipped(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        emu.inject("banner")
+        assert bus.read_field(2, "id") == 2
+        assert bus.parser.garbage_bytes > 20
+
+
+def test_vanished_port_is_named(emu):
+    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+        emu.inject("vanish")
+        with pytest.raises(PortVanished, match="vanished"):
+            bus.read_field(1, "id", retries=0)
+
+
+def test_missing_port_is_a_one_line_error():
+    with pytest.raises(PortError, match="does not exist.*--port sim"):
+        Bus("/dev/ttyESPIN_NOPE", 1_000_000, 1)
+
+
+def test_busy_port_is_named():
+    with Emulator(1) as emu, Bus(emu.port, 1_000_000, 1):
+        with pytest.raises(PortError, match="busy"):
+            Bus(emu.port, 1_000_000, 1)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root can open any device; the permission check cannot fail")
+def test_no_permission_names_dialout(tmp_path):
+    with Emulator(1) as emu:
+        os.chmod(emu.port, 0o600)
+        os.chown(emu.port, 0, 0)
+        with pytest.raises(PortError, match="dialout"):
+            Bus(emu.port, 1_000_000, 1)
+
+
+def test_wrong_baud_or_protocol_names_what_was_tried():
+    with Emulator(2, ids=(1,), baud=1_000_000, return_delay_us=0) as emu:
+        # P1 packets to P2 servos: silence, at any baud
+        with pytest.raises(PortError, match=r"tried P1@57600, P1@1000000\)"):
+            probe(emu.port, [1], [57_600, 1_000_000], [1], timeout_s=0.01)
+        # the right protocol at the wrong baud: the servos see framing garbage and stay silent
+        with pytest.raises(PortError, match=r"tried P2@57600\)"):
+            probe(emu.port, [1], [57_600], [2], timeout_s=0.01)
+        assert emu.wrong_baud_bytes > 0
+        assert probe(emu.port, [1], [57_600, 1_000_000], [1, 2], timeout_s=0.01) == (1_000_000, 2)
+
+
+def test_ftdi_latency_is_none_for_a_pty(emu):
+    assert ftdi_latency_ms(emu.port) is None
