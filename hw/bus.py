@@ -187,14 +187,16 @@ class Bus:
         got: list[dx.Packet] = []
         bad0 = self.parser.bad_packets
         while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                break
+            # after the deadline, one last look without waiting: if this process was not scheduled
+            # for a while, the answer may be sitting in the buffer already
+            remaining = max(0.0, deadline - time.monotonic())
             # select + os.read on the descriptor: pyserial's read() would reconfigure the tty
             # (tcsetattr) every time its timeout changes, which costs more than the packet
             try:
                 ready, _, _ = select.select([self._fd], [], [], remaining)
                 if not ready:
+                    if remaining <= 0:
+                        break
                     continue
                 chunk = os.read(self._fd, 4096)
             except OSError as e:
@@ -206,6 +208,11 @@ class Bus:
                 got.append(dx.as_status(p))
             if len(got) >= count:
                 return got
+            if remaining <= 0:
+                break
+            if self.parser.bad_packets > bad0:
+                # a corrupted answer: give the rest of the chain a moment, not the whole timeout
+                deadline = min(deadline, time.monotonic() + 0.002 + 200 * 10 / self.baud)
         if self.parser.bad_packets > bad0:
             self.stats.checksum_errors += 1
             raise BusChecksumError(f"{self.port}: corrupted answer ({self.parser.bad_packets - bad0} packet(s) failed "
@@ -289,8 +296,10 @@ class Bus:
         self.transact(servo_id, dx.REBOOT, b"")
 
     def _check_status(self, st: dx.Packet) -> None:
-        # instruction-level errors (range, angle limit...) are the caller's bug or a servo fault
-        faults = [f for f in st.faults() if f not in ("hardware_alert",)]
+        # instruction-level errors (range, angle limit, access...) mean the request was refused;
+        # shutdown states (overload, overheating, P2 alert) ride along on every status and are
+        # the caller's to judge (Packet.faults())
+        faults = [f for f in st.faults() if f not in dx.SHUTDOWN_FAULTS]
         if faults:
             raise HardwareError(f"servo {st.id} refused the request: {', '.join(faults)}", servo=st.id, faults=faults)
 

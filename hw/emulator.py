@@ -280,17 +280,22 @@ class Emulator:
             return None
 
     def _serve(self) -> None:
-        while not self._stop.is_set():
+        while True:
+            stopping = self._stop.is_set()
             fd = self._master
             if fd < 0:
                 return
             try:
-                ready, _, _ = select.select([fd], [], [], 0.05)
+                # when asked to stop, still take what the host already wrote (its last command,
+                # e.g. the executor's hold-position broadcast), then leave
+                ready, _, _ = select.select([fd], [], [], 0.0 if stopping else 0.05)
                 if not ready:
+                    if stopping:
+                        return
                     continue
                 data = os.read(fd, 4096)
             except OSError:
-                if self.vanished or self._stop.is_set():
+                if self.vanished or stopping:
                     return
                 time.sleep(0.005)  # no host has the slave open yet (EIO); wait for one
                 continue

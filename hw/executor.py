@@ -291,6 +291,7 @@ class _State:
     late_ms: list = field(default_factory=list)
     max_err: int = 0
     timeouts_in_row: int = 0
+    probation: bool = False
     checksum_in_row: int = 0
     timeouts: int = 0
     checksum_errors: int = 0
@@ -459,12 +460,21 @@ class Executor:
             bus.sync_write(self._goal_field.address, self._goal_field.size,
                            {s.id: int(v) for s, v in zip(rig.servos, sent)})
             st.last_sent = [int(v) for v in sent]
-        present, faults = None, []
+        present, faults, stale = None, [], False
         try:
             pkts = bus.read_many(self._pos_field.address, self._pos_field.size, rig.ids,
                                  timeout_s=rig.timeout_s, retries=0)
             present = [dx.from_le(p.params, signed=self._pos_field.signed) for p in pkts]
-            st.timeouts_in_row = st.checksum_in_row = 0
+            if st.timeouts_in_row or st.checksum_in_row:
+                if st.probation:  # the second good answer in a row: the bus is trusted again
+                    st.timeouts_in_row = st.checksum_in_row = 0
+                    st.probation = False
+                else:
+                    # the first answer after a miss may be a late answer to the earlier request
+                    # (a servo answering too slowly): do not trust its position, do not reset
+                    # the miss count
+                    st.probation = True
+                    stale = True
             for p in pkts:
                 fl = p.faults()
                 if fl:
@@ -472,14 +482,16 @@ class Executor:
         except BusTimeout as e:
             st.timeouts += 1
             st.timeouts_in_row += 1
+            st.probation = False
             faults.append({"fault": "timeout", "message": str(e)})
         except BusChecksumError as e:
             st.checksum_errors += 1
             st.checksum_in_row += 1
+            st.probation = False
             faults.append({"fault": "checksum", "message": str(e)})
         now = self._now()
         err = None
-        if present is not None:
+        if present is not None and not stale:
             st.present = present
             if tracking_ref is not None:
                 err = [abs(int(a) - int(b)) for a, b in zip(present, tracking_ref)]
@@ -487,7 +499,7 @@ class Executor:
                "plan_t_s": None if plan_t is None else round(float(plan_t), 6),
                "late_ms": None if late_ms is None else round(late_ms, 3),
                "goal": [int(v) for v in goal], "sent": [int(v) for v in sent], "present": present,
-               "err_ticks": err, "faults": faults}
+               "err_ticks": err, "faults": faults, **({"stale_suspect": True} if stale else {})}
         self._log.write(rec)
         st.cycles += 1
         if faults and st.first_fault_t is None:
@@ -504,10 +516,12 @@ class Executor:
                         pass
                 sec = next(s.section for s in rig.servos if s.id == f["id"])
                 raise _Stop(f"servo {f['id']} ({sec}) reports {', '.join(names)}", names[0], f["id"])
-        if st.timeouts_in_row >= rig.max_consecutive_timeouts:
-            raise _Stop(f"{st.timeouts_in_row} read-backs in a row without an answer ({faults[-1]['message']}); "
+        timed_out = any(f.get("fault") == "timeout" for f in faults)
+        corrupted = any(f.get("fault") == "checksum" for f in faults)
+        if timed_out and st.timeouts_in_row >= rig.max_consecutive_timeouts:
+            raise _Stop(f"{st.timeouts_in_row} read-backs without an answer in time ({faults[-1]['message']}); "
                         "a servo is unpowered, disconnected or answering too slowly", "timeout")
-        if st.checksum_in_row >= rig.max_consecutive_checksum_errors:
+        if corrupted and st.checksum_in_row >= rig.max_consecutive_checksum_errors:
             raise _Stop(f"{st.checksum_in_row} corrupted read-backs in a row; check the bus cable, connectors and "
                         "termination", "checksum")
         if err is not None:
@@ -519,7 +533,7 @@ class Executor:
                 raise _Stop(f"tracking error of {s.section} (id {s.id}) is {worst} ticks > tolerance "
                             f"{rig.tracking_tolerance_ticks} (commanded {st.last_sent[j]}, present {present[j]}); "
                             "the tendon may be jammed or the load too high", "tracking", s.id)
-        if not faults:
+        if not faults and not stale:
             st.last_ok_t = now
             st.first_fault_t = None  # a fault streak ended; the next one starts afresh
         return present

@@ -18,10 +18,14 @@ from planner.errors import CertificationError, ConfigError, PlanFileError
 from planner.plan import Plan, Segment, robot_block
 
 
-def make_plan(robot, kinds=("sweep",), duration_s=0.4, amp_deg=(8.0, 6.0), knots=21, certified=True,
+def make_plan(robot, kinds=("sweep",), duration_s=0.4, amp_deg=None, knots=21, certified=True,
               sha=None, depth_mm=(0.0, 20.0), tick_maps=None) -> Plan:
     """A small plan: each segment bends both sections along sin/cos of amplitude ``amp_deg`` over
-    ``duration_s``; ticks filled with ``tick_maps`` (default: the nominal maps)."""
+    ``duration_s`` (default: a peak bend rate of 60 deg/s, below the shipped rig's 90); ticks
+    filled with ``tick_maps`` (default: the nominal maps)."""
+    if amp_deg is None:
+        a = 60.0 * duration_s / (2 * np.pi)
+        amp_deg = (a, 2 * a)
     maps = tick_maps or default_tick_maps(robot)
     segs = []
     for kind in kinds:

@@ -1,0 +1,209 @@
+"""The streaming executor against the emulator on a real pty: complete runs, connect-time checks,
+operator prompts, and every injected fault ending in a safe stop within 100 ms (measured on the
+log's own monotonic time stamps) with the right message and an intact log."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+
+import numpy as np
+import pytest
+
+from hw.emulator import Emulator
+from hw.executor import ExecutionAborted, execute, read_log
+from hw.rig import load_rig
+from test_hw_plans import make_plan
+
+SAFE_STOP_S = 0.100
+
+
+def _rig(**kw):
+    """The shipped rig with a 25 ms read-back timeout instead of 15 ms: the emulator shares this
+    machine with other work, and a clean run must not stop because the OS paused it for 30 ms.
+    Two timeouts in a row still stop a muted bus well inside the 100 ms bound."""
+    return load_rig().with_changes(timeout_s=0.025, **kw)
+
+
+def _check_log_intact(path):
+    lines = open(path).read().splitlines()
+    recs = [json.loads(line) for line in lines]  # every line is whole JSON
+    assert recs[0]["event"] == "start" and recs[-1]["event"] == "summary"
+    return recs
+
+
+@pytest.mark.parametrize("protocol", [1, 2])
+def test_complete_run_tracks_the_plan_and_logs_every_cycle(robot, tmp_path, protocol):
+    rig = _rig(protocol=protocol)
+    plan = make_plan(robot, duration_s=0.5)
+    seen = {}
+    log = tmp_path / "run.jsonl"
+    s = execute(plan, rig, robot, "sim", yes=True, log_path=log, emulator_hook=lambda e: seen.setdefault("emu", e))
+    assert s["ok"] and s["reason"] == "completed"
+    recs = _check_log_intact(log)
+    cyc = [r for r in recs if r["event"] == "cycle" and r["phase"] == "sweep"]
+    assert len(cyc) + s["skipped_setpoints"] == int(round(0.5 * rig.stream_rate_hz)) + 1
+    assert s["max_tracking_error_ticks"] <= rig.tracking_tolerance_ticks
+    assert sum(r["present"] is None for r in cyc) <= s["timeouts"] + s["checksum_errors"] <= 2
+    emu = seen["emu"]
+    for servo in rig.servos:  # the servo's own limits were set, and no goal ever left them
+        es = emu.servos[servo.id]
+        assert (es.get("min_position"), es.get("max_position")) == (servo.min_ticks, servo.max_ticks)
+        assert es.rejected_goals == []
+        goals = np.array([g for _, g in es.goal_log])
+        assert goals.min() >= servo.min_ticks and goals.max() <= servo.max_ticks
+        assert es.get("return_delay") == 0
+    # the last setpoint was reached: present equals the final command
+    assert cyc[-1]["present"] == pytest.approx(cyc[-1]["sent"], abs=rig.tracking_tolerance_ticks)
+    # t_s is monotonic in the log
+    ts = [r["t_s"] for r in recs if "t_s" in r and r["event"] == "cycle"]
+    assert all(b >= a for a, b in zip(ts, ts[1:]))
+
+
+def _inject_later(kind, sid=None, at_s=0.25, **kw):
+    def hook(emu):
+        if kind == "interrupt":
+            threading.Timer(at_s, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+        elif kind == "push":  # somebody pulls the tendon: the section is displaced by 60 ticks
+            def push():
+                with emu.lock:
+                    emu.servos[sid].position += 60
+            threading.Timer(at_s, push).start()
+        else:
+            threading.Timer(at_s, lambda: emu.inject(kind, sid, **kw)).start()
+    return hook
+
+
+FAULTS = [
+    ("mute", 2, {}, "read-backs without an answer in time", "timeout"),
+    ("corrupt", 1, {}, "corrupted read-backs in a row", "checksum"),
+    ("overload", 1, {}, "servo 1 \\(section1\\) reports overload", "overload"),
+    ("overheating", 2, {}, "servo 2 \\(section2\\) reports overheating", "overheating"),
+    ("slow", 1, {"delay_s": 0.05}, "without an answer in time.*too slowly", "timeout"),
+    ("vanish", None, {}, "vanished", "port_vanished"),
+    ("push", 1, {}, "tracking error of section1", "tracking"),
+    ("interrupt", None, {}, "interrupted by the operator", "interrupt"),
+]
+
+
+@pytest.mark.parametrize("protocol", [1, 2])
+@pytest.mark.parametrize("kind,sid,kw,message,fault", FAULTS, ids=[f[0] for f in FAULTS])
+def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol, kind, sid, kw, message, fault):
+    rig = _rig(protocol=protocol)
+    plan = make_plan(robot, duration_s=0.8)
+    log = tmp_path / f"{kind}.jsonl"
+    seen = {}
+
+    def hook(emu):
+        seen["emu"] = emu
+        _inject_later(kind, sid, **kw)(emu)
+
+    with pytest.raises(ExecutionAborted, match=message) as ei:
+        execute(plan, rig, robot, "sim", yes=True, log_path=log, emulator_hook=hook)
+    assert ei.value.exit_code == (130 if kind == "interrupt" else 7)
+    recs = _check_log_intact(log)
+    (abort,) = [r for r in recs if r["event"] == "abort"]
+    summary = recs[-1]
+    assert abort["fault"] == fault and summary["ok"] is False and summary["fault"] == fault
+    # the bound: from the last cycle that was fine (the fault came after it) to the stop command
+    assert abort["last_ok_t_s"] is not None
+    assert abort["stopped_t_s"] - abort["last_ok_t_s"] <= SAFE_STOP_S
+    # nothing was streamed after the stop
+    assert not [r for r in recs if r["event"] == "cycle" and r["t_s"] > abort["stopped_t_s"]]
+    if kind not in ("vanish",):
+        emu = seen["emu"]
+        held = abort["held_ticks"]
+        assert held is not None
+        for servo, h in zip(rig.servos, held):  # the hold command reached every servo still listening
+            es = emu.servos[servo.id]
+            if not es.faults.mute:
+                assert es.get("goal_position") == int(np.clip(h, servo.min_ticks, servo.max_ticks))
+
+
+def test_torque_off_on_abort_when_configured(robot, tmp_path):
+    rig = _rig(torque_off_on_abort=True)
+    seen = {}
+
+    def hook(emu):
+        seen["emu"] = emu
+        _inject_later("mute", 2, at_s=0.15)(emu)
+
+    with pytest.raises(ExecutionAborted, match="torque off"):
+        execute(make_plan(robot, duration_s=0.5), rig, robot, "sim", yes=True, log_path=tmp_path / "l.jsonl",
+                emulator_hook=hook)
+    assert seen["emu"].servos[1].get("torque_enable") == 0
+
+
+def test_refuses_a_servo_that_is_already_shut_down(robot, tmp_path):
+    with pytest.raises(ExecutionAborted, match="servo 2 \\(section2\\) reports overheating before the start"):
+        execute(make_plan(robot), _rig(), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl",
+                emulator_hook=lambda e: e.inject("overheating", 2))
+
+
+def test_refuses_a_servo_that_is_not_an_mx28(robot, tmp_path):
+    def hook(emu):
+        emu.servos[1].set("model_number", 12)  # an AX-12
+    with pytest.raises(ExecutionAborted, match="servo 1 \\(section1\\) is model 12, expected an MX-28"):
+        execute(make_plan(robot), _rig(), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl", emulator_hook=hook)
+
+
+def test_slow_move_to_an_offset_start_pose(robot, tmp_path):
+    plan = make_plan(robot, duration_s=0.3)
+    for k in ("theta2_rad",):  # start section 2 bent: the servos begin at 2048 and must move there slowly
+        plan.segments[0].knots[k] = plan.segments[0].knots[k] + np.radians(4.0)
+    from planner.actuation import default_tick_maps
+    m = default_tick_maps(robot)
+    plan.segments[0].knots["ticks2"] = m[1].to_ticks(plan.segments[0].knots["theta2_rad"])
+    s = execute(plan, _rig(), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")
+    assert s["ok"]
+    recs = read_log(tmp_path / "l.jsonl")
+    approach = [r for r in recs if r["event"] == "cycle" and r["phase"] == "approach_sweep"]
+    assert len(approach) > 3  # it took several polls at the slow start speed
+    p = np.array([r["present"][1] for r in approach])
+    assert np.all(np.diff(p) >= 0) and p[-1] >= approach[-1]["sent"][1] - 1
+
+
+def test_insertion_prompts_at_each_depth_step(robot, tmp_path):
+    plan = make_plan(robot, kinds=("insertion", "sweep"), duration_s=0.3, depth_mm=(0.0, 20.0))
+    asked = []
+    s = execute(plan, _rig(), robot, "sim", log_path=tmp_path / "l.jsonl", prompt=lambda q: asked.append(q) or "")
+    assert s["ok"]
+    # 0 -> 20 mm in 5 mm steps: 0, 5, 10, 15, 20
+    assert len(asked) == 5 and "20.0 mm" in asked[-1]
+    recs = read_log(tmp_path / "l.jsonl")
+    assert [r["depth_mm"] for r in recs if r["event"] == "prompt"] == pytest.approx([0, 5, 10, 15, 20], abs=0.6)
+
+
+def test_operator_can_stop_at_a_prompt(robot, tmp_path):
+    plan = make_plan(robot, kinds=("insertion",), duration_s=0.3)
+    answers = iter(["", "q"])
+    with pytest.raises(ExecutionAborted, match="stopped by the operator at insertion step 2"):
+        execute(plan, _rig(), robot, "sim", log_path=tmp_path / "l.jsonl", prompt=lambda q: next(answers))
+    _check_log_intact(tmp_path / "l.jsonl")
+
+
+def test_segments_option_selects_sweep_only(robot, tmp_path):
+    plan = make_plan(robot, kinds=("insertion", "sweep"), duration_s=0.2)
+    s = execute(plan, _rig(), robot, "sim", segments=("sweep",), log_path=tmp_path / "l.jsonl")
+    recs = read_log(tmp_path / "l.jsonl")
+    assert s["ok"] and not [r for r in recs if r["event"] == "prompt"]
+    assert recs[0]["segments"] == ["sweep"]
+
+
+def test_dry_run_opens_no_port(robot):
+    d = execute(make_plan(robot), _rig(), robot, "/dev/ttyESPIN_NOPE", yes=True, dry_run=True)
+    assert d["dry_run"] and d["segments"][0]["setpoints"] == 81
+    assert d["segments"][0]["ticks_max"][0] <= _rig().servos[0].max_ticks
+
+
+def test_emulator_with_a_separate_process_port(robot, tmp_path):
+    """The executor on a /dev/pts/N that another Emulator owns (the 'espin emulator' workflow)."""
+    from hw.bus import Bus
+    from hw.executor import Executor
+
+    with Emulator(2, ids=(1, 2)) as emu, Bus(emu.port, 1_000_000, 2) as bus:
+        s = Executor(make_plan(robot, duration_s=0.2), _rig(protocol=2), robot, yes=True,
+                     log_path=tmp_path / "l.jsonl").run(bus)
+    assert s["ok"] and s["timeouts"] == 0
