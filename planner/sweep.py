@@ -271,10 +271,9 @@ class Reference:
 
 
 def knot_count(duration_s: float, dt_max_s: float) -> int:
-    """Knots for ``duration_s`` with steps <= ``dt_max_s``, rounded up to a multiple of 32 plus one
-    so that problems of similar length share one built solver."""
-    n = max(1, math.ceil(duration_s / dt_max_s))
-    return 32 * math.ceil(n / 32) + 1
+    """Knots for ``duration_s`` with equal steps of at most ``dt_max_s`` (and as close to it as
+    possible: shorter steps would only tighten the whole-tick margins)."""
+    return max(1, math.ceil(duration_s / dt_max_s - 1e-9)) + 1
 
 
 def moves_reference(legs: list[tuple[np.ndarray, float]], speed: float, accel: float, dt_max: float) -> Reference:
@@ -484,16 +483,21 @@ class SweepProblem:
         uv, _, _ = self.jet.footprint(np.asarray(settings.start_theta_rad, float)[None, :], settings.standoff_mm)
         return uv[0]
 
-    def largest_reachable_scale(self, ellipse: Ellipse, standoff_mm: float, n: int = 180) -> float:
-        """The largest factor s for which ``ellipse.scaled(s)`` lies inside the reachable footprint
-        (bend limits less half a tick), by bisection; 0 if even its centre is out of reach."""
+    def ellipse_fits(self, ellipse: Ellipse, standoff_mm: float, n: int = 180) -> bool:
+        """Whether the whole ellipse lies inside the reachable footprint (bend limits less half a
+        tick). Its boundary is enough: the map from the bend box is one-to-one and the box convex."""
         bend = np.asarray(self.limits.bend_rad) - 0.5 * np.asarray(self.limits.bend_per_tick_rad)
         phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        pts = ellipse.boundary(phi)
+        th, res = self.jet.bend_for_footprint(pts, standoff_mm)
+        return bool(np.all(res < 1e-6) and np.all(np.abs(th) <= bend))
+
+    def largest_reachable_scale(self, ellipse: Ellipse, standoff_mm: float) -> float:
+        """The largest factor s for which ``ellipse.scaled(s)`` lies inside the reachable footprint,
+        by bisection to 1e-5; 0 if even its centre is out of reach."""
 
         def fits(s):
-            pts = ellipse.scaled(s).boundary(phi) if s > 0 else ellipse.centre_mm[None, :]
-            th, res = self.jet.bend_for_footprint(pts, standoff_mm)
-            return bool(np.all(res < 1e-6) and np.all(np.abs(th) <= bend))
+            return self.ellipse_fits(ellipse.scaled(max(s, 1e-9)), standoff_mm)
 
         if not fits(0.0):
             return 0.0
@@ -502,7 +506,7 @@ class SweepProblem:
             lo, hi = hi, hi * 2
             if hi > 1e4:
                 return lo
-        for _ in range(30):
+        while hi - lo > 1e-5 * hi:
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if fits(mid) else (lo, mid)
         return lo
@@ -526,6 +530,8 @@ class SweepProblem:
                     f"move it inwards or reduce --standoff-mm",
                     reason="unreachable",
                 )
+            return
+        if self.ellipse_fits(e, settings.standoff_mm):
             return
         s = self.largest_reachable_scale(e, settings.standoff_mm)
         if s < 1.0:
