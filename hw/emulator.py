@@ -19,7 +19,8 @@ packets (Protocol 1.0 or 2.0) and answers as MX-28s would:
   device disappears: the pty is closed), and ``banner`` (the OpenCM legacy sketch's boot text
   before the next answer).
 
-``python -m hw.emulator`` / ``espin emulator`` print the pty path and serve until Ctrl-C.
+``python -m hw.emulator`` / ``espin emulator`` print the pty path and serve until Ctrl-C; faults
+are injected with ``--fault KIND:ID@SECONDS`` or by typing ``mute 2`` / ``clear`` on its stdin.
 """
 
 from __future__ import annotations
@@ -474,6 +475,24 @@ def run_emulator_cli(args) -> int:
     print(f"MX-28 emulator: protocol {args.protocol}, IDs {list(ids)}, {args.baud} baud on {emu.port}; "
           "Ctrl-C to stop", file=sys.stderr, flush=True)
     t0 = time.monotonic()
+
+    def console():
+        # type 'mute 2', 'overload 1', 'clear', 'vanish' ... in the emulator's terminal
+        for line in sys.stdin:
+            words = line.split()
+            if not words:
+                continue
+            try:
+                if words[0] == "clear":
+                    emu.clear(int(words[1]) if len(words) > 1 else None)
+                else:
+                    emu.inject(words[0], int(words[1]) if len(words) > 1 else None)
+                print(f"ok: {line.strip()}", file=sys.stderr, flush=True)
+            except (ValueError, KeyError) as e:
+                print(f"? {e}; commands: {', '.join(FAULTS)} [ID], clear [ID]", file=sys.stderr, flush=True)
+
+    if sys.stdin is not None and not sys.stdin.closed:
+        threading.Thread(target=console, daemon=True).start()
     try:
         pending = sorted(faults, key=lambda f: f[2])
         while args.for_s is None or time.monotonic() - t0 < args.for_s:

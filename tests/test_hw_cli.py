@@ -1,0 +1,94 @@
+"""``espin execute`` and ``espin emulator`` end to end: exit codes, one-line errors, --json, and
+the two-terminal workflow (an emulator process, the executor on its /dev/pts path)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from hw.emulator import Emulator
+from planner.cli import main
+from planner.plan import save_plan
+from test_hw_plans import make_plan
+
+
+@pytest.fixture
+def plan_file(robot, tmp_path):
+    return str(save_plan(make_plan(robot, duration_s=0.3), tmp_path / "plan.json"))
+
+
+def _one_line(capsys):
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_execute_sim_json(plan_file, tmp_path, capsys):
+    log = tmp_path / "run.jsonl"
+    assert main(["execute", plan_file, "--port", "sim", "--yes", "--log", str(log), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["ok"] and out["log"] == str(log) and out["stream_cycles"] >= 50
+    assert json.loads(log.read_text().splitlines()[-1])["event"] == "summary"
+
+
+def test_execute_sim_protocol_2_text(plan_file, tmp_path, capsys):
+    assert main(["execute", plan_file, "--port", "sim", "--protocol", "2", "--yes", "--log", str(tmp_path / "l.jsonl")]) == 0
+    assert capsys.readouterr().out.startswith("done: ")
+
+
+def test_dry_run_sends_nothing(plan_file, capsys):
+    assert main(["execute", plan_file, "--port", "/dev/ttyESPIN_NOPE", "--dry-run", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["dry_run"] and out["segments"][0]["kind"] == "sweep"
+
+
+def test_uncertified_plan_is_refused(robot, tmp_path, capsys):
+    p = save_plan(make_plan(robot, certified=False), tmp_path / "p.json")
+    assert main(["execute", str(p), "--port", "sim", "--yes"]) == 6
+    assert "not certified" in _one_line(capsys)
+
+
+def test_missing_port(plan_file, capsys):
+    assert main(["execute", plan_file, "--port", "/dev/ttyESPIN_NOPE", "--yes"]) == 7
+    assert "does not exist" in _one_line(capsys)
+
+
+def test_bad_segments_option(plan_file, capsys):
+    assert main(["execute", plan_file, "--port", "sim", "--segments", "sweep,spin", "--yes"]) == 2
+    assert "insertion,sweep" in _one_line(capsys)
+
+
+def test_wrong_protocol_names_the_right_one(plan_file, capsys):
+    with Emulator(2, ids=(1, 2)) as emu:
+        assert main(["execute", plan_file, "--port", emu.port, "--protocol", "1", "--yes"]) == 2
+    line = _one_line(capsys)
+    assert "answers at protocol 2, 1000000 baud: pass --protocol 2 --baud 1000000" in line
+
+
+def test_fault_exit_code_and_json_error(plan_file, tmp_path, capsys):
+    with Emulator(1, ids=(1,)) as emu:  # servo 2 is missing on the bus
+        assert main(["execute", plan_file, "--port", emu.port, "--yes", "--log", str(tmp_path / "l.jsonl"), "--json"]) == 7
+    out = json.loads(capsys.readouterr().out)
+    assert out["error"]["reason"] == "aborted" and "servo 2 (section2) does not answer" in out["error"]["message"]
+    assert out["error"]["summary"]["ok"] is False
+
+
+def test_emulator_process_and_execute_on_its_pty(plan_file, tmp_path, capsys):
+    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "emulator", "--protocol", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
+    try:
+        port = proc.stdout.readline().strip()
+        assert port.startswith("/dev/pts/")
+        assert main(["execute", plan_file, "--port", port, "--yes", "--log", str(tmp_path / "l.jsonl")]) == 0
+        proc.stdin.write("mute 2\n")  # the emulator's console: now see what a fault looks like
+        proc.stdin.flush()
+        assert "ok: mute 2" in proc.stderr.readline() + proc.stderr.readline()
+        assert main(["execute", plan_file, "--port", port, "--yes", "--log", str(tmp_path / "m.jsonl")]) == 7
+        assert "servo 2 (section2) does not answer" in capsys.readouterr().err
+    finally:
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=10) == 0
