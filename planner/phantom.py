@@ -278,12 +278,16 @@ def _repair(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh, list[str
 
 
 def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, crease_deg: float = 2.0,
-              flat_deg: float = 6.0) -> list[dict]:
-    """Flat caps of a closed lumen surface: connected regions of faces whose normals agree within
-    ``crease_deg`` across each edge and within ``flat_deg`` of the region's mean normal, with an
-    equivalent radius of at least ``min_radius_mm``. Returns dicts with ``faces`` (indices),
-    ``centre_mm`` (3,), ``normal`` (3,) outward unit, ``radius_mm`` (sqrt(area / pi)),
-    largest first."""
+              flat_deg: float = 6.0, rim_deg: float = 12.0) -> list[dict]:
+    """Flat caps of a closed lumen surface, where a segmentation was cut.
+
+    A cap is a connected region of faces whose normals agree within ``crease_deg`` across each
+    edge and within ``flat_deg`` of the region's mean normal, that is disk-like (no point farther
+    than 2 equivalent radii from its centre: flat strips of a marching-cubes wall are not caps),
+    meets the wall at a rim (mean dihedral angle across its boundary above ``rim_deg``) and has an
+    equivalent radius sqrt(area / pi) of at least ``min_radius_mm``. Returns dicts with ``faces``
+    (indices), ``centre_mm`` (3,), ``normal`` (3,) outward unit, ``radius_mm``; largest first.
+    """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -292,12 +296,19 @@ def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, crease_deg: fl
     ok = ang < np.radians(crease_deg)
     nf = len(mesh.faces)
     g = coo_matrix((np.ones(int(ok.sum())), (adj[ok, 0], adj[ok, 1])), shape=(nf, nf))
-    _, labels = connected_components(g, directed=False)
+    n_lab, labels = connected_components(g, directed=False)
     area = mesh.area_faces
-    min_area = np.pi * min_radius_mm ** 2
-    sums = np.bincount(labels, weights=area)
+    sums = np.bincount(labels, weights=area, minlength=n_lab)
+    # Rim sharpness: mean dihedral angle over the edges leaving each region.
+    la, lb = labels[adj[:, 0]], labels[adj[:, 1]]
+    cross = la != lb
+    rim_sum = np.bincount(la[cross], weights=ang[cross], minlength=n_lab) + np.bincount(
+        lb[cross], weights=ang[cross], minlength=n_lab)
+    rim_cnt = np.bincount(la[cross], minlength=n_lab) + np.bincount(lb[cross], minlength=n_lab)
+    rim_mean = np.where(rim_cnt > 0, rim_sum / np.maximum(rim_cnt, 1), 0.0)
+    cand = np.nonzero((sums >= np.pi * min_radius_mm ** 2) & (rim_mean > np.radians(rim_deg)))[0]
     caps = []
-    for lab in np.nonzero(sums >= min_area)[0]:
+    for lab in cand:
         f = np.nonzero(labels == lab)[0]
         if len(f) < 3:
             continue
@@ -307,10 +318,13 @@ def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, crease_deg: fl
             continue
         nrm = nrm / np.linalg.norm(nrm)
         if np.degrees(np.arccos(np.clip(mesh.face_normals[f] @ nrm, -1, 1))).max() > flat_deg:
-            continue  # a smooth strip of wall, not a cut
+            continue  # a smooth patch of wall, not a cut
+        r_eq = float(np.sqrt(w.sum() / np.pi))
         centre = (mesh.triangles_center[f] * w[:, None]).sum(0) / w.sum()
-        caps.append({"faces": f, "centre_mm": centre, "normal": nrm,
-                     "radius_mm": float(np.sqrt(w.sum() / np.pi))})
+        far = np.linalg.norm(mesh.vertices[np.unique(mesh.faces[f])] - centre, axis=1).max()
+        if far > 2.0 * r_eq:
+            continue  # a strip, not a disk
+        caps.append({"faces": f, "centre_mm": centre, "normal": nrm, "radius_mm": r_eq})
     caps.sort(key=lambda c: -c["radius_mm"])
     return caps
 

@@ -163,6 +163,7 @@ def _draw_tree(seed: int, s: GeneratorSettings) -> list[_Branch]:
         ("RMB", -carina * right_share, jitter(12.2 * 1.08, 0.8, 10.0, 15.5), jitter(30.0, 3.5, 22.0, 40.0)),
         ("LMB", carina * (1 - right_share), jitter(12.2 * 0.94, 0.8, 9.0, 14.0), jitter(47.0, 3.5, 38.0, 56.0)),
     ]
+    _narrow_into_junction(trachea, 0.5 * max(m[2] for m in main))
     for name, ang, dia, length in main:
         d = _rotate(dir0, plane_n, ang)  # ang < 0 turns towards -x (patient right in LPS)
         _add_child(branches, trachea, name, d, dia, length, rs, v, s.generations)
@@ -203,8 +204,22 @@ def _add_child(branches, parent, name, direction, dia_mm, length_mm, rs, v, max_
     # Name by anatomy: the daughter pointing more superiorly is the "upper" one.
     kids.sort(key=lambda k: -k[0][2])
     names = CHILD_NAMES.get(name, (f"{name}.1", f"{name}.2"))
+    _narrow_into_junction(br, 0.5 * max(k[1] for k in kids))
     for (d, dia, length), child in zip(kids, names):
         _add_child(branches, br, child, d, dia, length, rs, v, max_gen)
+
+
+def _narrow_into_junction(br: _Branch, r_child_mm: float) -> None:
+    """Let a parent narrow over its last ~radius towards its wider daughter (x 1.1), as bronchi do
+    at a flow divider; without it the parent's round end bulges past the daughters' origins."""
+    r_end = 1.1 * r_child_mm
+    if r_end >= br.radius_mm[-1]:
+        return
+    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(br.points_mm, axis=0), axis=1))])
+    zone = min(0.35 * s[-1], float(br.radius_mm[-1]))
+    w = np.clip((s - (s[-1] - zone)) / zone, 0.0, 1.0)
+    w = w * w * (3 - 2 * w)  # smoothstep: no kink where the narrowing starts
+    br.radius_mm = br.radius_mm * (1 - w) + r_end * w
 
 
 # --------------------------------------------------------------------------- signed distance
