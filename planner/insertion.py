@@ -241,18 +241,11 @@ class InsertionProblem:
         opti.subject_to(self.v_theta[:, 0] == 0)  # start straight, outside the anatomy
         if st.fixed_roll_rad is not None:
             opti.subject_to(self.v_roll == st.fixed_roll_rad)
-        opti.solver(
-            "ipopt",
-            {"print_time": False, "error_on_fail": False, "expand": True},
-            {"print_level": int(__import__("os").environ.get("ESPIN_IPOPT_PRINT", "0")), "sb": "yes", "max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4},
-        )
-        # Build the solver once: opti.to_function bakes the NLP (and its expanded SX graph) into a
-        # Function; Opti.solve() would rebuild it on every call (measured: 3 s vs 0.25 s a solve).
-        self._fn = opti.to_function(
-            "insertion",
-            [self.p_E, self.p_target, self.p_dir, self.p_margin, self.p_depth, self.p_inside,
-             self.v_roll, self.v_theta],
+        self._fn = _baked(
+            opti, "insertion",
+            [self.p_E, self.p_target, self.p_dir, self.p_margin, self.p_depth, self.p_inside, self.v_roll, self.v_theta],
             [self.v_roll, self.v_theta, self.clearance],
+            {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4},
         )
         self._final_problem = _FinalPoseProblem(robot, clearance_fn, self.body_fn, self.tip_fn, s_body, r_body, settings)
 
@@ -346,14 +339,13 @@ class _FinalPoseProblem:
         opti.subject_to(self.q[0] <= self.p_dmax)
         if st.fixed_roll_rad is not None:
             opti.subject_to(self.q[1] == st.fixed_roll_rad)
-        opti.solver("ipopt", {"print_time": False, "error_on_fail": False, "expand": True},
-                    {"print_level": 0, "sb": "yes", "max_iter": 300, "tol": 1e-8})
         self.tol = st.tip_tolerance_mm
-        self._fn = opti.to_function(
-            "final_pose",
+        self._fn = _baked(
+            opti, "final_pose",
             [self.p_E, self.p_target, self.p_dir, self.p_margin, self.p_d0, self.p_dmax, self.p_limit,
              self.p_use_walls, self.q],
             [self.q, ca.mmin(self.clearance)],
+            {"max_iter": 300, "tol": 1e-8},
         )
 
     def _best(self, scene, target, margin, d0, dmax, limits, walls: bool):
@@ -432,6 +424,22 @@ class _FinalPoseProblem:
             f"(the body would touch the wall near the target); try a smaller --margin-mm or a point further along the branch",
             reason="no_clear_pose",
         )
+
+
+def _baked(opti: ca.Opti, name: str, inputs: list, outputs: list, ipopt: dict) -> ca.Function:
+    """Bake ``opti`` into a Function (built once; Opti.solve() would rebuild it on every call:
+    measured 3 s against 0.25 s a re-solve). The NLP is expanded to SX where every part allows it
+    (about 2.5x faster per iteration); a B-spline SDF has no SX form, so then it stays MX."""
+    base = {"print_time": False, "error_on_fail": False}
+    options = {"print_level": 0, "sb": "yes", **ipopt}
+    try:
+        opti.solver("ipopt", {**base, "expand": True}, options)
+        return opti.to_function(name, inputs, outputs)
+    except RuntimeError as e:
+        if "eval_sx" not in str(e):
+            raise
+        opti.solver("ipopt", {**base, "expand": False}, options)
+        return opti.to_function(name, inputs, outputs)
 
 
 def _narrowest(scene: Scene, need_radius_mm: float):

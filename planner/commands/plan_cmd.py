@@ -1,0 +1,151 @@
+"""``espin plan``: the main job. Insertion (and the sweep after it) in a phantom, or ``--bench``."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+from planner.commands.common import add_command, add_robot_option, print_json, robot_from_args
+
+DEFAULT_OUT = Path("results/plan")
+DEFAULT_TARGET = "RMB"
+
+
+def register(sub) -> None:
+    p = add_command(
+        sub, "plan",
+        "plan a certified insertion to a target in a phantom (or a bench sweep) and write the plan file",
+        "espin plan                                  # default phantom, target RMB\n"
+        "  espin plan --phantom airway.stl --target LMB@0.8 --margin-mm 0.5\n"
+        "  espin plan --bench --mode trace --ellipse 40,25",
+    )
+    p.add_argument("--phantom", metavar="MESH", default=None,
+                   help="airway mesh (STL/OBJ/PLY/OFF/VTK/VTP, optional NAME.json sidecar); default phantoms/default.stl")
+    p.add_argument("--target", metavar="T", default=None,
+                   help="branch name (RMB), branch@fraction (RMB@0.8), sidecar target, or X,Y,Z in mm (default RMB)")
+    p.add_argument("--margin-mm", type=float, default=None, help="least clearance of every body part, mm (default 0.3)")
+    p.add_argument("--fixed-roll-deg", type=float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
+    p.add_argument("--knots", type=int, default=None, help="optimiser knots along the insertion (default 40)")
+    p.add_argument("--out", metavar="DIR", default=None, help=f"where plan.json, figures and summary.json go (default {DEFAULT_OUT}/)")
+    p.add_argument("--no-figures", action="store_true", help="skip the figures (faster)")
+    p.add_argument("--json", action="store_true", help="print one JSON object: plan_path, certificate, metrics, solver (or error)")
+    add_robot_option(p)
+    try:
+        from planner.commands.sweep_opts import add_sweep_arguments
+    except ImportError:  # pragma: no cover - the sweep part of espin is always shipped
+        pass
+    else:
+        add_sweep_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    if getattr(args, "bench", False):
+        from planner.commands.sweep_opts import run_bench
+
+        if args.phantom or args.target:
+            from planner.errors import ConfigError
+
+            raise ConfigError("--bench plans the sweep on the bench fixture: drop --phantom/--target, or drop --bench")
+        if args.out is None:
+            args.out = str(DEFAULT_OUT)
+        return run_bench(args)
+    return run_phantom(args)
+
+
+def insertion_settings_from_args(args):
+    from planner.insertion import InsertionSettings
+
+    kw = {}
+    if args.margin_mm is not None:
+        kw["margin_mm"] = args.margin_mm
+        kw["comfort_mm"] = max(InsertionSettings().comfort_mm, args.margin_mm + 0.5)
+    if args.fixed_roll_deg is not None:
+        kw["fixed_roll_rad"] = math.radians(args.fixed_roll_deg)
+    if args.knots is not None:
+        kw["knots"] = args.knots
+    return InsertionSettings(**kw)
+
+
+def _progress(args, text: str) -> None:
+    if not args.json:
+        print(text, file=sys.stderr, flush=True)
+
+
+def run_phantom(args) -> int:
+    from planner.atomic import atomic_write_json
+    from planner.insertion_plan import InsertionPlanner
+    from planner.phantom import DEFAULT_PHANTOM, load_phantom
+    from planner.plan import Plan, robot_block, save_plan
+    from planner.targets import resolve_target
+
+    t_start = time.perf_counter()
+    robot = robot_from_args(args)
+    settings = insertion_settings_from_args(args)
+    phantom_path = Path(args.phantom) if args.phantom else DEFAULT_PHANTOM
+    _progress(args, f"loading {phantom_path} ...")
+    phantom = load_phantom(phantom_path)
+    for w in phantom.warnings:
+        _progress(args, f"note: {w}")
+    target = resolve_target(phantom, args.target or DEFAULT_TARGET)
+    _progress(args, f"preparing the collision model and the optimiser for {phantom_path.name} ...")
+    planner = InsertionPlanner(phantom, robot, settings, routes=[(target.route_points_mm, target.route_radius_mm)])
+    _progress(args, f"planning the insertion to {target.name} ...")
+    result = planner.plan(target)
+    segments = [result.segment]
+    metrics = {"insertion": result.metrics}
+    solver = {"insertion": result.solver}
+    certificate = dict(result.certificate)
+    plan = Plan(
+        robot=robot_block(robot),
+        target=target.to_dict(),
+        segments=segments,
+        certificate=certificate,
+        metrics={**result.metrics, "by_segment": metrics},
+        solver={**result.solver, "by_segment": solver},
+        phantom={"path": str(phantom.path), "sha256": phantom.sha256, "units": phantom.units,
+                 "entry2phantom": planner.entry2phantom.ravel().tolist()},
+        calibration=_calibration(robot),
+    )
+    out = Path(args.out) if args.out else DEFAULT_OUT
+    plan_path = save_plan(plan, out / "plan.json")
+    figures = {}
+    if not args.no_figures:
+        from planner import insertion_figures
+
+        figures["insertion"] = str(insertion_figures.insertion_figure(phantom, planner.kin, result.segment, target,
+                                                                        out / "insertion.png", certificate=certificate))
+        figures["bends"] = str(insertion_figures.bends_figure(result.segment, out / "insertion_bends.png"))
+    summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
+               "solver": plan.solver, "target": plan.target, "phantom": plan.phantom, "figures": figures,
+               "prepare_time_s": planner.prepare_time_s, "wall_time_s": time.perf_counter() - t_start}
+    atomic_write_json(out / "summary.json", _plain(summary))
+    if args.json:
+        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver")})
+        return 0
+    m = result.metrics
+    print(f"planned {target.name} in {phantom_path.name}: {plan_path}")
+    print(f"  certified: min clearance {certificate['min_clearance_mm']:.2f} mm ({m['min_clearance_part']}) "
+          f"over {certificate['samples']} FCL checks")
+    print(f"  tube end at depth {m['depth_mm']:.1f} mm, roll {m['roll_deg']:.1f}°, largest bend {m['max_bend_deg']:.1f}°, "
+          f"needle {m['tip_error_mm']:.2f} mm from the goal, {m['tip_angle_to_branch_deg']:.0f}° off the branch axis")
+    print(f"  {m['knots']} knots, {m['duration_s']:.0f} s of pushing; solved in {result.solver['time_s']:.2f} s "
+          f"({result.solver['iterations']} IPOPT iterations), preparation {planner.prepare_time_s:.1f} s")
+    if figures:
+        print(f"  figures: {', '.join(figures.values())}")
+    return 0
+
+
+def _calibration(robot) -> dict:
+    from planner.actuation import default_tick_maps
+
+    a, b = default_tick_maps(robot)
+    return {"section1": a.to_dict(), "section2": b.to_dict()}
+
+
+def _plain(x):
+    from planner.commands.common import to_jsonable
+
+    return to_jsonable(x)
