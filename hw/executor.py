@@ -56,6 +56,8 @@ from planner.plan import Plan
 from planner.robot import Robot
 
 SEGMENT_KINDS = ("insertion", "sweep")
+SPIN_S = 0.0003
+"""Busy-wait this long before each cycle's deadline instead of sleeping (wake-up latency)."""
 
 
 class LimitError(HardwareError):
@@ -576,10 +578,10 @@ class Executor:
         while k < n:
             deadline = t_start + float(sp.t_s[k])
             wait = deadline - time.monotonic()
-            if wait > 0.0005:
-                time.sleep(wait - 0.0003)
+            if wait > SPIN_S:
+                time.sleep(wait - SPIN_S)
             while time.monotonic() < deadline:
-                pass  # the last few hundred microseconds: sleep() overshoots by more than that
+                pass  # the last SPIN_S: a sleeping process wakes up late, a spinning one is there
             now = time.monotonic()
             # after a stall (the OS did not run us), skip the setpoints already past instead of
             # replaying them back to back: the motion stays on time and the servo's speed cap
