@@ -390,24 +390,24 @@ class _FinalPoseProblem:
             wide = np.full(2, math.radians(89.0))
             q_wide, err_wide, _, _ = self._best(scene, target, margin, d0, dmax, wide, walls=False)
             need = math.degrees(max(abs(q_wide[2]), abs(q_wide[3])))
-            tube_note = ""
             if math.isfinite(dmax) and dmax < 1e3 and q_free[0] >= dmax - 0.5:
-                tube_note = f"; the rigid tube meets the wall at depth {dmax:.1f} mm, so the base cannot go deeper"
-                if err_wide <= self.tol:
-                    raise InfeasibleError(
-                        f"target {target.name} is unreachable: the rigid tube meets the wall at depth {dmax:.1f} mm "
-                        f"before the target, and from there it needs {need:.0f}° of bend (limit ±{math.degrees(limits.max()):.0f}°)",
-                        reason="rigid_tube", depth_mm=dmax, needed_bend_deg=need,
-                    )
+                # The base is pushed as deep as the straight tube allows: the tube is what stops us.
+                how = (f"from there it needs {need:.0f}° of bend (limit ±{math.degrees(limits.max()):.0f}°)"
+                       if err_wide <= self.tol else f"from there the needle stays {err_free:.1f} mm short")
+                raise InfeasibleError(
+                    f"target {target.name} is unreachable: the rigid tube meets the wall at depth {dmax:.1f} mm "
+                    f"before the target, and {how}",
+                    reason="rigid_tube", depth_mm=dmax, needed_bend_deg=need,
+                )
             if err_wide <= self.tol:
                 raise InfeasibleError(
                     f"target {target.name} is unreachable within the bend limits ±{math.degrees(limits.max()):.0f}°: "
-                    f"it needs {need:.0f}°{tube_note}",
+                    f"it needs {need:.0f}°",
                     reason="bend_limit", needed_bend_deg=need,
                 )
             raise InfeasibleError(
                 f"target {target.name} is out of the robot's reach even with {math.degrees(wide[0]):.0f}° bends "
-                f"(closest tip approach {err_wide:.1f} mm){tube_note}",
+                f"(closest tip approach {err_wide:.1f} mm)",
                 reason="out_of_reach", distance_mm=err_wide,
             )
         # 2. Reachable without walls but not with them: the lumen is too tight somewhere.

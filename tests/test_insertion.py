@@ -1,0 +1,100 @@
+"""The insertion NLP on lumens with closed-form signed distance (tests/scenes.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from planner.errors import InfeasibleError
+from planner.insertion import InsertionProblem, InsertionSettings, InsertionTarget, Scene, check_route_width
+from scenes import bent_scene, straight_scene
+
+
+@pytest.fixture(scope="module")
+def straight(robot):
+    scene = straight_scene(radius_mm=9.0)
+    return scene, InsertionProblem(robot, scene.clearance_fn)
+
+
+@pytest.fixture(scope="module")
+def bent(robot):
+    scene, pts = bent_scene(bend_deg=20.0, r_branch=6.5)
+    return scene, pts, InsertionProblem(robot, scene.clearance_fn)
+
+
+def _goal(pts, frac, name="branch"):
+    d = (pts[2] - pts[1]) / np.linalg.norm(pts[2] - pts[1])
+    return InsertionTarget(name, pts[1] + frac * (pts[2] - pts[1]), d)
+
+
+def test_straight_tube_gives_a_straight_plan(robot, straight):
+    scene, problem = straight
+    goal = InsertionTarget("ahead", np.array([0.0, 0.0, 150.0]), np.array([0.0, 0.0, 1.0]))
+    sol = problem.solve(scene, goal)
+    assert np.max(np.abs(sol.theta1_rad)) < math.radians(0.5)
+    assert np.max(np.abs(sol.theta2_rad)) < math.radians(0.5)
+    assert sol.tip_error_mm <= problem.settings.tip_tolerance_mm + 1e-6
+    # Depth: the tip is total_length ahead of the base on the axis.
+    assert sol.depth_mm[-1] == pytest.approx(150.0 - robot.total_length_mm, abs=1.1)
+    # Clearance of the straight body on the axis, closed form for the smoothed tube SDF:
+    # R - sqrt(0 + 1) - r_body.
+    assert sol.min_sdf_clearance_mm == pytest.approx(9.0 - 1.0 - robot.radius_mm, abs=1e-3)
+    assert np.all(np.diff(sol.depth_mm) > 0)
+
+
+def test_bent_tube_needs_a_bend_and_keeps_the_margin(robot, bent):
+    scene, pts, problem = bent
+    st = problem.settings
+    sol = problem.solve(scene, _goal(pts, 0.6))
+    assert sol.tip_error_mm <= st.tip_tolerance_mm + 1e-6
+    bend = max(np.max(np.abs(sol.theta1_rad)), np.max(np.abs(sol.theta2_rad)))
+    assert bend > math.radians(8.0)  # the 20 deg branch cannot be entered straight
+    assert sol.min_sdf_clearance_mm >= st.margin_mm - 1e-6
+    lim = robot.bend_limits_rad
+    assert np.all(np.abs(sol.theta1_rad) <= lim[0] + 1e-9) and np.all(np.abs(sol.theta2_rad) <= lim[1] + 1e-9)
+    # Bend change per mm of insertion stays within its bound.
+    dd = np.diff(sol.depth_mm)
+    rate = math.radians(st.max_bend_change_deg_per_mm)
+    assert np.all(np.abs(np.diff(sol.theta1_rad)) <= rate * dd + 1e-7)
+    assert np.all(np.abs(np.diff(sol.theta2_rad)) <= rate * dd + 1e-7)
+    assert sol.theta1_rad[0] == pytest.approx(0.0, abs=1e-9) and sol.theta2_rad[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_built_problem_is_reused_and_deterministic(bent):
+    scene, pts, problem = bent
+    a = problem.solve(scene, _goal(pts, 0.55))
+    b = problem.solve(scene, _goal(pts, 0.7))
+    c = problem.solve(scene, _goal(pts, 0.55))
+    np.testing.assert_allclose(a.theta1_rad, c.theta1_rad, atol=1e-9)
+    assert b.depth_mm[-1] > a.depth_mm[-1]  # further along the branch means deeper
+
+
+def test_branch_beyond_the_bend_limits_is_a_clear_error(robot):
+    scene, pts = bent_scene(bend_deg=75.0, r_branch=7.0, branch_mm=50.0)
+    problem = InsertionProblem(robot, scene.clearance_fn, InsertionSettings(knots=12))
+    with pytest.raises(InfeasibleError) as e:
+        problem.solve(scene, _goal(pts, 0.9))
+    assert e.value.reason in ("bend_limit", "out_of_reach")
+    assert "\n" not in str(e.value)
+    if e.value.reason == "bend_limit":
+        assert e.value.details["needed_bend_deg"] > 30.0
+
+
+def test_rigid_tube_stop_is_reported(robot, straight):
+    scene, problem = straight
+    # The tube may go no deeper than 10 mm: a goal 150 mm in is out of reach.
+    short = Scene(scene.entry2phantom, scene.clearance_fn, scene.route_points_mm, scene.route_radius_mm, tube_free_depth_mm=10.0)
+    with pytest.raises(InfeasibleError) as e:
+        problem.solve(short, InsertionTarget("deep", np.array([0.0, 0.0, 150.0]), np.array([0.0, 0.0, 1.0])))
+    assert e.value.reason == "rigid_tube"
+    assert "10.0 mm" in str(e.value)
+
+
+def test_lumen_narrower_than_the_robot_is_refused(robot):
+    scene = straight_scene(radius_mm=2.6)
+    with pytest.raises(InfeasibleError) as e:
+        check_route_width(scene, robot, margin_mm=0.3)
+    assert e.value.reason == "lumen_narrow"
+    assert "2.60 mm" in str(e.value)
