@@ -132,6 +132,7 @@ class Bus:
         self.parser = dx.PacketParser(protocol)
         self._ser = _open_serial(port, self.baud)
         self._fd = self._ser.fileno()
+        self._flush_next = True
         self.latency_timer_ms = ftdi_latency_ms(port)
         if warn_latency and self.latency_timer_ms is not None and self.latency_timer_ms >= 16:
             warnings.warn(
@@ -166,8 +167,10 @@ class Bus:
         """Write one instruction packet; return its length in bytes."""
         pkt = dx.encode_instruction(self.protocol, servo_id, instruction, params)
         try:
-            # drop late answers to an earlier, timed-out request before asking again
-            termios.tcflush(self._fd, termios.TCIFLUSH)
+            if self._flush_next:
+                # drop late answers to an earlier, timed-out request before asking again
+                termios.tcflush(self._fd, termios.TCIFLUSH)
+                self._flush_next = False
             view = memoryview(pkt)
             while view:
                 n = os.write(self._fd, view)
@@ -213,6 +216,7 @@ class Bus:
             if self.parser.bad_packets > bad0:
                 # a corrupted answer: give the rest of the chain a moment, not the whole timeout
                 deadline = min(deadline, time.monotonic() + 0.002 + 200 * 10 / self.baud)
+        self._flush_next = True
         if self.parser.bad_packets > bad0:
             self.stats.checksum_errors += 1
             raise BusChecksumError(f"{self.port}: corrupted answer ({self.parser.bad_packets - bad0} packet(s) failed "

@@ -54,7 +54,7 @@ def test_complete_run_tracks_the_plan_and_logs_every_cycle(robot, tmp_path, prot
         assert es.rejected_goals == []
         goals = np.array([g for _, g in es.goal_log])
         assert goals.min() >= servo.min_ticks and goals.max() <= servo.max_ticks
-        assert es.get("return_delay") == 0
+        assert es.get("return_delay") == round(rig.return_delay_us / 2)
     # the last setpoint was reached: present equals the final command
     assert cyc[-1]["present"] == pytest.approx(cyc[-1]["sent"], abs=rig.tracking_tolerance_ticks)
     # t_s is monotonic in the log
