@@ -382,16 +382,25 @@ class SweepProblem:
     (mode, knot count, target samples) and reused; pass ``warm_start=`` a previous result of the
     same shape to start from it."""
 
-    def __init__(self, robot: Robot, tick_maps: tuple[TickMap, TickMap] | None = None):
+    def __init__(self, robot: Robot, tick_maps: tuple[TickMap, TickMap] | None = None,
+                 max_bend_rate_rad_s: float | None = None):
+        """``tick_maps``: the calibration to round to (default: nominal); ``max_bend_rate_rad_s``:
+        a rig's own cap on the bend rate, applied on top of the MX-28's (rad/s)."""
         self.robot = robot
         self.jet: Jet = jet_for(robot)
         self.tick_maps = tuple(tick_maps) if tick_maps is not None else default_tick_maps(robot)
         self.limits = Limits.for_robot(robot, self.tick_maps)
+        if max_bend_rate_rad_s is not None:
+            if not max_bend_rate_rad_s > 0:
+                raise ConfigError(f"max_bend_rate_rad_s must be > 0, got {max_bend_rate_rad_s!r}")
+            self.limits = replace(self.limits, rate_rad_s=min(self.limits.rate_rad_s, float(max_bend_rate_rad_s)))
         self._solvers: dict[tuple, ca.Function] = {}
 
     # -- margins that keep the rounded knots inside the limits --
     def _tightened(self, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        q = np.asarray(self.limits.bend_per_tick_rad)
+        # 1 % above the exact rounding bounds, so IPOPT's own constraint tolerance cannot tip a
+        # rounded knot over a limit.
+        q = 1.01 * np.asarray(self.limits.bend_per_tick_rad)
         bend = np.asarray(self.limits.bend_rad) - 0.5 * q
         rate = self.limits.rate_rad_s * dt - q
         acc = self.limits.accel_rad_s2 * dt * dt - 2 * q
@@ -557,7 +566,7 @@ class SweepProblem:
                 mid = math.sqrt(lo * hi)
                 dur, _ = _timed_polyline(poly, mid, acc)
                 lo, hi = (mid, hi) if dur > T else (lo, mid)
-            return moves_reference([(poly, 0.0)], hi, acc, self.fill_dt_max_s(settings))
+            return moves_reference([(poly, 0.0)], hi, acc, settings.knot_dt_s)
         if settings.mode == "trace":
             poly = trace_path(settings.ellipse, settings.loops, start)
             return moves_reference([(poly, 0.0)], settings.speed_mm_s, acc, settings.knot_dt_s)

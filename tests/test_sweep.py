@@ -275,3 +275,20 @@ def test_robot_toml_option_is_used(tmp_path, robot):
     # A wheel twice as large turns half as far per radian of bend: half the ticks, twice the footprint per tick.
     assert plan.calibration["section1"]["ticks_per_rad"] == pytest.approx(
         default_tick_maps(robot)[0].ticks_per_rad / 2)
+
+
+def test_rig_calibration_is_used_for_rounding(tmp_path, robot):
+    from importlib import resources
+
+    text = resources.files("hw").joinpath("data").joinpath("rig.toml").read_text()
+    rig = tmp_path / "rig.toml"
+    # A rig whose section-2 servo is mounted the other way round and reads 2000 when straight.
+    i = text.index('section = "section2"')
+    rig.write_text(text[:i] + text[i:].replace("zero_ticks = 2048", "zero_ticks = 2000", 1)
+                   .replace("direction = 1", "direction = -1", 1))
+    args = _parser().parse_args(["--bench", "--mode", "points", "--points", "10,0", "--dwell-s", "0.5",
+                                 "--rig", str(rig), "--out", str(tmp_path / "o")])
+    assert run_bench(args) == 0
+    k = load_plan(tmp_path / "o" / "plan.json").segment("sweep").knots
+    assert k["ticks2"][0] == 2000
+    assert k["ticks2"][-1] < 2000  # +u needs theta2 > 0, which this servo reads as fewer ticks

@@ -92,6 +92,12 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
                    help="largest time between plan knots for trace and points, s (default 0.05)")
     g.add_argument("--cone-half-angle-deg", metavar="DEG", type=float, default=None,
                    help="deposit spread: half-angle of the cone holding 86%% of the fibres, deg (default 8)")
+    try:  # espin plan may already offer --rig; then that one is used
+        g.add_argument("--rig", metavar="RIG_TOML", default=None,
+                       help="rig calibration whose tick maps the plan is rounded to (default: the nominal maps "
+                            "from robot.toml; 'espin execute' re-rounds with its rig anyway)")
+    except argparse.ArgumentError:
+        pass
 
 
 def settings_from_args(args) -> SweepSettings:
@@ -126,6 +132,19 @@ def settings_from_args(args) -> SweepSettings:
         )
     except ValueError as e:  # DepositionModel's checks
         raise ConfigError(f"{e}; see 'espin plan --help'") from None
+
+
+def problem_from_args(args, robot) -> SweepProblem:
+    """The SweepProblem for ``robot``: rounded to the rig's tick maps and capped at its bend rate
+    when ``args.rig`` names a rig.toml (checked against the robot), else the nominal maps."""
+    path = getattr(args, "rig", None)
+    if not path:
+        return SweepProblem(robot)
+    from hw.rig import load_rig  # the rig file format lives with the hardware code
+
+    rig = load_rig(path)
+    rig.check_robot(robot)
+    return SweepProblem(robot, rig.tick_maps(robot), max_bend_rate_rad_s=rig.max_bend_rate_rad_s)
 
 
 def sweep_segment(result: SweepResult) -> Segment:
@@ -179,7 +198,7 @@ def run_bench(args) -> int:
     and print the result (one JSON object with ``--json``)."""
     robot = robot_from_args(args)
     settings = settings_from_args(args)
-    problem = SweepProblem(robot)
+    problem = problem_from_args(args, robot)
     result = problem.solve(settings)
     plan = build_plan(robot, problem, result)  # raises before anything is written if a limit breaks
 
