@@ -53,7 +53,7 @@ class Ellipse:
     The default 40 x 25 mm semi-axes (an 80 x 50 mm ellipse) is the paper's bench target: an
     ellipse drawn on an A4 sheet (297 x 210 mm) 12 cm ahead, small enough to sit well inside the
     sheet with a margin for the deposit's spread, and inside the footprint the +-30 deg bends can
-    reach at 120 mm (about +-70 mm in u and +-88 mm in v on the axes).
+    reach at 120 mm (about +-77 mm in u and +-97 mm in v on the axes).
     """
 
     a_mm: float = 40.0
@@ -531,12 +531,11 @@ class SweepProblem:
             bad = (res > 1e-6) | np.any(np.abs(th) > bend, axis=1)
             if bad.any():
                 u, v = pts[int(np.argmax(bad))]
-                box = self.jet.reachable_boundary_mm(settings.standoff_mm, tuple(bend))
+                axes, _, _ = self.jet.footprint([[0.0, bend[1]], [bend[0], 0.0]], settings.standoff_mm)
                 raise InfeasibleError(
                     f"target point ({u:.1f}, {v:.1f}) mm is beyond the reachable footprint at standoff "
-                    f"{settings.standoff_mm:g} mm (bend limits +-{math.degrees(bend[0]):.1f} deg reach about "
-                    f"+-{np.abs(box[:, 0]).min():.1f} mm in u and +-{np.abs(box[:, 1]).min():.1f} mm in v on the axes); "
-                    f"move it inwards or reduce --standoff-mm",
+                    f"{settings.standoff_mm:g} mm (the bend limits reach {axes[0, 0]:.1f} mm in u and "
+                    f"{axes[1, 1]:.1f} mm in v on the axes); move it inwards or reduce --standoff-mm",
                     reason="unreachable",
                 )
             return
