@@ -259,7 +259,22 @@ def main(argv=None) -> int:
             log = Path(tmp) / "run.jsonl"
             stream_with_executor(1, 200.0, 2.0, log)
             plot_log(log, "docs/img/rig-run.png", "espin execute on the emulator: 2 s sweep at 200 Hz, protocol 1")
-        print("wrote docs/img/rig-run.png")
+            # the same run with servo 2 overloading after 1.2 s: the stop, as the log shows it
+            import threading
+
+            from hw.executor import ExecutionAborted, execute
+            from hw.rig import load_rig
+            from planner.robot import load_robot
+
+            robot = load_robot()
+            log2 = Path(tmp) / "fault.jsonl"
+            try:
+                execute(_sweep_plan(robot, 2.0), load_rig(), robot, "sim", yes=True, log_path=log2,
+                        emulator_hook=lambda emu: threading.Timer(1.2, lambda: emu.inject("overload", 2)).start())
+            except ExecutionAborted:
+                pass
+            plot_log(log2, "docs/img/rig-fault.png", "the same sweep, servo 2 overloads at 1.2 s: safe stop")
+        print("wrote docs/img/rig-run.png, docs/img/rig-fault.png")
         return 0
     import json
 
