@@ -154,6 +154,10 @@ class SweepSettings:
     """Cell size of the deposition map used for the metrics, mm."""
     deposition: DepositionModel = field(default_factory=DepositionModel)
     """Spot spread and polymer mass rate."""
+    plane2base: tuple | None = None
+    """Target plane pose (16 numbers, row-major 4 x 4 plane2base) instead of the bench plane; set
+    by :func:`plan_sweep_in_phantom` (the wall patch's tangent plane). ``standoff_mm`` then is the
+    nominal jet length, which sets the spot size used to plan fill."""
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -173,6 +177,10 @@ class SweepSettings:
                 raise ConfigError(f"points mode needs at least one (u, v) target in mm, got {self.points_mm!r}")
         if len(self.start_theta_rad) != 2:
             raise ConfigError(f"start_theta_rad must be two bends (rad), got {self.start_theta_rad!r}")
+        if self.plane2base is not None:
+            P = np.asarray(self.plane2base, float)
+            if P.size != 16 or not np.all(np.isfinite(P)) or not np.allclose(P.reshape(4, 4)[:3, :3].T @ P.reshape(4, 4)[:3, :3], np.eye(3), atol=1e-6):
+                raise ConfigError("plane2base must be 16 finite numbers forming a rigid 4 x 4 pose")
         if not (isinstance(self.fill_cells, int) and (self.fill_cells == 0 or 20 <= self.fill_cells <= 5000)):
             raise ConfigError(f"fill_cells must be 0 (auto) or in [20, 5000], got {self.fill_cells!r}")
 
@@ -415,7 +423,7 @@ class SweepProblem:
     def _common(self, opti: ca.Opti, X, K: int):
         """Parameters and constraints shared by every mode; returns the parameter handles."""
         dt = opti.parameter()
-        standoff = opti.parameter()
+        plane = opti.parameter(4, 4)  # plane2base of the target plane
         start = opti.parameter(2)
         bend = opti.parameter(2)
         rate = opti.parameter(2)
@@ -428,7 +436,7 @@ class SweepProblem:
         Xp = ca.horzcat(X[:, 0], X, X[:, -1])
         d2 = Xp[:, 2:] - 2 * Xp[:, 1:-1] + Xp[:, :-2]
         opti.subject_to(opti.bounded(-ca.repmat(acc, 1, K), d2, ca.repmat(acc, 1, K)))  # MX-28 acceleration
-        return dt, standoff, start, bend, rate, acc, d2
+        return dt, plane, start, bend, rate, acc, d2
 
     def _tracking_solver(self, K: int) -> ca.Function:
         key = ("track", K)
@@ -437,13 +445,13 @@ class SweepProblem:
             X = opti.variable(2, K)
             R = opti.parameter(2, K)
             wsmooth = opti.parameter()
-            dt, standoff, start, bend, rate, acc, d2 = self._common(opti, X, K)
-            F, _, _ = self.jet.footprint_fn.map(K)(X, standoff)
+            dt, plane, start, bend, rate, acc, d2 = self._common(opti, X, K)
+            F, _, _ = self.jet.footprint_fn.map(K)(X, plane)
             # Squared footprint error (mm^2) plus a small penalty on bend jerkiness.
             opti.minimize(ca.sumsqr(F - R) + wsmooth * ca.sumsqr(d2))
             opti.solver("ipopt", {"print_time": False, "error_on_fail": False}, _IPOPT)
             self._solvers[key] = opti.to_function(
-                "track", [R, wsmooth, dt, standoff, start, bend, rate, acc, X], [X],
+                "track", [R, wsmooth, dt, plane, start, bend, rate, acc, X], [X],
             )
         return self._solvers[key]
 
@@ -469,8 +477,8 @@ class SweepProblem:
             w_over = opti.parameter()
             wsmooth = opti.parameter()
             step_max = opti.parameter()  # largest footprint move per knot step, mm
-            dt, standoff, start, bend, rate, acc, d2 = self._common(opti, X, K)
-            F, D, S = self.jet.footprint_fn.map(K)(X, standoff)
+            dt, plane, start, bend, rate, acc, d2 = self._common(opti, X, K)
+            F, D, S = self.jet.footprint_fn.map(K)(X, plane)
             rho = dens(F, D, S, wts, cells_p, tan_half)  # (1, C) density per unit mass, 1/mm^2
             mean = ca.sum2(rho) / C
             cv2 = ca.sumsqr(rho - mean) / C / (mean * mean)
@@ -483,30 +491,42 @@ class SweepProblem:
                          "hessian_approximation": "limited-memory"})
             self._solvers[key] = opti.to_function(
                 "fill", [cells_p, wts, cell_area, tan_half, w_over, wsmooth, step_max,
-                         dt, standoff, start, bend, rate, acc, X], [X],
+                         dt, plane, start, bend, rate, acc, X], [X],
             )
         return self._solvers[key]
 
     # -- public ------------------------------------------------------------------------------
+    def plane(self, settings: SweepSettings) -> np.ndarray:
+        """plane2base (4, 4) of the target plane: ``settings.plane2base`` or the bench plane."""
+        if settings.plane2base is not None:
+            return np.asarray(settings.plane2base, float).reshape(4, 4)
+        return self.jet.plane(settings.standoff_mm)
+
+    def inverse(self, settings: SweepSettings, uv_mm) -> tuple[np.ndarray, np.ndarray]:
+        """Bends (N, 2) for footprints ``uv_mm (N, 2)`` on the target plane, and residuals (N,) mm."""
+        if settings.plane2base is None:
+            return self.jet.bend_for_footprint(uv_mm, settings.standoff_mm)
+        return self.jet.bend_for_footprint(uv_mm, self.plane(settings), theta0_rad=settings.start_theta_rad)
+
     def start_footprint_mm(self, settings: SweepSettings) -> np.ndarray:
-        uv, _, _ = self.jet.footprint(np.asarray(settings.start_theta_rad, float)[None, :], settings.standoff_mm)
+        uv, _, _ = self.jet.footprint(np.asarray(settings.start_theta_rad, float)[None, :], self.plane(settings))
         return uv[0]
 
-    def ellipse_fits(self, ellipse: Ellipse, standoff_mm: float, n: int = 180) -> bool:
+    def ellipse_fits(self, ellipse: Ellipse, settings: SweepSettings, n: int = 180) -> bool:
         """Whether the whole ellipse lies inside the reachable footprint (bend limits less half a
         tick). Its boundary is enough: the map from the bend box is one-to-one and the box convex."""
         bend = np.asarray(self.limits.bend_rad) - 0.5 * np.asarray(self.limits.bend_per_tick_rad)
         phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
         pts = ellipse.boundary(phi)
-        th, res = self.jet.bend_for_footprint(pts, standoff_mm)
+        th, res = self.inverse(settings, pts)
         return bool(np.all(res < 1e-6) and np.all(np.abs(th) <= bend))
 
-    def largest_reachable_scale(self, ellipse: Ellipse, standoff_mm: float) -> float:
+    def largest_reachable_scale(self, ellipse: Ellipse, settings: SweepSettings) -> float:
         """The largest factor s for which ``ellipse.scaled(s)`` lies inside the reachable footprint,
         by bisection to 1e-5; 0 if even its centre is out of reach."""
 
         def fits(s):
-            return self.ellipse_fits(ellipse.scaled(max(s, 1e-9)), standoff_mm)
+            return self.ellipse_fits(ellipse.scaled(max(s, 1e-9)), settings)
 
         if not fits(0.0):
             return 0.0
@@ -527,11 +547,11 @@ class SweepProblem:
         if settings.mode == "points":
             pts = np.asarray(settings.points_mm, float)
             bend = np.asarray(self.limits.bend_rad) - 0.5 * np.asarray(self.limits.bend_per_tick_rad)
-            th, res = self.jet.bend_for_footprint(pts, settings.standoff_mm)
+            th, res = self.inverse(settings, pts)
             bad = (res > 1e-6) | np.any(np.abs(th) > bend, axis=1)
             if bad.any():
                 u, v = pts[int(np.argmax(bad))]
-                axes, _, _ = self.jet.footprint([[0.0, bend[1]], [bend[0], 0.0]], settings.standoff_mm)
+                axes, _, _ = self.jet.footprint([[0.0, bend[1]], [bend[0], 0.0]], self.plane(settings))
                 raise InfeasibleError(
                     f"target point ({u:.1f}, {v:.1f}) mm is beyond the reachable footprint at standoff "
                     f"{settings.standoff_mm:g} mm (the bend limits reach {axes[0, 0]:.1f} mm in u and "
@@ -539,9 +559,9 @@ class SweepProblem:
                     reason="unreachable",
                 )
             return
-        if self.ellipse_fits(e, settings.standoff_mm):
+        if self.ellipse_fits(e, settings):
             return
-        s = self.largest_reachable_scale(e, settings.standoff_mm)
+        s = self.largest_reachable_scale(e, settings)
         if s < 1.0:
             raise InfeasibleError(
                 f"ellipse {e.a_mm:g} x {e.b_mm:g} mm (semi-axes) at centre ({e.centre_u_mm:g}, {e.centre_v_mm:g}) mm "
@@ -593,7 +613,7 @@ class SweepProblem:
     def track(self, settings: SweepSettings, ref: Reference, warm_start: SweepResult | None = None) -> SweepResult:
         """Follow ``ref`` as closely as the limits and whole ticks allow."""
         K = len(ref.t_s)
-        th0, res = self.jet.bend_for_footprint(ref.uv_mm, settings.standoff_mm)
+        th0, res = self.inverse(settings, ref.uv_mm)
         if np.any(res > 1e-6) or np.any(np.abs(th0) > np.asarray(self.limits.bend_rad)):
             raise InfeasibleError("the reference path leaves the reachable footprint; move the target inwards",
                                   reason="unreachable")
@@ -601,10 +621,10 @@ class SweepProblem:
         if warm_start is not None and warm_start.theta_continuous_rad.shape == th0.shape:
             th0 = warm_start.theta_continuous_rad
         bend, rate, acc = self._tightened(ref.dt_s)
-        g = max(np.linalg.norm(self.jet.jacobian(np.zeros((1, 2)), settings.standoff_mm)[0], axis=0))
+        g = max(np.linalg.norm(self.jet.jacobian(np.asarray(settings.start_theta_rad, float)[None, :], self.plane(settings))[0], axis=0))
         solver = self._tracking_solver(K)
         t0 = time.perf_counter()
-        X = solver(ref.uv_mm.T, 0.1 * g * g, ref.dt_s, settings.standoff_mm, np.asarray(settings.start_theta_rad, float),
+        X = solver(ref.uv_mm.T, 0.1 * g * g, ref.dt_s, self.plane(settings), np.asarray(settings.start_theta_rad, float),
                    bend, rate, acc, th0.T)
         t_solve = time.perf_counter() - t0
         return self._finish(settings, ref.t_s, np.asarray(X).T, ref.uv_mm, solver.stats(), t_solve)
@@ -629,11 +649,11 @@ class SweepProblem:
                 th0 = np.column_stack([np.interp(t, np.linspace(0, T, len(th0)), th0[:, i]) for i in range(2)])
         bend, rate, acc = self._tightened(dt)
         solver = self._fill_solver(K, C)
-        g = max(np.linalg.norm(self.jet.jacobian(np.zeros((1, 2)), settings.standoff_mm)[0], axis=0))
+        g = max(np.linalg.norm(self.jet.jacobian(np.asarray(settings.start_theta_rad, float)[None, :], self.plane(settings))[0], axis=0))
         t0 = time.perf_counter()
         X = solver(cells.T, wts[None, :], settings.ellipse.area_mm2 / C, math.tan(settings.deposition.cone_half_angle_rad) / 2,
                    settings.overspray_weight, 1e-3 * g * g / (sig * sig), settings.speed_mm_s * dt,
-                   dt, settings.standoff_mm, np.asarray(settings.start_theta_rad, float), bend, rate, acc, th0.T)
+                   dt, self.plane(settings), np.asarray(settings.start_theta_rad, float), bend, rate, acc, th0.T)
         t_solve = time.perf_counter() - t0
         return self._finish(settings, t, np.asarray(X).T, None, solver.stats(), t_solve)
 
@@ -652,10 +672,10 @@ class SweepProblem:
         held = np.column_stack([self.tick_maps[i].to_bend(ticks[:, i]) for i in range(2)])
         return ticks, held
 
-    def tick_limit_error_mm(self, ref_uv_mm, standoff_mm: float) -> np.ndarray:
+    def tick_limit_error_mm(self, settings: SweepSettings, ref_uv_mm) -> np.ndarray:
         """(K,) the smallest footprint error any whole-tick pose can have for each reference point:
         the exact inverse bends rounded down or up in each section, best of the four."""
-        th, _ = self.jet.bend_for_footprint(ref_uv_mm, standoff_mm)
+        th, _ = self.inverse(settings, ref_uv_mm)
         best = np.full(len(th), np.inf)
         for c1 in (np.floor, np.ceil):
             for c2 in (np.floor, np.ceil):
@@ -664,7 +684,7 @@ class SweepProblem:
                     m = self.tick_maps[i]
                     ticks.append(m.zero_ticks + c(m.direction * th[:, i] * m.ticks_per_rad) * m.direction)
                 held = np.column_stack([self.tick_maps[i].to_bend(ticks[i]) for i in range(2)])
-                uv, _, _ = self.jet.footprint(held, standoff_mm)
+                uv, _, _ = self.jet.footprint(held, self.plane(settings))
                 best = np.minimum(best, np.linalg.norm(uv - ref_uv_mm, axis=1))
         return best
 
@@ -675,13 +695,13 @@ class SweepProblem:
         model = settings.deposition
         sig = model.sigma_mm(settings.standoff_mm)
         th = np.asarray(theta_rad, float)
-        uv_k, _, _ = self.jet.footprint(th, settings.standoff_mm)
+        uv_k, _, _ = self.jet.footprint(th, self.plane(settings))
         step = np.linalg.norm(np.diff(uv_k, axis=0), axis=1).max() if len(th) > 1 else 0.0
         sub = int(min(50, max(1, math.ceil(step / (0.25 * sig)))))
         t = np.asarray(t_s, float)
         ts = np.linspace(t[0], t[-1], (len(t) - 1) * sub + 1) if len(t) > 1 else t
         ths = np.column_stack([np.interp(ts, t, th[:, i]) for i in range(2)])
-        uv, d, s = self.jet.footprint(ths, settings.standoff_mm)
+        uv, d, s = self.jet.footprint(ths, self.plane(settings))
         dts = np.full(len(ts), (ts[1] - ts[0]) if len(ts) > 1 else 1.0)
         if len(ts) > 1:
             dts[[0, -1]] *= 0.5
@@ -698,7 +718,7 @@ class SweepProblem:
 
     def _finish(self, settings, t_s, theta_cont, ref_uv, stats, t_solve) -> SweepResult:
         ticks, held = self.quantise(theta_cont)
-        uv, _, _ = self.jet.footprint(held, settings.standoff_mm)
+        uv, _, _ = self.jet.footprint(held, self.plane(settings))
         viol = limit_violations(t_s, held, self.limits, settings.start_theta_rad)
         grid, rho, dep = self.deposit(settings, t_s, held)
         dt = float(t_s[1] - t_s[0])
@@ -708,7 +728,7 @@ class SweepProblem:
             "coverage": dep.coverage, "uniformity_cv": dep.uniformity_cv, "overspray": dep.overspray,
             "duration_s": float(t_s[-1] - t_s[0]),
             "max_bend_rate_deg_s": math.degrees(rate),
-            "tick_footprint_mm": tick_footprint_mm(self.jet, held, settings.standoff_mm, self.limits.bend_per_tick_rad),
+            "tick_footprint_mm": tick_footprint_mm(self.jet, held, self.plane(settings), self.limits.bend_per_tick_rad),
             "mean_density_g_m2": dep.mean_density_g_m2,
             "polymer_mass_g": dep.emitted_mass_g,
             "knots": int(len(t_s)),
@@ -717,7 +737,7 @@ class SweepProblem:
             err = np.linalg.norm(uv - ref_uv, axis=1)
             metrics["tracking_rms_mm"] = float(np.sqrt(np.mean(err**2)))
             metrics["tracking_max_mm"] = float(err.max())
-            metrics["tracking_limit_rms_mm"] = float(np.sqrt(np.mean(self.tick_limit_error_mm(ref_uv, settings.standoff_mm) ** 2)))
+            metrics["tracking_limit_rms_mm"] = float(np.sqrt(np.mean(self.tick_limit_error_mm(settings, ref_uv) ** 2)))
         solver = {
             "status": stats.get("return_status", "unknown"),
             "success": bool(stats.get("success", False)),
