@@ -588,7 +588,7 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
     if len(trachea_keys) != 1:
         warns.append("the entry end of the skeleton branches immediately; the first branch is taken as the trachea")
 
-    branches = _make_branches(raw, raw_by_key, kids, root, wall, entry_origin_mm, entry_axis, h)
+    branches = _make_branches(raw, raw_by_key, kids, root, wall, entry_origin_mm, entry_axis, h, anchored)
     branches, warns2 = _name(branches, ground_truth)
     warns += warns2
     targets = {}
@@ -617,7 +617,8 @@ def _core(pts, rad_start, rad_end, extra=0.5):
     return i0, max(i1, i0 + 1)
 
 
-def _make_branches(raw, raw_by_key, kids, root, wall, entry_origin, entry_axis, h):
+def _make_branches(raw, raw_by_key, kids, root, wall, entry_origin, entry_axis, h, cap_of=None):
+    cap_of = cap_of or {}
     junction_r = {}
     for c in raw:
         p, pts = raw_by_key[c]
@@ -633,10 +634,22 @@ def _make_branches(raw, raw_by_key, kids, root, wall, entry_origin, entry_axis, 
         if is_root:
             # Reach back to the entry along the trachea: the skeleton stops ~1 radius short of the cap.
             if entry_origin is not None:
+                # Near the cap the skeleton wanders (the cap is a plane, not a tube): drop the first
+                # tracheal radius of it and run straight from the cap centre instead.
                 eo = np.asarray(entry_origin, float)
+                r_in = float(wall(pts[len(pts) // 2:len(pts) // 2 + 1])[0])
+                far = np.nonzero(np.linalg.norm(pts - eo, axis=1) > r_in)[0]
+                pts = pts[far[0]:] if len(far) else pts[-1:]
                 pts = np.vstack([_resample(np.vstack([eo, pts[0]]), h)[:-1], pts])
-        if is_leaf:
-            # Reach forward to the wall the branch ends at (a cap or a blind end).
+        if is_leaf and c in cap_of:
+            # A cut end: as at the entry, the skeleton wanders near the cap; end straight at its centre.
+            cc = np.asarray(cap_of[c]["centre_mm"], float)
+            near = np.nonzero(np.linalg.norm(pts - cc, axis=1) <= cap_of[c]["radius_mm"])[0]
+            if len(near) and near[0] > 1:
+                pts = pts[:near[0]]
+            pts = np.vstack([pts, _resample(np.vstack([pts[-1], cc]), h)[1:]])
+        elif is_leaf:
+            # Reach forward to the wall the branch ends at (a blind end).
             k = min(len(pts) - 1, max(2, int(round(3.0 / h))))
             d = _unit(pts[-1] - pts[-1 - k])
             hit = wall.ray(pts[-1], d)
@@ -644,6 +657,8 @@ def _make_branches(raw, raw_by_key, kids, root, wall, entry_origin, entry_axis, 
                 ext = _resample(np.vstack([pts[-1], hit[0]]), h)[1:]
                 pts = np.vstack([pts, ext[:-1] if len(ext) > 1 else ext])
         pts, rad = wall.cross_sections(pts)
+        if not is_root:
+            pts[0] = by_key[p]["points_mm"][-1]  # children start exactly where their parent ends
         r0 = 0.0 if is_root else junction_r.get(p, 0.0)
         r1 = 0.0 if is_leaf else junction_r.get(c, 0.0)
         i0, i1 = _core(pts, r0, r1)
