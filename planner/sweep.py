@@ -35,7 +35,12 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
-from planner.actuation import TickMap, bend_accel_limit_rad_s2, bend_rate_limit_rad_s, default_tick_maps
+from planner.actuation import (
+    TickMap,
+    bend_accel_limit_rad_s2,
+    bend_rate_limit_rad_s,
+    default_tick_maps,
+)
 from planner.deposition import DepositionModel, Grid, deposit_map, deposition_metrics, spot_kernel
 from planner.errors import ConfigError, InfeasibleError
 from planner.jet import Jet, jet_for, tick_footprint_mm

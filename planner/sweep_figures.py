@@ -78,7 +78,7 @@ def comparison_figure(results: dict[str, SweepResult], path: str | Path) -> Path
     vmax = max(float(r.density_g_m2.max()) for r in results.values())
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.8))
     axes = np.atleast_1d(axes)
-    for ax, name in zip(axes, names):
+    for ax, name in zip(axes, names, strict=True):
         r = results[name]
         g = r.grid
         h = g.cell_mm / 2

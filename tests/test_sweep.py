@@ -10,7 +10,9 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings as hsettings, strategies as st
+from hypothesis import HealthCheck, given
+from hypothesis import settings as hsettings
+from hypothesis import strategies as st
 
 from planner.actuation import bend_accel_limit_rad_s2, bend_rate_limit_rad_s, default_tick_maps
 from planner.commands.sweep_opts import add_sweep_arguments, run_bench

@@ -202,13 +202,15 @@ def run_bench(args) -> int:
     result = problem.solve(settings)
     plan = build_plan(robot, problem, result)  # raises before anything is written if a limit breaks
 
-    from planner import sweep_figures  # plotting only here, at the reporting edge
-
     out = Path(getattr(args, "out", None) or DEFAULT_OUT)
-    figs = {
-        "deposition": str(sweep_figures.deposition_figure(result, out / "sweep_deposition.png")),
-        "timeseries": str(sweep_figures.timeseries_figure(result, out / "sweep_timeseries.png")),
-    }
+    figs = {}
+    if not getattr(args, "no_figures", False):
+        from planner import sweep_figures  # plotting only here, at the reporting edge
+
+        figs = {
+            "deposition": str(sweep_figures.deposition_figure(result, out / "sweep_deposition.png")),
+            "timeseries": str(sweep_figures.timeseries_figure(result, out / "sweep_timeseries.png")),
+        }
     plan_path = save_plan(plan, out / "plan.json")
     summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
                "solver": plan.solver, "target": plan.target, "bench": plan.bench, "figures": figs}
@@ -225,6 +227,7 @@ def run_bench(args) -> int:
                          f"(whole-tick limit {m['tracking_limit_rms_mm']:.2f} mm; 1 tick = {m['tick_footprint_mm']:.2f} mm)")
         lines.append(f"  coverage {m['coverage']:.2f}, uniformity CV {m['uniformity_cv']:.2f}, overspray {m['overspray']:.2f}, "
                      f"max bend rate {m['max_bend_rate_deg_s']:.1f} deg/s")
-        lines.append(f"  figures: {figs['deposition']}, {figs['timeseries']}")
+        if figs:
+            lines.append(f"  figures: {figs['deposition']}, {figs['timeseries']}")
         print("\n".join(lines))
     return 0
