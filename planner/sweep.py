@@ -301,6 +301,8 @@ def moves_reference(legs: list[tuple[np.ndarray, float]], speed: float, accel: f
             dur, prof = 0.0, None
         pieces.append((total, dur, path, prof))
         total += dur + dwell
+    if total <= 0:
+        raise ConfigError("the sweep would last 0 s (no motion and no dwell); give --dwell-s > 0 or targets apart")
     K = knot_count(total, dt_max)
     t = np.linspace(0.0, total, K)
     uv = np.empty((K, 2))
