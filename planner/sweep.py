@@ -695,7 +695,7 @@ class SweepProblem:
                 best = np.minimum(best, np.linalg.norm(uv - ref_uv_mm, axis=1))
         return best
 
-    def deposit(self, settings: SweepSettings, t_s, theta_rad, extra_points_mm=None):
+    def deposit(self, settings: SweepSettings, t_s, theta_rad):
         """Deposition map of the executed motion: the held bends ``theta_rad (K, 2)`` at ``t_s``,
         moving linearly between knots (sub-sampled so the footprint steps <= sigma / 4).
         Returns ``(grid, density_g_m2 (nv, nu), DepositionMetrics)``."""
@@ -714,7 +714,7 @@ class SweepProblem:
             dts[[0, -1]] *= 0.5
         e = settings.ellipse
         box = e.from_unit(np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]))
-        pts = np.vstack([box, uv] + ([np.asarray(extra_points_mm)] if extra_points_mm is not None else []))
+        pts = np.vstack([box, uv])
         margin = 4 * sig / max(d[:, 2].min(), 0.5)
         grid = Grid.around(pts.min(0) - margin, pts.max(0) + margin, settings.grid_cell_mm)
         rho = deposit_map(grid, uv, d, s, dts, model)

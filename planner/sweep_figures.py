@@ -37,7 +37,7 @@ def deposition_figure(result: SweepResult, path: str | Path, title: str | None =
     im = ax.imshow(result.density_g_m2, origin="lower", extent=extent, cmap="magma", interpolation="nearest")
     fig.colorbar(im, ax=ax, label="PVP deposit, g/m$^2$")
     outline = s.ellipse.boundary(np.linspace(0, 2 * np.pi, 361))
-    ax.plot(outline[:, 0], outline[:, 1], color="cyan", lw=1.5, label="target ellipse")
+    ax.plot(outline[:, 0], outline[:, 1], color="cyan", lw=3.0, alpha=0.7, label="target ellipse")
     if result.reference_mm is not None:
         ax.plot(result.reference_mm[:, 0], result.reference_mm[:, 1], color="white", lw=0.8, ls="--", label="reference")
     ax.plot(result.footprint_mm[:, 0], result.footprint_mm[:, 1], color="lime", lw=0.8, label="footprint (whole ticks)")
