@@ -306,16 +306,18 @@ def moves_reference(legs: list[tuple[np.ndarray, float]], speed: float, accel: f
     K = knot_count(total, dt_max)
     t = np.linspace(0.0, total, K)
     uv = np.empty((K, 2))
-    for i, tk in enumerate(t):
-        # The last piece that started at or before tk.
-        j = max(j for j, p in enumerate(pieces) if p[0] <= tk + 1e-12)
-        t0, dur, path, prof = pieces[j]
+    # Each knot belongs to the last piece that started at or before it.
+    starts = np.array([p[0] for p in pieces])
+    which = np.searchsorted(starts, t + 1e-12, side="right") - 1
+    for j, (t0, _dur, path, prof) in enumerate(pieces):
+        sel = which == j
+        if not sel.any():
+            continue
         if prof is None:
-            uv[i] = path[-1]
+            uv[sel] = path[-1]
         else:
-            s = _s_of_t(np.array([tk - t0]), prof)
-            uv[i] = _interp_path(path, prof[0], s)[0]
-    return Reference(t, uv, float(t[1] - t[0]) if K > 1 else dt_max)
+            uv[sel] = _interp_path(path, prof[0], _s_of_t(t[sel] - t0, prof))
+    return Reference(t, uv, float(t[1] - t[0]))
 
 
 def trace_path(ellipse: Ellipse, loops: int, start_uv, n_per_loop: int = 720) -> np.ndarray:
