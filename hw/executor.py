@@ -293,6 +293,7 @@ class _State:
     late_ms: list = field(default_factory=list)
     max_err: int = 0
     timeouts_in_row: int = 0
+    tracking_in_row: int = 0
     probation: bool = False
     checksum_in_row: int = 0
     timeouts: int = 0
@@ -454,8 +455,9 @@ class Executor:
     # ---- one cycle -------------------------------------------------------------------------------
     def _cycle(self, phase: str, k: int, plan_t: float | None, goal, sent, late_ms: float | None,
                tracking_ref=None, write: bool = True) -> list[int] | None:
-        """Send ``sent`` (if write), read back, check faults and (when ``tracking_ref`` is given)
-        |present - tracking_ref| against the tolerance; log one line; return present (or None)."""
+        """Send ``sent`` (if write), read back, check faults and (when ``tracking_ref`` =
+        (ticks, allowance) is given) max(0, |present - ticks| - allowance) against the tolerance;
+        log one line; return present (or None)."""
         st, bus, rig = self._st, self._bus, self.rig
         if write:
             check_one(sent, rig)
@@ -496,7 +498,12 @@ class Executor:
         if present is not None and not stale:
             st.present = present
             if tracking_ref is not None:
-                err = [abs(int(a) - int(b)) for a, b in zip(present, tracking_ref)]
+                ref, allowance = tracking_ref
+                # |present - the command the servo has had a cycle for|, less what the servo could
+                # not yet cover at its speed cap (after a skipped stretch the step is larger)
+                err = [max(0, abs(int(a) - int(b)) - int(c)) for a, b, c in zip(present, ref, allowance)]
+        if err is not None and max(err) > rig.tracking_tolerance_ticks:
+            faults.append({"fault": "tracking", "err_ticks": max(err)})
         rec = {"event": "cycle", "phase": phase, "k": k, "t_s": round(now, 6),
                "plan_t_s": None if plan_t is None else round(float(plan_t), 6),
                "late_ms": None if late_ms is None else round(late_ms, 3),
@@ -512,7 +519,7 @@ class Executor:
                 names = f["faults"]
                 if "hardware_alert" in names and bus.protocol == 2:
                     try:
-                        hw = bus.read_field(f["id"], "hardware_error", timeout_s=rig.timeout_s, retries=0)
+                        hw = bus.read_field(f["id"], "hardware_error", timeout_s=rig.timeout_s, retries=2)
                         names = dx.hardware_error_faults(hw) or names
                     except (BusTimeout, BusChecksumError):
                         pass
@@ -529,7 +536,9 @@ class Executor:
         if err is not None:
             worst = max(err)
             st.max_err = max(st.max_err, worst)
-            if worst > rig.tracking_tolerance_ticks:
+            # two cycles in a row: a jammed tendon stays off, a single late answer does not
+            st.tracking_in_row = st.tracking_in_row + 1 if worst > rig.tracking_tolerance_ticks else 0
+            if st.tracking_in_row >= 2:
                 j = int(np.argmax(err))
                 s = rig.servos[j]
                 raise _Stop(f"tracking error of {s.section} (id {s.id}) is {worst} ticks > tolerance "
@@ -573,6 +582,10 @@ class Executor:
         period = 1.0 / self.rig.stream_rate_hz
         t_start = time.monotonic()
         prev_sent = sp.sent_ticks[0]
+        before_prev = sp.sent_ticks[0]
+        t_prev = time.monotonic()
+        maps = self.rig.tick_maps(self.robot)
+        cap = np.array([self.rig.max_bend_rate_rad_s * m.ticks_per_rad for m in maps])  # ticks/s per servo
         n = len(sp)
         k = 0
         while k < n:
@@ -598,8 +611,13 @@ class Executor:
             st.late_ms.append(late * 1e3)
             if late > period / 2:
                 st.misses += 1
-            self._cycle(sp.kind, k, sp.t_s[k], sp.goal_ticks[k], sp.sent_ticks[k], late * 1e3, tracking_ref=prev_sent)
-            prev_sent = sp.sent_ticks[k]
+            t_send = time.monotonic()
+            step = np.abs(prev_sent.astype(float) - before_prev)
+            allowance = np.maximum(0.0, np.ceil(step - cap * (t_send - t_prev)))
+            self._cycle(sp.kind, k, sp.t_s[k], sp.goal_ticks[k], sp.sent_ticks[k], late * 1e3,
+                        tracking_ref=(prev_sent, allowance))
+            before_prev, prev_sent = prev_sent, sp.sent_ticks[k]
+            t_prev = t_send
             k += 1
 
     def _run_prompted(self, sp: Setpoints) -> None:

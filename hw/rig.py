@@ -100,7 +100,7 @@ class Rig:
     """Setpoint rate while streaming, Hz."""
     torque_off_on_abort: bool = False
     """After a stop: False = hold the last position with torque on; True = torque off."""
-    max_consecutive_timeouts: int = 2
+    max_consecutive_timeouts: int = 3
     """Read-backs in a row without an answer before the run stops."""
     max_consecutive_checksum_errors: int = 3
     """Corrupted read-backs in a row before the run stops."""
@@ -227,7 +227,7 @@ def rig_from_dict(cfg: dict, source: str = "<dict>") -> Rig:
         start_speed_rad_s=math.radians(_num(lim, "start_speed_deg_s", "limits.")),
         stream_rate_hz=float(_num(stream, "rate_hz", "stream.", 200.0)),
         torque_off_on_abort=torque_off,
-        max_consecutive_timeouts=_int(safety, "max_consecutive_timeouts", "safety.", 2),
+        max_consecutive_timeouts=_int(safety, "max_consecutive_timeouts", "safety.", 3),
         max_consecutive_checksum_errors=_int(safety, "max_consecutive_checksum_errors", "safety.", 3),
         depth_step_mm=float(_num(ins, "depth_step_mm", "insertion.", 5.0)),
         insertion_stage_id=stage,

@@ -12,6 +12,18 @@ from hw.emulator import Emulator
 sdk = pytest.importorskip("dynamixel_sdk")
 
 
+def _retry(call, attempts=3):
+    """``call()`` again when the SDK reports a receive timeout (COMM_RX_TIMEOUT): on this shared
+    machine the emulator thread can be paused longer than the SDK's ~34 ms packet timeout. Any
+    other result, right or wrong, is returned at once, so a wrong answer still fails the test."""
+    for _ in range(attempts):
+        out = call()
+        codes = out if isinstance(out, tuple) else (out,)
+        if sdk.COMM_RX_TIMEOUT not in codes:
+            return out
+    return out
+
+
 def _open(emu):
     port = sdk.PortHandler(emu.port)
     assert port.openPort() and port.setBaudRate(1_000_000)
@@ -23,8 +35,8 @@ def test_sdk_ping_reports_the_model(protocol, model):
     with Emulator(protocol, ids=(1, 2), return_delay_us=0) as emu:
         port, ph = _open(emu)
         try:
-            assert ph.ping(port, 1)[:2] == (model, sdk.COMM_SUCCESS)
-            assert ph.ping(port, 2)[:2] == (model, sdk.COMM_SUCCESS)
+            assert _retry(lambda: ph.ping(port, 1))[:2] == (model, sdk.COMM_SUCCESS)
+            assert _retry(lambda: ph.ping(port, 2))[:2] == (model, sdk.COMM_SUCCESS)
             assert ph.ping(port, 9)[1] == sdk.COMM_RX_TIMEOUT
         finally:
             port.closePort()
@@ -35,14 +47,14 @@ def test_sdk_p1_write_read_sync_write_and_bulk_read():
         port, ph = _open(emu)
         try:
             for i in (1, 2):
-                assert ph.write1ByteTxRx(port, i, 24, 1) == (sdk.COMM_SUCCESS, 0)  # torque enable
-                assert ph.write2ByteTxRx(port, i, 32, 0) == (sdk.COMM_SUCCESS, 0)  # full speed
+                assert _retry(lambda: ph.write1ByteTxRx(port, i, 24, 1)) == (sdk.COMM_SUCCESS, 0)  # torque enable
+                assert _retry(lambda: ph.write2ByteTxRx(port, i, 32, 0)) == (sdk.COMM_SUCCESS, 0)  # full speed
             sw = sdk.GroupSyncWrite(port, ph, 30, 2)
             sw.addParam(1, [0x34, 0x08])  # 2100
             sw.addParam(2, [0xD0, 0x07])  # 2000
             assert sw.txPacket() == sdk.COMM_SUCCESS
             time.sleep(0.05)
-            assert ph.read2ByteTxRx(port, 1, 36) == (2100, sdk.COMM_SUCCESS, 0)
+            assert _retry(lambda: ph.read2ByteTxRx(port, 1, 36)) == (2100, sdk.COMM_SUCCESS, 0)
             # in 4.1.0 GroupBulkRead.txRxPacket() raises TypeError for P1; bulkReadTx + rxPacket works
             param = [2, 1, 36, 2, 2, 36]  # (len, id, addr) per servo
             assert ph.bulkReadTx(port, param, 3 * 2) == sdk.COMM_SUCCESS
@@ -53,8 +65,8 @@ def test_sdk_p1_write_read_sync_write_and_bulk_read():
                 got.append((rx[2], rx[5] | (rx[6] << 8)))  # id, present position
             assert got == [(1, 2100), (2, 2000)]
             # our angle limits: a goal outside them comes back with the angle-limit bit
-            assert ph.write2ByteTxRx(port, 1, 8, 2200) == (sdk.COMM_SUCCESS, 0)
-            assert ph.write2ByteTxRx(port, 1, 30, 2300) == (sdk.COMM_SUCCESS, 0x02)
+            assert _retry(lambda: ph.write2ByteTxRx(port, 1, 8, 2200)) == (sdk.COMM_SUCCESS, 0)
+            assert _retry(lambda: ph.write2ByteTxRx(port, 1, 30, 2300)) == (sdk.COMM_SUCCESS, 0x02)
         finally:
             port.closePort()
 
@@ -64,18 +76,18 @@ def test_sdk_p2_sync_read_and_hardware_error():
         port, ph = _open(emu)
         try:
             for i in (1, 2):
-                assert ph.write1ByteTxRx(port, i, 64, 1) == (sdk.COMM_SUCCESS, 0)
-            assert ph.write4ByteTxRx(port, 2, 116, 1900) == (sdk.COMM_SUCCESS, 0)
+                assert _retry(lambda: ph.write1ByteTxRx(port, i, 64, 1)) == (sdk.COMM_SUCCESS, 0)
+            assert _retry(lambda: ph.write4ByteTxRx(port, 2, 116, 1900)) == (sdk.COMM_SUCCESS, 0)
             time.sleep(0.1)
             sr = sdk.GroupSyncRead(port, ph, 132, 4)
             assert sr.addParam(1) and sr.addParam(2)
-            assert sr.txRxPacket() == sdk.COMM_SUCCESS
+            assert _retry(sr.txRxPacket) == sdk.COMM_SUCCESS
             assert (sr.getData(1, 132, 4), sr.getData(2, 132, 4)) == (2048, 1900)
             emu.inject("overheating", 1)
-            value, result, error = ph.read1ByteTxRx(port, 1, 70)
+            value, result, error = _retry(lambda: ph.read1ByteTxRx(port, 1, 70))
             assert (value, result) == (0x04, sdk.COMM_SUCCESS) and error & 0x80  # alert bit + overheating bit
             assert ph.reboot(port, 1)[0] == sdk.COMM_SUCCESS
-            assert ph.read1ByteTxRx(port, 1, 70)[:3] == (0, sdk.COMM_SUCCESS, 0)
+            assert _retry(lambda: ph.read1ByteTxRx(port, 1, 70))[:3] == (0, sdk.COMM_SUCCESS, 0)
         finally:
             port.closePort()
 
@@ -85,6 +97,6 @@ def test_sdk_sees_corruption_as_a_bad_packet():
         port, ph = _open(emu)
         try:
             emu.inject("corrupt", 1, count=-1)
-            assert ph.read1ByteTxRx(port, 1, 7)[1] != sdk.COMM_SUCCESS
+            assert _retry(lambda: ph.read1ByteTxRx(port, 1, 7))[1] != sdk.COMM_SUCCESS
         finally:
             port.closePort()
