@@ -274,13 +274,22 @@ class CollisionModel:
         self._bvh.endModel()
         self._wall_obj = fcl.CollisionObject(self._bvh, fcl.Transform())
         self._request = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
+        self.entry2phantom: np.ndarray | None = None
+        """(4, 4) entry frame when known (from_phantom): the smooth SDF mirrors the field across
+        the entry plane, where the wall has its opening."""
         self.queries = 0
         """Number of FCL distance queries made so far (for benchmarks)."""
 
     @classmethod
     def from_phantom(cls, phantom) -> CollisionModel:
         """From a ``planner.phantom.Phantom`` (uses ``.wall`` and the closed ``.mesh``)."""
-        return cls(phantom.wall, getattr(phantom, "mesh", None))
+        model = cls(phantom.wall, getattr(phantom, "mesh", None))
+        entry = getattr(phantom, "entry", None)
+        if entry is not None:
+            from planner.kinematics import entry_frame
+
+            model.entry2phantom = entry_frame(entry.origin_mm, entry.axis)
+        return model
 
     # ---- core query --------------------------------------------------------------------
     def _axis_query(self, p0: np.ndarray, p1: np.ndarray):

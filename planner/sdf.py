@@ -13,6 +13,8 @@ Build (``build_sdf``):
    the triangles of the k nearest surface samples (scipy cKDTree), with an error bound that is 0
    near the wall (see ``exact_signed_distance``). The sign comes from the wall's angle-weighted pseudo-normals, as in
    planner.collision.
+   With a known entry frame (``CollisionModel.from_phantom``), nodes behind the entry plane take
+   the value of their mirror image in front of it: the field stays smooth across the opening.
 3. Nodes outside the band are filled pessimistically: ``min(-band_mm, radius - distance to
    route)``, i.e. "outside the lumen", even where another branch would be inside.
 4. Control points = ``scipy.ndimage.spline_filter`` of the values (so the spline interpolates the
@@ -57,9 +59,10 @@ def default_cache_dir() -> Path:
 class SDFSettings:
     """Grid parameters of the smooth SDF (part of the cache key)."""
 
-    spacing_mm: float = 0.5
-    """Grid node spacing, mm. 0.5 mm keeps the spline within 0.05 mm of the exact distance near
-    walls of airway curvature (tested); halving it costs 8x the build time."""
+    spacing_mm: float = 1.0
+    """Grid node spacing, mm. 1 mm keeps the spline within 0.05 mm of the exact distance up to
+    2 mm short of the axis of a 6 mm-radius tube (tested) and builds in a few seconds; 0.75 mm
+    halves the error for ~2.5x the build time (docs/collision.md)."""
     band_mm: float = 3.0
     """How far beyond the route radius (outwards) exact distances are computed, mm."""
     margin_nodes: int = 3
@@ -101,23 +104,27 @@ class SmoothSDF:
         # Outside the domain: subtract the (smoothed) distance to it.
         out = ca.sqrt(ca.sumsqr(p - pc) + 1e-6) - 1e-3
         self.sdf_fn = ca.Function("sdf", [p], [spline - out], ["points_mm"], ["sdf_mm"])
-        self._grad_fn = ca.Function("sdf_grad", [p], [self.sdf_fn(p), ca.gradient(self.sdf_fn(p), p)])
-        self._maps: dict[int, tuple[ca.Function, ca.Function]] = {}
+        self._grad_fn = None  # built on first use: differentiating the spline takes ~0.5 s
+        self._maps: dict[tuple[str, int], ca.Function] = {}
 
-    def _mapped(self, n: int):
-        if n not in self._maps:
-            self._maps[n] = (self.sdf_fn.map(n, "serial"), self._grad_fn.map(n, "serial"))
-        return self._maps[n]
+    def _mapped(self, kind: str, n: int) -> ca.Function:
+        if (kind, n) not in self._maps:
+            if kind == "grad" and self._grad_fn is None:
+                p = ca.MX.sym("p", 3)
+                self._grad_fn = ca.Function("sdf_grad", [p], [self.sdf_fn(p), ca.gradient(self.sdf_fn(p), p)])
+            f = self.sdf_fn if kind == "value" else self._grad_fn
+            self._maps[(kind, n)] = f.map(n, "serial")
+        return self._maps[(kind, n)]
 
     def __call__(self, points_mm) -> np.ndarray:
         """Signed distance (N,) mm of points (N, 3) or (3,)."""
         P = np.atleast_2d(np.asarray(points_mm, float))
-        return np.asarray(self._mapped(len(P))[0](P.T)).ravel()
+        return np.asarray(self._mapped("value", len(P))(P.T)).ravel()
 
     def gradient(self, points_mm) -> tuple[np.ndarray, np.ndarray]:
         """(sdf (N,), gradient (N, 3)) of points (N, 3)."""
         P = np.atleast_2d(np.asarray(points_mm, float))
-        v, g = self._mapped(len(P))[1](P.T)
+        v, g = self._mapped("grad", len(P))(P.T)
         return np.asarray(v).ravel(), np.asarray(g).T
 
     def in_band(self, points_mm, inset_nodes: int = 2) -> np.ndarray:
@@ -237,6 +244,14 @@ def _grid_values(model, route, radius, box, s: SDFSettings):
         fill = np.full(tuple(n), -s.band_mm)
     idx = np.argwhere(band)
     nodes = origin + h * idx
+    E = getattr(model, "entry2phantom", None)
+    if E is not None:
+        # Behind the entry plane the wall has its opening and the signed distance jumps (inside
+        # near the axis, outside beyond the rim); mirror those nodes into the lumen so the spline
+        # continues the field smoothly across the plane. Body points never count behind it.
+        axis, o = np.asarray(E)[:3, 2], np.asarray(E)[:3, 3]
+        ze = (nodes - o) @ axis
+        nodes = np.where((ze < 0)[:, None], nodes - 2 * ze[:, None] * axis, nodes)
     sd, bound = exact_signed_distance(model, nodes)
     values = fill
     values[tuple(idx.T)] = sd
@@ -245,65 +260,86 @@ def _grid_values(model, route, radius, box, s: SDFSettings):
     return values, origin, band, meta
 
 
-def _surface_samples(model: CollisionModel, cover_mm: float):
-    """Points on every wall triangle such that each triangle point is within ``cover_mm`` of one of
-    its own samples: (S, 3) points and (S,) triangle ids (cached on the model)."""
-    key = ("_surface_samples", cover_mm)
-    cached = model.__dict__.get(key)
-    if cached is not None:
-        return cached
-    geo = model.geometry
-    tris = geo.vertices_mm[geo.faces]
-    longest = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2).max(axis=1)
-    # Barycentric lattice with n steps per edge: lattice spacing longest / n covers within it.
-    steps = np.maximum(np.ceil(longest / cover_mm), 1).astype(int)
-    pts, ids = [], []
-    for n in np.unique(steps):
-        sel = np.flatnonzero(steps == n)
-        i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
-        keep = i + j <= n
-        u, v = i[keep] / n, j[keep] / n
-        w = 1 - u - v
-        t = tris[sel]
-        p = (w[None, :, None] * t[:, None, 0] + u[None, :, None] * t[:, None, 1] + v[None, :, None] * t[:, None, 2])
-        pts.append(p.reshape(-1, 3))
-        ids.append(np.repeat(sel, len(u)))
-    pts, ids = np.vstack(pts), np.concatenate(ids)
-    cached = (pts, ids, tris, cKDTree(pts))
-    model.__dict__[key] = cached
+def _centroid_index(model: CollisionModel):
+    """(triangles (F, 3, 3), centroids (F, 3), largest centroid-vertex distance, cKDTree), cached."""
+    cached = model.__dict__.get("_centroid_index")
+    if cached is None:
+        geo = model.geometry
+        tris = geo.vertices_mm[geo.faces]
+        cent = tris.mean(axis=1)
+        rho = float(np.linalg.norm(tris - cent[:, None], axis=2).max())
+        # Edge neighbours (F, 3) of every face (itself across a boundary edge).
+        F = len(geo.faces)
+        fue = np.asarray(model.wall.faces_unique_edges, np.int64).ravel()
+        fid = np.repeat(np.arange(F), 3)
+        order = np.argsort(fue, kind="stable")
+        e_sorted, f_sorted = fue[order], fid[order]
+        nbr = np.repeat(np.arange(F)[:, None], 3, axis=1)
+        same = e_sorted[1:] == e_sorted[:-1]
+        a, b = f_sorted[:-1][same], f_sorted[1:][same]
+        slot = order  # position k of a face's edge: order index mod 3
+        sa, sb = slot[:-1][same] % 3, slot[1:][same] % 3
+        nbr[a, sa] = b
+        nbr[b, sb] = a
+        # Faces on the open boundary (the entry rim): seeded separately, because the rim can be
+        # the nearest feature while its centroids are not among the nearest (deep in the opening).
+        rim = np.flatnonzero(np.any(nbr == np.arange(F)[:, None], axis=1))
+        rim_tree = cKDTree(cent[rim]) if len(rim) else None
+        cached = model.__dict__["_centroid_index"] = (tris, cent, rho, cKDTree(cent), nbr, rim, rim_tree)
     return cached
 
 
-def exact_signed_distance(model: CollisionModel, points_mm: np.ndarray, k: int = 16, cover_mm: float = 0.25):
+def _nearest_of(P: np.ndarray, cand: np.ndarray, tris: np.ndarray):
+    """Nearest of candidate triangles ``cand`` (N, c) to points P (N, 3): (triangle (N,), distance (N,))."""
+    n, c = cand.shape
+    rep = np.repeat(P, c, axis=0)
+    flat = cand.ravel()
+    q, _ = closest_point_on_triangles(rep, tris[flat, 0], tris[flat, 1], tris[flat, 2])
+    d = np.linalg.norm(q - rep, axis=1).reshape(n, c)
+    j = np.argmin(d, axis=1)
+    r = np.arange(n)
+    return cand[r, j], d[r, j]
+
+
+def exact_signed_distance(model: CollisionModel, points_mm: np.ndarray, k: int = 4):
     """Signed distance (N,) of points (N, 3) to ``model``'s wall, positive inside, and an upper
     bound (N,) on its error.
 
-    Candidate triangles are those of the k nearest surface samples (every triangle point lies
-    within ``cover_mm`` of a sample of its own triangle); the exact point-triangle distance is
-    taken over them. A triangle outside the candidates is at least ``d_k - cover_mm`` away, so the
-    error is at most ``max(0, d - (d_k - cover_mm))``: zero near the wall, where the nearest
-    triangle stands out, and at most ``cover_mm`` deep inside a round lumen, where many triangles
-    are nearly equidistant (and the value is then right to within their spread).
+    Candidates are the triangles of the k nearest centroids; the exact point-triangle distance is
+    taken over them. A triangle outside the candidates has its centroid at least ``d_k`` away, so
+    it is at least ``d_k - rho`` away (rho: the largest centroid-vertex distance of the mesh), and
+    the error is at most ``max(0, d - (d_k - rho))``. That bound is 0 near the wall, where the
+    nearest triangle stands out; deep inside a round lumen many triangles are nearly equidistant
+    and the bound is loose while the value is right to within their spread (tests compare with
+    FCL, which visits every triangle).
     """
     P = np.asarray(points_mm, float).reshape(-1, 3)
-    chunk = 20000  # bounds the temporaries of the vectorised triangle tests (~100 MB)
+    chunk = 50000  # bounds the temporaries of the vectorised triangle tests (~150 MB)
     if len(P) > chunk:
-        parts = [exact_signed_distance(model, P[i : i + chunk], k, cover_mm) for i in range(0, len(P), chunk)]
+        parts = [exact_signed_distance(model, P[i : i + chunk], k) for i in range(0, len(P), chunk)]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
     geo = model.geometry
-    pts, ids, tris, tree = _surface_samples(model, cover_mm)
-    kk = min(k, len(pts))
+    tris, _, rho, tree, nbr, rim, rim_tree = _centroid_index(model)
+    kk = min(k, len(tris))
     dk, ik = tree.query(P, k=kk)
     dk, ik = dk.reshape(len(P), kk), ik.reshape(len(P), kk)
-    cand = ids[ik]  # (N, kk) triangle ids (repeats are harmless)
-    rep = np.repeat(P, kk, axis=0)
-    flat = cand.ravel()
-    q, _ = closest_point_on_triangles(rep, tris[flat, 0], tris[flat, 1], tris[flat, 2])
-    d = np.linalg.norm(q - rep, axis=1).reshape(len(P), kk)
-    j = np.argmin(d, axis=1)
-    best_t = cand[np.arange(len(P)), j]
-    best_d = d[np.arange(len(P)), j]
-    bound = np.maximum(0.0, best_d - (dk[:, -1] - cover_mm))
+    if rim_tree is not None:
+        kr = min(2, len(rim))
+        _, ir = rim_tree.query(P, k=kr)
+        ik = np.concatenate([ik, rim[np.asarray(ir).reshape(len(P), kr)]], axis=1)
+    best_t, best_d = _nearest_of(P, ik, tris)
+    # Descend over edge neighbours until no neighbour is nearer: fixes seeds whose centroid was
+    # near but whose triangle was not the nearest (large or skewed triangles, caps).
+    act = np.arange(len(P))
+    for _ in range(8):
+        cand = np.concatenate([best_t[act, None], nbr[best_t[act]]], axis=1)
+        t2, d2 = _nearest_of(P[act], cand, tris)
+        moved = t2 != best_t[act]
+        best_t[act], best_d[act] = t2, d2
+        act = act[moved]
+        if not len(act):
+            break
+    bound = np.maximum(0.0, best_d - (dk[:, -1] - rho))
     w, nrm = geo.closest(P, best_t)
     gap = P - w
     dist = np.linalg.norm(gap, axis=1)
