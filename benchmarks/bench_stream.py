@@ -224,7 +224,10 @@ def plot_log(log_path, out_png, title: str = "") -> Path:
 def run(quick: bool = False) -> dict:
     duration = 2.0 if quick else 6.0
     n = 500 if quick else 3000
-    out: dict = {"baud": BAUD, "emulator": "hw.emulator in its own process, return delay 0, wire time modelled"}
+    import os
+
+    out: dict = {"baud": BAUD, "emulator": "hw.emulator in its own process, return delay 0, wire time modelled",
+                 "cpus": os.cpu_count(), "loadavg_1min_before": round(os.getloadavg()[0], 2)}
     with tempfile.TemporaryDirectory() as tmp:
         for protocol in (1, 2):
             key = f"p{protocol}"
@@ -242,6 +245,7 @@ def run(quick: bool = False) -> dict:
             res["ours_over_sdk_rate"] = round(ours["rate_hz"] / theirs["rate_hz"], 2)
             res["ours_fraction_of_wire_limit"] = round(ours["rate_hz"] / res["wire_limit_hz"], 3)
             out[key] = res
+    out["loadavg_1min_after"] = round(os.getloadavg()[0], 2)
     e = out["p1"]["executor_500hz"]
     out["goal_500hz_with_readback_met"] = bool(e["achieved_hz"] >= 495 and e["late_ms_p99"] <= 1.0)
     return out
