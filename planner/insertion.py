@@ -40,7 +40,7 @@ class InsertionSettings:
     """Hard lower bound on the clearance of every body part (optimiser and certificate)."""
     comfort_mm: float = 1.5
     """Clearance below which the objective starts to push the body away from the wall."""
-    knots: int = 40
+    knots: int = 24
     """Optimiser knots along the insertion (the plan file is resampled every ``plan_step_mm``)."""
     plan_step_mm: float = 1.0
     """Depth step of the plan file's knots."""
@@ -50,7 +50,7 @@ class InsertionSettings:
     """Largest change of either bend per mm of insertion."""
     insertion_speed_mm_s: float = 2.0
     """Nominal pushing speed, used for the plan's time stamps."""
-    body_spacing_mm: float = 3.0
+    body_spacing_mm: float = 4.0
     """Spacing of the body samples the optimiser sees (the certificate uses the exact capsules)."""
     fixed_roll_rad: float | None = None
     """Fix the tube's roll to this value (rad); None lets the optimiser choose it."""
@@ -197,6 +197,11 @@ class InsertionProblem:
         opti = ca.Opti()
         self.opti = opti
         self._s_body = s_body
+        self.expand = expandable(clearance_fn)
+        # Exact Hessian: a quasi-Newton (limited-memory) one was tried and fails on the phantoms
+        # (declared infeasible), though the exact one costs most of an iteration with the MX
+        # B-spline (measured 2.5 of 4.4 s).
+        self._hessian = {}
         # -- parameters (set per solve) --
         # The depth schedule is fixed before this solve (from the final-pose problem): knots are
         # evenly spaced from the start (robot outside) to the final depth. With depth known, which
@@ -216,7 +221,7 @@ class InsertionProblem:
         radius = ca.DM(np.tile(r_body, K)).T
         clearance = clearance_fn(pts) - radius  # (1, N*K), body surface to wall, mm
         self.clearance = clearance
-        dd = (self.p_depth[-1] - self.p_depth[0]) / (K - 1)  # depth step between knots, mm
+        dd = self.p_depth[1:] - self.p_depth[:-1]  # depth step between knots (1, K-1), mm
         dth = self.v_theta[:, 1:] - self.v_theta[:, :-1]
         d2th = self.v_theta[:, 2:] - 2 * self.v_theta[:, 1:-1] + self.v_theta[:, :-2]
         tip, tip_dir = self.tip_fn(Q[:, -1], self.p_E)
@@ -233,7 +238,8 @@ class InsertionProblem:
         opti.subject_to(opti.bounded(-lim1, self.v_theta[0, :], lim1))  # section-1 bend limit
         opti.subject_to(opti.bounded(-lim2, self.v_theta[1, :], lim2))  # section-2 bend limit
         rate = math.radians(st.max_bend_change_deg_per_mm)
-        opti.subject_to(opti.bounded(-rate * dd, ca.vec(dth), rate * dd))  # bend change per mm pushed
+        step = ca.repmat(rate * dd, 2, 1)
+        opti.subject_to(opti.bounded(-step, dth, step))  # bend change per mm pushed
         # Every body sample inside clears the wall. Samples outside get a constant slack of 10 mm, so
         # their rows are strictly inactive (a 0 >= 0 row would be degenerate and stall IPOPT).
         opti.subject_to(self.p_inside * (clearance - self.p_margin) + (1 - self.p_inside) * 10.0 >= 0)
@@ -245,7 +251,8 @@ class InsertionProblem:
             opti, "insertion",
             [self.p_E, self.p_target, self.p_dir, self.p_margin, self.p_depth, self.p_inside, self.v_roll, self.v_theta],
             [self.v_roll, self.v_theta, self.clearance],
-            {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4},
+            {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, **self._hessian},
+            self.expand,
         )
         self._final_problem = _FinalPoseProblem(robot, clearance_fn, self.body_fn, self.tip_fn, s_body, r_body, settings)
 
@@ -269,7 +276,7 @@ class InsertionProblem:
         t0 = time.perf_counter()
         final = self._final_problem.solve(scene, target, margin, d0, dmax)
         K = st.knots
-        depth = d0 + (final["depth_mm"] - d0) * np.linspace(0, 1, K)
+        depth = d0 + (final["depth_mm"] - d0) * knot_fractions(K)
         inside = self._inside_mask(depth)
         # Warm start: straight until the needle nears the target, then blend into the final bends.
         ramp_len = robot.total_length_mm
@@ -346,6 +353,7 @@ class _FinalPoseProblem:
              self.p_use_walls, self.q],
             [self.q, ca.mmin(self.clearance)],
             {"max_iter": 300, "tol": 1e-8},
+            expandable(clearance_fn),
         )
 
     def _best(self, scene, target, margin, d0, dmax, limits, walls: bool):
@@ -426,20 +434,30 @@ class _FinalPoseProblem:
         )
 
 
-def _baked(opti: ca.Opti, name: str, inputs: list, outputs: list, ipopt: dict) -> ca.Function:
+def knot_fractions(K: int, late_weight: float = 0.6) -> np.ndarray:
+    """(K,) increasing fractions 0..1 of the push at which the optimiser's knots sit: about four
+    times denser at the end, where the robot bends into the branch, than at the start, where it
+    slides straight down the trachea."""
+    u = np.linspace(0.0, 1.0, K)
+    return (1 - late_weight) * u + late_weight * (1 - (1 - u) ** 2)
+
+
+def expandable(fn: ca.Function) -> bool:
+    """Whether ``fn`` has an SX form (a B-spline Function has none)."""
+    try:
+        fn(ca.SX.sym("p", fn.size1_in(0), fn.size2_in(0)))
+        return True
+    except RuntimeError:
+        return False
+
+
+def _baked(opti: ca.Opti, name: str, inputs: list, outputs: list, ipopt: dict, expand: bool) -> ca.Function:
     """Bake ``opti`` into a Function (built once; Opti.solve() would rebuild it on every call:
     measured 3 s against 0.25 s a re-solve). The NLP is expanded to SX where every part allows it
     (about 2.5x faster per iteration); a B-spline SDF has no SX form, so then it stays MX."""
-    base = {"print_time": False, "error_on_fail": False}
-    options = {"print_level": 0, "sb": "yes", **ipopt}
-    try:
-        opti.solver("ipopt", {**base, "expand": True}, options)
-        return opti.to_function(name, inputs, outputs)
-    except RuntimeError as e:
-        if "eval_sx" not in str(e):
-            raise
-        opti.solver("ipopt", {**base, "expand": False}, options)
-        return opti.to_function(name, inputs, outputs)
+    base = {"print_time": False, "error_on_fail": False, "expand": expand}
+    opti.solver("ipopt", base, {"print_level": 0, "sb": "yes", **ipopt})
+    return opti.to_function(name, inputs, outputs)
 
 
 def _narrowest(scene: Scene, need_radius_mm: float):
