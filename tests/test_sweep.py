@@ -349,3 +349,20 @@ def test_phantom_sweep_errors(robot, phantom_scene):
     assert e.value.reason == "jet_misses"
     with pytest.raises(CertificationError, match="within .* mm of the wall"):
         plan_sweep_in_phantom(robot, ph, E, q0, patch, SweepSettings(speed_mm_s=5.0), margin_mm=5.0)
+
+
+def test_espin_plan_bench_through_the_cli(tmp_path, capsys):
+    from planner.cli import main
+
+    rc = main(["plan", "--bench", "--mode", "points", "--points", "5,5", "--dwell-s", "0.5", "--no-figures",
+               "--out", str(tmp_path / "ok"), "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["certificate"]["ok"] and (tmp_path / "ok" / "plan.json").is_file()
+    rc = main(["plan", "--bench", "--ellipse", "150,100", "--out", str(tmp_path / "bad"), "--json"])
+    captured = capsys.readouterr()
+    assert rc == InfeasibleError.exit_code
+    err = json.loads(captured.out)["error"]
+    assert err["reason"] == "unreachable" and "largest reachable" in err["message"]
+    assert len(captured.err.strip().splitlines()) == 1  # one line for the person at the terminal
+    assert not (tmp_path / "bad").exists()
