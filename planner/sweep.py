@@ -395,7 +395,9 @@ class SweepResult:
 
 # ---- the problem ---------------------------------------------------------------------------
 class SweepProblem:
-    """Bench sweeps for one robot and one pair of tick maps. Solvers are built on first use per
+    """Sweeps on a target plane (the bench plane, or a wall patch's tangent plane) for one robot
+    and one pair of tick maps. ``rate`` and ``acc`` enter the problems as per-step bounds (already
+    multiplied by dt and dt^2), so one built solver serves any knot spacing. Solvers are built on first use per
     (mode, knot count, target samples) and reused; pass ``warm_start=`` a previous result of the
     same shape to start from it."""
 
@@ -421,17 +423,17 @@ class SweepProblem:
         bend = np.asarray(self.limits.bend_rad) - 0.5 * q
         rate = self.limits.rate_rad_s * dt - q
         acc = self.limits.accel_rad_s2 * dt * dt - 2 * q
+        # Rounding may take at most half of each limit; beyond that the knots are too close.
         if np.any(rate <= 0.5 * self.limits.rate_rad_s * dt) or np.any(acc <= 0.5 * self.limits.accel_rad_s2 * dt * dt):
-            dt_min = math.sqrt(4 * q.max() / self.limits.accel_rad_s2)
+            dt_min = max(math.sqrt(4 * q.max() / self.limits.accel_rad_s2), 2 * q.max() / self.limits.rate_rad_s)
             raise ConfigError(
-                f"knot spacing {dt:.4f} s is too short for whole ticks to respect the MX-28 acceleration limit; "
-                f"use a knot spacing of at least {dt_min:.3f} s"
+                f"knot spacing {dt:.4f} s is too short for whole ticks to respect the servo speed and acceleration "
+                f"limits; use a knot spacing of at least {dt_min:.3f} s (--knot-dt-s)"
             )
         return bend, rate, acc
 
     def _common(self, opti: ca.Opti, X, K: int):
         """Parameters and constraints shared by every mode; returns the parameter handles."""
-        dt = opti.parameter()
         plane = opti.parameter(4, 4)  # plane2base of the target plane
         start = opti.parameter(2)
         bend = opti.parameter(2)
@@ -445,7 +447,7 @@ class SweepProblem:
         Xp = ca.horzcat(X[:, 0], X, X[:, -1])
         d2 = Xp[:, 2:] - 2 * Xp[:, 1:-1] + Xp[:, :-2]
         opti.subject_to(opti.bounded(-ca.repmat(acc, 1, K), d2, ca.repmat(acc, 1, K)))  # MX-28 acceleration
-        return dt, plane, start, bend, rate, acc, d2
+        return plane, start, bend, rate, acc, d2
 
     def _tracking_solver(self, K: int) -> ca.Function:
         key = ("track", K)
@@ -454,13 +456,13 @@ class SweepProblem:
             X = opti.variable(2, K)
             R = opti.parameter(2, K)
             wsmooth = opti.parameter()
-            dt, plane, start, bend, rate, acc, d2 = self._common(opti, X, K)
+            plane, start, bend, rate, acc, d2 = self._common(opti, X, K)
             F, _, _ = self.jet.footprint_fn.map(K)(X, plane)
             # Squared footprint error (mm^2) plus a small penalty on bend jerkiness.
             opti.minimize(ca.sumsqr(F - R) + wsmooth * ca.sumsqr(d2))
             opti.solver("ipopt", {"print_time": False, "error_on_fail": False}, _IPOPT)
             self._solvers[key] = opti.to_function(
-                "track", [R, wsmooth, dt, plane, start, bend, rate, acc, X], [X],
+                "track", [R, wsmooth, plane, start, bend, rate, acc, X], [X],
             )
         return self._solvers[key]
 
@@ -486,7 +488,7 @@ class SweepProblem:
             w_over = opti.parameter()
             wsmooth = opti.parameter()
             step_max = opti.parameter()  # largest footprint move per knot step, mm
-            dt, plane, start, bend, rate, acc, d2 = self._common(opti, X, K)
+            plane, start, bend, rate, acc, d2 = self._common(opti, X, K)
             F, D, S = self.jet.footprint_fn.map(K)(X, plane)
             rho = dens(F, D, S, wts, cells_p, tan_half)  # (1, C) density per unit mass, 1/mm^2
             mean = ca.sum2(rho) / C
@@ -500,7 +502,7 @@ class SweepProblem:
                          "hessian_approximation": "limited-memory"})
             self._solvers[key] = opti.to_function(
                 "fill", [cells_p, wts, cell_area, tan_half, w_over, wsmooth, step_max,
-                         dt, plane, start, bend, rate, acc, X], [X],
+                         plane, start, bend, rate, acc, X], [X],
             )
         return self._solvers[key]
 
@@ -633,7 +635,7 @@ class SweepProblem:
         g = max(np.linalg.norm(self.jet.jacobian(np.asarray(settings.start_theta_rad, float)[None, :], self.plane(settings))[0], axis=0))
         solver = self._tracking_solver(K)
         t0 = time.perf_counter()
-        X = solver(ref.uv_mm.T, 0.1 * g * g, ref.dt_s, self.plane(settings), np.asarray(settings.start_theta_rad, float),
+        X = solver(ref.uv_mm.T, 0.1 * g * g, self.plane(settings), np.asarray(settings.start_theta_rad, float),
                    bend, rate, acc, th0.T)
         t_solve = time.perf_counter() - t0
         return self._finish(settings, ref.t_s, np.asarray(X).T, ref.uv_mm, solver.stats(), t_solve)
@@ -662,7 +664,7 @@ class SweepProblem:
         t0 = time.perf_counter()
         X = solver(cells.T, wts[None, :], settings.ellipse.area_mm2 / C, math.tan(settings.deposition.cone_half_angle_rad) / 2,
                    settings.overspray_weight, 1e-3 * g * g / (sig * sig), settings.speed_mm_s * dt,
-                   dt, self.plane(settings), np.asarray(settings.start_theta_rad, float), bend, rate, acc, th0.T)
+                   self.plane(settings), np.asarray(settings.start_theta_rad, float), bend, rate, acc, th0.T)
         t_solve = time.perf_counter() - t0
         return self._finish(settings, t, np.asarray(X).T, None, solver.stats(), t_solve)
 
