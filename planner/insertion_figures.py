@@ -51,19 +51,20 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
     tip_end = segment.knots["tip_mm"][-1]
     x, y, z = _view_basis(E, tip_end)
     o = E[:3, 3]
-    # Only the part of the wall near the route matters for the picture.
+    # Show where the robot bends: from a little above the deepest tube end to past the target.
+    route = target.route_points_mm
+    z_top = max(0.0, float((B[-1][:3, 3] - o) @ z) - 25.0)
+    z_bot = float((target.point_mm - o) @ z) + 30.0
     V = np.asarray(phantom.wall.vertices)
     rel = V - o
-    route = target.route_points_mm
-    lo = route.min(axis=0) - 25
-    hi = route.max(axis=0) + 25
-    near = np.all((V >= lo) & (V <= hi), axis=1)
+    along = rel @ z
+    near = (along >= z_top) & (along <= z_bot) & (np.linalg.norm(rel - np.outer(along, z), axis=1) < 60.0)
     rng = np.random.default_rng(0)
     idx = np.nonzero(near)[0]
     if len(idx) > 25000:
         idx = rng.choice(idx, 25000, replace=False)
     W = rel[idx]
-    fig = _figure((11, 6.2))
+    fig = _figure((11, 7.5))
     views = [("side view (bend plane)", x, z), ("front view", y, z)]
     import matplotlib.cm as cm
 
@@ -77,20 +78,22 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
         for k, c in zip(ks, colours):
             pts = kin.body_points(t1[k], t2[k])
             P = (B[k] @ np.c_[pts, np.ones(len(pts))].T).T[:, :3] - o
-            keep = (P @ z) > -1.0  # the part inside the phantom
+            keep = ((P @ z) > z_top - 5) & ((P @ z) > -1.0)  # the part inside the phantom and the view
             ax.plot(P[keep] @ u, P[keep] @ v, "-", color=c, lw=2.4, solid_capstyle="round",
                     label=f"depth {depth[k]:.0f} mm, θ1 {math.degrees(t1[k]):+.0f}°, θ2 {math.degrees(t2[k]):+.0f}°")
             tube_end = B[k][:3, 3] - o
-            ax.plot([0.0, tube_end @ u], [0.0, tube_end @ v], "-", color="#b08d57", lw=3.0, alpha=0.6)
+            tube_top = z * max(z_top - 5, 0.0)
+            ax.plot([tube_top @ u, tube_end @ u], [tube_top @ v, tube_end @ v], "-", color="#b08d57", lw=3.0, alpha=0.6)
         g = target.point_mm - o
         ax.plot(g @ u, g @ v, "*", color="crimson", ms=12, label=f"target {target.name}")
         ax.set_aspect("equal")
-        ax.invert_yaxis()  # deeper is lower on the page, like an endoscopy view from above
+        ax.set_ylim(z_bot, z_top)  # deeper is lower on the page, like an endoscopy view from above
         ax.set_xlabel("mm")
         ax.set_ylabel("depth along the entry axis, mm")
         ax.set_title(title)
-        if i == 0:
-            ax.legend(fontsize=7, loc="lower left", framealpha=0.85)
+    handles, labels = fig.axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7.5, loc="lower center", ncol=3, framealpha=0.9)
+    fig.subplots_adjust(bottom=0.2)
     sub = ""
     if certificate:
         sub = f"  |  certified: min clearance {certificate['min_clearance_mm']:.2f} mm over {certificate['samples']} checks"
