@@ -1,4 +1,4 @@
-"""The sweep: bend sequences that move the jet's footprint over a target ellipse at the bench.
+"""The sweep: bend sequences that move the jet's footprint over a target ellipse.
 
 Problem (issue 5, bench mode). The robot is held straight in a fixture; the jet lands on the plane
 ``standoff_mm`` ahead (:mod:`planner.jet`); the target is an ellipse in plane coordinates (u, v).
@@ -22,6 +22,10 @@ the nearest tick can add (half a tick on a bend, one tick on a first difference,
 difference); after solving, the knots are rounded with :class:`planner.actuation.TickMap` and
 every metric and the limit check use the rounded bends. ``tick_footprint_mm`` reports how far one
 tick moves the footprint: the physical resolution of the rig.
+
+In a phantom (:func:`plan_sweep_in_phantom`) the same problem runs on the tangent plane of a
+patch on the airway wall, from the insertion's final pose; the jet is then ray-cast onto the wall
+mesh and the body certified collision-free with :mod:`planner.certify`.
 
 Start here: ``SweepProblem(robot).solve(SweepSettings(...)) -> SweepResult``.
 """
