@@ -164,6 +164,7 @@ class BodyModel:
             "body_points_phantom", [q, E], [(E @ B2E @ hom_d)[:3, :]], ["q", "entry2phantom"], ["points_mm"]
         )
         s = kin.body_s_mm
+        self._maps: dict[tuple[str, int], ca.Function] = {}
         self.point_radius_mm = np.where(s <= robot.body_length_mm + 1e-9, robot.radius_mm, robot.needle_diameter_mm / 2)
 
     # ---- numeric -----------------------------------------------------------------------
@@ -176,8 +177,7 @@ class BodyModel:
         Q = check_configurations(q)
         E = _check_entry2phantom(entry2phantom)
         K = len(Q)
-        f = self._knots_fn if K == 1 else self._knots_fn.map(K)
-        knots, zax, org = (np.asarray(v) for v in f(Q.T))
+        knots, zax, org = (v.full() for v in self._map(self._knots_fn, K)(Q.T))
         knots = knots.reshape(3, K, -1).transpose(1, 2, 0) if K > 1 else knots.T[None]  # (K, P+1, 3)
         zax = zax.reshape(3, K).T
         org = org.reshape(3, K).T
@@ -229,11 +229,26 @@ class BodyModel:
         Q = check_configurations(q)
         return np.asarray(self.points_fn(Q[0], _check_entry2phantom(entry2phantom))).T
 
+    def points_batch(self, Q: np.ndarray, entry2phantom) -> np.ndarray:
+        """Dense centreline samples (K, P, 3) mm in the phantom frame for configurations (K, 4)."""
+        Q = check_configurations(Q)
+        E = _check_entry2phantom(entry2phantom)
+        out = np.asarray(self._map(self.points_fn, len(Q))(Q.T, E).full())
+        return out.reshape(3, len(Q), -1).transpose(1, 2, 0)
+
+    def _map(self, f: ca.Function, n: int) -> ca.Function:
+        """``f.map(n)``, cached: building a map costs ~10 ms, certification calls it per plan."""
+        key = (f.name(), n)
+        if key not in self._maps:
+            if len(self._maps) > 64:
+                self._maps.clear()
+            self._maps[key] = f if n == 1 else f.map(n)
+        return self._maps[key]
+
     def knots_entry(self, Q: np.ndarray) -> np.ndarray:
         """Piece end points (K, P+1, 3) in the entry frame for configurations (K, 4) (no checks)."""
         K = len(Q)
-        f = self._knots_fn if K == 1 else self._knots_fn.map(K)
-        knots = np.asarray(f(Q.T)[0])
+        knots = self._map(self._knots_fn, K)(Q.T)[0].full()
         return knots.reshape(3, K, -1).transpose(1, 2, 0) if K > 1 else knots.T[None]
 
 

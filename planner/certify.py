@@ -102,14 +102,13 @@ def interpolate(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, step_
     if K == 1:
         return Q.copy(), np.zeros(1, int), np.zeros(1)
     n_sub = np.ones(K - 1, int)
-    f = bm.points_fn
     for _ in range(8):
         t_list = [np.arange(n) / n for n in n_sub]
         knot = np.concatenate([np.full(n, k) for k, n in enumerate(n_sub)] + [[K - 1]])
         t = np.concatenate(t_list + [[0.0]])
         nxt = np.minimum(knot + 1, K - 1)
         S = Q[knot] + (Q[nxt] - Q[knot]) * t[:, None]
-        pts = np.asarray(f.map(len(S))(S.T, entry2phantom)).reshape(3, len(S), -1)
+        pts = bm.points_batch(S, entry2phantom).transpose(2, 0, 1)  # (3, S, P)
         move = np.linalg.norm(np.diff(pts, axis=1), axis=0).max(axis=1)
         dq = np.abs(np.diff(S, axis=0))
         move = np.maximum(move, dq[:, 0]) + r_max * (dq[:, 1] + dq[:, 2] + dq[:, 3])
@@ -173,11 +172,21 @@ def certify_motion(model: CollisionModel, kin: Kinematics, Q, entry2phantom, mar
             return cj - D
         return -math.inf  # inactive at both ends: no bound, look inside
 
+    # The rigid tube lies on the entry axis from the entry plane to the base: at any sample it is
+    # a sub-segment of the tube at the deepest sample, so (while that one is not penetrating, i.e.
+    # no tube is ever wholly outside) its clearance there is the tube's minimum: one query.
+    chains = list(range(n_m))
+    m_tube = caps.parts.index(RIGID_TUBE) if RIGID_TUBE in caps.parts else None
+    if m_tube is not None and np.any(caps.active[:, m_tube]) and S[:, 0].max() <= kin.robot.rigid_tube_length_mm:
+        deepest = int(np.argmax(np.where(caps.active[:, m_tube], S[:, 0], -np.inf)))
+        evaluate([(deepest, m_tube)])
+        if c[deepest, m_tube] >= 0:
+            chains.remove(m_tube)
     ends = sorted({0, n_s - 1})
-    evaluate([(s, m) for s in ends for m in range(n_m)])
+    evaluate([(s, m) for s in ends for m in chains])
     heap: list[tuple[float, int, int, int]] = []
     if n_s > 2:
-        for m in range(n_m):
+        for m in chains:
             heapq.heappush(heap, (bound(m, 0, n_s - 1), m, 0, n_s - 1))
     while heap and heap[0][0] < best["c"]:
         batch = []
