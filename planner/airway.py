@@ -23,6 +23,7 @@ tube and not a bifurcation.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -45,6 +46,10 @@ class TreeSettings:
     """A leaf is a spur if its tip reaches less than this beyond the lumen radius at its junction, mm."""
     smooth_window: int = 7
     """Moving-average window (points) applied to skeleton paths to remove voxel staircase."""
+    target_voxels: int = 16_000_000
+    """On large meshes the pitch grows until the grid has at most this many voxels (a whole-thorax
+    segmentation gets ~0.7 mm): cost stays bounded, and since rays re-centre the centreline and
+    measure the radii, the pitch only has to resolve the topology of the branches that matter."""
     max_voxels: int = 120_000_000
     """Refuse (MeshError) grids larger than this instead of running out of memory."""
 
@@ -55,6 +60,8 @@ class TreeSettings:
             raise ValueError(f"spur_mm must be in 0..20 mm, got {self.spur_mm!r}")
         if not isinstance(self.smooth_window, int) or not 1 <= self.smooth_window <= 51:
             raise ValueError(f"smooth_window must be an integer 1..51, got {self.smooth_window!r}")
+        if int(self.target_voxels) < 1000:
+            raise ValueError(f"target_voxels must be at least 1000, got {self.target_voxels!r}")
         if int(self.max_voxels) < 1000:
             raise ValueError(f"max_voxels must be at least 1000, got {self.max_voxels!r}")
 
@@ -234,7 +241,8 @@ def voxelize_interior(mesh, pitch_mm: float, max_voxels: int = 120_000_000,
     with np.errstate(divide="ignore", invalid="ignore"):
         u = (wx * v1y - v1x * wy) / den
         v = (v0x * wy - wx * v0y) / den
-    ok = (den != 0) & (u >= 0) & (v >= 0) & (u + v <= 1)
+    with np.errstate(invalid="ignore"):  # NaN from den == 0 is masked by den != 0
+        ok = (den != 0) & (u >= 0) & (v >= 0) & (u + v <= 1)
     z = a[ok, 2] + u[ok] * (bb[ok, 2] - a[ok, 2]) + v[ok] * (c[ok, 2] - a[ok, 2])
     kz = np.clip(np.ceil((z - lo[2]) / h).astype(np.int64), 0, shape[2] - 1)
     flat = (ix[ok] * shape[1] + iy[ok]) * shape[2] + kz
@@ -440,6 +448,42 @@ class _Wall:
 
         self.mesh = mesh
         self.kd = cKDTree(mesh.vertices)
+        tri = np.asarray(mesh.triangles, float)
+        self.v0 = tri[:, 0]
+        self.e1 = tri[:, 1] - tri[:, 0]
+        self.e2 = tri[:, 2] - tri[:, 0]
+        centres = tri.mean(1)
+        self.centres = centres
+        self.tri_kd = cKDTree(centres)
+        self.tri_reach = float(np.linalg.norm(tri - centres[:, None], axis=2).max())
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray, reach_mm: float, plane_normal=None) -> np.ndarray:
+        """Distance (k,) along unit rays ``dirs`` (k, 3) from ``origin`` (3,) to the first wall hit
+        within ``reach_mm`` (inf if none). Moller-Trumbore against the triangles near the origin
+        only: trimesh's ray engine tests every triangle in each ray's bounding box, which for long
+        diagonal rays is most of the mesh. With ``plane_normal`` (all rays in the plane through
+        ``origin`` normal to it) only the triangles crossing that plane are tested."""
+        idx = self.tri_kd.query_ball_point(origin, reach_mm + self.tri_reach)
+        if not idx:
+            return np.full(len(dirs), np.inf)
+        idx = np.asarray(idx)
+        if plane_normal is not None:
+            idx = idx[np.abs((self.centres[idx] - origin) @ plane_normal) <= self.tri_reach]
+            if not len(idx):
+                return np.full(len(dirs), np.inf)
+        v0, e1, e2 = self.v0[idx], self.e1[idx], self.e2[idx]
+        P = np.cross(dirs[:, None, :], e2[None])  # (k, m, 3)
+        det = np.einsum("mj,kmj->km", e1, P)
+        T = origin - v0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / det
+            u = np.einsum("mj,kmj->km", T, P) * inv
+            Q = np.cross(T, e1)
+            v = np.einsum("kj,mj->km", dirs, Q) * inv
+            t = np.einsum("mj,mj->m", e2, Q)[None] * inv
+            ok = (np.abs(det) > 1e-12) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9) & (t <= reach_mm)
+        t = np.where(ok, t, np.inf)
+        return t.min(1)
 
     def __call__(self, pts: np.ndarray, exact: bool = False) -> np.ndarray:
         d, _ = self.kd.query(pts)
@@ -473,14 +517,13 @@ class _Wall:
         v = np.cross(t, u)
         ang = np.pi * np.arange(pairs) / pairs
         dirs = (np.cos(ang)[None, :, None] * u[:, None] + np.sin(ang)[None, :, None] * v[:, None])  # (n, pairs, 3)
-        D = np.concatenate([dirs, -dirs], axis=1).reshape(-1, 3)
-        O = np.repeat(pts[idx], 2 * pairs, axis=0)
-        loc, ri, _ti = self.mesh.ray.intersects_location(O, D, multiple_hits=False)
-        dist = np.full(len(O), np.inf)
-        dist[ri] = np.einsum("ij,ij->i", loc - O[ri], D[ri])
+        D = np.concatenate([dirs, -dirs], axis=1)  # (n, 2 * pairs, 3)
+        near = self(pts[idx])
+        dist = np.stack([self.cast(pts[i], D[j], 3.0 * near[j] + 2.0, t[j]) for j, i in enumerate(idx)])
         dist = dist.reshape(len(idx), 2, pairs)
-        half = 0.5 * (dist[:, 0] + dist[:, 1])
-        off = 0.5 * (dist[:, 0] - dist[:, 1])
+        with np.errstate(invalid="ignore"):  # inf - inf where both rays escaped: masked below
+            half = 0.5 * (dist[:, 0] + dist[:, 1])
+            off = 0.5 * (dist[:, 0] - dist[:, 1])
         finite = np.all(np.isfinite(dist), axis=(1, 2))
         rad = np.where(finite, np.median(np.where(np.isfinite(half), half, 0), axis=1), np.nan)
         shift = (2.0 / pairs) * np.einsum("np,npk->nk", np.where(np.isfinite(off), off, 0), dirs)
@@ -496,10 +539,22 @@ class _Wall:
 
     def ray(self, origin: np.ndarray, direction: np.ndarray):
         """First wall hit (point (3,), inward normal (3,)) along a ray, or None."""
-        loc, _ri, ti = self.mesh.ray.intersects_location(origin[None], direction[None], multiple_hits=False)
-        if len(loc) == 0:
-            return None
-        return loc[0], -self.mesh.face_normals[ti[0]]
+        direction = _unit(direction)
+        reach = 4.0 * float(self(origin[None])[0]) + 5.0
+        t = float(self.cast(np.asarray(origin, float), direction[None], reach)[0])
+        if not np.isfinite(t):
+            loc, _ri, ti = self.mesh.ray.intersects_location(origin[None], direction[None], multiple_hits=False)
+            if len(loc) == 0:
+                return None
+            return loc[0], -self.mesh.face_normals[ti[0]]
+        hit = origin + t * direction
+        _, f = self.tri_kd.query(hit, k=min(8, len(self.v0)))
+        f = np.atleast_1d(f)
+        # the face hit: the nearby one whose plane contains the point
+        n = np.cross(self.e1[f], self.e2[f])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        k = int(np.argmin(np.abs(np.einsum("ij,ij->i", hit - self.v0[f], n))))
+        return hit, -n[k]
 
 
 # --------------------------------------------------------------------------- building
@@ -520,8 +575,14 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
     warns: list[str] = []
     from planner.phantom import flat_caps
 
-    caps = flat_caps(mesh)
+    # Caps under 1 mm equivalent radius are more often flat spots on a flow divider than cuts.
+    caps = flat_caps(mesh, min_radius_mm=1.0)
     rcap = max([c["radius_mm"] for c in caps], default=0.0)
+    ext = np.asarray(mesh.extents, float) + 2 * (rcap + 3 * h) + 3 * h
+    if float(np.prod(ext / h)) > s.target_voxels:
+        h = float(np.cbrt(np.prod(ext) / s.target_voxels))
+        s = dataclasses.replace(s, pitch_mm=round(h, 4))
+        h = float(s.pitch_mm)
     inside, lo = voxelize_interior(mesh, h, s.max_voxels, margin_mm=rcap + 3 * h)
     if inside.sum() < 27:
         raise MeshError(f"the lumen holds fewer than 27 voxels of {h} mm: no airway to follow")
@@ -542,11 +603,14 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
     S, node_vox = _segments(g)
     node_pos = {k: lo + h * np.mean(np.asarray(v, float), axis=0) for k, v in node_vox.items()}
     wall = _Wall(mesh)
+    # One skeleton end per cap is the branch's end (the one nearest the cap centre); other ends
+    # near the cap are forks of the thinning and face the usual spur test.
     anchored = {}
     for c in caps:
-        for n in S.nodes:
-            if S.degree(n) == 1 and np.linalg.norm(node_pos[n] - c["centre_mm"]) < c["radius_mm"] + 2 * h:
-                anchored[n] = c
+        near = [(float(np.linalg.norm(node_pos[n] - c["centre_mm"])), n) for n in S.nodes if S.degree(n) == 1]
+        near = [x for x in near if x[0] < c["radius_mm"] + 2 * h]
+        if near:
+            anchored[min(near)[1]] = c
     leaves = [n for n in S.nodes if S.degree(n) == 1]
     if not leaves:
         raise MeshError("the airway skeleton has no ends (only loops); the segmentation may be a closed blob")

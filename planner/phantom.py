@@ -297,7 +297,7 @@ def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, crease_deg: fl
     nf = len(mesh.faces)
     g = coo_matrix((np.ones(int(ok.sum())), (adj[ok, 0], adj[ok, 1])), shape=(nf, nf))
     n_lab, labels = connected_components(g, directed=False)
-    area = mesh.area_faces
+    area = np.array(mesh.area_faces)
     sums = np.bincount(labels, weights=area, minlength=n_lab)
     # Rim sharpness: mean dihedral angle over the edges leaving each region.
     la, lb = labels[adj[:, 0]], labels[adj[:, 1]]
@@ -307,21 +307,26 @@ def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, crease_deg: fl
     rim_cnt = np.bincount(la[cross], minlength=n_lab) + np.bincount(lb[cross], minlength=n_lab)
     rim_mean = np.where(rim_cnt > 0, rim_sum / np.maximum(rim_cnt, 1), 0.0)
     cand = np.nonzero((sums >= np.pi * min_radius_mm ** 2) & (rim_mean > np.radians(rim_deg)))[0]
+    # Plain arrays: trimesh re-hashes its tracked arrays on every attribute access.
+    fnorm = np.array(mesh.face_normals)
+    tcent = np.array(mesh.triangles_center)
+    verts = np.array(mesh.vertices)
+    faces = np.array(mesh.faces)
     caps = []
     for lab in cand:
         f = np.nonzero(labels == lab)[0]
         if len(f) < 3:
             continue
         w = area[f]
-        nrm = (mesh.face_normals[f] * w[:, None]).sum(0)
+        nrm = (fnorm[f] * w[:, None]).sum(0)
         if np.linalg.norm(nrm) < 1e-12:
             continue
         nrm = nrm / np.linalg.norm(nrm)
-        if np.degrees(np.arccos(np.clip(mesh.face_normals[f] @ nrm, -1, 1))).max() > flat_deg:
+        if np.degrees(np.arccos(np.clip(fnorm[f] @ nrm, -1, 1))).max() > flat_deg:
             continue  # a smooth patch of wall, not a cut
         r_eq = float(np.sqrt(w.sum() / np.pi))
-        centre = (mesh.triangles_center[f] * w[:, None]).sum(0) / w.sum()
-        far = np.linalg.norm(mesh.vertices[np.unique(mesh.faces[f])] - centre, axis=1).max()
+        centre = (tcent[f] * w[:, None]).sum(0) / w.sum()
+        far = np.linalg.norm(verts[np.unique(faces[f])] - centre, axis=1).max()
         if far > 2.0 * r_eq:
             continue  # a strip, not a disk
         caps.append({"faces": f, "centre_mm": centre, "normal": nrm, "radius_mm": r_eq})
@@ -423,11 +428,13 @@ def load_phantom(path: str | Path, use_cache: bool = True) -> Phantom:
     units, scale, warns = _detect_units(extent, side.get("units") if side else None, name)
     if scale != 1.0:
         mesh.apply_scale(scale)
-    mesh, more = _repair(mesh, name)
+    with np.errstate(all="ignore"):  # a flat sheet has zero volume: trimesh divides by it
+        mesh, more = _repair(mesh, name)
+        volume = float(mesh.volume)
     warns += more
     min_volume = np.pi * 1.0 ** 2 * 10.0  # a 2 mm x 10 mm tube: anything smaller is no airway
-    if mesh.volume < min_volume:
-        raise MeshError(f"{name} encloses no lumen ({mesh.volume:.3g} mm^3 after repair); it must be a closed airway surface")
+    if not volume >= min_volume:
+        raise MeshError(f"{name} encloses no lumen ({volume:.3g} mm^3 after repair); it must be a closed airway surface")
     caps = flat_caps(mesh)
     if side and side.get("entry"):
         o = np.asarray(side["entry"]["origin_mm"], float)

@@ -72,6 +72,8 @@ class GeneratorSettings:
     """Where the trachea cap centre lands, LPS mm (segmentations keep scanner coordinates)."""
     trachea_extra_mm: float = 0.0
     """Extra trachea length above the morphometric one, mm (e.g. a cut just below the larynx)."""
+    distal_length_scale: float = 1.0
+    """Length multiplier for generations >= 4 (inflated lungs / a segmentation reaching the pleura)."""
 
     def __post_init__(self):
         if not isinstance(self.generations, (int, np.integer)) or not 0 <= self.generations <= 7:
@@ -84,6 +86,8 @@ class GeneratorSettings:
             raise ValueError(f"blend must be in 0..1.5, got {self.blend!r}")
         if len(self.origin_mm) != 3 or not all(math.isfinite(float(v)) for v in self.origin_mm):
             raise ValueError(f"origin_mm must be three finite numbers, got {self.origin_mm!r}")
+        if not 0.5 <= float(self.distal_length_scale) <= 4.0:
+            raise ValueError(f"distal_length_scale must be in 0.5..4, got {self.distal_length_scale!r}")
         if not 0.0 <= float(self.trachea_extra_mm) <= 200.0:
             raise ValueError(f"trachea_extra_mm must be in 0..200 mm, got {self.trachea_extra_mm!r}")
 
@@ -166,11 +170,11 @@ def _draw_tree(seed: int, s: GeneratorSettings) -> list[_Branch]:
     _narrow_into_junction(trachea, 0.5 * max(m[2] for m in main))
     for name, ang, dia, length in main:
         d = _rotate(dir0, plane_n, ang)  # ang < 0 turns towards -x (patient right in LPS)
-        _add_child(branches, trachea, name, d, dia, length, rs, v, s.generations)
+        _add_child(branches, trachea, name, d, dia, length, rs, v, s.generations, float(s.distal_length_scale))
     return branches
 
 
-def _add_child(branches, parent, name, direction, dia_mm, length_mm, rs, v, max_gen):
+def _add_child(branches, parent, name, direction, dia_mm, length_mm, rs, v, max_gen, distal_scale=1.0):
     """Append the branch ``name`` and, recursively, its descendants."""
     gen = parent.generation + 1
     # Bifurcation plane of this branch's own children: rotated ~90 deg from the parent's plane.
@@ -200,13 +204,15 @@ def _add_child(branches, parent, name, direction, dia_mm, length_mm, rs, v, max_
         if share < 0.5:
             dia *= 1.04  # the straighter daughter is the wider one
         length = float(np.clip(mean_l * (1.0 + v * 0.12 * rs.standard_normal()), 0.7 * mean_l, 1.4 * mean_l))
+        if g >= 4:
+            length *= distal_scale
         kids.append((d, dia, length))
     # Name by anatomy: the daughter pointing more superiorly is the "upper" one.
     kids.sort(key=lambda k: -k[0][2])
     names = CHILD_NAMES.get(name, (f"{name}.1", f"{name}.2"))
     _narrow_into_junction(br, 0.5 * max(k[1] for k in kids))
     for (d, dia, length), child in zip(kids, names):
-        _add_child(branches, br, child, d, dia, length, rs, v, max_gen)
+        _add_child(branches, br, child, d, dia, length, rs, v, max_gen, distal_scale)
 
 
 def _narrow_into_junction(br: _Branch, r_child_mm: float) -> None:
@@ -413,7 +419,7 @@ def slicer_export_mesh(seed: int = 101, target_faces: int = 75_000) -> tuple[tri
     (6-generation) tree with a long trachea, closed and capped, in LPS scanner coordinates
     (offset like a CT volume), about ``target_faces`` faces and ~ 185 x 110 x 260 mm.
     The pitch is picked from a first coarse pass so the face count lands near the target."""
-    kw = dict(variation=1.0, origin_mm=(-12.5, 160.0, -480.0), trachea_extra_mm=40.0)
+    kw = dict(variation=1.0, origin_mm=(-12.5, 160.0, -480.0), trachea_extra_mm=15.0, distal_length_scale=2.3)
     probe, _ = generate_phantom(seed, 6, pitch_mm=1.2, **kw)
     # Marching-cubes face count scales as 1 / pitch^2 at fixed surface area.
     pitch = 1.2 * math.sqrt(len(probe.faces) / float(target_faces))
