@@ -69,16 +69,22 @@ class Certificate:
         return f"knot {self.knot} + {self.t:.2f}, {self.part}, body point ({b[0]:.2f}, {b[1]:.2f}, {b[2]:.2f}) mm"
 
     def to_dict(self) -> dict:
+        """Plain JSON types; non-finite numbers (nothing in front of the entry) become None."""
+
+        def num(x):
+            x = float(x)
+            return x if math.isfinite(x) else None
+
         return {
             "ok": bool(self.ok),
             "checker": self.checker,
-            "min_clearance_mm": float(self.min_clearance_mm),
+            "min_clearance_mm": num(self.min_clearance_mm),
             "samples": int(self.samples),
             "margin_mm": float(self.margin_mm),
             "where": {
                 "knot": int(self.knot), "t": float(self.t), "part": self.part,
-                "q": [float(x) for x in self.q],
-                "body_mm": [float(x) for x in self.body_mm], "wall_mm": [float(x) for x in self.wall_mm],
+                "q": [num(x) for x in self.q],
+                "body_mm": [num(x) for x in self.body_mm], "wall_mm": [num(x) for x in self.wall_mm],
             },
             "step_mm": float(self.step_mm),
             "exact_queries": int(self.exact_queries),

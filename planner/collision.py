@@ -309,6 +309,8 @@ class CollisionModel:
             res = fcl.DistanceResult()  # fresh per query: FCL keeps the minimum across calls
             dist[i] = fcl.distance(obj, self._wall_obj, self._request, res)
             tri[i] = res.b1 if res.b1 >= 0 else res.b2
+            if tri[i] < 0:  # never seen; indexing with -1 would silently use the last triangle
+                raise RuntimeError(f"FCL returned no wall triangle for query {i} (b1={res.b1}, b2={res.b2})")
         self.queries += n
         return tri, dist
 

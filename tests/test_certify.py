@@ -97,3 +97,17 @@ def test_bad_input(kin, straight):
         certify_motion(cm, kin, np.zeros((3, 3)), L.entry2phantom)
     with pytest.raises(ConfigError):
         certify_motion(cm, kin, np.zeros((3, 4)), L.entry2phantom, step_mm=0.0)
+
+
+def test_single_configuration_and_nothing_in_front_of_the_entry(kin, straight):
+    import json
+
+    L, cm = straight
+    one = certify_motion(cm, kin, np.array([[10.0, 0.0, 0.0, 0.0]]), L.entry2phantom, margin_mm=0.5)
+    assert one.samples == 1 and one.ok and one.knot == 0
+    # The whole robot behind the entry plane: nothing can touch the anatomy.
+    behind = certify_motion(cm, kin, np.array([[-200.0, 0, 0, 0], [-150.0, 0, 0, 0]]), L.entry2phantom)
+    assert behind.ok and behind.exact_queries == 0
+    d = behind.to_dict()
+    assert d["min_clearance_mm"] is None
+    json.dumps(d, allow_nan=False)
