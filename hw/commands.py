@@ -54,7 +54,7 @@ def register(sub) -> None:
 
 # ---- execute ------------------------------------------------------------------------------------
 def run_execute(args) -> int:
-    from hw.bus import Bus, BusChecksumError, BusTimeout, probe
+    from hw.bus import Bus, BusChecksumError, BusTimeout, PortError, probe
     from hw.executor import default_log_path, execute
     from hw.rig import load_rig
     from planner.plan import load_plan
@@ -84,14 +84,14 @@ def run_execute(args) -> int:
             for b, p in others[1:]:
                 try:
                     fb, fp = probe(args.port, rig.ids[:1], [b], [p], timeout_s=0.03)
-                except Exception:
+                except PortError:
                     tried.append(f"P{p}@{b}")
                     continue
                 raise ConfigError(f"no servo answers at protocol {rig.protocol}, {rig.baud} baud on {args.port}, "
                                   f"but servo {rig.ids[0]} answers at protocol {fp}, {fb} baud: pass --protocol {fp} "
-                                  f"--baud {fb} (or fix rig.toml)")
+                                  f"--baud {fb} (or fix rig.toml)") from None
             raise ConfigError(f"no servo {rig.ids} answers on {args.port} (tried {', '.join(tried)}); check the 12 V "
-                              "supply, the cable, and that the OpenCM runs the espin pass-through sketch")
+                              "supply, the cable, and that the OpenCM runs the espin pass-through sketch") from None
     summary = execute(plan, rig, robot, args.port, segments=kinds, yes=args.yes, dry_run=args.dry_run,
                       log_path=log_path, plan_path=args.plan)
     if args.json:

@@ -321,7 +321,7 @@ class Emulator:
                 self._banner_pending = False
         # the instruction was on the wire for len * 10 / baud; the pty delivered it at once
         t = t_rx + self._byte_s() * len(dx.encode_instruction(self.protocol, pkt.id, pkt.instruction, pkt.params))
-        for delay, data, servo in replies:
+        for delay, data, _servo in replies:
             t += delay + self._byte_s() * len(data)
             if self.realtime:
                 wait = t - time.monotonic()

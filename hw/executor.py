@@ -153,7 +153,7 @@ def build_setpoints(plan: Plan, rig: Rig, robot: Robot, kinds=SEGMENT_KINDS) -> 
         have = sorted({s.kind for s in plan.segments})
         raise PlanFileError(f"the plan has no {'/'.join(kinds)} segment (it has {', '.join(have)}); "
                             "change --segments")
-    for si, seg in enumerate(chosen):
+    for seg in chosen:
         kn = seg.knots
         theta = np.stack([np.asarray(kn["theta1_rad"], float), np.asarray(kn["theta2_rad"], float)], axis=1)
         if not np.all(np.isfinite(theta)):
@@ -229,7 +229,7 @@ def check_commands(sp: Setpoints, rig: Rig, robot: Robot) -> None:
 
 def check_one(ticks, rig: Rig) -> None:
     """The last-moment check of one command (ticks per servo) right before it is sent."""
-    for t, servo in zip(ticks, rig.servos):
+    for t, servo in zip(ticks, rig.servos, strict=False):
         if not servo.min_ticks <= int(t) <= servo.max_ticks:
             raise LimitError(f"refusing to send {int(t)} ticks to {servo.section} (id {servo.id}): outside "
                              f"[{servo.min_ticks}, {servo.max_ticks}]", section=servo.section)
@@ -446,7 +446,7 @@ class Executor:
         """Servo-side speed cap for a section bend rate (both servos, one broadcast)."""
         maps = self.rig.tick_maps(self.robot)
         values = {}
-        for servo, m in zip(self.rig.servos, maps):
+        for servo, m in zip(self.rig.servos, maps, strict=False):
             motor_rad_s = bend_rate_rad_s * m.ticks_per_rad * 2 * math.pi / mx28.TICKS_PER_REV
             values[servo.id] = mx28.speed_units(self._bus.protocol, motor_rad_s)
         f = self._bus.table["speed"]
@@ -462,7 +462,7 @@ class Executor:
         if write:
             check_one(sent, rig)
             bus.sync_write(self._goal_field.address, self._goal_field.size,
-                           {s.id: int(v) for s, v in zip(rig.servos, sent)})
+                           {s.id: int(v) for s, v in zip(rig.servos, sent, strict=False)})
             st.last_sent = [int(v) for v in sent]
         present, faults, stale = None, [], False
         try:
@@ -501,7 +501,7 @@ class Executor:
                 ref, allowance = tracking_ref
                 # |present - the command the servo has had a cycle for|, less what the servo could
                 # not yet cover at its speed cap (after a skipped stretch the step is larger)
-                err = [max(0, abs(int(a) - int(b)) - int(c)) for a, b, c in zip(present, ref, allowance)]
+                err = [max(0, abs(int(a) - int(b)) - int(c)) for a, b, c in zip(present, ref, allowance, strict=False)]
         if err is not None and max(err) > rig.tracking_tolerance_ticks:
             faults.append({"fault": "tracking", "err_ticks": max(err)})
         rec = {"event": "cycle", "phase": phase, "k": k, "t_s": round(now, 6),
@@ -557,7 +557,7 @@ class Executor:
         check_one(target, rig)
         cur = self._st.present or target
         maps = rig.tick_maps(self.robot)
-        dist_rad = max(abs(t - c) / m.ticks_per_rad for t, c, m in zip(target, cur, maps))
+        dist_rad = max(abs(t - c) / m.ticks_per_rad for t, c, m in zip(target, cur, maps, strict=False))
         self._set_speed(rig.start_speed_rad_s)
         budget = 2.0 * dist_rad / rig.start_speed_rad_s + 1.0
         t_end = time.monotonic() + budget
@@ -569,7 +569,7 @@ class Executor:
             present = self._cycle(f"approach_{phase_kind}", k, None, target, target, None, write=write)
             write = False
             k += 1
-            if present is not None and all(abs(p - t) <= 1 for p, t in zip(present, target)):
+            if present is not None and all(abs(p - t) <= 1 for p, t in zip(present, target, strict=False)):
                 break
             if time.monotonic() > t_end:
                 raise _Stop(f"did not reach the start pose {target} within {budget:.1f} s (present {present}); "
@@ -582,10 +582,15 @@ class Executor:
         period = 1.0 / self.rig.stream_rate_hz
         t_start = time.monotonic()
         prev_sent = sp.sent_ticks[0]
-        before_prev = sp.sent_ticks[0]
+        # where a servo moving at the speed cap towards each goal in turn would be: the reference
+        # for the tracking error (after a skipped stretch the goal jumps and the servo needs time)
+        expect = sp.sent_ticks[0].astype(float)
         t_prev = time.monotonic()
         maps = self.rig.tick_maps(self.robot)
-        cap = np.array([self.rig.max_bend_rate_rad_s * m.ticks_per_rad for m in maps])  # ticks/s per servo
+        # ticks/s per servo: the speed register actually written by _set_speed (rounded units)
+        cap = np.array([mx28.speed_ticks_per_s(self._bus.protocol, mx28.speed_units(
+            self._bus.protocol, self.rig.max_bend_rate_rad_s * m.ticks_per_rad * 2 * math.pi / mx28.TICKS_PER_REV))
+            for m in maps])
         n = len(sp)
         k = 0
         while k < n:
@@ -612,11 +617,11 @@ class Executor:
             if late > period / 2:
                 st.misses += 1
             t_send = time.monotonic()
-            step = np.abs(prev_sent.astype(float) - before_prev)
-            allowance = np.maximum(0.0, np.ceil(step - cap * (t_send - t_prev)))
+            reach = cap * (t_send - t_prev)
+            expect = expect + np.clip(prev_sent - expect, -reach, reach)
             self._cycle(sp.kind, k, sp.t_s[k], sp.goal_ticks[k], sp.sent_ticks[k], late * 1e3,
-                        tracking_ref=(prev_sent, allowance))
-            before_prev, prev_sent = prev_sent, sp.sent_ticks[k]
+                        tracking_ref=(np.rint(expect).astype(int), (1, 1)))
+            prev_sent = sp.sent_ticks[k]
             t_prev = t_send
             k += 1
 
@@ -653,7 +658,7 @@ class Executor:
                 if held is not None and getattr(self, "_goal_field", None) is not None:
                     # broadcast: a muted or dead servo cannot block the stop with a missing reply
                     bus.sync_write(self._goal_field.address, self._goal_field.size,
-                                   {s.id: int(min(max(v, s.min_ticks), s.max_ticks)) for s, v in zip(rig.servos, held)})
+                                   {s.id: int(min(max(v, s.min_ticks), s.max_ticks)) for s, v in zip(rig.servos, held, strict=False)})
                 if rig.torque_off_on_abort:
                     f = bus.table["torque_enable"]
                     bus.sync_write(f.address, f.size, {s.id: 0 for s in rig.servos})

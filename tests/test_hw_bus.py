@@ -9,7 +9,15 @@ import pytest
 
 from hw import dynamixel as dx
 from hw import mx28
-from hw.bus import Bus, BusChecksumError, BusTimeout, PortError, PortVanished, ftdi_latency_ms, probe
+from hw.bus import (
+    Bus,
+    BusChecksumError,
+    BusTimeout,
+    PortError,
+    PortVanished,
+    ftdi_latency_ms,
+    probe,
+)
 from hw.emulator import Emulator
 from planner.errors import HardwareError
 

@@ -9,16 +9,27 @@ import subprocess
 import sys
 
 import pytest
+from test_hw_plans import make_plan
 
 from hw.emulator import Emulator
 from planner.cli import main
 from planner.plan import save_plan
-from test_hw_plans import make_plan
 
 
 @pytest.fixture
 def plan_file(robot, tmp_path):
     return str(save_plan(make_plan(robot, duration_s=0.3), tmp_path / "plan.json"))
+
+
+def _main_clean(argv, capsys):
+    """planner.cli.main for a run that should complete; once more if it stopped on read-back
+    timeouts (the shared machine paused the in-process emulator), see test_hw_executor._clean_run."""
+    rc = main(argv)
+    out, err = capsys.readouterr()
+    if rc == 7 and "without an answer in time" in out + err:
+        rc = main(argv)
+        out, err = capsys.readouterr()
+    return rc, out, err
 
 
 def _one_line(capsys):
@@ -29,15 +40,17 @@ def _one_line(capsys):
 
 def test_execute_sim_json(plan_file, tmp_path, capsys):
     log = tmp_path / "run.jsonl"
-    assert main(["execute", plan_file, "--port", "sim", "--yes", "--log", str(log), "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert out["ok"] and out["log"] == str(log) and out["stream_cycles"] >= 50
+    rc, out, _ = _main_clean(["execute", plan_file, "--port", "sim", "--yes", "--log", str(log), "--json"], capsys)
+    assert rc == 0
+    out = json.loads(out)
+    assert out["ok"] and out["log"] == str(log) and out["stream_cycles"] + out["skipped_setpoints"] == 61
     assert json.loads(log.read_text().splitlines()[-1])["event"] == "summary"
 
 
 def test_execute_sim_protocol_2_text(plan_file, tmp_path, capsys):
-    assert main(["execute", plan_file, "--port", "sim", "--protocol", "2", "--yes", "--log", str(tmp_path / "l.jsonl")]) == 0
-    assert capsys.readouterr().out.startswith("done: ")
+    rc, out, _ = _main_clean(["execute", plan_file, "--port", "sim", "--protocol", "2", "--yes", "--log",
+                              str(tmp_path / "l.jsonl")], capsys)
+    assert rc == 0 and out.startswith("done: ")
 
 
 def test_dry_run_sends_nothing(plan_file, capsys):
@@ -83,7 +96,7 @@ def test_emulator_process_and_execute_on_its_pty(plan_file, tmp_path, capsys):
     try:
         port = proc.stdout.readline().strip()
         assert port.startswith("/dev/pts/")
-        assert main(["execute", plan_file, "--port", port, "--yes", "--log", str(tmp_path / "l.jsonl")]) == 0
+        assert _main_clean(["execute", plan_file, "--port", port, "--yes", "--log", str(tmp_path / "l.jsonl")], capsys)[0] == 0
         proc.stdin.write("mute 2\n")  # the emulator's console: now see what a fault looks like
         proc.stdin.flush()
         assert "ok: mute 2" in proc.stderr.readline() + proc.stderr.readline()

@@ -114,7 +114,7 @@ def test_control_table_addresses_from_the_issue():
     assert mx28.MODEL_NUMBER == {1: 29, 2: 30}
     for t in (p1, p2):  # no two fields overlap
         spans = sorted((f.address, f.address + f.size) for f in t.values())
-        assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:]))
+        assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:], strict=False))
 
 
 def test_speed_units_never_mean_unlimited():

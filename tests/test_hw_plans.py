@@ -10,8 +10,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hw.executor import (LimitError, build_setpoints, check_commands, check_plan_for_rig, compensate_backlash,
-                         resample, Executor)
+from hw.executor import (
+    Executor,
+    LimitError,
+    build_setpoints,
+    check_commands,
+    check_plan_for_rig,
+    compensate_backlash,
+    resample,
+)
 from hw.rig import load_rig
 from planner.actuation import default_tick_maps
 from planner.errors import CertificationError, ConfigError, PlanFileError

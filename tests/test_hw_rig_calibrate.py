@@ -6,14 +6,13 @@ import math
 
 import numpy as np
 import pytest
-
+import tomllib
 from conftest import rng
+
 from hw.calibrate import approach_signs, calibrated_rig, fit_section, read_pairs_csv
 from hw.executor import compensate_backlash
 from hw.rig import load_rig, rig_from_dict, rig_to_toml, save_rig
 from planner.errors import ConfigError
-
-import tomllib
 
 
 def test_shipped_rig_is_for_the_shipped_robot(robot):
@@ -119,7 +118,7 @@ def test_calibrate_cli_from_csv_writes_a_loadable_rig(robot, tmp_path, capsys):
     rows = ["section,ticks,bend_deg"]
     for sec, (zero, gain, direction, b) in {"section1": (2055, 1.05, 1, 4.0), "section2": (2040, 0.95, -1, 0.0)}.items():
         ticks, theta = _synthetic_pairs(zero, gain * nominal, direction, b)
-        rows += [f"{sec},{int(t)},{math.degrees(th):.6f}" for t, th in zip(ticks, theta)]
+        rows += [f"{sec},{int(t)},{math.degrees(th):.6f}" for t, th in zip(ticks, theta, strict=False)]
     csv = tmp_path / "pairs.csv"
     csv.write_text("\n".join(rows) + "\n")
     out = tmp_path / "rig.toml"

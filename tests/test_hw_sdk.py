@@ -47,8 +47,8 @@ def test_sdk_p1_write_read_sync_write_and_bulk_read():
         port, ph = _open(emu)
         try:
             for i in (1, 2):
-                assert _retry(lambda: ph.write1ByteTxRx(port, i, 24, 1)) == (sdk.COMM_SUCCESS, 0)  # torque enable
-                assert _retry(lambda: ph.write2ByteTxRx(port, i, 32, 0)) == (sdk.COMM_SUCCESS, 0)  # full speed
+                assert _retry(lambda i=i: ph.write1ByteTxRx(port, i, 24, 1)) == (sdk.COMM_SUCCESS, 0)  # torque enable
+                assert _retry(lambda i=i: ph.write2ByteTxRx(port, i, 32, 0)) == (sdk.COMM_SUCCESS, 0)  # full speed
             sw = sdk.GroupSyncWrite(port, ph, 30, 2)
             sw.addParam(1, [0x34, 0x08])  # 2100
             sw.addParam(2, [0xD0, 0x07])  # 2000
@@ -76,7 +76,7 @@ def test_sdk_p2_sync_read_and_hardware_error():
         port, ph = _open(emu)
         try:
             for i in (1, 2):
-                assert _retry(lambda: ph.write1ByteTxRx(port, i, 64, 1)) == (sdk.COMM_SUCCESS, 0)
+                assert _retry(lambda i=i: ph.write1ByteTxRx(port, i, 64, 1)) == (sdk.COMM_SUCCESS, 0)
             assert _retry(lambda: ph.write4ByteTxRx(port, 2, 116, 1900)) == (sdk.COMM_SUCCESS, 0)
             time.sleep(0.1)
             sr = sdk.GroupSyncRead(port, ph, 132, 4)
