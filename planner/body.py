@@ -89,7 +89,7 @@ def _pieces(robot: Robot) -> list[_Piece]:
         if length <= 0:
             continue
         edges = np.linspace(a, a + length, n + 1)
-        for lo, hi in zip(edges[:-1], edges[1:]):
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
             raw.append((float(lo), float(hi), section, length))
         a += length
     pieces = []

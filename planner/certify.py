@@ -200,7 +200,7 @@ def certify_motion(model: CollisionModel, kin: Kinematics, Q, entry2phantom, mar
             batch.append(heapq.heappop(heap))
         mids = [((i + j) // 2, m) for _, m, i, j in batch]
         evaluate(mids)
-        for (_, m, i, j), (mid, _) in zip(batch, mids):
+        for (_, m, i, j), (mid, _) in zip(batch, mids, strict=True):
             for a, b in ((i, mid), (mid, j)):
                 if b - a > 1:
                     lb = bound(m, a, b)

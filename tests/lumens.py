@@ -93,7 +93,6 @@ def straight_lumen(radius_mm: float = 6.0, length_mm: float = 160.0, sections: i
 def bent_lumen(radius_mm: float = 6.0, straight_mm: float = 60.0, bend_radius_mm: float = 45.0,
                bend_deg: float = 70.0, tail_mm: float = 20.0, sections: int = 96, step_mm: float = 1.0) -> Lumen:
     """Straight along +z, then a torus section turning towards +y, then a straight tail."""
-    pts = [np.c_[np.zeros(2), np.zeros(2), [0.0, straight_mm]]]
     b = np.radians(bend_deg)
     n_arc = max(int(np.ceil(bend_radius_mm * b / step_mm)), 2)
     phi = np.linspace(0, b, n_arc + 1)[1:]
