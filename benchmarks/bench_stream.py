@@ -20,7 +20,6 @@ pty has none, so these are upper bounds for the host side. ``python -m benchmark
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 import tempfile
