@@ -27,7 +27,8 @@ def straight_plan(tmp_path_factory):
     d = tmp_path_factory.mktemp("straight")
     mesh = _write_phantom(straight_lumen(radius_mm=8.0, length_mm=200.0), d / "tube.stl")
     out = d / "out"
-    assert main(["plan", "--phantom", str(mesh), "--target", "0,0,150", "--out", str(out), "--no-figures", "--json"]) == 0
+    assert main(["plan", "--phantom", str(mesh), "--target", "0,0,150", "--out", str(out), "--no-figures", "--json",
+                 "--no-sweep"]) == 0
     return mesh, out / "plan.json"
 
 
@@ -106,6 +107,16 @@ def test_bent_tube_plan_bends_and_is_certified(tmp_path, robot):
     assert plan.certificate["ok"] and plan.certificate["min_clearance_mm"] >= 0.3
     assert max(np.max(np.abs(ins.knots["theta1_rad"])), np.max(np.abs(ins.knots["theta2_rad"]))) > math.radians(5)
     assert np.linalg.norm(ins.knots["tip_mm"][-1] - goal) <= 1.0 + 1e-6
+    # The sweep follows from the insertion's final pose: depth and roll held, bends within limits.
+    sw = plan.segment("sweep")
+    assert sw is not None and len(sw) > 2
+    np.testing.assert_allclose(sw.knots["depth_mm"], ins.knots["depth_mm"][-1])
+    np.testing.assert_allclose(sw.knots["roll_rad"], ins.knots["roll_rad"][-1])
+    assert np.all(np.abs(sw.knots["theta1_rad"]) <= robot.bend_limits_rad[0] + 1e-9)
+    assert plan.certificate["min_clearance_mm"] == pytest.approx(
+        min(plan.certificate["by_segment"]["insertion"]["min_clearance_mm"], plan.certificate["by_segment"]["sweep"]["min_clearance_mm"]))
+    for key in ("coverage", "uniformity_cv", "overspray", "tracking_rms_mm"):
+        assert key in plan.metrics
 
 
 def test_unreachable_target_is_one_line_with_reason(tmp_path):

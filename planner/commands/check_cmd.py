@@ -76,10 +76,15 @@ def check_plan(plan, robot, phantom_path: str | None = None, margin_mm: float | 
         from planner.certify import certify_motion
 
         margin = margin_mm if margin_mm is not None else float(plan.certificate.get("margin_mm", 0.3))
-        Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
-        cert = certify_motion(CollisionModel.from_phantom(phantom), kin, Q, E, margin_mm=margin)
-        if not cert.ok:
-            findings.append(f"insertion: clearance {cert.min_clearance_mm:.3f} mm < {margin:.2f} mm at {cert.where()}")
+        model = CollisionModel.from_phantom(phantom)
+        for seg in plan.segments:  # insertion, and the sweep that holds its final depth and roll
+            k = seg.knots
+            Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
+            c = certify_motion(model, kin, Q, E, margin_mm=margin)
+            if not c.ok:
+                findings.append(f"{seg.kind}: clearance {c.min_clearance_mm:.3f} mm < {margin:.2f} mm at {c.where()}")
+            if cert is None or c.min_clearance_mm < cert.min_clearance_mm:
+                cert = c
     if not plan.certificate.get("ok", False):
         findings.append("the plan's own certificate is not ok")
     return {"ok": not findings, "findings": findings, "certificate": None if cert is None else cert.to_dict()}
