@@ -42,12 +42,13 @@ def deposition_figure(result: SweepResult, path: str | Path, title: str | None =
         ax.plot(result.reference_mm[:, 0], result.reference_mm[:, 1], color="white", lw=0.8, ls="--", label="reference")
     ax.plot(result.footprint_mm[:, 0], result.footprint_mm[:, 1], color="lime", lw=0.8, label="footprint (whole ticks)")
     m = result.metrics
-    ax.set_xlabel("u (base x), mm")
-    ax.set_ylabel("v (base y), mm")
+    on_wall = getattr(s, "plane2base", None) is not None  # in a phantom: the wall patch's tangent plane
+    ax.set_xlabel("u (patch plane), mm" if on_wall else "u (base x), mm")
+    ax.set_ylabel("v (patch plane), mm" if on_wall else "v (base y), mm")
     ax.set_aspect("equal")
     ax.set_title(title or (
         f"{s.mode}: coverage {m['coverage']:.2f}, CV {m['uniformity_cv']:.2f}, overspray {m['overspray']:.2f}\n"
-        f"standoff {s.standoff_mm:g} mm, {m['duration_s']:.1f} s, 1 tick = {m['tick_footprint_mm']:.2f} mm"
+        f"{'jet flight' if on_wall else 'standoff'} {s.standoff_mm:.1f} mm, {m['duration_s']:.1f} s, 1 tick = {m['tick_footprint_mm']:.2f} mm"
     ), fontsize=9)
     ax.legend(loc="upper right", fontsize=7, framealpha=0.6)
     return _save(fig, Path(path))
