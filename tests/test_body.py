@@ -8,7 +8,7 @@ import pytest
 from planner.body import RIGID_TUBE, body_model_for
 from planner.errors import ConfigError
 from planner.kinematics import base2entry, entry_frame
-from tests.conftest import rng
+from conftest import rng
 
 
 @pytest.fixture(scope="module")

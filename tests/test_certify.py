@@ -10,8 +10,8 @@ from planner.certify import certify_brute_force, certify_motion, interpolate
 from planner.collision import CollisionModel
 from planner.errors import ConfigError
 from planner.tolerances import tol
-from tests.conftest import rng
-from tests.lumens import bent_lumen, straight_lumen
+from conftest import rng
+from lumens import bent_lumen, straight_lumen
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ import trimesh
 from planner.body import RIGID_TUBE, Capsules, body_model_for
 from planner.collision import CollisionModel, closest_point_on_triangles, closest_segment_triangle
 from planner.errors import MeshError
-from tests.conftest import rng
-from tests.lumens import bent_lumen, straight_lumen
+from conftest import rng
+from lumens import bent_lumen, straight_lumen
 
 
 @pytest.fixture(scope="module")

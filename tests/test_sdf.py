@@ -10,8 +10,8 @@ from planner.collision import CollisionModel
 from planner.errors import ConfigError
 from planner.sdf import SDFSettings, build_sdf, exact_signed_distance
 from planner.tolerances import tol
-from tests.conftest import rng
-from tests.lumens import bent_lumen
+from conftest import rng
+from lumens import bent_lumen
 
 
 @pytest.fixture(scope="module")
