@@ -575,7 +575,8 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
     warns: list[str] = []
     from planner.phantom import flat_caps
 
-    # Caps under 1 mm equivalent radius are more often flat spots on a flow divider than cuts.
+    # Caps under 1 mm equivalent radius may be flat spots of the wall; the thin branches real
+    # ones would end are long for their width, so thinning keeps them without an anchor.
     caps = flat_caps(mesh, min_radius_mm=1.0)
     rcap = max([c["radius_mm"] for c in caps], default=0.0)
     ext = np.asarray(mesh.extents, float) + 2 * (rcap + 3 * h) + 3 * h

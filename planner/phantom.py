@@ -278,13 +278,14 @@ def _repair(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh, list[str
 
 
 def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, crease_deg: float = 2.0,
-              flat_deg: float = 6.0, rim_deg: float = 12.0) -> list[dict]:
+              flat_deg: float = 6.0, rim_deg: float = 12.0, crease_rim_deg: float = 30.0) -> list[dict]:
     """Flat caps of a closed lumen surface, where a segmentation was cut.
 
     A cap is a connected region of faces whose normals agree within ``crease_deg`` across each
     edge and within ``flat_deg`` of the region's mean normal, that is disk-like (no point farther
     than 2 equivalent radii from its centre: flat strips of a marching-cubes wall are not caps),
-    meets the wall at a rim (mean dihedral angle across its boundary above ``rim_deg``) and has an
+    meets the wall at a rim (mean dihedral angle across its boundary above ``rim_deg``, largest
+    above ``crease_rim_deg``) and has an
     equivalent radius sqrt(area / pi) of at least ``min_radius_mm``. Returns dicts with ``faces``
     (indices), ``centre_mm`` (3,), ``normal`` (3,) outward unit, ``radius_mm``; largest first.
     """
@@ -306,7 +307,13 @@ def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, crease_deg: fl
         lb[cross], weights=ang[cross], minlength=n_lab)
     rim_cnt = np.bincount(la[cross], minlength=n_lab) + np.bincount(lb[cross], minlength=n_lab)
     rim_mean = np.where(rim_cnt > 0, rim_sum / np.maximum(rim_cnt, 1), 0.0)
-    cand = np.nonzero((sums >= np.pi * min_radius_mm ** 2) & (rim_mean > np.radians(rim_deg)))[0]
+    rim_max = np.zeros(n_lab)
+    np.maximum.at(rim_max, la[cross], ang[cross])
+    np.maximum.at(rim_max, lb[cross], ang[cross])
+    # A cut meets the wall in a crease (~90 deg, split by marching cubes into ~45 deg steps);
+    # flat spots of a smooth wall (a flow divider) stay below ~27 deg everywhere on their rim.
+    cand = np.nonzero((sums >= np.pi * min_radius_mm ** 2) & (rim_mean > np.radians(rim_deg))
+                      & (rim_max > np.radians(crease_rim_deg)))[0]
     # Plain arrays: trimesh re-hashes its tracked arrays on every attribute access.
     fnorm = np.array(mesh.face_normals)
     tcent = np.array(mesh.triangles_center)
