@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import rng
 
 from planner.body import RIGID_TUBE, body_model_for
 from planner.errors import ConfigError
 from planner.kinematics import base2entry, entry_frame
-from conftest import rng
 
 
 @pytest.fixture(scope="module")

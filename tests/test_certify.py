@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import rng
+from lumens import bent_lumen, straight_lumen
 
 from planner.body import body_model_for
 from planner.certify import certify_brute_force, certify_motion, interpolate
 from planner.collision import CollisionModel
 from planner.errors import ConfigError
 from planner.tolerances import tol
-from conftest import rng
-from lumens import bent_lumen, straight_lumen
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,12 @@ import fcl
 import numpy as np
 import pytest
 import trimesh
+from conftest import rng
+from lumens import bent_lumen, straight_lumen
 
 from planner.body import RIGID_TUBE, Capsules, body_model_for
 from planner.collision import CollisionModel, closest_point_on_triangles, closest_segment_triangle
 from planner.errors import MeshError
-from conftest import rng
-from lumens import bent_lumen, straight_lumen
 
 
 @pytest.fixture(scope="module")

@@ -5,13 +5,13 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import rng
+from lumens import bent_lumen
 
 from planner.collision import CollisionModel
 from planner.errors import ConfigError
 from planner.sdf import SDFSettings, build_sdf, exact_signed_distance
 from planner.tolerances import tol
-from conftest import rng
-from lumens import bent_lumen
 
 
 @pytest.fixture(scope="module")
