@@ -238,7 +238,8 @@ class Clearance:
     wall_mm: np.ndarray
     """(*B, M, 3) witness on the wall; NaN for inactive capsules."""
     triangle: np.ndarray
-    """(*B, M) index of the wall triangle nearest to the capsule axis; -1 if inactive."""
+    """(*B, M) index into ``CollisionModel.wall.faces`` of the triangle nearest to the capsule
+    axis; -1 if inactive."""
     parts: tuple[str, ...]
     """(M,) body part of each capsule."""
 
@@ -263,6 +264,9 @@ class CollisionModel:
         if wall is None or len(wall.faces) == 0:
             raise MeshError("collision model: the wall mesh has no triangles; pass the lumen surface of a phantom")
         wall = trimesh.Trimesh(np.asarray(wall.vertices, float), np.asarray(wall.faces), process=False)
+        # Shared vertices are what make edge and vertex pseudo-normals (the sign) correct: a
+        # duplicated vertex turns its edges into boundary edges with a one-sided normal.
+        wall.merge_vertices()
         ref = lumen if lumen is not None else (wall if wall.is_watertight else None)
         if ref is not None and _signed_volume(ref) < 0:
             wall.invert()
