@@ -131,6 +131,7 @@ class BodyModel:
     - :attr:`points_fn` CasADi ``(q (4,), entry2phantom (4, 4)) -> points_mm (3, P)``: the dense
       centreline samples ``kin.body_s_mm`` in the phantom frame (for the optimiser's SDF
       constraints); :attr:`point_radius_mm` (P,) the body radius at each sample.
+    - :meth:`body_points` (one q) / :meth:`points_batch` (K, 4): those samples as numbers.
     - :meth:`tube_points` CasADi expression of points along the rigid tube inside the phantom.
     """
 
@@ -244,12 +245,6 @@ class BodyModel:
                 self._maps.clear()
             self._maps[key] = f if n == 1 else f.map(n)
         return self._maps[key]
-
-    def knots_entry(self, Q: np.ndarray) -> np.ndarray:
-        """Piece end points (K, P+1, 3) in the entry frame for configurations (K, 4) (no checks)."""
-        K = len(Q)
-        knots = self._map(self._knots_fn, K)(Q.T)[0].full()
-        return knots.reshape(3, K, -1).transpose(1, 2, 0) if K > 1 else knots.T[None]
 
 
 def _clip_to_entry_half_space(a: np.ndarray, b: np.ndarray):
