@@ -21,7 +21,14 @@ import numpy as np
 
 from planner.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
 from planner.errors import CertificationError, InfeasibleError
-from planner.insertion import InsertionProblem, InsertionSettings, InsertionSolution, InsertionTarget, Scene, check_route_width
+from planner.insertion import (
+    InsertionProblem,
+    InsertionSettings,
+    InsertionSolution,
+    InsertionTarget,
+    Scene,
+    check_route_width,
+)
 from planner.kinematics import base2entry, entry_frame, kinematics_for
 from planner.plan import Segment
 from planner.robot import Robot
@@ -106,7 +113,7 @@ class InsertionPlanner:
         goal = InsertionTarget(target.name, target.point_mm, target.direction)
         margin = st.margin_mm
         attempts = []
-        for attempt in range(st.certify_retries + 1):
+        for _attempt in range(st.certify_retries + 1):
             sol = self.problem.solve(scene, goal, margin_mm=margin)
             knots = sol.sample(st.plan_step_mm)
             Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]])

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from planner import __version__
-from planner.atomic import atomic_write_json
+from planner.atomic import atomic_write_json, plain
 from planner.errors import PlanFileError
 
 FORMAT = "espin.plan/1"
@@ -116,7 +116,7 @@ class Plan:
         for k in ("phantom", "bench", "calibration"):
             if getattr(self, k) is not None:
                 d[k] = getattr(self, k)
-        return _plain(d)
+        return plain(d)
 
     @classmethod
     def from_dict(cls, d: dict) -> Plan:
@@ -127,21 +127,6 @@ class Plan:
             phantom=d.get("phantom"), bench=d.get("bench"), calibration=d.get("calibration"),
             created_utc=d.get("created_utc", ""),
         )
-
-
-def _plain(x):
-    """numpy -> JSON-ready Python; NaN/inf -> None (JSON has no NaN)."""
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 
 
 def validate_plan_dict(d: dict) -> None:

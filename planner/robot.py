@@ -14,17 +14,11 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import sys
 from dataclasses import asdict, dataclass, field
-from importlib import resources
 from pathlib import Path
 
 from planner.errors import ConfigError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from planner.toml_file import read_toml
 
 DEFAULT_ROBOT_TOML = "robot.toml"
 
@@ -225,17 +219,5 @@ def load_robot(path: str | Path | None = None) -> Robot:
 
     Raises ConfigError with a one-line message for a missing file, bad TOML, or a bad value.
     """
-    if path is None:
-        text = resources.files("planner").joinpath("data").joinpath(DEFAULT_ROBOT_TOML).read_text()
-        source = "planner/data/robot.toml"
-    else:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"robot file not found: {p}; pass an existing robot.toml (copy planner/data/robot.toml)")
-        text = p.read_text()
-        source = str(p)
-    try:
-        cfg = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{source}: not valid TOML ({e})") from None
+    cfg, source = read_toml(path, "planner", DEFAULT_ROBOT_TOML)
     return robot_from_dict(cfg, source=source)

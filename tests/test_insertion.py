@@ -6,10 +6,16 @@ import math
 
 import numpy as np
 import pytest
+from scenes import bent_scene, straight_scene
 
 from planner.errors import InfeasibleError
-from planner.insertion import InsertionProblem, InsertionSettings, InsertionTarget, Scene, check_route_width
-from scenes import bent_scene, straight_scene
+from planner.insertion import (
+    InsertionProblem,
+    InsertionSettings,
+    InsertionTarget,
+    Scene,
+    check_route_width,
+)
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,10 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import rng
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import rng
 from planner.kinematics import base2entry, entry_frame, kinematics_for
 from planner.robot import load_robot
 from planner.tolerances import tol

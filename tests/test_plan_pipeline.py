@@ -9,8 +9,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from lumens import bent_lumen, straight_lumen
+
 from planner.cli import main
 from planner.plan import load_plan, plan_schema, save_plan
 

@@ -5,17 +5,23 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
+from importlib import resources
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.actuation import TickMap, bend_rate_limit_rad_s, motor_angle_rad, tendon_displacement_mm
+from planner.actuation import (
+    TickMap,
+    bend_rate_limit_rad_s,
+    motor_angle_rad,
+    tendon_displacement_mm,
+)
 from planner.errors import ConfigError
 from planner.robot import load_robot
 
-DEFAULT_TOML = load_robot.__globals__["resources"].files("planner").joinpath("data").joinpath("robot.toml").read_text()
+DEFAULT_TOML = resources.files("planner").joinpath("data").joinpath("robot.toml").read_text()
 
 
 def test_defaults_match_the_paper(robot):

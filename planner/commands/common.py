@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
-import numpy as np
-
+from planner.atomic import plain
 from planner.robot import Robot, load_robot
 
 
@@ -28,19 +26,8 @@ def robot_from_args(args) -> Robot:
     return load_robot(getattr(args, "robot", None))
 
 
-def to_jsonable(x):
-    """numpy scalars/arrays -> plain Python for json.dumps; NaN/inf -> None."""
-    if isinstance(x, dict):
-        return {k: to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [to_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return to_jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+to_jsonable = plain
+"""numpy -> plain Python for json.dumps (planner.atomic.plain)."""
 
 
 def print_json(obj) -> None:

@@ -146,7 +146,7 @@ def run_phantom(args) -> int:
     summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
                "solver": plan.solver, "target": plan.target, "phantom": plan.phantom, "figures": figures,
                "prepare_time_s": planner.prepare_time_s, "wall_time_s": time.perf_counter() - t_start}
-    atomic_write_json(out / "summary.json", _plain(summary))
+    atomic_write_json(out / "summary.json", summary)
     if args.json:
         print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver")})
         return 0
@@ -173,12 +173,6 @@ def _calibration(robot) -> dict:
 
     a, b = default_tick_maps(robot)
     return {"section1": a.to_dict(), "section2": b.to_dict()}
-
-
-def _plain(x):
-    from planner.commands.common import to_jsonable
-
-    return to_jsonable(x)
 
 
 def aim_at_patch(phantom, target, name: str):
