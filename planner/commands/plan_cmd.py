@@ -28,13 +28,14 @@ def register(sub) -> None:
                    help="airway mesh (STL/OBJ/PLY/OFF/VTK/VTP, optional NAME.json sidecar); default phantoms/default.stl")
     p.add_argument("--target", metavar="T", default=None,
                    help="branch name (RMB), branch@fraction (RMB@0.8), sidecar target, or X,Y,Z in mm (default RMB)")
-    p.add_argument("--margin-mm", type=float, default=None, help="least clearance of every body part, mm (default 0.3)")
-    p.add_argument("--fixed-roll-deg", type=float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
-    p.add_argument("--knots", type=int, default=None, help="optimiser knots along the insertion (default 40)")
+    p.add_argument("--margin-mm", metavar="MM", type=float, default=None, help="least clearance of every body part, mm (default 0.3)")
+    p.add_argument("--fixed-roll-deg", metavar="DEG", type=float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
+    p.add_argument("--knots", metavar="N", type=int, default=None, help="optimiser knots along the insertion (default 24)")
     p.add_argument("--out", metavar="DIR", default=None, help=f"where plan.json, figures and summary.json go (default {DEFAULT_OUT}/)")
     p.add_argument("--patch", metavar="NAME|auto", default="auto",
                    help="wall patch the jet sweeps after the insertion: a sidecar target name, or 'auto' (default) = "
-                        "where the needle points at the end of the insertion")
+                        "where the needle points at the end of the insertion; its size is --ellipse (default 2,1.5 "
+                        "in a phantom)")
     p.add_argument("--no-sweep", action="store_true", help="plan the insertion alone")
     p.add_argument("--no-figures", action="store_true", help="skip the figures (faster)")
     p.add_argument("--json", action="store_true", help="print one JSON object: plan_path, certificate, metrics, solver (or error)")
