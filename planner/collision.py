@@ -267,6 +267,13 @@ class CollisionModel:
         # Shared vertices are what make edge and vertex pseudo-normals (the sign) correct: a
         # duplicated vertex turns its edges into boundary edges with a one-sided normal.
         wall.merge_vertices()
+        # Zero-area faces have no normal to give a sign; their edges belong to real faces too.
+        keep = wall.nondegenerate_faces()
+        if not keep.all():
+            wall.update_faces(keep)
+            wall.remove_unreferenced_vertices()
+        if len(wall.faces) == 0:
+            raise MeshError("collision model: every wall triangle is degenerate (zero area); check the mesh units and export")
         ref = lumen if lumen is not None else (wall if wall.is_watertight else None)
         if ref is not None and _signed_volume(ref) < 0:
             wall.invert()

@@ -187,3 +187,17 @@ def test_empty_wall_is_a_mesh_error():
 def test_capsules_type_roundtrip():
     caps = Capsules(np.zeros((2, 3)), np.ones((2, 3)), np.ones(2), np.array([True, False]), ("S0", "S1"))
     assert len(caps) == 2
+
+
+def test_duplicate_vertices_and_degenerate_faces_do_not_flip_the_sign(straight):
+    """Regression: an STL-like soup (every face with its own vertices) plus zero-area faces must
+    give the same signed distances: edges and vertices need their shared pseudo-normals."""
+    L, cm = straight
+    soup_v = L.wall.vertices[L.wall.faces].reshape(-1, 3)
+    soup_f = np.arange(len(soup_v)).reshape(-1, 3)
+    degenerate = np.array([[0, 0, 1], [3, 4, 4]])
+    soup = trimesh.Trimesh(soup_v, np.vstack([soup_f, degenerate]), process=False)
+    cm2 = CollisionModel(soup, L.mesh)
+    g = rng(15)
+    p = np.c_[g.uniform(-8, 8, (200, 2)), g.uniform(10, 150, 200)]
+    assert np.allclose(cm2.point_signed_distance(p), cm.point_signed_distance(p), atol=1e-9)
