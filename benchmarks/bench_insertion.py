@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import os
 import statistics
 import time
 from dataclasses import dataclass
@@ -431,7 +432,7 @@ def path_metrics(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, grid
         "max_bend_change_deg_per_mm": float(math.degrees(np.max(np.abs(np.diff(th, axis=0)))) / (g[1] - g[0])),
         "bend_travel_deg": float(math.degrees(np.sum(np.abs(dQ[:, 2:])))),
         "roll_travel_deg": float(math.degrees(np.sum(np.abs(dQ[:, 1])))),
-        "depth_backtrack_mm": float(-np.sum(np.minimum(dQ[:, 0], 0.0))),
+        "depth_backtrack_mm": float(np.sum(np.maximum(-dQ[:, 0], 0.0))),
     }
 
 
@@ -458,6 +459,7 @@ def run(quick: bool = False) -> dict:
     from planner.phantom import load_phantom
     from planner.robot import load_robot
 
+    load_before = os.getloadavg()[0]
     rrt_settings = RRTSettings()
     ou.setLogLevel(ou.LOG_ERROR)
     ou.RNG.setSeed(rrt_settings.seed)
@@ -499,7 +501,7 @@ def run(quick: bool = False) -> dict:
                 row["rrt"].update(min_clearance_mm=r.min_clearance_mm, tip_error_mm=r.tip_error_mm,
                                   knots=len(r.Q), **path_metrics(kin, r.Q, rrt.entry2phantom), Q=r.Q)
             rows.append(row)
-    out = summarise(rows, prep, rrt_settings, settings)
+    out = {"loadavg_1min_before": round(load_before, 2), **summarise(rows, prep, rrt_settings, settings)}
     try:
         out["figure"] = str(figure(rows, FIG_DIR / "insertion_vs_rrt.png"))
     except Exception as e:  # a figure must never hide the numbers
@@ -509,7 +511,8 @@ def run(quick: bool = False) -> dict:
 
 def summarise(rows: list[dict], prep: list[dict], rrt_settings: RRTSettings, settings) -> dict:
     """The figures of the run: per planner, ratios on the targets both solved, goals met."""
-    out: dict = {"settings": {"margin_mm": settings.margin_mm, "tip_tolerance_mm": settings.tip_tolerance_mm,
+    out: dict = {"cpus": os.cpu_count(), "loadavg_1min_after": round(os.getloadavg()[0], 2),
+                 "settings": {"margin_mm": settings.margin_mm, "tip_tolerance_mm": settings.tip_tolerance_mm,
                               "rrt_time_limit_s": rrt_settings.time_limit_s,
                               "rrt_simplify_time_s": rrt_settings.simplify_time_s,
                               "rrt_range": rrt_settings.range_mm or "ompl default", "rrt_seed": rrt_settings.seed}}
@@ -520,6 +523,8 @@ def summarise(rows: list[dict], prep: list[dict], rrt_settings: RRTSettings, set
             "targets": n, "succeeded": len(ok), "success_rate": len(ok) / n if n else None,
             "time_s_all": _stats([r[who]["time_s"] for r in rows]),
             "time_s_succeeded": _stats([o["time_s"] for o in ok]),
+            **({"search_time_s_succeeded": _stats([o["search_time_s"] for o in ok]),
+                "simplify_time_s_succeeded": _stats([o["simplify_time_s"] for o in ok])} if who == "rrt" else {}),
             "min_clearance_mm_median": _stats([o["min_clearance_mm"] for o in ok])["median"],
             "bend_d2_sumsq_per_mm_rad2_median": _stats([o["bend_d2_sumsq_per_mm_rad2"] for o in ok])["median"],
             "max_bend_change_deg_per_mm_median": _stats([o["max_bend_change_deg_per_mm"] for o in ok])["median"],
@@ -534,6 +539,7 @@ def summarise(rows: list[dict], prep: list[dict], rrt_settings: RRTSettings, set
 
         ratio.update(
             rrt_over_espin_time_median=med(lambda r: r["rrt"]["time_s"] / r["espin"]["time_s"]),
+            rrt_search_only_over_espin_time_median=med(lambda r: r["rrt"]["search_time_s"] / r["espin"]["time_s"]),
             espin_minus_rrt_clearance_mm_median=med(lambda r: r["espin"]["min_clearance_mm"] - r["rrt"]["min_clearance_mm"]),
             espin_over_rrt_roughness_median=med(lambda r: r["espin"]["bend_d2_sumsq_per_mm_rad2"]
                                                 / max(r["rrt"]["bend_d2_sumsq_per_mm_rad2"], 1e-12)),
@@ -584,6 +590,9 @@ def figure(rows: list[dict], out_path: Path) -> Path:
         ax.grid(axis="y", alpha=0.3)
 
     bars(axes[0, 0], "time_s", "time per target (s), incl. certification", log=True)
+    search = [r["rrt"]["search_time_s"] if r["rrt"]["found"] else np.nan for r in rows]
+    axes[0, 0].plot(x + 0.2, search, "k_", markersize=14, label="RRT-Connect search alone")
+    axes[0, 0].axhline(0.5, color="0.4", lw=0.8, ls=":", label="goal 0.5 s")
     axes[0, 0].legend(fontsize=8)
     axes[0, 0].set_title("planning time (× = failed)")
     bars(axes[0, 1], "min_clearance_mm", "certified min clearance (mm)")
