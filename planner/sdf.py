@@ -10,9 +10,9 @@ Build (``build_sdf``):
    with lumen radii, from the caller) or over a given box.
 2. The *band*: nodes within ``radius + band_mm`` of the route (distance transform of the rasterised
    route). Only band nodes get exact signed distances: the nearest wall triangle is found among
-   the triangles of the k nearest surface samples (scipy cKDTree), with an error bound that is 0
-   near the wall (see ``exact_signed_distance``). The sign comes from the wall's angle-weighted pseudo-normals, as in
-   planner.collision.
+   the triangles of the k nearest centroids and of the entry rim (scipy cKDTree), refined by a
+   descent over edge neighbours (see ``exact_signed_distance``). The sign comes from the wall's
+   angle-weighted pseudo-normals, as in planner.collision.
    With a known entry frame (``CollisionModel.from_phantom``), nodes behind the entry plane take
    the value of their mirror image in front of it: the field stays smooth across the opening.
 3. Nodes outside the band are filled pessimistically: ``min(-band_mm, radius - distance to
@@ -180,9 +180,10 @@ def build_sdf(model: CollisionModel, mesh_sha256: str | None = None, route_mm=No
         if box.shape != (2, 3) or np.any(box[1] <= box[0]):
             raise ConfigError(f"bbox_mm must be [[lo x, y, z], [hi x, y, z]] with hi > lo, got {box.tolist()}")
     sha = mesh_sha256 or mesh_hash(model.wall)
-    key = hashlib.sha256(
-        json.dumps({"format": FORMAT, "settings": asdict(settings), "route": _route_hash(route, radius, box)}).encode()
-    ).hexdigest()
+    E = getattr(model, "entry2phantom", None)
+    entry = None if E is None else np.round(np.asarray(E, float), 9).tolist()
+    key = hashlib.sha256(json.dumps({"format": FORMAT, "settings": asdict(settings), "entry2phantom": entry,
+                                     "route": _route_hash(route, radius, box)}).encode()).hexdigest()
     path = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     path = path / f"sdf-{sha[:16]}-{key[:16]}.npz"
     if use_cache and path.is_file():
