@@ -182,9 +182,9 @@ class Bus:
         self.stats.packets_sent += 1
         return len(pkt)
 
-    def receive(self, count: int, timeout_s: float | None = None) -> list[dx.Packet]:
-        """Collect ``count`` status packets before the deadline; BusTimeout/BusChecksumError otherwise.
-        Status packets are returned in arrival order."""
+    def receive(self, count: int, timeout_s: float | None = None, expect_id: int | None = None) -> list[dx.Packet]:
+        """Collect ``count`` status packets (from ``expect_id`` only, unless None/broadcast) before
+        the deadline; BusTimeout/BusChecksumError otherwise. Returned in arrival order."""
         timeout = self.timeout_s if timeout_s is None else timeout_s
         deadline = time.monotonic() + timeout
         got: list[dx.Packet] = []
@@ -208,9 +208,13 @@ class Bus:
                 raise self._vanished(OSError(errno.EIO, "end of file"))
             self.stats.rx_bytes += len(chunk)
             for p in self.parser.feed(chunk):
-                got.append(dx.as_status(p))
+                p = dx.as_status(p)
+                if expect_id in (None, dx.BROADCAST_ID) or p.id == expect_id:
+                    got.append(p)
             if len(got) >= count:
-                return got
+                # more than asked for: an earlier, timed-out request's answer came with this one;
+                # the latest are the answers to this request
+                return got[-count:]
             if remaining <= 0:
                 break
             if self.parser.bad_packets > bad0:
@@ -236,7 +240,7 @@ class Bus:
             if replies == 0:
                 return []
             try:
-                return self.receive(replies, timeout_s)
+                return self.receive(replies, timeout_s, expect_id=servo_id)
             except (BusTimeout, BusChecksumError):
                 if attempt == tries:
                     raise

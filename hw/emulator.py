@@ -8,9 +8,10 @@ packets (Protocol 1.0 or 2.0) and answers as MX-28s would:
   angle limits enforced on goal positions (P1 'angle limit' bit / P2 'data limit' error);
 - motion: the present position moves towards the goal at the moving speed (P1 moving speed,
   P2 profile velocity; 0 = the 55 rpm no-load speed), only with torque on and a torque limit > 0;
-- timing: an answer leaves after the instruction's wire time (bytes x 10 / baud), the return
+- timing: an answer is complete after the instruction's wire time (bytes x 10 / baud), the return
   delay (2 us per unit, factory 250 = 0.5 ms) and its own wire time; chained replies of
-  BULK_READ/SYNC_READ follow each other, and a silent servo breaks the chain like on a real bus;
+  BULK_READ/SYNC_READ follow each other (delivered together when the last is complete, as the
+  OpenCM's USB frames would), and a silent servo breaks the chain like on a real bus;
 - status return level 0/1/2; broadcast writes get no answer;
 - the baud rate the host set on the tty must match the emulated bus, otherwise the bytes are
   garbage to the servos (no answer), as on a real bus;
@@ -323,18 +324,24 @@ class Emulator:
         t = t_rx + self._byte_s() * len(dx.encode_instruction(self.protocol, pkt.id, pkt.instruction, pkt.params))
         for delay, data, _servo in replies:
             t += delay + self._byte_s() * len(data)
-            if self.realtime:
-                wait = t - time.monotonic()
-                if wait > 0:
-                    time.sleep(wait)
-            with self.lock:
-                if self._master < 0:
-                    return
-                try:
-                    os.write(self._master, data)
-                    self.bytes_out += len(data)
-                except OSError:
-                    return
+        if not replies:
+            return
+        # one write when the last answer of the chain would be complete: the host needs all of them
+        # before it acts, and the OpenCM's USB frames batch the bytes anyway; one wake-up per
+        # request keeps the emulator's timing steady on a busy machine
+        if self.realtime:
+            wait = t - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+        data = b"".join(d for _, d, _ in replies)
+        with self.lock:
+            if self._master < 0:
+                return
+            try:
+                os.write(self._master, data)
+                self.bytes_out += len(data)
+            except OSError:
+                return
 
     def _status(self, servo: EmulatedServo, code: int, params: bytes = b"") -> tuple[float, bytes, EmulatedServo] | None:
         """One answer of ``servo`` (None if muted), after its return delay and any injected delay."""

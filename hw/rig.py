@@ -82,7 +82,7 @@ class Rig:
     """Bus baud rate, bps."""
     protocol: int = 1
     """Dynamixel protocol of the servos' firmware: 1 or 2."""
-    timeout_s: float = 0.015
+    timeout_s: float = 0.010
     """Timeout of one read-back, s."""
     return_delay_us: float = 0.0
     """Return delay written to the servos on connect, us (factory 500)."""
@@ -218,7 +218,7 @@ def rig_from_dict(cfg: dict, source: str = "<dict>") -> Rig:
         port=str(bus.get("port", "/dev/ttyACM0")),
         baud=_int(bus, "baud", "bus.", 1_000_000),
         protocol=_int(bus, "protocol", "bus.", 1),
-        timeout_s=_num(bus, "timeout_ms", "bus.", 15) / 1e3,
+        timeout_s=_num(bus, "timeout_ms", "bus.", 10) / 1e3,
         return_delay_us=float(_num(bus, "return_delay_us", "bus.", 0.0)),
         wheel_radius_mm=float(_num(act, "wheel_radius_mm", "actuation.")),
         max_bend_rate_rad_s=math.radians(_num(lim, "max_bend_rate_deg_s", "limits.")),

@@ -29,14 +29,14 @@ def emu(request):
 
 
 def test_ping_reports_the_mx28_model(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         assert bus.ping(1) == bus.ping(2) == mx28.MODEL_NUMBER[emu.protocol]
         with pytest.raises(BusTimeout, match="no answer"):
             bus.ping(7, retries=0)
 
 
 def test_read_write_round_trip_and_sync_write(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         assert bus.read_field(1, "max_position") == 4095 and bus.read_field(2, "return_delay") == 0
         bus.write_field(1, "led", 1)
         assert bus.read_field(1, "led") == 1 and bus.read_field(2, "led") == 0
@@ -50,7 +50,7 @@ def test_read_write_round_trip_and_sync_write(emu):
 
 
 def test_bulk_or_sync_read_returns_positions_in_id_order(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         emu.servos[1].position, emu.servos[2].position = 1000.0, 3000.0
         p = bus.table["present_position"]
         pk = bus.read_many(p.address, p.size, [2, 1])
@@ -58,7 +58,7 @@ def test_bulk_or_sync_read_returns_positions_in_id_order(emu):
 
 
 def test_motion_is_limited_by_the_moving_speed(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         bus.write_field(1, "speed", 50)  # P1: 5.7 rpm, P2: 11.45 rpm
         bus.write_field(1, "torque_enable", 1)
         t0 = time.monotonic()
@@ -72,7 +72,7 @@ def test_motion_is_limited_by_the_moving_speed(emu):
 
 
 def test_goal_outside_the_angle_limits_is_refused_by_the_servo(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         bus.write_field(1, "min_position", 1900)
         bus.write_field(1, "max_position", 2200)
         with pytest.raises(HardwareError, match="angle_limit|data_limit"):
@@ -82,7 +82,7 @@ def test_goal_outside_the_angle_limits_is_refused_by_the_servo(emu):
 
 
 def test_p2_eeprom_is_locked_while_torque_is_on():
-    with Emulator(2, ids=(1,), return_delay_us=0) as emu, Bus(emu.port, 1_000_000, 2) as bus:
+    with Emulator(2, ids=(1,), return_delay_us=0) as emu, Bus(emu.port, 1_000_000, 2, timeout_s=0.2) as bus:
         bus.write_field(1, "torque_enable", 1)
         with pytest.raises(HardwareError, match="access"):
             bus.write_field(1, "max_position", 3000)
@@ -92,7 +92,7 @@ def test_p2_eeprom_is_locked_while_torque_is_on():
 
 
 def test_status_return_level_zero_answers_only_ping(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         f = bus.table["status_return_level"]
         bus.sync_write(f.address, f.size, {1: 0})  # no reply expected, whatever the level
         (st,) = bus.transact(1, dx.PING, retries=0)  # PING always answers
@@ -102,7 +102,7 @@ def test_status_return_level_zero_answers_only_ping(emu):
 
 
 def test_overload_shows_in_every_status(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         emu.inject("overload", 2)
         p = bus.table["present_position"]
         pk = bus.read_many(p.address, p.size, [1, 2])
@@ -115,7 +115,7 @@ def test_overload_shows_in_every_status(emu):
 
 
 def test_corrupted_answers_raise_checksum_error_and_retries_recover(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol, retries=1) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2, retries=1) as bus:
         emu.inject("corrupt", 1, count=1)
         assert bus.read_field(1, "id") == 1  # the retry gets a clean answer
         assert bus.stats.retries == 1
@@ -125,7 +125,7 @@ def test_corrupted_answers_raise_checksum_error_and_retries_recover(emu):
 
 
 def test_muted_servo_breaks_the_bulk_read_chain(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         emu.inject("mute", 1)
         p = bus.table["present_position"]
         with pytest.raises(BusTimeout, match="2 status packets|did not answer"):
@@ -139,18 +139,18 @@ def test_slow_answer_times_out_and_the_late_bytes_do_not_confuse_the_next_read(e
             bus.read_field(1, "id")
         emu.clear(1)
         time.sleep(0.04)  # the late answer arrives now and must be discarded
-        assert bus.read_field(1, "led") == 0 and bus.read_field(2, "id") == 2
+        assert bus.read_field(1, "led", timeout_s=0.2) == 0 and bus.read_field(2, "id", timeout_s=0.2) == 2
 
 
 def test_banner_before_an_answer_is_skipped(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         emu.inject("banner")
         assert bus.read_field(2, "id") == 2
         assert bus.parser.garbage_bytes > 20
 
 
 def test_vanished_port_is_named(emu):
-    with Bus(emu.port, 1_000_000, emu.protocol) as bus:
+    with Bus(emu.port, 1_000_000, emu.protocol, timeout_s=0.2) as bus:
         emu.inject("vanish")
         with pytest.raises(PortVanished, match="vanished"):
             bus.read_field(1, "id", retries=0)

@@ -22,7 +22,7 @@ SAFE_STOP_S = 0.100
 
 
 def _rig(**kw):
-    """The shipped rig (15 ms read-back timeout, three misses in a row stop), with changes."""
+    """The shipped rig (10 ms read-back timeout, three misses in a row stop), with changes."""
     return load_rig().with_changes(**kw)
 
 
@@ -136,20 +136,20 @@ def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol,
     rig = _rig(protocol=protocol)
     for attempt in (1, 2):
         err, recs, abort, emu = _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt)
-        assert abort["last_ok_t_s"] is not None
-        latency = abort["stopped_t_s"] - abort["last_ok_t_s"]
+        latency = abort["stopped_t_s"] - (abort["last_ok_t_s"] if abort["last_ok_t_s"] is not None else 0.0)
         print(f"safe stop after {kind} (P{protocol}, attempt {attempt}): {latency * 1e3:.1f} ms, {abort['fault']}")
         # This machine is shared: if the OS paused the emulator or us for tens of ms (seen as a
         # stop on timeouts before the injected fault, or a slow stop), run once more; the
         # second run must meet every assertion.
-        if attempt == 1 and (latency > SAFE_STOP_S or abort["fault"] != fault or not re.search(message, str(err))):
+        if attempt == 1 and (abort["last_ok_t_s"] is None or latency > SAFE_STOP_S or abort["fault"] != fault
+                             or not re.search(message, str(err))):
             continue
         break
     assert re.search(message, str(err)), str(err)
     assert err.exit_code == (130 if kind == "interrupt" else 7)
     assert abort["fault"] == fault and recs[-1]["ok"] is False and recs[-1]["fault"] == fault
     # the bound: from the last cycle that was fine (the fault came after it) to the stop command
-    assert latency <= SAFE_STOP_S
+    assert abort["last_ok_t_s"] is not None and latency <= SAFE_STOP_S
     # nothing was streamed after the stop
     assert not [r for r in recs if r["event"] == "cycle" and r["t_s"] > abort["stopped_t_s"]]
     if kind != "vanish":

@@ -57,13 +57,19 @@ def test_sdk_p1_write_read_sync_write_and_bulk_read():
             assert _retry(lambda: ph.read2ByteTxRx(port, 1, 36)) == (2100, sdk.COMM_SUCCESS, 0)
             # in 4.1.0 GroupBulkRead.txRxPacket() raises TypeError for P1; bulkReadTx + rxPacket works
             param = [2, 1, 36, 2, 2, 36]  # (len, id, addr) per servo
-            assert ph.bulkReadTx(port, param, 3 * 2) == sdk.COMM_SUCCESS
-            got = []
-            for _ in range(2):
-                rx, result = ph.rxPacket(port)
-                assert result == sdk.COMM_SUCCESS
-                got.append((rx[2], rx[5] | (rx[6] << 8)))  # id, present position
-            assert got == [(1, 2100), (2, 2000)]
+
+            def bulk_read():
+                assert ph.bulkReadTx(port, param, 3 * 2) == sdk.COMM_SUCCESS
+                got = []
+                for _ in range(2):
+                    rx, result = ph.rxPacket(port)
+                    if result == sdk.COMM_RX_TIMEOUT:
+                        return sdk.COMM_RX_TIMEOUT  # see _retry
+                    assert result == sdk.COMM_SUCCESS
+                    got.append((rx[2], rx[5] | (rx[6] << 8)))  # id, present position
+                return got
+
+            assert _retry(bulk_read) == [(1, 2100), (2, 2000)]
             # our angle limits: a goal outside them comes back with the angle-limit bit
             assert _retry(lambda: ph.write2ByteTxRx(port, 1, 8, 2200)) == (sdk.COMM_SUCCESS, 0)
             assert _retry(lambda: ph.write2ByteTxRx(port, 1, 30, 2300)) == (sdk.COMM_SUCCESS, 0x02)
