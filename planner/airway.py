@@ -654,6 +654,7 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
         warns.append("the entry end of the skeleton branches immediately; the first branch is taken as the trachea")
 
     branches = _make_branches(raw, raw_by_key, kids, root, wall, entry_origin_mm, entry_axis, h, anchored)
+    _refine_junctions(branches, wall, h)
     branches, warns2 = _name(branches, ground_truth)
     warns += warns2
     targets = {}
@@ -665,7 +666,9 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
         hit = wall.ray(b["points_mm"][i], d) if np.linalg.norm(d) > 0 else None
         if hit is not None:
             targets[b["name"]] = {"point_mm": hit[0], "normal": hit[1]}
-    final = [Branch(**{k: v for k, v in b.items() if k != "key"}) for b in branches]
+    # Parent-first order, then right before left and by name: stable listings for the same tree.
+    branches.sort(key=lambda b: (b["generation"], 0 if b["name"].startswith("R") else 1, b["name"]))
+    final = [Branch(**{k: v for k, v in b.items() if k not in ("key", "axis_core")}) for b in branches]
     eo = final[0].points_mm[0]
     return AirwayTree(branches=final, entry_origin_mm=np.asarray(eo), settings=s, warnings=warns,
                       target_points=targets)
@@ -726,6 +729,11 @@ def _make_branches(raw, raw_by_key, kids, root, wall, entry_origin, entry_axis, 
             pts[0] = by_key[p]["points_mm"][-1]  # children start exactly where their parent ends
         r0 = 0.0 if is_root else junction_r.get(p, 0.0)
         r1 = 0.0 if is_leaf else junction_r.get(c, 0.0)
+        # For the axis, stay out of the whole bifurcation zone: about one parent radius past the
+        # junction (the skeleton's junction can sit deep in it, where the nearest wall is the
+        # carina ridge, close by).
+        axis_core = _core(pts, 0.0 if is_root else max(r0, by_key[p]["mean_radius_mm"]),
+                          0.0 if is_leaf else max(r1, float(np.median(rad))))
         i0, i1 = _core(pts, r0, r1)
         if is_root:
             # the stretch next to the entry cap is measured to the cap itself: skip one radius there
@@ -760,10 +768,85 @@ def _make_branches(raw, raw_by_key, kids, root, wall, entry_origin, entry_axis, 
             "direction": d,
             "branching_angle_rad": None if is_root else float(np.arccos(np.clip(d @ by_key[p]["direction"], -1, 1))),
             "children": tuple(kids.get(c, [])), "core": (int(i0), int(i1)),
+            "axis_core": (int(axis_core[0]), int(axis_core[1])),
         }
         by_key[c] = b
         out.append(b)
     return out
+
+
+def _refine_junctions(branches: list, wall: _Wall, h: float, fit_mm: float = 6.0) -> None:
+    """Move each junction to where the branches' tube axes meet.
+
+    Inside a bifurcation the lumen is no tube and thinning puts the junction, and the first
+    millimetres of each daughter, wherever the blob's medial axis runs (several mm off at a wide
+    carina). Each daughter's core axis (its first ``fit_mm``), extended backwards, passes close to
+    the parent's core axis extended forwards: the midpoint of their closest approach, averaged over
+    the daughters, is the junction. The parent then ends and the daughters start there, straight
+    from/to their cores. The radius statistics were taken before and stay; ``core`` is re-indexed.
+    In place on the branch dicts."""
+    by = {b["key"]: b for b in branches}
+    kids: dict = {}
+    for b in branches:
+        if b["parent"] is not None:
+            kids.setdefault(b["parent"], []).append(b["key"])
+    n_fit = max(2, int(round(fit_mm / h)))
+    for pk, cks in kids.items():
+        p = by[pk]
+        P, (i0, i1) = p["points_mm"], p["axis_core"]
+        seg = P[max(i0, i1 - n_fit):i1]
+        if len(seg) < 2:
+            continue
+        pd, pa = _unit(seg[-1] - seg[0]), seg[-1]
+        js = []
+        for ck in cks:
+            c = by[ck]
+            C, (j0, j1) = c["points_mm"], c["axis_core"]
+            segc = C[j0:min(j1, j0 + n_fit)]
+            if len(segc) < 2:
+                continue
+            cd, ca = _unit(segc[-1] - segc[0]), segc[0]
+            b_ = float(pd @ cd)
+            den = 1.0 - b_ * b_
+            if den < 1e-3:
+                continue  # parallel axes: no meeting point
+            w0 = pa - ca
+            d_, e_ = float(pd @ w0), float(cd @ w0)
+            s_ = (b_ * e_ - d_) / den
+            t_ = (e_ - b_ * d_) / den
+            if t_ > 0.0 or s_ < -2.0 * h:
+                continue  # the axes meet beyond the daughter's core start or behind the parent's core
+            js.append(0.5 * (pa + s_ * pd + ca + t_ * cd))
+        if not js:
+            continue
+        J = np.mean(js, axis=0)
+        r_j = float(wall(P[-1:])[0])
+        if np.linalg.norm(J - P[-1]) > 1.5 * max(r_j, h):
+            continue  # the fit went astray: keep the skeleton's junction
+        tail = _resample(np.vstack([P[i1 - 1], J]), h)[1:]
+        newP = np.vstack([P[:i1], tail])
+        p["radius_mm"] = np.concatenate([p["radius_mm"][:i1], wall.cross_sections(np.vstack([P[i1 - 1], tail]))[1][1:]])
+        p["points_mm"] = newP
+        p["length_mm"] = float(np.linalg.norm(np.diff(newP, axis=0), axis=1).sum())
+        m = len(newP)
+        p["core"] = (min(p["core"][0], m - 2), min(p["core"][1], m))
+        for ck in cks:
+            c = by[ck]
+            C, j0 = c["points_mm"], max(c["axis_core"][0], 1)
+            head = _resample(np.vstack([J, C[j0]]), h)[:-1]
+            newC = np.vstack([head, C[j0:]])
+            r_head = wall.cross_sections(np.vstack([head, C[j0]]))[1][:-1]
+            c["radius_mm"] = np.concatenate([r_head, c["radius_mm"][j0:]])
+            c["points_mm"] = newC
+            shift = len(head) - j0
+            # statistics core: same points where they survive, never before the new straight head
+            k0, k1 = c["core"]
+            k0, k1 = max(k0 + shift, len(head)), k1 + shift
+            if k1 - k0 < 2:
+                k0, k1 = len(head), min(len(newC), len(head) + max(2, k1 - k0))
+            c["core"] = (k0, k1)
+            c["axis_core"] = (c["axis_core"][0] + shift, c["axis_core"][1] + shift)
+            c["length_mm"] = float(np.linalg.norm(np.diff(newC, axis=0), axis=1).sum())
 
 
 def _polyline_dist(p: np.ndarray, poly: np.ndarray) -> np.ndarray:

@@ -101,7 +101,7 @@ def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3) ->
     """The contract object of ``espin phantom info --json``."""
     tree = ph.tree
     targets = tree.suggested_targets(robot_diameter_mm=robot_diameter_mm, max_generation=max_generation)
-    return {
+    info = {
         "path": str(ph.path),
         "sha256": ph.sha256,
         "units": ph.units,
@@ -114,6 +114,18 @@ def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3) ->
                      for k, v in t.items()} for t in targets],
         "warnings": list(ph.warnings) + list(tree.warnings),
     }
+    gt = (ph.sidecar or {}).get("ground_truth")
+    if gt:
+        from planner.airway import compare_with_ground_truth
+
+        sc = compare_with_ground_truth(tree, gt, max_generation=max_generation)
+        info["ground_truth_score"] = {
+            "missing": sc["missing"],
+            "centreline_rms_mm": None if sc["centreline_rms_mm"] is None else round(sc["centreline_rms_mm"], 4),
+            "centreline_max_mm": None if sc["centreline_max_mm"] is None else round(sc["centreline_max_mm"], 4),
+            "max_radius_rel_err": None if sc["max_radius_rel_err"] is None else round(sc["max_radius_rel_err"], 4),
+        }
+    return info
 
 
 def run_info(args) -> int:
@@ -144,6 +156,11 @@ def run_info(args) -> int:
               f"{b['min_radius_mm']:13.2f}  {b['mean_radius_mm']:14.2f}  {ang:>9s}")
     names = ", ".join(t["name"] for t in info["targets"]) or "none"
     print(f"  targets for a {args.robot_diameter_mm:g} mm robot: {names}")
+    if "ground_truth_score" in info:
+        g = info["ground_truth_score"]
+        print(f"  vs the sidecar's ground truth (generation <= {args.max_generation}): missing "
+              f"{', '.join(g['missing']) or 'none'}; centreline RMS {g['centreline_rms_mm']:.2f} mm "
+              f"(max {g['centreline_max_mm']:.2f}); mean radii within {100 * g['max_radius_rel_err']:.1f} %")
     for w in info["warnings"]:
         print(f"  warning: {w}")
     if fig:
