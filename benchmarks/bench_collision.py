@@ -21,12 +21,22 @@ OUT = Path("results/bench")
 GOALS = {"sdf_cold_s": 5.0, "sdf_cached_s": 0.2, "certify_150_s": 0.2}
 
 
-def _timed(fn, repeat: int = 1):
-    best, out = np.inf, None
+CPU = {}
+"""Process CPU seconds of the fastest run of each timed step, keyed by the step's result id."""
+
+
+def _timed(fn, repeat: int = 1, key: str | None = None):
+    """(result, best wall seconds); the CPU seconds of that run go to CPU[key]. On a shared
+    machine wall time includes waiting for a core; CPU time is what the step itself costs."""
+    best, out, cpu = np.inf, None, np.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        if dt < best:
+            best, cpu = dt, dc
+    if key:
+        CPU[key] = cpu
     return out, best
 
 
@@ -79,11 +89,11 @@ def run(quick: bool = False) -> dict:
             Q_plan, route, radius = _plan_motion(ph, robot, target_name)
 
             # ---- SDF: preparation cold and cached (same band as the insertion planner uses) ----
-            cm, t_model = _timed(lambda: CollisionModel.from_phantom(ph))
+            cm, t_model = _timed(lambda: CollisionModel.from_phantom(ph), key="model")
             band_r = np.maximum(radius, 2.0) * 1.2 + 1.0
             cache = Path(tmp) / "sdf"
-            sdf, t_cold = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r, cache_dir=cache))
-            sdf2, t_cached = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r, cache_dir=cache), 3)
+            sdf, t_cold = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r, cache_dir=cache), key="cold")
+            sdf2, t_cached = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r, cache_dir=cache), 3, key="cached")
             assert sdf2.from_cache and not sdf.from_cache
 
             # ---- agreement with FCL in the band ----
@@ -124,7 +134,7 @@ def run(quick: bool = False) -> dict:
 
             # ---- certification of the 150-knot plan ----
             certify_motion(cm, kin, Q150, E, margin_mm=0.3)  # warm the CasADi maps
-            cert, t_cert = _timed(lambda: certify_motion(cm, kin, Q150, E, margin_mm=0.3), 3)
+            cert, t_cert = _timed(lambda: certify_motion(cm, kin, Q150, E, margin_mm=0.3), 3, key="certify")
             if quick:
                 t_brute, brute_min = None, None
             else:
@@ -165,11 +175,19 @@ def run(quick: bool = False) -> dict:
         "certify_brute_force_s": None if t_brute is None else round(t_brute, 3),
         "certify_brute_force_min_mm": brute_min,
         "certify_speedup_vs_brute_force": None if t_brute is None else round(t_brute / t_cert, 1),
+        "sdf_prep_cold_cpu_s": round(CPU["model"] + CPU["cold"], 3),
+        "sdf_cached_cpu_s": round(CPU["cached"], 4),
+        "certify_cpu_s": round(CPU["certify"], 4),
         "goals": GOALS,
-        "goals_met": {
+        "goals_met_wall": {
             "sdf_cold": bool(t_model + t_cold <= GOALS["sdf_cold_s"]),
             "sdf_cached": bool(t_cached <= GOALS["sdf_cached_s"]),
             "certify_150": bool(t_cert <= GOALS["certify_150_s"]),
+        },
+        "goals_met_cpu": {
+            "sdf_cold": bool(CPU["model"] + CPU["cold"] <= GOALS["sdf_cold_s"]),
+            "sdf_cached": bool(CPU["cached"] <= GOALS["sdf_cached_s"]),
+            "certify_150": bool(CPU["certify"] <= GOALS["certify_150_s"]),
         },
         "cpu_count": os.cpu_count(),
         "load_avg_1min": round(os.getloadavg()[0], 2),
