@@ -50,6 +50,9 @@ class SectionFit:
     """RMS of the bend residuals, degrees."""
     n: int
     """Number of pairs used."""
+    backlash_fit_ticks: float = 0.0
+    """The least-squares backlash before clipping at 0 (negative: the pairs' order or approach
+    column is probably wrong)."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -96,10 +99,11 @@ def fit_section(section: str, ticks, bend_rad, nominal_ticks_per_rad: float, app
         raise ConfigError(f"{section}: the fit gives {tpr:.1f} ticks/rad, {gain:.2f} x the nominal "
                           f"{nominal_ticks_per_rad:.1f}; check the units (degrees) and the pairs")
     zero = -c / a
-    backlash = max(0.0, -2.0 * d / a) if both else 0.0
+    raw = -2.0 * d / a if both else 0.0
+    backlash = max(0.0, raw)
     rms = float(np.sqrt(np.mean((A @ coef - th) ** 2)))
     return SectionFit(section, int(round(zero)), 1 if a > 0 else -1, float(tpr), float(gain), float(backlash),
-                      both, math.degrees(rms), len(t))
+                      both, math.degrees(rms), len(t), float(raw))
 
 
 def read_pairs_csv(path: str | Path) -> dict[str, tuple[list[float], list[float], list[float] | None]]:

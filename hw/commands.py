@@ -104,7 +104,9 @@ def run_execute(args) -> int:
             print(f"  {s['kind']}: {s['setpoints']} setpoints over {s['duration_s']:.2f} s, ticks "
                   f"{s['ticks_min']}..{s['ticks_max']}, max bend rate {max(s['max_bend_rate_deg_s']):.1f} deg/s")
     else:
-        print(f"done: {summary['stream_cycles']} setpoints in {summary['duration_s']:.2f} s, "
+        total = summary["stream_cycles"] + summary["skipped_setpoints"]
+        skipped = f" ({summary['skipped_setpoints']} skipped: the computer was busy)" if summary["skipped_setpoints"] else ""
+        print(f"done: {summary['stream_cycles']} of {total} setpoints sent{skipped} in {summary['duration_s']:.2f} s, "
               f"{summary['deadline_misses']} deadline misses, p99 lateness {summary['late_ms_p99']:.2f} ms, "
               f"max tracking error {summary['max_tracking_error_ticks']} ticks; log {summary['log']}")
     for w in summary.get("warnings", []) if args.dry_run else []:
@@ -176,6 +178,9 @@ def run_calibrate(args) -> int:
         return 0
     for f in fits.values():
         bl = f"{f.backlash_ticks:.1f} ticks" if f.backlash_measured else "not measured (approach from both sides)"
+        if f.backlash_measured and f.backlash_fit_ticks < -0.5:
+            bl += (f" (the fit gave {f.backlash_fit_ticks:.1f}: the bends measured coming from each side disagree with "
+                   "a dead band; check the order of the rows or the approach column)")
         print(f"{f.section}: zero {f.zero_ticks} ticks, direction {f.direction:+d}, {f.ticks_per_rad:.1f} ticks/rad "
               f"(gain {f.gain:.3f}), backlash {bl}, rms {f.rms_deg:.2f} deg over {f.n} pairs")
     print(f"wrote {out}")

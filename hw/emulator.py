@@ -476,7 +476,12 @@ def run_emulator_cli(args) -> int:
     except ValueError:
         print(f"--ids {args.ids!r}: expected integers like 1,2", file=sys.stderr)
         return 2
+    import signal
+
     faults = [_parse_fault(f) for f in args.fault]
+    # SIGTERM (kill, a closing terminal) stops it like Ctrl-C; also when started in the
+    # background, where the shell ignores SIGINT
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     emu = Emulator(args.protocol, ids, args.baud, args.return_delay_us).start()
     print(emu.port, flush=True)
     print(f"MX-28 emulator: protocol {args.protocol}, IDs {list(ids)}, {args.baud} baud on {emu.port}; "
