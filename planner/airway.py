@@ -32,7 +32,7 @@ import numpy as np
 
 from planner.errors import MeshError
 
-AIRWAY_VERSION = 1
+AIRWAY_VERSION = 2
 """Bump when the method changes: it is part of the tree cache key."""
 
 

@@ -41,7 +41,7 @@ TRIMESH_FORMATS = {".stl", ".obj", ".ply", ".off"}
 MESHIO_FORMATS = {".vtk", ".vtp", ".vtu"}
 FORMATS = tuple(sorted(TRIMESH_FORMATS | MESHIO_FORMATS))
 
-LOADER_VERSION = 1
+LOADER_VERSION = 2
 """Bump when the repair or entry detection changes: it is part of the cache key."""
 
 AIRWAY_SPAN_MM = (40.0, 600.0)
