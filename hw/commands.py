@@ -70,6 +70,10 @@ def run_execute(args) -> int:
         changes["baud"] = args.baud
     if changes:
         rig = rig.with_changes(**changes)
+    if args.port == "sim" and rig.timeout_s < 0.05:
+        # the in-process emulator shares this computer's CPU with the executor, and a busy OS can
+        # pause it for tens of ms, which real servos never do: allow it 50 ms per read-back
+        rig = rig.with_changes(timeout_s=0.05)
     robot = load_robot()
     log_path = None if args.dry_run else Path(args.log) if args.log else default_log_path(args.plan)
     if not args.dry_run and args.port != "sim":

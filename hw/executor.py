@@ -321,8 +321,6 @@ class Executor:
         self.plan_path = plan_path
         check_plan_for_rig(plan, rig, robot)
         self.setpoints, self.warnings = build_setpoints(plan, rig, robot, self.segments)
-        if not yes and prompt is None and any(s.kind == "insertion" for s in self.setpoints) and not sys.stdin.isatty():
-            raise ConfigError("insertion needs the operator at every depth step: run in a terminal or pass --yes")
         if rig.insertion_stage_id is not None:
             self.warnings.append(f"insertion stage servo {rig.insertion_stage_id} is named in {rig.source} but espin "
                                  "does not drive it yet: push the tube by hand at the prompts")
@@ -348,8 +346,15 @@ class Executor:
                 "rate_hz": self.rig.stream_rate_hz, "segments": segs, "warnings": self.warnings}
 
     # ---- run -----------------------------------------------------------------------------------
+    def check_operator(self) -> None:
+        """ConfigError when insertion prompts are due but nobody can answer them."""
+        if not self.yes and self.prompt is None and any(s.kind == "insertion" for s in self.setpoints) \
+                and not sys.stdin.isatty():
+            raise ConfigError("insertion needs the operator at every depth step: run in a terminal or pass --yes")
+
     def run(self, bus: Bus) -> dict:
         """Connect, move to start, stream; return the summary dict or raise ExecutionAborted."""
+        self.check_operator()
         log = RunLog(self.log_path)
         st = _State(t0=time.monotonic())
         self._log, self._st, self._bus = log, st, bus
@@ -697,6 +702,7 @@ def execute(plan: Plan, rig: Rig, robot: Robot, port: str, *, segments=SEGMENT_K
     ex = Executor(plan, rig, robot, segments=segments, yes=yes, log_path=log_path, prompt=prompt, plan_path=plan_path)
     if dry_run:
         return ex.describe()
+    ex.check_operator()  # before an emulator or the port is opened
     emu = None
     if port == "sim":
         from hw.emulator import Emulator
