@@ -72,7 +72,9 @@ def stream_with_executor(protocol: int, rate_hz: float, duration_s: float, log_p
     from planner.robot import load_robot
 
     robot = load_robot()
-    rig = load_rig().with_changes(protocol=protocol, stream_rate_hz=rate_hz)
+    # 50 ms read-back timeout as for --port sim: measure rate and jitter, not how long the OS may
+    # pause the emulator process on a shared machine
+    rig = load_rig().with_changes(protocol=protocol, stream_rate_hz=rate_hz, timeout_s=0.05)
     proc, port = _start_emulator(protocol)
     aborted = None
     try:
