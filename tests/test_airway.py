@@ -152,3 +152,24 @@ def test_oversized_grid_refused(tube):
     m, _ = tube
     with pytest.raises(MeshError, match="voxel grid"):
         build_tree(m, settings=TreeSettings(max_voxels=1000))
+
+
+def test_systematic_ids_without_ground_truth(tmp_path):
+    mesh, side = generate_phantom(21, 2)
+    p = tmp_path / "anon.stl"
+    mesh.export(p)  # no sidecar: no names to borrow
+    tree = load_phantom(p).tree
+    names = tree.names()
+    assert names[0] == "Trachea"
+    assert set(names) == {"Trachea", "B1", "B2", "B1.1", "B1.2", "B2.1", "B2.2"}
+    # widest child first; the ids follow the topology
+    assert tree.branch("B1").mean_radius_mm >= tree.branch("B2").mean_radius_mm
+    assert tree.branch("B2.1").parent == "B2" and tree.branch("B2.1").generation == 2
+    # and the same tree as the generator's, whatever the names: every found core is on a true branch
+    from planner.airway import _polyline_dist
+
+    gt = [np.asarray(g["points_mm"]) for g in side["ground_truth"]["branches"]]
+    for b in tree.branches:
+        core = b.points_mm[b.core[0]:b.core[1]]
+        d = np.min([_polyline_dist(core, q) for q in gt], axis=0)
+        assert np.sqrt(np.mean(d ** 2)) < 0.5

@@ -113,3 +113,19 @@ def test_settings_reject_bad_values(bad):
 def test_bad_seed_is_refused():
     with pytest.raises(ValueError, match="seed"):
         generate_phantom(-1)
+
+
+def test_slicer_like_export_for_benchmarks_and_batch(tmp_path):
+    from planner.phantom import load_phantom
+    from planner.phantom_gen import slicer_export_mesh
+
+    mesh, side = slicer_export_mesh(101)
+    assert mesh.is_watertight
+    assert 65_000 <= len(mesh.faces) <= 85_000
+    ext = mesh.extents
+    assert 150 <= ext[0] <= 220 and 100 <= ext[1] <= 180 and 240 <= ext[2] <= 290
+    assert max(b["generation"] for b in side["ground_truth"]["branches"]) == 6
+    p = tmp_path / "slicer.stl"
+    mesh.export(p)  # as Slicer would: no sidecar, LPS scanner coordinates
+    ph = load_phantom(p)
+    np.testing.assert_allclose(ph.entry.origin_mm, side["entry"]["origin_mm"], atol=0.5)
