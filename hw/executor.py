@@ -459,7 +459,7 @@ class Executor:
 
     # ---- one cycle -------------------------------------------------------------------------------
     def _cycle(self, phase: str, k: int, plan_t: float | None, goal, sent, late_ms: float | None,
-               tracking_ref=None, write: bool = True) -> list[int] | None:
+               tracking_ref=None, write: bool = True, depth_mm: float | None = None) -> list[int] | None:
         """Send ``sent`` (if write), read back, check faults and (when ``tracking_ref`` =
         (ticks, allowance) is given) max(0, |present - ticks| - allowance) against the tolerance;
         log one line; return present (or None)."""
@@ -513,7 +513,8 @@ class Executor:
                "plan_t_s": None if plan_t is None else round(float(plan_t), 6),
                "late_ms": None if late_ms is None else round(late_ms, 3),
                "goal": [int(v) for v in goal], "sent": [int(v) for v in sent], "present": present,
-               "err_ticks": err, "faults": faults, **({"stale_suspect": True} if stale else {})}
+               "err_ticks": err, "faults": faults, **({"stale_suspect": True} if stale else {}),
+               **({} if depth_mm is None else {"depth_mm": round(float(depth_mm), 3)})}
         self._log.write(rec)
         st.cycles += 1
         if faults and st.first_fault_t is None:
@@ -625,7 +626,8 @@ class Executor:
             reach = cap * (t_send - t_prev)
             expect = expect + np.clip(prev_sent - expect, -reach, reach)
             self._cycle(sp.kind, k, sp.t_s[k], sp.goal_ticks[k], sp.sent_ticks[k], late * 1e3,
-                        tracking_ref=(np.rint(expect).astype(int), (1, 1)))
+                        tracking_ref=(np.rint(expect).astype(int), (1, 1)),
+                        depth_mm=sp.depth_mm[k] if sp.kind == "insertion" else None)
             prev_sent = sp.sent_ticks[k]
             t_prev = t_send
             k += 1
