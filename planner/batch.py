@@ -576,21 +576,36 @@ def _run_dask(jobs, scheduler: str, on_done):
         from distributed import Client, as_completed
     except ImportError as e:
         raise ConfigError(f"--scheduler needs Dask distributed ({e}); install it with pip install 'dask[distributed]'") from None
+    import uuid
+
+    def unreachable(e: BaseException) -> ConfigError:
+        return ConfigError(f"cannot reach the Dask scheduler at {scheduler} ({type(e).__name__}: {e}); start one with "
+                           f"'dask scheduler' and workers with 'OMP_NUM_THREADS=1 dask worker {scheduler} --nthreads 1'")
+
+    m = re.fullmatch(r"tcp://([^:/]+):(\d+)/?", scheduler.strip())
+    if m:  # a closed port is refused at once; Client() would wait for its whole timeout first
+        import socket
+
+        try:
+            socket.create_connection((m.group(1), int(m.group(2))), timeout=5).close()
+        except OSError as e:
+            raise unreachable(e) from None
     try:
         client = Client(scheduler, timeout=20, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:
-        raise ConfigError(f"cannot reach the Dask scheduler at {scheduler} ({type(e).__name__}: {e}); start one with "
-                          f"'dask scheduler' and workers with 'OMP_NUM_THREADS=1 dask worker {scheduler} --nthreads 1'") from None
+        raise unreachable(e) from None
     try:
-        # pure=False: the same job twice must run twice; one future per phantom.
-        futs = {client.submit(plan_phantom, j, pure=False, key=f"espin-batch-{j.key[:16]}-{safe_name(j.name)}"): j
-                for j in jobs}
-        for fut in as_completed(list(futs)):
-            try:
-                out, err = fut.result(), None
-            except Exception as e:
-                out, err = None, e
-            on_done(futs[fut], out, err)
+        with client.as_current():
+            # pure=False and a fresh key: the same job twice must run twice; one future per phantom.
+            run_id = uuid.uuid4().hex[:8]
+            futs = {client.submit(plan_phantom, j, pure=False, key=f"espin-batch-{run_id}-{safe_name(j.name)}"): j
+                    for j in jobs}
+            for fut in as_completed(list(futs)):
+                try:
+                    out, err = fut.result(), None
+                except Exception as e:
+                    out, err = None, e
+                on_done(futs[fut], out, err)
     finally:
         client.close()
 
@@ -699,3 +714,36 @@ def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings =
                                                          "items_run": items_run, "items_resumed": items_resumed}))
     return BatchResult(out_dir, rows, summary, rep, len(jobs), len(resumed_rows), items_run, items_resumed,
                        time.perf_counter() - t_start, executor)
+
+
+# --------------------------------------------------------------------------- reference figures
+
+
+GOLDEN_FILE = "golden.json"
+"""Key figures of a reference batch, kept beside its summary.csv and checked by the tests."""
+
+
+def key_figures(rows: list[dict]) -> dict:
+    """What a reference batch must keep showing: per phantom the targets, which are reachable
+    and why the others are not, and the median certified clearance; over the batch the counts."""
+    per = {}
+    for r in rows:
+        p = per.setdefault(r["phantom"], {"targets": [], "reachable": [], "reasons": {}, "clearance_mm": []})
+        p["targets"].append(r["target"])
+        if r["reachable"]:
+            p["reachable"].append(r["target"])
+            p["clearance_mm"].append(r["min_clearance_mm"])
+        else:
+            p["reasons"][r["target"]] = r["reason"]
+    for p in per.values():
+        c = p.pop("clearance_mm")
+        p["median_clearance_mm"] = round(float(np.median(c)), 3) if c else None
+    reach = [r for r in rows if r["reachable"]]
+    return {"format": "espin.batch-golden/1", "columns": list(ALL_COLUMNS), "items": len(rows),
+            "reachable": len(reach), "phantoms": per}
+
+
+def write_golden(out_dir: str | Path) -> Path:
+    """Record the key figures of the batch in ``out_dir`` (after a change meant to alter them)."""
+    out_dir = Path(out_dir)
+    return atomic_write_json(out_dir / GOLDEN_FILE, key_figures(read_summary(out_dir / "summary.csv")))

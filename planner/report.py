@@ -137,6 +137,14 @@ def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, 
     if e:
         ax.plot([e[0]], [e[2]], "s", color="k", ms=6, zorder=4)
         ax.annotate("entry", (e[0], e[2]), fontsize=7, xytext=(4, 2), textcoords="offset points")
+    # Frame the bronchi (generation >= 1) and the lower trachea: the targets are there.
+    deep = [np.asarray(b["points_mm"], float) for b in outline["branches"] if b["generation"] >= 1]
+    if deep:
+        P = np.vstack(deep)
+        lo_xy, hi_xy = P[:, [0, 2]].min(axis=0) - 12.0, P[:, [0, 2]].max(axis=0) + 12.0
+        hi_xy[1] += 15.0
+        ax.set_xlim(lo_xy[0], hi_xy[0])
+        ax.set_ylim(lo_xy[1], hi_xy[1])
     sm = cm.ScalarMappable(norm=norm, cmap=cmap)
     fig.colorbar(sm, ax=ax, shrink=0.7, label="certified min clearance (mm)")
     n_ok = sum(1 for r in rows if r["reachable"])
@@ -148,8 +156,8 @@ def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, 
     handles = [plt.Line2D([], [], color=cmap(0.6), lw=3, label="reachable (colour = clearance)"),
                plt.Line2D([], [], color="#c0392b", lw=2, ls="--", label="unreachable: reason"),
                plt.Line2D([], [], color="#bbbbbb", lw=1.3, label="not a target")]
-    ax.legend(handles=handles, loc="lower left", fontsize=7)
-    fig.tight_layout()
+    fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     return _save(fig, path)
 
 
