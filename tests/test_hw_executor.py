@@ -258,3 +258,12 @@ def test_emulator_with_a_separate_process_port(robot, tmp_path):
             raise
         s = once()
     assert s["ok"] and s["stream_cycles"] + s["skipped_setpoints"] == 41
+
+
+def test_unattended_insertion_streams_and_logs_the_depth(robot, tmp_path):
+    plan = make_plan(robot, kinds=("insertion",), duration_s=0.3, depth_mm=(0.0, 12.0))
+    s = _clean_run(plan, _rig(), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")
+    recs = read_log(tmp_path / "l.jsonl")
+    assert s["ok"] and not [r for r in recs if r["event"] == "prompt"]
+    depth = [r["depth_mm"] for r in recs if r["event"] == "cycle" and r["phase"] == "insertion"]
+    assert depth[0] == pytest.approx(0.0) and depth[-1] == pytest.approx(12.0) and np.all(np.diff(depth) >= 0)
