@@ -52,14 +52,18 @@ class FtdiLatencyWarning(UserWarning):
     """An FTDI adapter with its default 16 ms latency timer: every read-back costs >= 16 ms."""
 
 
-def ftdi_latency_ms(port: str) -> int | None:
+USB_SERIAL_SYSFS = Path("/sys/bus/usb-serial/devices")
+"""Where Linux lists USB-serial adapters (FTDI: ``ttyUSB*/latency_timer``)."""
+
+
+def ftdi_latency_ms(port: str, sysfs: Path | None = None) -> int | None:
     """The latency timer (ms) of an FTDI USB-serial adapter behind ``port``, or None if the port
-    is not one (sysfs ``/sys/bus/usb-serial/devices/ttyUSB*/latency_timer``)."""
+    is not one (``<sysfs>/<tty name>/latency_timer``, default USB_SERIAL_SYSFS)."""
     try:
         name = Path(os.path.realpath(port)).name
     except OSError:
         return None
-    f = Path("/sys/bus/usb-serial/devices") / name / "latency_timer"
+    f = Path(sysfs or USB_SERIAL_SYSFS) / name / "latency_timer"
     try:
         return int(f.read_text().strip())
     except (OSError, ValueError):

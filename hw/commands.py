@@ -106,7 +106,9 @@ def run_execute(args) -> int:
               "nothing was sent")
         for s in summary["segments"]:
             print(f"  {s['kind']}: {s['setpoints']} setpoints over {s['duration_s']:.2f} s, ticks "
-                  f"{s['ticks_min']}..{s['ticks_max']}, max bend rate {max(s['max_bend_rate_deg_s']):.1f} deg/s")
+                  f"{s['ticks_min']}..{s['ticks_max']}, max bend rate {max(s['max_bend_rate_deg_s']):.1f} deg/s"
+                  + (f", {s['operator_prompts']} operator prompts ({s['depth_mm'][0]:.0f} -> {s['depth_mm'][1]:.0f} mm)"
+                     if s["operator_prompts"] else ""))
     else:
         total = summary["stream_cycles"] + summary["skipped_setpoints"]
         skipped = f" ({summary['skipped_setpoints']} skipped: the computer was busy)" if summary["skipped_setpoints"] else ""

@@ -227,6 +227,18 @@ def check_commands(sp: Setpoints, rig: Rig, robot: Robot) -> None:
                                  section=servo.section)
 
 
+def depth_steps(depth_mm, step_mm: float) -> list[int]:
+    """Setpoint indices where the operator is asked to advance the tube: the first, every one
+    ``step_mm`` or more past the previous step, and the last."""
+    steps = [0]
+    for i in range(1, len(depth_mm)):
+        if abs(depth_mm[i] - depth_mm[steps[-1]]) >= step_mm - 1e-9:
+            steps.append(i)
+    if steps[-1] != len(depth_mm) - 1:
+        steps.append(len(depth_mm) - 1)
+    return steps
+
+
 def check_one(ticks, rig: Rig) -> None:
     """The last-moment check of one command (ticks per servo) right before it is sent."""
     for t, servo in zip(ticks, rig.servos, strict=False):
@@ -341,7 +353,9 @@ class Executor:
             segs.append({"kind": sp.kind, "setpoints": len(sp), "duration_s": float(sp.t_s[-1]),
                          "ticks_min": sp.sent_ticks.min(axis=0).tolist(), "ticks_max": sp.sent_ticks.max(axis=0).tolist(),
                          "max_bend_rate_deg_s": np.degrees(rate.max(axis=0)).tolist(),
-                         "depth_mm": [float(sp.depth_mm[0]), float(sp.depth_mm[-1])]})
+                         "depth_mm": [float(sp.depth_mm[0]), float(sp.depth_mm[-1])],
+                         "operator_prompts": len(depth_steps(sp.depth_mm, self.rig.depth_step_mm))
+                         if sp.kind == "insertion" and not self.yes else 0})
         return {"ok": True, "dry_run": True, "protocol": self.rig.protocol, "ids": self.rig.ids,
                 "rate_hz": self.rig.stream_rate_hz, "segments": segs, "warnings": self.warnings}
 
@@ -635,12 +649,7 @@ class Executor:
     def _run_prompted(self, sp: Setpoints) -> None:
         ask = self.prompt or input
         last_depth = None
-        steps = [0]
-        for i in range(1, len(sp)):
-            if abs(sp.depth_mm[i] - sp.depth_mm[steps[-1]]) >= self.rig.depth_step_mm - 1e-9:
-                steps.append(i)
-        if steps[-1] != len(sp) - 1:
-            steps.append(len(sp) - 1)
+        steps = depth_steps(sp.depth_mm, self.rig.depth_step_mm)
         for n, i in enumerate(steps):
             depth = float(sp.depth_mm[i])
             if last_depth is None or depth != last_depth:

@@ -190,3 +190,24 @@ def test_wrong_baud_or_protocol_names_what_was_tried():
 
 def test_ftdi_latency_is_none_for_a_pty(emu):
     assert ftdi_latency_ms(emu.port) is None
+
+
+def test_ftdi_latency_timer_of_16ms_is_warned_about(monkeypatch, tmp_path):
+    """The sysfs tree of an FTDI adapter, built for the pty's name: 16 ms gives the warning."""
+    import hw.bus as busmod
+    from hw.bus import FtdiLatencyWarning
+
+    with Emulator(1) as emu:
+        d = tmp_path / os.path.basename(os.path.realpath(emu.port))
+        d.mkdir()
+        (d / "latency_timer").write_text("16\n")
+        assert ftdi_latency_ms(emu.port, sysfs=tmp_path) == 16
+        monkeypatch.setattr(busmod, "USB_SERIAL_SYSFS", tmp_path)
+        with pytest.warns(FtdiLatencyWarning, match="16 ms latency timer.*echo 1"):
+            Bus(emu.port, 1_000_000, 1).close()
+        (d / "latency_timer").write_text("1\n")
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            Bus(emu.port, 1_000_000, 1).close()
