@@ -76,9 +76,9 @@ class BatchSettings:
     sweep_mode: str = "trace"
     """Sweep after each reachable insertion: 'trace' (the patch boundary: coverage, uniformity,
     overspray and tracking), 'fill' (no tracking figure) or 'none' (insertion only)."""
-    patch_a_mm: float = 2.0
+    patch_a_mm: float = 1.0
     """Semi-axis of the wall patch the jet sweeps, along its u axis, mm."""
-    patch_b_mm: float = 1.5
+    patch_b_mm: float = 0.75
     """Semi-axis of the wall patch along v, mm."""
     sweep_speed_mm_s: float = 5.0
     """Footprint speed of the sweep on the wall, mm/s."""
@@ -619,7 +619,10 @@ def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings =
     """Plan every mesh in ``folder`` x its targets; write ``out_dir``/summary.csv, items/, plans/,
     report.html, report.md and figures/. ``workers``: local processes (default: the CPU count;
     1 = in this process); ``scheduler``: a Dask scheduler address (tcp://HOST:PORT) instead.
-    ``resume``: keep phantoms already finished with the same inputs. Returns a BatchResult."""
+    ``resume``: keep phantoms already finished with the same inputs. Returns a BatchResult.
+
+    Local workers are *spawned* (fresh interpreters, no CasADi or thread state inherited), so a
+    script that calls this with ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard."""
     from planner.robot import load_robot
 
     t_start = time.perf_counter()
@@ -652,6 +655,9 @@ def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings =
                 items_resumed += len(done)
                 job = PhantomJob(job.mesh_path, job.name, job.key, job.robot_toml, settings, tuple(sorted(done)))
         jobs.append(job)
+    # Largest mesh first (longest-processing-time first): the last phantom to start is a short one,
+    # so workers finish together. Rows are sorted by name afterwards anyway.
+    jobs.sort(key=lambda j: -Path(j.mesh_path).stat().st_size)
     results: dict[str, list] = dict(resumed_rows)
     items_run = 0
     bar = None

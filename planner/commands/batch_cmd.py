@@ -34,8 +34,8 @@ def register(sub) -> None:
     p.add_argument("--margin-mm", type=float, default=0.3, help="least clearance of every body part, mm (default 0.3)")
     p.add_argument("--sweep", choices=("trace", "fill", "none"), default="trace",
                    help="sweep after each reachable insertion, on the wall patch the needle faces (default trace)")
-    p.add_argument("--patch-mm", metavar="A_MM,B_MM", default="2,1.5",
-                   help="semi-axes of the swept wall patch, mm (default 2,1.5)")
+    p.add_argument("--patch-mm", metavar="A_MM,B_MM", default="1,0.75",
+                   help="semi-axes of the swept wall patch, mm (default 1,0.75: a 2 x 1.5 mm ellipse)")
     p.add_argument("--no-report", action="store_true", help="write summary.csv and the plans only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true",
@@ -57,7 +57,7 @@ def settings_from_args(args):
     try:
         a, b = (float(v) for v in args.patch_mm.split(","))
     except ValueError:
-        raise ConfigError(f"--patch-mm {args.patch_mm!r}: give two semi-axes A_MM,B_MM, e.g. 2,1.5") from None
+        raise ConfigError(f"--patch-mm {args.patch_mm!r}: give two semi-axes A_MM,B_MM, e.g. 1,0.75") from None
     return BatchSettings(targets=targets, max_generation=args.max_generation, margin_mm=args.margin_mm,
                          sweep_mode=args.sweep, patch_a_mm=a, patch_b_mm=b)
 
