@@ -396,6 +396,10 @@ class Executor:
                 raise _Stop(str(e), "port_vanished") from None
             except HardwareError as e:  # connect-time problems (model, refused writes, no answer)
                 raise _Stop(str(e), getattr(e, "reason", "hardware")) from None
+            except _Stop:
+                raise
+            except Exception as e:  # a bug must still end in the safe stop and a whole log
+                raise _Stop(f"internal error {type(e).__name__}: {e} (please report it with the log)", "internal") from e
         except _Stop as stop:
             summary = self._abort(stop)
             log.close()
