@@ -11,9 +11,10 @@ from planner.commands.common import add_command, add_robot_option, print_json, r
 
 DEFAULT_OUT = Path("results/plan")
 DEFAULT_TARGET = "RMB"
-DEFAULT_PATCH_MM = (2.0, 1.5)
+DEFAULT_PATCH_MM = (1.0, 0.75)
 """Semi-axes of the wall patch the jet sweeps after the insertion: small, because the airway wall
-curves away from its tangent plane within a few millimetres."""
+curves away from its tangent plane within a few millimetres (2 x 1.5 mm already failed on most
+shipped phantoms in the batch; the jet spot, ~1 mm wide at these flight lengths, covers the rest)."""
 
 
 def register(sub) -> None:
@@ -35,7 +36,7 @@ def register(sub) -> None:
     p.add_argument("--patch", metavar="NAME|auto", default="auto",
                    help="wall patch the jet sweeps after the insertion: a sidecar target name, or 'auto' (default) = "
                         "where the needle points at the end of the insertion; its size is --ellipse (default 2,1.5 "
-                        "in a phantom)")
+                        "in a phantom: 1,0.75)")
     p.add_argument("--no-sweep", action="store_true", help="plan the insertion alone")
     p.add_argument("--no-figures", action="store_true", help="skip the figures (faster)")
     p.add_argument("--json", action="store_true", help="print one JSON object: plan_path, certificate, metrics, solver (or error)")
