@@ -96,7 +96,7 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
     fig.subplots_adjust(bottom=0.2)
     sub = ""
     if certificate:
-        sub = f"  |  certified: min clearance {certificate['min_clearance_mm']:.2f} mm over {certificate['samples']} checks"
+        sub = f"  |  certified: min clearance {certificate['min_clearance_mm']:.2f} mm over {certificate['samples']} configurations"
     fig.suptitle(f"Insertion into {Path(str(phantom.path)).name} to {target.name}{sub}", fontsize=10)
     return _save(fig, Path(path))
 

@@ -101,7 +101,7 @@ def run(args) -> int:
     else:
         if result["ok"]:
             c = result["certificate"]
-            extra = f": min clearance {c['min_clearance_mm']:.3f} mm over {c['samples']} FCL checks" if c else ""
+            extra = f": min clearance {c['min_clearance_mm']:.3f} mm over {c['samples']} configurations (exact FCL)" if c else ""
             print(f"{args.plan}: ok{extra}")
         for f in result["findings"]:
             print(f"{args.plan}: FAIL {f}")

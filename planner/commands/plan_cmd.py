@@ -155,7 +155,7 @@ def run_phantom(args) -> int:
     m = result.metrics
     print(f"planned {target.name} in {phantom_path.name}: {plan_path}")
     print(f"  certified: min clearance {certificate['min_clearance_mm']:.2f} mm ({m['min_clearance_part']}) "
-          f"over {certificate['samples']} FCL checks")
+          f"over {certificate['samples']} configurations (exact FCL)")
     print(f"  tube end at depth {m['depth_mm']:.1f} mm, roll {m['roll_deg']:.1f}°, largest bend {m['max_bend_deg']:.1f}°, "
           f"needle {m['tip_error_mm']:.2f} mm from the goal, {m['tip_angle_to_branch_deg']:.0f}° off the branch axis")
     print(f"  {m['knots']} knots, {m['duration_s']:.0f} s of pushing; solved in {result.solver['time_s']:.2f} s "
