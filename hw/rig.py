@@ -12,20 +12,14 @@ Bend angle <-> ticks for section k is a :class:`planner.actuation.TickMap` with
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass, field, replace
-from importlib import resources
 from pathlib import Path
 
 from planner.actuation import TickMap
 from planner.atomic import atomic_write_text
 from planner.errors import ConfigError
 from planner.robot import Robot
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from planner.toml_file import read_toml, tomllib
 
 SECTIONS = ("section1", "section2")
 
@@ -237,19 +231,7 @@ def rig_from_dict(cfg: dict, source: str = "<dict>") -> Rig:
 
 def load_rig(path: str | Path | None = None) -> Rig:
     """Load rig.toml from ``path`` (or the shipped hw/data/rig.toml) and validate it."""
-    if path is None:
-        text = resources.files("hw").joinpath("data").joinpath("rig.toml").read_text()
-        source = "hw/data/rig.toml"
-    else:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"rig file not found: {p}; pass an existing rig.toml (copy hw/data/rig.toml)")
-        text = p.read_text()
-        source = str(p)
-    try:
-        cfg = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{source}: not valid TOML ({e})") from None
+    cfg, source = read_toml(path, "hw", "rig.toml")
     try:
         return rig_from_dict(cfg, source)
     except ConfigError as e:
