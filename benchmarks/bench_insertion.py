@@ -564,7 +564,10 @@ def summarise(rows: list[dict], prep: list[dict], rrt_settings: RRTSettings, set
 
 
 def figure(rows: list[dict], out_path: Path) -> Path:
-    """Time, clearance and roughness per target, both planners, and the bend paths of one target."""
+    """Time, clearance and roughness of every target either planner solved, and the bend paths of
+    the solved target that bends most. Targets neither solved are counted in the title."""
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -572,49 +575,57 @@ def figure(rows: list[dict], out_path: Path) -> Path:
 
     from planner.atomic import atomic_write_bytes
 
-    labels = [f"{r['phantom'].removesuffix('.stl')}\n{r['target']}" for r in rows]
-    x = np.arange(len(rows))
+    shown = [r for r in rows if r["espin"]["ok"] or r["rrt"]["ok"]]
+    labels = [f"{r['phantom'].removesuffix('.stl').removeprefix('bronchus_')} {r['target']}" for r in shown]
+    x = np.arange(len(shown))
     fig, axes = plt.subplots(2, 2, figsize=(13, 8.5))
+    n_e = sum(r["espin"]["ok"] for r in rows)
+    n_r = sum(r["rrt"]["ok"] for r in rows)
+    fig.suptitle(f"{len(rows)} targets: espin solved {n_e}, RRT-Connect {n_r}; the {len(rows) - len(shown)} "
+                 "neither solved are left out (espin's reason for each is in insertion.json)", fontsize=10)
 
-    def bars(ax, key, ylabel, log=False):
+    def bars(ax, key, ylabel, log=False, floor=None):
         for k, (who, colour) in enumerate((("espin", "C0"), ("rrt", "C1"))):
-            vals = [r[who].get(key, np.nan) if (r[who]["ok"] or key == "time_s") else np.nan for r in rows]
+            vals = [r[who].get(key, np.nan) if (r[who]["ok"] or key == "time_s") else np.nan for r in shown]
+            if floor is not None:
+                vals = [max(v, floor) for v in vals]
             ax.bar(x + (k - 0.5) * 0.4, vals, 0.4, color=colour, label="espin" if who == "espin" else "RRT-Connect + simplify")
-            for xi, r in zip(x, rows, strict=True):
+            for xi, r in zip(x, shown, strict=True):
                 if not r[who]["ok"]:
-                    ax.text(xi + (k - 0.5) * 0.4, 0, "×", ha="center", va="bottom", color=colour, fontsize=12)
-        ax.set_xticks(x, labels, fontsize=6, rotation=90)
+                    ax.annotate("×", (xi + (k - 0.5) * 0.4, 0), xycoords=("data", "axes fraction"), ha="center",
+                                va="bottom", color=colour, fontsize=12)
+        ax.set_xticks(x, labels, fontsize=7, rotation=90)
         ax.set_ylabel(ylabel)
         if log:
             ax.set_yscale("log")
         ax.grid(axis="y", alpha=0.3)
 
     bars(axes[0, 0], "time_s", "time per target (s), incl. certification", log=True)
-    search = [r["rrt"]["search_time_s"] if r["rrt"]["found"] else np.nan for r in rows]
-    axes[0, 0].plot(x + 0.2, search, "k_", markersize=14, label="RRT-Connect search alone")
+    search = [r["rrt"]["search_time_s"] if r["rrt"]["found"] else np.nan for r in shown]
+    axes[0, 0].plot(x + 0.2, search, "k_", markersize=10, mew=2, label="RRT-Connect search alone")
     axes[0, 0].axhline(0.5, color="0.4", lw=0.8, ls=":", label="goal 0.5 s")
     axes[0, 0].legend(fontsize=8)
     axes[0, 0].set_title("planning time (× = failed)")
     bars(axes[0, 1], "min_clearance_mm", "certified min clearance (mm)")
-    axes[0, 1].set_title("minimum clearance (FCL certificate)")
-    bars(axes[1, 0], "bend_d2_sumsq_per_mm_rad2", "Σ‖Δ²θ‖² per mm of tip travel (rad²)", log=True)
-    axes[1, 0].set_title("bend-path roughness (1 mm grid of tip travel)")
+    axes[0, 1].set_title("minimum clearance (FCL certificate; margin 0.3 mm)")
+    bars(axes[1, 0], "bend_d2_sumsq_per_mm_rad2", "Σ‖Δ²θ‖² per mm of tip travel (rad²)", log=True, floor=1e-10)
+    axes[1, 0].set_title("bend-path roughness (1 mm grid of tip travel; floor 1e-10)")
     ax = axes[1, 1]
-    both = [r for r in rows if r["espin"]["ok"] and r["rrt"]["ok"]]
+    both = [r for r in shown if r["espin"]["ok"] and r["rrt"]["ok"]]
     if both:
-        r = both[0]
+        r = max(both, key=lambda r: r["espin"]["bend_travel_deg"])
         for who, style in (("espin", "-"), ("rrt", "--")):
             Q = r[who]["Q"]
             d = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(Q[:, 0])))])
             ax.plot(d, np.degrees(Q[:, 2]), "C2" + style, label=f"{who} θ1")
             ax.plot(d, np.degrees(Q[:, 3]), "C3" + style, label=f"{who} θ2")
+            ax.plot(d, np.degrees(Q[:, 1] - Q[-1, 1]), "0.5", ls=style, lw=0.8, label=f"{who} roll − final roll")
         ax.set_xlabel("depth travelled (mm)")
-        ax.set_ylabel("bend (deg)")
+        ax.set_ylabel("angle (deg)")
         ax.set_title(f"bend paths, {r['phantom'].removesuffix('.stl')} {r['target']}")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
     fig.tight_layout()
-    import io
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
