@@ -559,7 +559,8 @@ def _run_processes(jobs, workers: int, on_done):
     old = _env_one_thread()
     try:
         # spawn: a clean interpreter per worker (no threads or CasADi state inherited from the parent)
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        try:
             futs = {ex.submit(plan_phantom, j): j for j in jobs}
             for fut in as_completed(futs):
                 try:
@@ -567,6 +568,12 @@ def _run_processes(jobs, workers: int, on_done):
                 except Exception as e:  # a worker died (segfault, out of memory): its phantom gets a row
                     out, err = None, e
                 on_done(futs[fut], out, err)
+        except BaseException:
+            # Ctrl-C or a failing write: drop the queued phantoms instead of waiting for them all;
+            # what was written so far stays valid for --resume.
+            ex.shutdown(wait=False, cancel_futures=True)
+            raise
+        ex.shutdown(wait=True)
     finally:
         _restore_env(old)
 
@@ -704,22 +711,34 @@ def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings =
             "settings": asdict(settings), "executor": executor, "wall_time_s": wall,
             "phantoms": len(meshes), "phantoms_run": len(jobs), "phantoms_resumed": len(resumed_rows),
             "batch_version": BATCH_VERSION}
-    rep = {}
-    if report:
-        from planner.report import write_report
-
-        phantoms = {m.name: _read_json(_manifest_path(out_dir, m.name)) or {"name": m.name} for m in meshes}
-        points = {}
-        for m in meshes:
-            for r in results.get(m.name, []):
-                it = _read_json(_item_path(out_dir, m.name, r["target"])) if r["target"] else None
-                if it and it.get("point_mm") is not None:
-                    points[(m.name, r["target"])] = it["point_mm"]
-        rep = write_report(out_dir, rows, phantoms, meta, points)
+    rep = _report(out_dir, rows, meta) if report else {}
     atomic_write_json(out_dir / "batch.json", _jsonable({**meta, "wall_time_s": time.perf_counter() - t_start,
                                                          "items_run": items_run, "items_resumed": items_resumed}))
     return BatchResult(out_dir, rows, summary, rep, len(jobs), len(resumed_rows), items_run, items_resumed,
                        time.perf_counter() - t_start, executor)
+
+
+def _report(out_dir: Path, rows: list[dict], meta: dict) -> dict:
+    from planner.report import write_report
+
+    names = list(dict.fromkeys(r["phantom"] for r in rows))
+    phantoms = {n: _read_json(_manifest_path(out_dir, n)) or {"name": n} for n in names}
+    points = {}
+    for r in rows:
+        it = _read_json(_item_path(out_dir, r["phantom"], r["target"])) if r["target"] else None
+        if it and it.get("point_mm") is not None:
+            points[(r["phantom"], r["target"])] = it["point_mm"]
+    return write_report(out_dir, rows, phantoms, meta, points)
+
+
+def rebuild_report(out_dir: str | Path) -> dict:
+    """Write the report of a finished batch again from its files (summary.csv, items/, batch.json),
+    e.g. after a change to planner/report.py; no planning. Returns report paths as write_report."""
+    out_dir = Path(out_dir)
+    if not (out_dir / "summary.csv").is_file():
+        raise ConfigError(f"{out_dir} holds no summary.csv; run 'espin batch DIR --out {out_dir}' first")
+    meta = _read_json(out_dir / "batch.json") or {}
+    return _report(out_dir, read_summary(out_dir / "summary.csv"), meta)
 
 
 # --------------------------------------------------------------------------- reference figures

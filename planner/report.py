@@ -89,19 +89,21 @@ def _safe(name: str) -> str:
 def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, path: Path,
                      clearance_range_mm: tuple[float, float]) -> Path:
     """PNG of one phantom's tree (coronal x-z, mm): targeted branches coloured by min clearance
-    (mm), unreachable ones red dashed with their reason; ``points`` {(phantom, target): [x, y, z]}
-    marks each goal. Returns the path."""
+    (mm), unreachable ones red dashed; each goal (``points`` {(phantom, target): [x, y, z]}) is
+    numbered, and the list beside the map gives each number's target, clearance or reason.
+    Returns the path."""
     plt = _plt()
     from matplotlib import cm, colors
 
-    fig, ax = plt.subplots(figsize=(6.4, 6.4))
     outline = (manifest or {}).get("outline")
     if not outline:
+        fig, ax = plt.subplots(figsize=(9.0, 3.0))
         why = rows[0].get("message") if rows else "not planned"
-        ax.text(0.5, 0.5, f"{name}\nnot usable:\n{rows[0].get('reason') if rows else ''}\n\n" + _wrap(why or "", 50),
+        ax.text(0.5, 0.5, f"{name}: not usable ({rows[0].get('reason') if rows else ''})\n\n" + _wrap(why or "", 90),
                 ha="center", va="center", fontsize=9, color="#922b21", transform=ax.transAxes)
         ax.set_axis_off()
         return _save(fig, path)
+    fig, (ax, side) = plt.subplots(1, 2, figsize=(10.5, 6.4), gridspec_kw={"width_ratios": [2.2, 1]})
     lo, hi = clearance_range_mm
     norm = colors.Normalize(vmin=lo, vmax=max(hi, lo + 1e-3))
     cmap = cm.viridis
@@ -112,52 +114,59 @@ def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, 
     for b in outline["branches"]:
         p = np.asarray(b["points_mm"], float)
         ax.plot(p[:, 0], p[:, 2], "-", color="#bbbbbb", lw=0.8 if b["generation"] > 3 else 1.3, zorder=1)
-    seen_reasons = []
     for b in outline["branches"]:
         r = by_branch.get(b["name"])
         if r is None:
             continue
         p = np.asarray(b["points_mm"], float)
-        end = p[-1]
         if r["reachable"]:
-            c = cmap(norm(r["min_clearance_mm"]))
-            ax.plot(p[:, 0], p[:, 2], "-", color=c, lw=3.0, zorder=3, solid_capstyle="round")
-            label = f"{b['name']} {r['min_clearance_mm']:.2f} mm"
-            ax.annotate(label, (end[0], end[2]), fontsize=7, xytext=(3, -3), textcoords="offset points", color="k")
+            ax.plot(p[:, 0], p[:, 2], "-", color=cmap(norm(r["min_clearance_mm"])), lw=3.0, zorder=3,
+                    solid_capstyle="round")
         else:
             ax.plot(p[:, 0], p[:, 2], "--", color="#c0392b", lw=2.0, zorder=2)
-            ax.annotate(f"{b['name']}: {r['reason']}", (end[0], end[2]), fontsize=7, xytext=(3, -3),
-                        textcoords="offset points", color="#922b21")
-            seen_reasons.append(r["reason"])
+    lines = []
+    for i, r in enumerate(rows, 1):
         pt = points.get((name, r["target"]))
+        ok = r["reachable"]
         if pt is not None:
-            ax.plot([pt[0]], [pt[2]], "o", ms=4, mfc="white" if not r["reachable"] else "k",
-                    mec="#922b21" if not r["reachable"] else "k", zorder=4)
+            ax.plot([pt[0]], [pt[2]], "o", ms=9, mfc="white", mec="k" if ok else "#c0392b", mew=1.2, zorder=4)
+            ax.annotate(str(i), (pt[0], pt[2]), fontsize=6, ha="center", va="center", zorder=5,
+                        color="k" if ok else "#922b21")
+        if ok:
+            extra = "" if not r.get("sweep_reason") else f", sweep: {r['sweep_reason']}"
+            lines.append((f"{i:>2}  {r['target']}: {r['min_clearance_mm']:.2f} mm{extra}", "k"))
+        else:
+            lines.append((f"{i:>2}  {r['target']}: {r['reason']}", "#922b21"))
     e = outline.get("entry_origin_mm")
     if e:
         ax.plot([e[0]], [e[2]], "s", color="k", ms=6, zorder=4)
-        ax.annotate("entry", (e[0], e[2]), fontsize=7, xytext=(4, 2), textcoords="offset points")
     # Frame the bronchi (generation >= 1) and the lower trachea: the targets are there.
     deep = [np.asarray(b["points_mm"], float) for b in outline["branches"] if b["generation"] >= 1]
     if deep:
         P = np.vstack(deep)
-        lo_xy, hi_xy = P[:, [0, 2]].min(axis=0) - 12.0, P[:, [0, 2]].max(axis=0) + 12.0
+        lo_xy, hi_xy = P[:, [0, 2]].min(axis=0) - 8.0, P[:, [0, 2]].max(axis=0) + 8.0
         hi_xy[1] += 15.0
         ax.set_xlim(lo_xy[0], hi_xy[0])
         ax.set_ylim(lo_xy[1], hi_xy[1])
     sm = cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=ax, shrink=0.7, label="certified min clearance (mm)")
+    fig.colorbar(sm, ax=ax, shrink=0.6, pad=0.02, label="certified min clearance (mm)")
     n_ok = sum(1 for r in rows if r["reachable"])
-    ax.set_title(f"{name}: {n_ok} of {len(rows)} targets reachable", fontsize=10)
+    ax.set_title(f"{name}: {n_ok} of {len(rows)} targets reachable (coronal view)", fontsize=10)
     ax.set_xlabel("x_mm (patient left)")
     ax.set_ylabel("z_mm (superior)")
     ax.set_aspect("equal")
     ax.grid(alpha=0.2)
     handles = [plt.Line2D([], [], color=cmap(0.6), lw=3, label="reachable (colour = clearance)"),
-               plt.Line2D([], [], color="#c0392b", lw=2, ls="--", label="unreachable: reason"),
+               plt.Line2D([], [], color="#c0392b", lw=2, ls="--", label="unreachable (reason in the list)"),
                plt.Line2D([], [], color="#bbbbbb", lw=1.3, label="not a target")]
-    fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.9)
+    side.set_axis_off()
+    side.set_title("targets: clearance or reason", fontsize=9, loc="left")
+    step = min(0.06, 0.95 / max(len(lines), 1))
+    for k, (text, colour) in enumerate(lines):
+        side.text(0.0, 0.97 - k * step, text, fontsize=7.5 if step >= 0.04 else 6, family="monospace",
+                  color=colour, transform=side.transAxes, va="top")
+    fig.tight_layout()
     return _save(fig, path)
 
 
@@ -168,14 +177,15 @@ def _wrap(text: str, width: int) -> str:
 
 
 def distributions_figure(rows: list[dict], path: Path) -> Path:
-    """PNG with three histograms over the batch: certified min clearance (mm, reachable items),
-    plan time (s, every planned item), sweep coverage (items with a sweep)."""
+    """PNG with four histograms over the batch: certified min clearance (mm, reachable items),
+    plan time (s, every planned item), sweep coverage and overspray (items with a sweep)."""
     plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
     series = (
         ("min_clearance_mm", "certified min clearance (mm)", [r for r in rows if r["reachable"]], "#2874a6"),
         ("plan_time_s", "insertion plan time (s)", rows, "#7d3c98"),
         ("coverage", "sweep coverage (fraction of the patch)", rows, "#229954"),
+        ("overspray", "sweep overspray (fraction off the patch)", rows, "#b9770e"),
     )
     for ax, (col, label, rs, colour) in zip(axes, series):
         v = np.array([r[col] for r in rs if r.get(col) is not None], float)

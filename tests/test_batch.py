@@ -114,6 +114,7 @@ def test_plans_are_certified_plan_files_of_the_right_mesh(cohort):
     rows = read_summary(cohort["out"] / "summary.csv")
     reach = [r for r in rows if r["reachable"]]
     assert reach, "the generated phantom's right main bronchus is reachable"
+    assert any(r["sweep_reason"] == "" for r in reach), "at least one sweep is planned and certified"
     for r in reach:
         plan = load_plan(cohort["out"] / r["plan_file"])  # validates against the schema
         assert plan.certificate["ok"]

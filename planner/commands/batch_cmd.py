@@ -51,7 +51,8 @@ def settings_from_args(args):
     from planner.errors import ConfigError
 
     spec = (args.targets or "all").strip()
-    targets = () if spec.lower() == "all" else tuple(t.strip() for t in spec.split(",") if t.strip())
+    names = [t.strip() for t in spec.split(",") if t.strip()] if spec.lower() != "all" else []
+    targets = tuple(dict.fromkeys(names))  # each once, in the order given
     if spec.lower() != "all" and not targets:
         raise ConfigError(f"--targets {args.targets!r}: give 'all' or branch names separated by commas, e.g. RMB,LMB")
     try:
