@@ -32,7 +32,7 @@ import numpy as np
 
 from planner.errors import MeshError
 
-AIRWAY_VERSION = 2
+AIRWAY_VERSION = 3
 """Bump when the method changes: it is part of the tree cache key."""
 
 
@@ -519,6 +519,8 @@ class _Wall:
         dirs = (np.cos(ang)[None, :, None] * u[:, None] + np.sin(ang)[None, :, None] * v[:, None])  # (n, pairs, 3)
         D = np.concatenate([dirs, -dirs], axis=1)  # (n, 2 * pairs, 3)
         near = self(pts[idx])
+        # near a cap the nearest wall is the cap itself: reach for the side walls anyway
+        near = np.maximum(near, np.median(near))
         dist = np.stack([self.cast(pts[i], D[j], 3.0 * near[j] + 2.0, t[j]) for j, i in enumerate(idx)])
         dist = dist.reshape(len(idx), 2, pairs)
         with np.errstate(invalid="ignore"):  # inf - inf where both rays escaped: masked below
@@ -712,7 +714,7 @@ def _make_branches(raw, raw_by_key, kids, root, wall, entry_origin, entry_axis, 
         if is_leaf and c in cap_of:
             # A cut end: as at the entry, the skeleton wanders near the cap; end straight at its centre.
             cc = np.asarray(cap_of[c]["centre_mm"], float)
-            near = np.nonzero(np.linalg.norm(pts - cc, axis=1) <= cap_of[c]["radius_mm"])[0]
+            near = np.nonzero(np.linalg.norm(pts - cc, axis=1) <= 0.75 * cap_of[c]["radius_mm"])[0]
             if len(near) and near[0] > 1:
                 pts = pts[:near[0]]
             pts = np.vstack([pts, _resample(np.vstack([pts[-1], cc]), h)[1:]])
@@ -740,9 +742,12 @@ def _make_branches(raw, raw_by_key, kids, root, wall, entry_origin, entry_axis, 
             i0 = max(i0, int(np.searchsorted(np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]),
                                              float(np.median(rad)))))
         if is_leaf:
-            # the last half millimetre runs into the cap's rim
+            # the last half millimetre runs into the cap's rim; and a short terminal stub is a tube
+            # only in its distal half (the proximal half is still the bifurcation)
             s_ = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
             i1 = min(i1, int(np.searchsorted(s_, s_[-1] - 0.5, side="right")))
+            if not is_root:
+                i0 = max(i0, min(int(np.searchsorted(s_, 0.5 * s_[-1])), i1 - 2))
         if i1 - i0 < 2:
             m = len(pts)
             i0, i1 = m // 3, max(m // 3 + 2, (2 * m) // 3)

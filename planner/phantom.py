@@ -41,7 +41,7 @@ TRIMESH_FORMATS = {".stl", ".obj", ".ply", ".off"}
 MESHIO_FORMATS = {".vtk", ".vtp", ".vtu"}
 FORMATS = tuple(sorted(TRIMESH_FORMATS | MESHIO_FORMATS))
 
-LOADER_VERSION = 2
+LOADER_VERSION = 3
 """Bump when the repair or entry detection changes: it is part of the cache key."""
 
 AIRWAY_SPAN_MM = (40.0, 600.0)
@@ -277,66 +277,116 @@ def _repair(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh, list[str
 # --------------------------------------------------------------------------- entry
 
 
-def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, crease_deg: float = 2.0,
-              flat_deg: float = 6.0, rim_deg: float = 12.0, crease_rim_deg: float = 30.0) -> list[dict]:
+def _smoothed_face_normals(normals: np.ndarray, adj: np.ndarray, area: np.ndarray, iterations: int) -> np.ndarray:
+    """Face normals (F, 3) averaged ``iterations`` times with their edge neighbours (area-weighted)."""
+    from scipy.sparse import coo_matrix
+
+    n = normals.copy()
+    nf = len(n)
+    rows = np.concatenate([adj[:, 0], adj[:, 1], np.arange(nf)])
+    cols = np.concatenate([adj[:, 1], adj[:, 0], np.arange(nf)])
+    A = coo_matrix((area[cols], (rows, cols)), shape=(nf, nf)).tocsr()
+    for _ in range(iterations):
+        n = A @ n
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return n
+
+
+def _connected_part(member: np.ndarray, seed: np.ndarray, adj: np.ndarray, nf: int) -> np.ndarray:
+    """The faces of ``member`` edge-connected (within ``member``) to any face of ``seed``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    inm = np.zeros(nf, bool)
+    inm[member] = True
+    e = adj[inm[adj[:, 0]] & inm[adj[:, 1]]]
+    local = -np.ones(nf, int)
+    local[member] = np.arange(len(member))
+    g = coo_matrix((np.ones(len(e)), (local[e[:, 0]], local[e[:, 1]])), shape=(len(member), len(member)))
+    _, lab = connected_components(g, directed=False)
+    keep_labels = np.unique(lab[local[seed[inm[seed]]]]) if np.any(inm[seed]) else np.zeros(0, int)
+    return member[np.isin(lab, keep_labels)]
+
+
+def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, plane_tol_mm: float = 0.25,
+              tilt_deg: float = 30.0, rim_cos: float = 0.47, max_candidates: int = 400) -> list[dict]:
     """Flat caps of a closed lumen surface, where a segmentation was cut.
 
-    A cap is a connected region of faces whose normals agree within ``crease_deg`` across each
-    edge and within ``flat_deg`` of the region's mean normal, that is disk-like (no point farther
-    than 2 equivalent radii from its centre: flat strips of a marching-cubes wall are not caps),
-    meets the wall at a rim (mean dihedral angle across its boundary above ``rim_deg``, largest
-    above ``crease_rim_deg``) and has an
-    equivalent radius sqrt(area / pi) of at least ``min_radius_mm``. Returns dicts with ``faces``
+    Seeds are patches of faces whose smoothed normals (3 rounds of neighbour averaging, so
+    per-vertex noise does not fragment them) agree within 3 deg across each edge. Each seed is
+    grown into the plane it lies in: every face within ``plane_tol_mm`` of that plane whose own
+    normal is within ``tilt_deg`` of the plane's. It is a cap if it is a disk (no vertex farther
+    than 2 equivalent radii sqrt(area / pi) from its centre: flat strips along a wall are not),
+    at least ``min_radius_mm`` in equivalent radius, and the wall meets it at an angle: 0.3-1 mm
+    inside the lumen beyond its rim the surface runs across the plane (mean |n . normal| below
+    ``rim_cos``; measured <= 0.42 at cuts, >= 0.52 at flat spots of a smooth wall, which just
+    continue). Returns dicts with ``faces``
     (indices), ``centre_mm`` (3,), ``normal`` (3,) outward unit, ``radius_mm``; largest first.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
 
-    adj = mesh.face_adjacency
-    ang = mesh.face_adjacency_angles
-    ok = ang < np.radians(crease_deg)
-    nf = len(mesh.faces)
-    g = coo_matrix((np.ones(int(ok.sum())), (adj[ok, 0], adj[ok, 1])), shape=(nf, nf))
-    n_lab, labels = connected_components(g, directed=False)
+    adj = np.array(mesh.face_adjacency)
     area = np.array(mesh.area_faces)
-    sums = np.bincount(labels, weights=area, minlength=n_lab)
-    # Rim sharpness: mean dihedral angle over the edges leaving each region.
-    la, lb = labels[adj[:, 0]], labels[adj[:, 1]]
-    cross = la != lb
-    rim_sum = np.bincount(la[cross], weights=ang[cross], minlength=n_lab) + np.bincount(
-        lb[cross], weights=ang[cross], minlength=n_lab)
-    rim_cnt = np.bincount(la[cross], minlength=n_lab) + np.bincount(lb[cross], minlength=n_lab)
-    rim_mean = np.where(rim_cnt > 0, rim_sum / np.maximum(rim_cnt, 1), 0.0)
-    rim_max = np.zeros(n_lab)
-    np.maximum.at(rim_max, la[cross], ang[cross])
-    np.maximum.at(rim_max, lb[cross], ang[cross])
-    # A cut meets the wall in a crease (~90 deg, split by marching cubes into ~45 deg steps);
-    # flat spots of a smooth wall (a flow divider) stay below ~27 deg everywhere on their rim.
-    cand = np.nonzero((sums >= np.pi * min_radius_mm ** 2) & (rim_mean > np.radians(rim_deg))
-                      & (rim_max > np.radians(crease_rim_deg)))[0]
     # Plain arrays: trimesh re-hashes its tracked arrays on every attribute access.
     fnorm = np.array(mesh.face_normals)
     tcent = np.array(mesh.triangles_center)
     verts = np.array(mesh.vertices)
     faces = np.array(mesh.faces)
-    caps = []
-    for lab in cand:
+    nf = len(faces)
+    fs = _smoothed_face_normals(fnorm, adj, area, 3)
+    ang_s = np.einsum("ij,ij->i", fs[adj[:, 0]], fs[adj[:, 1]])
+    ok = ang_s > np.cos(np.radians(3.0))
+    g = coo_matrix((np.ones(int(ok.sum())), (adj[ok, 0], adj[ok, 1])), shape=(nf, nf))
+    n_lab, labels = connected_components(g, directed=False)
+    sums = np.bincount(labels, weights=area, minlength=n_lab)
+    seeds = np.argsort(-sums)[:max_candidates]
+    seeds = seeds[sums[seeds] >= 0.25 * np.pi * min_radius_mm ** 2]
+    kd = cKDTree(tcent)
+    caps: list[dict] = []
+    for lab in seeds:
         f = np.nonzero(labels == lab)[0]
         if len(f) < 3:
             continue
         w = area[f]
+        centre = (tcent[f] * w[:, None]).sum(0) / w.sum()
         nrm = (fnorm[f] * w[:, None]).sum(0)
         if np.linalg.norm(nrm) < 1e-12:
             continue
-        nrm = nrm / np.linalg.norm(nrm)
-        if np.degrees(np.arccos(np.clip(fnorm[f] @ nrm, -1, 1))).max() > flat_deg:
-            continue  # a smooth patch of wall, not a cut
-        r_eq = float(np.sqrt(w.sum() / np.pi))
-        centre = (tcent[f] * w[:, None]).sum(0) / w.sum()
-        far = np.linalg.norm(verts[np.unique(faces[f])] - centre, axis=1).max()
-        if far > 2.0 * r_eq:
+        nrm /= np.linalg.norm(nrm)
+        if any(np.linalg.norm(c["centre_mm"] - centre) < c["radius_mm"] for c in caps):
+            continue  # a piece of a cap already found
+        r0 = float(np.sqrt(w.sum() / np.pi))
+        for _ in range(2):  # grow into the plane, refit, grow again
+            near = np.asarray(kd.query_ball_point(centre, 3.0 * r0 + 2.0))
+            d = (tcent[near] - centre) @ nrm
+            member = near[(np.abs(d) < plane_tol_mm) & (fnorm[near] @ nrm > np.cos(np.radians(tilt_deg)))]
+            member = _connected_part(member, f, adj, nf)
+            if len(member) < 3:
+                break
+            w = area[member]
+            centre = (tcent[member] * w[:, None]).sum(0) / w.sum()
+            nrm = (fnorm[member] * w[:, None]).sum(0)
+            nrm /= np.linalg.norm(nrm)
+            r0 = float(np.sqrt(w.sum() / np.pi))
+        else:
+            pass
+        if len(member) < 3 or r0 < min_radius_mm:
+            continue
+        if any(np.linalg.norm(c["centre_mm"] - centre) < 0.5 * max(c["radius_mm"], r0) for c in caps):
+            continue  # grew into a cap already found
+        far = np.linalg.norm(verts[np.unique(faces[member])] - centre, axis=1).max()
+        if far > 2.0 * r0:
             continue  # a strip, not a disk
-        caps.append({"faces": f, "centre_mm": centre, "normal": nrm, "radius_mm": r_eq})
+        # the wall just inside the lumen beyond the rim: across the plane for a cut
+        near = np.asarray(kd.query_ball_point(centre, 1.6 * r0 + 2.0))
+        depth = -(tcent[near] - centre) @ nrm  # into the lumen
+        radial = np.linalg.norm((tcent[near] - centre) - np.outer(-depth, nrm), axis=1)
+        ring = near[(depth > 0.3) & (depth < 1.0) & (radial > 0.5 * r0)]
+        if len(ring) < 3 or float(np.abs(fnorm[ring] @ nrm).mean()) > rim_cos:
+            continue
+        caps.append({"faces": member, "centre_mm": centre, "normal": nrm, "radius_mm": r0})
     caps.sort(key=lambda c: -c["radius_mm"])
     return caps
 

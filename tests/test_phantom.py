@@ -48,7 +48,8 @@ def test_entry_detected_without_sidecar_in_lps_mm(gen1, tmp_path):
     # the removed cap is the trachea's, and it is flat at the cut
     cap_pts = ph.mesh.triangles_center[ph.cap_faces]
     normal = np.linalg.svd(cap_pts - cap_pts.mean(0))[2][-1]
-    assert np.abs((cap_pts - ph.entry.origin_mm) @ normal).max() < 0.01
+    assert np.abs((cap_pts - ph.entry.origin_mm) @ normal).max() < 0.25  # flat_caps' plane tolerance
+    assert abs(np.sqrt(ph.mesh.area_faces[ph.cap_faces].sum() / np.pi) - 17.5 / 2) < 2.5  # trachea-sized
     assert min(_angle_deg(normal, ph.entry.axis), _angle_deg(-normal, ph.entry.axis)) < 20.0  # across the trachea
 
 
@@ -198,3 +199,18 @@ def test_repaired_mesh_is_cached_by_hash(gen1, tmp_path):
     b = load_phantom(p)
     assert np.array_equal(a.mesh.faces, b.mesh.faces) and np.allclose(a.entry.axis, b.entry.axis)
     assert np.array_equal(a.cap_faces, b.cap_faces)
+
+
+def test_entry_and_caps_survive_vertex_noise(tmp_path):
+    # segmentations are not exactly planar at their cuts: 0.03 mm per-vertex jitter
+    mesh, side = generate_phantom(2, 3)
+    noisy = mesh.copy()
+    noisy.vertices = noisy.vertices + np.random.default_rng(7).normal(scale=0.03, size=noisy.vertices.shape)
+    ends = [np.asarray(b["points_mm"][-1]) for b in side["ground_truth"]["branches"] if not b["children"]]
+    caps = flat_caps(noisy)
+    assert len(caps) == len(ends) + 1  # every cut end and the trachea, nothing else
+    p = tmp_path / "noisy.stl"
+    noisy.export(p)
+    ph = load_phantom(p)
+    np.testing.assert_allclose(ph.entry.origin_mm, side["entry"]["origin_mm"], atol=0.5)
+    assert _angle_deg(ph.entry.axis, side["entry"]["axis"]) < 3.0
