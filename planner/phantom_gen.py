@@ -162,7 +162,6 @@ def _draw_tree(seed: int, s: GeneratorSettings) -> list[_Branch]:
     carina = math.radians(jitter(60.0, 7.8, 45.0, 78.0))
     right_share = jitter(0.40, 0.05, 0.30, 0.48)
     plane_n = _unit(np.cross(dir0, side))  # normal of the first (coronal) bifurcation plane
-    tip0 = pts0[-1]
     main = [
         ("RMB", -carina * right_share, jitter(12.2 * 1.08, 0.8, 10.0, 15.5), jitter(30.0, 3.5, 22.0, 37.0)),
         ("LMB", carina * (1 - right_share), jitter(12.2 * 0.94, 0.8, 9.0, 14.0), jitter(47.0, 3.5, 39.0, 56.0)),

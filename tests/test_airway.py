@@ -6,14 +6,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from conftest import rng
 
-from planner.airway import (TreeSettings, airway_tree, build_tree, compare_with_ground_truth,
-                            voxelize_interior)
+from planner.airway import (
+    TreeSettings,
+    airway_tree,
+    build_tree,
+    compare_with_ground_truth,
+    voxelize_interior,
+)
 from planner.errors import MeshError
 from planner.phantom import DEFAULT_PHANTOM, load_phantom
 from planner.phantom_gen import generate_phantom, write_phantom
-
-from conftest import rng
 
 
 @pytest.fixture(autouse=True)

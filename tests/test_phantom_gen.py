@@ -88,7 +88,7 @@ def test_sidecar_ground_truth_and_targets(gen3):
             # a child starts where its parent ends
             assert np.allclose(pts[0], gt[b["parent"]]["points_mm"][-1], atol=1e-3)
     # every target is on the surface and its normal points into the lumen
-    for name, t in side["targets"].items():
+    for t in side["targets"].values():
         p = np.asarray(t["point_mm"])
         assert abs(mesh.nearest.signed_distance(p[None])[0]) < 1e-3
         inside = p + 0.5 * np.asarray(t["normal"])
