@@ -427,10 +427,17 @@ class _FinalPoseProblem:
                 f"(radius {r:.2f} mm < robot radius {self.robot.radius_mm:.2f} mm + margin {margin:.2f} mm)",
                 reason="lumen_narrow", point_mm=p.tolist(), radius_mm=r,
             )
+        # The needle can turn at most acos(cos(l1) cos(l2)) away from the tube's axis (both
+        # sections at their limits in perpendicular planes); a branch that turns more is entered
+        # only with the body pressed against the carina.
+        l1, l2 = limits
+        reach = math.degrees(math.acos(math.cos(l1) * math.cos(l2)))
+        turn = math.degrees(math.acos(float(np.clip(target.direction @ scene.entry_axis, -1.0, 1.0))))
         raise InfeasibleError(
-            f"target {target.name}: no bend of the final pose clears the wall by {margin:.2f} mm "
-            f"(the body would touch the wall near the target); try a smaller --margin-mm or a point further along the branch",
-            reason="no_clear_pose",
+            f"target {target.name}: every final pose that reaches it comes closer than {margin:.2f} mm to the wall; "
+            f"the airway there turns {turn:.0f}° from the tube's axis and the two sections turn the needle at most "
+            f"{reach:.0f}°; try a point nearer the branch's start, a smaller --margin-mm, or larger bend limits",
+            reason="no_clear_pose", turn_deg=turn, max_turn_deg=reach,
         )
 
 
