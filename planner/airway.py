@@ -32,7 +32,7 @@ import numpy as np
 
 from planner.errors import MeshError
 
-AIRWAY_VERSION = 3
+AIRWAY_VERSION = 4
 """Bump when the method changes: it is part of the tree cache key."""
 
 
@@ -563,11 +563,11 @@ class _Wall:
 
 
 def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict | None = None,
-               settings: TreeSettings | None = None) -> AirwayTree:
+               settings: TreeSettings | None = None, caps: list | None = None) -> AirwayTree:
     """Extract the AirwayTree of a closed lumen surface ``mesh`` (mm).
 
     ``entry_origin_mm`` (3,) picks the root (the skeleton end nearest it); without it the root is
-    the end of the widest terminal branch. ``ground_truth`` (the sidecar's ``ground_truth``) names
+    the end of the widest terminal branch. ``caps``: the mesh's ``flat_caps`` if already known. ``ground_truth`` (the sidecar's ``ground_truth``) names
     the branches. Raises MeshError if no tree can be found.
     """
     from skimage.morphology import skeletonize
@@ -579,7 +579,8 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
 
     # Caps under 1 mm equivalent radius may be flat spots of the wall; the thin branches real
     # ones would end are long for their width, so thinning keeps them without an anchor.
-    caps = flat_caps(mesh, min_radius_mm=1.0)
+    caps = flat_caps(mesh) if caps is None else caps
+    caps = [c for c in caps if c["radius_mm"] >= 1.0]
     rcap = max([c["radius_mm"] for c in caps], default=0.0)
     ext = np.asarray(mesh.extents, float) + 2 * (rcap + 3 * h) + 3 * h
     if float(np.prod(ext / h)) > s.target_voxels:
@@ -989,7 +990,8 @@ def airway_tree(phantom, settings: TreeSettings | None = None, use_cache: bool =
             return AirwayTree.from_json(json.loads(cp.read_text()), s)
         except (OSError, ValueError, KeyError, TypeError):
             pass  # rebuilt below
-    tree = build_tree(phantom.mesh, phantom.entry.origin_mm, phantom.entry.axis, gt, s)
+    tree = build_tree(phantom.mesh, phantom.entry.origin_mm, phantom.entry.axis, gt, s,
+                      caps=getattr(phantom, "caps", None))
     if use_cache:
         try:
             atomic_write_json(cp, tree.to_json(), indent=None)

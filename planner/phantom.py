@@ -41,7 +41,7 @@ TRIMESH_FORMATS = {".stl", ".obj", ".ply", ".off"}
 MESHIO_FORMATS = {".vtk", ".vtp", ".vtu"}
 FORMATS = tuple(sorted(TRIMESH_FORMATS | MESHIO_FORMATS))
 
-LOADER_VERSION = 3
+LOADER_VERSION = 4
 """Bump when the repair or entry detection changes: it is part of the cache key."""
 
 AIRWAY_SPAN_MM = (40.0, 600.0)
@@ -106,6 +106,8 @@ class Phantom:
     """The parsed sidecar (None if there was none)."""
     cap_faces: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     """Indices into ``mesh.faces`` of the entry cap."""
+    caps: list | None = None
+    """Every flat cap found (``flat_caps`` dicts), or None when loaded from the cache."""
 
     @functools.cached_property
     def tree(self):
@@ -292,20 +294,31 @@ def _smoothed_face_normals(normals: np.ndarray, adj: np.ndarray, area: np.ndarra
     return n
 
 
-def _connected_part(member: np.ndarray, seed: np.ndarray, adj: np.ndarray, nf: int) -> np.ndarray:
-    """The faces of ``member`` edge-connected (within ``member``) to any face of ``seed``."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+def _face_neighbours(adj: np.ndarray, nf: int) -> np.ndarray:
+    """(F, 3) edge-neighbour face indices of each face (-1 where a face has fewer)."""
+    a = np.concatenate([adj[:, 0], adj[:, 1]])
+    b = np.concatenate([adj[:, 1], adj[:, 0]])
+    order = np.argsort(a, kind="stable")
+    a, b = a[order], b[order]
+    slot = np.arange(len(a)) - np.searchsorted(a, a)
+    nbr = -np.ones((nf, 3), int)
+    ok = slot < 3
+    nbr[a[ok], slot[ok]] = b[ok]
+    return nbr
 
-    inm = np.zeros(nf, bool)
-    inm[member] = True
-    e = adj[inm[adj[:, 0]] & inm[adj[:, 1]]]
-    local = -np.ones(nf, int)
-    local[member] = np.arange(len(member))
-    g = coo_matrix((np.ones(len(e)), (local[e[:, 0]], local[e[:, 1]])), shape=(len(member), len(member)))
-    _, lab = connected_components(g, directed=False)
-    keep_labels = np.unique(lab[local[seed[inm[seed]]]]) if np.any(inm[seed]) else np.zeros(0, int)
-    return member[np.isin(lab, keep_labels)]
+
+def _connected_part(member: np.ndarray, seed: np.ndarray, nbr: np.ndarray) -> np.ndarray:
+    """The faces of ``member`` edge-connected (within ``member``) to any face of ``seed``."""
+    mset = set(member.tolist())
+    todo = [f for f in seed.tolist() if f in mset]
+    seen = set(todo)
+    while todo:
+        f = todo.pop()
+        for g in nbr[f]:
+            if g >= 0 and g in mset and g not in seen:
+                seen.add(g)
+                todo.append(g)
+    return np.fromiter(seen, int, len(seen))
 
 
 def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, plane_tol_mm: float = 0.25,
@@ -335,18 +348,29 @@ def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, plane_tol_mm: 
     verts = np.array(mesh.vertices)
     faces = np.array(mesh.faces)
     nf = len(faces)
-    fs = _smoothed_face_normals(fnorm, adj, area, 3)
-    ang_s = np.einsum("ij,ij->i", fs[adj[:, 0]], fs[adj[:, 1]])
-    ok = ang_s > np.cos(np.radians(3.0))
-    g = coo_matrix((np.ones(int(ok.sum())), (adj[ok, 0], adj[ok, 1])), shape=(nf, nf))
-    n_lab, labels = connected_components(g, directed=False)
-    sums = np.bincount(labels, weights=area, minlength=n_lab)
-    seeds = np.argsort(-sums)[:max_candidates]
-    seeds = seeds[sums[seeds] >= 0.25 * np.pi * min_radius_mm ** 2]
+    # Seeds: flat patches under smoothed normals (noise-proof; finds the big caps) and under the
+    # raw ones (smoothing bleeds the rim into a small cap of a few faces).
+    seeds = []
+    for normals, crease in ((_smoothed_face_normals(fnorm, adj, area, 3), 3.0), (fnorm, 2.0)):
+        cos_e = np.einsum("ij,ij->i", normals[adj[:, 0]], normals[adj[:, 1]])
+        ok = cos_e > np.cos(np.radians(crease))
+        g = coo_matrix((np.ones(int(ok.sum())), (adj[ok, 0], adj[ok, 1])), shape=(nf, nf))
+        n_lab, labels = connected_components(g, directed=False)
+        sums = np.bincount(labels, weights=area, minlength=n_lab)
+        # cheap prefilter, all patches at once: flat ones have area-weighted normals that agree
+        res = np.stack([np.bincount(labels, weights=area * fnorm[:, k], minlength=n_lab) for k in range(3)], 1)
+        flatness = np.linalg.norm(res, axis=1) / np.maximum(sums, 1e-12)
+        order = np.argsort(-sums)
+        order = order[(sums[order] >= 0.25 * np.pi * min_radius_mm ** 2) & (flatness[order] > 0.99)][:max_candidates]
+        by_label = np.argsort(labels, kind="stable")
+        starts = np.searchsorted(labels[by_label], order)
+        ends_ = np.searchsorted(labels[by_label], order, side="right")
+        seeds += [(float(sums[lab]), by_label[a:b]) for lab, a, b in zip(order, starts, ends_)]
+    seeds.sort(key=lambda x: -x[0])
+    nbr = _face_neighbours(adj, nf)
     kd = cKDTree(tcent)
     caps: list[dict] = []
-    for lab in seeds:
-        f = np.nonzero(labels == lab)[0]
+    for _area, f in seeds:
         if len(f) < 3:
             continue
         w = area[f]
@@ -362,7 +386,7 @@ def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, plane_tol_mm: 
             near = np.asarray(kd.query_ball_point(centre, 3.0 * r0 + 2.0))
             d = (tcent[near] - centre) @ nrm
             member = near[(np.abs(d) < plane_tol_mm) & (fnorm[near] @ nrm > np.cos(np.radians(tilt_deg)))]
-            member = _connected_part(member, f, adj, nf)
+            member = _connected_part(member, f, nbr)
             if len(member) < 3:
                 break
             w = area[member]
@@ -506,7 +530,7 @@ def load_phantom(path: str | Path, use_cache: bool = True) -> Phantom:
         entry = entry_from_tree(mesh)
         cap_faces = np.zeros(0, int)
         warns.append(f"{name}: no flat cap found; entry placed at the end of the widest terminal branch")
-    ph = _assemble(path, sha, units, mesh, entry, cap_faces, side, warns)
+    ph = _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps)
     if cached is not None:
         _to_cache(cached, ph)
     return ph
@@ -527,13 +551,13 @@ def _targets_from(side: dict | None) -> dict:
     return out
 
 
-def _assemble(path, sha, units, mesh, entry, cap_faces, side, warns) -> Phantom:
+def _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps=None) -> Phantom:
     mask = np.ones(len(mesh.faces), bool)
     mask[cap_faces] = False
     wall = trimesh.Trimesh(mesh.vertices.copy(), mesh.faces[mask], process=False)
     return Phantom(path=path, sha256=sha, units=units, mesh=mesh, wall=wall, entry=entry,
                    targets=_targets_from(side), warnings=list(warns), sidecar=side,
-                   cap_faces=np.asarray(cap_faces, int))
+                   cap_faces=np.asarray(cap_faces, int), caps=caps)
 
 
 def _to_cache(cached: Path, ph: Phantom) -> None:
