@@ -487,7 +487,7 @@ def run(quick: bool = False) -> dict:
                                 "certify_time_s": res.certificate.get("time_s"),
                                 "min_clearance_mm": res.certificate["min_clearance_mm"],
                                 "tip_error_mm": res.metrics["tip_error_mm"], "solves": len(res.solver["attempts"]),
-                                "iterations": res.solver["iterations"],
+                                "iterations": res.solver["iterations"], "final_q": Q[-1].tolist(),
                                 **path_metrics(kin, Q, espin.entry2phantom), "Q": Q}
             except EspinError as e:
                 row["espin"] = {"ok": False, "time_s": time.perf_counter() - t0,
@@ -499,7 +499,8 @@ def run(quick: bool = False) -> dict:
                           "motion_checks": r.motion_checks, "goal_samples": r.goal_samples}
             if r.found:
                 row["rrt"].update(min_clearance_mm=r.min_clearance_mm, tip_error_mm=r.tip_error_mm,
-                                  knots=len(r.Q), **path_metrics(kin, r.Q, rrt.entry2phantom), Q=r.Q)
+                                  knots=len(r.Q), final_q=r.Q[-1].tolist(),
+                                  **path_metrics(kin, r.Q, rrt.entry2phantom), Q=r.Q)
             rows.append(row)
     out = {"loadavg_1min_before": round(load_before, 2), **summarise(rows, prep, rrt_settings, settings)}
     try:
