@@ -31,7 +31,7 @@ import os
 import re
 import time
 import traceback
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +113,8 @@ class PhantomJob:
     """The questions asked."""
     skip_targets: tuple = ()
     """Targets already finished with this key (resume): not planned again."""
+    display_path: str = ""
+    """The mesh path as the user gave it (recorded in plans and manifests; '' = mesh_path)."""
 
 
 @dataclass
@@ -235,7 +237,7 @@ def _sweep(robot, phantom, planner, result, settings: BatchSettings):
     return sw, None
 
 
-def _plan_dict(robot, phantom, planner, target, result, sweep) -> dict:
+def _plan_dict(robot, phantom, planner, target, result, sweep, display_path: str = "") -> dict:
     """The espin.plan/1 document of one item (as planner.commands.plan_cmd assembles it, plus the
     sweep segment when there is one)."""
     from planner.actuation import default_tick_maps
@@ -257,7 +259,7 @@ def _plan_dict(robot, phantom, planner, target, result, sweep) -> dict:
     plan = Plan(
         robot=robot_block(robot), target=target.to_dict(), segments=segments, certificate=certificate,
         metrics={**result.metrics, "by_segment": by_metrics}, solver={**result.solver, "by_segment": by_solver},
-        phantom={"path": str(phantom.path), "sha256": phantom.sha256, "units": phantom.units,
+        phantom={"path": display_path or str(phantom.path), "sha256": phantom.sha256, "units": phantom.units,
                  "entry2phantom": planner.entry2phantom.ravel().tolist()},
         calibration={"section1": a.to_dict(), "section2": b.to_dict()},
     )
@@ -384,7 +386,7 @@ def plan_phantom(job: PhantomJob) -> dict:
                 row.update(coverage=sm.get("coverage"), uniformity_cv=sm.get("uniformity_cv"),
                            overspray=sm.get("overspray"), tracking_rms_mm=sm.get("tracking_rms_mm"),
                            sweep_min_clearance_mm=sm.get("min_clearance_mm"), sweep_reason="")
-        out["plans"][row["target"]] = _plan_dict(robot, phantom, planner, t, result, sweep)
+        out["plans"][row["target"]] = _plan_dict(robot, phantom, planner, t, result, sweep, job.display_path)
     out["rows"] = [r for r, _t in rows]
     return out
 
@@ -463,7 +465,7 @@ def _write_outcome(out_dir: Path, job: PhantomJob, outcome: dict) -> list[dict]:
                               _jsonable({"format": ITEM_FORMAT, "key": item_key(job.key, row["target"]),
                                          "phantom_key": job.key, "point_mm": point, "row": row}))
         rows.append(row)
-    manifest = {"format": MANIFEST_FORMAT, "key": job.key, "name": name, "mesh_path": job.mesh_path,
+    manifest = {"format": MANIFEST_FORMAT, "key": job.key, "name": name, "mesh_path": job.display_path or job.mesh_path,
                 "targets": outcome.get("targets", []), "outline": outcome.get("outline"),
                 "entry": outcome.get("entry"), "warnings": outcome.get("warnings", []),
                 "prepare_time_s": outcome.get("prepare_time_s"), "error": outcome["error"],
@@ -650,7 +652,8 @@ def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings =
     items_resumed = 0
     for m in meshes:
         key = input_key(m, robot.sha256, settings)
-        job = PhantomJob(str(m.resolve()), m.name, key, str(Path(robot_toml).resolve()) if robot_toml else None, settings)
+        job = PhantomJob(str(m.resolve()), m.name, key, str(Path(robot_toml).resolve()) if robot_toml else None, settings,
+                         display_path=str(m))
         by_name[m.name] = job
         if resume:
             rows, done = finished_rows(out_dir, m.name, key)
@@ -660,7 +663,7 @@ def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings =
                 continue
             if done:
                 items_resumed += len(done)
-                job = PhantomJob(job.mesh_path, job.name, job.key, job.robot_toml, settings, tuple(sorted(done)))
+                job = replace(job, skip_targets=tuple(sorted(done)))
         jobs.append(job)
     # Largest mesh first (longest-processing-time first): the last phantom to start is a short one,
     # so workers finish together. Rows are sorted by name afterwards anyway.

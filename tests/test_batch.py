@@ -127,6 +127,11 @@ def test_plans_are_certified_plan_files_of_the_right_mesh(cohort):
         assert (sweep is not None) == (r["sweep_reason"] == "")
         if sweep is not None:  # depth and roll are held at the insertion's end through the sweep
             assert set(sweep.knots["depth_mm"].tolist()) == {ins.knots["depth_mm"][-1]}
+    # An independent re-certification of a batch plan (insertion + sweep) by 'espin check'.
+    from planner.cli import main
+
+    with_sweep = next(r for r in reach if r["sweep_reason"] == "")
+    assert main(["check", str(cohort["out"] / with_sweep["plan_file"])]) == 0
 
 
 def test_slicer_like_export_entry_and_main_bronchi(cohort):
