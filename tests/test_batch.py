@@ -195,7 +195,7 @@ def test_resume_key_follows_inputs(cohort, robot):
 
 def test_dask_local_cluster_gives_the_same_summary(cohort, tmp_path):
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
         res = run_batch(cohort["small"], tmp_path / "dask", SETTINGS, scheduler=cluster.scheduler_address,
                         progress=False, report=False)
     assert res.executor.startswith("dask:")
