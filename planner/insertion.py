@@ -256,6 +256,20 @@ class InsertionProblem:
         )
         self._final_problem = _FinalPoseProblem(robot, clearance_fn, self.body_fn, self.tip_fn, s_body, r_body, settings)
 
+    def _admissible(self, th: np.ndarray, depth: np.ndarray, clearance: np.ndarray, tip: np.ndarray,
+                    target: InsertionTarget, margin: float) -> bool:
+        """Whether bends (2, K) at ``depth`` (K,) satisfy every constraint of the problem."""
+        st = self.settings
+        lim = np.asarray(self.robot.bend_limits_rad)[:, None]
+        rate = math.radians(st.max_bend_change_deg_per_mm) * np.diff(depth)
+        return bool(
+            np.all(np.abs(th) <= lim + 1e-9)
+            and np.all(np.abs(np.diff(th, axis=1)) <= rate + 1e-7)
+            and np.all(np.abs(th[:, 0]) <= 1e-7)
+            and np.all(clearance >= margin - 1e-6)
+            and np.linalg.norm(tip - target.point_mm) <= st.tip_tolerance_mm + 1e-6
+        )
+
     def _inside_mask(self, depth_mm: np.ndarray) -> np.ndarray:
         """(1, N*K) 1.0 where a body sample lies ahead of the entry plane at that knot's depth.
 
@@ -288,16 +302,19 @@ class InsertionProblem:
         stats = self._fn.stats()
         status = stats.get("return_status", "unknown")
         elapsed = time.perf_counter() - t0
-        if not stats.get("success", False) and status not in ("Solved_To_Acceptable_Level",):
-            raise InfeasibleError(
-                f"solver failed ({status}) for target {target.name}; try a smaller --margin-mm or another target",
-                reason="solver_failed", status=status,
-            )
         roll = float(out[0])
         th = np.asarray(out[1]).reshape(2, K)
         clearance = np.asarray(out[2]).ravel()[inside.ravel() > 0]
         q_end = np.array([depth[-1], roll, th[0, -1], th[1, -1]])
         tip, _ = self.tip_fn(q_end, scene.entry2phantom)
+        converged = stats.get("success", False) or status == "Solved_To_Acceptable_Level"
+        if not converged and not self._admissible(th, depth, clearance, np.asarray(tip).ravel(), target, margin):
+            raise InfeasibleError(
+                f"solver failed ({status}) for target {target.name}; try a smaller --margin-mm or another target",
+                reason="solver_failed", status=status,
+            )
+        # An iterate that stopped short of optimal but satisfies every constraint is a usable plan:
+        # the FCL certificate, not optimality, is the verdict (the status says it was not optimal).
         return InsertionSolution(
             depth_mm=depth,
             roll_rad=roll,
