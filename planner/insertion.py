@@ -381,8 +381,14 @@ class _FinalPoseProblem:
         roll_guess = math.atan2(-local[0], local[1])  # roll that puts +y (section 1 "up") towards it
         best = None
         iters = 0
-        for droll in (0.0, math.pi / 2, -math.pi / 2, math.pi):
-            q0 = [d_init, roll_guess + droll, 0.05, 0.05]
+        # Starts: four rolls with nearly straight bends, then the same rolls with both sections
+        # bent hard (a pose at the bend limits is a different basin: found by RRT-Connect on a
+        # phantom where the gentle starts all ended against the wall), and deeper.
+        big = 0.8 * float(np.min(limits))
+        starts = [(0.0, 0.05, 0.0), (math.pi / 2, 0.05, 0.0), (-math.pi / 2, 0.05, 0.0), (math.pi, 0.05, 0.0),
+                  (0.0, big, 10.0), (math.pi / 2, big, 10.0), (-math.pi / 2, big, 10.0), (math.pi, big, 10.0)]
+        for droll, bend, deeper in starts:
+            q0 = [min(d_init + deeper, dmax), roll_guess + droll, bend, bend]
             out = self._fn(scene.entry2phantom, target.point_mm, target.direction, margin, d0, dmax,
                            limits, 1.0 if walls else 0.0, q0)
             iters += int(self._fn.stats().get("iter_count", 0))
