@@ -284,6 +284,17 @@ def plan_phantom(job: PhantomJob) -> dict:
     # Each worker is one process on one core: keep BLAS/OpenMP from spawning threads of their own.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+    out = {"name": job.name, "key": job.key, "rows": [], "plans": {}, "outline": None, "warnings": [],
+           "error": None, "prepare_time_s": None, "worker_pid": os.getpid(), "targets": [],
+           "started_unix": time.time(), "cpu_s": time.process_time()}
+    try:
+        return _plan_phantom(job, out)
+    finally:  # how long the worker was busy with this phantom, and on how much CPU (benchmarks)
+        out["busy_s"] = time.time() - out["started_unix"]
+        out["cpu_s"] = time.process_time() - out["cpu_s"]
+
+
+def _plan_phantom(job: PhantomJob, out: dict) -> dict:
     from planner.errors import InfeasibleError
     from planner.insertion_plan import InsertionPlanner, routes_for
     from planner.phantom import load_phantom
@@ -291,8 +302,6 @@ def plan_phantom(job: PhantomJob) -> dict:
     from planner.targets import resolve_target
 
     st = job.settings
-    out = {"name": job.name, "key": job.key, "rows": [], "plans": {}, "outline": None, "warnings": [],
-           "error": None, "prepare_time_s": None, "worker_pid": os.getpid(), "targets": []}
 
     def fail_all(reason: str, message: str):
         row = _empty_row(job.name, "")
@@ -386,7 +395,10 @@ def plan_phantom(job: PhantomJob) -> dict:
                 row.update(coverage=sm.get("coverage"), uniformity_cv=sm.get("uniformity_cv"),
                            overspray=sm.get("overspray"), tracking_rms_mm=sm.get("tracking_rms_mm"),
                            sweep_min_clearance_mm=sm.get("min_clearance_mm"), sweep_reason="")
-        out["plans"][row["target"]] = _plan_dict(robot, phantom, planner, t, result, sweep, job.display_path)
+        try:
+            out["plans"][row["target"]] = _plan_dict(robot, phantom, planner, t, result, sweep, job.display_path)
+        except Exception as e:  # a plan that does not fit the schema is a bug to report, not a result
+            row.update(reachable=False, reason="error", message=f"plan file not written: {type(e).__name__}: {e}"[:300])
     out["rows"] = [r for r, _t in rows]
     return out
 
@@ -468,7 +480,8 @@ def _write_outcome(out_dir: Path, job: PhantomJob, outcome: dict) -> list[dict]:
     manifest = {"format": MANIFEST_FORMAT, "key": job.key, "name": name, "mesh_path": job.display_path or job.mesh_path,
                 "targets": outcome.get("targets", []), "outline": outcome.get("outline"),
                 "entry": outcome.get("entry"), "warnings": outcome.get("warnings", []),
-                "prepare_time_s": outcome.get("prepare_time_s"), "error": outcome["error"],
+                "prepare_time_s": outcome.get("prepare_time_s"), "busy_s": outcome.get("busy_s"),
+                "cpu_s": outcome.get("cpu_s"), "worker_pid": outcome.get("worker_pid"), "error": outcome["error"],
                 "error_row": rows[0] if outcome["error"] else None}
     atomic_write_json(_manifest_path(out_dir, name), _jsonable(manifest))
     return rows
