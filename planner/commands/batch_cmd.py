@@ -6,7 +6,8 @@ from pathlib import Path
 
 from planner.commands.common import add_command, add_robot_option, print_json
 
-DEFAULT_OUT = Path("results/batch")
+DEFAULT_OUT = Path("results/tmp/batch")
+"""Not results/batch: that is the committed reference batch, which a bare run must not overwrite."""
 
 
 def register(sub) -> None:
