@@ -117,7 +117,6 @@ def run_phantom(args) -> int:
         metrics["sweep"] = sweep.metrics
         solver["sweep"] = dict(sweep.result.solver)
         certificate = combine_certificates(certificate, sweep.certificate)
-        target = target  # the plan's target block gains the patch below
     plan = Plan(
         robot=robot_block(robot),
         target={**target.to_dict(), **({"patch": patch_dict(patch)} if sweep is not None else {})},
