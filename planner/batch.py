@@ -207,63 +207,29 @@ def _tree_outline(tree, step_mm: float = 2.0) -> dict:
     return {"branches": out, "entry_origin_mm": np.round(np.asarray(tree.entry_origin_mm, float), 3).tolist()}
 
 
-def _final_q(segment) -> np.ndarray:
-    k = segment.knots
-    return np.array([k["depth_mm"][-1], k["roll_rad"][-1], k["theta1_rad"][-1], k["theta2_rad"][-1]], float)
-
-
 def _sweep(robot, phantom, planner, result, settings: BatchSettings):
-    """The sweep over the wall patch the final needle faces. Returns (PhantomSweep, None) or
-    (None, (reason, message))."""
+    """The sweep over the wall patch the final needle faces (planner.phantom_plan). Returns
+    ((PhantomSweep, WallPatch), None) or (None, (reason, message))."""
     from planner.errors import CertificationError, InfeasibleError
-    from planner.sweep import SweepSettings, WallPatch, base2phantom, plan_sweep_in_phantom
+    from planner.phantom_plan import auto_patch, sweep_after
+    from planner.sweep import SweepSettings
 
-    q = _final_q(result.segment)
-    B = base2phantom(planner.entry2phantom, q[0], q[1])
-    p, d = planner.kin.tip(q[2], q[3])
-    tip = B[:3, :3] @ np.asarray(p, float).ravel() + B[:3, 3]
-    aim = B[:3, :3] @ np.asarray(d, float).ravel()
-    # The patch is where the jet lands from the final pose: the wall straight ahead of the needle.
-    loc, _ray, tri = phantom.wall.ray.intersects_location(tip[None], aim[None], multiple_hits=False)
-    if len(loc) == 0:
-        return None, ("jet_misses", "the needle faces no wall from the final pose (it looks out of the phantom)")
-    patch = WallPatch(tuple(loc[0]), tuple(-phantom.wall.face_normals[tri[0]]), settings.patch_a_mm, settings.patch_b_mm)
     try:
-        sw = plan_sweep_in_phantom(robot, phantom, planner.entry2phantom, q, patch,
-                                   SweepSettings(mode=settings.sweep_mode, speed_mm_s=settings.sweep_speed_mm_s),
-                                   margin_mm=settings.margin_mm, collision_model=planner.collision)
+        patch = auto_patch(phantom, planner, result.segment, settings.patch_a_mm, settings.patch_b_mm)
+        sw = sweep_after(robot, phantom, planner, result, patch,
+                         SweepSettings(mode=settings.sweep_mode, speed_mm_s=settings.sweep_speed_mm_s))
     except (InfeasibleError, CertificationError) as e:
         return None, (e.reason, str(e))
-    return sw, None
+    return (sw, patch), None
 
 
 def _plan_dict(robot, phantom, planner, target, result, sweep, display_path: str = "") -> dict:
-    """The espin.plan/1 document of one item (as planner.commands.plan_cmd assembles it, plus the
-    sweep segment when there is one)."""
-    from planner.actuation import default_tick_maps
-    from planner.plan import Plan, Segment, robot_block, validate_plan_dict
+    """The espin.plan/1 document of one item, assembled exactly as ``espin plan`` does it."""
+    from planner.phantom_plan import assemble_plan
+    from planner.plan import validate_plan_dict
 
-    segments = [result.segment]
-    certificate = dict(result.certificate)
-    by_metrics = {"insertion": result.metrics}
-    by_solver = {"insertion": result.solver}
-    if sweep is not None:
-        segments.append(Segment("sweep", sweep.segment_knots()))
-        by_metrics["sweep"] = sweep.metrics
-        by_solver["sweep"] = sweep.result.solver
-        c = sweep.certificate
-        certificate = {**certificate, "ok": bool(certificate["ok"] and c["ok"]),
-                       "min_clearance_mm": min(certificate["min_clearance_mm"], c["min_clearance_mm"]),
-                       "samples": int(certificate["samples"]) + int(c["samples"])}
-    a, b = default_tick_maps(robot)
-    plan = Plan(
-        robot=robot_block(robot), target=target.to_dict(), segments=segments, certificate=certificate,
-        metrics={**result.metrics, "by_segment": by_metrics}, solver={**result.solver, "by_segment": by_solver},
-        phantom={"path": display_path or str(phantom.path), "sha256": phantom.sha256, "units": phantom.units,
-                 "entry2phantom": planner.entry2phantom.ravel().tolist()},
-        calibration={"section1": a.to_dict(), "section2": b.to_dict()},
-    )
-    d = plan.to_dict()
+    sw, patch = sweep if sweep is not None else (None, None)
+    d = assemble_plan(robot, phantom, planner, target, result, sw, patch, display_path).to_dict()
     validate_plan_dict(d)
     return d
 
@@ -391,7 +357,7 @@ def _plan_phantom(job: PhantomJob, out: dict) -> dict:
             if sweep is None:
                 row["sweep_reason"], row["message"] = why
             else:
-                sm = sweep.metrics
+                sm = sweep[0].metrics
                 row.update(coverage=sm.get("coverage"), uniformity_cv=sm.get("uniformity_cv"),
                            overspray=sm.get("overspray"), tracking_rms_mm=sm.get("tracking_rms_mm"),
                            sweep_min_clearance_mm=sm.get("min_clearance_mm"), sweep_reason="")

@@ -8,13 +8,10 @@ import time
 from pathlib import Path
 
 from planner.commands.common import add_command, add_robot_option, print_json, robot_from_args
+from planner.phantom_plan import DEFAULT_PATCH_MM
 
 DEFAULT_OUT = Path("results/plan")
 DEFAULT_TARGET = "RMB"
-DEFAULT_PATCH_MM = (1.0, 0.75)
-"""Semi-axes of the wall patch the jet sweeps after the insertion: small, because the airway wall
-curves away from its tangent plane within a few millimetres (2 x 1.5 mm already failed on most
-shipped phantoms in the batch; the jet spot, ~1 mm wide at these flight lengths, covers the rest)."""
 
 
 def register(sub) -> None:
@@ -87,7 +84,8 @@ def run_phantom(args) -> int:
     from planner.atomic import atomic_write_json
     from planner.insertion_plan import InsertionPlanner
     from planner.phantom import DEFAULT_PHANTOM, load_phantom
-    from planner.plan import Plan, robot_block, save_plan
+    from planner.phantom_plan import assemble_plan
+    from planner.plan import save_plan
     from planner.targets import resolve_target
 
     t_start = time.perf_counter()
@@ -105,31 +103,12 @@ def run_phantom(args) -> int:
     planner = InsertionPlanner(phantom, robot, settings, routes=[(target.route_points_mm, target.route_radius_mm)])
     _progress(args, f"planning the insertion to {target.name} ...")
     result = planner.plan(target)
-    segments = [result.segment]
-    metrics = {"insertion": result.metrics}
-    solver = {"insertion": result.solver}
-    certificate = dict(result.certificate)
-    sweep = None
+    sweep = patch = None
     if not args.no_sweep:
         _progress(args, "planning the sweep over the wall patch ...")
         sweep, patch = plan_phantom_sweep(args, robot, phantom, planner, result, target)
-        segments.append(sweep_segment(sweep))
-        metrics["sweep"] = sweep.metrics
-        solver["sweep"] = dict(sweep.result.solver)
-        certificate = combine_certificates(certificate, sweep.certificate)
-    plan = Plan(
-        robot=robot_block(robot),
-        target={**target.to_dict(), **({"patch": patch_dict(patch)} if sweep is not None else {})},
-        segments=segments,
-        certificate=certificate,
-        metrics={**result.metrics, **({f"sweep_{k}": v for k, v in sweep.metrics.items()} if sweep else {}),
-                 **(sweep_contract_metrics(sweep) if sweep else {}), "by_segment": metrics,
-                 "min_clearance_mm": certificate["min_clearance_mm"]},
-        solver={**result.solver, "by_segment": solver},
-        phantom={"path": str(phantom.path), "sha256": phantom.sha256, "units": phantom.units,
-                 "entry2phantom": planner.entry2phantom.ravel().tolist()},
-        calibration=_calibration(robot),
-    )
+    plan = assemble_plan(robot, phantom, planner, target, result, sweep, patch)
+    certificate = plan.certificate
     out = Path(args.out) if args.out else DEFAULT_OUT
     plan_path = save_plan(plan, out / "plan.json")
     figures = {}
@@ -169,13 +148,6 @@ def run_phantom(args) -> int:
     return 0
 
 
-def _calibration(robot) -> dict:
-    from planner.actuation import default_tick_maps
-
-    a, b = default_tick_maps(robot)
-    return {"section1": a.to_dict(), "section2": b.to_dict()}
-
-
 def aim_at_patch(phantom, target, name: str):
     """The target with its final needle direction pointed at the sidecar wall patch ``name``."""
     import numpy as np
@@ -192,74 +164,23 @@ def aim_at_patch(phantom, target, name: str):
     return replace(target, direction=d / np.linalg.norm(d), patch=phantom.targets[name])
 
 
-def auto_patch(phantom, tip_mm, tip_dir, a_mm: float, b_mm: float):
-    """The wall patch where the needle points: the first wall hit of the jet's ray, its normal the
-    wall's, turned into the lumen."""
-    import numpy as np
-
-    from planner.errors import InfeasibleError
-    from planner.sweep import WallPatch
-
-    loc, _, tri = phantom.wall.ray.intersects_location([tip_mm], [tip_dir], multiple_hits=False)
-    if len(loc) == 0:
-        raise InfeasibleError("the needle points out of the airway at the end of the insertion: no wall ahead to "
-                              "spin onto; pick --patch NAME from the sidecar or another --target", reason="jet_misses")
-    n = -np.asarray(phantom.wall.face_normals[tri[0]], float)  # outward surface: inward is minus
-    return WallPatch(tuple(loc[0]), tuple(n / np.linalg.norm(n)), a_mm, b_mm)
-
-
 def plan_phantom_sweep(args, robot, phantom, planner, result, target):
     """Sweep the jet over a wall patch from the insertion's final pose (certified)."""
-    import numpy as np
 
     from planner.commands.sweep_opts import settings_from_args
     from planner.errors import EspinError
-    from planner.sweep import WallPatch, plan_sweep_in_phantom
+    from planner.phantom_plan import auto_patch, sweep_after
+    from planner.sweep import WallPatch
 
-    k = result.segment.knots
-    q_end = np.array([k["depth_mm"][-1], k["roll_rad"][-1], k["theta1_rad"][-1], k["theta2_rad"][-1]])
     a, b = args.ellipse if getattr(args, "ellipse", None) else DEFAULT_PATCH_MM
     if args.patch == "auto":
-        tip = k["tip_mm"][-1]
-        B = k["base2phantom"][-1]
-        d = B[:3, :3] @ planner.kin.tip(q_end[2], q_end[3])[1]
-        patch = auto_patch(phantom, tip, d, a, b)
+        patch = auto_patch(phantom, planner, result.segment, a, b)
     else:
         patch = WallPatch.from_target(phantom, args.patch, a, b)
-    settings = settings_from_args(args)
     try:
-        sweep = plan_sweep_in_phantom(robot, phantom, planner.entry2phantom, q_end, patch, settings,
-                                      margin_mm=planner.settings.margin_mm, collision_model=planner.collision)
+        sweep = sweep_after(robot, phantom, planner, result, patch, settings_from_args(args))
     except EspinError as e:
         e.args = (f"the insertion to {target.name} is certified, but the sweep failed: {e}; "
                   f"use --no-sweep to keep the insertion alone",)
         raise
     return sweep, patch
-
-
-def sweep_segment(sweep):
-    from planner.plan import Segment
-
-    return Segment("sweep", sweep.segment_knots())
-
-
-def patch_dict(patch) -> dict:
-    return {"centre_mm": list(patch.centre_mm), "normal": list(patch.normal), "a_mm": patch.a_mm, "b_mm": patch.b_mm}
-
-
-def sweep_contract_metrics(sweep) -> dict:
-    """The sweep metrics under their contract names (coverage, uniformity_cv, ...)."""
-    keys = ("tracking_rms_mm", "tracking_max_mm", "coverage", "uniformity_cv", "overspray", "duration_s",
-            "max_bend_rate_deg_s", "tick_footprint_mm")
-    out = {k: sweep.metrics.get(k) for k in keys if k in sweep.metrics}
-    if "duration_s" in out:
-        out["sweep_duration_s"] = out.pop("duration_s")
-    return out
-
-
-def combine_certificates(a: dict, b: dict) -> dict:
-    """One certificate for the whole plan: ok only if every segment's is."""
-    vals = [c["min_clearance_mm"] for c in (a, b) if c.get("min_clearance_mm") is not None]
-    return {**a, "ok": bool(a["ok"] and b["ok"]), "min_clearance_mm": min(vals) if vals else None,
-            "samples": int(a.get("samples", 0)) + int(b.get("samples", 0)),
-            "by_segment": {"insertion": a, "sweep": b}}
