@@ -10,14 +10,17 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import pkgutil
 import sys
 import time
 from pathlib import Path
 
+from benchmarks.output import ENV
 from planner.atomic import atomic_write_json
 
 OUT_DIR = Path("results/bench")
+QUICK_OUT_DIR = Path("results/tmp/bench")
 
 
 def discover() -> list[str]:
@@ -31,13 +34,16 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="smaller problem sizes (a minute or two in all)")
     ap.add_argument("--json", action="store_true", help="print all figures as one JSON object")
     ap.add_argument("--only", default="", help="comma-separated benchmark names (e.g. bench_stream)")
-    ap.add_argument("--out", default=str(OUT_DIR), help="folder for the figures (default results/bench)")
+    ap.add_argument("--out", default=None,
+                    help="folder for the figures (default results/bench; with --quick results/tmp/bench, so a quick "
+                         "run never overwrites the committed figures)")
     args = ap.parse_args(argv)
     names = discover()
     if args.only:
         wanted = {n if n.startswith("bench_") else "bench_" + n for n in args.only.split(",")}
         names = [n for n in names if n in wanted]
-    out = Path(args.out)
+    out = Path(args.out) if args.out else (QUICK_OUT_DIR if args.quick else OUT_DIR)
+    os.environ[ENV] = str(out)  # read by each bench module (benchmarks/output.py) when imported below
     figures = {}
     for name in names:
         t0 = time.perf_counter()

@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-OUT = Path("results/bench")
+from benchmarks.output import bench_out_dir
+
+OUT = bench_out_dir()  # the harness's --out (imported after it is set)
 GOALS = {"sdf_cold_s": 5.0, "sdf_cached_s": 0.2, "certify_150_s": 0.2}
 
 

@@ -48,6 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.output import bench_out_dir
 from planner.body import body_model_for
 from planner.certify import certify_motion, interpolate
 from planner.collision import Capsules, CollisionModel
@@ -55,7 +56,7 @@ from planner.errors import ConfigError, EspinError
 from planner.kinematics import Kinematics, entry_frame, kinematics_for
 from planner.tolerances import tol
 
-FIG_DIR = Path("results/bench")
+FIG_DIR = bench_out_dir()  # the harness's --out (imported after it is set)
 TARGET_NAMES = ("RMB", "LMB", "BI", "RUL", "RML", "RLL", "LUL", "LLL")
 """Main and lobar bronchi (and the bronchus intermedius), in this order."""
 QUICK_PHANTOMS = ("phantoms/default.stl",)

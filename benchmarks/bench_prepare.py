@@ -14,6 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.output import bench_out_dir
+
 
 def _timed(fn):
     t0 = time.perf_counter()
@@ -103,4 +105,4 @@ def _figure(fig: dict) -> None:
     buf = io.BytesIO()
     f.savefig(buf, format="png", dpi=110)
     plt.close(f)
-    atomic_write_bytes(Path("results/bench/prepare.png"), buf.getvalue())
+    atomic_write_bytes(bench_out_dir() / "prepare.png", buf.getvalue())

@@ -11,14 +11,14 @@ from __future__ import annotations
 
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
+from benchmarks.output import bench_out_dir
 from planner.robot import load_robot
 from planner.sweep import Ellipse, SweepProblem, SweepSettings, limit_violations
 
-FIG_DIR = Path("results/bench")
+FIG_DIR = bench_out_dir()  # the harness's --out (imported after it is set)
 
 
 def _timed(fn, repeats: int):
