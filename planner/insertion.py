@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from planner.actuation import bend_rate_limit_rad_s
 from planner.errors import ConfigError, InfeasibleError
 from planner.kinematics import base2entry, frame_at_arclength, kinematics_for
 from planner.robot import Robot
@@ -442,14 +441,7 @@ class _FinalPoseProblem:
                 reason="out_of_reach", distance_mm=err_wide,
             )
         # 2. Reachable without walls but not with them: the lumen is too tight somewhere.
-        narrow = _narrowest(scene, self.robot.radius_mm + margin)
-        if narrow is not None:
-            p, r = narrow
-            raise InfeasibleError(
-                f"the lumen is narrower than the robot at [{p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}] mm "
-                f"(radius {r:.2f} mm < robot radius {self.robot.radius_mm:.2f} mm + margin {margin:.2f} mm)",
-                reason="lumen_narrow", point_mm=p.tolist(), radius_mm=r,
-            )
+        check_route_width(scene, self.robot, margin)
         # The needle can turn at most acos(cos(l1) cos(l2)) away from the tube's axis (both
         # sections at their limits in perpendicular planes); a branch that turns more is entered
         # only with the body pressed against the carina.
@@ -490,28 +482,20 @@ def _baked(opti: ca.Opti, name: str, inputs: list, outputs: list, ipopt: dict, e
     return opti.to_function(name, inputs, outputs)
 
 
-def _narrowest(scene: Scene, need_radius_mm: float):
-    """First route point whose lumen radius is below ``need_radius_mm``, or None."""
-    bad = np.nonzero(scene.route_radius_mm < need_radius_mm)[0]
-    if len(bad) == 0:
-        return None
-    i = int(bad[0])
-    return scene.route_points_mm[i], float(scene.route_radius_mm[i])
+ENTRY_SKIP_MM = 5.0
+"""Route points this close to the entry lie on the cap's rim, not in the lumen: not checked for width."""
 
 
 def check_route_width(scene: Scene, robot: Robot, margin_mm: float) -> None:
-    """Refuse at once when the centreline to the target is narrower than the robot anywhere."""
-    narrow = _narrowest(scene, robot.radius_mm + margin_mm)
-    if narrow is not None:
-        p, r = narrow
+    """Refuse when the centreline to the target is narrower than the robot anywhere past the
+    entry cap's rim (InfeasibleError 'lumen_narrow' naming the first narrow point)."""
+    pts, rad = scene.route_points_mm, scene.route_radius_mm
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    bad = np.nonzero((s > ENTRY_SKIP_MM) & (rad < robot.radius_mm + margin_mm))[0]
+    if len(bad):
+        p, r = pts[bad[0]], float(rad[bad[0]])
         raise InfeasibleError(
             f"the lumen is narrower than the robot at [{p[0]:.1f}, {p[1]:.1f}, {p[2]:.1f}] mm "
             f"(radius {r:.2f} mm < robot radius {robot.radius_mm:.2f} mm + margin {margin_mm:.2f} mm)",
             reason="lumen_narrow", point_mm=p.tolist(), radius_mm=r,
         )
-
-
-def bend_time_s(theta1: np.ndarray, theta2: np.ndarray, robot: Robot, max_rate_rad_s: float) -> np.ndarray:
-    """Time (s) each bend change between consecutive knots needs at ``max_rate_rad_s``."""
-    rate = min(max_rate_rad_s, bend_rate_limit_rad_s(robot))
-    return np.maximum(np.abs(np.diff(theta1)), np.abs(np.diff(theta2))) / rate

@@ -16,12 +16,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 
+import casadi as ca
 import numpy as np
 
 from planner.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
-from planner.errors import CertificationError, InfeasibleError
+from planner.errors import CertificationError
 from planner.insertion import (
+    ENTRY_SKIP_MM,
     InsertionProblem,
     InsertionSettings,
     InsertionSolution,
@@ -34,8 +37,12 @@ from planner.plan import Segment
 from planner.robot import Robot
 from planner.targets import ResolvedTarget
 
-ENTRY_SKIP_MM = 5.0
-"""Route points this close to the entry are on the cap rim, not in the lumen: not checked for width."""
+
+@lru_cache(maxsize=1)
+def _base2entry_fn() -> ca.Function:
+    """CasADi (depth_mm, roll_rad) -> base2entry (4, 4), the same maths as planner.kinematics."""
+    d, r = ca.SX.sym("depth_mm"), ca.SX.sym("roll_rad")
+    return ca.Function("base2entry", [d, r], [base2entry(d, r)])
 
 
 @dataclass
@@ -103,13 +110,8 @@ class InsertionPlanner:
         robot = self.robot
         tick_maps = tick_maps or default_tick_maps(robot)
         t0 = time.perf_counter()
-        # Judge the lumen width on the route itself, past the entry cap's rim.
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(target.route_points_mm, axis=0), axis=1))])
-        keep = s > ENTRY_SKIP_MM
         scene = self.scene(target)
-        check_route_width(
-            Scene(scene.entry2phantom, scene.clearance_fn, target.route_points_mm[keep], target.route_radius_mm[keep]),
-            robot, st.margin_mm)
+        check_route_width(scene, robot, st.margin_mm)
         goal = InsertionTarget(target.name, target.point_mm, target.direction)
         margin = st.margin_mm
         attempts = []
@@ -162,8 +164,12 @@ class InsertionPlanner:
         rate = bend_rate_limit_rad_s(robot)
         dt = np.maximum(np.diff(d) / st.insertion_speed_mm_s, np.maximum(np.abs(np.diff(t1)), np.abs(np.diff(t2))) / rate)
         t = np.concatenate([[0.0], np.cumsum(dt)])
-        B = np.stack([self.entry2phantom @ np.asarray(base2entry(float(dk), float(rk))) for dk, rk in zip(d, roll)])
-        tips = np.stack([(Bk @ np.append(self.kin.tip(a, b)[0], 1.0))[:3] for Bk, a, b in zip(B, t1, t2)])
+        M = len(d)
+        # All knots in one mapped call each (a Python loop of CasADi calls cost ~0.25 s a plan).
+        B2E = np.asarray(_base2entry_fn().map(M)(d[None], roll[None])).reshape(4, M, 4).transpose(1, 0, 2)
+        B = self.entry2phantom @ B2E
+        tip_fn = self.problem.tip_fn.map(M)
+        tips = np.asarray(tip_fn(np.vstack([d, roll, t1, t2]), np.tile(self.entry2phantom, (1, M)))[0]).T
         return Segment("insertion", {
             "t_s": t, "depth_mm": d, "roll_rad": roll, "theta1_rad": t1, "theta2_rad": t2,
             "ticks1": tick_maps[0].to_ticks(t1), "ticks2": tick_maps[1].to_ticks(t2),
@@ -175,7 +181,3 @@ def routes_for(phantom, targets: list[ResolvedTarget]) -> list[tuple[np.ndarray,
     """The routes the smooth SDF must cover for ``targets``."""
     return [(t.route_points_mm, t.route_radius_mm) for t in targets]
 
-
-def unreachable_row(target_name: str, err: InfeasibleError) -> dict:
-    """A result row for a target that could not be planned (batch, tables)."""
-    return {"target": target_name, "reachable": False, "reason": err.reason, "message": str(err)}

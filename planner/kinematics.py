@@ -27,10 +27,8 @@ def sinc(x):
 
 
 def translation_z(d):
-    """(4, 4) homogeneous translation by ``d`` mm along z."""
-    T = ca.SX.eye(4) if isinstance(d, (int, float, ca.SX)) else ca.MX.eye(4)
-    T[2, 3] = d
-    return T
+    """(4, 4) homogeneous translation by ``d`` mm along z (a number or a CasADi symbol)."""
+    return ca.vertcat(ca.horzcat(1, 0, 0, 0), ca.horzcat(0, 1, 0, 0), ca.horzcat(0, 0, 1, d), ca.horzcat(0, 0, 0, 1))
 
 
 def rot_x(a):
@@ -86,8 +84,7 @@ def frame_at_arclength(robot: Robot, s_mm: float, theta1, theta2):
             continue
         a = min(remaining, length)
         if kind == "straight":
-            step = ca.SX.eye(4) if isinstance(theta1, ca.SX) else ca.MX.eye(4)
-            step[2, 3] = a
+            step = translation_z(a)
         else:
             plane, theta = arc
             step = arc_transform(plane, theta * (a / length), a)
@@ -138,11 +135,6 @@ class Kinematics:
         self.body_jac_fn = ca.Function("body_jac", [th], [ca.jacobian(ca.vec(body), th)], ["theta"], ["J_body"])
         frames = [frame_at_arclength(robot, s, t1, t2) for s in robot.segment_arclengths_mm()]
         self.frames_fn = ca.Function("frames", [th], frames)
-        # Body radius of each sample's capsule towards the next sample: body OD until the end of
-        # section 2, then the needle.
-        self.body_radius_mm = np.where(
-            self.body_s_mm[:-1] < robot.body_length_mm - 1e-9, robot.radius_mm, robot.needle_diameter_mm / 2
-        )
 
     # ---- numeric wrappers ---------------------------------------------------------------
     def tip(self, theta1: float, theta2: float) -> tuple[np.ndarray, np.ndarray]:
@@ -164,10 +156,8 @@ class Kinematics:
 
     def centreline_length_mm(self, theta1: float, theta2: float, samples: int = 4001) -> float:
         """Length of the centreline, measured as the chord sum of a dense FK sampling (mm)."""
-        s = np.linspace(0.0, self.robot.total_length_mm, samples)
-        f = _dense_centreline_fn(self.robot, samples)
-        pts = np.asarray(f([theta1, theta2])).T
-        return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(s) else 0.0
+        pts = np.asarray(_dense_centreline_fn(self.robot, samples)([theta1, theta2])).T
+        return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
 
 
 @lru_cache(maxsize=8)
@@ -191,11 +181,7 @@ def base2entry(depth_mm, roll_rad, tilt_x_rad=0.0, tilt_y_rad=0.0):
     The tube pivots (small tilt) about the entry origin, is pushed ``depth_mm`` along its own z and
     rolled by ``roll_rad`` about it. Works for numbers and CasADi symbols.
     """
-    return rot_x(tilt_x_rad) @ rot_y(tilt_y_rad) @ _tz(depth_mm) @ rot_z(roll_rad)
-
-
-def _tz(d):
-    return ca.vertcat(ca.horzcat(1, 0, 0, 0), ca.horzcat(0, 1, 0, 0), ca.horzcat(0, 0, 1, d), ca.horzcat(0, 0, 0, 1))
+    return rot_x(tilt_x_rad) @ rot_y(tilt_y_rad) @ translation_z(depth_mm) @ rot_z(roll_rad)
 
 
 def entry_frame(origin_mm, axis) -> np.ndarray:
