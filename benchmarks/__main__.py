@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from benchmarks.output import ENV
-from planner.atomic import atomic_write_json
+from planner.core.atomic import atomic_write_json
 
 OUT_DIR = Path("results/bench")
 QUICK_OUT_DIR = Path("results/tmp/bench")

@@ -1,6 +1,6 @@
 """Batch throughput: local processes against serial, and the whole shipped set's wall time.
 
-Runs of the real ``planner.batch.run_batch`` (real meshes, FCL, CasADi/IPOPT, sweeps) over the
+Runs of the real ``planner.batch.run.run_batch`` (real meshes, FCL, CasADi/IPOPT, sweeps) over the
 shipped set (``phantoms/``, default targets — the reference batch of ``espin batch phantoms/``),
 each into a fresh output folder:
 
@@ -38,7 +38,7 @@ def _cpu_s() -> float:
 def _timed_batch(folder: Path, out: Path, settings, workers: int):
     """(BatchResult, wall s, CPU s) of one batch; worker processes are reaped when the pool shuts
     down, so their CPU time is counted."""
-    from planner.batch import run_batch
+    from planner.batch.run import run_batch
 
     c0, t0 = _cpu_s(), time.perf_counter()
     res = run_batch(folder, out, settings, workers=workers, progress=False, report=False)
@@ -46,7 +46,7 @@ def _timed_batch(folder: Path, out: Path, settings, workers: int):
 
 
 def run(quick: bool = False) -> dict:
-    from planner.batch import BatchSettings
+    from planner.batch.run import BatchSettings
 
     shipped = REPO / "phantoms"
     names = sorted(p.name for p in shipped.glob("*.stl"))

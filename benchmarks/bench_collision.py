@@ -2,9 +2,9 @@
 clearance throughput (FCL capsules vs trimesh.proximity on body points), certification of a
 150-knot insertion (branch and bound vs every capsule at every sample).
 
-Mesh: ``planner.phantom_gen.slicer_export_mesh`` (~75k faces, a 6-generation tree like a 3D Slicer
+Mesh: ``planner.world.generator.slicer_export_mesh`` (~75k faces, a 6-generation tree like a 3D Slicer
 export); ``--quick`` uses the shipped default phantom (~40k faces). The motion is a real insertion
-planned by ``planner.insertion_plan`` to the right main bronchus, resampled to 150 knots.
+planned by ``planner.planning.insertion`` to the right main bronchus, resampled to 150 knots.
 Figure: ``results/bench/collision_sdf_vs_fcl.png``.
 """
 
@@ -44,8 +44,8 @@ def _timed(fn, repeat: int = 1, key: str | None = None):
 
 def _plan_motion(ph, robot, target_name: str):
     """A certified insertion from the project's own planner; (Q (K, 4), route, radius)."""
-    from planner.insertion_plan import InsertionPlanner, routes_for
-    from planner.targets import resolve_target
+    from planner.planning.insertion import InsertionPlanner, routes_for
+    from planner.world.targets import resolve_target
 
     target = resolve_target(ph, target_name)
     planner = InsertionPlanner(ph, robot, routes=routes_for(ph, [target]))
@@ -62,13 +62,13 @@ def _resample(Q: np.ndarray, n: int) -> np.ndarray:
 
 
 def run(quick: bool = False) -> dict:
-    from planner.body import body_model_for
-    from planner.certify import certify_brute_force, certify_motion
-    from planner.collision import CollisionModel
-    from planner.kinematics import entry_frame, kinematics_for
-    from planner.phantom import load_phantom
-    from planner.robot import load_robot
-    from planner.sdf import build_sdf
+    from planner.model.body import body_model_for
+    from planner.model.kinematics import entry_frame, kinematics_for
+    from planner.model.robot import load_robot
+    from planner.world.certify import certify_brute_force, certify_motion
+    from planner.world.collision import CollisionModel
+    from planner.world.phantom import load_phantom
+    from planner.world.sdf import build_sdf
 
     old = os.environ.get("ESPIN_CACHE_DIR")
     with tempfile.TemporaryDirectory(prefix="espin-bench-collision-") as tmp:
@@ -78,7 +78,7 @@ def run(quick: bool = False) -> dict:
                 ph = load_phantom("phantoms/default.stl")
                 target_name = "RMB"
             else:
-                from planner.phantom_gen import slicer_export_mesh, write_phantom
+                from planner.world.generator import slicer_export_mesh, write_phantom
 
                 mesh, side = slicer_export_mesh(101)
                 path = Path(tmp) / "slicer_airway.stl"

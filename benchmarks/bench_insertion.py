@@ -20,7 +20,7 @@ robot can enter by diameter, ``AirwayTree.suggested_targets``):
   its favour and the path metrics show what it does with them.
   Validity: a state is valid when ``CollisionModel.clearance(body.capsules(q))`` is at least the
   margin (the same capsules and FCL queries as the certificate); a motion is valid when every
-  sample of ``planner.certify.interpolate`` (no body point moves more than 0.25 mm between samples)
+  sample of ``planner.world.certify.interpolate`` (no body point moves more than 0.25 mm between samples)
   is, decided with the certificate's own Lipschitz bounds (:class:`FCLChecker`). The simplified
   path is then certified with ``certify_motion``; a path that fails it counts as a failure.
   RRT's time includes goal sampling, the search, simplification and certification; its
@@ -49,12 +49,12 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.output import bench_out_dir
-from planner.body import body_model_for
-from planner.certify import certify_motion, interpolate
-from planner.collision import Capsules, CollisionModel
-from planner.errors import ConfigError, EspinError
-from planner.kinematics import Kinematics, entry_frame, kinematics_for
-from planner.tolerances import tol
+from planner.core.errors import ConfigError, EspinError
+from planner.core.tolerances import tol
+from planner.model.body import body_model_for
+from planner.model.kinematics import Kinematics, entry_frame, kinematics_for
+from planner.world.certify import certify_motion, interpolate
+from planner.world.collision import Capsules, CollisionModel
 
 FIG_DIR = bench_out_dir()  # the harness's --out (imported after it is set)
 TARGET_NAMES = ("RMB", "LMB", "BI", "RUL", "RML", "RLL", "LUL", "LLL")
@@ -439,7 +439,7 @@ def path_metrics(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, grid
 
 # ---- the benchmark -------------------------------------------------------------------------
 def _targets(phantom, robot, limit: int | None):
-    from planner.targets import resolve_target
+    from planner.world.targets import resolve_target
 
     enterable = {t["name"] for t in phantom.tree.suggested_targets(robot_diameter_mm=2 * robot.radius_mm, max_generation=3)}
     names = [n for n in TARGET_NAMES if n in enterable]
@@ -455,10 +455,10 @@ def _stats(x: list[float]) -> dict:
 def run(quick: bool = False) -> dict:
     from ompl import util as ou
 
-    from planner.insertion import InsertionSettings
-    from planner.insertion_plan import InsertionPlanner, routes_for
-    from planner.phantom import load_phantom
-    from planner.robot import load_robot
+    from planner.model.robot import load_robot
+    from planner.planning.insertion import InsertionPlanner, routes_for
+    from planner.problems.insertion import InsertionSettings
+    from planner.world.phantom import load_phantom
 
     load_before = os.getloadavg()[0]
     rrt_settings = RRTSettings()
@@ -575,7 +575,7 @@ def figure(rows: list[dict], out_path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from planner.atomic import atomic_write_bytes
+    from planner.core.atomic import atomic_write_bytes
 
     shown = [r for r in rows if r["espin"]["ok"] or r["rrt"]["ok"]]
     labels = [f"{r['phantom'].removesuffix('.stl').removeprefix('bronchus_')} {r['target']}" for r in shown]

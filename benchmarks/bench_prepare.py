@@ -24,9 +24,9 @@ def _timed(fn):
 
 
 def run(quick: bool = False) -> dict:
-    from planner.airway import airway_tree, voxelize_interior
-    from planner.phantom import load_phantom
-    from planner.phantom_gen import slicer_export_mesh, write_phantom
+    from planner.world.airway import airway_tree, voxelize_interior
+    from planner.world.generator import slicer_export_mesh, write_phantom
+    from planner.world.phantom import load_phantom
 
     old = os.environ.get("ESPIN_CACHE_DIR")
     with tempfile.TemporaryDirectory(prefix="espin-bench-prepare-") as tmp:
@@ -89,7 +89,7 @@ def _figure(fig: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from planner.atomic import atomic_write_bytes
+    from planner.core.atomic import atomic_write_bytes
 
     f, ax = plt.subplots(figsize=(6, 3.2))
     labels = ["load cold", "tree cold", "load cached", "tree cached"]

@@ -50,7 +50,7 @@ def _stop(proc) -> None:
 
 
 def _sweep_plan(robot, duration_s: float):
-    from planner.actuation import default_tick_maps
+    from planner.model.actuation import default_tick_maps
     from planner.plan import Plan, Segment, robot_block
 
     n = int(duration_s * 50) + 1
@@ -69,7 +69,7 @@ def stream_with_executor(protocol: int, rate_hz: float, duration_s: float, log_p
     from hw.bus import Bus
     from hw.executor import ExecutionAborted, Executor
     from hw.rig import load_rig
-    from planner.robot import load_robot
+    from planner.model.robot import load_robot
 
     robot = load_robot()
     # 50 ms read-back timeout as for --port sim: measure rate and jitter, not how long the OS may
@@ -269,7 +269,7 @@ def main(argv=None) -> int:
 
             from hw.executor import ExecutionAborted, execute
             from hw.rig import load_rig
-            from planner.robot import load_robot
+            from planner.model.robot import load_robot
 
             robot = load_robot()
             log2 = Path(tmp) / "fault.jsonl"

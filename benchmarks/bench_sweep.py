@@ -15,8 +15,8 @@ import time
 import numpy as np
 
 from benchmarks.output import bench_out_dir
-from planner.robot import load_robot
-from planner.sweep import Ellipse, SweepProblem, SweepSettings, limit_violations
+from planner.model.robot import load_robot
+from planner.problems.sweep import Ellipse, SweepProblem, SweepSettings, limit_violations
 
 FIG_DIR = bench_out_dir()  # the harness's --out (imported after it is set)
 
@@ -109,7 +109,7 @@ def run(quick: bool = False) -> dict:
     }
 
     try:
-        from planner import sweep_figures
+        from planner.figures import sweep as sweep_figures
 
         out["figures"] = {
             "fill_vs_baselines": str(sweep_figures.comparison_figure(

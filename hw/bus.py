@@ -21,7 +21,7 @@ from pathlib import Path
 
 from hw import dynamixel as dx
 from hw import mx28
-from planner.errors import HardwareError
+from planner.core.errors import HardwareError
 
 
 class PortError(HardwareError):

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from hw.rig import SECTIONS, Rig, ServoConfig
-from planner.errors import ConfigError
-from planner.robot import Robot
+from planner.core.errors import ConfigError
+from planner.model.robot import Robot
 
 
 @dataclass(frozen=True)

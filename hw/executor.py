@@ -50,10 +50,16 @@ from hw import dynamixel as dx
 from hw import mx28
 from hw.bus import Bus, BusChecksumError, BusTimeout, PortVanished
 from hw.rig import Rig
-from planner.actuation import TickMap, default_tick_maps
-from planner.errors import CertificationError, ConfigError, EspinError, HardwareError, PlanFileError
+from planner.core.errors import (
+    CertificationError,
+    ConfigError,
+    EspinError,
+    HardwareError,
+    PlanFileError,
+)
+from planner.model.actuation import TickMap, default_tick_maps
+from planner.model.robot import Robot
 from planner.plan import Plan
-from planner.robot import Robot
 
 SEGMENT_KINDS = ("insertion", "sweep")
 SPIN_S = 0.0003

@@ -5,7 +5,7 @@ ConfigError naming the key and the allowed range. Degrees in the file, radians i
 records the sha256 of the robot model it was calibrated for; the executor refuses to run when the
 robot (or the plan's robot) differs.
 
-Bend angle <-> ticks for section k is a :class:`planner.actuation.TickMap` with
+Bend angle <-> ticks for section k is a :class:`planner.model.actuation.TickMap` with
 ``ticks_per_rad = gain * (tendon_radius_mm / wheel_radius_mm) * 4096 / (2 pi)``.
 """
 
@@ -15,11 +15,11 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from planner.actuation import TickMap
-from planner.atomic import atomic_write_text
-from planner.errors import ConfigError
-from planner.robot import Robot
-from planner.toml_file import read_toml, tomllib
+from planner.core.atomic import atomic_write_text
+from planner.core.errors import ConfigError
+from planner.core.settings_file import read_toml, tomllib
+from planner.model.actuation import TickMap
+from planner.model.robot import Robot
 
 SECTIONS = ("section1", "section2")
 
@@ -67,7 +67,7 @@ class Rig:
     """The whole rig. Lengths mm, angles rad, times s."""
 
     robot_sha256: str
-    """sha256 of the Robot (planner.robot.Robot.sha256) this rig was calibrated for."""
+    """sha256 of the Robot (planner.model.robot.Robot.sha256) this rig was calibrated for."""
     servos: tuple[ServoConfig, ServoConfig]
     """Servo of section 1, servo of section 2 (in this order)."""
     port: str = "/dev/ttyACM0"

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from planner import __version__
-from planner.atomic import atomic_write_json, plain
-from planner.errors import PlanFileError
+from planner.core.atomic import atomic_write_json, plain
+from planner.core.errors import PlanFileError
 
 FORMAT = "espin.plan/1"
 SCALAR_COLUMNS = ("t_s", "depth_mm", "roll_rad", "theta1_rad", "theta2_rad")
@@ -167,5 +167,5 @@ def load_plan(path: str | Path) -> Plan:
 
 
 def robot_block(robot) -> dict:
-    """The ``robot`` block of a plan for a planner.robot.Robot."""
+    """The ``robot`` block of a plan for a planner.model.robot.Robot."""
     return {"sha256": robot.sha256, "parameters": robot.to_dict(), "source": robot.source}

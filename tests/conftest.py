@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.kinematics import kinematics_for
-from planner.robot import load_robot
+from planner.model.kinematics import kinematics_for
+from planner.model.robot import load_robot
 
 SEED = 20261213
 

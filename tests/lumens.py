@@ -2,7 +2,7 @@
 
 ``tube_mesh`` sweeps a circle (a regular polygon of ``sections`` sides) along a centreline with
 rotation-minimising frames and closes both ends with flat caps, like a segmentation export. The
-entry cap (at the first centreline point) is left out of the wall, as ``planner.phantom`` does.
+entry cap (at the first centreline point) is left out of the wall, as ``planner.world.phantom`` does.
 Distances to a polygonal tube differ from the round tube's by at most the facet sagitta
 ``radius * (1 - cos(pi / sections))``; tests use that as their tolerance.
 """
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from planner.kinematics import entry_frame
+from planner.model.kinematics import entry_frame
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from planner.insertion import Scene
+from planner.problems.insertion import Scene
 
 
 def tube_union_sdf(points_mm: np.ndarray, radii_mm) -> ca.Function:

@@ -8,16 +8,16 @@ import pytest
 import trimesh
 from conftest import rng
 
-from planner.airway import (
+from planner.core.errors import MeshError
+from planner.world.airway import (
     TreeSettings,
     airway_tree,
     build_tree,
     compare_with_ground_truth,
     voxelize_interior,
 )
-from planner.errors import MeshError
-from planner.phantom import DEFAULT_PHANTOM, load_phantom
-from planner.phantom_gen import generate_phantom, write_phantom
+from planner.world.generator import generate_phantom, write_phantom
+from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
 
 @pytest.fixture(autouse=True)
@@ -95,7 +95,7 @@ def test_ground_truth_on_deeper_and_more_varied_phantoms(name):
     # one generation deeper, and twice the anatomical spread: still every branch to generation 3,
     # on the centreline within 0.5 mm RMS; radii within 15 % (the 10 % goal is met on the default
     # and seed 2; short segmental stubs that are mostly bifurcation zone miss it, see docs)
-    from planner.phantom import PHANTOM_DIR
+    from planner.world.phantom import PHANTOM_DIR
 
     ph = load_phantom(PHANTOM_DIR / f"{name}.stl", use_cache=False)
     score = compare_with_ground_truth(airway_tree(ph, use_cache=False), ph.sidecar["ground_truth"])
@@ -171,7 +171,7 @@ def test_systematic_ids_without_ground_truth(tmp_path):
     assert tree.branch("B1").mean_radius_mm >= tree.branch("B2").mean_radius_mm
     assert tree.branch("B2.1").parent == "B2" and tree.branch("B2.1").generation == 2
     # and the same tree as the generator's, whatever the names: every found core is on a true branch
-    from planner.airway import _polyline_dist
+    from planner.world.airway import _polyline_dist
 
     gt = [np.asarray(g["points_mm"]) for g in side["ground_truth"]["branches"]]
     for b in tree.branches:

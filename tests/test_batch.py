@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from planner.batch import (
+from planner.batch.run import (
     ALL_COLUMNS,
     GOLDEN_FILE,
     SUMMARY_COLUMNS,
@@ -22,7 +22,7 @@ from planner.batch import (
     run_batch,
     summary_csv_text,
 )
-from planner.errors import ConfigError
+from planner.core.errors import ConfigError
 from planner.plan import load_plan
 
 REPO = Path(__file__).resolve().parent.parent
@@ -39,7 +39,7 @@ DETERMINISTIC = ("phantom", "target", "reachable", "reason", "min_clearance_mm",
 def _make_cohort(folder: Path) -> None:
     """g1.stl (+ sidecar): a generated one-generation phantom; broken.stl: an STL with no faces;
     notes.txt: not a mesh (ignored)."""
-    from planner.phantom_gen import generate_phantom, write_phantom
+    from planner.world.generator import generate_phantom, write_phantom
 
     folder.mkdir(parents=True, exist_ok=True)
     mesh, side = generate_phantom(1, 1)
@@ -59,7 +59,7 @@ def cohort(tmp_path_factory):
     for f in small.iterdir():
         shutil.copy(f, mixed / f.name)
     # A real-looking segmentation: closed, capped trachea, LPS scanner coordinates, ~75k faces, no sidecar.
-    from planner.phantom_gen import slicer_export_mesh
+    from planner.world.generator import slicer_export_mesh
 
     mesh, _side = slicer_export_mesh(101)
     mesh.export(mixed / "slicer_airway.stl")
@@ -109,7 +109,7 @@ def test_corrupt_mesh_is_a_row_with_its_reason(cohort):
 
 
 def test_plans_are_certified_plan_files_of_the_right_mesh(cohort):
-    from planner.atomic import sha256_file
+    from planner.core.atomic import sha256_file
 
     rows = read_summary(cohort["out"] / "summary.csv")
     reach = [r for r in rows if r["reachable"]]

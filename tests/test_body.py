@@ -1,4 +1,4 @@
-"""The robot body as capsules in the phantom frame (planner.body)."""
+"""The robot body as capsules in the phantom frame (planner.model.body)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from conftest import rng
 
-from planner.body import RIGID_TUBE, body_model_for
-from planner.errors import ConfigError
-from planner.kinematics import base2entry, entry_frame
+from planner.core.errors import ConfigError
+from planner.model.body import RIGID_TUBE, body_model_for
+from planner.model.kinematics import base2entry, entry_frame
 
 
 @pytest.fixture(scope="module")

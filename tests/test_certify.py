@@ -1,4 +1,4 @@
-"""Certification of motions (planner.certify): exact minimum over a fine interpolation."""
+"""Certification of motions (planner.world.certify): exact minimum over a fine interpolation."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import pytest
 from conftest import rng
 from lumens import bent_lumen, straight_lumen
 
-from planner.body import body_model_for
-from planner.certify import certify_brute_force, certify_motion, interpolate
-from planner.collision import CollisionModel
-from planner.errors import ConfigError
-from planner.tolerances import tol
+from planner.core.errors import ConfigError
+from planner.core.tolerances import tol
+from planner.model.body import body_model_for
+from planner.world.certify import certify_brute_force, certify_motion, interpolate
+from planner.world.collision import CollisionModel
 
 
 @pytest.fixture(scope="module")

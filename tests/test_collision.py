@@ -1,4 +1,4 @@
-"""FCL signed clearance of capsules to lumen walls (planner.collision), against closed forms."""
+"""FCL signed clearance of capsules to lumen walls (planner.world.collision), against closed forms."""
 
 from __future__ import annotations
 
@@ -9,9 +9,13 @@ import trimesh
 from conftest import rng
 from lumens import bent_lumen, straight_lumen
 
-from planner.body import RIGID_TUBE, Capsules, body_model_for
-from planner.collision import CollisionModel, closest_point_on_triangles, closest_segment_triangle
-from planner.errors import MeshError
+from planner.core.errors import MeshError
+from planner.model.body import RIGID_TUBE, Capsules, body_model_for
+from planner.world.collision import (
+    CollisionModel,
+    closest_point_on_triangles,
+    closest_segment_triangle,
+)
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,13 @@ import math
 import numpy as np
 import pytest
 
-from planner.deposition import DepositionModel, Grid, deposit_map, deposition_metrics, spot_kernel
+from planner.model.deposition import (
+    DepositionModel,
+    Grid,
+    deposit_map,
+    deposition_metrics,
+    spot_kernel,
+)
 from tests.conftest import rng
 
 

@@ -19,7 +19,7 @@ from hw.bus import (
     probe,
 )
 from hw.emulator import Emulator
-from planner.errors import HardwareError
+from planner.core.errors import HardwareError
 
 
 @pytest.fixture(params=[1, 2], ids=["P1", "P2"])

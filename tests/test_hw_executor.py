@@ -195,7 +195,7 @@ def test_slow_move_to_an_offset_start_pose(robot, tmp_path):
     plan = make_plan(robot, duration_s=0.3)
     for k in ("theta2_rad",):  # start section 2 bent: the servos begin at 2048 and must move there slowly
         plan.segments[0].knots[k] = plan.segments[0].knots[k] + np.radians(4.0)
-    from planner.actuation import default_tick_maps
+    from planner.model.actuation import default_tick_maps
     m = default_tick_maps(robot)
     plan.segments[0].knots["ticks2"] = m[1].to_ticks(plan.segments[0].knots["theta2_rad"])
     s = _clean_run(plan, _rig(), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")

@@ -20,8 +20,8 @@ from hw.executor import (
     resample,
 )
 from hw.rig import load_rig
-from planner.actuation import default_tick_maps
-from planner.errors import CertificationError, ConfigError, PlanFileError
+from planner.core.errors import CertificationError, ConfigError, PlanFileError
+from planner.model.actuation import default_tick_maps
 from planner.plan import Plan, Segment, robot_block
 
 

@@ -12,7 +12,7 @@ from conftest import rng
 from hw.calibrate import approach_signs, calibrated_rig, fit_section, read_pairs_csv
 from hw.executor import compensate_backlash
 from hw.rig import load_rig, rig_from_dict, rig_to_toml, save_rig
-from planner.errors import ConfigError
+from planner.core.errors import ConfigError
 
 
 def test_shipped_rig_is_for_the_shipped_robot(robot):

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scenes import bent_scene, straight_scene
 
-from planner.errors import InfeasibleError
-from planner.insertion import (
+from planner.core.errors import InfeasibleError
+from planner.problems.insertion import (
     InsertionProblem,
     InsertionSettings,
     InsertionTarget,

@@ -8,9 +8,14 @@ import numpy as np
 import pytest
 from skimage.measure import points_in_poly
 
-from planner.actuation import default_tick_maps
-from planner.errors import InfeasibleError
-from planner.jet import check_reachable, jet_for, small_angle_gains_mm_per_rad, tick_footprint_mm
+from planner.core.errors import InfeasibleError
+from planner.model.actuation import default_tick_maps
+from planner.model.jet import (
+    check_reachable,
+    jet_for,
+    small_angle_gains_mm_per_rad,
+    tick_footprint_mm,
+)
 from tests.conftest import rng
 
 

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from planner.cli import main
-from planner.errors import ConfigError
-from planner.joint_profile import (
+from planner.core.errors import ConfigError
+from planner.core.tolerances import tol
+from planner.model.joint_profile import (
     PAPER_N,
     JointProfile,
     arc_length_through_mm,
@@ -31,8 +32,7 @@ from planner.joint_profile import (
     section_centreline_change_mm,
     upper2base,
 )
-from planner.kinematics import arc_transform
-from planner.tolerances import tol
+from planner.model.kinematics import arc_transform
 from tests.conftest import rng
 
 EPS = 1e-12  # float64 identities on mm-sized numbers
@@ -138,7 +138,7 @@ def test_upper_origin_is_the_mirror_of_the_lower_and_centreline_is_constant():
 
 
 def test_chain_of_joints_is_the_kinematics_arc():
-    """n non-circular joints of bend theta/n compose to the section arc of planner.kinematics
+    """n non-circular joints of bend theta/n compose to the section arc of planner.model.kinematics
     (length 2 n L), mapped into its y-z plane (paper x = -y, paper y = z)."""
     phi, a = ca.SX.sym("phi"), ca.SX.sym("a")
     arc = ca.Function("arc", [phi, a], [arc_transform("yz", phi, a)])

@@ -13,9 +13,9 @@ from conftest import rng
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.kinematics import base2entry, entry_frame, kinematics_for
-from planner.robot import load_robot
-from planner.tolerances import tol
+from planner.core.tolerances import tol
+from planner.model.kinematics import base2entry, entry_frame, kinematics_for
+from planner.model.robot import load_robot
 
 
 def test_straight_robot_tip_on_z(robot, kin):

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from planner.errors import MeshError
-from planner.phantom import DEFAULT_PHANTOM, cache_dir, flat_caps, load_phantom
-from planner.phantom_gen import generate_phantom, write_phantom
+from planner.core.errors import MeshError
+from planner.world.generator import generate_phantom, write_phantom
+from planner.world.phantom import DEFAULT_PHANTOM, cache_dir, flat_caps, load_phantom
 
 
 @pytest.fixture(autouse=True)

@@ -7,9 +7,9 @@ import json
 import pytest
 
 from planner.cli import main
-from planner.commands.phantom_cmd import parse_seeds
-from planner.errors import ConfigError
-from planner.phantom import DEFAULT_PHANTOM
+from planner.cli.phantom import parse_seeds
+from planner.core.errors import ConfigError
+from planner.world.phantom import DEFAULT_PHANTOM
 
 
 @pytest.fixture(autouse=True)

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from planner.phantom_gen import GeneratorSettings, generate_phantom, write_phantom
+from planner.world.generator import GeneratorSettings, generate_phantom, write_phantom
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +45,7 @@ def test_same_seed_same_mesh_other_seed_other_mesh():
 @pytest.mark.parametrize("seed", range(20))
 def test_tree_within_morphometry(seed):
     # the tree alone (no meshing) for many seeds: cheap
-    from planner.phantom_gen import _draw_tree
+    from planner.world.generator import _draw_tree
 
     brs = {b.name: b for b in _draw_tree(seed, GeneratorSettings(generations=3))}
     t, rmb, lmb = brs["Trachea"], brs["RMB"], brs["LMB"]
@@ -116,8 +116,8 @@ def test_bad_seed_is_refused():
 
 
 def test_slicer_like_export_for_benchmarks_and_batch(tmp_path):
-    from planner.phantom import load_phantom
-    from planner.phantom_gen import slicer_export_mesh
+    from planner.world.generator import slicer_export_mesh
+    from planner.world.phantom import load_phantom
 
     mesh, side = slicer_export_mesh(101)
     assert mesh.is_watertight

@@ -73,9 +73,9 @@ def test_check_passes_an_honest_plan(straight_plan, capsys):
 def test_check_catches_a_corrupted_plan(straight_plan, tmp_path):
     """Regression guard: a plan edited after certification (a bend that drives the tip into the
     wall, with its ticks and tips made consistent) must fail the independent check."""
-    from planner.actuation import TickMap
-    from planner.kinematics import kinematics_for
-    from planner.robot import load_robot
+    from planner.model.actuation import TickMap
+    from planner.model.kinematics import kinematics_for
+    from planner.model.robot import load_robot
 
     _, plan_path = straight_plan
     d = json.loads(plan_path.read_text())

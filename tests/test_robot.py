@@ -12,14 +12,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from planner.actuation import (
+from planner.core.errors import ConfigError
+from planner.model.actuation import (
     TickMap,
     bend_rate_limit_rad_s,
     motor_angle_rad,
     tendon_displacement_mm,
 )
-from planner.errors import ConfigError
-from planner.robot import load_robot
+from planner.model.robot import load_robot
 
 DEFAULT_TOML = resources.files("planner").joinpath("data").joinpath("robot.toml").read_text()
 

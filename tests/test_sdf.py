@@ -1,4 +1,4 @@
-"""The smooth B-spline SDF (planner.sdf) against exact FCL distances; CasADi use; the cache."""
+"""The smooth B-spline SDF (planner.world.sdf) against exact FCL distances; CasADi use; the cache."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import pytest
 from conftest import rng
 from lumens import bent_lumen
 
-from planner.collision import CollisionModel
-from planner.errors import ConfigError
-from planner.sdf import SDFSettings, build_sdf, exact_signed_distance
-from planner.tolerances import tol
+from planner.core.errors import ConfigError
+from planner.core.tolerances import tol
+from planner.world.collision import CollisionModel
+from planner.world.sdf import SDFSettings, build_sdf, exact_signed_distance
 
 
 @pytest.fixture(scope="module")

@@ -14,13 +14,17 @@ from hypothesis import HealthCheck, given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
-from planner.actuation import bend_accel_limit_rad_s2, bend_rate_limit_rad_s, default_tick_maps
-from planner.commands.sweep_opts import add_sweep_arguments, run_bench
-from planner.errors import ConfigError, InfeasibleError
-from planner.jet import jet_for
+from planner.cli.sweep_options import add_sweep_arguments, run_bench
+from planner.core.errors import ConfigError, InfeasibleError
+from planner.model.actuation import (
+    bend_accel_limit_rad_s2,
+    bend_rate_limit_rad_s,
+    default_tick_maps,
+)
+from planner.model.jet import jet_for
+from planner.model.robot import load_robot, robot_from_dict
 from planner.plan import load_plan
-from planner.robot import load_robot, robot_from_dict
-from planner.sweep import Ellipse, SweepProblem, SweepSettings, limit_violations
+from planner.problems.sweep import Ellipse, SweepProblem, SweepSettings, limit_violations
 
 try:  # Python 3.11+
     import tomllib
@@ -301,9 +305,9 @@ def test_rig_calibration_is_used_for_rounding(tmp_path, robot):
 def phantom_scene(robot):
     """The default phantom, a pose inside the trachea, and the wall patch its straight jet hits
     (tangent plane fitted to the wall vertices within 3 mm)."""
-    from planner.kinematics import entry_frame
-    from planner.phantom import DEFAULT_PHANTOM, load_phantom
-    from planner.sweep import WallPatch, base2phantom
+    from planner.model.kinematics import entry_frame
+    from planner.problems.sweep import WallPatch, base2phantom
+    from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
     ph = load_phantom(DEFAULT_PHANTOM)
     E = entry_frame(ph.entry.origin_mm, ph.entry.axis)
@@ -319,7 +323,7 @@ def phantom_scene(robot):
 
 
 def test_phantom_sweep_is_ray_cast_and_certified(robot, phantom_scene):
-    from planner.sweep import plan_sweep_in_phantom
+    from planner.problems.sweep import plan_sweep_in_phantom
 
     ph, E, q0, patch = phantom_scene
     r = plan_sweep_in_phantom(robot, ph, E, q0, patch, SweepSettings(mode="trace", speed_mm_s=5.0))
@@ -339,8 +343,8 @@ def test_phantom_sweep_is_ray_cast_and_certified(robot, phantom_scene):
 
 
 def test_phantom_sweep_errors(robot, phantom_scene):
-    from planner.errors import CertificationError
-    from planner.sweep import WallPatch, plan_sweep_in_phantom
+    from planner.core.errors import CertificationError
+    from planner.problems.sweep import WallPatch, plan_sweep_in_phantom
 
     ph, E, q0, patch = phantom_scene
     turned = WallPatch(patch.centre_mm, tuple(-np.asarray(patch.normal)), 2.0, 1.5)

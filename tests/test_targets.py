@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from planner.errors import ConfigError, MeshError
-from planner.phantom import DEFAULT_PHANTOM, load_phantom
-from planner.targets import resolve_target
+from planner.core.errors import ConfigError, MeshError
+from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
+from planner.world.targets import resolve_target
 
 
 @pytest.fixture(scope="module")

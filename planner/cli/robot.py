@@ -1,0 +1,97 @@
+"""``espin robot info|fk|profile``: look at the robot model."""
+
+from __future__ import annotations
+
+import math
+
+from planner.cli.common import add_command, add_robot_option, print_json, robot_from_args
+from planner.model.actuation import TickMap, bend_rate_limit_rad_s
+from planner.model.kinematics import kinematics_for
+
+
+def register(sub) -> None:
+    p = sub.add_parser("robot", help="show the robot model: parameters, forward kinematics, joint profile",
+                       description="Inspect the robot model loaded from robot.toml.")
+    rsub = p.add_subparsers(dest="robot_command", metavar="ROBOT_COMMAND", required=True)
+
+    info = add_command(rsub, "info", "robot parameters, section layout and tick resolution", "espin robot info --json")
+    add_robot_option(info)
+    info.add_argument("--json", action="store_true", help="print one JSON object")
+    info.set_defaults(func=run_info)
+
+    fk = add_command(rsub, "fk", "needle tip pose for given section bends", "espin robot fk --theta1-deg 20 --theta2-deg -10")
+    add_robot_option(fk)
+    fk.add_argument("--theta1-deg", type=float, default=0.0, help="section-1 bend, deg (+ towards +y, 'up')")
+    fk.add_argument("--theta2-deg", type=float, default=0.0, help="section-2 bend, deg (+ towards +x, 'right')")
+    fk.add_argument("--json", action="store_true", help="print one JSON object")
+    fk.set_defaults(func=run_fk)
+
+    from planner.cli import profile
+
+    profile.register(rsub)
+
+
+def robot_info(robot) -> dict:
+    """The contract object of ``espin robot info --json``."""
+    tick = TickMap.for_robot(robot)
+    return {
+        "name": robot.name,
+        "source": robot.source,
+        "sha256": robot.sha256,
+        "segments": robot.segments,
+        "outer_diameter_mm": robot.outer_diameter_mm,
+        "lumen_diameter_mm": robot.lumen_diameter_mm,
+        "base_length_mm": robot.base_length_mm,
+        "connector_length_mm": robot.connector_length_mm,
+        "needle_length_mm": robot.needle_length_mm,
+        "body_length_mm": robot.body_length_mm,
+        "total_length_mm": robot.total_length_mm,
+        "joint_pitch_mm": robot.joint_pitch_mm,
+        "contact_distance_mm": robot.contact_distance_mm,
+        "sections": [
+            {"name": s.name, "joints": s.joints, "arc_length_mm": s.arc_length_mm, "plane": s.plane,
+             "bend_limit_deg": math.degrees(s.bend_limit_rad)}
+            for s in robot.sections
+        ],
+        "tendon_radius_mm": robot.tendon_radius_mm,
+        "wheel_radius_mm": robot.wheel_radius_mm,
+        "ticks_per_rad": tick.ticks_per_rad,
+        "bend_per_tick_deg": math.degrees(tick.bend_per_tick_rad),
+        "max_bend_rate_deg_s": math.degrees(bend_rate_limit_rad_s(robot)),
+    }
+
+
+def run_info(args) -> int:
+    robot = robot_from_args(args)
+    info = robot_info(robot)
+    if args.json:
+        print_json(info)
+        return 0
+    print(f"{info['name']}  ({info['source']}, sha256 {info['sha256'][:12]})")
+    print(f"  {info['segments']} segments, OD {info['outer_diameter_mm']} mm, lumen {info['lumen_diameter_mm']} mm")
+    print(f"  base {info['base_length_mm']} mm | " + " | connector ".join(
+        f"{s['name']} arc {s['arc_length_mm']:.2f} mm, {s['joints']} joints, {s['plane']} plane, ±{s['bend_limit_deg']:.0f}°"
+        for s in info["sections"]) + f" | needle {info['needle_length_mm']} mm")
+    print(f"  connector {info['connector_length_mm']} mm; body {info['body_length_mm']:.2f} mm; base to needle tip {info['total_length_mm']:.2f} mm")
+    print(f"  tendon radius {info['tendon_radius_mm']} mm, wheel radius {info['wheel_radius_mm']} mm: "
+          f"{info['ticks_per_rad']:.1f} ticks/rad, {info['bend_per_tick_deg']:.3f}° bend per tick, "
+          f"up to {info['max_bend_rate_deg_s']:.0f}°/s")
+    return 0
+
+
+def run_fk(args) -> int:
+    robot = robot_from_args(args)
+    kin = kinematics_for(robot)
+    t1, t2 = math.radians(args.theta1_deg), math.radians(args.theta2_deg)
+    for value, s in ((t1, robot.sections[0]), (t2, robot.sections[1])):
+        if abs(value) > s.bend_limit_rad + 1e-12:
+            print(f"note: {s.name} bend {math.degrees(value):.1f}° is beyond its limit ±{math.degrees(s.bend_limit_rad):.0f}°")
+    p, d = kin.tip(t1, t2)
+    out = {"tip_mm": p, "tip_dir": d, "centreline_length_mm": kin.centreline_length_mm(t1, t2)}
+    if args.json:
+        print_json(out)
+    else:
+        print(f"tip_mm   [{p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}]")
+        print(f"tip_dir  [{d[0]:.4f}, {d[1]:.4f}, {d[2]:.4f}]")
+        print(f"centreline_length_mm {out['centreline_length_mm']:.4f}")
+    return 0

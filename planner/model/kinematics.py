@@ -1,0 +1,201 @@
+"""Forward kinematics of the two-section robot, written once in CasADi.
+
+Frames (contract, DESIGN.md): the base frame sits at the distal end of the rigid tube with z along
+the tube towards the tip. Section 1 bends in the y-z plane (theta1 > 0 towards +y), section 2 in
+its own x-z plane (theta2 > 0 towards +x). The straight robot's needle tip is at
+(0, 0, total_length_mm).
+
+Every number the planner uses (tips, body points, Jacobians) comes from these expressions through
+``casadi.Function`` objects, so values and gradients can never disagree. Numeric wrappers return
+numpy arrays; the same Functions accept CasADi symbols inside optimisation problems.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from planner.core.tolerances import tol
+from planner.model.robot import Robot
+
+
+def sinc(x):
+    """sin(x)/x, smooth through 0 (Taylor series below ``tol.small_angle_rad``)."""
+    return ca.if_else(ca.fabs(x) < tol.small_angle_rad, 1 - x**2 / 6 + x**4 / 120, ca.sin(x) / x)
+
+
+def translation_z(d):
+    """(4, 4) homogeneous translation by ``d`` mm along z (a number or a CasADi symbol)."""
+    return ca.vertcat(ca.horzcat(1, 0, 0, 0), ca.horzcat(0, 1, 0, 0), ca.horzcat(0, 0, 1, d), ca.horzcat(0, 0, 0, 1))
+
+
+def rot_x(a):
+    c, s = ca.cos(a), ca.sin(a)
+    return ca.vertcat(ca.horzcat(1, 0, 0, 0), ca.horzcat(0, c, -s, 0), ca.horzcat(0, s, c, 0), ca.horzcat(0, 0, 0, 1))
+
+
+def rot_y(a):
+    c, s = ca.cos(a), ca.sin(a)
+    return ca.vertcat(ca.horzcat(c, 0, s, 0), ca.horzcat(0, 1, 0, 0), ca.horzcat(-s, 0, c, 0), ca.horzcat(0, 0, 0, 1))
+
+
+def rot_z(a):
+    c, s = ca.cos(a), ca.sin(a)
+    return ca.vertcat(ca.horzcat(c, -s, 0, 0), ca.horzcat(s, c, 0, 0), ca.horzcat(0, 0, 1, 0), ca.horzcat(0, 0, 0, 1))
+
+
+def arc_transform(plane: str, phi, a):
+    """(4, 4) pose of the end of a circular arc of length ``a`` mm bent by ``phi`` rad.
+
+    ``plane='yz'``: bends towards +y (rotation about -x); ``'xz'``: towards +x (about +y).
+    Position (1 - cos phi) / phi * a = a * (phi/2) * sinc(phi/2)^2 lateral, a * sinc(phi) axial.
+    """
+    lateral = a * (phi / 2) * sinc(phi / 2) ** 2
+    axial = a * sinc(phi)
+    if plane == "yz":
+        T = rot_x(-phi)
+        T[1, 3] = lateral
+    else:
+        T = rot_y(phi)
+        T[0, 3] = lateral
+    T[2, 3] = axial
+    return T
+
+
+def frame_at_arclength(robot: Robot, s_mm: float, theta1, theta2):
+    """(4, 4) CasADi pose in the base frame of the centreline point at arclength ``s_mm``.
+
+    ``s_mm`` is a number in [0, total_length_mm]; theta1/theta2 may be symbols.
+    """
+    s1, s2 = robot.sections
+    pieces = [
+        ("straight", robot.base_length_mm, None),
+        ("arc", s1.arc_length_mm, (s1.plane, theta1)),
+        ("straight", robot.connector_length_mm, None),
+        ("arc", s2.arc_length_mm, (s2.plane, theta2)),
+        ("straight", robot.needle_length_mm, None),
+    ]
+    T = ca.SX.eye(4) if isinstance(theta1, ca.SX) else ca.MX.eye(4)
+    remaining = float(s_mm)
+    for kind, length, arc in pieces:
+        if length <= 0:
+            continue
+        a = min(remaining, length)
+        if kind == "straight":
+            step = translation_z(a)
+        else:
+            plane, theta = arc
+            step = arc_transform(plane, theta * (a / length), a)
+        T = T @ step
+        remaining -= a
+        if remaining <= 0:
+            break
+    return T
+
+
+def body_sample_arclengths(robot: Robot, spacing_mm: float = 1.0) -> np.ndarray:
+    """(K,) arclengths (mm) of the body samples: every segment origin plus points at most
+    ``spacing_mm`` apart, ending at the needle tip."""
+    knots = set(np.round(robot.segment_arclengths_mm(), 9))
+    knots |= {robot.body_length_mm, robot.total_length_mm}
+    n = int(np.ceil(robot.total_length_mm / spacing_mm))
+    knots |= set(np.round(np.linspace(0.0, robot.total_length_mm, n + 1), 9))
+    return np.array(sorted(knots))
+
+
+class Kinematics:
+    """CasADi kinematics of one robot. Build with :func:`kinematics_for` (cached per robot).
+
+    Functions (all take ``theta`` = [theta1, theta2] rad as a (2,) vector):
+
+    - ``tip_pose_fn(theta) -> tip2base (4, 4)``
+    - ``tip_fn(theta) -> (tip_mm (3,), tip_dir (3,))`` needle tip position and unit direction
+    - ``tip_jac_fn(theta) -> (J_tip (3, 2), J_dir (3, 2))``
+    - ``body_fn(theta) -> points_mm (3, K)`` centreline samples at ``self.body_s_mm``
+    - ``frames_fn(theta) -> 13 poses (4, 4)``: segment frames S0..S12 at their proximal origin
+    """
+
+    def __init__(self, robot: Robot, body_spacing_mm: float = 1.0):
+        self.robot = robot
+        th = ca.SX.sym("theta", 2)
+        t1, t2 = th[0], th[1]
+        tip = frame_at_arclength(robot, robot.total_length_mm, t1, t2)
+        p_tip, d_tip = tip[:3, 3], tip[:3, 2]
+        self.tip_pose_fn = ca.Function("tip_pose", [th], [tip], ["theta"], ["tip2base"])
+        self.tip_fn = ca.Function("tip", [th], [p_tip, d_tip], ["theta"], ["tip_mm", "tip_dir"])
+        self.tip_jac_fn = ca.Function(
+            "tip_jac", [th], [ca.jacobian(p_tip, th), ca.jacobian(d_tip, th)], ["theta"], ["J_tip", "J_dir"]
+        )
+        self.body_s_mm = body_sample_arclengths(robot, body_spacing_mm)
+        pts = [frame_at_arclength(robot, s, t1, t2)[:3, 3] for s in self.body_s_mm]
+        body = ca.horzcat(*pts)
+        self.body_fn = ca.Function("body", [th], [body], ["theta"], ["points_mm"])
+        self.body_jac_fn = ca.Function("body_jac", [th], [ca.jacobian(ca.vec(body), th)], ["theta"], ["J_body"])
+        frames = [frame_at_arclength(robot, s, t1, t2) for s in robot.segment_arclengths_mm()]
+        self.frames_fn = ca.Function("frames", [th], frames)
+
+    # ---- numeric wrappers ---------------------------------------------------------------
+    def tip(self, theta1: float, theta2: float) -> tuple[np.ndarray, np.ndarray]:
+        """Needle tip position (3,) mm and unit direction (3,) in the base frame."""
+        p, d = self.tip_fn([theta1, theta2])
+        return np.asarray(p).ravel(), np.asarray(d).ravel()
+
+    def tip_pose(self, theta1: float, theta2: float) -> np.ndarray:
+        """tip2base (4, 4)."""
+        return np.asarray(self.tip_pose_fn([theta1, theta2]))
+
+    def body_points(self, theta1: float, theta2: float) -> np.ndarray:
+        """Centreline samples (K, 3) mm in the base frame, base to needle tip."""
+        return np.asarray(self.body_fn([theta1, theta2])).T
+
+    def segment_frames(self, theta1: float, theta2: float) -> np.ndarray:
+        """Segment frames S0..S12 as (13, 4, 4) segment2base."""
+        return np.stack([np.asarray(F) for F in self.frames_fn([theta1, theta2])])
+
+    def centreline_length_mm(self, theta1: float, theta2: float, samples: int = 4001) -> float:
+        """Length of the centreline, measured as the chord sum of a dense FK sampling (mm)."""
+        pts = np.asarray(_dense_centreline_fn(self.robot, samples)([theta1, theta2])).T
+        return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+
+@lru_cache(maxsize=8)
+def _dense_centreline_fn(robot: Robot, samples: int) -> ca.Function:
+    th = ca.SX.sym("theta", 2)
+    s = np.linspace(0.0, robot.total_length_mm, samples)
+    pts = ca.horzcat(*[frame_at_arclength(robot, si, th[0], th[1])[:3, 3] for si in s])
+    return ca.Function("dense", [th], [pts])
+
+
+@lru_cache(maxsize=8)
+def kinematics_for(robot: Robot) -> Kinematics:
+    """The (cached) Kinematics of ``robot``; building the CasADi graphs takes ~0.1 s."""
+    return Kinematics(robot)
+
+
+# ---- base pose ---------------------------------------------------------------------------
+def base2entry(depth_mm, roll_rad, tilt_x_rad=0.0, tilt_y_rad=0.0):
+    """(4, 4) pose of the base frame in the entry frame.
+
+    The tube pivots (small tilt) about the entry origin, is pushed ``depth_mm`` along its own z and
+    rolled by ``roll_rad`` about it. Works for numbers and CasADi symbols.
+    """
+    return rot_x(tilt_x_rad) @ rot_y(tilt_y_rad) @ translation_z(depth_mm) @ rot_z(roll_rad)
+
+
+def entry_frame(origin_mm, axis) -> np.ndarray:
+    """entry2phantom (4, 4): origin at the entry point, z along the inward ``axis``.
+
+    x is the phantom x axis made orthogonal to z (or phantom y when z is nearly x), so the frame is
+    deterministic for a given entry.
+    """
+    z = np.asarray(axis, float)
+    z = z / np.linalg.norm(z)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = ref - z * (ref @ z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, np.asarray(origin_mm, float)
+    return T

@@ -1,0 +1,223 @@
+"""The robot's parameters: a frozen, validated description loaded from ``robot.toml``.
+
+Lengths are millimetres and angles radians inside; the TOML file uses degrees where a person
+would (``*_deg`` keys), converted on load. Geometry (centreline layout, base to tip)::
+
+    base piece -> section-1 arc (y-z plane) -> connector -> section-2 arc (x-z plane) -> needle
+
+Each section is a circular arc of fixed length ``joints * joint_pitch_mm``: the non-circular
+joints of the paper (eqs. 5-10) keep the centreline length constant under bending.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from planner.core.errors import ConfigError
+from planner.core.settings_file import read_toml
+
+DEFAULT_ROBOT_TOML = "robot.toml"
+
+
+def _check_range(key: str, value, lo: float, hi: float, *, lo_open: bool = False) -> float:
+    """Return ``value`` as float or raise ConfigError naming ``key`` and the allowed range."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"robot.toml: '{key}' must be a number, got {value!r}") from None
+    bad = (v <= lo if lo_open else v < lo) or v > hi or not math.isfinite(v)
+    if bad:
+        left = "(" if lo_open else "["
+        raise ConfigError(f"robot.toml: '{key}' = {value!r} is outside the allowed range {left}{lo}, {hi}]")
+    return v
+
+
+@dataclass(frozen=True)
+class Section:
+    """One tendon-driven bending section (a circular arc of fixed length)."""
+
+    name: str
+    """'section1' (proximal) or 'section2' (distal)."""
+    plane: str
+    """Bending plane in the section's own base frame: 'yz' (bends to +y) or 'xz' (bends to +x)."""
+    joints: int
+    """Number of non-circular joints in the section."""
+    bend_limit_rad: float
+    """Largest |bend| of the whole section, rad (paper Fig. 7: about 30 deg)."""
+    arc_length_mm: float
+    """Centreline length of the section, mm (constant under bending)."""
+
+    def __post_init__(self):
+        if self.plane not in ("yz", "xz"):
+            raise ConfigError(f"robot.toml: section '{self.name}' plane must be 'yz' or 'xz', got {self.plane!r}")
+        if self.joints < 1:
+            raise ConfigError(f"robot.toml: section '{self.name}' joints must be >= 1, got {self.joints}")
+
+
+@dataclass(frozen=True)
+class Robot:
+    """Parameters of the two-section continuum robot. All lengths mm, all angles rad."""
+
+    name: str
+    segments: int
+    """Rigid segments S0..S(n-1); the paper's robot has 13."""
+    outer_diameter_mm: float
+    lumen_diameter_mm: float
+    joint_pitch_mm: float
+    """L: distance between adjacent segment origins along the centreline (paper: 3.5 mm)."""
+    base_length_mm: float
+    """Straight piece from the rigid tube's distal end to the first joint."""
+    connector_length_mm: float
+    """Straight S6 connector between the sections."""
+    needle_length_mm: float
+    needle_diameter_mm: float
+    rigid_tube_length_mm: float
+    rigid_tube_diameter_mm: float
+    N: float
+    """Contact-line normalisation S = N * L, eq. (7)."""
+    joint_limit_rad: float
+    """Geometric rotation limit of one joint (paper: pi/4)."""
+    sections: tuple[Section, Section]
+    tendon_radius_mm: float
+    """Radius at which the tendons pass through the segments."""
+    wheel_radius_mm: float
+    """Radius at which the tendons are fixed on the motor wheel plate."""
+    ticks_per_rev: int
+    motor_max_speed_rad_s: float
+    motor_max_accel_rad_s2: float
+    source: str = field(default="<defaults>", compare=False)
+    """Where the parameters came from (path), for messages only."""
+
+    def __post_init__(self):
+        if self.segments != 1 + sum(s.joints for s in self.sections):
+            raise ConfigError(
+                f"robot.toml: 'segments' = {self.segments} must equal 1 + the joints of both sections "
+                f"({1 + sum(s.joints for s in self.sections)})"
+            )
+        for s in self.sections:
+            if s.bend_limit_rad > s.joints * self.joint_limit_rad + 1e-12:
+                raise ConfigError(
+                    f"robot.toml: section '{s.name}' bend_limit_deg = {math.degrees(s.bend_limit_rad):.1f} exceeds "
+                    f"its joints' geometric limit {math.degrees(s.joints * self.joint_limit_rad):.1f} deg"
+                )
+        if self.lumen_diameter_mm >= self.outer_diameter_mm:
+            raise ConfigError("robot.toml: 'lumen_diameter_mm' must be smaller than 'outer_diameter_mm'")
+        if self.tendon_radius_mm >= self.outer_diameter_mm / 2:
+            raise ConfigError("robot.toml: 'tendon_radius_mm' must lie inside the body (< outer_diameter_mm / 2)")
+
+    # ---- derived geometry -------------------------------------------------------------
+    @property
+    def radius_mm(self) -> float:
+        return self.outer_diameter_mm / 2
+
+    @property
+    def body_length_mm(self) -> float:
+        """Printed body from the tube end to the tip of section 2 (paper: 69.3 mm)."""
+        return self.base_length_mm + self.sections[0].arc_length_mm + self.connector_length_mm + self.sections[1].arc_length_mm
+
+    @property
+    def total_length_mm(self) -> float:
+        """Centreline length from the base frame to the needle tip."""
+        return self.body_length_mm + self.needle_length_mm
+
+    @property
+    def bend_limits_rad(self) -> tuple[float, float]:
+        return (self.sections[0].bend_limit_rad, self.sections[1].bend_limit_rad)
+
+    @property
+    def contact_distance_mm(self) -> float:
+        """S = N * L, the distance between the two contact points of a joint, eq. (7)."""
+        return self.N * self.joint_pitch_mm
+
+    def segment_arclengths_mm(self) -> list[float]:
+        """Centreline arclength (mm, from the base frame) of the proximal origin of each segment S0..S12."""
+        s1, s2 = self.sections
+        out = [0.0]
+        a0 = self.base_length_mm
+        out += [a0 + (j + 1) * s1.arc_length_mm / s1.joints for j in range(s1.joints)]
+        a1 = a0 + s1.arc_length_mm + self.connector_length_mm
+        out += [a1 + (j + 1) * s2.arc_length_mm / s2.joints for j in range(s2.joints)]
+        return out
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("source")
+        d["sections"] = [asdict(s) for s in self.sections]
+        return d
+
+    @property
+    def sha256(self) -> str:
+        """Hash of the parameters (not of the file's formatting): identifies the robot in plans and rigs."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
+        return hashlib.sha256(blob).hexdigest()
+
+
+def _get(table: dict, key: str, where: str):
+    if key not in table:
+        raise ConfigError(f"robot.toml: missing key '{where}{key}'; copy it from the shipped planner/data/robot.toml")
+    return table[key]
+
+
+def robot_from_dict(cfg: dict, source: str = "<dict>") -> Robot:
+    """Build and validate a Robot from the parsed TOML structure (degrees in ``*_deg`` keys)."""
+    body = _get(cfg, "body", "")
+    joint = _get(cfg, "joint", "")
+    act = _get(cfg, "actuation", "")
+    secs = _get(cfg, "sections", "")
+    if not isinstance(secs, list) or len(secs) != 2:
+        raise ConfigError("robot.toml: exactly two [[sections]] tables are required (section1, section2)")
+    pitch = _check_range("body.joint_pitch_mm", _get(body, "joint_pitch_mm", "body."), 0.5, 50.0)
+    sections = []
+    for i, s in enumerate(secs):
+        where = f"sections[{i}]."
+        joints = _get(s, "joints", where)
+        if not isinstance(joints, int) or not 1 <= joints <= 50:
+            raise ConfigError(f"robot.toml: '{where}joints' = {joints!r} must be an integer in [1, 50]")
+        sections.append(
+            Section(
+                name=str(s.get("name", f"section{i + 1}")),
+                plane=str(_get(s, "plane", where)),
+                joints=joints,
+                bend_limit_rad=math.radians(_check_range(where + "bend_limit_deg", _get(s, "bend_limit_deg", where), 0.0, 180.0, lo_open=True)),
+                arc_length_mm=joints * pitch,
+            )
+        )
+    segments = _get(body, "segments", "body.")
+    if not isinstance(segments, int):
+        raise ConfigError(f"robot.toml: 'body.segments' must be an integer, got {segments!r}")
+    rng = _check_range
+    return Robot(
+        name=str(cfg.get("name", "robot")),
+        segments=segments,
+        outer_diameter_mm=rng("body.outer_diameter_mm", _get(body, "outer_diameter_mm", "body."), 0.5, 30.0),
+        lumen_diameter_mm=rng("body.lumen_diameter_mm", _get(body, "lumen_diameter_mm", "body."), 0.0, 29.0),
+        joint_pitch_mm=pitch,
+        base_length_mm=rng("body.base_length_mm", _get(body, "base_length_mm", "body."), 0.0, 500.0),
+        connector_length_mm=rng("body.connector_length_mm", _get(body, "connector_length_mm", "body."), 0.0, 500.0),
+        needle_length_mm=rng("body.needle_length_mm", _get(body, "needle_length_mm", "body."), 0.0, 100.0),
+        needle_diameter_mm=rng("body.needle_diameter_mm", _get(body, "needle_diameter_mm", "body."), 0.01, 10.0),
+        rigid_tube_length_mm=rng("body.rigid_tube_length_mm", _get(body, "rigid_tube_length_mm", "body."), 0.0, 2000.0),
+        rigid_tube_diameter_mm=rng("body.rigid_tube_diameter_mm", _get(body, "rigid_tube_diameter_mm", "body."), 0.5, 30.0),
+        N=rng("joint.N", _get(joint, "N", "joint."), 0.0, 2.0, lo_open=True),
+        joint_limit_rad=math.radians(rng("joint.joint_limit_deg", _get(joint, "joint_limit_deg", "joint."), 0.0, 90.0, lo_open=True)),
+        sections=tuple(sections),
+        tendon_radius_mm=rng("actuation.tendon_radius_mm", _get(act, "tendon_radius_mm", "actuation."), 0.0, 15.0, lo_open=True),
+        wheel_radius_mm=rng("actuation.wheel_radius_mm", _get(act, "wheel_radius_mm", "actuation."), 0.0, 100.0, lo_open=True),
+        ticks_per_rev=int(rng("actuation.ticks_per_rev", _get(act, "ticks_per_rev", "actuation."), 16, 1 << 20)),
+        motor_max_speed_rad_s=rng("actuation.motor_max_speed_rpm", _get(act, "motor_max_speed_rpm", "actuation."), 0.0, 1000.0, lo_open=True) * 2 * math.pi / 60,
+        motor_max_accel_rad_s2=rng("actuation.motor_max_accel_rad_s2", _get(act, "motor_max_accel_rad_s2", "actuation."), 0.0, 1e5, lo_open=True),
+        source=source,
+    )
+
+
+def load_robot(path: str | Path | None = None) -> Robot:
+    """Load robot.toml from ``path`` (or the shipped default) and validate it.
+
+    Raises ConfigError with a one-line message for a missing file, bad TOML, or a bad value.
+    """
+    cfg, source = read_toml(path, "planner", DEFAULT_ROBOT_TOML)
+    return robot_from_dict(cfg, source=source)

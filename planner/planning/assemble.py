@@ -1,0 +1,99 @@
+"""A whole in-phantom plan: the certified insertion, the sweep from its final pose, one plan file.
+
+Shared by ``espin plan`` and ``espin batch`` so that both write the same espin.plan/1 document.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.core.errors import InfeasibleError
+from planner.plan import Plan, Segment, robot_block
+
+DEFAULT_PATCH_MM = (1.0, 0.75)
+"""Semi-axes of the wall patch the jet sweeps after the insertion: small, because the airway wall
+curves away from its tangent plane within a few millimetres (2 x 1.5 mm failed on most shipped
+phantoms in the batch; the jet spot, ~1 mm wide at these flight lengths, covers the rest)."""
+
+SWEEP_CONTRACT_METRICS = ("tracking_rms_mm", "tracking_max_mm", "coverage", "uniformity_cv", "overspray",
+                          "max_bend_rate_deg_s", "tick_footprint_mm")
+
+
+def final_pose(segment: Segment) -> np.ndarray:
+    """(4,) last (depth_mm, roll_rad, theta1_rad, theta2_rad) of an insertion segment."""
+    k = segment.knots
+    return np.array([k["depth_mm"][-1], k["roll_rad"][-1], k["theta1_rad"][-1], k["theta2_rad"][-1]], float)
+
+
+def auto_patch(phantom, planner, segment: Segment, a_mm: float, b_mm: float):
+    """The wall patch where the needle points at the end of the insertion: the first wall hit of
+    the jet's ray, with the wall's normal turned into the lumen. InfeasibleError 'jet_misses' if
+    the needle faces no wall."""
+    from planner.problems.sweep import WallPatch
+
+    q = final_pose(segment)
+    B = segment.knots["base2phantom"][-1]
+    tip = segment.knots["tip_mm"][-1]
+    aim = B[:3, :3] @ planner.kin.tip(q[2], q[3])[1]
+    loc, _, tri = phantom.wall.ray.intersects_location([tip], [aim], multiple_hits=False)
+    if len(loc) == 0:
+        raise InfeasibleError("the needle points out of the airway at the end of the insertion: no wall ahead to "
+                              "spin onto; pick --patch NAME from the sidecar or another --target", reason="jet_misses")
+    n = -np.asarray(phantom.wall.face_normals[tri[0]], float)  # outward surface: inward is minus
+    return WallPatch(tuple(loc[0]), tuple(n / np.linalg.norm(n)), a_mm, b_mm)
+
+
+def sweep_after(robot, phantom, planner, result, patch, settings):
+    """The certified sweep over ``patch`` from ``result``'s final pose (planner.problems.sweep), with the
+    insertion's margin and collision model."""
+    from planner.problems.sweep import plan_sweep_in_phantom
+
+    return plan_sweep_in_phantom(robot, phantom, planner.entry2phantom, final_pose(result.segment), patch, settings,
+                                 margin_mm=planner.settings.margin_mm, collision_model=planner.collision)
+
+
+def combine_certificates(a: dict, b: dict) -> dict:
+    """One certificate for the whole plan: ok only if every segment's is."""
+    vals = [c["min_clearance_mm"] for c in (a, b) if c.get("min_clearance_mm") is not None]
+    return {**a, "ok": bool(a["ok"] and b["ok"]), "min_clearance_mm": min(vals) if vals else None,
+            "samples": int(a.get("samples", 0)) + int(b.get("samples", 0)),
+            "by_segment": {"insertion": a, "sweep": b}}
+
+
+def patch_dict(patch) -> dict:
+    return {"centre_mm": list(patch.centre_mm), "normal": list(patch.normal), "a_mm": patch.a_mm, "b_mm": patch.b_mm}
+
+
+def assemble_plan(robot, phantom, planner, target, result, sweep=None, patch=None, display_path: str = "") -> Plan:
+    """The espin.plan/1 document: insertion (``result``), then the sweep if there is one.
+
+    Top-level metrics are the insertion's, the sweep's under ``sweep_*`` and its contract names
+    (coverage, uniformity_cv, ...), and the whole plan's ``min_clearance_mm``.
+    """
+    from planner.model.actuation import default_tick_maps
+
+    segments = [result.segment]
+    certificate = dict(result.certificate)
+    by_metrics = {"insertion": result.metrics}
+    by_solver = {"insertion": result.solver}
+    metrics = dict(result.metrics)
+    target_block = target.to_dict()
+    if sweep is not None:
+        segments.append(Segment("sweep", sweep.segment_knots()))
+        by_metrics["sweep"] = sweep.metrics
+        by_solver["sweep"] = dict(sweep.result.solver)
+        certificate = combine_certificates(certificate, sweep.certificate)
+        metrics.update({f"sweep_{k}": v for k, v in sweep.metrics.items()})
+        metrics.update({k: sweep.metrics[k] for k in SWEEP_CONTRACT_METRICS if k in sweep.metrics})
+        if patch is not None:
+            target_block["patch"] = patch_dict(patch)
+    metrics["min_clearance_mm"] = certificate["min_clearance_mm"]
+    metrics["by_segment"] = by_metrics
+    a, b = default_tick_maps(robot)
+    return Plan(
+        robot=robot_block(robot), target=target_block, segments=segments, certificate=certificate,
+        metrics=metrics, solver={**result.solver, "by_segment": by_solver},
+        phantom={"path": display_path or str(phantom.path), "sha256": phantom.sha256, "units": phantom.units,
+                 "entry2phantom": planner.entry2phantom.ravel().tolist()},
+        calibration={"section1": a.to_dict(), "section2": b.to_dict()},
+    )

@@ -1,0 +1,183 @@
+"""From a phantom and a target to a certified insertion segment.
+
+``InsertionPlanner`` prepares one phantom once (FCL model, smooth SDF around the routes, the
+insertion NLP, how deep the straight rigid tube may go) and then plans any number of targets:
+
+    solve (CasADi/IPOPT, smooth SDF)  ->  resample every 1 mm of depth  ->  certify (exact FCL)
+        ^                                                                     |
+        +------------- margin raised by the shortfall, at most N times  <-----+
+
+A segment is returned only with an ok certificate; otherwise InfeasibleError/CertificationError
+says why.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from planner.core.errors import CertificationError
+from planner.model.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
+from planner.model.kinematics import base2entry, entry_frame, kinematics_for
+from planner.model.robot import Robot
+from planner.plan import Segment
+from planner.problems.insertion import (
+    ENTRY_SKIP_MM,
+    InsertionProblem,
+    InsertionSettings,
+    InsertionSolution,
+    InsertionTarget,
+    Scene,
+    check_route_width,
+)
+from planner.world.targets import ResolvedTarget
+
+
+@lru_cache(maxsize=1)
+def _base2entry_fn() -> ca.Function:
+    """CasADi (depth_mm, roll_rad) -> base2entry (4, 4), the same maths as planner.model.kinematics."""
+    d, r = ca.SX.sym("depth_mm"), ca.SX.sym("roll_rad")
+    return ca.Function("base2entry", [d, r], [base2entry(d, r)])
+
+
+@dataclass
+class InsertionResult:
+    """A certified insertion: the plan segment plus what went into it."""
+
+    segment: Segment
+    certificate: dict
+    metrics: dict
+    solver: dict
+    solution: InsertionSolution
+    target: ResolvedTarget
+
+
+def _tube_free_depth_mm(collision, entry2phantom: np.ndarray, robot: Robot, margin_mm: float) -> float:
+    """Deepest base depth (mm) at which the straight rigid tube on the entry axis clears the wall
+    by ``margin_mm`` (exact FCL point distances every 0.5 mm along the axis)."""
+    a = np.arange(0.0, robot.rigid_tube_length_mm + 1e-9, 0.5)
+    pts = entry2phantom[:3, 3] + a[:, None] * entry2phantom[:3, 2]
+    clearance = collision.point_signed_distance(pts) - robot.rigid_tube_diameter_mm / 2
+    bad = np.nonzero(clearance < margin_mm)[0]
+    bad = bad[a[bad] > ENTRY_SKIP_MM]  # the cap rim at the very entry is not a wall contact
+    return float(a[bad[0]] - 0.5) if len(bad) else float(a[-1])
+
+
+class InsertionPlanner:
+    """Plans insertions into one phantom. Build once per phantom; call :meth:`plan` per target.
+
+    ``routes``: list of (points_mm (P, 3), radius_mm (P,)) the smooth SDF must cover (every route
+    any later target will use; by default the routes of the targets given to :meth:`prepare_for`).
+    """
+
+    def __init__(self, phantom, robot: Robot, settings: InsertionSettings = InsertionSettings(),
+                 routes: list[tuple[np.ndarray, np.ndarray]] | None = None, use_cache: bool = True):
+        from planner.world.collision import CollisionModel
+        from planner.world.sdf import build_sdf
+
+        t0 = time.perf_counter()
+        self.phantom = phantom
+        self.robot = robot
+        self.settings = settings
+        self.kin = kinematics_for(robot)
+        self.entry2phantom = entry_frame(phantom.entry.origin_mm, phantom.entry.axis)
+        self.collision = CollisionModel.from_phantom(phantom)
+        if not routes:
+            routes = [(np.asarray(phantom.entry.origin_mm, float)[None], np.array([10.0]))]
+        pts = np.vstack([r[0] for r in routes])
+        rad = np.concatenate([np.maximum(np.asarray(r[1], float), 2.0) for r in routes])
+        # The band must hold the whole body, which may sit off the centreline: pad the radius.
+        self.sdf = build_sdf(self.collision, phantom.sha256, route_mm=pts, route_radius_mm=rad * 1.2 + 1.0,
+                             use_cache=use_cache)
+        self.tube_free_depth_mm = _tube_free_depth_mm(self.collision, self.entry2phantom, robot, settings.margin_mm)
+        self.problem = InsertionProblem(robot, self.sdf.sdf_fn, settings)
+        self.prepare_time_s = time.perf_counter() - t0
+
+    def scene(self, target: ResolvedTarget) -> Scene:
+        return Scene(self.entry2phantom, self.sdf.sdf_fn, target.route_points_mm, target.route_radius_mm,
+                     tube_free_depth_mm=self.tube_free_depth_mm)
+
+    def plan(self, target: ResolvedTarget, tick_maps: tuple[TickMap, TickMap] | None = None) -> InsertionResult:
+        """Solve, resample, certify; raise the margin and retry if the certificate fails."""
+        from planner.world.certify import certify_motion
+
+        st = self.settings
+        robot = self.robot
+        tick_maps = tick_maps or default_tick_maps(robot)
+        t0 = time.perf_counter()
+        scene = self.scene(target)
+        check_route_width(scene, robot, st.margin_mm)
+        goal = InsertionTarget(target.name, target.point_mm, target.direction)
+        margin = st.margin_mm
+        attempts = []
+        for _attempt in range(st.certify_retries + 1):
+            sol = self.problem.solve(scene, goal, margin_mm=margin)
+            knots = sol.sample(st.plan_step_mm)
+            Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]])
+            cert = certify_motion(self.collision, self.kin, Q, self.entry2phantom, margin_mm=st.margin_mm)
+            attempts.append({"margin_mm": margin, "min_clearance_mm": cert.min_clearance_mm, "ok": cert.ok})
+            if cert.ok:
+                break
+            # The smooth model was optimistic by (margin - found): ask for that much more.
+            margin = margin + max(0.1, st.margin_mm - cert.min_clearance_mm + 0.1)
+        else:
+            raise CertificationError(
+                f"no insertion to {target.name} passed exact collision certification after {len(attempts)} solves "
+                f"(best clearance {max(a['min_clearance_mm'] for a in attempts):.2f} mm, need {st.margin_mm:.2f} mm at "
+                f"{cert.where()}); the lumen is too tight for this margin",
+            )
+        elapsed = time.perf_counter() - t0
+        segment = self._segment(knots, tick_maps)
+        tip_end = segment.knots["tip_mm"][-1]
+        tip_dir = (segment.knots["base2phantom"][-1] @ self.kin.tip_pose(knots["theta1_rad"][-1], knots["theta2_rad"][-1]))[:3, 2]
+        metrics = {
+            "min_clearance_mm": cert.min_clearance_mm,
+            "min_clearance_part": cert.part,
+            "depth_mm": float(knots["depth_mm"][-1]),
+            "roll_deg": math.degrees(float(knots["roll_rad"][-1])),
+            "tip_error_mm": float(np.linalg.norm(tip_end - target.point_mm)),
+            "tip_angle_to_branch_deg": math.degrees(math.acos(float(np.clip(tip_dir @ target.direction, -1, 1)))),
+            "max_bend_deg": math.degrees(float(np.max(np.abs(np.r_[knots["theta1_rad"], knots["theta2_rad"]])))),
+            "duration_s": float(segment.knots["t_s"][-1]),
+            "knots": len(segment),
+            "plan_time_s": elapsed,
+            "tube_free_depth_mm": self.tube_free_depth_mm,
+        }
+        solver = {"status": sol.status, "iterations": sol.iterations, "time_s": elapsed,
+                  "solve_time_s": sol.solve_time_s, "attempts": attempts, "optimiser_knots": st.knots,
+                  "method": "casadi-opti-ipopt, B-spline SDF, FCL certification"}
+        certificate = {**cert.to_dict(), "margin_mm": st.margin_mm}
+        return InsertionResult(segment, certificate, metrics, solver, sol, target)
+
+    def _segment(self, knots: dict, tick_maps: tuple[TickMap, TickMap]) -> Segment:
+        """The plan's insertion segment: every column of the contract, times from the push speed."""
+        st = self.settings
+        robot = self.robot
+        d, roll, t1, t2 = knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]
+        # Time: the push at the nominal speed, slowed where a bend change needs longer at the
+        # motor's rate limit (it never does with the default rates, but a user's robot may).
+        rate = bend_rate_limit_rad_s(robot)
+        dt = np.maximum(np.diff(d) / st.insertion_speed_mm_s, np.maximum(np.abs(np.diff(t1)), np.abs(np.diff(t2))) / rate)
+        t = np.concatenate([[0.0], np.cumsum(dt)])
+        M = len(d)
+        # All knots in one mapped call each (a Python loop of CasADi calls cost ~0.25 s a plan).
+        B2E = np.asarray(_base2entry_fn().map(M)(d[None], roll[None])).reshape(4, M, 4).transpose(1, 0, 2)
+        B = self.entry2phantom @ B2E
+        tip_fn = self.problem.tip_fn.map(M)
+        tips = np.asarray(tip_fn(np.vstack([d, roll, t1, t2]), np.tile(self.entry2phantom, (1, M)))[0]).T
+        return Segment("insertion", {
+            "t_s": t, "depth_mm": d, "roll_rad": roll, "theta1_rad": t1, "theta2_rad": t2,
+            "ticks1": tick_maps[0].to_ticks(t1), "ticks2": tick_maps[1].to_ticks(t2),
+            "tip_mm": tips, "base2phantom": B,
+        })
+
+
+def routes_for(phantom, targets: list[ResolvedTarget]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The routes the smooth SDF must cover for ``targets``."""
+    return [(t.route_points_mm, t.route_radius_mm) for t in targets]
+
