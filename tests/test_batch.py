@@ -109,7 +109,7 @@ def test_corrupt_mesh_is_a_row_with_its_reason(cohort):
 
 
 def test_plans_are_certified_plan_files_of_the_right_mesh(cohort):
-    from planner.core.atomic import sha256_file
+    from planner.core.hashing import sha256_file
 
     rows = read_summary(cohort["out"] / "summary.csv")
     reach = [r for r in rows if r["reachable"]]

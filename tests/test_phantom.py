@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import trimesh
 
+from planner.core.cache import cache_dir
 from planner.core.errors import MeshError
 from planner.world.generator import generate_phantom, write_phantom
-from planner.world.phantom import DEFAULT_PHANTOM, cache_dir, flat_caps, load_phantom
+from planner.world.phantom import DEFAULT_PHANTOM, flat_caps, load_phantom
 
 
 @pytest.fixture(autouse=True)
@@ -194,7 +195,7 @@ def test_repaired_mesh_is_cached_by_hash(gen1, tmp_path):
     p = tmp_path / "c.stl"
     mesh.export(p)
     a = load_phantom(p)
-    files = list(cache_dir().glob("*.mesh.npz"))
+    files = list(cache_dir().glob("mesh-*.npz"))
     assert len(files) == 1
     b = load_phantom(p)
     assert np.array_equal(a.mesh.faces, b.mesh.faces) and np.allclose(a.entry.axis, b.entry.axis)

@@ -22,13 +22,17 @@ def lumen():
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("sdf-cache")
+    """A private cache folder for this module (the one disk cache reads ESPIN_CACHE_DIR)."""
+    folder = tmp_path_factory.mktemp("sdf-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("ESPIN_CACHE_DIR", str(folder))
+        yield folder
 
 
 @pytest.fixture(scope="module")
 def sdf(lumen, cache):
     L, cm = lumen
-    return build_sdf(cm, route_mm=L.centreline_mm, route_radius_mm=L.radius_mm, cache_dir=cache)
+    return build_sdf(cm, route_mm=L.centreline_mm, route_radius_mm=L.radius_mm)
 
 
 def band_points(L, n, seed):
@@ -107,26 +111,26 @@ def test_outside_the_grid_is_defined_and_pessimistic(sdf):
 
 def test_cache_round_trip_and_key(lumen, sdf, cache):
     L, cm = lumen
-    again = build_sdf(cm, route_mm=L.centreline_mm, route_radius_mm=L.radius_mm, cache_dir=cache)
+    again = build_sdf(cm, route_mm=L.centreline_mm, route_radius_mm=L.radius_mm)
     assert again.from_cache and not sdf.from_cache
     assert np.array_equal(again.coeffs, sdf.coeffs)
-    files = sorted(p.name for p in cache.iterdir())
+    files = sorted(p.name for p in cache.iterdir() if p.name.startswith("sdf-"))
     assert len(files) == 1 and files[0].startswith("sdf-") and files[0].endswith(".npz")
-    other = build_sdf(cm, route_mm=L.centreline_mm, route_radius_mm=L.radius_mm, cache_dir=cache,
+    other = build_sdf(cm, route_mm=L.centreline_mm, route_radius_mm=L.radius_mm,
                       settings=SDFSettings(spacing_mm=1.5))
-    assert not other.from_cache and len(list(cache.iterdir())) == 2
+    assert not other.from_cache and len([p for p in cache.iterdir() if p.name.startswith("sdf-")]) == 2
     # A damaged cache entry is rebuilt, not trusted.
     path = cache / files[0]
     path.write_bytes(b"not an npz")
-    rebuilt = build_sdf(cm, route_mm=L.centreline_mm, route_radius_mm=L.radius_mm, cache_dir=cache)
+    rebuilt = build_sdf(cm, route_mm=L.centreline_mm, route_radius_mm=L.radius_mm)
     assert not rebuilt.from_cache and np.allclose(rebuilt.coeffs, sdf.coeffs)
     assert not [p for p in cache.iterdir() if p.name.endswith(".tmp")]
 
 
-def test_bbox_mode(lumen, tmp_path):
+def test_bbox_mode(lumen, cache):
     L, cm = lumen
     box = np.array([[-7.0, -7.0, 20.0], [7.0, 7.0, 40.0]])
-    s = build_sdf(cm, bbox_mm=box, cache_dir=tmp_path)
+    s = build_sdf(cm, bbox_mm=box)
     P = rng(34).uniform(box[0] + 3, box[1] - 3, size=(300, 3))
     exact = cm.point_signed_distance(P)
     m = (exact > -1.5) & (exact < L.radius_mm - 2.0)
@@ -140,9 +144,9 @@ def test_bbox_mode(lumen, tmp_path):
     {"route_mm": np.zeros((2, 3)), "route_radius_mm": -1.0},
     {"bbox_mm": np.array([[0, 0, 0], [-1, 1, 1.0]])},
 ])
-def test_bad_arguments(lumen, kw, tmp_path):
+def test_bad_arguments(lumen, kw, cache):
     with pytest.raises(ConfigError):
-        build_sdf(lumen[1], cache_dir=tmp_path, **kw)
+        build_sdf(lumen[1], **kw)
 
 
 @pytest.mark.parametrize("kw", [{"spacing_mm": 0.0}, {"band_mm": 0.1}, {"margin_nodes": 1}])

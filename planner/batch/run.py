@@ -23,7 +23,6 @@ batch goes on. Units: mm, rad, s inside; the CSV uses the units named in its col
 from __future__ import annotations
 
 import csv
-import hashlib
 import io
 import json
 import math
@@ -36,8 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.core.atomic import atomic_write_json, atomic_write_text, sha256_file
+from planner.core.atomic import atomic_write_json, atomic_write_text
 from planner.core.errors import ConfigError, EspinError
+from planner.core.hashing import sha256_file, sha256_json, sha256_text
 
 BATCH_VERSION = 1
 """Part of every input key: bump when the rows a batch computes would change for the same inputs."""
@@ -164,10 +164,6 @@ def safe_name(text: str) -> str:
     return s[:120]
 
 
-def _sha_text(text: str) -> str:
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
 def input_key(mesh_path: Path, robot_sha256: str, settings: BatchSettings) -> str:
     """sha256 of everything a phantom's rows depend on: the mesh bytes, its sidecar (if any), the
     robot, the batch settings and :data:`BATCH_VERSION`."""
@@ -179,11 +175,11 @@ def input_key(mesh_path: Path, robot_sha256: str, settings: BatchSettings) -> st
         "settings": asdict(settings),
         "batch_version": BATCH_VERSION,
     }
-    return _sha_text(json.dumps(parts, sort_keys=True))
+    return sha256_json(parts)
 
 
 def item_key(phantom_key: str, target: str) -> str:
-    return _sha_text(f"{phantom_key}:{target}")
+    return sha256_text(f"{phantom_key}:{target}")
 
 
 # --------------------------------------------------------------------------- the worker

@@ -1,8 +1,7 @@
-"""Write files whole or not at all, and hash them."""
+"""Write files whole or not at all; numpy values as plain JSON."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -58,11 +57,3 @@ def plain(x):
 
 def atomic_write_json(path: str | Path, obj, indent: int | None = 1) -> Path:
     return atomic_write_text(path, json.dumps(plain(obj), indent=indent, allow_nan=False) + "\n")
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()

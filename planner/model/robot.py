@@ -11,13 +11,12 @@ joints of the paper (eqs. 5-10) keep the centreline length constant under bendin
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from planner.core.errors import ConfigError
+from planner.core.hashing import sha256_json
 from planner.core.settings_file import read_toml
 
 DEFAULT_ROBOT_TOML = "robot.toml"
@@ -152,8 +151,7 @@ class Robot:
     @property
     def sha256(self) -> str:
         """Hash of the parameters (not of the file's formatting): identifies the robot in plans and rigs."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":")).encode()
-        return hashlib.sha256(blob).hexdigest()
+        return sha256_json(self.to_dict())
 
 
 def _get(table: dict, key: str, where: str):

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from planner.core.casadi_tools import bake, expandable
 from planner.core.errors import ConfigError, InfeasibleError
 from planner.model.kinematics import base2entry, frame_at_arclength, kinematics_for
 from planner.model.robot import Robot
@@ -246,7 +247,7 @@ class InsertionProblem:
         opti.subject_to(self.v_theta[:, 0] == 0)  # start straight, outside the anatomy
         if st.fixed_roll_rad is not None:
             opti.subject_to(self.v_roll == st.fixed_roll_rad)
-        self._fn = _baked(
+        self._fn = bake(
             opti, "insertion",
             [self.p_E, self.p_target, self.p_dir, self.p_margin, self.p_depth, self.p_inside, self.v_roll, self.v_theta],
             [self.v_roll, self.v_theta, self.clearance],
@@ -363,7 +364,7 @@ class _FinalPoseProblem:
         if st.fixed_roll_rad is not None:
             opti.subject_to(self.q[1] == st.fixed_roll_rad)
         self.tol = st.tip_tolerance_mm
-        self._fn = _baked(
+        self._fn = bake(
             opti, "final_pose",
             [self.p_E, self.p_target, self.p_dir, self.p_margin, self.p_d0, self.p_dmax, self.p_limit,
              self.p_use_walls, self.q],
@@ -462,24 +463,6 @@ def knot_fractions(K: int, late_weight: float = 0.6) -> np.ndarray:
     slides straight down the trachea."""
     u = np.linspace(0.0, 1.0, K)
     return (1 - late_weight) * u + late_weight * (1 - (1 - u) ** 2)
-
-
-def expandable(fn: ca.Function) -> bool:
-    """Whether ``fn`` has an SX form (a B-spline Function has none)."""
-    try:
-        fn(ca.SX.sym("p", fn.size1_in(0), fn.size2_in(0)))
-        return True
-    except RuntimeError:
-        return False
-
-
-def _baked(opti: ca.Opti, name: str, inputs: list, outputs: list, ipopt: dict, expand: bool) -> ca.Function:
-    """Bake ``opti`` into a Function (built once; Opti.solve() would rebuild it on every call:
-    measured 3 s against 0.25 s a re-solve). The NLP is expanded to SX where every part allows it
-    (about 2.5x faster per iteration); a B-spline SDF has no SX form, so then it stays MX."""
-    base = {"print_time": False, "error_on_fail": False, "expand": expand}
-    opti.solver("ipopt", base, {"print_level": 0, "sb": "yes", **ipopt})
-    return opti.to_function(name, inputs, outputs)
 
 
 ENTRY_SKIP_MM = 5.0

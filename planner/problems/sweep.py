@@ -39,6 +39,7 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
+from planner.core.casadi_tools import bake
 from planner.core.errors import ConfigError, InfeasibleError
 from planner.model.actuation import (
     TickMap,
@@ -57,7 +58,6 @@ from planner.model.jet import Jet, jet_for, tick_footprint_mm
 from planner.model.robot import Robot
 
 MODES = ("trace", "fill", "points")
-_IPOPT = {"print_level": 0, "sb": "yes"}
 
 
 # ---- the target --------------------------------------------------------------------------
@@ -470,10 +470,7 @@ class SweepProblem:
             F, _, _ = self.jet.footprint_fn.map(K)(X, plane)
             # Squared footprint error (mm^2) plus a small penalty on bend jerkiness.
             opti.minimize(ca.sumsqr(F - R) + wsmooth * ca.sumsqr(d2))
-            opti.solver("ipopt", {"print_time": False, "error_on_fail": False}, _IPOPT)
-            self._solvers[key] = opti.to_function(
-                "track", [R, wsmooth, plane, start, bend, rate, acc, X], [X],
-            )
+            self._solvers[key] = bake(opti, "track", [R, wsmooth, plane, start, bend, rate, acc, X], [X])
         return self._solvers[key]
 
     def _fill_solver(self, K: int, C: int) -> ca.Function:
@@ -507,13 +504,11 @@ class SweepProblem:
             dF = F[:, 1:] - F[:, :-1]
             opti.subject_to(ca.sum1(dF * dF) <= step_max**2)  # footprint speed, so knots sample the path
             opti.minimize(cv2 + w_over * overspray + wsmooth * ca.sumsqr(d2))
-            opti.solver("ipopt", {"print_time": False, "error_on_fail": False},
-                        {**_IPOPT, "max_iter": 300, "tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 5,
-                         "hessian_approximation": "limited-memory"})
-            self._solvers[key] = opti.to_function(
-                "fill", [cells_p, wts, cell_area, tan_half, w_over, wsmooth, step_max,
-                         plane, start, bend, rate, acc, X], [X],
-            )
+            self._solvers[key] = bake(
+                opti, "fill", [cells_p, wts, cell_area, tan_half, w_over, wsmooth, step_max,
+                               plane, start, bend, rate, acc, X], [X],
+                {"max_iter": 300, "tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 5,
+                 "hessian_approximation": "limited-memory"})
         return self._solvers[key]
 
     # -- public ------------------------------------------------------------------------------

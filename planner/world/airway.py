@@ -24,13 +24,14 @@ tube and not a bifurcation.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from planner.core.cache import cache_path, load_json, store_json
 from planner.core.errors import MeshError
+from planner.core.hashing import sha256_json
 
 AIRWAY_VERSION = 4
 """Bump when the method changes: it is part of the tree cache key."""
@@ -974,29 +975,21 @@ def compare_with_ground_truth(tree: AirwayTree, ground_truth: dict, max_generati
 
 def airway_tree(phantom, settings: TreeSettings | None = None, use_cache: bool = True) -> AirwayTree:
     """The tree of a loaded Phantom, from the disk cache when this mesh (by sha256) was seen."""
-    from planner.core.atomic import atomic_write_json
-    from planner.world.phantom import cache_path, sha256_text
-
     s = settings or TreeSettings()
     gt = (phantom.sidecar or {}).get("ground_truth")
-    key = sha256_text(json.dumps({
+    cp = cache_path("tree", sha256_json({
         "mesh": phantom.sha256, "v": AIRWAY_VERSION, "settings": repr(s),
-        "entry": np.round(phantom.entry.origin_mm, 6).tolist(),
-        "gt": sha256_text(json.dumps(gt, sort_keys=True)) if gt else None,
-        "units": phantom.units}))
-    cp = cache_path(key, "tree", ".json")
-    if use_cache and cp.is_file():
+        "entry": np.round(phantom.entry.origin_mm, 6).tolist(), "gt": gt, "units": phantom.units}), ".json")
+    cached = load_json(cp) if use_cache else None
+    if cached is not None:
         try:
-            return AirwayTree.from_json(json.loads(cp.read_text()), s)
-        except (OSError, ValueError, KeyError, TypeError):
-            pass  # rebuilt below
+            return AirwayTree.from_json(cached, s)
+        except (ValueError, KeyError, TypeError):
+            pass  # an entry of another layout is rebuilt below
     tree = build_tree(phantom.mesh, phantom.entry.origin_mm, phantom.entry.axis, gt, s,
                       caps=getattr(phantom, "caps", None))
     if use_cache:
-        try:
-            atomic_write_json(cp, tree.to_json(), indent=None)
-        except OSError:
-            pass
+        store_json(cp, tree.to_json())
     return tree
 
 

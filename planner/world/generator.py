@@ -20,6 +20,7 @@ its parent junction to its tip, ``radius_mm`` (M,), the entry, named targets and
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ import numpy as np
 import trimesh
 
 from planner.core.atomic import atomic_write_bytes, atomic_write_json
+from planner.core.hashing import sha256_bytes
 
 SIDECAR_FORMAT = "espin.phantom/1"
 GENERATOR_VERSION = 1
@@ -396,9 +398,6 @@ def sidecar_path(mesh_path: str | Path) -> Path:
 def write_phantom(path: str | Path, mesh: trimesh.Trimesh, sidecar: dict) -> tuple[Path, Path]:
     """Write ``mesh`` (format from the extension, binary STL by default) and its sidecar
     ``NAME.json``, each atomically. The sidecar records the mesh file's sha256."""
-    import hashlib
-    import json
-
     path = Path(path)
     ext = path.suffix.lower().lstrip(".") or "stl"
     data = mesh.export(file_type=ext)
@@ -406,7 +405,7 @@ def write_phantom(path: str | Path, mesh: trimesh.Trimesh, sidecar: dict) -> tup
         data = data.encode("utf-8")
     side = dict(sidecar)
     side["mesh_file"] = path.name
-    side["mesh_sha256"] = hashlib.sha256(data).hexdigest()
+    side["mesh_sha256"] = sha256_bytes(data)
     json.dumps(side, allow_nan=False)  # fail before writing anything if the sidecar is not JSON
     atomic_write_bytes(path, data)
     jp = atomic_write_json(sidecar_path(path), side)

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import warnings as _warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,8 +33,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from planner.core.atomic import atomic_write_bytes, sha256_file
+from planner.core.cache import cache_path, load_npz, store_npz
 from planner.core.errors import MeshError
+from planner.core.hashing import sha256_file, sha256_json
 
 TRIMESH_FORMATS = {".stl", ".obj", ".ply", ".off"}
 MESHIO_FORMATS = {".vtk", ".vtp", ".vtu"}
@@ -51,21 +51,6 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 PHANTOM_DIR = REPO_ROOT / "phantoms"
 DEFAULT_PHANTOM = PHANTOM_DIR / "default.stl"
 """The phantom ``espin plan`` uses when none is given."""
-
-
-def cache_dir() -> Path:
-    """Folder for per-mesh caches (tree, repaired mesh, the collision engineer's SDF grids):
-    ``$ESPIN_CACHE_DIR``, else ``$XDG_CACHE_HOME/espin``, else ``~/.cache/espin``. Created on use.
-    Files in it are keyed by the mesh file's sha256, so they never go stale."""
-    env = os.environ.get("ESPIN_CACHE_DIR")
-    base = Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "espin"
-    base.mkdir(parents=True, exist_ok=True)
-    return base
-
-
-def cache_path(sha256: str, kind: str, suffix: str = ".npz") -> Path:
-    """The cache file for mesh ``sha256`` and a ``kind`` of derived data ("mesh", "tree", "sdf-...")."""
-    return cache_dir() / f"{sha256[:32]}.{kind}{suffix}"
 
 
 @dataclass(frozen=True)
@@ -489,14 +474,14 @@ def load_phantom(path: str | Path, use_cache: bool = True) -> Phantom:
         raise MeshError(f"{path.name} is empty (0 bytes); export the airway surface again")
     sha = sha256_file(path)
     side = read_sidecar(path)
-    side_key = sha256_text(json.dumps(side, sort_keys=True)) if side else "none"
-    key = sha256_text(f"{sha}:{side_key}:{LOADER_VERSION}")
-    cached = cache_path(key, "mesh") if use_cache else None
-    if cached is not None and cached.is_file():
+    cached = cache_path("mesh", sha256_json({"mesh": sha, "sidecar": side, "v": LOADER_VERSION}), ".npz") \
+        if use_cache else None
+    entry = load_npz(cached) if cached is not None else None
+    if entry is not None:
         try:
-            return _from_cache(cached, path, sha, side)
-        except (OSError, KeyError, ValueError):
-            pass  # a damaged cache file is rebuilt below
+            return _from_cache(entry, path, sha, side)
+        except (KeyError, ValueError):
+            pass  # an entry of another layout is rebuilt below
     name = path.name
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore")
@@ -536,12 +521,6 @@ def load_phantom(path: str | Path, use_cache: bool = True) -> Phantom:
     return ph
 
 
-def sha256_text(text: str) -> str:
-    import hashlib
-
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
 def _targets_from(side: dict | None) -> dict:
     out = {}
     for name, t in ((side or {}).get("targets") or {}).items():
@@ -561,24 +540,14 @@ def _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps=None) 
 
 
 def _to_cache(cached: Path, ph: Phantom) -> None:
-    import io
-
-    buf = io.BytesIO()
     meta = {"units": ph.units, "warnings": ph.warnings, "entry_source": ph.entry.source,
             "entry_radius_mm": ph.entry.radius_mm}
-    np.savez(buf, vertices=ph.mesh.vertices, faces=ph.mesh.faces, cap_faces=ph.cap_faces,
-             origin=ph.entry.origin_mm, axis=ph.entry.axis, meta=np.array(json.dumps(meta)))
-    try:
-        atomic_write_bytes(cached, buf.getvalue())
-    except OSError:
-        pass  # a read-only cache only costs time
+    store_npz(cached, vertices=ph.mesh.vertices, faces=ph.mesh.faces, cap_faces=ph.cap_faces,
+              origin=ph.entry.origin_mm, axis=ph.entry.axis, meta=np.array(json.dumps(meta)))
 
 
-def _from_cache(cached: Path, path: Path, sha: str, side: dict | None) -> Phantom:
-    with np.load(cached, allow_pickle=False) as z:
-        meta = json.loads(str(z["meta"]))
-        mesh = trimesh.Trimesh(z["vertices"], z["faces"], process=False)
-        entry = Entry(origin_mm=z["origin"], axis=z["axis"], radius_mm=meta["entry_radius_mm"],
-                      source=meta["entry_source"])
-        cap_faces = z["cap_faces"]
-    return _assemble(path, sha, meta["units"], mesh, entry, cap_faces, side, meta["warnings"])
+def _from_cache(z: dict, path: Path, sha: str, side: dict | None) -> Phantom:
+    meta = json.loads(str(z["meta"]))
+    mesh = trimesh.Trimesh(z["vertices"], z["faces"], process=False)
+    entry = Entry(origin_mm=z["origin"], axis=z["axis"], radius_mm=meta["entry_radius_mm"], source=meta["entry_source"])
+    return _assemble(path, sha, meta["units"], mesh, entry, z["cap_faces"], side, meta["warnings"])

@@ -25,34 +25,26 @@ Outside the spline's domain (one node inside the grid's faces) the query point i
 the domain and the distance to it subtracted: continuous, defined everywhere, and pessimistic
 because the domain's faces lie outside the band.
 
-Cache: ``<cache_dir>/sdf-<mesh sha256[:16]>-<parameter hash[:16]>.npz`` holds the control points
-and grid; loading it skips steps 1-4. Written atomically.
+Cache: an ``sdf`` entry of :mod:`planner.core.cache`, keyed by the mesh, the settings, the entry
+frame and the route, holds the control points and grid; loading it skips steps 1-4.
 """
 
 from __future__ import annotations
 
-import hashlib
-import io
 import json
-import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import scipy.ndimage as ndi
 from scipy.spatial import cKDTree
 
-from planner.core.atomic import atomic_write_bytes
+from planner.core.cache import cache_path, load_npz, store_npz
 from planner.core.errors import ConfigError
+from planner.core.hashing import sha256_arrays, sha256_json
 from planner.world.collision import CollisionModel, closest_point_on_triangles
 
 FORMAT = "espin.sdf/1"
-
-
-def default_cache_dir() -> Path:
-    """``$ESPIN_CACHE_DIR`` or ``~/.cache/espin``; SDF grids live in its ``sdf/`` folder."""
-    return Path(os.environ.get("ESPIN_CACHE_DIR", Path.home() / ".cache" / "espin")) / "sdf"
 
 
 @dataclass(frozen=True)
@@ -138,24 +130,13 @@ class SmoothSDF:
         return ok
 
 
-def _route_hash(route_mm, radius_mm, bbox_mm) -> str:
-    h = hashlib.sha256()
-    for a in (route_mm, radius_mm, bbox_mm):
-        h.update(b"|" if a is None else np.ascontiguousarray(np.round(np.asarray(a, float), 6)).tobytes())
-    return h.hexdigest()
-
-
 def mesh_hash(mesh) -> str:
     """sha256 of a mesh's vertices and faces (use the phantom file's sha256 when there is one)."""
-    h = hashlib.sha256()
-    h.update(np.ascontiguousarray(np.asarray(mesh.vertices, np.float64)).tobytes())
-    h.update(np.ascontiguousarray(np.asarray(mesh.faces, np.int64)).tobytes())
-    return h.hexdigest()
+    return sha256_arrays(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
 
 
 def build_sdf(model: CollisionModel, mesh_sha256: str | None = None, route_mm=None, route_radius_mm=None,
-              bbox_mm=None, settings: SDFSettings = SDFSettings(), cache_dir: str | Path | None = None,
-              use_cache: bool = True) -> SmoothSDF:
+              bbox_mm=None, settings: SDFSettings = SDFSettings(), use_cache: bool = True) -> SmoothSDF:
     """The smooth SDF of ``model``'s wall around a route or in a box (from the cache when it can).
 
     - ``route_mm`` (P, 3) centreline points (phantom frame) with ``route_radius_mm`` (P,) or a
@@ -182,26 +163,23 @@ def build_sdf(model: CollisionModel, mesh_sha256: str | None = None, route_mm=No
     sha = mesh_sha256 or mesh_hash(model.wall)
     E = getattr(model, "entry2phantom", None)
     entry = None if E is None else np.round(np.asarray(E, float), 9).tolist()
-    key = hashlib.sha256(json.dumps({"format": FORMAT, "settings": asdict(settings), "entry2phantom": entry,
-                                     "route": _route_hash(route, radius, box)}).encode()).hexdigest()
-    path = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    path = path / f"sdf-{sha[:16]}-{key[:16]}.npz"
-    if use_cache and path.is_file():
+    path = cache_path("sdf", sha256_json({"format": FORMAT, "mesh": sha, "settings": asdict(settings),
+                                          "entry2phantom": entry,
+                                          "route": sha256_arrays(route, radius, box, decimals=6)}), ".npz")
+    z = load_npz(path) if use_cache else None
+    if z is not None:
         try:
-            with np.load(path, allow_pickle=False) as z:
-                if str(z["format"]) == FORMAT and str(z["mesh_sha256"]) == sha:
-                    meta = json.loads(str(z["meta"]))
-                    return SmoothSDF(z["coeffs"], z["origin_mm"], float(z["spacing_mm"]), z["band"], meta, True)
-        except (OSError, ValueError, KeyError):
-            pass  # unreadable or stale cache entry: rebuild and overwrite it
+            if str(z["format"]) == FORMAT and str(z["mesh_sha256"]) == sha:
+                return SmoothSDF(z["coeffs"], z["origin_mm"], float(z["spacing_mm"]), z["band"],
+                                 json.loads(str(z["meta"])), True)
+        except (KeyError, ValueError):
+            pass  # an entry of another layout is rebuilt and overwritten below
     values, origin, band, meta = _grid_values(model, route, radius, box, settings)
     coeffs = ndi.spline_filter(values, order=3, mode="mirror", output=np.float64)
     meta = {**meta, "mesh_sha256": sha, "settings": asdict(settings), "cache_path": str(path)}
     if use_cache:
-        buf = io.BytesIO()
-        np.savez(buf, format=FORMAT, mesh_sha256=sha, coeffs=coeffs, origin_mm=origin,
-                 spacing_mm=settings.spacing_mm, band=band, meta=json.dumps(meta))
-        atomic_write_bytes(path, buf.getvalue())
+        store_npz(path, format=FORMAT, mesh_sha256=sha, coeffs=coeffs, origin_mm=origin,
+                  spacing_mm=settings.spacing_mm, band=band, meta=json.dumps(meta))
     return SmoothSDF(coeffs, origin, settings.spacing_mm, band, meta, False)
 
 
