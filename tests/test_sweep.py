@@ -305,14 +305,14 @@ def test_rig_calibration_is_used_for_rounding(tmp_path, robot):
 def phantom_scene(robot):
     """The default phantom, a pose inside the trachea, and the wall patch its straight jet hits
     (tangent plane fitted to the wall vertices within 3 mm)."""
-    from planner.model.kinematics import entry_frame
-    from planner.problems.sweep import WallPatch, base2phantom
+    from planner.model.kinematics import base2phantom_batch, entry_frame
+    from planner.problems.sweep import WallPatch
     from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
     ph = load_phantom(DEFAULT_PHANTOM)
     E = entry_frame(ph.entry.origin_mm, ph.entry.axis)
     q0 = (40.0, 0.0, -0.1, 0.05)
-    B = base2phantom(E, q0[0], q0[1])
+    B = base2phantom_batch(E, q0[0], q0[1])[0]
     p, d = jet_for(robot).kin.tip(q0[2], q0[3])
     tip, dd = B[:3, :3] @ p + B[:3, 3], B[:3, :3] @ d
     loc, _, _ = ph.wall.ray.intersects_location([tip], [dd], multiple_hits=False)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.core.atomic import atomic_write_bytes
+from planner.model.kinematics import base2phantom_batch
 
 
 def _figure(figsize):
@@ -47,7 +48,7 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
     B = segment.knots["base2phantom"]
     t1, t2 = segment.knots["theta1_rad"], segment.knots["theta2_rad"]
     depth = segment.knots["depth_mm"]
-    E = B[0] @ np.linalg.inv(_base2entry_np(depth[0], segment.knots["roll_rad"][0]))
+    E = B[0] @ np.linalg.inv(base2phantom_batch(np.eye(4), depth[0], segment.knots["roll_rad"][0])[0])
     tip_end = segment.knots["tip_mm"][-1]
     x, y, z = _view_basis(E, tip_end)
     o = E[:3, 3]
@@ -119,9 +120,3 @@ def bends_figure(segment, path: Path) -> Path:
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
     return _save(fig, Path(path))
-
-
-def _base2entry_np(depth_mm: float, roll_rad: float) -> np.ndarray:
-    from planner.model.kinematics import base2entry
-
-    return np.asarray(base2entry(float(depth_mm), float(roll_rad)))

@@ -12,6 +12,7 @@ numpy arrays; the same Functions accept CasADi symbols inside optimisation probl
 
 from __future__ import annotations
 
+import functools
 from functools import lru_cache
 
 import casadi as ca
@@ -64,31 +65,33 @@ def arc_transform(plane: str, phi, a):
     return T
 
 
+def _pieces(robot: Robot) -> list[tuple[float, tuple[str, int] | None]]:
+    """The centreline, base to needle tip, as (length_mm, None for straight | (plane, section))."""
+    s1, s2 = robot.sections
+    return [(robot.base_length_mm, None), (s1.arc_length_mm, (s1.plane, 0)), (robot.connector_length_mm, None),
+            (s2.arc_length_mm, (s2.plane, 1)), (robot.needle_length_mm, None)]
+
+
+def _piece_step(length_mm: float, arc, a, theta):
+    """(4, 4) motion along ``a`` mm (number or symbol) of a piece of ``length_mm``."""
+    if arc is None:
+        return translation_z(a)
+    plane, k = arc
+    return arc_transform(plane, theta[k] * (a / length_mm), a)
+
+
 def frame_at_arclength(robot: Robot, s_mm: float, theta1, theta2):
     """(4, 4) CasADi pose in the base frame of the centreline point at arclength ``s_mm``.
 
     ``s_mm`` is a number in [0, total_length_mm]; theta1/theta2 may be symbols.
     """
-    s1, s2 = robot.sections
-    pieces = [
-        ("straight", robot.base_length_mm, None),
-        ("arc", s1.arc_length_mm, (s1.plane, theta1)),
-        ("straight", robot.connector_length_mm, None),
-        ("arc", s2.arc_length_mm, (s2.plane, theta2)),
-        ("straight", robot.needle_length_mm, None),
-    ]
     T = ca.SX.eye(4) if isinstance(theta1, ca.SX) else ca.MX.eye(4)
     remaining = float(s_mm)
-    for kind, length, arc in pieces:
+    for length, arc in _pieces(robot):
         if length <= 0:
             continue
         a = min(remaining, length)
-        if kind == "straight":
-            step = translation_z(a)
-        else:
-            plane, theta = arc
-            step = arc_transform(plane, theta * (a / length), a)
-        T = T @ step
+        T = T @ _piece_step(length, arc, a, (theta1, theta2))
         remaining -= a
         if remaining <= 0:
             break
@@ -108,7 +111,8 @@ def body_sample_arclengths(robot: Robot, spacing_mm: float = 1.0) -> np.ndarray:
 class Kinematics:
     """CasADi kinematics of one robot. Build with :func:`kinematics_for` (cached per robot).
 
-    Functions (all take ``theta`` = [theta1, theta2] rad as a (2,) vector):
+    Functions (all take ``theta`` = [theta1, theta2] rad as a (2,) vector), each built on first use
+    (building the body's graphs takes ~0.1 s that ``espin robot fk`` need not pay):
 
     - ``tip_pose_fn(theta) -> tip2base (4, 4)``
     - ``tip_fn(theta) -> (tip_mm (3,), tip_dir (3,))`` needle tip position and unit direction
@@ -119,22 +123,47 @@ class Kinematics:
 
     def __init__(self, robot: Robot, body_spacing_mm: float = 1.0):
         self.robot = robot
-        th = ca.SX.sym("theta", 2)
-        t1, t2 = th[0], th[1]
-        tip = frame_at_arclength(robot, robot.total_length_mm, t1, t2)
-        p_tip, d_tip = tip[:3, 3], tip[:3, 2]
-        self.tip_pose_fn = ca.Function("tip_pose", [th], [tip], ["theta"], ["tip2base"])
-        self.tip_fn = ca.Function("tip", [th], [p_tip, d_tip], ["theta"], ["tip_mm", "tip_dir"])
-        self.tip_jac_fn = ca.Function(
-            "tip_jac", [th], [ca.jacobian(p_tip, th), ca.jacobian(d_tip, th)], ["theta"], ["J_tip", "J_dir"]
-        )
         self.body_s_mm = body_sample_arclengths(robot, body_spacing_mm)
-        pts = [frame_at_arclength(robot, s, t1, t2)[:3, 3] for s in self.body_s_mm]
-        body = ca.horzcat(*pts)
-        self.body_fn = ca.Function("body", [th], [body], ["theta"], ["points_mm"])
-        self.body_jac_fn = ca.Function("body_jac", [th], [ca.jacobian(ca.vec(body), th)], ["theta"], ["J_body"])
-        frames = [frame_at_arclength(robot, s, t1, t2) for s in robot.segment_arclengths_mm()]
-        self.frames_fn = ca.Function("frames", [th], frames)
+
+    @functools.cached_property
+    def _theta(self) -> ca.SX:
+        return ca.SX.sym("theta", 2)
+
+    @functools.cached_property
+    def tip_pose_fn(self) -> ca.Function:
+        th = self._theta
+        tip = frame_at_arclength(self.robot, self.robot.total_length_mm, th[0], th[1])
+        return ca.Function("tip_pose", [th], [tip], ["theta"], ["tip2base"])
+
+    @functools.cached_property
+    def tip_fn(self) -> ca.Function:
+        th = self._theta
+        tip = self.tip_pose_fn(th)
+        return ca.Function("tip", [th], [tip[:3, 3], tip[:3, 2]], ["theta"], ["tip_mm", "tip_dir"])
+
+    @functools.cached_property
+    def tip_jac_fn(self) -> ca.Function:
+        th = self._theta
+        p_tip, d_tip = self.tip_fn(th)
+        return ca.Function("tip_jac", [th], [ca.jacobian(p_tip, th), ca.jacobian(d_tip, th)], ["theta"],
+                           ["J_tip", "J_dir"])
+
+    @functools.cached_property
+    def body_fn(self) -> ca.Function:
+        th = self._theta
+        pts = [frame_at_arclength(self.robot, s, th[0], th[1])[:3, 3] for s in self.body_s_mm]
+        return ca.Function("body", [th], [ca.horzcat(*pts)], ["theta"], ["points_mm"])
+
+    @functools.cached_property
+    def body_jac_fn(self) -> ca.Function:
+        th = self._theta
+        return ca.Function("body_jac", [th], [ca.jacobian(ca.vec(self.body_fn(th)), th)], ["theta"], ["J_body"])
+
+    @functools.cached_property
+    def frames_fn(self) -> ca.Function:
+        th = self._theta
+        frames = [frame_at_arclength(self.robot, s, th[0], th[1]) for s in self.robot.segment_arclengths_mm()]
+        return ca.Function("frames", [th], frames)
 
     # ---- numeric wrappers ---------------------------------------------------------------
     def tip(self, theta1: float, theta2: float) -> tuple[np.ndarray, np.ndarray]:
@@ -154,23 +183,46 @@ class Kinematics:
         """Segment frames S0..S12 as (13, 4, 4) segment2base."""
         return np.stack([np.asarray(F) for F in self.frames_fn([theta1, theta2])])
 
+    def centreline_points(self, theta1: float, theta2: float, samples: int = 4001) -> np.ndarray:
+        """(samples, 3) centreline points mm, evenly spaced in arclength from the base to the tip.
+
+        One small Function per piece of the centreline, of (theta, distance into the piece),
+        mapped over the samples that fall in it: cheap to build for any number of samples."""
+        s = np.linspace(0.0, self.robot.total_length_mm, samples)
+        out = np.empty((samples, 3))
+        start = 0.0
+        prefix = np.eye(4)
+        theta = [float(theta1), float(theta2)]
+        for j, (length, arc) in enumerate(_pieces(self.robot)):
+            if length <= 0:
+                continue
+            end = start + length
+            take = (s >= start) & (s <= end) if j == 0 else (s > start) & (s <= end)
+            step = _piece_step_fn(length, arc)
+            if take.any():
+                n = int(take.sum())
+                ends = np.asarray(step.map(n)(theta, (s[take] - start)[None])).reshape(4, n, 4)[:, :, 3]  # (4, n)
+                out[take] = (prefix @ ends)[:3].T
+            prefix = prefix @ np.asarray(step(theta, length))
+            start = end
+        return out
+
     def centreline_length_mm(self, theta1: float, theta2: float, samples: int = 4001) -> float:
         """Length of the centreline, measured as the chord sum of a dense FK sampling (mm)."""
-        pts = np.asarray(_dense_centreline_fn(self.robot, samples)([theta1, theta2])).T
+        pts = self.centreline_points(theta1, theta2, samples)
         return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
 
 
-@lru_cache(maxsize=8)
-def _dense_centreline_fn(robot: Robot, samples: int) -> ca.Function:
-    th = ca.SX.sym("theta", 2)
-    s = np.linspace(0.0, robot.total_length_mm, samples)
-    pts = ca.horzcat(*[frame_at_arclength(robot, si, th[0], th[1])[:3, 3] for si in s])
-    return ca.Function("dense", [th], [pts])
+@lru_cache(maxsize=16)
+def _piece_step_fn(length_mm: float, arc) -> ca.Function:
+    """(theta (2,), a) -> (4, 4) motion ``a`` mm into one centreline piece of ``length_mm``."""
+    th, a = ca.SX.sym("theta", 2), ca.SX.sym("a")
+    return ca.Function("piece_step", [th, a], [_piece_step(length_mm, arc, a, th)])
 
 
 @lru_cache(maxsize=8)
 def kinematics_for(robot: Robot) -> Kinematics:
-    """The (cached) Kinematics of ``robot``; building the CasADi graphs takes ~0.1 s."""
+    """The (cached) Kinematics of ``robot``; its Functions are built when first used."""
     return Kinematics(robot)
 
 
@@ -182,6 +234,28 @@ def base2entry(depth_mm, roll_rad, tilt_x_rad=0.0, tilt_y_rad=0.0):
     rolled by ``roll_rad`` about it. Works for numbers and CasADi symbols.
     """
     return rot_x(tilt_x_rad) @ rot_y(tilt_y_rad) @ translation_z(depth_mm) @ rot_z(roll_rad)
+
+
+def base2phantom(entry2phantom, depth_mm, roll_rad):
+    """(4, 4) pose of the base frame in the phantom: the entry frame pushed ``depth_mm`` along its
+    z and rolled by ``roll_rad`` about it (numbers or CasADi symbols; the plan's ``base2phantom``)."""
+    return entry2phantom @ base2entry(depth_mm, roll_rad)
+
+
+def base2phantom_batch(entry2phantom, depth_mm, roll_rad) -> np.ndarray:
+    """(K, 4, 4) :func:`base2phantom` of ``entry2phantom (4, 4)`` for depths and rolls (K,), in
+    one mapped CasADi call (a Python loop of calls costs ~1 ms a knot)."""
+    d = np.atleast_1d(np.asarray(depth_mm, float))
+    r = np.atleast_1d(np.asarray(roll_rad, float))
+    K = len(d)
+    out = np.asarray(_base2phantom_fn().map(K)(np.asarray(entry2phantom, float), d[None], r[None]))
+    return out.reshape(4, K, 4).transpose(1, 0, 2)
+
+
+@lru_cache(maxsize=1)
+def _base2phantom_fn() -> ca.Function:
+    E, d, r = ca.SX.sym("entry2phantom", 4, 4), ca.SX.sym("depth_mm"), ca.SX.sym("roll_rad")
+    return ca.Function("base2phantom", [E, d, r], [base2phantom(E, d, r)])
 
 
 def entry_frame(origin_mm, axis) -> np.ndarray:

@@ -16,14 +16,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from functools import lru_cache
 
-import casadi as ca
 import numpy as np
 
 from planner.core.errors import CertificationError
 from planner.model.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
-from planner.model.kinematics import base2entry, entry_frame, kinematics_for
+from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics_for
 from planner.model.robot import Robot
 from planner.plan import Segment
 from planner.problems.insertion import (
@@ -36,13 +34,6 @@ from planner.problems.insertion import (
     check_route_width,
 )
 from planner.world.targets import ResolvedTarget
-
-
-@lru_cache(maxsize=1)
-def _base2entry_fn() -> ca.Function:
-    """CasADi (depth_mm, roll_rad) -> base2entry (4, 4), the same maths as planner.model.kinematics."""
-    d, r = ca.SX.sym("depth_mm"), ca.SX.sym("roll_rad")
-    return ca.Function("base2entry", [d, r], [base2entry(d, r)])
 
 
 @dataclass
@@ -166,8 +157,7 @@ class InsertionPlanner:
         t = np.concatenate([[0.0], np.cumsum(dt)])
         M = len(d)
         # All knots in one mapped call each (a Python loop of CasADi calls cost ~0.25 s a plan).
-        B2E = np.asarray(_base2entry_fn().map(M)(d[None], roll[None])).reshape(4, M, 4).transpose(1, 0, 2)
-        B = self.entry2phantom @ B2E
+        B = base2phantom_batch(self.entry2phantom, d, roll)
         tip_fn = self.problem.tip_fn.map(M)
         tips = np.asarray(tip_fn(np.vstack([d, roll, t1, t2]), np.tile(self.entry2phantom, (1, M)))[0]).T
         return Segment("insertion", {

@@ -28,7 +28,7 @@ import numpy as np
 
 from planner.core.casadi_tools import bake, expandable
 from planner.core.errors import ConfigError, InfeasibleError
-from planner.model.kinematics import base2entry, frame_at_arclength, kinematics_for
+from planner.model.kinematics import base2entry, base2phantom, frame_at_arclength, kinematics_for
 from planner.model.robot import Robot
 
 
@@ -172,7 +172,7 @@ def tip_in_phantom_fn(robot: Robot) -> ca.Function:
     """CasADi Function (q (4,), entry2phantom (4, 4)) -> (tip_mm (3,), tip_dir (3,)) in the phantom frame."""
     q = ca.SX.sym("q", 4)
     E = ca.SX.sym("entry2phantom", 4, 4)
-    T = E @ base2entry(q[0], q[1]) @ frame_at_arclength(robot, robot.total_length_mm, q[2], q[3])
+    T = base2phantom(E, q[0], q[1]) @ frame_at_arclength(robot, robot.total_length_mm, q[2], q[3])
     return ca.Function("tip_in_phantom", [q, E], [T[:3, 3], T[:3, 2]], ["q", "entry2phantom"], ["tip_mm", "tip_dir"])
 
 

@@ -55,6 +55,7 @@ from planner.model.deposition import (
     spot_kernel,
 )
 from planner.model.jet import Jet, jet_for, tick_footprint_mm
+from planner.model.kinematics import base2phantom_batch
 from planner.model.robot import Robot
 
 MODES = ("trace", "fill", "points")
@@ -851,13 +852,6 @@ class PhantomSweep:
                 "ticks1": r.ticks[:, 0], "ticks2": r.ticks[:, 1], "footprint_mm": self.footprint_mm}
 
 
-def base2phantom(entry2phantom, depth_mm: float, roll_rad: float) -> np.ndarray:
-    """(4, 4) pose of the robot base in the phantom for a tube depth and roll."""
-    from planner.model.kinematics import base2entry
-
-    return np.asarray(entry2phantom, float) @ np.asarray(ca.DM(base2entry(float(depth_mm), float(roll_rad))))
-
-
 def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: WallPatch,
                           settings: SweepSettings | None = None, *, tick_maps=None, margin_mm: float = 0.0,
                           collision_model=None, max_gap_mm: float | None = None) -> PhantomSweep:
@@ -886,7 +880,7 @@ def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: 
         raise ConfigError(f"start_q must be (depth_mm, roll_rad, theta1_rad, theta2_rad), got {start_q!r}")
     settings = settings or SweepSettings()
     E = np.asarray(entry2phantom, float)
-    B = base2phantom(E, q0[0], q0[1])
+    B = base2phantom_batch(E, q0[0], q0[1])[0]
     P_ph = patch.plane2phantom()
     plane2base = np.linalg.inv(B) @ P_ph
     jet = jet_for(robot)

@@ -1,0 +1,111 @@
+"""What the robot and its servos allow a motion, and the one check of a plan's motion against it.
+
+``espin check`` and the executor both call :func:`motion_findings` (the executor through
+:func:`check_plan_motion`, before any port is opened), so a plan that a rig would refuse is also
+a plan that ``espin check`` fails, and for the same reason. What is checked, per segment:
+
+- every number in the knot table is finite (``theta1_rad[17] is not a number``);
+- time stamps strictly increase;
+- |theta| within each section's bend limit;
+- ticks within the MX-28's 0..4095 and within the rig's calibrated range when one is given;
+- ticks equal the bends under the plan's own calibration block (a hand-edited plan is refused).
+
+Geometry (collision) is not checked here: that is :mod:`planner.world.certify`'s job.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from planner.core.errors import PlanFileError
+from planner.model.actuation import TickMap, default_tick_maps
+from planner.model.robot import Robot
+from planner.plan import INT_COLUMNS, Plan
+
+SERVO_TICK_RANGE = (0, 4095)
+"""Goal positions an MX-28 accepts in joint mode, ticks."""
+
+TICK_SLACK = 1
+"""Ticks a plan's integer columns may differ from its bends under its own calibration (rounding)."""
+
+
+def plan_tick_maps(plan: Plan, robot: Robot) -> tuple[TickMap, TickMap]:
+    """The tick maps the plan's ``ticks1/ticks2`` were made with (its calibration block, else the
+    robot's nominal maps). PlanFileError for an incomplete or invalid block."""
+    cal = plan.calibration
+    if not cal:
+        return default_tick_maps(robot)
+    try:
+        return tuple(TickMap(**{k: cal[s][k] for k in ("ticks_per_rad", "zero_ticks", "direction")},
+                             backlash_ticks=cal[s].get("backlash_ticks", 0.0)) for s in ("section1", "section2"))
+    except (KeyError, TypeError) as e:
+        raise PlanFileError(f"plan file: calibration block is incomplete ({e}); plan again") from None
+    except PlanFileError:
+        raise
+    except Exception as e:  # TickMap's own checks (a ConfigError): a bad value in the file
+        raise PlanFileError(f"plan file: calibration block is invalid ({e}); plan again") from None
+
+
+def _first_bad(values: np.ndarray) -> int | None:
+    bad = np.nonzero(~np.isfinite(values.reshape(len(values), -1)).all(axis=1))[0]
+    return int(bad[0]) if len(bad) else None
+
+
+def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, TickMap],
+                     tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE)) -> list[str]:
+    """Every way one segment's knot table breaks a limit (empty: none). ``tick_ranges``: per
+    section (min_ticks, max_ticks) the servo may be sent, within 0..4095."""
+    out: list[str] = []
+    for name, col in knots.items():
+        if name in INT_COLUMNS:
+            continue
+        i = _first_bad(np.asarray(col, float))
+        if i is not None:
+            out.append(f"{kind} {name}[{i}] is not a number")
+    if out:
+        return out  # the checks below would only repeat it
+    t = np.asarray(knots["t_s"], float)
+    if len(t) > 1 and np.any(np.diff(t) <= 0):
+        i = int(np.argmax(np.diff(t) <= 0))
+        out.append(f"{kind} time stamps do not increase: t_s[{i}] = {t[i]:g} s, t_s[{i + 1}] = {t[i + 1]:g} s")
+    for k, sec in enumerate(robot.sections):
+        theta = np.asarray(knots[f"theta{k + 1}_rad"], float)
+        over = np.nonzero(np.abs(theta) > sec.bend_limit_rad + 1e-9)[0]
+        if len(over):
+            i = int(over[0])
+            out.append(f"{kind} theta{k + 1}_rad[{i}] is {math.degrees(theta[i]):.2f}°, beyond the "
+                       f"±{math.degrees(sec.bend_limit_rad):.1f}° bend limit of {sec.name}")
+        ticks = np.asarray(knots[f"ticks{k + 1}"], np.int64)
+        lo, hi = max(tick_ranges[k][0], SERVO_TICK_RANGE[0]), min(tick_ranges[k][1], SERVO_TICK_RANGE[1])
+        outside = np.nonzero((ticks < lo) | (ticks > hi))[0]
+        if len(outside):
+            i = int(outside[0])
+            out.append(f"{kind} ticks{k + 1}[{i}] = {int(ticks[i])} is outside {lo}..{hi}")
+        off = np.abs(maps[k].to_ticks(theta) - ticks)
+        if off.max(initial=0) > TICK_SLACK:
+            i = int(np.argmax(off))
+            out.append(f"{kind} ticks{k + 1}[{i}] = {int(ticks[i])} does not match theta{k + 1}_rad under the "
+                       f"plan's calibration ({int(maps[k].to_ticks(theta[i]))} expected)")
+    return out
+
+
+def motion_findings(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE),
+                    kinds: tuple[str, ...] | None = None) -> list[str]:
+    """Every limit the plan's segments (of ``kinds``, default all) break, one line each."""
+    maps = plan_tick_maps(plan, robot)
+    out: list[str] = []
+    for seg in plan.segments:
+        if kinds is None or seg.kind in kinds:
+            out += segment_findings(seg.kind, seg.knots, robot, maps, tick_ranges)
+    return out
+
+
+def check_plan_motion(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE),
+                      kinds: tuple[str, ...] | None = None) -> None:
+    """PlanFileError (exit 4) naming the first limit the plan breaks, and how many in all."""
+    found = motion_findings(plan, robot, tick_ranges, kinds)
+    if found:
+        more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
+        raise PlanFileError(f"plan file: {found[0]}{more}; plan again with 'espin plan'")
