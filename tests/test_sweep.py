@@ -323,11 +323,12 @@ def phantom_scene(robot):
 
 
 def test_phantom_sweep_is_ray_cast_and_certified(robot, phantom_scene):
+    from planner.planning.assemble import sweep_segment
     from planner.problems.sweep import plan_sweep_in_phantom
 
     ph, E, q0, patch = phantom_scene
     r = plan_sweep_in_phantom(robot, ph, E, q0, patch, SweepSettings(mode="trace", speed_mm_s=5.0))
-    k = r.segment_knots()
+    k = sweep_segment(r.result, r.footprint_mm, r.q[0, 0], r.q[0, 1]).knots
     assert np.all(k["depth_mm"] == q0[0]) and np.all(k["roll_rad"] == q0[1])
     assert k["theta1_rad"][0] == pytest.approx(q0[2], abs=default_tick_maps(robot)[0].bend_per_tick_rad)
     # The hits are on the wall mesh, and near the patch's tangent plane.

@@ -23,7 +23,8 @@ from planner.cli.common import print_json, robot_from_args
 from planner.core.atomic import atomic_write_json
 from planner.core.errors import ConfigError, InfeasibleError
 from planner.model.deposition import DepositionModel
-from planner.plan import Plan, Segment, robot_block, save_plan
+from planner.plan import Plan, robot_block, save_plan
+from planner.planning.assemble import sweep_segment
 from planner.problems.sweep import MODES, Ellipse, SweepProblem, SweepResult, SweepSettings
 
 DEFAULT_OUT = Path("results/plan")
@@ -145,17 +146,6 @@ def problem_from_args(args, robot) -> SweepProblem:
     rig = load_rig(path)
     rig.check_robot(robot)
     return SweepProblem(robot, rig.tick_maps(robot), max_bend_rate_rad_s=rig.max_bend_rate_rad_s)
-
-
-def sweep_segment(result: SweepResult) -> Segment:
-    """The plan segment (*contract*: kind 'sweep', depth and roll held at 0 at the bench)."""
-    K = len(result.t_s)
-    return Segment("sweep", {
-        "t_s": result.t_s, "depth_mm": np.zeros(K), "roll_rad": np.zeros(K),
-        "theta1_rad": result.theta_rad[:, 0], "theta2_rad": result.theta_rad[:, 1],
-        "ticks1": result.ticks[:, 0], "ticks2": result.ticks[:, 1],
-        "footprint_mm": result.footprint_mm,
-    })
 
 
 def bench_certificate(problem: SweepProblem, result: SweepResult) -> dict:

@@ -19,6 +19,19 @@ SWEEP_CONTRACT_METRICS = ("tracking_rms_mm", "tracking_max_mm", "coverage", "uni
                           "max_bend_rate_deg_s", "tick_footprint_mm")
 
 
+def sweep_segment(result, footprint_mm=None, depth_mm: float = 0.0, roll_rad: float = 0.0) -> Segment:
+    """The plan's sweep segment (*contract*) of a solved sweep ``result`` (a SweepResult): its
+    whole-tick knots, the tube held at ``depth_mm`` and ``roll_rad`` (0 at the bench),
+    ``footprint_mm (K, 2)`` where the jet lands (default: the result's plane footprints)."""
+    K = len(result.t_s)
+    return Segment("sweep", {
+        "t_s": result.t_s, "depth_mm": np.full(K, float(depth_mm)), "roll_rad": np.full(K, float(roll_rad)),
+        "theta1_rad": result.theta_rad[:, 0], "theta2_rad": result.theta_rad[:, 1],
+        "ticks1": result.ticks[:, 0], "ticks2": result.ticks[:, 1],
+        "footprint_mm": result.footprint_mm if footprint_mm is None else footprint_mm,
+    })
+
+
 def final_pose(segment: Segment) -> np.ndarray:
     """(4,) last (depth_mm, roll_rad, theta1_rad, theta2_rad) of an insertion segment."""
     k = segment.knots
@@ -79,7 +92,7 @@ def assemble_plan(robot, phantom, planner, target, result, sweep=None, patch=Non
     metrics = dict(result.metrics)
     target_block = target.to_dict()
     if sweep is not None:
-        segments.append(Segment("sweep", sweep.segment_knots()))
+        segments.append(sweep_segment(sweep.result, sweep.footprint_mm, sweep.q[0, 0], sweep.q[0, 1]))
         by_metrics["sweep"] = sweep.metrics
         by_solver["sweep"] = dict(sweep.result.solver)
         certificate = combine_certificates(certificate, sweep.certificate)

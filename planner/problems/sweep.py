@@ -844,12 +844,6 @@ class PhantomSweep:
     certificate: dict
     metrics: dict
 
-    def segment_knots(self) -> dict:
-        """Knot columns of the plan's sweep segment (*contract*)."""
-        r = self.result
-        return {"t_s": r.t_s, "depth_mm": self.q[:, 0], "roll_rad": self.q[:, 1],
-                "theta1_rad": self.q[:, 2], "theta2_rad": self.q[:, 3],
-                "ticks1": r.ticks[:, 0], "ticks2": r.ticks[:, 1], "footprint_mm": self.footprint_mm}
 
 
 def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: WallPatch,
