@@ -46,7 +46,7 @@ def _timed_batch(folder: Path, out: Path, settings, workers: int):
 
 
 def run(quick: bool = False) -> dict:
-    from planner.batch.run import BatchSettings
+    from planner.batch.jobs import BatchSettings
 
     shipped = REPO / "phantoms"
     names = sorted(p.name for p in shipped.glob("*.stl"))

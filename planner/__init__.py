@@ -1,3 +1,11 @@
-"""espin planner: robot model, phantoms, collision, insertion and sweep planning, plans."""
+"""espin planner: the layers, each importing only those above it in this list.
 
-__version__ = "0.1.0"
+core (errors, files, settings, cache, hashing, CasADi helpers) -> model (robot, kinematics,
+actuation, body, jet, deposition, limits) -> world (meshes, airway tree, collision, SDF,
+certification) -> problems (the CasADi problems) -> planning (target to certified plan) ->
+batch / figures -> cli. ``plan.py`` (the plan-file contract) imports only core.
+"""
+
+from planner.core.version import __version__
+
+__all__ = ["__version__"]

@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from planner import __version__
 from planner.core.atomic import atomic_write_json, plain
 from planner.core.errors import PlanFileError
+from planner.core.version import __version__
 
 FORMAT = "espin.plan/1"
 SCALAR_COLUMNS = ("t_s", "depth_mm", "roll_rad", "theta1_rad", "theta2_rad")

@@ -10,18 +10,17 @@ from pathlib import Path
 
 import pytest
 
-from planner.batch.run import (
+from planner.batch.jobs import BatchSettings, input_key
+from planner.batch.rows import (
     ALL_COLUMNS,
     GOLDEN_FILE,
     SUMMARY_COLUMNS,
-    BatchSettings,
-    finished_rows,
-    input_key,
     key_figures,
     read_summary,
-    run_batch,
     summary_csv_text,
 )
+from planner.batch.run import run_batch
+from planner.batch.store import finished_rows
 from planner.core.errors import ConfigError
 from planner.plan import load_plan
 

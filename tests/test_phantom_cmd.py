@@ -7,7 +7,7 @@ import json
 import pytest
 
 from planner.cli import main
-from planner.cli.phantom import parse_seeds
+from planner.cli.phantom_generate import parse_seeds
 from planner.core.errors import ConfigError
 from planner.world.phantom import DEFAULT_PHANTOM
 

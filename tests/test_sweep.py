@@ -14,7 +14,8 @@ from hypothesis import HealthCheck, given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
-from planner.cli.sweep_options import add_sweep_arguments, run_bench
+from planner.cli.plan import run_bench
+from planner.cli.sweep_options import add_sweep_arguments
 from planner.core.errors import ConfigError, InfeasibleError
 from planner.model.actuation import (
     bend_accel_limit_rad_s2,

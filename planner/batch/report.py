@@ -9,21 +9,20 @@ them in ``figures/``.
   for failure, counted.
 - Tables: per phantom, every target with its figures; the failures with their messages.
 
-Reporting code (matplotlib, Agg backend): nothing in the core imports it. Degrees and mm in
-labels, with the unit named.
+The figures are drawn by planner.figures.batch. Degrees and mm in labels, with the unit named.
 """
 
 from __future__ import annotations
 
 import html
-import io
 import math
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from planner.core.atomic import atomic_write_bytes, atomic_write_text
+from planner.batch.jobs import safe_name
+from planner.core.atomic import atomic_write_text
+from planner.figures.batch import distributions_figure, reachability_map, reasons_figure
 
 REASON_TEXT = {
     "bend_limit": "needs more bend than the sections allow",
@@ -48,23 +47,6 @@ TABLE_COLUMNS = (("target", "target"), ("generation", "gen"), ("reachable", "rea
                  ("tracking_rms_mm", "tracking RMS (mm)"), ("sweep_reason", "sweep"))
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: Path) -> Path:
-    plt = _plt()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
-
-
 def _fmt(v, col: str = "") -> str:
     if v is None or v == "":
         return "" if col != "reason" else ""
@@ -75,148 +57,6 @@ def _fmt(v, col: str = "") -> str:
             return ""
         return f"{v:.2f}" if col not in ("coverage", "uniformity_cv", "overspray") else f"{v:.3f}"
     return str(v)
-
-
-def _safe(name: str) -> str:
-    from planner.batch.run import safe_name
-
-    return safe_name(name)
-
-
-# --------------------------------------------------------------------------- figures
-
-
-def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, path: Path,
-                     clearance_range_mm: tuple[float, float]) -> Path:
-    """PNG of one phantom's tree (coronal x-z, mm): targeted branches coloured by min clearance
-    (mm), unreachable ones red dashed; each goal (``points`` {(phantom, target): [x, y, z]}) is
-    numbered, and the list beside the map gives each number's target, clearance or reason.
-    Returns the path."""
-    plt = _plt()
-    from matplotlib import cm, colors
-
-    outline = (manifest or {}).get("outline")
-    if not outline:
-        fig, ax = plt.subplots(figsize=(9.0, 3.0))
-        why = rows[0].get("message") if rows else "not planned"
-        ax.text(0.5, 0.5, f"{name}: not usable ({rows[0].get('reason') if rows else ''})\n\n" + _wrap(why or "", 90),
-                ha="center", va="center", fontsize=9, color="#922b21", transform=ax.transAxes)
-        ax.set_axis_off()
-        return _save(fig, path)
-    fig, (ax, side) = plt.subplots(1, 2, figsize=(10.5, 6.4), gridspec_kw={"width_ratios": [2.2, 1]})
-    lo, hi = clearance_range_mm
-    norm = colors.Normalize(vmin=lo, vmax=max(hi, lo + 1e-3))
-    cmap = cm.viridis
-    by_branch = {}
-    for r in rows:
-        if r.get("branch"):
-            by_branch.setdefault(r["branch"], r)
-    for b in outline["branches"]:
-        p = np.asarray(b["points_mm"], float)
-        ax.plot(p[:, 0], p[:, 2], "-", color="#bbbbbb", lw=0.8 if b["generation"] > 3 else 1.3, zorder=1)
-    for b in outline["branches"]:
-        r = by_branch.get(b["name"])
-        if r is None:
-            continue
-        p = np.asarray(b["points_mm"], float)
-        if r["reachable"]:
-            ax.plot(p[:, 0], p[:, 2], "-", color=cmap(norm(r["min_clearance_mm"])), lw=3.0, zorder=3,
-                    solid_capstyle="round")
-        else:
-            ax.plot(p[:, 0], p[:, 2], "--", color="#c0392b", lw=2.0, zorder=2)
-    lines = []
-    for i, r in enumerate(rows, 1):
-        pt = points.get((name, r["target"]))
-        ok = r["reachable"]
-        if pt is not None:
-            ax.plot([pt[0]], [pt[2]], "o", ms=9, mfc="white", mec="k" if ok else "#c0392b", mew=1.2, zorder=4)
-            ax.annotate(str(i), (pt[0], pt[2]), fontsize=6, ha="center", va="center", zorder=5,
-                        color="k" if ok else "#922b21")
-        if ok:
-            extra = "" if not r.get("sweep_reason") else f", sweep: {r['sweep_reason']}"
-            lines.append((f"{i:>2}  {r['target']}: {r['min_clearance_mm']:.2f} mm{extra}", "k"))
-        else:
-            lines.append((f"{i:>2}  {r['target']}: {r['reason']}", "#922b21"))
-    e = outline.get("entry_origin_mm")
-    if e:
-        ax.plot([e[0]], [e[2]], "s", color="k", ms=6, zorder=4)
-    # Frame the bronchi (generation >= 1) and the lower trachea: the targets are there.
-    deep = [np.asarray(b["points_mm"], float) for b in outline["branches"] if b["generation"] >= 1]
-    if deep:
-        P = np.vstack(deep)
-        lo_xy, hi_xy = P[:, [0, 2]].min(axis=0) - 8.0, P[:, [0, 2]].max(axis=0) + 8.0
-        hi_xy[1] += 15.0
-        ax.set_xlim(lo_xy[0], hi_xy[0])
-        ax.set_ylim(lo_xy[1], hi_xy[1])
-    sm = cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=ax, shrink=0.6, pad=0.02, label="certified min clearance (mm)")
-    n_ok = sum(1 for r in rows if r["reachable"])
-    ax.set_title(f"{name}: {n_ok} of {len(rows)} targets reachable (coronal view)", fontsize=10)
-    ax.set_xlabel("x_mm (patient left)")
-    ax.set_ylabel("z_mm (superior)")
-    ax.set_aspect("equal")
-    ax.grid(alpha=0.2)
-    handles = [plt.Line2D([], [], color=cmap(0.6), lw=3, label="reachable (colour = clearance)"),
-               plt.Line2D([], [], color="#c0392b", lw=2, ls="--", label="unreachable (reason in the list)"),
-               plt.Line2D([], [], color="#bbbbbb", lw=1.3, label="not a target")]
-    ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.9)
-    side.set_axis_off()
-    side.set_title("targets: clearance or reason", fontsize=9, loc="left")
-    step = min(0.06, 0.95 / max(len(lines), 1))
-    for k, (text, colour) in enumerate(lines):
-        side.text(0.0, 0.97 - k * step, text, fontsize=7.5 if step >= 0.04 else 6, family="monospace",
-                  color=colour, transform=side.transAxes, va="top")
-    fig.tight_layout()
-    return _save(fig, path)
-
-
-def _wrap(text: str, width: int) -> str:
-    import textwrap
-
-    return "\n".join(textwrap.wrap(text, width))
-
-
-def distributions_figure(rows: list[dict], path: Path) -> Path:
-    """PNG with four histograms over the batch: certified min clearance (mm, reachable items),
-    plan time (s, every planned item), sweep coverage and overspray (items with a sweep)."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
-    series = (
-        ("min_clearance_mm", "certified min clearance (mm)", [r for r in rows if r["reachable"]], "#2874a6"),
-        ("plan_time_s", "insertion plan time (s)", rows, "#7d3c98"),
-        ("coverage", "sweep coverage (fraction of the patch)", rows, "#229954"),
-        ("overspray", "sweep overspray (fraction off the patch)", rows, "#b9770e"),
-    )
-    for ax, (col, label, rs, colour) in zip(axes, series):
-        v = np.array([r[col] for r in rs if r.get(col) is not None], float)
-        if len(v):
-            ax.hist(v, bins=min(20, max(5, len(v) // 2)), color=colour, edgecolor="white")
-            ax.axvline(float(np.median(v)), color="k", lw=1, ls=":")
-            ax.set_title(f"{label}\nn = {len(v)}, median {np.median(v):.3g}", fontsize=9)
-        else:
-            ax.text(0.5, 0.5, "no values", ha="center", va="center", transform=ax.transAxes)
-            ax.set_title(label, fontsize=9)
-        ax.set_xlabel(label)
-        ax.set_ylabel("items")
-        ax.grid(alpha=0.2)
-    fig.tight_layout()
-    return _save(fig, path)
-
-
-def reasons_figure(rows: list[dict], path: Path) -> Path:
-    """PNG bar chart: items per outcome (reachable, then each failure reason)."""
-    plt = _plt()
-    c = Counter("reachable" if r["reachable"] else (r.get("reason") or "?") for r in rows)
-    labels = ["reachable"] + sorted(k for k in c if k != "reachable")
-    vals = [c.get(k, 0) for k in labels]
-    fig, ax = plt.subplots(figsize=(7, 0.45 * len(labels) + 1.2))
-    ax.barh(labels[::-1], vals[::-1], color=["#c0392b"] * (len(labels) - 1) + ["#229954"])
-    for y, v in enumerate(vals[::-1]):
-        ax.text(v, y, f" {v}", va="center", fontsize=8)
-    ax.set_xlabel("items (phantom x target)")
-    ax.set_title("outcome of every item", fontsize=10)
-    fig.tight_layout()
-    return _save(fig, path)
 
 
 # --------------------------------------------------------------------------- documents
@@ -257,7 +97,7 @@ def write_report(out_dir: str | Path, rows: list[dict], phantoms: dict, meta: di
     figures = {}
     for name, rs in by_ph.items():
         figures[name] = reachability_map(name, phantoms.get(name) or {}, rs, points,
-                                         fig_dir / f"map_{_safe(name)}.png", crange)
+                                         fig_dir / f"map_{safe_name(name)}.png", crange)
     dist = distributions_figure(rows, fig_dir / "distributions.png")
     reasons = reasons_figure(rows, fig_dir / "reasons.png")
     st = _stats(rows)
@@ -353,7 +193,7 @@ def _html(rows, by_ph, phantoms, meta, st, figures, dist, reasons, out_dir: Path
     H.append("<h2>Phantoms</h2>")
     for name, rs in by_ph.items():
         man = phantoms.get(name) or {}
-        H += [f"<h3 id='{e(_safe(name))}'>{e(name)}</h3>", f"<img src='{e(_rel(figures[name], out_dir))}' alt='map of {e(name)}'>"]
+        H += [f"<h3 id='{e(safe_name(name))}'>{e(name)}</h3>", f"<img src='{e(_rel(figures[name], out_dir))}' alt='map of {e(name)}'>"]
         for w in man.get("warnings") or []:
             H.append(f"<p class='note'>note: {e(w)}</p>")
         H.append("<table><tr>" + "".join(f"<th class='t'>{e(h)}</th>" if c in ("target", "reason", "sweep_reason")

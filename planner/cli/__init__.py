@@ -1,53 +1,106 @@
-"""The ``espin`` command. Each subcommand lives in its own module under ``planner/commands``
-(or ``hw/commands.py``) exposing ``register(subparsers)``; this file only wires them together and
-turns user errors into one line on stderr and a non-zero exit."""
+"""The ``espin`` command: one module per subcommand, loaded only when that subcommand runs.
+
+Each subcommand module (``planner/cli/<name>.py``) has ``EXAMPLE`` (text for its --help),
+``add_arguments(parser)`` and ``run(args) -> exit code``. :data:`SUBCOMMANDS` names them with
+their one-line help, so ``espin --help`` imports none of them and ``espin robot fk`` imports only
+what the robot model needs: the start-up cost of a command is the cost of what it uses.
+
+User errors (planner.core.errors.EspinError) become one line on stderr and the error's exit code.
+Nothing imports this package: it sits on top of every layer.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import sys
 
-from planner import __version__
+from planner.core.atomic import plain
 from planner.core.errors import EspinError
+from planner.core.version import __version__
 
-# Subcommand modules, in --help order. A module that is not there yet is skipped.
-COMMAND_MODULES = (
-    "planner.cli.plan",
-    "planner.cli.check",
-    "planner.cli.batch",
-    "planner.cli.rig",
-    "planner.cli.phantom",
-    "planner.cli.robot",
-)
+SUBCOMMANDS: dict = {
+    "plan": ("planner.cli.plan",
+             "plan a certified insertion to a target in a phantom (or a bench sweep) and write the plan file"),
+    "check": ("planner.cli.check", "re-certify a plan: schema, robot, phantom hash, kinematics, exact FCL clearance"),
+    "batch": ("planner.cli.batch", "plan every phantom mesh in a folder x its targets; write summary.csv, each plan "
+                                   "and an HTML/Markdown report"),
+    "execute": ("planner.cli.execute",
+                "stream a certified plan to the servos (or the emulator) and stop safely on any fault"),
+    "emulator": ("planner.cli.emulator",
+                 "MX-28 servos on a pseudo-terminal: prints its /dev/pts path, runs until Ctrl-C"),
+    "calibrate": ("planner.cli.calibrate", "fit zero, gain and backlash per section from (ticks, measured bend deg) "
+                                           "pairs; write rig.toml"),
+    "phantom": ("generate bronchus phantoms; inspect an airway mesh (entry, branches, targets)", {
+        "generate": ("planner.cli.phantom_generate", "write seeded bronchus phantom(s) (mesh + sidecar NAME.json)"),
+        "info": ("planner.cli.phantom_info", "entry, branches and reachable targets of an airway mesh"),
+    }),
+    "robot": ("show the robot model: parameters, forward kinematics, joint profile", {
+        "info": ("planner.cli.robot_info", "robot parameters, section layout and tick resolution"),
+        "fk": ("planner.cli.robot_fk", "needle tip pose for given section bends"),
+        "profile": ("planner.cli.robot_profile",
+                    "joint contour (eqs 5-10), closure and critical N, centreline change; writes figures"),
+    }),
+}
+"""name -> (module, help) for a subcommand, or (help, {name: (module, help)}) for a group."""
 
 
-class _Formatter(argparse.RawDescriptionHelpFormatter):
-    pass
+def _chosen(argv: list[str]) -> list[str]:
+    """The subcommand path the user typed (e.g. ['robot', 'fk']): the first words that are not options."""
+    words = [a for a in argv if not a.startswith("-")]
+    path, table = [], SUBCOMMANDS
+    for w in words:
+        entry = table.get(w) if isinstance(table, dict) else None
+        if entry is None:
+            break
+        path.append(w)
+        if not isinstance(entry[1], dict):
+            break
+        table = entry[1]
+    return path
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _add_leaf(sub, name: str, module: str, help_text: str, load: bool) -> None:
+    """A subcommand parser; its module's options and ``run`` only when it was chosen (``load``)."""
+    if not load:
+        sub.add_parser(name, help=help_text, description=help_text)
+        return
+    mod = importlib.import_module(module)
+    p = sub.add_parser(name, help=help_text, description=help_text, epilog=f"Example:\n  {mod.EXAMPLE}",
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    mod.add_arguments(p)
+    p.set_defaults(func=mod.run)
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    """The ``espin`` parser, with the options of the subcommand chosen in ``argv`` loaded."""
     parser = argparse.ArgumentParser(
         prog="espin",
         description="Plan, check and execute electrospinning with a two-section continuum robot.",
         epilog="Example: espin plan            # plan on the default phantom, write results/plan/\n"
         "         espin robot info --json\n"
         "Units: mm and degrees at the command line (option names say which).",
-        formatter_class=_Formatter,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--version", action="version", version=f"espin {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        if importlib.util.find_spec(name) is None:
-            continue  # that part of espin is not installed in this tree
-        importlib.import_module(name).register(sub)
+    path = _chosen(argv)
+    for name, entry in SUBCOMMANDS.items():
+        if not isinstance(entry[1], dict):
+            _add_leaf(sub, name, entry[0], entry[1], load=path[:1] == [name])
+            continue
+        group_help, leaves = entry
+        g = sub.add_parser(name, help=group_help, description=group_help)
+        gsub = g.add_subparsers(dest=f"{name}_command", metavar=f"{name.upper()}_COMMAND", required=True)
+        for leaf, (module, help_text) in leaves.items():
+            _add_leaf(gsub, leaf, module, help_text, load=path[:2] == [name, leaf])
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
@@ -68,12 +121,7 @@ def _jsonable(d: dict) -> dict:
     out = {}
     for k, v in d.items():
         try:
-            json.dumps(v)
-            out[k] = v
-        except TypeError:
+            out[k] = json.loads(json.dumps(plain(v)))
+        except (TypeError, ValueError):
             out[k] = str(v)
     return out
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -4,20 +4,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from planner.cli.common import add_command, add_robot_option, print_json
+from planner.batch.jobs import BatchSettings
+from planner.batch.run import run_batch
+from planner.cli.common import add_robot_option, print_json
+from planner.core.errors import ConfigError
 
+EXAMPLE = ("espin batch phantoms/ --out results/batch          # every shipped phantom, all cores\n"
+           "  espin batch cohort/ --workers 8 --resume           # overnight; re-run to continue after a stop\n"
+           "  espin batch cohort/ --scheduler tcp://10.0.0.5:8786 --targets RMB,LMB --json")
 DEFAULT_OUT = Path("results/tmp/batch")
 """Not results/batch: that is the committed reference batch, which a bare run must not overwrite."""
 
 
-def register(sub) -> None:
-    p = add_command(
-        sub, "batch",
-        "plan every phantom mesh in a folder x its targets; write summary.csv, each plan and an HTML/Markdown report",
-        "espin batch phantoms/ --out results/batch          # every shipped phantom, all cores\n"
-        "  espin batch cohort/ --workers 8 --resume           # overnight; re-run to continue after a stop\n"
-        "  espin batch cohort/ --scheduler tcp://10.0.0.5:8786 --targets RMB,LMB --json",
-    )
+def add_arguments(p) -> None:
     p.add_argument("dir", metavar="DIR", help="folder of meshes (STL/OBJ/PLY/OFF/VTK/VTP/VTU, each with an optional NAME.json sidecar)")
     p.add_argument("--targets", metavar="all|NAME,...", default="all",
                    help="'all' (default): every branch the robot fits, generations 1..--max-generation; "
@@ -43,14 +42,10 @@ def register(sub) -> None:
                    help="print one JSON object: summary_csv, report_html, report_md, items, reachable, unreachable, "
                         "wall_time_s, executor (or error)")
     add_robot_option(p)
-    p.set_defaults(func=run)
 
 
 def settings_from_args(args):
     """BatchSettings from the parsed options (ConfigError naming the bad value)."""
-    from planner.batch.run import BatchSettings
-    from planner.core.errors import ConfigError
-
     spec = (args.targets or "all").strip()
     names = [t.strip() for t in spec.split(",") if t.strip()] if spec.lower() != "all" else []
     targets = tuple(dict.fromkeys(names))  # each once, in the order given
@@ -65,8 +60,6 @@ def settings_from_args(args):
 
 
 def run(args) -> int:
-    from planner.batch.run import run_batch
-
     settings = settings_from_args(args)
     out = Path(args.out) if args.out else DEFAULT_OUT
     res = run_batch(args.dir, out, settings, robot_toml=args.robot, workers=args.workers, scheduler=args.scheduler,

@@ -4,26 +4,24 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from planner.cli.common import add_command, print_json
+from planner.cli.common import print_json
 from planner.core.errors import CertificationError
+from planner.model.robot import load_robot
+from planner.plan import load_plan
+from planner.planning.verify import check_plan
+
+EXAMPLE = "espin check results/plan/plan.json"
 
 
-def register(sub) -> None:
-    p = add_command(sub, "check", "re-certify a plan: schema, robot, phantom hash, kinematics, exact FCL clearance",
-                    "espin check results/plan/plan.json")
+def add_arguments(p) -> None:
     p.add_argument("plan", metavar="PLAN", help="plan file (espin.plan/1 JSON)")
     p.add_argument("--phantom", metavar="MESH", default=None, help="the phantom mesh, if it moved since planning")
     p.add_argument("--robot", metavar="ROBOT_TOML", default=None, help="robot.toml to check against (default: shipped)")
     p.add_argument("--margin-mm", type=float, default=None, help="clearance required, mm (default: the plan's own)")
     p.add_argument("--json", action="store_true", help="print one JSON object with ok and the findings")
-    p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from planner.model.robot import load_robot
-    from planner.plan import load_plan
-    from planner.planning.verify import check_plan
-
     plan = load_plan(args.plan)
     result = check_plan(plan, load_robot(args.robot), args.phantom, args.margin_mm)
     if args.json:

@@ -1,4 +1,4 @@
-"""Small helpers shared by the subcommand modules: help formatting, JSON output, robot option."""
+"""Small helpers shared by the subcommand modules: the robot option and JSON output."""
 
 from __future__ import annotations
 
@@ -7,14 +7,6 @@ import json
 
 from planner.core.atomic import plain
 from planner.model.robot import Robot, load_robot
-
-
-def add_command(sub, name: str, help: str, example: str, **kw) -> argparse.ArgumentParser:
-    """Add a subcommand whose --help ends with a runnable example."""
-    return sub.add_parser(
-        name, help=help, description=help, epilog=f"Example:\n  {example}",
-        formatter_class=argparse.RawDescriptionHelpFormatter, **kw,
-    )
 
 
 def add_robot_option(p: argparse.ArgumentParser) -> None:
@@ -26,9 +18,6 @@ def robot_from_args(args) -> Robot:
     return load_robot(getattr(args, "robot", None))
 
 
-to_jsonable = plain
-"""numpy -> plain Python for json.dumps (planner.core.atomic.plain)."""
-
-
 def print_json(obj) -> None:
-    print(json.dumps(to_jsonable(obj), indent=None))
+    """One JSON object on stdout (numpy values as plain numbers, NaN/inf as null)."""
+    print(json.dumps(plain(obj), indent=None))

@@ -1,4 +1,6 @@
-"""``espin plan``: the main job. Insertion (and the sweep after it) in a phantom, or ``--bench``."""
+"""``espin plan``: the main job. An insertion to a target in a phantom and the sweep after it (the
+one pipeline of planner.planning.pipeline, as ``espin batch``), or ``--bench``: the sweep alone
+at the paper's bench set-up. Writes plan.json, the figures and summary.json under --out."""
 
 from __future__ import annotations
 
@@ -7,21 +9,25 @@ import sys
 import time
 from pathlib import Path
 
-from planner.cli.common import add_command, add_robot_option, print_json, robot_from_args
+from planner.cli.common import add_robot_option, print_json, robot_from_args
+from planner.cli.sweep_options import add_sweep_arguments, problem_from_args, settings_from_args
+from planner.core.atomic import atomic_write_json
+from planner.core.errors import ConfigError
+from planner.plan import save_plan
 from planner.planning.assemble import DEFAULT_PATCH_MM
+from planner.planning.bench import plan_bench
+from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch, insertion_settings
+from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
+from planner.world.targets import resolve_target
 
+EXAMPLE = ("espin plan                                  # default phantom, target RMB\n"
+           "  espin plan --phantom airway.stl --target LMB@0.8 --margin-mm 0.5\n"
+           "  espin plan --bench --mode trace --ellipse 40,25")
 DEFAULT_OUT = Path("results/plan")
 DEFAULT_TARGET = "RMB"
 
 
-def register(sub) -> None:
-    p = add_command(
-        sub, "plan",
-        "plan a certified insertion to a target in a phantom (or a bench sweep) and write the plan file",
-        "espin plan                                  # default phantom, target RMB\n"
-        "  espin plan --phantom airway.stl --target LMB@0.8 --margin-mm 0.5\n"
-        "  espin plan --bench --mode trace --ellipse 40,25",
-    )
+def add_arguments(p) -> None:
     p.add_argument("--phantom", metavar="MESH", default=None,
                    help="airway mesh (STL/OBJ/PLY/OFF/VTK/VTP, optional NAME.json sidecar); default phantoms/default.stl")
     p.add_argument("--target", metavar="T", default=None,
@@ -38,41 +44,26 @@ def register(sub) -> None:
     p.add_argument("--no-figures", action="store_true", help="skip the figures (faster)")
     p.add_argument("--json", action="store_true", help="print one JSON object: plan_path, certificate, metrics, solver (or error)")
     add_robot_option(p)
-    try:
-        from planner.cli.sweep_options import add_sweep_arguments
-    except ImportError:  # pragma: no cover - the sweep part of espin is always shipped
-        pass
-    else:
-        add_sweep_arguments(p)
-    p.set_defaults(func=run)
+    add_sweep_arguments(p)
 
 
 def run(args) -> int:
-    if getattr(args, "bench", False):
-        from planner.cli.sweep_options import run_bench
-
+    if args.bench:
         if args.phantom or args.target:
-            from planner.core.errors import ConfigError
-
             raise ConfigError("--bench plans the sweep on the bench fixture: drop --phantom/--target, or drop --bench")
-        if args.out is None:
-            args.out = str(DEFAULT_OUT)
         return run_bench(args)
     return run_phantom(args)
 
 
-def insertion_settings_from_args(args):
-    from planner.problems.insertion import InsertionSettings
-
-    kw = {}
-    if args.margin_mm is not None:
-        kw["margin_mm"] = args.margin_mm
-        kw["comfort_mm"] = max(InsertionSettings().comfort_mm, args.margin_mm + 0.5)
-    if args.fixed_roll_deg is not None:
-        kw["fixed_roll_rad"] = math.radians(args.fixed_roll_deg)
-    if args.knots is not None:
-        kw["knots"] = args.knots
-    return InsertionSettings(**kw)
+def plan_settings_from_args(args) -> PlanSettings:
+    """The pipeline's settings from ``espin plan``'s options (defaults: the shipped ones)."""
+    insertion = insertion_settings(
+        args.margin_mm,
+        **({} if args.fixed_roll_deg is None else {"fixed_roll_rad": math.radians(args.fixed_roll_deg)}),
+        **({} if args.knots is None else {"knots": args.knots}))
+    a, b = args.ellipse if args.ellipse else DEFAULT_PATCH_MM
+    return PlanSettings(insertion=insertion, sweep=None if args.no_sweep else settings_from_args(args),
+                        patch_a_mm=a, patch_b_mm=b, patch=args.patch)
 
 
 def _progress(args, text: str) -> None:
@@ -81,106 +72,114 @@ def _progress(args, text: str) -> None:
 
 
 def run_phantom(args) -> int:
-    from planner.core.atomic import atomic_write_json
-    from planner.plan import save_plan
-    from planner.planning.assemble import assemble_plan
-    from planner.planning.insertion import InsertionPlanner
-    from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
-    from planner.world.targets import resolve_target
-
     t_start = time.perf_counter()
     robot = robot_from_args(args)
-    settings = insertion_settings_from_args(args)
+    settings = plan_settings_from_args(args)
     phantom_path = Path(args.phantom) if args.phantom else DEFAULT_PHANTOM
     _progress(args, f"loading {phantom_path} ...")
     phantom = load_phantom(phantom_path)
     for w in phantom.warnings:
         _progress(args, f"note: {w}")
     target = resolve_target(phantom, args.target or DEFAULT_TARGET)
-    if not args.no_sweep and args.patch != "auto":
-        target = aim_at_patch(phantom, target, args.patch)
+    if settings.sweep is not None and settings.patch != "auto":
+        target = aim_at_patch(phantom, target, settings.patch)
     _progress(args, f"preparing the collision model and the optimiser for {phantom_path.name} ...")
-    planner = InsertionPlanner(phantom, robot, settings, routes=[(target.route_points_mm, target.route_radius_mm)])
+    prepared = PhantomPlanner(phantom, robot, settings, [target])
     _progress(args, f"planning the insertion to {target.name} ...")
-    result = planner.plan(target)
-    sweep = patch = None
-    if not args.no_sweep:
-        _progress(args, "planning the sweep over the wall patch ...")
-        sweep, patch = plan_phantom_sweep(args, robot, phantom, planner, result, target)
-    plan = assemble_plan(robot, phantom, planner, target, result, sweep, patch)
-    certificate = plan.certificate
+    done = prepared.plan(target)
+    if done.sweep_error is not None:
+        e = done.sweep_error
+        e.args = (f"the insertion to {target.name} is certified, but the sweep failed: {e}; "
+                  f"use --no-sweep to keep the insertion alone",)
+        raise e
     out = Path(args.out) if args.out else DEFAULT_OUT
-    plan_path = save_plan(plan, out / "plan.json")
-    figures = {}
-    if not args.no_figures:
-        from planner.figures import insertion as insertion_figures
-
-        figures["insertion"] = str(insertion_figures.insertion_figure(phantom, planner.kin, result.segment, target,
-                                                                        out / "insertion.png", certificate=certificate))
-        figures["bends"] = str(insertion_figures.bends_figure(result.segment, out / "insertion_bends.png"))
-        if sweep is not None:
-            from planner.figures import sweep as sweep_figures
-
-            figures["deposition"] = str(sweep_figures.deposition_figure(sweep.result, out / "sweep_deposition.png"))
-            figures["sweep_timeseries"] = str(sweep_figures.timeseries_figure(sweep.result, out / "sweep_timeseries.png"))
-    summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
-               "solver": plan.solver, "target": plan.target, "phantom": plan.phantom, "figures": figures,
-               "prepare_time_s": planner.prepare_time_s, "wall_time_s": time.perf_counter() - t_start}
+    plan_path = save_plan(done.plan, out / "plan.json")
+    figures = {} if args.no_figures else _phantom_figures(phantom, prepared, done, out)
+    summary = {"plan_path": str(plan_path), "certificate": done.plan.certificate, "metrics": done.plan.metrics,
+               "solver": done.plan.solver, "target": done.plan.target, "phantom": done.plan.phantom,
+               "figures": figures, "prepare_time_s": prepared.prepare_time_s,
+               "wall_time_s": time.perf_counter() - t_start}
     atomic_write_json(out / "summary.json", summary)
     if args.json:
         print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver")})
-        return 0
+    else:
+        _print_phantom_summary(done, phantom_path, plan_path, prepared.prepare_time_s, figures)
+    return 0
+
+
+def _phantom_figures(phantom, prepared, done, out: Path) -> dict:
+    # matplotlib is imported only when figures are drawn (--no-figures scripts never pay for it)
+    from planner.figures import insertion as insertion_figures
+    from planner.figures import sweep as sweep_figures
+
+    seg = done.insertion.segment
+    figures = {
+        "insertion": str(insertion_figures.insertion_figure(phantom, prepared.insertion_planner.kin, seg, done.target,
+                                                            out / "insertion.png", certificate=done.plan.certificate)),
+        "bends": str(insertion_figures.bends_figure(seg, out / "insertion_bends.png")),
+    }
+    if done.sweep is not None:
+        figures["deposition"] = str(sweep_figures.deposition_figure(done.sweep.result, out / "sweep_deposition.png"))
+        figures["sweep_timeseries"] = str(sweep_figures.timeseries_figure(done.sweep.result,
+                                                                          out / "sweep_timeseries.png"))
+    return figures
+
+
+def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_time_s: float, figures: dict) -> None:
+    certificate, result = done.plan.certificate, done.insertion
     m = result.metrics
-    print(f"planned {target.name} in {phantom_path.name}: {plan_path}")
+    print(f"planned {done.target.name} in {phantom_path.name}: {plan_path}")
     print(f"  certified: min clearance {certificate['min_clearance_mm']:.2f} mm ({m['min_clearance_part']}) "
           f"over {certificate['samples']} configurations (exact FCL)")
     print(f"  tube end at depth {m['depth_mm']:.1f} mm, roll {m['roll_deg']:.1f}°, largest bend {m['max_bend_deg']:.1f}°, "
           f"needle {m['tip_error_mm']:.2f} mm from the goal, {m['tip_angle_to_branch_deg']:.0f}° off the branch axis")
     print(f"  {m['knots']} knots, {m['duration_s']:.0f} s of pushing; solved in {result.solver['time_s']:.2f} s "
-          f"({result.solver['iterations']} IPOPT iterations), preparation {planner.prepare_time_s:.1f} s")
-    if sweep is not None:
-        sm = sweep.metrics
+          f"({result.solver['iterations']} IPOPT iterations), preparation {prepare_time_s:.1f} s")
+    if done.sweep is not None:
+        sm, patch = done.sweep.metrics, done.patch
         print(f"  sweep over a {patch.a_mm:g} x {patch.b_mm:g} mm wall patch: coverage {sm['coverage']:.2f}, "
               f"uniformity CV {sm['uniformity_cv']:.2f}, overspray {sm['overspray']:.2f}, {sm['duration_s']:.1f} s, "
               f"body clearance {sm['min_clearance_mm']:.2f} mm")
     if figures:
         print(f"  figures: {', '.join(figures.values())}")
+
+
+def run_bench(args) -> int:
+    """``espin plan --bench``: solve the sweep, certify the whole-tick knots against every limit,
+    write ``plan.json``, the figures and ``summary.json`` into ``args.out`` (default results/plan/)
+    and print the result (one JSON object with ``--json``)."""
+    robot = robot_from_args(args)
+    settings = settings_from_args(args)
+    plan, result = plan_bench(robot, settings, problem_from_args(args, robot))  # raises before writing
+    out = Path(getattr(args, "out", None) or DEFAULT_OUT)
+    figs = {}
+    if not getattr(args, "no_figures", False):
+        # matplotlib is imported only when figures are drawn
+        from planner.figures import sweep as sweep_figures
+
+        figs = {"deposition": str(sweep_figures.deposition_figure(result, out / "sweep_deposition.png")),
+                "timeseries": str(sweep_figures.timeseries_figure(result, out / "sweep_timeseries.png"))}
+    plan_path = save_plan(plan, out / "plan.json")
+    summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
+               "solver": plan.solver, "target": plan.target, "bench": plan.bench, "figures": figs}
+    atomic_write_json(out / "summary.json", summary)
+    if getattr(args, "json", False):
+        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver")})
+    else:
+        _print_bench_summary(plan, settings.mode, plan_path, figs)
     return 0
 
 
-def aim_at_patch(phantom, target, name: str):
-    """The target with its final needle direction pointed at the sidecar wall patch ``name``."""
-    import numpy as np
-
-    from planner.core.errors import ConfigError
-
-    if name not in (phantom.targets or {}):
-        raise ConfigError(f"--patch {name!r} is not a sidecar target of {phantom.path.name}; known: "
-                          f"{', '.join(sorted(phantom.targets or {})) or 'none'}; or use --patch auto")
-    wall = np.asarray(phantom.targets[name]["point_mm"], float)
-    d = wall - target.point_mm
-    from dataclasses import replace
-
-    return replace(target, direction=d / np.linalg.norm(d), patch=phantom.targets[name])
-
-
-def plan_phantom_sweep(args, robot, phantom, planner, result, target):
-    """Sweep the jet over a wall patch from the insertion's final pose (certified)."""
-
-    from planner.cli.sweep_options import settings_from_args
-    from planner.core.errors import EspinError
-    from planner.planning.assemble import auto_patch, sweep_after
-    from planner.problems.sweep import WallPatch
-
-    a, b = args.ellipse if getattr(args, "ellipse", None) else DEFAULT_PATCH_MM
-    if args.patch == "auto":
-        patch = auto_patch(phantom, planner, result.segment, a, b)
-    else:
-        patch = WallPatch.from_target(phantom, args.patch, a, b)
-    try:
-        sweep = sweep_after(robot, phantom, planner, result, patch, settings_from_args(args))
-    except EspinError as e:
-        e.args = (f"the insertion to {target.name} is certified, but the sweep failed: {e}; "
-                  f"use --no-sweep to keep the insertion alone",)
-        raise
-    return sweep, patch
+def _print_bench_summary(plan, mode: str, plan_path: Path, figs: dict) -> None:
+    m = plan.metrics
+    lines = [f"bench sweep ({mode}) planned: {plan_path}",
+             f"  duration {m['duration_s']:.1f} s, {m['knots']} knots, solver {plan.solver['status']} "
+             f"in {plan.solver['iterations']} iterations, {plan.solver['time_s']:.2f} s"]
+    if m["tracking_rms_mm"] is not None:
+        lines.append(f"  tracking RMS {m['tracking_rms_mm']:.2f} mm, max {m['tracking_max_mm']:.2f} mm "
+                     f"(whole-tick limit {m['tracking_limit_rms_mm']:.2f} mm; 1 tick = {m['tick_footprint_mm']:.2f} mm)")
+    lines.append(f"  coverage {m['coverage']:.2f}, uniformity CV {m['uniformity_cv']:.2f}, overspray {m['overspray']:.2f}, "
+                 f"max bend rate {m['max_bend_rate_deg_s']:.1f} deg/s")
+    if figs:
+        lines.append(f"  figures: {figs['deposition']}, {figs['timeseries']}")
+    print("\n".join(lines))

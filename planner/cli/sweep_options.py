@@ -1,7 +1,7 @@
-"""The sweep options of ``espin plan`` and the whole ``espin plan --bench`` job.
+"""The sweep options of ``espin plan`` (used by ``--bench`` and by the sweep after an insertion).
 
-``planner/commands/plan_cmd.py`` calls :func:`add_sweep_arguments` on its parser and, when
-``--bench`` is given, returns :func:`run_bench` ``(args)``. Options are in mm, degrees and seconds
+``planner/cli/plan.py`` calls :func:`add_sweep_arguments` on its parser, then
+:func:`settings_from_args` and :func:`problem_from_args`. Options are in mm, degrees and seconds
 (the unit is in every name); inside everything is mm and rad.
 
 Example::
@@ -15,19 +15,11 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
 
-import numpy as np
-
-from planner.cli.common import print_json, robot_from_args
-from planner.core.atomic import atomic_write_json
-from planner.core.errors import ConfigError, InfeasibleError
+from hw.rig import load_rig  # the rig file format lives with the hardware code
+from planner.core.errors import ConfigError
 from planner.model.deposition import DepositionModel
-from planner.plan import Plan, robot_block, save_plan
-from planner.planning.assemble import sweep_segment
-from planner.problems.sweep import MODES, Ellipse, SweepProblem, SweepResult, SweepSettings
-
-DEFAULT_OUT = Path("results/plan")
+from planner.problems.sweep import MODES, Ellipse, SweepProblem, SweepSettings
 
 
 def _pair(text: str, what: str) -> tuple[float, float]:
@@ -141,85 +133,6 @@ def problem_from_args(args, robot) -> SweepProblem:
     path = getattr(args, "rig", None)
     if not path:
         return SweepProblem(robot)
-    from hw.rig import load_rig  # the rig file format lives with the hardware code
-
     rig = load_rig(path)
     rig.check_robot(robot)
     return SweepProblem(robot, rig.tick_maps(robot), max_bend_rate_rad_s=rig.max_bend_rate_rad_s)
-
-
-def bench_certificate(problem: SweepProblem, result: SweepResult) -> dict:
-    """Check every limit again on the held (whole-tick) knots; certificate or InfeasibleError."""
-    from planner.problems.sweep import limit_violations
-
-    # Recompute the bends from the integer ticks the plan carries: what the servos will hold.
-    held = np.column_stack([problem.tick_maps[i].to_bend(result.ticks[:, i]) for i in range(2)])
-    bad = limit_violations(result.t_s, held, problem.limits, result.settings.start_theta_rad)
-    if bad:
-        raise InfeasibleError(f"the rounded sweep breaks a limit ({bad[0]}); lower --speed-mm-s or raise --knot-dt-s",
-                              reason="limits")
-    return {"ok": True, "checker": "bench-limits", "min_clearance_mm": None, "samples": int(len(result.t_s))}
-
-
-def build_plan(robot, problem: SweepProblem, result: SweepResult) -> Plan:
-    """The espin.plan/1 Plan of a bench sweep (certified by :func:`bench_certificate`)."""
-    s = result.settings
-    e = s.ellipse
-    target = {
-        "kind": "bench_ellipse", "mode": s.mode, "a_mm": e.a_mm, "b_mm": e.b_mm,
-        "centre_mm": [e.centre_u_mm, e.centre_v_mm], "rotation_rad": e.rotation_rad,
-        "loops": s.loops, "speed_mm_s": s.speed_mm_s,
-        "cone_half_angle_rad": s.deposition.cone_half_angle_rad,
-        "mass_rate_g_s": s.deposition.mass_rate_g_s,
-    }
-    if s.mode == "points":
-        target.update(points_mm=[list(p) for p in s.points_mm], dwell_s=s.dwell_s)
-    return Plan(
-        robot=robot_block(robot), target=target, segments=[sweep_segment(result)],
-        certificate=bench_certificate(problem, result), metrics=dict(result.metrics),
-        solver=dict(result.solver), bench={"standoff_mm": s.standoff_mm},
-        calibration={"section1": problem.tick_maps[0].to_dict(), "section2": problem.tick_maps[1].to_dict()},
-    )
-
-
-def run_bench(args) -> int:
-    """``espin plan --bench``: solve the sweep, certify the whole-tick knots against every limit,
-    write ``plan.json``, the figures and ``summary.json`` into ``args.out`` (default results/plan/)
-    and print the result (one JSON object with ``--json``)."""
-    robot = robot_from_args(args)
-    settings = settings_from_args(args)
-    problem = problem_from_args(args, robot)
-    result = problem.solve(settings)
-    plan = build_plan(robot, problem, result)  # raises before anything is written if a limit breaks
-
-    out = Path(getattr(args, "out", None) or DEFAULT_OUT)
-    figs = {}
-    if not getattr(args, "no_figures", False):
-        from planner.figures import (
-            sweep as sweep_figures,  # plotting only here, at the reporting edge
-        )
-
-        figs = {
-            "deposition": str(sweep_figures.deposition_figure(result, out / "sweep_deposition.png")),
-            "timeseries": str(sweep_figures.timeseries_figure(result, out / "sweep_timeseries.png")),
-        }
-    plan_path = save_plan(plan, out / "plan.json")
-    summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
-               "solver": plan.solver, "target": plan.target, "bench": plan.bench, "figures": figs}
-    atomic_write_json(out / "summary.json", summary)
-    if getattr(args, "json", False):
-        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver")})
-    else:
-        m = plan.metrics
-        lines = [f"bench sweep ({settings.mode}) planned: {plan_path}",
-                 f"  duration {m['duration_s']:.1f} s, {m['knots']} knots, solver {plan.solver['status']} "
-                 f"in {plan.solver['iterations']} iterations, {plan.solver['time_s']:.2f} s"]
-        if m["tracking_rms_mm"] is not None:
-            lines.append(f"  tracking RMS {m['tracking_rms_mm']:.2f} mm, max {m['tracking_max_mm']:.2f} mm "
-                         f"(whole-tick limit {m['tracking_limit_rms_mm']:.2f} mm; 1 tick = {m['tick_footprint_mm']:.2f} mm)")
-        lines.append(f"  coverage {m['coverage']:.2f}, uniformity CV {m['uniformity_cv']:.2f}, overspray {m['overspray']:.2f}, "
-                     f"max bend rate {m['max_bend_rate_deg_s']:.1f} deg/s")
-        if figs:
-            lines.append(f"  figures: {figs['deposition']}, {figs['timeseries']}")
-        print("\n".join(lines))
-    return 0

@@ -57,3 +57,11 @@ def plain(x):
 
 def atomic_write_json(path: str | Path, obj, indent: int | None = 1) -> Path:
     return atomic_write_text(path, json.dumps(plain(obj), indent=indent, allow_nan=False) + "\n")
+
+
+def read_json_or_none(path: str | Path):
+    """The parsed JSON file at ``path``, or None when it is missing, unreadable or not JSON."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None

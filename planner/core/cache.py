@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.core.atomic import atomic_write_bytes
+from planner.core.atomic import atomic_write_bytes, read_json_or_none
 
 
 def cache_dir() -> Path:
@@ -52,10 +52,7 @@ def store_npz(path: Path, **arrays) -> None:
 
 def load_json(path: Path):
     """The parsed JSON entry, or None when it is missing or unreadable."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
+    return read_json_or_none(path)
 
 
 def store_json(path: Path, obj) -> None:

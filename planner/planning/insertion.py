@@ -167,7 +167,7 @@ class InsertionPlanner:
         })
 
 
-def routes_for(phantom, targets: list[ResolvedTarget]) -> list[tuple[np.ndarray, np.ndarray]]:
+def routes_for(targets: list[ResolvedTarget]) -> list[tuple[np.ndarray, np.ndarray]]:
     """The routes the smooth SDF must cover for ``targets``."""
     return [(t.route_points_mm, t.route_radius_mm) for t in targets]
 

@@ -7,7 +7,7 @@ import math
 import os
 from pathlib import Path
 
-from planner.cli.common import add_command, add_robot_option, print_json, robot_from_args
+from planner.cli.common import add_robot_option, print_json, robot_from_args
 from planner.core.atomic import atomic_write_json, atomic_write_text
 from planner.core.errors import ConfigError
 from planner.model.joint_profile import (
@@ -17,16 +17,13 @@ from planner.model.joint_profile import (
     section_centreline_change_mm,
 )
 
+EXAMPLE = "espin robot profile --N 0.6 --L-mm 3.5 --out figs/ --json"
 DEFAULT_OUT = "results/paper"
 CONTOUR_CSV = "joint_contour.csv"
 SUMMARY_JSON = "joint_profile.json"
 
 
-def register(robot_subparsers) -> None:
-    """Add ``profile`` to the ``espin robot`` subcommands."""
-    p = add_command(robot_subparsers, "profile",
-                    "joint contour (eqs 5-10), closure and critical N, centreline change; writes figures",
-                    "espin robot profile --N 0.6 --L-mm 3.5 --out figs/ --json")
+def add_arguments(p) -> None:
     add_robot_option(p)
     p.add_argument("--N", type=float, default=None, metavar="N",
                    help="normalisation factor, S = N L (default: the robot's, 0.6 in the paper)")
@@ -35,7 +32,6 @@ def register(robot_subparsers) -> None:
     p.add_argument("--out", metavar="DIR", default=DEFAULT_OUT, help=f"where the figures go (default: {DEFAULT_OUT}/)")
     p.add_argument("--no-figures", action="store_true", help="compute and print only")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=run_profile)
 
 
 def profile_report(robot, profile: JointProfile) -> dict:
@@ -74,7 +70,7 @@ def write_contour_csv(profile: JointProfile, path: Path, samples: int = 361) -> 
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def run_profile(args) -> int:
+def run(args) -> int:
     robot = robot_from_args(args)
     profile = JointProfile.for_robot(robot, L_mm=args.L_mm, N=args.N)
     out = profile_report(robot, profile)

@@ -1,34 +1,18 @@
-"""``espin robot info|fk|profile``: look at the robot model."""
+"""``espin robot info``: the robot of robot.toml: lengths, sections, tick resolution."""
 
 from __future__ import annotations
 
 import math
 
-from planner.cli.common import add_command, add_robot_option, print_json, robot_from_args
+from planner.cli.common import add_robot_option, print_json, robot_from_args
 from planner.model.actuation import TickMap, bend_rate_limit_rad_s
-from planner.model.kinematics import kinematics_for
+
+EXAMPLE = "espin robot info --json"
 
 
-def register(sub) -> None:
-    p = sub.add_parser("robot", help="show the robot model: parameters, forward kinematics, joint profile",
-                       description="Inspect the robot model loaded from robot.toml.")
-    rsub = p.add_subparsers(dest="robot_command", metavar="ROBOT_COMMAND", required=True)
-
-    info = add_command(rsub, "info", "robot parameters, section layout and tick resolution", "espin robot info --json")
-    add_robot_option(info)
-    info.add_argument("--json", action="store_true", help="print one JSON object")
-    info.set_defaults(func=run_info)
-
-    fk = add_command(rsub, "fk", "needle tip pose for given section bends", "espin robot fk --theta1-deg 20 --theta2-deg -10")
-    add_robot_option(fk)
-    fk.add_argument("--theta1-deg", type=float, default=0.0, help="section-1 bend, deg (+ towards +y, 'up')")
-    fk.add_argument("--theta2-deg", type=float, default=0.0, help="section-2 bend, deg (+ towards +x, 'right')")
-    fk.add_argument("--json", action="store_true", help="print one JSON object")
-    fk.set_defaults(func=run_fk)
-
-    from planner.cli import profile
-
-    profile.register(rsub)
+def add_arguments(p) -> None:
+    add_robot_option(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def robot_info(robot) -> dict:
@@ -61,7 +45,7 @@ def robot_info(robot) -> dict:
     }
 
 
-def run_info(args) -> int:
+def run(args) -> int:
     robot = robot_from_args(args)
     info = robot_info(robot)
     if args.json:
@@ -76,22 +60,4 @@ def run_info(args) -> int:
     print(f"  tendon radius {info['tendon_radius_mm']} mm, wheel radius {info['wheel_radius_mm']} mm: "
           f"{info['ticks_per_rad']:.1f} ticks/rad, {info['bend_per_tick_deg']:.3f}° bend per tick, "
           f"up to {info['max_bend_rate_deg_s']:.0f}°/s")
-    return 0
-
-
-def run_fk(args) -> int:
-    robot = robot_from_args(args)
-    kin = kinematics_for(robot)
-    t1, t2 = math.radians(args.theta1_deg), math.radians(args.theta2_deg)
-    for value, s in ((t1, robot.sections[0]), (t2, robot.sections[1])):
-        if abs(value) > s.bend_limit_rad + 1e-12:
-            print(f"note: {s.name} bend {math.degrees(value):.1f}° is beyond its limit ±{math.degrees(s.bend_limit_rad):.0f}°")
-    p, d = kin.tip(t1, t2)
-    out = {"tip_mm": p, "tip_dir": d, "centreline_length_mm": kin.centreline_length_mm(t1, t2)}
-    if args.json:
-        print_json(out)
-    else:
-        print(f"tip_mm   [{p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}]")
-        print(f"tip_dir  [{d[0]:.4f}, {d[1]:.4f}, {d[2]:.4f}]")
-        print(f"centreline_length_mm {out['centreline_length_mm']:.4f}")
     return 0

@@ -1,0 +1,103 @@
+"""Where a batch's phantoms run: in this process, in local worker processes, or on a Dask cluster.
+
+Each executor calls ``on_done(job, outcome, error)`` in the parent as each phantom finishes, in
+completion order; the parent is the only writer of files.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import re
+import socket
+import uuid
+from concurrent.futures import ProcessPoolExecutor, as_completed
+
+from planner.batch.jobs import safe_name
+from planner.batch.worker import ONE_THREAD, plan_phantom
+from planner.core.errors import ConfigError
+
+
+def _env_one_thread() -> dict:
+    """Set one BLAS/OpenMP thread for worker processes started from now on; returns what to restore."""
+    old = {}
+    for var in ONE_THREAD:
+        old[var] = os.environ.get(var)
+        os.environ[var] = "1"
+    return old
+
+
+def _restore_env(old: dict) -> None:
+    for var, v in old.items():
+        if v is None:
+            os.environ.pop(var, None)
+        else:
+            os.environ[var] = v
+
+
+def run_serial(jobs, on_done):
+    for job in jobs:
+        try:
+            on_done(job, plan_phantom(job), None)
+        except Exception as e:  # pragma: no cover - plan_phantom catches what it can
+            on_done(job, None, e)
+
+
+def run_processes(jobs, workers: int, on_done):
+    old = _env_one_thread()
+    try:
+        # spawn: a clean interpreter per worker (no threads or CasADi state inherited from the parent)
+        ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        try:
+            futs = {ex.submit(plan_phantom, j): j for j in jobs}
+            for fut in as_completed(futs):
+                try:
+                    out, err = fut.result(), None
+                except Exception as e:  # a worker died (segfault, out of memory): its phantom gets a row
+                    out, err = None, e
+                on_done(futs[fut], out, err)
+        except BaseException:
+            # Ctrl-C or a failing write: drop the queued phantoms instead of waiting for them all;
+            # what was written so far stays valid for --resume.
+            ex.shutdown(wait=False, cancel_futures=True)
+            raise
+        ex.shutdown(wait=True)
+    finally:
+        _restore_env(old)
+
+
+def run_dask(jobs, scheduler: str, on_done):
+    try:  # Dask is imported only for --scheduler: it costs ~1 s and most batches run locally
+        from distributed import Client
+        from distributed import as_completed as dask_completed
+    except ImportError as e:
+        raise ConfigError(f"--scheduler needs Dask distributed ({e}); install it with pip install 'dask[distributed]'") from None
+
+    def unreachable(e: BaseException) -> ConfigError:
+        return ConfigError(f"cannot reach the Dask scheduler at {scheduler} ({type(e).__name__}: {e}); start one with "
+                           f"'dask scheduler' and workers with 'OMP_NUM_THREADS=1 dask worker {scheduler} --nthreads 1'")
+
+    m = re.fullmatch(r"tcp://([^:/]+):(\d+)/?", scheduler.strip())
+    if m:  # a closed port is refused at once; Client() would wait for its whole timeout first
+        try:
+            socket.create_connection((m.group(1), int(m.group(2))), timeout=5).close()
+        except OSError as e:
+            raise unreachable(e) from None
+    try:
+        client = Client(scheduler, timeout=20, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as e:
+        raise unreachable(e) from None
+    try:
+        with client.as_current():
+            # pure=False and a fresh key: the same job twice must run twice; one future per phantom.
+            run_id = uuid.uuid4().hex[:8]
+            futs = {client.submit(plan_phantom, j, pure=False, key=f"espin-batch-{run_id}-{safe_name(j.name)}"): j
+                    for j in jobs}
+            for fut in dask_completed(list(futs)):
+                try:
+                    out, err = fut.result(), None
+                except Exception as e:
+                    out, err = None, e
+                on_done(futs[fut], out, err)
+    finally:
+        client.close()

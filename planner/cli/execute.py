@@ -1,0 +1,112 @@
+"""``espin execute PLAN --port DEV|sim``: stream a certified plan to the servos and stop safely on
+any fault, with a JSON-lines log of every cycle."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hw.bus import Bus, BusChecksumError, BusTimeout, PortError, probe
+from hw.executor import default_log_path, execute
+from hw.rig import load_rig
+from planner.cli.common import print_json
+from planner.core.errors import ConfigError
+from planner.model.robot import load_robot
+from planner.plan import load_plan
+
+EXAMPLE = ("espin execute results/plan/plan.json --port sim --yes\n"
+           "  espin execute plan.json --port /dev/ttyACM0 --rig my-rig.toml --segments sweep")
+
+COMMON_BAUDS = (1_000_000, 57_600, 115_200, 2_000_000, 3_000_000)
+"""Bus rates tried when no servo answers at the rig's own (factory 57,600; espin's 1 Mbps)."""
+
+
+def add_arguments(p) -> None:
+    p.add_argument("plan", metavar="PLAN", help="plan file (espin.plan/1 JSON) made by 'espin plan'")
+    p.add_argument("--port", required=True, metavar="DEV|sim",
+                   help="serial device of the OpenCM 9.04 (e.g. /dev/ttyACM0, a /dev/pts/N of 'espin emulator'), "
+                        "or 'sim' for an in-process emulator")
+    p.add_argument("--protocol", type=int, choices=(1, 2), default=None,
+                   help="Dynamixel protocol of the servos (default: rig.toml, shipped 1)")
+    p.add_argument("--baud", type=int, default=None, help="bus baud rate (default: rig.toml, shipped 1000000)")
+    p.add_argument("--rig", metavar="RIG_TOML", default=None, help="rig configuration (default: the shipped hw/data/rig.toml)")
+    p.add_argument("--segments", default="insertion,sweep",
+                   help="segment kinds to run, comma-separated (default insertion,sweep)")
+    p.add_argument("--yes", action="store_true", help="run unattended: no operator prompt at insertion depth steps")
+    p.add_argument("--dry-run", action="store_true", help="check the plan against the rig and show what would be sent; "
+                                                           "no port is opened")
+    p.add_argument("--log", metavar="PATH", default=None,
+                   help="JSON-lines log of every cycle (default results/execute/<plan>-<utc>.jsonl)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def rig_from_args(args):
+    """The rig of --rig with --protocol/--baud applied (and a slower read-back for --port sim)."""
+    rig = load_rig(args.rig)
+    changes = {}
+    if args.protocol is not None:
+        changes["protocol"] = args.protocol
+    if args.baud is not None:
+        changes["baud"] = args.baud
+    if args.port == "sim" and rig.timeout_s < 0.05:
+        # the in-process emulator shares this computer's CPU with the executor, and a busy OS can
+        # pause it for tens of ms, which real servos never do: allow it 50 ms per read-back
+        changes["timeout_s"] = 0.05
+    return rig.with_changes(**changes) if changes else rig
+
+
+def check_port(port: str, rig) -> None:
+    """A quick ping first, so a wrong baud or protocol is named before anything else happens."""
+    try:
+        with Bus(port, rig.baud, rig.protocol, timeout_s=0.05, retries=1) as bus:
+            bus.transact(rig.ids[0], 0x01)
+        return
+    except (BusTimeout, BusChecksumError):
+        pass
+    others = [(b, p) for p in (rig.protocol, 3 - rig.protocol) for b in dict.fromkeys((rig.baud, *COMMON_BAUDS))]
+    tried = [f"P{rig.protocol}@{rig.baud}"]
+    for b, p in others[1:]:
+        try:
+            fb, fp = probe(port, rig.ids[:1], [b], [p], timeout_s=0.03)
+        except PortError:
+            tried.append(f"P{p}@{b}")
+            continue
+        raise ConfigError(f"no servo answers at protocol {rig.protocol}, {rig.baud} baud on {port}, "
+                          f"but servo {rig.ids[0]} answers at protocol {fp}, {fb} baud: pass --protocol {fp} "
+                          f"--baud {fb} (or fix rig.toml)")
+    raise ConfigError(f"no servo {rig.ids} answers on {port} (tried {', '.join(tried)}); check the 12 V "
+                      "supply, the cable, and that the OpenCM runs the espin pass-through sketch")
+
+
+def run(args) -> int:
+    kinds = tuple(s.strip() for s in args.segments.split(",") if s.strip())
+    plan = load_plan(args.plan)
+    rig = rig_from_args(args)
+    robot = load_robot()
+    log_path = None if args.dry_run else Path(args.log) if args.log else default_log_path(args.plan)
+    if not args.dry_run and args.port != "sim":
+        check_port(args.port, rig)
+    summary = execute(plan, rig, robot, args.port, segments=kinds, yes=args.yes, dry_run=args.dry_run,
+                      log_path=log_path, plan_path=args.plan)
+    if args.json:
+        print_json(summary)
+    elif args.dry_run:
+        print_dry_run(summary, rig)
+    else:
+        total = summary["stream_cycles"] + summary["skipped_setpoints"]
+        skipped = f" ({summary['skipped_setpoints']} skipped: the computer was busy)" if summary["skipped_setpoints"] else ""
+        print(f"done: {summary['stream_cycles']} of {total} setpoints sent{skipped} in {summary['duration_s']:.2f} s, "
+              f"{summary['deadline_misses']} deadline misses, p99 lateness {summary['late_ms_p99']:.2f} ms, "
+              f"max tracking error {summary['max_tracking_error_ticks']} ticks; log {summary['log']}")
+    return 0
+
+
+def print_dry_run(summary: dict, rig) -> None:
+    print(f"dry run: plan fits {rig.source} (protocol {rig.protocol}, IDs {rig.ids}, {rig.stream_rate_hz:g} Hz); "
+          "nothing was sent")
+    for s in summary["segments"]:
+        print(f"  {s['kind']}: {s['setpoints']} setpoints over {s['duration_s']:.2f} s, ticks "
+              f"{s['ticks_min']}..{s['ticks_max']}, max bend rate {max(s['max_bend_rate_deg_s']):.1f} deg/s"
+              + (f", {s['operator_prompts']} operator prompts ({s['depth_mm'][0]:.0f} -> {s['depth_mm'][1]:.0f} mm)"
+                 if s["operator_prompts"] else ""))
+    for w in summary.get("warnings", []):
+        print(f"  warning: {w}")

@@ -1,0 +1,3 @@
+"""The espin version, recorded in every plan file."""
+
+__version__ = "0.1.0"

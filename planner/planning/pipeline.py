@@ -1,0 +1,130 @@
+"""The one in-phantom pipeline: target -> certified insertion -> sweep from its final pose -> plan.
+
+``espin plan`` and ``espin batch`` both call :class:`PhantomPlanner` with a :class:`PlanSettings`,
+so a target planned by either gives the same plan document for the same settings::
+
+    PhantomPlanner(phantom, robot, settings, targets)     prepare once: FCL model, SDF over every
+        .plan(target) -> PhantomPlan                      target's route, the insertion NLP
+            insertion (InsertionPlanner: solve, resample, certify, retry)
+            sweep over the wall patch the needle faces    (failure kept in ``sweep_error``)
+            plan document (espin.plan/1)
+
+A refused insertion raises InfeasibleError / CertificationError (the reason is the caller's row or
+exit code); a refused sweep does not: the certified insertion stands on its own and the caller
+decides what to do with ``sweep_error``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from planner.core.errors import ConfigError, EspinError
+from planner.model.robot import Robot
+from planner.plan import Plan
+from planner.planning.assemble import DEFAULT_PATCH_MM, assemble_plan, auto_patch, sweep_after
+from planner.planning.insertion import InsertionPlanner, InsertionResult, routes_for
+from planner.problems.insertion import InsertionSettings
+from planner.problems.sweep import SweepSettings, WallPatch
+from planner.world.targets import ResolvedTarget
+
+
+def insertion_settings(margin_mm: float | None = None, **changes) -> InsertionSettings:
+    """InsertionSettings with a user's margin: the comfort band (where the objective starts pushing
+    the body off the wall) is kept at least 0.5 mm above the margin. ``changes``: other fields."""
+    base = InsertionSettings()
+    if margin_mm is not None and margin_mm != base.margin_mm:
+        changes = {"margin_mm": margin_mm, "comfort_mm": max(base.comfort_mm, margin_mm + 0.5), **changes}
+    return replace(base, **changes) if changes else base
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    """What planning one target in a phantom is asked (the same type for plan, batch and design)."""
+
+    insertion: InsertionSettings = field(default_factory=InsertionSettings)
+    """The insertion problem (margin, knots, roll, ...)."""
+    sweep: SweepSettings | None = field(default_factory=SweepSettings)
+    """The sweep after the insertion (mode, speed, loops, ...); None plans the insertion alone. Its
+    ellipse, plane, start pose and standoff are replaced from the wall patch and the final pose."""
+    patch_a_mm: float = DEFAULT_PATCH_MM[0]
+    """Semi-axis of the swept wall patch along its u axis, mm."""
+    patch_b_mm: float = DEFAULT_PATCH_MM[1]
+    """Semi-axis of the swept wall patch along v, mm."""
+    patch: str = "auto"
+    """'auto': the wall patch the needle faces at the end of the insertion; else a sidecar target name."""
+
+
+@dataclass
+class PhantomPlan:
+    """One target planned in a phantom."""
+
+    target: ResolvedTarget
+    insertion: InsertionResult
+    """The certified insertion (segment, certificate, metrics, solver)."""
+    sweep: object | None
+    """The certified PhantomSweep, or None (not asked for, or refused: see ``sweep_error``)."""
+    patch: WallPatch | None
+    """The wall patch swept (None without a sweep)."""
+    sweep_error: EspinError | None
+    """Why the sweep was refused (None when it was planned or not asked for)."""
+    plan: Plan
+    """The espin.plan/1 document: the insertion, then the sweep when there is one."""
+    sweep_time_s: float | None = None
+    """Time spent on the sweep, s (None without a sweep)."""
+
+
+def aim_at_patch(phantom, target: ResolvedTarget, name: str) -> ResolvedTarget:
+    """``target`` with its final needle direction pointed at the sidecar wall patch ``name``."""
+    if name not in (phantom.targets or {}):
+        raise ConfigError(f"--patch {name!r} is not a sidecar target of {phantom.path.name}; known: "
+                          f"{', '.join(sorted(phantom.targets or {})) or 'none'}; or use --patch auto")
+    d = np.asarray(phantom.targets[name]["point_mm"], float) - target.point_mm
+    return replace(target, direction=d / np.linalg.norm(d), patch=phantom.targets[name])
+
+
+class PhantomPlanner:
+    """Plans targets in one phantom. Build once with every target it will be asked (the smooth
+    SDF must cover their routes); call :meth:`plan` per target."""
+
+    def __init__(self, phantom, robot: Robot, settings: PlanSettings, targets: list[ResolvedTarget],
+                 display_path: str = ""):
+        self.phantom = phantom
+        self.robot = robot
+        self.settings = settings
+        self.display_path = display_path
+        self.insertion_planner = InsertionPlanner(phantom, robot, settings.insertion, routes=routes_for(targets))
+
+    @property
+    def prepare_time_s(self) -> float:
+        """Time the preparation took (collision model, SDF, NLP), s."""
+        return self.insertion_planner.prepare_time_s
+
+    def plan(self, target: ResolvedTarget) -> PhantomPlan:
+        """The certified insertion to ``target`` and the sweep after it, as one plan document.
+        InfeasibleError / CertificationError when the insertion is refused."""
+        result = self.insertion_planner.plan(target)
+        sweep = patch = error = None
+        sweep_time = None
+        if self.settings.sweep is not None:
+            t0 = time.perf_counter()
+            try:
+                sweep, patch = self._sweep(result)
+            except EspinError as e:  # the sweep is the second question: its refusal keeps the insertion
+                error = e
+            sweep_time = time.perf_counter() - t0
+        plan = assemble_plan(self.robot, self.phantom, self.insertion_planner, target, result, sweep, patch,
+                             self.display_path)
+        return PhantomPlan(target, result, sweep, patch, error, plan, sweep_time)
+
+    def _sweep(self, result: InsertionResult):
+        st = self.settings
+        a, b = st.patch_a_mm, st.patch_b_mm
+        if st.patch == "auto":
+            patch = auto_patch(self.phantom, self.insertion_planner, result.segment, a, b)
+        else:
+            patch = WallPatch.from_target(self.phantom, st.patch, a, b)
+        sweep = sweep_after(self.robot, self.phantom, self.insertion_planner, result, patch, st.sweep)
+        return sweep, patch
