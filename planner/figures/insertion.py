@@ -1,32 +1,16 @@
 """Figures of an insertion: the robot at several depths inside the phantom (the paper's Fig. 6),
-and bends against depth. Reporting code: matplotlib (Agg) is imported here only."""
+and bends against depth."""
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
 
+import matplotlib.cm as cm
 import numpy as np
 
-from planner.core.atomic import atomic_write_bytes
+from planner.figures.canvas import figure, save_png
 from planner.model.kinematics import base2phantom_batch
-
-
-def _figure(figsize):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize, dpi=110)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig, path: Path) -> Path:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    return atomic_write_bytes(path, buf.getvalue())
 
 
 def _view_basis(entry2phantom: np.ndarray, tip_end: np.ndarray):
@@ -65,9 +49,8 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
     if len(idx) > 25000:
         idx = rng.choice(idx, 25000, replace=False)
     W = rel[idx]
-    fig = _figure((11, 7.5))
+    fig = figure((11, 7.5), dpi=110)
     views = [("side view (bend plane)", x, z), ("front view", y, z)]
-    import matplotlib.cm as cm
 
     ks = np.unique(np.linspace(len(depth) * 0.35, len(depth) - 1, n_snapshots).astype(int))
     colours = cm.viridis(np.linspace(0.1, 0.9, len(ks)))
@@ -99,13 +82,13 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
     if certificate:
         sub = f"  |  certified: min clearance {certificate['min_clearance_mm']:.2f} mm over {certificate['samples']} configurations"
     fig.suptitle(f"Insertion into {Path(str(phantom.path)).name} to {target.name}{sub}", fontsize=10)
-    return _save(fig, Path(path))
+    return save_png(fig, Path(path), tight=True)
 
 
 def bends_figure(segment, path: Path) -> Path:
     """θ1, θ2 (deg) and the servo ticks against insertion depth (mm)."""
     d = segment.knots["depth_mm"]
-    fig = _figure((8, 4.2))
+    fig = figure((8, 4.2), dpi=110)
     ax = fig.add_subplot(2, 1, 1)
     ax.plot(d, np.degrees(segment.knots["theta1_rad"]), label="θ1 (section 1, up/down)")
     ax.plot(d, np.degrees(segment.knots["theta2_rad"]), label="θ2 (section 2, left/right)")
@@ -119,4 +102,4 @@ def bends_figure(segment, path: Path) -> Path:
     ax2.set_ylabel("servo ticks")
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
-    return _save(fig, Path(path))
+    return save_png(fig, Path(path), tight=True)

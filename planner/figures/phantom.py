@@ -1,6 +1,5 @@
 """Pictures of a phantom: the lumen, its centreline tree with branch names, entry and targets.
 
-Reporting code (matplotlib, Agg backend); nothing in the core imports it.
 """
 
 from __future__ import annotations
@@ -8,6 +7,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from matplotlib.collections import PolyCollection
+from matplotlib.lines import Line2D
+
+from planner.figures.canvas import figure, save_png
 
 GEN_COLOURS = ["#1b1b1b", "#c0392b", "#2874a6", "#229954", "#b9770e", "#7d3c98", "#5d6d7e", "#a04000"]
 
@@ -16,18 +19,11 @@ def render_phantom(phantom, out_path: str | Path, robot_diameter_mm: float = 5.0
     """Write a PNG with a coronal (x-z) and a sagittal (y-z) view of ``phantom``: the lumen as a
     translucent silhouette, the centreline coloured by generation, branch names (generation <= 3),
     the entry and its inward axis, and the suggested targets. Returns the path written."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.collections import PolyCollection
-
-    from planner.core.atomic import atomic_write_bytes
-
     tree = phantom.tree
     tri = phantom.mesh.triangles
     targets = tree.suggested_targets(robot_diameter_mm=robot_diameter_mm)
-    fig, axes = plt.subplots(1, 3, figsize=(15, 8.5), gridspec_kw={"width_ratios": [1.1, 0.8, 1.6]})
+    fig = figure(figsize=(15, 8.5), dpi=110)
+    axes = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.1, 0.8, 1.6]})
     views = (("coronal: x (patient left) - z (superior)", 0, 2, False),
              ("sagittal: y (posterior) - z (superior)", 1, 2, False),
              ("coronal, bronchi (names to generation 3)", 0, 2, True))
@@ -61,17 +57,12 @@ def render_phantom(phantom, out_path: str | Path, robot_diameter_mm: float = 5.0
         ax.set_xlabel(["x_mm", "y_mm", "z_mm"][i])
         ax.set_ylabel(["x_mm", "y_mm", "z_mm"][j])
         ax.grid(alpha=0.2)
-    handles = [plt.Line2D([], [], color=GEN_COLOURS[g], lw=2, label=f"generation {g}") for g in range(4)]
-    handles.append(plt.Line2D([], [], ls="", marker="*", color="#e67e22", mec="k", label=f"target (>= {robot_diameter_mm:g} mm)"))
-    handles.append(plt.Line2D([], [], ls="", marker="o", color="k", label="entry + inward axis"))
+    handles = [Line2D([], [], color=GEN_COLOURS[g], lw=2, label=f"generation {g}") for g in range(4)]
+    handles.append(Line2D([], [], ls="", marker="*", color="#e67e22", mec="k", label=f"target (>= {robot_diameter_mm:g} mm)"))
+    handles.append(Line2D([], [], ls="", marker="o", color="k", label="entry + inward axis"))
     axes[1].legend(handles=handles, loc="upper right", fontsize=7)
     n_faces = len(phantom.mesh.faces)
     fig.suptitle(title or f"{Path(phantom.path).name}: {len(tree.branches)} branches, {n_faces} faces, "
                  f"{len(targets)} targets for a {robot_diameter_mm:g} mm robot", fontsize=10)
     fig.tight_layout()
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return atomic_write_bytes(Path(out_path), buf.getvalue())
+    return save_png(fig, Path(out_path))

@@ -7,15 +7,12 @@ Regenerate the committed figures with ``espin robot profile --out results/paper`
 
 from __future__ import annotations
 
-import io
 import math
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
-from planner.core.atomic import atomic_write_bytes
+from planner.figures.canvas import figure, save_png
 from planner.model.joint_profile import (
     JointProfile,
     contact_midpoint_mm,
@@ -28,14 +25,6 @@ PROFILE_FIGURE = "joint_profile.png"
 CENTRELINE_FIGURE = "centreline_change.png"
 PAPER_MEASURED_BOUND_MM = 0.1
 """Sec. III-B: the measured centreline change stayed below 0.1 mm over +-30 deg."""
-
-
-def _save(fig: Figure, path: Path) -> Path:
-    FigureCanvasAgg(fig)
-    buf = io.BytesIO()
-    # Fixed metadata so that regenerating identical figures gives identical files.
-    fig.savefig(buf, format="png", dpi=150, metadata={"Software": None})
-    return atomic_write_bytes(path, buf.getvalue())
 
 
 def segment_outline_mm(profile: JointProfile, outer_diameter_mm: float, samples: int = 181) -> np.ndarray:
@@ -56,7 +45,7 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
     """Fig. 5-like figure: the contact-point traces and closure (left), a segment outline with the
     next segment deflected by ``show_theta_rad`` (default: half the rotation limit) (right)."""
     lim, tc = profile.rotation_limit_rad, profile.closing_angle_rad
-    fig = Figure(figsize=(11, 6.2), layout="constrained")
+    fig = figure(figsize=(11, 6.2), dpi=150, layout="constrained")
     ax, ax2 = fig.subplots(1, 2)
 
     tr = profile.trace(721)
@@ -115,14 +104,14 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
                   f"dome {profile.dome_height_mm:.2f} mm above the contact line: two segments overlap by up to "
                   f"{2 * profile.dome_height_mm:.2f} mm", fontsize=9)
     ax2.legend(fontsize=7.5, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
-    return _save(fig, Path(path))
+    return save_png(fig, Path(path))
 
 
 def plot_centreline_change(path: str | Path, *, pitch_mm: float, joints: int, section_limit_rad: float,
                            joint_limit_rad: float) -> Path:
     """Centreline length change vs deflection for both joint types: a section of ``joints``
     joints over +-``section_limit_rad`` (left) and one joint over its rotation range (right)."""
-    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    fig = figure(figsize=(11, 4.2), dpi=150, layout="constrained")
     ax, ax2 = fig.subplots(1, 2)
     th = np.linspace(-section_limit_rad, section_limit_rad, 241)
     for kind, style in (("circular", "-"), ("non-circular", "--")):
@@ -142,7 +131,7 @@ def plot_centreline_change(path: str | Path, *, pitch_mm: float, joints: int, se
     ax2.set_title(f"one joint, pitch {pitch_mm:g} mm", fontsize=10)
     ax2.grid(alpha=0.3)
     ax2.legend(fontsize=8)
-    return _save(fig, Path(path))
+    return save_png(fig, Path(path))
 
 
 def write_profile_figures(profile: JointProfile, out_dir: str | Path, *, outer_diameter_mm: float,

@@ -1,29 +1,17 @@
-"""Figures of a bench sweep (matplotlib, Agg): the deposition map with the target ellipse (the
-paper's Fig. 8a analogue) and the bend and tick time series. Reporting code only; the planner core
-never imports this module."""
+"""Figures of a sweep: the deposition map with the target ellipse (the paper's Fig. 8a analogue)
+and the bend and tick time series."""
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from planner.figures.canvas import figure, save_png
+from planner.problems.sweep import SweepResult
 
-from planner.core.atomic import atomic_write_bytes  # noqa: E402
-from planner.problems.sweep import SweepResult  # noqa: E402
-
-
-def _save(fig, path: Path) -> Path:
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=130)
-    plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue())
+DPI = 130
 
 
 def deposition_figure(result: SweepResult, path: str | Path, title: str | None = None) -> Path:
@@ -31,7 +19,8 @@ def deposition_figure(result: SweepResult, path: str | Path, title: str | None =
     reference; written atomically as PNG to ``path``."""
     s = result.settings
     g = result.grid
-    fig, ax = plt.subplots(figsize=(7.0, 5.6))
+    fig = figure(figsize=(7.0, 5.6), dpi=DPI)
+    ax = fig.subplots()
     h = g.cell_mm / 2
     extent = (g.u_mm[0] - h, g.u_mm[-1] + h, g.v_mm[0] - h, g.v_mm[-1] + h)
     im = ax.imshow(result.density_g_m2, origin="lower", extent=extent, cmap="magma", interpolation="nearest")
@@ -51,12 +40,13 @@ def deposition_figure(result: SweepResult, path: str | Path, title: str | None =
         f"{'jet flight' if on_wall else 'standoff'} {s.standoff_mm:.1f} mm, {m['duration_s']:.1f} s, 1 tick = {m['tick_footprint_mm']:.2f} mm"
     ), fontsize=9)
     ax.legend(loc="upper right", fontsize=7, framealpha=0.6)
-    return _save(fig, Path(path))
+    return save_png(fig, Path(path))
 
 
 def timeseries_figure(result: SweepResult, path: str | Path) -> Path:
     """Bends (deg, solver and held) and servo ticks against time; PNG at ``path``."""
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.0, 5.0), sharex=True)
+    fig = figure(figsize=(7.0, 5.0), dpi=DPI)
+    a1, a2 = fig.subplots(2, 1, sharex=True)
     t = result.t_s
     for i, c in enumerate(("tab:blue", "tab:orange")):
         a1.plot(t, np.degrees(result.theta_continuous_rad[:, i]), color=c, lw=0.8, alpha=0.6, label=f"theta{i + 1} solver")
@@ -70,14 +60,15 @@ def timeseries_figure(result: SweepResult, path: str | Path) -> Path:
     a1.set_title(f"max bend rate {result.metrics['max_bend_rate_deg_s']:.1f} deg/s "
                  f"(limit {math.degrees(result.limits.rate_rad_s):.0f} deg/s)", fontsize=9)
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return save_png(fig, Path(path))
 
 
 def comparison_figure(results: dict[str, SweepResult], path: str | Path) -> Path:
     """Deposit maps side by side (e.g. fill, raster, spiral) on one colour scale; PNG at ``path``."""
     names = list(results)
     vmax = max(float(r.density_g_m2.max()) for r in results.values())
-    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.8))
+    fig = figure(figsize=(4.2 * len(names), 3.8), dpi=DPI)
+    axes = fig.subplots(1, len(names))
     axes = np.atleast_1d(axes)
     for ax, name in zip(axes, names, strict=True):
         r = results[name]
@@ -94,4 +85,4 @@ def comparison_figure(results: dict[str, SweepResult], path: str | Path) -> Path
         ax.set_xlabel("u, mm")
     axes[0].set_ylabel("v, mm")
     fig.colorbar(im, ax=list(axes), label="g/m$^2$", shrink=0.8)
-    return _save(fig, Path(path))
+    return save_png(fig, Path(path))
