@@ -15,6 +15,7 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 
 from planner.core.atomic import atomic_write_json, plain
@@ -131,8 +132,6 @@ class Plan:
 
 def validate_plan_dict(d: dict) -> None:
     """Raise PlanFileError (one line: where and what) unless ``d`` follows espin.plan/1."""
-    import jsonschema
-
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         got = d.get("format") if isinstance(d, dict) else type(d).__name__
         raise PlanFileError(f"not an espin plan: format is {got!r}, expected {FORMAT!r}")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from planner.core.errors import InfeasibleError
+from planner.model.actuation import default_tick_maps
 from planner.plan import Plan, Segment, robot_block
 
 DEFAULT_PATCH_MM = (1.0, 0.75)
@@ -38,7 +39,7 @@ def final_pose(segment: Segment) -> np.ndarray:
     return np.array([k["depth_mm"][-1], k["roll_rad"][-1], k["theta1_rad"][-1], k["theta2_rad"][-1]], float)
 
 
-def auto_patch(phantom, planner, segment: Segment, a_mm: float, b_mm: float):
+def auto_patch(phantom, insertion_planner, segment: Segment, a_mm: float, b_mm: float):
     """The wall patch where the needle points at the end of the insertion: the first wall hit of
     the jet's ray, with the wall's normal turned into the lumen. InfeasibleError 'jet_misses' if
     the needle faces no wall."""
@@ -47,7 +48,7 @@ def auto_patch(phantom, planner, segment: Segment, a_mm: float, b_mm: float):
     q = final_pose(segment)
     B = segment.knots["base2phantom"][-1]
     tip = segment.knots["tip_mm"][-1]
-    aim = B[:3, :3] @ planner.kin.tip(q[2], q[3])[1]
+    aim = B[:3, :3] @ insertion_planner.kin.tip(q[2], q[3])[1]
     loc, _, tri = phantom.wall.ray.intersects_location([tip], [aim], multiple_hits=False)
     if len(loc) == 0:
         raise InfeasibleError("the needle points out of the airway at the end of the insertion: no wall ahead to "
@@ -56,13 +57,14 @@ def auto_patch(phantom, planner, segment: Segment, a_mm: float, b_mm: float):
     return WallPatch(tuple(loc[0]), tuple(n / np.linalg.norm(n)), a_mm, b_mm)
 
 
-def sweep_after(robot, phantom, planner, result, patch, settings):
+def sweep_after(robot, phantom, insertion_planner, result, patch, settings):
     """The certified sweep over ``patch`` from ``result``'s final pose (planner.problems.sweep), with the
     insertion's margin and collision model."""
     from planner.problems.sweep import plan_sweep_in_phantom
 
-    return plan_sweep_in_phantom(robot, phantom, planner.entry2phantom, final_pose(result.segment), patch, settings,
-                                 margin_mm=planner.settings.margin_mm, collision_model=planner.collision)
+    return plan_sweep_in_phantom(robot, phantom, insertion_planner.entry2phantom, final_pose(result.segment), patch,
+                                 settings, margin_mm=insertion_planner.settings.margin_mm,
+                                 collision_model=insertion_planner.collision)
 
 
 def combine_certificates(a: dict, b: dict) -> dict:
@@ -77,14 +79,12 @@ def patch_dict(patch) -> dict:
     return {"centre_mm": list(patch.centre_mm), "normal": list(patch.normal), "a_mm": patch.a_mm, "b_mm": patch.b_mm}
 
 
-def assemble_plan(robot, phantom, planner, target, result, sweep=None, patch=None, display_path: str = "") -> Plan:
+def assemble_plan(robot, phantom, insertion_planner, target, result, sweep=None, patch=None, display_path: str = "") -> Plan:
     """The espin.plan/1 document: insertion (``result``), then the sweep if there is one.
 
     Top-level metrics are the insertion's, the sweep's under ``sweep_*`` and its contract names
     (coverage, uniformity_cv, ...), and the whole plan's ``min_clearance_mm``.
     """
-    from planner.model.actuation import default_tick_maps
-
     segments = [result.segment]
     certificate = dict(result.certificate)
     by_metrics = {"insertion": result.metrics}
@@ -107,6 +107,6 @@ def assemble_plan(robot, phantom, planner, target, result, sweep=None, patch=Non
         robot=robot_block(robot), target=target_block, segments=segments, certificate=certificate,
         metrics=metrics, solver={**result.solver, "by_segment": by_solver},
         phantom={"path": display_path or str(phantom.path), "sha256": phantom.sha256, "units": phantom.units,
-                 "entry2phantom": planner.entry2phantom.ravel().tolist()},
+                 "entry2phantom": insertion_planner.entry2phantom.ravel().tolist()},
         calibration={"section1": a.to_dict(), "section2": b.to_dict()},
     )

@@ -33,6 +33,9 @@ from planner.problems.insertion import (
     Scene,
     check_route_width,
 )
+from planner.world.certify import certify_motion
+from planner.world.collision import CollisionModel
+from planner.world.sdf import build_sdf
 from planner.world.targets import ResolvedTarget
 
 
@@ -68,9 +71,6 @@ class InsertionPlanner:
 
     def __init__(self, phantom, robot: Robot, settings: InsertionSettings = InsertionSettings(),
                  routes: list[tuple[np.ndarray, np.ndarray]] | None = None, use_cache: bool = True):
-        from planner.world.collision import CollisionModel
-        from planner.world.sdf import build_sdf
-
         t0 = time.perf_counter()
         self.phantom = phantom
         self.robot = robot
@@ -95,8 +95,6 @@ class InsertionPlanner:
 
     def plan(self, target: ResolvedTarget, tick_maps: tuple[TickMap, TickMap] | None = None) -> InsertionResult:
         """Solve, resample, certify; raise the margin and retry if the certificate fails."""
-        from planner.world.certify import certify_motion
-
         st = self.settings
         robot = self.robot
         tick_maps = tick_maps or default_tick_maps(robot)
