@@ -243,19 +243,20 @@ def base2phantom(entry2phantom, depth_mm, roll_rad):
 
 
 def base2phantom_batch(entry2phantom, depth_mm, roll_rad) -> np.ndarray:
-    """(K, 4, 4) :func:`base2phantom` of ``entry2phantom (4, 4)`` for depths and rolls (K,), in
-    one mapped CasADi call (a Python loop of calls costs ~1 ms a knot)."""
+    """(K, 4, 4) :func:`base2phantom` of ``entry2phantom (4, 4)`` for depths and rolls (K,): the
+    base2entry poses in one mapped CasADi call (a Python loop of calls costs ~1 ms a knot), then
+    one numpy product with the entry frame (the plan's recorded poses are computed this way)."""
     d = np.atleast_1d(np.asarray(depth_mm, float))
     r = np.atleast_1d(np.asarray(roll_rad, float))
     K = len(d)
-    out = np.asarray(_base2phantom_fn().map(K)(np.asarray(entry2phantom, float), d[None], r[None]))
-    return out.reshape(4, K, 4).transpose(1, 0, 2)
+    b2e = np.asarray(_base2entry_fn().map(K)(d[None], r[None])).reshape(4, K, 4).transpose(1, 0, 2)
+    return np.asarray(entry2phantom, float) @ b2e
 
 
 @lru_cache(maxsize=1)
-def _base2phantom_fn() -> ca.Function:
-    E, d, r = ca.SX.sym("entry2phantom", 4, 4), ca.SX.sym("depth_mm"), ca.SX.sym("roll_rad")
-    return ca.Function("base2phantom", [E, d, r], [base2phantom(E, d, r)])
+def _base2entry_fn() -> ca.Function:
+    d, r = ca.SX.sym("depth_mm"), ca.SX.sym("roll_rad")
+    return ca.Function("base2entry", [d, r], [base2entry(d, r)])
 
 
 def entry_frame(origin_mm, axis) -> np.ndarray:
