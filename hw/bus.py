@@ -5,7 +5,8 @@ Everything the user can get wrong at the port (no such device, already open else
 ``dialout`` group, wrong baud or protocol) is a :class:`PortError` naming the port and what to do.
 Communication failures are :class:`BusTimeout` (no or partial answer), :class:`BusChecksumError`
 (an answer arrived but did not verify) and :class:`PortVanished` (the device disappeared, e.g. USB
-unplugged). pyserial is imported here, where it is used.
+unplugged); they live in :mod:`hw.errors`. pyserial is imported here, where it is used.
+:func:`probe` finds the baud rate and protocol at which the servos answer.
 """
 
 from __future__ import annotations
@@ -19,33 +20,12 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+import serial
+
 from hw import dynamixel as dx
 from hw import mx28
-from planner.core.errors import HardwareError
-
-
-class PortError(HardwareError):
-    """The serial port cannot be used (missing, busy, no permission, nothing answering)."""
-
-    reason = "port"
-
-
-class PortVanished(HardwareError):
-    """The serial device went away while in use."""
-
-    reason = "port_vanished"
-
-
-class BusTimeout(HardwareError):
-    """No complete status packet within the timeout."""
-
-    reason = "timeout"
-
-
-class BusChecksumError(HardwareError):
-    """Bytes arrived but no packet verified (checksum/CRC)."""
-
-    reason = "checksum"
+from hw.errors import BusChecksumError, BusTimeout, PortError, PortVanished
+from planner.core.errors import ConfigError, HardwareError
 
 
 class FtdiLatencyWarning(UserWarning):
@@ -71,8 +51,6 @@ def ftdi_latency_ms(port: str, sysfs: Path | None = None) -> int | None:
 
 
 def _open_serial(port: str, baud: int):
-    import serial
-
     p = Path(port)
     if not p.exists():
         raise PortError(f"serial port {port} does not exist; check the cable and `ls /dev/ttyACM* /dev/ttyUSB*`, "
@@ -122,11 +100,11 @@ class Bus:
     def __init__(self, port: str, baud: int = 1_000_000, protocol: int = 1, timeout_s: float = 0.02,
                  retries: int = 1, warn_latency: bool = True):
         if protocol not in (1, 2):
-            raise PortError(f"--protocol must be 1 or 2, got {protocol!r}")
+            raise ConfigError(f"--protocol must be 1 or 2, got {protocol!r}")
         if not (timeout_s > 0):
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+            raise ConfigError(f"the bus timeout must be > 0 s, got {timeout_s!r}")
         if retries < 0:
-            raise ValueError(f"retries must be >= 0, got {retries!r}")
+            raise ConfigError(f"the bus retries must be >= 0, got {retries!r}")
         self.port = port
         self.baud = int(baud)
         self.protocol = protocol

@@ -9,7 +9,7 @@ and ``b`` the backlash (dead band) in ticks. It is linear in (1, ticks, s): ordi
 on ``theta = a * ticks + c + d * s`` gives ``ticks_per_rad = 1/|a|``, ``direction = sign(a)``,
 ``zero = -c/a`` and ``b = -2 d/a``. The backlash is identifiable only when both approach
 directions occur; otherwise it is reported as not measured and set to 0. The executor adds
-``s * b / 2`` to every goal (``hw.executor.compensate_backlash``), the inverse of this model.
+``s * b / 2`` to every goal (``hw.setpoints.compensate_backlash``), the inverse of this model.
 
 ``gain`` in rig.toml is ``ticks_per_rad`` over the nominal ``(r_t / r_w) * 4096 / (2 pi)``.
 """
@@ -133,13 +133,16 @@ def read_pairs_csv(path: str | Path) -> dict[str, tuple[list[float], list[float]
 
 
 def parse_pair_line(line: str) -> tuple[float, float] | None:
-    """'2100 15.5' or '2100, 15.5' -> (ticks, bend_deg); '' -> None."""
+    """'2100 15.5' or '2100, 15.5' -> (ticks, bend_deg); '' -> None; ConfigError otherwise."""
     text = line.replace(",", " ").split()
     if not text:
         return None
-    if len(text) != 2:
-        raise ValueError(f"expected 'TICKS BEND_DEG', got {line.strip()!r}")
-    return float(text[0]), float(text[1])
+    try:
+        if len(text) != 2:
+            raise ValueError
+        return float(text[0]), float(text[1])
+    except ValueError:
+        raise ConfigError(f"expected 'TICKS BEND_DEG' (two numbers), got {line.strip()!r}") from None
 
 
 def calibrated_rig(rig: Rig, robot: Robot, fits: dict[str, SectionFit]) -> Rig:

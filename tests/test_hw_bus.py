@@ -4,22 +4,17 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 
 import pytest
 
+import hw.bus as busmod
 from hw import dynamixel as dx
 from hw import mx28
-from hw.bus import (
-    Bus,
-    BusChecksumError,
-    BusTimeout,
-    PortError,
-    PortVanished,
-    ftdi_latency_ms,
-    probe,
-)
+from hw.bus import Bus, FtdiLatencyWarning, ftdi_latency_ms, probe
 from hw.emulator import Emulator
-from planner.core.errors import HardwareError
+from hw.errors import BusChecksumError, BusTimeout, PortError, PortVanished
+from planner.core.errors import ConfigError, HardwareError
 
 
 @pytest.fixture(params=[1, 2], ids=["P1", "P2"])
@@ -161,6 +156,20 @@ def test_missing_port_is_a_one_line_error():
         Bus("/dev/ttyESPIN_NOPE", 1_000_000, 1)
 
 
+def test_bad_bus_and_emulator_arguments_are_config_errors():
+    # checked before the port is opened
+    with pytest.raises(ConfigError, match="--protocol must be 1 or 2"):
+        Bus("/dev/ttyESPIN_NOPE", 1_000_000, 3)
+    with pytest.raises(ConfigError, match="timeout must be > 0"):
+        Bus("/dev/ttyESPIN_NOPE", 1_000_000, 1, timeout_s=0)
+    with pytest.raises(ConfigError, match="retries must be >= 0"):
+        Bus("/dev/ttyESPIN_NOPE", 1_000_000, 1, retries=-1)
+    with pytest.raises(ConfigError, match="protocol must be 1 or 2"):
+        Emulator(3)
+    with Emulator(1) as emu, pytest.raises(ConfigError, match="unknown fault 'bogus'"):
+        emu.inject("bogus", 1)
+
+
 def test_busy_port_is_named():
     with Emulator(1) as emu, Bus(emu.port, 1_000_000, 1):
         with pytest.raises(PortError, match="busy"):
@@ -194,9 +203,6 @@ def test_ftdi_latency_is_none_for_a_pty(emu):
 
 def test_ftdi_latency_timer_of_16ms_is_warned_about(monkeypatch, tmp_path):
     """The sysfs tree of an FTDI adapter, built for the pty's name: 16 ms gives the warning."""
-    import hw.bus as busmod
-    from hw.bus import FtdiLatencyWarning
-
     with Emulator(1) as emu:
         d = tmp_path / os.path.basename(os.path.realpath(emu.port))
         d.mkdir()
@@ -206,8 +212,6 @@ def test_ftdi_latency_timer_of_16ms_is_warned_about(monkeypatch, tmp_path):
         with pytest.warns(FtdiLatencyWarning, match="16 ms latency timer.*echo 1"):
             Bus(emu.port, 1_000_000, 1).close()
         (d / "latency_timer").write_text("1\n")
-        import warnings
-
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             Bus(emu.port, 1_000_000, 1).close()

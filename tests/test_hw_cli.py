@@ -12,6 +12,8 @@ import pytest
 from test_hw_plans import make_plan
 
 from hw.emulator import Emulator
+from hw.emulator import main as emulator_main
+from hw.rig import load_rig
 from planner.cli import main
 from planner.plan import save_plan
 
@@ -65,6 +67,14 @@ def test_uncertified_plan_is_refused(robot, tmp_path, capsys):
     assert "not certified" in _one_line(capsys)
 
 
+def test_plan_beyond_the_bend_limit_exits_4_not_7(robot, tmp_path, capsys):
+    """Regression (issue 10): a plan breaking a limit is a plan error (exit 4), not a hardware fault."""
+    plan = make_plan(robot, amp_deg=(5.0, 35.0), duration_s=2.0, tick_maps=load_rig().tick_maps(robot))
+    p = save_plan(plan, tmp_path / "p.json")
+    assert main(["execute", str(p), "--port", "sim", "--yes"]) == 4
+    assert "beyond the ±30.0° bend limit" in _one_line(capsys)
+
+
 def test_missing_port(plan_file, capsys):
     assert main(["execute", plan_file, "--port", "/dev/ttyESPIN_NOPE", "--yes"]) == 7
     assert "does not exist" in _one_line(capsys)
@@ -73,6 +83,13 @@ def test_missing_port(plan_file, capsys):
 def test_bad_segments_option(plan_file, capsys):
     assert main(["execute", plan_file, "--port", "sim", "--segments", "sweep,spin", "--yes"]) == 2
     assert "insertion,sweep" in _one_line(capsys)
+
+
+def test_emulator_bad_fault_option_is_one_line(capsys):
+    assert main(["emulator", "--fault", "bogus:1@2"]) == 2
+    assert "unknown fault 'bogus'" in _one_line(capsys)
+    assert emulator_main(["--fault", "mute:one@2"]) == 2  # python -m hw.emulator
+    assert "expected KIND:ID@SECONDS" in _one_line(capsys)
 
 
 def test_wrong_protocol_names_the_right_one(plan_file, capsys):

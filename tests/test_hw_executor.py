@@ -14,9 +14,13 @@ import numpy as np
 import pytest
 from test_hw_plans import make_plan
 
+from hw.bus import Bus
 from hw.emulator import Emulator
-from hw.executor import ExecutionAborted, execute, read_log
+from hw.errors import ExecutionAborted
+from hw.executor import Executor, execute
 from hw.rig import load_rig
+from hw.runlog import read_log
+from planner.model.actuation import default_tick_maps
 
 SAFE_STOP_S = 0.100
 
@@ -195,7 +199,6 @@ def test_slow_move_to_an_offset_start_pose(robot, tmp_path):
     plan = make_plan(robot, duration_s=0.3)
     for k in ("theta2_rad",):  # start section 2 bent: the servos begin at 2048 and must move there slowly
         plan.segments[0].knots[k] = plan.segments[0].knots[k] + np.radians(4.0)
-    from planner.model.actuation import default_tick_maps
     m = default_tick_maps(robot)
     plan.segments[0].knots["ticks2"] = m[1].to_ticks(plan.segments[0].knots["theta2_rad"])
     s = _clean_run(plan, _rig(), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")
@@ -243,9 +246,6 @@ def test_dry_run_opens_no_port(robot):
 
 def test_emulator_with_a_separate_process_port(robot, tmp_path):
     """The executor on a /dev/pts/N that another Emulator owns (the 'espin emulator' workflow)."""
-    from hw.bus import Bus
-    from hw.executor import Executor
-
     def once():
         with Emulator(2, ids=(1, 2)) as emu, Bus(emu.port, 1_000_000, 2) as bus:
             return Executor(make_plan(robot, duration_s=0.2), _rig(protocol=2), robot, yes=True,

@@ -10,18 +10,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hw.executor import (
-    Executor,
-    LimitError,
+from hw.errors import LimitError
+from hw.executor import Executor
+from hw.rig import load_rig
+from hw.setpoints import (
     build_setpoints,
-    check_commands,
     check_plan_for_rig,
+    check_setpoints,
     compensate_backlash,
     resample,
 )
-from hw.rig import load_rig
 from planner.core.errors import CertificationError, ConfigError, PlanFileError
 from planner.model.actuation import default_tick_maps
+from planner.model.limits import motion_findings
 from planner.plan import Plan, Segment, robot_block
 
 
@@ -105,14 +106,36 @@ def test_goal_ticks_use_the_rig_calibration_and_warn(robot):
 def test_inconsistent_plan_ticks_are_refused(robot):
     plan = make_plan(robot)
     plan.segments[0].knots["ticks1"] = plan.segments[0].knots["ticks1"] + 5
-    with pytest.raises(PlanFileError, match="ticks1 disagree"):
-        build_setpoints(plan, load_rig(), robot)
+    # the one plan checker (planner.model.limits) names it, before any setpoint is built
+    with pytest.raises(PlanFileError, match="ticks1.* does not match theta1_rad"):
+        check_plan_for_rig(plan, load_rig(), robot)
+    with pytest.raises(PlanFileError, match="ticks1.* does not match theta1_rad"):
+        Executor(plan, load_rig(), robot, yes=True)
 
 
 def test_out_of_limit_bend_is_a_fault_not_clamped(robot):
     plan = make_plan(robot, amp_deg=(31.0, 5.0))
-    with pytest.raises(LimitError, match="beyond its bend limit"):
+    # the plan is refused by the plan checker before anything is built ...
+    with pytest.raises(PlanFileError, match="beyond the ±30.0° bend limit"):
         Executor(plan, load_rig(), robot, yes=True)
+    # ... and a setpoint beyond the limit is a fault of the setpoint check too, never clamped
+    sps, _ = build_setpoints(plan, load_rig(), robot)
+    with pytest.raises(LimitError, match="beyond its bend limit"):
+        check_setpoints(sps[0], load_rig(), robot)
+
+
+def test_plan_beyond_the_bend_limit_is_a_plan_error_not_a_hardware_fault(robot):
+    """Regression (issue 10): the executor checked plans with its own code, so theta2 = 35 deg
+    (beyond the 30 deg limit) with ticks that match the plan's calibration was a LimitError, a
+    hardware fault (exit 7), while 'espin check' failed the same plan. Both now use
+    planner.model.limits: a plan error (exit 4), before anything is connected."""
+    rig = load_rig()
+    plan = make_plan(robot, amp_deg=(5.0, 35.0), duration_s=2.0, tick_maps=rig.tick_maps(robot))
+    assert max(plan.segments[0].knots["theta2_rad"]) == pytest.approx(math.radians(35.0))
+    with pytest.raises(PlanFileError, match=r"theta2_rad\[\d+\] is \d+\.\d+°, beyond the ±30.0° bend limit") as e:
+        Executor(plan, rig, robot, yes=True)
+    assert e.value.exit_code == 4
+    assert any("theta2_rad" in f and "bend limit" in f for f in motion_findings(plan, robot))  # espin check agrees
 
 
 def test_too_fast_plan_is_refused(robot):
@@ -161,7 +184,7 @@ def test_random_plans_never_produce_an_out_of_limit_goal(robot, amp1, amp2, dura
                 certificate={"ok": True, "checker": "t", "min_clearance_mm": 1.0, "samples": 1}, bench={"standoff_mm": 120.0})
     try:
         ex = Executor(plan, rig, robot, yes=True)
-    except LimitError:
+    except (LimitError, PlanFileError):  # refused: as a plan, or as setpoints for this rig
         return
     for sp in ex.setpoints:
         for k, servo in enumerate(rig.servos):
@@ -169,4 +192,4 @@ def test_random_plans_never_produce_an_out_of_limit_goal(robot, amp1, amp2, dura
             assert np.all(np.abs(sp.theta_rad[:, k]) <= robot.sections[k].bend_limit_rad + 1e-9)
         rate = np.abs(np.diff(sp.theta_rad, axis=0)) / np.diff(sp.t_s)[:, None]
         assert np.all(rate <= rig.max_bend_rate_rad_s * (1 + 1e-6) + 1e-9)
-        check_commands(sp, rig, robot)  # the same check the executor repeats must pass
+        check_setpoints(sp, rig, robot)  # the same check the executor repeats must pass

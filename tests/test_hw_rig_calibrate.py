@@ -9,9 +9,16 @@ import pytest
 import tomllib
 from conftest import rng
 
-from hw.calibrate import approach_signs, calibrated_rig, fit_section, read_pairs_csv
-from hw.executor import compensate_backlash
+from hw.calibrate import (
+    approach_signs,
+    calibrated_rig,
+    fit_section,
+    parse_pair_line,
+    read_pairs_csv,
+)
 from hw.rig import load_rig, rig_from_dict, rig_to_toml, save_rig
+from hw.setpoints import compensate_backlash
+from planner.cli import main
 from planner.core.errors import ConfigError
 
 
@@ -112,8 +119,6 @@ def test_compensation_inverts_the_backlash_model(robot):
 
 
 def test_calibrate_cli_from_csv_writes_a_loadable_rig(robot, tmp_path, capsys):
-    from planner.cli import main
-
     nominal = load_rig().tick_map(robot, 0).ticks_per_rad
     rows = ["section,ticks,bend_deg"]
     for sec, (zero, gain, direction, b) in {"section1": (2055, 1.05, 1, 4.0), "section2": (2040, 0.95, -1, 0.0)}.items():
@@ -135,14 +140,20 @@ def test_calibrate_cli_from_csv_writes_a_loadable_rig(robot, tmp_path, capsys):
 
 
 def test_calibrate_cli_bad_csv_is_one_line(tmp_path, capsys):
-    from planner.cli import main
-
     bad = tmp_path / "bad.csv"
     bad.write_text("ticks,angle\n1,2\n")
     assert main(["calibrate", "--csv", str(bad), "--out", str(tmp_path / "r.toml")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "section,ticks,bend_deg" in err[0]
     assert not (tmp_path / "r.toml").exists()
+
+
+def test_typed_pair_lines(robot):
+    assert parse_pair_line("2100 15.5") == (2100.0, 15.5) and parse_pair_line("2100, -3") == (2100.0, -3.0)
+    assert parse_pair_line("  ") is None
+    for bad in ("2100", "2100 15 3", "ticks 15"):
+        with pytest.raises(ConfigError, match="expected 'TICKS BEND_DEG'"):
+            parse_pair_line(bad)
 
 
 def test_calibrated_rig_changes_only_fitted_sections(robot):

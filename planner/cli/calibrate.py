@@ -37,7 +37,7 @@ def _typed_pairs(sections) -> dict:
                 break
             try:
                 pair = parse_pair_line(line)
-            except ValueError as e:
+            except ConfigError as e:
                 print(f"  {e}; try again", file=sys.stderr)
                 continue
             if pair is None:

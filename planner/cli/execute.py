@@ -5,9 +5,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hw.bus import Bus, BusChecksumError, BusTimeout, PortError, probe
-from hw.executor import default_log_path, execute
+from hw.bus import Bus, probe
+from hw.errors import BusChecksumError, BusTimeout, PortError
+from hw.executor import execute
 from hw.rig import load_rig
+from hw.runlog import default_log_path
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
 from planner.model.robot import load_robot
