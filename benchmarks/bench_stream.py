@@ -20,13 +20,28 @@ pty has none, so these are upper bounds for the host side. ``python -m benchmark
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
+
+from hw import dynamixel as dx
+from hw.bus import Bus
+from hw.errors import ExecutionAborted
+from hw.executor import Executor, execute
+from hw.mx28 import table
+from hw.rig import load_rig
+from hw.runlog import read_log
+from planner.model.actuation import default_tick_maps
+from planner.model.robot import load_robot
+from planner.plan import Plan, Segment, robot_block
 
 BAUD = 1_000_000
 
@@ -50,9 +65,6 @@ def _stop(proc) -> None:
 
 
 def _sweep_plan(robot, duration_s: float):
-    from planner.model.actuation import default_tick_maps
-    from planner.plan import Plan, Segment, robot_block
-
     n = int(duration_s * 50) + 1
     t = np.linspace(0, duration_s, n)
     ph = 2 * np.pi * t / 1.0  # one ellipse a second, 6 and 4 deg: 38 deg/s peak, under the 90 limit
@@ -66,11 +78,6 @@ def _sweep_plan(robot, duration_s: float):
 
 
 def stream_with_executor(protocol: int, rate_hz: float, duration_s: float, log_path: Path) -> dict:
-    from hw.bus import Bus
-    from hw.executor import ExecutionAborted, Executor
-    from hw.rig import load_rig
-    from planner.model.robot import load_robot
-
     robot = load_robot()
     # 50 ms read-back timeout as for --port sim: measure rate and jitter, not how long the OS may
     # pause the emulator process on a shared machine
@@ -85,8 +92,6 @@ def stream_with_executor(protocol: int, rate_hz: float, duration_s: float, log_p
                 s, aborted = e.details["summary"], str(e)
     finally:
         _stop(proc)
-    from hw.executor import read_log
-
     cyc = [r for r in read_log(log_path) if r["event"] == "cycle" and r["phase"] == "sweep"]
     t = np.array([r["t_s"] for r in cyc])
     achieved = (len(t) - 1) / (t[-1] - t[0])
@@ -100,9 +105,6 @@ def stream_with_executor(protocol: int, rate_hz: float, duration_s: float, log_p
 
 
 def roundtrips_ours(protocol: int, n: int) -> dict:
-    from hw.bus import Bus
-    from hw.mx28 import table
-
     proc, port = _start_emulator(protocol)
     try:
         with Bus(port, BAUD, protocol, timeout_s=0.05) as bus:
@@ -125,7 +127,7 @@ def roundtrips_ours(protocol: int, n: int) -> dict:
 
 
 def roundtrips_sdk(protocol: int, n: int) -> dict:
-    import dynamixel_sdk as sdk
+    import dynamixel_sdk as sdk  # optional (the dev extra): only this comparison needs ROBOTIS's SDK
 
     proc, port = _start_emulator(protocol)
     try:
@@ -167,9 +169,6 @@ def roundtrips_sdk(protocol: int, n: int) -> dict:
 
 def wire_bytes(protocol: int) -> int:
     """Bytes on the wire for one cycle: SYNC_WRITE of two goals + the read-back and its two answers."""
-    from hw import dynamixel as dx
-    from hw.mx28 import table
-
     g, p = table(protocol)["goal_position"], table(protocol)["present_position"]
     sw = dx.encode_instruction(protocol, 0xFE, dx.SYNC_WRITE, dx.sync_write_params(protocol, g.address, g.size, {1: 0, 2: 0}))
     if protocol == 1:
@@ -182,12 +181,11 @@ def wire_bytes(protocol: int) -> int:
 
 def plot_log(log_path, out_png, title: str = "") -> Path:
     """Commanded vs present ticks of both servos from a JSON-lines execute log."""
+    # matplotlib only for --plot-docs: the benchmark run itself draws nothing
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from hw.executor import read_log
 
     recs = read_log(log_path)
     cyc = [r for r in recs if r["event"] == "cycle" and r["present"] is not None]
@@ -225,8 +223,6 @@ def plot_log(log_path, out_png, title: str = "") -> Path:
 def run(quick: bool = False) -> dict:
     duration = 2.0 if quick else 6.0
     n = 500 if quick else 3000
-    import os
-
     out: dict = {"baud": BAUD, "emulator": "hw.emulator in its own process, return delay 0, wire time modelled",
                  "cpus": os.cpu_count(), "loadavg_1min_before": round(os.getloadavg()[0], 2)}
     with tempfile.TemporaryDirectory() as tmp:
@@ -253,8 +249,6 @@ def run(quick: bool = False) -> dict:
 
 
 def main(argv=None) -> int:
-    import argparse
-
     ap = argparse.ArgumentParser(prog="python -m benchmarks.bench_stream")
     ap.add_argument("--plot-docs", action="store_true", help="redraw docs/img/rig-run.png from a fresh emulator run")
     ap.add_argument("--quick", action="store_true")
@@ -265,12 +259,6 @@ def main(argv=None) -> int:
             stream_with_executor(1, 200.0, 2.0, log)
             plot_log(log, "docs/img/rig-run.png", "espin execute on the emulator: 2 s sweep at 200 Hz, protocol 1")
             # the same run with servo 2 overloading after 1.2 s: the stop, as the log shows it
-            import threading
-
-            from hw.executor import ExecutionAborted, execute
-            from hw.rig import load_rig
-            from planner.model.robot import load_robot
-
             robot = load_robot()
             log2 = Path(tmp) / "fault.jsonl"
             try:
@@ -281,8 +269,6 @@ def main(argv=None) -> int:
             plot_log(log2, "docs/img/rig-fault.png", "the same sweep, servo 2 overloads at 1.2 s: safe stop")
         print("wrote docs/img/rig-run.png, docs/img/rig-fault.png")
         return 0
-    import json
-
     print(json.dumps(run(args.quick), indent=1))
     return 0
 
