@@ -17,9 +17,9 @@ How it is computed, and why this way (python-fcl pitfalls, DESIGN.md):
   we never rely on the order: the wall witness is the nearest point on the reported triangle,
   recomputed exactly here, and the axis witness is the nearest point of the segment to it.
 - The sign comes from the angle-weighted pseudo-normal (Baerentzen & Aanaes 2005) of the wall
-  feature (face, edge or vertex) nearest to the axis witness: for a closed, outward-oriented
-  surface, ``dot(x - w, n) < 0`` exactly when x is inside. FCL cannot tell inside from outside of
-  a triangle soup by itself.
+  feature (face, edge or vertex) nearest to the axis witness (:class:`planner.world.wall.Wall`):
+  for a closed, outward-oriented surface, ``dot(x - w, n) < 0`` exactly when x is inside. FCL
+  cannot tell inside from outside of a triangle soup by itself.
 
 Witness points: ``body_mm`` on the capsule surface and ``wall_mm`` on the wall, with
 ``||body_mm - wall_mm|| = |clearance_mm|`` by construction.
@@ -33,182 +33,12 @@ import fcl
 import numpy as np
 import trimesh
 
-from planner.core.errors import MeshError
 from planner.model.body import Capsules
+from planner.model.kinematics import entry_frame
+from planner.world.closest import closest_segment_triangle
+from planner.world.wall import Wall
 
 CHECKER = f"python-fcl {getattr(fcl, '__version__', '?')} capsule-axis vs BVH, pseudo-normal sign"
-
-# Region codes of closest_point_on_triangles.
-FACE, VERT_A, VERT_B, VERT_C, EDGE_AB, EDGE_BC, EDGE_CA = range(7)
-
-
-def closest_point_on_triangles(p, a, b, c):
-    """Closest points on triangles to points, vectorised (Ericson, Real-Time Collision Detection 5.1.5).
-
-    ``p, a, b, c`` (N, 3) mm. Returns ``(q (N, 3), region (N,) int)`` with region one of
-    FACE, VERT_A/B/C, EDGE_AB/BC/CA: the feature of the triangle that contains q.
-    """
-    p, a, b, c = (np.asarray(x, float) for x in (p, a, b, c))
-    ab, ac, ap = b - a, c - a, p - a
-    d1 = np.einsum("ij,ij->i", ab, ap)
-    d2 = np.einsum("ij,ij->i", ac, ap)
-    bp = p - b
-    d3 = np.einsum("ij,ij->i", ab, bp)
-    d4 = np.einsum("ij,ij->i", ac, bp)
-    cp = p - c
-    d5 = np.einsum("ij,ij->i", ab, cp)
-    d6 = np.einsum("ij,ij->i", ac, cp)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    n = len(p)
-    q = np.empty((n, 3))
-    region = np.full(n, -1, dtype=np.int8)
-    done = np.zeros(n, bool)
-
-    def put(mask, value, code):
-        m = mask & ~done
-        q[m] = value[m] if np.ndim(value) == 2 else value
-        region[m] = code
-        done[m] = True
-
-    put((d1 <= 0) & (d2 <= 0), a, VERT_A)
-    put((d3 >= 0) & (d4 <= d3), b, VERT_B)
-    put((d6 >= 0) & (d5 <= d6), c, VERT_C)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
-        put((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + v[:, None] * ab, EDGE_AB)
-        w = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
-        put((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + w[:, None] * ac, EDGE_CA)
-        w = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
-        put((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), b + w[:, None] * (c - b), EDGE_BC)
-        denom = va + vb + vc
-        denom = np.where(denom != 0, denom, 1.0)
-        v = vb / denom
-        w = vc / denom
-        put(np.ones(n, bool), a + ab * v[:, None] + ac * w[:, None], FACE)
-    return q, region
-
-
-def closest_point_on_segments(p, a, b):
-    """Closest points on segments a->b to points p, all (N, 3). Returns (q (N, 3), t (N,) in [0, 1])."""
-    ab = b - a
-    L2 = np.einsum("ij,ij->i", ab, ab)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(L2 > 0, np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1.0), 0.0)
-    t = np.clip(t, 0.0, 1.0)
-    return a + ab * t[:, None], t
-
-
-def closest_segments(p1, q1, p2, q2):
-    """Closest points between segments p1->q1 and p2->q2, all (N, 3) (Ericson 5.1.9).
-
-    Returns (c1 (N, 3), c2 (N, 3)): c1 on the first segment, c2 on the second.
-    """
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a = np.einsum("ij,ij->i", d1, d1)
-    e = np.einsum("ij,ij->i", d2, d2)
-    f = np.einsum("ij,ij->i", d2, r)
-    c = np.einsum("ij,ij->i", d1, r)
-    b = np.einsum("ij,ij->i", d1, d2)
-    eps = 1e-18
-    denom = a * e - b * b
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s = np.where(denom > eps, np.clip((b * f - c * e) / np.where(denom > eps, denom, 1.0), 0, 1), 0.0)
-        s = np.where(a > eps, s, 0.0)
-        t = np.where(e > eps, (b * s + f) / np.where(e > eps, e, 1.0), 0.0)
-        # t outside [0, 1]: clamp it and recompute s for the clamped t.
-        t_c = np.clip(t, 0.0, 1.0)
-        s_c = np.where(a > eps, np.clip((t_c * b - c) / np.where(a > eps, a, 1.0), 0, 1), 0.0)
-    redo = (t < 0) | (t > 1)
-    s = np.where(redo, s_c, s)
-    t = t_c
-    return p1 + d1 * s[:, None], p2 + d2 * t[:, None]
-
-
-def closest_segment_triangle(p0, p1, a, b, c):
-    """Closest points between segments p0->p1 and triangles (a, b, c), all (N, 3), exactly.
-
-    The minimum is attained at a segment end point vs the triangle, at the segment vs a triangle
-    edge, or (distance 0) where the segment pierces the triangle. Returns (x on segment (N, 3),
-    w on triangle (N, 3)).
-    """
-    cands_x, cands_w = [], []
-    for e in (p0, p1):
-        w, _ = closest_point_on_triangles(e, a, b, c)
-        cands_x.append(e)
-        cands_w.append(w)
-    for u, v in ((a, b), (b, c), (c, a)):
-        x, w = closest_segments(p0, p1, u, v)
-        cands_x.append(x)
-        cands_w.append(w)
-    # Piercing: the segment crosses the triangle's plane inside the triangle.
-    nrm = np.cross(b - a, c - a)
-    s0 = np.einsum("ij,ij->i", p0 - a, nrm)
-    s1 = np.einsum("ij,ij->i", p1 - a, nrm)
-    cross = (s0 * s1 < 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(cross, s0 / np.where(cross, s0 - s1, 1.0), 0.0)
-    hit = p0 + (p1 - p0) * t[:, None]
-    w, region = closest_point_on_triangles(hit, a, b, c)
-    pierce = cross & (np.linalg.norm(w - hit, axis=1) <= 1e-12 * (1 + np.linalg.norm(hit, axis=1)))
-    cands_x.append(np.where(pierce[:, None], hit, p0))
-    cands_w.append(np.where(pierce[:, None], hit, cands_w[0]))
-    X = np.stack(cands_x)  # (C, N, 3)
-    W = np.stack(cands_w)
-    k = np.argmin(np.linalg.norm(X - W, axis=2), axis=0)
-    i = np.arange(X.shape[1])
-    return X[k, i], W[k, i]
-
-
-class WallGeometry:
-    """Triangles of the wall with outward angle-weighted pseudo-normals (for the inside/outside sign).
-
-    ``vertices_mm`` (V, 3), ``faces`` (F, 3); ``face_normals`` (F, 3), ``edge_normals`` (F, 3, 3)
-    for the face edges ab, bc, ca, ``vertex_normals`` (V, 3), all unit and pointing out of the lumen.
-    """
-
-    def __init__(self, wall: trimesh.Trimesh):
-        self.vertices_mm = np.asarray(wall.vertices, float)
-        self.faces = np.asarray(wall.faces, np.int64)
-        fn = np.asarray(wall.face_normals, float)
-        self.face_normals = fn
-        # Angle-weighted vertex pseudo-normals.
-        angles = np.asarray(wall.face_angles, float)
-        vn = np.zeros_like(self.vertices_mm)
-        for k in range(3):
-            np.add.at(vn, self.faces[:, k], fn * angles[:, k : k + 1])
-        self.vertex_normals = _unit(vn)
-        # Edge pseudo-normals: sum of the normals of the faces sharing the edge. trimesh orders a
-        # face's edges (v0, v1), (v1, v2), (v2, v0) = ab, bc, ca.
-        fue = np.asarray(wall.faces_unique_edges, np.int64)
-        en = np.zeros((len(wall.edges_unique), 3))
-        for k in range(3):
-            np.add.at(en, fue[:, k], fn)
-        self.edge_normals = _unit(en)[fue]  # (F, 3, 3)
-
-    def triangles(self, tri: np.ndarray):
-        v = self.vertices_mm[self.faces[tri]]
-        return v[:, 0], v[:, 1], v[:, 2]
-
-    def closest(self, points_mm: np.ndarray, tri: np.ndarray):
-        """Closest points (N, 3) on triangles ``tri`` (N,) to ``points_mm`` (N, 3) and the outward
-        pseudo-normal (N, 3) of the feature that contains each."""
-        a, b, c = self.triangles(tri)
-        q, region = closest_point_on_triangles(points_mm, a, b, c)
-        n = self.face_normals[tri].copy()
-        for code, k in ((VERT_A, 0), (VERT_B, 1), (VERT_C, 2)):
-            m = region == code
-            n[m] = self.vertex_normals[self.faces[tri[m], k]]
-        for code, k in ((EDGE_AB, 0), (EDGE_BC, 1), (EDGE_CA, 2)):
-            m = region == code
-            n[m] = self.edge_normals[tri[m], k]
-        return q, n
-
-
-def _unit(v):
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.where(n > 0, n, 1.0)
 
 
 def _rotation_z_to(u: np.ndarray) -> np.ndarray:
@@ -255,33 +85,19 @@ class Clearance:
 class CollisionModel:
     """FCL model of one lumen wall. Queries take and return phantom-frame millimetres.
 
-    ``wall``: the lumen surface without the entry cap (trimesh, mm). ``lumen``: the closed lumen
-    (optional) used only to orient the wall's normals outwards; without it the wall's normals are
-    taken as they are (oriented outwards when the wall is watertight and of negative volume).
+    ``wall``: a :class:`planner.world.wall.Wall`, used as it is, or the lumen surface without the
+    entry cap (trimesh, mm), cleaned by :meth:`Wall.from_surface`: ``lumen``, the closed lumen
+    (optional), is then used only to orient the wall's normals outwards; without it the wall's
+    normals are taken as they are (oriented outwards when the wall is watertight and of negative
+    volume). Many models may share one Wall: it is never modified.
     """
 
-    def __init__(self, wall: trimesh.Trimesh, lumen: trimesh.Trimesh | None = None):
-        if wall is None or len(wall.faces) == 0:
-            raise MeshError("collision model: the wall mesh has no triangles; pass the lumen surface of a phantom")
-        wall = trimesh.Trimesh(np.asarray(wall.vertices, float), np.asarray(wall.faces), process=False)
-        # Shared vertices are what make edge and vertex pseudo-normals (the sign) correct: a
-        # duplicated vertex turns its edges into boundary edges with a one-sided normal.
-        wall.merge_vertices()
-        # Zero-area faces have no normal to give a sign; their edges belong to real faces too.
-        keep = wall.nondegenerate_faces()
-        if not keep.all():
-            wall.update_faces(keep)
-            wall.remove_unreferenced_vertices()
-        if len(wall.faces) == 0:
-            raise MeshError("collision model: every wall triangle is degenerate (zero area); check the mesh units and export")
-        ref = lumen if lumen is not None else (wall if wall.is_watertight else None)
-        if ref is not None and _signed_volume(ref) < 0:
-            wall.invert()
-        self.wall = wall
-        self.geometry = WallGeometry(wall)
+    def __init__(self, wall: Wall | trimesh.Trimesh, lumen: trimesh.Trimesh | None = None):
+        self.wall = wall if isinstance(wall, Wall) else Wall.from_surface(wall, lumen)
+        """The wall's triangles and pseudo-normals (:class:`planner.world.wall.Wall`)."""
         self._bvh = fcl.BVHModel()
-        self._bvh.beginModel(len(wall.vertices), len(wall.faces))
-        self._bvh.addSubModel(self.geometry.vertices_mm, self.geometry.faces)
+        self._bvh.beginModel(len(self.wall.vertices_mm), len(self.wall.faces))
+        self._bvh.addSubModel(self.wall.vertices_mm, self.wall.faces)
         self._bvh.endModel()
         self._wall_obj = fcl.CollisionObject(self._bvh, fcl.Transform())
         self._request = fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True)
@@ -293,13 +109,10 @@ class CollisionModel:
 
     @classmethod
     def from_phantom(cls, phantom) -> CollisionModel:
-        """From a ``planner.world.phantom.Phantom`` (uses ``.wall`` and the closed ``.mesh``)."""
-        model = cls(phantom.wall, getattr(phantom, "mesh", None))
-        entry = getattr(phantom, "entry", None)
-        if entry is not None:
-            from planner.model.kinematics import entry_frame
-
-            model.entry2phantom = entry_frame(entry.origin_mm, entry.axis)
+        """From a ``planner.world.phantom.Phantom``: its one cleaned wall (``wall_geometry``,
+        shared with every other model of that phantom) and its entry frame."""
+        model = cls(phantom.wall_geometry)
+        model.entry2phantom = entry_frame(phantom.entry.origin_mm, phantom.entry.axis)
         return model
 
     # ---- core query --------------------------------------------------------------------
@@ -337,9 +150,9 @@ class CollisionModel:
         # FCL's BVH finds the nearest triangle; the closest pair segment <-> that triangle is then
         # computed exactly here (GJK witnesses are only ~1e-6 accurate, and python-fcl's
         # nearest_points order does not follow the argument order).
-        a, b, c = self.geometry.triangles(tri)
+        a, b, c = self.wall.triangles(tri)
         x, _ = closest_segment_triangle(p0, p1, a, b, c)
-        w, n = self.geometry.closest(x, tri)
+        w, n = self.wall.closest(x, tri)
         gap = x - w
         dist = np.linalg.norm(gap, axis=1)
         side = np.einsum("ij,ij->i", gap, n)
@@ -380,8 +193,3 @@ class CollisionModel:
         p = np.asarray(points_mm, float).reshape(-1, 3)
         return self.segment_signed_distance(p, p)[0]
 
-
-def _signed_volume(mesh: trimesh.Trimesh) -> float:
-    """Volume by the divergence theorem (negative for inward-facing normals), mm^3."""
-    v = np.asarray(mesh.vertices, float)[np.asarray(mesh.faces)]
-    return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0)

@@ -36,6 +36,7 @@ import trimesh
 from planner.core.cache import cache_path, load_npz, store_npz
 from planner.core.errors import MeshError
 from planner.core.hashing import sha256_file, sha256_json
+from planner.world.wall import Wall
 
 TRIMESH_FORMATS = {".stl", ".obj", ".ply", ".off"}
 MESHIO_FORMATS = {".vtk", ".vtp", ".vtu"}
@@ -100,6 +101,13 @@ class Phantom:
         from planner.world.airway import airway_tree
 
         return airway_tree(self)
+
+    @functools.cached_property
+    def wall_geometry(self) -> Wall:
+        """The one cleaned, outward-oriented :class:`planner.world.wall.Wall` of ``wall``
+        (triangles, pseudo-normals, KD-trees; built on first use): every collision model and SDF
+        of this phantom queries it."""
+        return Wall.from_surface(self.wall, self.mesh)
 
 
 # --------------------------------------------------------------------------- reading

@@ -10,7 +10,7 @@ Build (``build_sdf``):
    with lumen radii, from the caller) or over a given box.
 2. The *band*: nodes within ``radius + band_mm`` of the route (distance transform of the rasterised
    route). Only band nodes get exact signed distances: the nearest wall triangle is found among
-   the triangles of the k nearest centroids and of the entry rim (scipy cKDTree), refined by a
+   the triangles of the k nearest centroids and of the entry rim (the Wall's KD-trees), refined by a
    descent over edge neighbours (see ``exact_signed_distance``). The sign comes from the wall's
    angle-weighted pseudo-normals, as in planner.world.collision.
    With a known entry frame (``CollisionModel.from_phantom``), nodes behind the entry plane take
@@ -37,12 +37,12 @@ from dataclasses import asdict, dataclass
 import casadi as ca
 import numpy as np
 import scipy.ndimage as ndi
-from scipy.spatial import cKDTree
 
 from planner.core.cache import cache_path, load_npz, store_npz
 from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_arrays, sha256_json
-from planner.world.collision import CollisionModel, closest_point_on_triangles
+from planner.world.closest import closest_point_on_triangles
+from planner.world.collision import CollisionModel
 
 FORMAT = "espin.sdf/1"
 
@@ -160,7 +160,7 @@ def build_sdf(model: CollisionModel, mesh_sha256: str | None = None, route_mm=No
         box = np.asarray(bbox_mm, float)
         if box.shape != (2, 3) or np.any(box[1] <= box[0]):
             raise ConfigError(f"bbox_mm must be [[lo x, y, z], [hi x, y, z]] with hi > lo, got {box.tolist()}")
-    sha = mesh_sha256 or mesh_hash(model.wall)
+    sha = mesh_sha256 or mesh_hash(model.wall.surface)
     E = getattr(model, "entry2phantom", None)
     entry = None if E is None else np.round(np.asarray(E, float), 9).tolist()
     path = cache_path("sdf", sha256_json({"format": FORMAT, "mesh": sha, "settings": asdict(settings),
@@ -239,35 +239,6 @@ def _grid_values(model, route, radius, box, s: SDFSettings):
     return values, origin, band, meta
 
 
-def _centroid_index(model: CollisionModel):
-    """(triangles (F, 3, 3), centroids (F, 3), largest centroid-vertex distance, cKDTree), cached."""
-    cached = model.__dict__.get("_centroid_index")
-    if cached is None:
-        geo = model.geometry
-        tris = geo.vertices_mm[geo.faces]
-        cent = tris.mean(axis=1)
-        rho = float(np.linalg.norm(tris - cent[:, None], axis=2).max())
-        # Edge neighbours (F, 3) of every face (itself across a boundary edge).
-        F = len(geo.faces)
-        fue = np.asarray(model.wall.faces_unique_edges, np.int64).ravel()
-        fid = np.repeat(np.arange(F), 3)
-        order = np.argsort(fue, kind="stable")
-        e_sorted, f_sorted = fue[order], fid[order]
-        nbr = np.repeat(np.arange(F)[:, None], 3, axis=1)
-        same = e_sorted[1:] == e_sorted[:-1]
-        a, b = f_sorted[:-1][same], f_sorted[1:][same]
-        slot = order  # position k of a face's edge: order index mod 3
-        sa, sb = slot[:-1][same] % 3, slot[1:][same] % 3
-        nbr[a, sa] = b
-        nbr[b, sb] = a
-        # Faces on the open boundary (the entry rim): seeded separately, because the rim can be
-        # the nearest feature while its centroids are not among the nearest (deep in the opening).
-        rim = np.flatnonzero(np.any(nbr == np.arange(F)[:, None], axis=1))
-        rim_tree = cKDTree(cent[rim]) if len(rim) else None
-        cached = model.__dict__["_centroid_index"] = (tris, cent, rho, cKDTree(cent), nbr, rim, rim_tree)
-    return cached
-
-
 def _nearest_of(P: np.ndarray, cand: np.ndarray, tris: np.ndarray):
     """Nearest of candidate triangles ``cand`` (N, c) to points P (N, 3): (triangle (N,), distance (N,))."""
     n, c = cand.shape
@@ -297,10 +268,11 @@ def exact_signed_distance(model: CollisionModel, points_mm: np.ndarray, k: int =
     if len(P) > chunk:
         parts = [exact_signed_distance(model, P[i : i + chunk], k) for i in range(0, len(P), chunk)]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-    geo = model.geometry
-    tris, _, rho, tree, nbr, rim, rim_tree = _centroid_index(model)
+    wall = model.wall
+    tris, rho, nbr, rim, rim_tree = (wall.triangles_mm, wall.triangle_reach_mm, wall.edge_neighbours,
+                                     wall.rim_faces, wall.rim_tree)
     kk = min(k, len(tris))
-    dk, ik = tree.query(P, k=kk)
+    dk, ik = wall.centroid_tree.query(P, k=kk)
     dk, ik = dk.reshape(len(P), kk), ik.reshape(len(P), kk)
     if rim_tree is not None:
         kr = min(2, len(rim))
@@ -319,7 +291,7 @@ def exact_signed_distance(model: CollisionModel, points_mm: np.ndarray, k: int =
         if not len(act):
             break
     bound = np.maximum(0.0, best_d - (dk[:, -1] - rho))
-    w, nrm = geo.closest(P, best_t)
+    w, nrm = wall.closest(P, best_t)
     gap = P - w
     dist = np.linalg.norm(gap, axis=1)
     return np.where(np.einsum("ij,ij->i", gap, nrm) <= 0, dist, -dist), bound
