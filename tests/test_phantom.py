@@ -10,8 +10,10 @@ import trimesh
 
 from planner.core.cache import cache_dir
 from planner.core.errors import MeshError
+from planner.world.caps import flat_caps
+from planner.world.collision import CollisionModel
 from planner.world.generator import generate_phantom, write_phantom
-from planner.world.phantom import DEFAULT_PHANTOM, flat_caps, load_phantom
+from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
 
 @pytest.fixture(autouse=True)
@@ -215,3 +217,12 @@ def test_entry_and_caps_survive_vertex_noise(tmp_path):
     ph = load_phantom(p)
     np.testing.assert_allclose(ph.entry.origin_mm, side["entry"]["origin_mm"], atol=0.5)
     assert _angle_deg(ph.entry.axis, side["entry"]["axis"]) < 3.0
+
+
+def test_collision_models_of_a_phantom_share_its_one_wall():
+    # one wall representation: every model of a phantom queries the phantom's cleaned Wall
+    ph = load_phantom(DEFAULT_PHANTOM)
+    a, b = CollisionModel.from_phantom(ph), CollisionModel.from_phantom(ph)
+    assert a.wall is b.wall is ph.wall_geometry
+    assert len(a.wall.faces) == len(ph.wall.faces)  # the repaired wall has no degenerate face
+    assert a.queries == b.queries == 0
