@@ -24,9 +24,10 @@ def _timed(fn):
 
 
 def run(quick: bool = False) -> dict:
-    from planner.world.airway import airway_tree, voxelize_interior
+    from planner.world.airway import airway_tree
     from planner.world.generator import slicer_export_mesh, write_phantom
     from planner.world.phantom import load_phantom
+    from planner.world.voxels import voxelize_interior
 
     old = os.environ.get("ESPIN_CACHE_DIR")
     with tempfile.TemporaryDirectory(prefix="espin-bench-prepare-") as tmp:

@@ -8,16 +8,14 @@ import pytest
 import trimesh
 from conftest import rng
 
-from planner.core.errors import MeshError
-from planner.world.airway import (
-    TreeSettings,
-    airway_tree,
-    build_tree,
-    compare_with_ground_truth,
-    voxelize_interior,
-)
+from planner.core.errors import ConfigError, MeshError
+from planner.world.airway import airway_tree, build_tree
 from planner.world.generator import generate_phantom, write_phantom
-from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
+from planner.world.naming import compare_with_ground_truth
+from planner.world.phantom import DEFAULT_PHANTOM, PHANTOM_DIR, load_phantom
+from planner.world.polyline import polyline_distance
+from planner.world.tree import TreeSettings
+from planner.world.voxels import voxelize_interior
 
 
 @pytest.fixture(autouse=True)
@@ -95,8 +93,6 @@ def test_ground_truth_on_deeper_and_more_varied_phantoms(name):
     # one generation deeper, and twice the anatomical spread: still every branch to generation 3,
     # on the centreline within 0.5 mm RMS; radii within 15 % (the 10 % goal is met on the default
     # and seed 2; short segmental stubs that are mostly bifurcation zone miss it, see docs)
-    from planner.world.phantom import PHANTOM_DIR
-
     ph = load_phantom(PHANTOM_DIR / f"{name}.stl", use_cache=False)
     score = compare_with_ground_truth(airway_tree(ph, use_cache=False), ph.sidecar["ground_truth"])
     assert score["missing"] == []
@@ -147,9 +143,9 @@ def test_tree_is_cached_on_disk(default_tree):
 
 
 def test_settings_validated():
-    with pytest.raises(ValueError, match="pitch_mm"):
+    with pytest.raises(ConfigError, match="pitch_mm"):
         TreeSettings(pitch_mm=0.0)
-    with pytest.raises(ValueError, match="smooth_window"):
+    with pytest.raises(ConfigError, match="smooth_window"):
         TreeSettings(smooth_window=0)
 
 
@@ -171,10 +167,8 @@ def test_systematic_ids_without_ground_truth(tmp_path):
     assert tree.branch("B1").mean_radius_mm >= tree.branch("B2").mean_radius_mm
     assert tree.branch("B2.1").parent == "B2" and tree.branch("B2.1").generation == 2
     # and the same tree as the generator's, whatever the names: every found core is on a true branch
-    from planner.world.airway import _polyline_dist
-
     gt = [np.asarray(g["points_mm"]) for g in side["ground_truth"]["branches"]]
     for b in tree.branches:
         core = b.points_mm[b.core[0]:b.core[1]]
-        d = np.min([_polyline_dist(core, q) for q in gt], axis=0)
+        d = np.min([polyline_distance(core, q) for q in gt], axis=0)
         assert np.sqrt(np.mean(d ** 2)) < 0.5

@@ -116,7 +116,7 @@ def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3) ->
     }
     gt = (ph.sidecar or {}).get("ground_truth")
     if gt:
-        from planner.world.airway import compare_with_ground_truth
+        from planner.world.naming import compare_with_ground_truth
 
         sc = compare_with_ground_truth(tree, gt, max_generation=max_generation)
         info["ground_truth_score"] = {

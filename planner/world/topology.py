@@ -1,0 +1,118 @@
+"""From the skeleton's segment graph to the tree's topology: spurs pruned, the root's component
+kept, loops broken by a shortest-path tree from the root, and chains through degree-2 nodes merged.
+
+A leaf whose tip sticks out less than ``spur_mm`` beyond the lumen radius at its junction is a
+bump of the wall, not an airway. The graphs are the networkx MultiGraph of
+:func:`planner.world.skeleton.segments` (key ids, edge attribute ``path``: voxel tuples).
+"""
+
+from __future__ import annotations
+
+import networkx as nx
+
+from planner.core.errors import MeshError
+from planner.world.skeleton import edge_length
+
+
+def tree_edges(S, node_vox, node_pos, dist_fn, root, spur_mm: float, h: float, warns: list,
+               keep=frozenset()) -> dict:
+    """Prune spurs, break loops from ``root``, merge chains.
+
+    ``node_pos``: key id -> (3,) position, mm; ``dist_fn``: points (N, 3) -> (N,) wall distance,
+    mm; ``keep``: leaves never pruned (the cap anchors). ``S`` is pruned in place and sentences
+    are appended to ``warns``. Returns the directed edges {child key: (parent key, voxel path
+    from parent to child)}.
+    """
+    pruned = _prune_spurs(S, node_pos, dist_fn, root, spur_mm, h, keep)
+    if S.number_of_edges() == 0:
+        raise MeshError("the airway skeleton is empty: the lumen is thinner than two voxels; use a finer pitch")
+    if root is None or root not in S:
+        raise MeshError("internal: no root for the airway tree")
+    comp = nx.node_connected_component(S, root)
+    if len(comp) < S.number_of_nodes():
+        warns.append(f"dropped {S.number_of_nodes() - len(comp)} skeleton pieces not connected to the trachea")
+        S = S.subgraph(comp).copy()
+    W, parent_of = _shortest_path_tree(S, len(comp), root, h, warns)
+    edges = _merge_chains(W, parent_of, node_vox, root)
+    if pruned > 50:
+        warns.append(f"pruned {pruned} skeleton spurs (a rough surface)")
+    return edges
+
+
+def _prune_spurs(S, node_pos, dist_fn, root, spur_mm: float, h: float, keep) -> int:
+    """Remove spur leaves from ``S`` in place (iterated: removing a spur can turn a junction into
+    a chain) and the nodes left without edges. Returns how many spurs went."""
+
+    def radius_at(key):
+        return float(dist_fn(node_pos[key][None])[0])
+
+    pruned = 0
+    changed = True
+    while changed:
+        changed = False
+        for u, v, kk, data in list(S.edges(keys=True, data=True)):
+            du, dv = S.degree(u), S.degree(v)
+            if (du == 1) == (dv == 1):
+                continue  # not a leaf edge (or an isolated segment: kept, handled below)
+            leaf, junc = (u, v) if du == 1 else (v, u)
+            if leaf == root or leaf in keep:
+                continue
+            length = edge_length(data["path"], h)
+            rj = radius_at(junc)
+            protrude = length + radius_at(leaf) - rj
+            # a spur sticks out less than spur_mm beyond the lumen, or never leaves the junction's ball
+            if protrude < spur_mm or length < rj:
+                S.remove_edge(u, v, kk)
+                S.remove_node(leaf)
+                pruned += 1
+                changed = True
+        S.remove_nodes_from([n for n in list(S.nodes) if S.degree(n) == 0])
+    return pruned
+
+
+def _shortest_path_tree(S, n_nodes: int, root, h: float, warns: list):
+    """Break loops: the simple graph W of the shortest edge between each pair of key nodes and the
+    parent of every node on the shortest-path tree from ``root`` (``n_nodes`` nodes in ``S``).
+    Returns (W, parent_of: key -> parent key)."""
+    W = nx.Graph()
+    for u, v, data in S.edges(data=True):
+        length = edge_length(data["path"], h)
+        if u == v:
+            continue  # self-loop: a ring on a junction
+        if not W.has_edge(u, v) or W[u][v]["w"] > length:
+            W.add_edge(u, v, w=length, path=data["path"])
+    loops = S.number_of_edges() - (n_nodes - 1)
+    if loops > 0:
+        warns.append(f"broke {loops} loop(s) in the skeleton (blobs or fused branches in the segmentation)")
+    pred = nx.dijkstra_predecessor_and_distance(W, root, weight="w")[0]
+    return W, {n: p[0] for n, p in pred.items() if p}
+
+
+def _merge_chains(W, parent_of: dict, node_vox: dict, root) -> dict:
+    """Join the paths through nodes with a single child (after pruning) into one edge each.
+    Returns {child key: (parent key, voxel path parent -> child)}."""
+    children = {}
+    for c, p in parent_of.items():
+        children.setdefault(p, []).append(c)
+
+    def oriented(p, c):
+        path = W[p][c]["path"]
+        # path is stored u->v in voxel tuples; orient it from p's voxels to c's voxels
+        pv = set(node_vox[p])
+        return path if path[0] in pv else path[::-1]
+
+    edges = {}
+
+    def walk(p, c):
+        path = list(oriented(p, c))
+        while len(children.get(c, [])) == 1 and c != root:
+            nxt = children[c][0]
+            path += list(oriented(c, nxt))[1:]
+            c = nxt
+        edges[c] = (p, path)
+        for cc in children.get(c, []):
+            walk(c, cc)
+
+    for c in children.get(root, []):
+        walk(root, c)
+    return edges
