@@ -8,7 +8,15 @@ import math
 import numpy as np
 import pytest
 
-from planner.world.generator import GeneratorSettings, generate_phantom, write_phantom
+from planner.core.errors import ConfigError
+from planner.world.anatomy import draw_tree
+from planner.world.generator import (
+    GeneratorSettings,
+    generate_phantom,
+    slicer_export_mesh,
+    write_phantom,
+)
+from planner.world.phantom import load_phantom
 
 
 @pytest.fixture(scope="module")
@@ -45,9 +53,7 @@ def test_same_seed_same_mesh_other_seed_other_mesh():
 @pytest.mark.parametrize("seed", range(20))
 def test_tree_within_morphometry(seed):
     # the tree alone (no meshing) for many seeds: cheap
-    from planner.world.generator import _draw_tree
-
-    brs = {b.name: b for b in _draw_tree(seed, GeneratorSettings(generations=3))}
+    brs = {b.name: b for b in draw_tree(seed, generations=3)}
     t, rmb, lmb = brs["Trachea"], brs["RMB"], brs["LMB"]
     assert 13.0 <= 2 * t.radius_mm[0] <= 23.0  # radiographic range, men
     assert 95.0 <= t.length_mm <= 135.0
@@ -106,19 +112,16 @@ def test_origin_offset_moves_everything():
 @pytest.mark.parametrize("bad", [dict(generations=9), dict(pitch_mm=0.0), dict(variation=-1.0),
                                  dict(origin_mm=(0, 0)), dict(blend=5.0)])
 def test_settings_reject_bad_values(bad):
-    with pytest.raises(ValueError, match=next(iter(bad))):
+    with pytest.raises(ConfigError, match=next(iter(bad))):
         GeneratorSettings(**bad)
 
 
 def test_bad_seed_is_refused():
-    with pytest.raises(ValueError, match="seed"):
+    with pytest.raises(ConfigError, match="seed"):
         generate_phantom(-1)
 
 
 def test_slicer_like_export_for_benchmarks_and_batch(tmp_path):
-    from planner.world.generator import slicer_export_mesh
-    from planner.world.phantom import load_phantom
-
     mesh, side = slicer_export_mesh(101)
     assert mesh.is_watertight
     assert 65_000 <= len(mesh.faces) <= 85_000
