@@ -144,68 +144,10 @@ def certify_motion(model: CollisionModel, kin: Kinematics, Q, entry2phantom, mar
     E = np.asarray(entry2phantom, float)
     S, knot_of, t_of = interpolate(kin, Q, E, step_mm)
     caps = body_model_for(kin).capsules(S, E)
-    n_s, n_m = caps.radius_mm.shape
-    # Per capsule, the bound on its clearance change between consecutive samples.
-    step = np.maximum(np.linalg.norm(np.diff(caps.p0_mm, axis=0), axis=2),
-                      np.linalg.norm(np.diff(caps.p1_mm, axis=0), axis=2)) + np.abs(np.diff(caps.radius_mm, axis=0))
-    cum = np.vstack([np.zeros((1, n_m)), np.cumsum(step, axis=0)])  # (S, M)
-    c = np.full((n_s, n_m), np.nan)
-    best = {"c": np.inf, "s": 0, "m": 0, "body": (np.nan,) * 3, "wall": (np.nan,) * 3}
     q0 = model.queries
-
-    def evaluate(pairs: list[tuple[int, int]]):
-        s_idx = np.array([p[0] for p in pairs])
-        m_idx = np.array([p[1] for p in pairs])
-        sub = Capsules(caps.p0_mm[s_idx, m_idx], caps.p1_mm[s_idx, m_idx], caps.radius_mm[s_idx, m_idx],
-                       caps.active[s_idx, m_idx], tuple(caps.parts[m] for m in m_idx))
-        cl = model.clearance(sub)
-        c[s_idx, m_idx] = cl.clearance_mm
-        i = int(np.argmin(cl.clearance_mm))
-        if cl.clearance_mm[i] < best["c"]:
-            best.update(c=float(cl.clearance_mm[i]), s=int(s_idx[i]), m=int(m_idx[i]),
-                        body=tuple(cl.body_mm[i]), wall=tuple(cl.wall_mm[i]))
-
-    def bound(m: int, i: int, j: int) -> float:
-        """Lower bound on the clearance of capsule m at samples strictly between i and j."""
-        ci, cj = c[i, m], c[j, m]
-        D = cum[j, m] - cum[i, m]
-        fi, fj = math.isfinite(ci), math.isfinite(cj)
-        if fi and fj:
-            return min(ci, cj, 0.5 * (ci + cj - D))
-        if fi:
-            return ci - D
-        if fj:
-            return cj - D
-        return -math.inf  # inactive at both ends: no bound, look inside
-
-    # The rigid tube lies on the entry axis from the entry plane to the base: at any sample it is
-    # a sub-segment of the tube at the deepest sample, so (while that one is not penetrating, i.e.
-    # no tube is ever wholly outside) its clearance there is the tube's minimum: one query.
-    chains = list(range(n_m))
-    m_tube = caps.parts.index(RIGID_TUBE) if RIGID_TUBE in caps.parts else None
-    if m_tube is not None and np.any(caps.active[:, m_tube]) and S[:, 0].max() <= kin.robot.rigid_tube_length_mm:
-        deepest = int(np.argmax(np.where(caps.active[:, m_tube], S[:, 0], -np.inf)))
-        evaluate([(deepest, m_tube)])
-        if c[deepest, m_tube] >= 0:
-            chains.remove(m_tube)
-    ends = sorted({0, n_s - 1})
-    evaluate([(s, m) for s in ends for m in chains])
-    heap: list[tuple[float, int, int, int]] = []
-    if n_s > 2:
-        for m in chains:
-            heapq.heappush(heap, (bound(m, 0, n_s - 1), m, 0, n_s - 1))
-    while heap and heap[0][0] < best["c"]:
-        batch = []
-        while heap and heap[0][0] < best["c"] and len(batch) < 256:
-            batch.append(heapq.heappop(heap))
-        mids = [((i + j) // 2, m) for _, m, i, j in batch]
-        evaluate(mids)
-        for (_, m, i, j), (mid, _) in zip(batch, mids, strict=True):
-            for a, b in ((i, mid), (mid, j)):
-                if b - a > 1:
-                    lb = bound(m, a, b)
-                    if lb < best["c"]:
-                        heapq.heappush(heap, (lb, m, a, b))
+    search = _MinimumSearch(model, caps)
+    search.run(search.chains(S, kin.robot.rigid_tube_length_mm))
+    best, n_s = search.best, len(S)
     s, m = best["s"], best["m"]
     if not math.isfinite(best["c"]):
         # Nothing of the body is in front of the entry plane at any sample.
@@ -218,6 +160,90 @@ def certify_motion(model: CollisionModel, kin: Kinematics, Q, entry2phantom, mar
         wall_mm=tuple(float(x) for x in best["wall"]), step_mm=float(step_mm),
         exact_queries=int(model.queries - q0), time_s=time.perf_counter() - t0,
     )
+
+
+class _MinimumSearch:
+    """The branch and bound of the module docstring over the capsules ``caps`` (S samples, M
+    capsules): exact clearances ``c`` (S, M) where evaluated (NaN elsewhere) and the ``best``
+    {'c', 's', 'm', 'body', 'wall'} found so far."""
+
+    def __init__(self, model: CollisionModel, caps: Capsules):
+        self.model = model
+        self.caps = caps
+        n_s, n_m = caps.radius_mm.shape
+        # Per capsule, the bound on its clearance change between consecutive samples.
+        step = np.maximum(np.linalg.norm(np.diff(caps.p0_mm, axis=0), axis=2),
+                          np.linalg.norm(np.diff(caps.p1_mm, axis=0), axis=2)) + np.abs(np.diff(caps.radius_mm, axis=0))
+        self.cum = np.vstack([np.zeros((1, n_m)), np.cumsum(step, axis=0)])  # (S, M)
+        self.c = np.full((n_s, n_m), np.nan)
+        self.best = {"c": np.inf, "s": 0, "m": 0, "body": (np.nan,) * 3, "wall": (np.nan,) * 3}
+
+    def evaluate(self, pairs: list[tuple[int, int]]) -> None:
+        """Exact clearance of the (sample, capsule) ``pairs``, in one batch of queries."""
+        caps = self.caps
+        s_idx = np.array([p[0] for p in pairs])
+        m_idx = np.array([p[1] for p in pairs])
+        sub = Capsules(caps.p0_mm[s_idx, m_idx], caps.p1_mm[s_idx, m_idx], caps.radius_mm[s_idx, m_idx],
+                       caps.active[s_idx, m_idx], tuple(caps.parts[m] for m in m_idx))
+        cl = self.model.clearance(sub)
+        self.c[s_idx, m_idx] = cl.clearance_mm
+        i = int(np.argmin(cl.clearance_mm))
+        if cl.clearance_mm[i] < self.best["c"]:
+            self.best.update(c=float(cl.clearance_mm[i]), s=int(s_idx[i]), m=int(m_idx[i]),
+                             body=tuple(cl.body_mm[i]), wall=tuple(cl.wall_mm[i]))
+
+    def bound(self, m: int, i: int, j: int) -> float:
+        """Lower bound on the clearance of capsule m at samples strictly between i and j."""
+        ci, cj = self.c[i, m], self.c[j, m]
+        D = self.cum[j, m] - self.cum[i, m]
+        fi, fj = math.isfinite(ci), math.isfinite(cj)
+        if fi and fj:
+            return min(ci, cj, 0.5 * (ci + cj - D))
+        if fi:
+            return ci - D
+        if fj:
+            return cj - D
+        return -math.inf  # inactive at both ends: no bound, look inside
+
+    def chains(self, S: np.ndarray, rigid_tube_length_mm: float) -> list[int]:
+        """The capsules whose samples must be searched (``S`` (S, 4) the samples): all but the
+        rigid tube when one query settles it.
+
+        The rigid tube lies on the entry axis from the entry plane to the base: at any sample it is
+        a sub-segment of the tube at the deepest sample, so (while that one is not penetrating, i.e.
+        no tube is ever wholly outside) its clearance there is the tube's minimum: one query."""
+        caps = self.caps
+        chains = list(range(caps.radius_mm.shape[1]))
+        m_tube = caps.parts.index(RIGID_TUBE) if RIGID_TUBE in caps.parts else None
+        if m_tube is not None and np.any(caps.active[:, m_tube]) and S[:, 0].max() <= rigid_tube_length_mm:
+            deepest = int(np.argmax(np.where(caps.active[:, m_tube], S[:, 0], -np.inf)))
+            self.evaluate([(deepest, m_tube)])
+            if self.c[deepest, m_tube] >= 0:
+                chains.remove(m_tube)
+        return chains
+
+    def run(self, chains: list[int]) -> None:
+        """Evaluate both ends of every chain, then bisect the intervals whose bound could beat the
+        best clearance, best bound first, 256 midpoints a batch."""
+        n_s = self.c.shape[0]
+        ends = sorted({0, n_s - 1})
+        self.evaluate([(s, m) for s in ends for m in chains])
+        heap: list[tuple[float, int, int, int]] = []
+        if n_s > 2:
+            for m in chains:
+                heapq.heappush(heap, (self.bound(m, 0, n_s - 1), m, 0, n_s - 1))
+        while heap and heap[0][0] < self.best["c"]:
+            batch = []
+            while heap and heap[0][0] < self.best["c"] and len(batch) < 256:
+                batch.append(heapq.heappop(heap))
+            mids = [((i + j) // 2, m) for _, m, i, j in batch]
+            self.evaluate(mids)
+            for (_, m, i, j), (mid, _) in zip(batch, mids, strict=True):
+                for a, b in ((i, mid), (mid, j)):
+                    if b - a > 1:
+                        lb = self.bound(m, a, b)
+                        if lb < self.best["c"]:
+                            heapq.heappush(heap, (lb, m, a, b))
 
 
 def certify_brute_force(model: CollisionModel, kin: Kinematics, Q, entry2phantom, step_mm: float = tol.certify_step_mm):

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.core.errors import ConfigError, MeshError
+from planner.world.polyline import arclength, unit
 
 DEFAULT_FRACTION = 0.6
 
@@ -53,28 +54,18 @@ class ResolvedTarget:
         return d
 
 
-def _unit(v) -> np.ndarray:
-    v = np.asarray(v, float)
-    n = np.linalg.norm(v)
-    return v / n if n > 0 else v
-
-
-def _arclength(points: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
 def _point_on_branch(tree, name: str, fraction: float) -> ResolvedTarget:
     branch = tree.branch(name)
     pts, rad = tree.path_to(name)
     # Position along the branch itself, then cut the full route there.
-    s_branch = _arclength(branch.points_mm)
+    s_branch = arclength(branch.points_mm)
     s_goal = fraction * s_branch[-1]
     goal = np.array([np.interp(s_goal, s_branch, branch.points_mm[:, i]) for i in range(3)])
     ahead = np.array([np.interp(min(s_goal + 3.0, s_branch[-1]), s_branch, branch.points_mm[:, i]) for i in range(3)])
     behind = np.array([np.interp(max(s_goal - 3.0, 0.0), s_branch, branch.points_mm[:, i]) for i in range(3)])
-    direction = _unit(ahead - behind)
+    direction = unit(ahead - behind)
     if not np.any(direction):
-        direction = _unit(branch.direction)
+        direction = unit(branch.direction)
     # Route: from the entry to the closest route point of the goal, then the goal.
     k = int(np.argmin(np.linalg.norm(pts - goal, axis=1)))
     route = np.vstack([pts[: k + 1], goal])
@@ -90,7 +81,7 @@ def _nearest_branch(tree, point: np.ndarray) -> tuple[str, float]:
     for b in tree.branches:
         d = np.linalg.norm(b.points_mm - point, axis=1)
         i = int(np.argmin(d))
-        s = _arclength(b.points_mm)
+        s = arclength(b.points_mm)
         if best is None or d[i] < best[0]:
             best = (d[i], b.name, s[i] / max(s[-1], 1e-9))
     return best[1], best[2]
@@ -134,7 +125,7 @@ def resolve_target(phantom, spec: str) -> ResolvedTarget:
         bname, bfrac = _nearest_branch(tree, wall_pt)
         t = _point_on_branch(tree, bname, bfrac)
         return ResolvedTarget(**{**t.__dict__, "name": text, "spec": spec, "patch": patch,
-                                 "direction": _unit(wall_pt - t.point_mm)})
+                                 "direction": unit(wall_pt - t.point_mm)})
     raise MeshError(
         f"--target {spec!r} is neither a branch nor a sidecar target of {phantom.path.name}; "
         f"branches: {', '.join(tree.names())}; or give a point X,Y,Z in mm"
