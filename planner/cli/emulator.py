@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 from hw.emulator import add_emulator_arguments, run_emulator_cli
-from planner.core.errors import ConfigError
 
 EXAMPLE = ("espin emulator --protocol 1        # then: espin execute plan.json --port /dev/pts/N\n"
            "  espin emulator --fault mute:2@5   # servo 2 falls silent after 5 s")
@@ -15,7 +14,4 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    try:
-        return run_emulator_cli(args)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
+    return run_emulator_cli(args)

@@ -62,8 +62,8 @@ def run(args) -> int:
                 mesh, side = slicer_export_mesh(seed)
             else:
                 mesh, side = generate_phantom(seed, args.generations, variation=args.variation, **kw)
-        except ValueError as e:
-            raise ConfigError(f"{e}; see espin phantom generate --help") from e
+        except ConfigError as e:
+            raise ConfigError(f"{e}; see espin phantom generate --help") from None
         cmd = f"espin phantom generate --seed {seed} " + (
             "--slicer-like" if args.slicer_like else f"--generations {args.generations}"
             + (f" --pitch-mm {args.pitch_mm:g}" if args.pitch_mm is not None else "")

@@ -8,7 +8,7 @@ import numpy as np
 
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
-from planner.world.airway import compare_with_ground_truth
+from planner.world.naming import compare_with_ground_truth
 from planner.world.phantom import load_phantom
 
 EXAMPLE = "espin phantom info phantoms/default.stl --json"
