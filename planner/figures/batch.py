@@ -29,18 +29,51 @@ def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, 
     Returns the path."""
     outline = (manifest or {}).get("outline")
     if not outline:
-        fig = figure(figsize=(9.0, 3.0))
-        ax = fig.subplots()
-        why = rows[0].get("message") if rows else "not planned"
-        ax.text(0.5, 0.5, f"{name}: not usable ({rows[0].get('reason') if rows else ''})\n\n" + _wrap(why or "", 90),
-                ha="center", va="center", fontsize=9, color="#922b21", transform=ax.transAxes)
-        ax.set_axis_off()
-        return save_png(fig, path)
+        return _unusable_panel(name, rows, path)
     fig = figure(figsize=(10.5, 6.4))
     ax, side = fig.subplots(1, 2, gridspec_kw={"width_ratios": [2.2, 1]})
     lo, hi = clearance_range_mm
     norm = colors.Normalize(vmin=lo, vmax=max(hi, lo + 1e-3))
-    cmap = cm.viridis
+    _draw_branches(ax, outline, rows, norm)
+    lines = _draw_goals(ax, name, rows, points)
+    e = outline.get("entry_origin_mm")
+    if e:
+        ax.plot([e[0]], [e[2]], "s", color="k", ms=6, zorder=4)
+    _frame_bronchi(ax, outline)
+    fig.colorbar(cm.ScalarMappable(norm=norm, cmap=CLEARANCE_CMAP), ax=ax, shrink=0.6, pad=0.02,
+                 label="certified min clearance (mm)")
+    n_ok = sum(1 for r in rows if r["reachable"])
+    ax.set_title(f"{name}: {n_ok} of {len(rows)} targets reachable (coronal view)", fontsize=10)
+    ax.set_xlabel("x_mm (patient left)")
+    ax.set_ylabel("z_mm (superior)")
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.2)
+    handles = [Line2D([], [], color=CLEARANCE_CMAP(0.6), lw=3, label="reachable (colour = clearance)"),
+               Line2D([], [], color="#c0392b", lw=2, ls="--", label="unreachable (reason in the list)"),
+               Line2D([], [], color="#bbbbbb", lw=1.3, label="not a target")]
+    ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.9)
+    _side_list(side, lines)
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
+CLEARANCE_CMAP = cm.viridis
+"""Colour of a reachable branch by its certified clearance."""
+
+
+def _unusable_panel(name: str, rows: list[dict], path: Path) -> Path:
+    """A mesh that could not be used: a panel saying why."""
+    fig = figure(figsize=(9.0, 3.0))
+    ax = fig.subplots()
+    why = rows[0].get("message") if rows else "not planned"
+    ax.text(0.5, 0.5, f"{name}: not usable ({rows[0].get('reason') if rows else ''})\n\n" + _wrap(why or "", 90),
+            ha="center", va="center", fontsize=9, color="#922b21", transform=ax.transAxes)
+    ax.set_axis_off()
+    return save_png(fig, path)
+
+
+def _draw_branches(ax, outline: dict, rows: list[dict], norm) -> None:
+    """Every branch grey; targeted ones by clearance (reachable) or red dashed (not)."""
     by_branch = {}
     for r in rows:
         if r.get("branch"):
@@ -48,16 +81,18 @@ def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, 
     for b in outline["branches"]:
         p = np.asarray(b["points_mm"], float)
         ax.plot(p[:, 0], p[:, 2], "-", color="#bbbbbb", lw=0.8 if b["generation"] > 3 else 1.3, zorder=1)
-    for b in outline["branches"]:
         r = by_branch.get(b["name"])
         if r is None:
             continue
-        p = np.asarray(b["points_mm"], float)
         if r["reachable"]:
-            ax.plot(p[:, 0], p[:, 2], "-", color=cmap(norm(r["min_clearance_mm"])), lw=3.0, zorder=3,
+            ax.plot(p[:, 0], p[:, 2], "-", color=CLEARANCE_CMAP(norm(r["min_clearance_mm"])), lw=3.0, zorder=3,
                     solid_capstyle="round")
         else:
             ax.plot(p[:, 0], p[:, 2], "--", color="#c0392b", lw=2.0, zorder=2)
+
+
+def _draw_goals(ax, name: str, rows: list[dict], points: dict) -> list[tuple[str, str]]:
+    """Number each goal on the map; returns the side list's (text, colour) lines."""
     lines = []
     for i, r in enumerate(rows, 1):
         pt = points.get((name, r["target"]))
@@ -71,10 +106,11 @@ def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, 
             lines.append((f"{i:>2}  {r['target']}: {r['min_clearance_mm']:.2f} mm{extra}", "k"))
         else:
             lines.append((f"{i:>2}  {r['target']}: {r['reason']}", "#922b21"))
-    e = outline.get("entry_origin_mm")
-    if e:
-        ax.plot([e[0]], [e[2]], "s", color="k", ms=6, zorder=4)
-    # Frame the bronchi (generation >= 1) and the lower trachea: the targets are there.
+    return lines
+
+
+def _frame_bronchi(ax, outline: dict) -> None:
+    """Frame the bronchi (generation >= 1) and the lower trachea: the targets are there."""
     deep = [np.asarray(b["points_mm"], float) for b in outline["branches"] if b["generation"] >= 1]
     if deep:
         P = np.vstack(deep)
@@ -82,26 +118,15 @@ def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, 
         hi_xy[1] += 15.0
         ax.set_xlim(lo_xy[0], hi_xy[0])
         ax.set_ylim(lo_xy[1], hi_xy[1])
-    sm = cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=ax, shrink=0.6, pad=0.02, label="certified min clearance (mm)")
-    n_ok = sum(1 for r in rows if r["reachable"])
-    ax.set_title(f"{name}: {n_ok} of {len(rows)} targets reachable (coronal view)", fontsize=10)
-    ax.set_xlabel("x_mm (patient left)")
-    ax.set_ylabel("z_mm (superior)")
-    ax.set_aspect("equal")
-    ax.grid(alpha=0.2)
-    handles = [Line2D([], [], color=cmap(0.6), lw=3, label="reachable (colour = clearance)"),
-               Line2D([], [], color="#c0392b", lw=2, ls="--", label="unreachable (reason in the list)"),
-               Line2D([], [], color="#bbbbbb", lw=1.3, label="not a target")]
-    ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.9)
+
+
+def _side_list(side, lines: list[tuple[str, str]]) -> None:
     side.set_axis_off()
     side.set_title("targets: clearance or reason", fontsize=9, loc="left")
     step = min(0.06, 0.95 / max(len(lines), 1))
     for k, (text, colour) in enumerate(lines):
         side.text(0.0, 0.97 - k * step, text, fontsize=7.5 if step >= 0.04 else 6, family="monospace",
                   color=colour, transform=side.transAxes, va="top")
-    fig.tight_layout()
-    return save_png(fig, path)
 
 
 def _wrap(text: str, width: int) -> str:

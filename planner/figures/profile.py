@@ -44,10 +44,17 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
                  lumen_diameter_mm: float, show_theta_rad: float | None = None) -> Path:
     """Fig. 5-like figure: the contact-point traces and closure (left), a segment outline with the
     next segment deflected by ``show_theta_rad`` (default: half the rotation limit) (right)."""
-    lim, tc = profile.rotation_limit_rad, profile.closing_angle_rad
     fig = figure(figsize=(11, 6.2), dpi=150, layout="constrained")
     ax, ax2 = fig.subplots(1, 2)
+    _draw_traces(ax, profile)
+    th = profile.rotation_limit_rad / 2 if show_theta_rad is None else float(show_theta_rad)
+    _draw_segments(ax2, profile, th, outer_diameter_mm, lumen_diameter_mm)
+    return save_png(fig, Path(path))
 
+
+def _draw_traces(ax, profile: JointProfile) -> None:
+    """The contact-point traces, where they close, the critical-N reading and the deflected centreline."""
+    lim, tc = profile.rotation_limit_rad, profile.closing_angle_rad
     tr = profile.trace(721)
     ax.plot(*tr.left_mm.T, color="tab:blue", lw=2, label=r"$P_L(\theta)$, $|\theta|\leq\theta_{max}$")
     ax.plot(*tr.right_mm.T, color="tab:red", lw=2, label=r"$P_R(\theta)$, $|\theta|\leq\theta_{max}$")
@@ -83,8 +90,9 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
                  f"{state} over ±{math.degrees(lim):.0f}°; critical N = {profile.critical_N:.4f}", fontsize=10)
     ax.legend(fontsize=7.5, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
 
-    # Segment outline and the next segment deflected.
-    th = lim / 2 if show_theta_rad is None else float(show_theta_rad)
+
+def _draw_segments(ax2, profile: JointProfile, th: float, outer_diameter_mm: float, lumen_diameter_mm: float) -> None:
+    """A segment outline and the next segment deflected by ``th`` rad about the contact line."""
     out = segment_outline_mm(profile, outer_diameter_mm)
     ax2.fill(*out.T, color="0.85", ec="k", lw=1.2, label="segment (contour top and bottom)")
     T = upper2base(th, profile.L_mm)
@@ -95,7 +103,6 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
         ax2.plot([sign * r, sign * r], [out[:, 1].min(), out[:, 1].max()], ":", color="k", lw=0.8)
     pl, pr = contact_points_mm(th, profile.L_mm, profile.N)
     ax2.plot([pl[0], pr[0]], [pl[1], pr[1]], "o-", color="tab:orange", ms=4, label=r"contact line $P_L P_R$")
-    # Both segments carry the contour; mirrored across the contact line they overlap (docs).
     ax2.set_aspect("equal")
     ax2.grid(alpha=0.3)
     ax2.set_xlabel("x (mm)")
@@ -104,7 +111,6 @@ def plot_profile(profile: JointProfile, path: str | Path, *, outer_diameter_mm: 
                   f"dome {profile.dome_height_mm:.2f} mm above the contact line: two segments overlap by up to "
                   f"{2 * profile.dome_height_mm:.2f} mm", fontsize=9)
     ax2.legend(fontsize=7.5, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=2)
-    return save_png(fig, Path(path))
 
 
 def plot_centreline_change(path: str | Path, *, pitch_mm: float, joints: int, section_limit_rad: float,
