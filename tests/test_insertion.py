@@ -10,12 +10,12 @@ from scenes import bent_scene, straight_scene
 
 from planner.core.errors import InfeasibleError
 from planner.problems.insertion import (
-    InsertionProblem,
     InsertionSettings,
     InsertionTarget,
     Scene,
     check_route_width,
 )
+from planner.problems.insertion_nlp import InsertionProblem
 
 
 @pytest.fixture(scope="module")

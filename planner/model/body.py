@@ -102,6 +102,25 @@ def _pieces(robot: Robot) -> list[_Piece]:
     return pieces
 
 
+def body_radius_mm(robot: Robot, s_mm) -> np.ndarray:
+    """(N,) radius (mm) of the body at centreline arclengths ``s_mm (N,)``: the tube's up to the
+    end of the body, the needle's beyond."""
+    s = np.asarray(s_mm, float)
+    return np.where(s <= robot.body_length_mm + 1e-9, robot.radius_mm, robot.needle_diameter_mm / 2)
+
+
+def centreline_in_phantom_fn(robot: Robot, arclengths_mm) -> ca.Function:
+    """CasADi Function (q (4,) = [depth_mm, roll_rad, theta1_rad, theta2_rad], entry2phantom (4, 4))
+    -> (points_mm (3, N) the centreline at ``arclengths_mm (N,)`` in the phantom frame, axial_mm
+    (1, N) their coordinate along the entry axis, > 0 ahead of the entry plane)."""
+    q = ca.SX.sym("q", 4)
+    E = ca.SX.sym("entry2phantom", 4, 4)
+    base = ca.horzcat(*[frame_at_arclength(robot, float(s), q[2], q[3])[:, 3] for s in arclengths_mm])  # (4, N)
+    entry = base2entry(q[0], q[1]) @ base  # homogeneous points in the entry frame
+    return ca.Function("centreline_in_phantom", [q, E], [(E @ entry)[:3, :], entry[2, :]], ["q", "entry2phantom"],
+                       ["points_mm", "axial_mm"])
+
+
 def _check_entry2phantom(entry2phantom) -> np.ndarray:
     T = np.asarray(entry2phantom, float)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -159,14 +178,10 @@ class BodyModel:
         self._piece_arc = np.array([p.arc_length_mm for p in self._pieces])
         self.tube_radius_mm = robot.rigid_tube_diameter_mm / 2
         # Dense points for the optimiser.
-        body = kin.body_fn(q[2:4])
-        hom_d = ca.vertcat(body, ca.DM.ones(1, body.shape[1]))
-        self.points_fn = ca.Function(
-            "body_points_phantom", [q, E], [(E @ B2E @ hom_d)[:3, :]], ["q", "entry2phantom"], ["points_mm"]
-        )
-        s = kin.body_s_mm
+        points_mm, _ = centreline_in_phantom_fn(robot, kin.body_s_mm)(q, E)
+        self.points_fn = ca.Function("body_points_phantom", [q, E], [points_mm], ["q", "entry2phantom"], ["points_mm"])
         self._maps: dict[tuple[str, int], ca.Function] = {}
-        self.point_radius_mm = np.where(s <= robot.body_length_mm + 1e-9, robot.radius_mm, robot.needle_diameter_mm / 2)
+        self.point_radius_mm = body_radius_mm(robot, kin.body_s_mm)
 
     # ---- numeric -----------------------------------------------------------------------
     def capsules(self, q, entry2phantom) -> Capsules:

@@ -26,13 +26,13 @@ from planner.model.robot import Robot
 from planner.plan import Segment
 from planner.problems.insertion import (
     ENTRY_SKIP_MM,
-    InsertionProblem,
     InsertionSettings,
-    InsertionSolution,
     InsertionTarget,
     Scene,
     check_route_width,
 )
+from planner.problems.insertion_nlp import InsertionProblem
+from planner.problems.insertion_solution import InsertionSolution
 from planner.world.certify import certify_motion
 from planner.world.collision import CollisionModel
 from planner.world.sdf import build_sdf

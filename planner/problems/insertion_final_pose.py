@@ -1,0 +1,178 @@
+"""The last knot alone: can the needle tip reach the target, clear of the wall? And if not, why?
+
+A small NLP in one configuration ``q = (depth_mm, roll_rad, theta1_rad, theta2_rad)``, solved from
+several starts before the full insertion (:mod:`planner.problems.insertion_nlp`): its answer is the
+final depth of the push and the warm start of the bends. When no start reaches the target clear of
+the wall, the same problem, with the walls switched off and the bend limits relaxed, tells the
+user which of "the rigid tube stops first", "beyond the bend limits", "out of reach", "the lumen is
+too narrow" or "no clear pose" it is (:class:`planner.core.errors.InfeasibleError` ``reason``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from planner.core.casadi_tools import bake, expandable
+from planner.core.errors import InfeasibleError
+from planner.model.robot import Robot
+from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene, check_route_width
+
+
+@dataclass(frozen=True)
+class FinalPose:
+    """The final configuration of the push (mm, rad) and the IPOPT iterations spent finding it."""
+
+    depth_mm: float
+    roll_rad: float
+    theta1_rad: float
+    theta2_rad: float
+    iterations: int
+
+
+class FinalPoseProblem:
+    """The final-pose NLP for one robot and clearance model, built once.
+
+    ``body_fn`` and ``tip_fn`` are the insertion's CasADi Functions (q (4,), entry2phantom (4, 4))
+    -> (points_mm (3, N), axial_mm (1, N)) and -> (tip_mm (3,), tip_dir (3,)), phantom frame;
+    ``r_body (N,)`` the body radius at each point, mm.
+    """
+
+    def __init__(self, robot: Robot, clearance_fn: ca.Function, body_fn: ca.Function, tip_fn: ca.Function,
+                 r_body: np.ndarray, st: InsertionSettings):
+        self.robot = robot
+        self.tip_fn = tip_fn
+        self.tol = st.tip_tolerance_mm
+        self._fn = self._transcribe(clearance_fn, body_fn, r_body, st)
+
+    def _transcribe(self, clearance_fn, body_fn, r_body, st: InsertionSettings) -> ca.Function:
+        """Function (entry2phantom, target, direction, margin, d0, dmax, limits (2,), use_walls, q0 (4,))
+        -> (q (4,), smallest clearance mm)."""
+        opti = ca.Opti()
+        p_E = opti.parameter(4, 4)  # entry2phantom
+        p_target = opti.parameter(3)  # needle tip goal, phantom frame, mm
+        p_dir = opti.parameter(3)  # desired needle direction at the goal
+        p_margin = opti.parameter()  # clearance bound, mm
+        p_d0 = opti.parameter()  # start depth of the push (robot outside), mm
+        p_dmax = opti.parameter()  # deepest base depth the straight rigid tube allows, mm
+        p_limit = opti.parameter(2)  # bend limits, rad (relaxed to diagnose how much is needed)
+        p_use_walls = opti.parameter()  # 1: clearance constraints on, 0: off
+        q = opti.variable(4)  # depth_mm, roll_rad, theta1_rad, theta2_rad
+        pts, axial = body_fn(q, p_E)
+        # Smooth 0..1 weight of "ahead of the entry plane": points behind it get a 50 mm clearance.
+        w_in = 1.0 / (1.0 + ca.exp(-(axial - 0.5) / 0.25))
+        clearance = w_in * (clearance_fn(pts) - ca.DM(r_body).T) + (1 - w_in) * 50.0
+        tip, tip_dir = self.tip_fn(q, p_E)
+        opti.minimize(100 * ca.sumsqr(tip - p_target) + st.w_direction * (1 - ca.dot(tip_dir, p_dir))
+                      + 0.01 * ca.sumsqr(q[2:]) + 0.1 * ca.sumsqr(ca.fmax(0, st.comfort_mm - clearance)))
+        opti.subject_to(opti.bounded(-p_limit, q[2:], p_limit))  # bend limits (possibly relaxed)
+        opti.subject_to(p_use_walls * (clearance - p_margin) >= 0)  # every body point clears the wall
+        opti.subject_to(q[0] >= p_d0 + 1.0)  # at least 1 mm pushed beyond the start
+        opti.subject_to(q[0] <= p_dmax)  # no deeper than the straight rigid tube allows
+        if st.fixed_roll_rad is not None:
+            opti.subject_to(q[1] == st.fixed_roll_rad)  # the user fixed the tube's roll
+        return bake(
+            opti, "final_pose",
+            [p_E, p_target, p_dir, p_margin, p_d0, p_dmax, p_limit, p_use_walls, q],
+            [q, ca.mmin(clearance)],
+            {"max_iter": 300, "tol": 1e-8},
+            expandable(clearance_fn),
+        )
+
+    def solve(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float) -> FinalPose:
+        """The final pose reaching ``target`` with every body point ``margin`` mm from the wall, the
+        base between ``d0`` and ``dmax`` mm deep; InfeasibleError saying why when there is none."""
+        limits = np.array(self.robot.bend_limits_rad)
+        q, err, cl, iters = self._best(scene, target, margin, d0, dmax, limits, walls=True)
+        if err > self.tol or cl < margin - 1e-3:
+            self._diagnose(scene, target, margin, d0, dmax, limits)
+        return FinalPose(q[0], q[1], q[2], q[3], iters)
+
+    def _starts(self, scene: Scene, target: InsertionTarget, d0: float, dmax: float, limits) -> list[list[float]]:
+        """Initial configurations (4,) of the multi-start, in the order they are tried."""
+        # Initial depth: the target's distance along the entry axis minus the robot length.
+        axial = float((target.point_mm - scene.entry_origin) @ scene.entry_axis)
+        d_init = float(np.clip(axial - self.robot.total_length_mm * 0.9, d0 + 1.0, dmax))
+        local = np.linalg.inv(scene.entry2phantom) @ np.append(target.point_mm, 1.0)
+        roll_guess = math.atan2(-local[0], local[1])  # roll that puts +y (section 1 "up") towards it
+        # Four rolls with nearly straight bends, then the same rolls with both sections bent hard
+        # (a pose at the bend limits is a different basin: found by RRT-Connect on a phantom where
+        # the gentle starts all ended against the wall), and deeper.
+        big = 0.8 * float(np.min(limits))
+        starts = [(0.0, 0.05, 0.0), (math.pi / 2, 0.05, 0.0), (-math.pi / 2, 0.05, 0.0), (math.pi, 0.05, 0.0),
+                  (0.0, big, 10.0), (math.pi / 2, big, 10.0), (-math.pi / 2, big, 10.0), (math.pi, big, 10.0)]
+        return [[min(d_init + deeper, dmax), roll_guess + droll, bend, bend] for droll, bend, deeper in starts]
+
+    def _best(self, scene, target, margin, d0, dmax, limits, walls: bool):
+        """Best of the multi-start: ``(q (4,), tip error mm, smallest clearance mm, iterations)``,
+        preferring poses clear of the wall (when ``walls``), then the smallest tip error; stops at
+        the first start that meets both."""
+        best = None
+        iters = 0
+        for q0 in self._starts(scene, target, d0, dmax, limits):
+            out = self._fn(scene.entry2phantom, target.point_mm, target.direction, margin, d0, dmax,
+                           limits, 1.0 if walls else 0.0, q0)
+            iters += int(self._fn.stats().get("iter_count", 0))
+            q = np.asarray(out[0]).ravel()
+            tip, _ = self.tip_fn(q, scene.entry2phantom)
+            err = float(np.linalg.norm(np.asarray(tip).ravel() - target.point_mm))
+            cl = float(out[1])
+            ok_walls = (not walls) or cl >= margin - 1e-3
+            key = (not ok_walls, err)
+            if best is None or key < best[0]:
+                best = (key, q, err, cl)
+            if ok_walls and err <= self.tol:
+                break
+        return best[1], best[2], best[3], iters
+
+    def _diagnose(self, scene, target, margin, d0, dmax, limits):
+        """Raise the InfeasibleError that says why the final pose cannot be reached."""
+        # 1. Ignoring the walls, is the target within the bend limits at all?
+        q_free, err_free, _, _ = self._best(scene, target, margin, d0, dmax, limits, walls=False)
+        if err_free > self.tol:
+            self._raise_out_of_reach(scene, target, margin, d0, dmax, limits, q_free, err_free)
+        # 2. Reachable without walls but not with them: the lumen is too tight somewhere.
+        check_route_width(scene, self.robot, margin)
+        # The needle can turn at most acos(cos(l1) cos(l2)) away from the tube's axis (both
+        # sections at their limits in perpendicular planes); a branch that turns more is entered
+        # only with the body pressed against the carina.
+        l1, l2 = limits
+        reach = math.degrees(math.acos(math.cos(l1) * math.cos(l2)))
+        turn = math.degrees(math.acos(float(np.clip(target.direction @ scene.entry_axis, -1.0, 1.0))))
+        raise InfeasibleError(
+            f"target {target.name}: every final pose that reaches it comes closer than {margin:.2f} mm to the wall; "
+            f"the airway there turns {turn:.0f}° from the tube's axis and the two sections turn the needle at most "
+            f"{reach:.0f}°; try a point nearer the branch's start, a smaller --margin-mm, or larger bend limits",
+            reason="no_clear_pose", turn_deg=turn, max_turn_deg=reach,
+        )
+
+    def _raise_out_of_reach(self, scene, target, margin, d0, dmax, limits, q_free, err_free):
+        """The target is missed even without walls: say whether the rigid tube, the bend limits or
+        the robot's length is what stops it."""
+        # How much bend would it need? Relax the limits to the joints' geometric range.
+        wide = np.full(2, math.radians(89.0))
+        q_wide, err_wide, _, _ = self._best(scene, target, margin, d0, dmax, wide, walls=False)
+        need = math.degrees(max(abs(q_wide[2]), abs(q_wide[3])))
+        if math.isfinite(dmax) and dmax < 1e3 and q_free[0] >= dmax - 0.5:
+            # The base is pushed as deep as the straight tube allows: the tube is what stops us.
+            how = (f"from there it needs {need:.0f}° of bend (limit ±{math.degrees(limits.max()):.0f}°)"
+                   if err_wide <= self.tol else f"from there the needle stays {err_free:.1f} mm short")
+            raise InfeasibleError(
+                f"target {target.name} is unreachable: the rigid tube meets the wall at depth {dmax:.1f} mm "
+                f"before the target, and {how}",
+                reason="rigid_tube", depth_mm=dmax, needed_bend_deg=need,
+            )
+        if err_wide <= self.tol:
+            raise InfeasibleError(
+                f"target {target.name} is unreachable within the bend limits ±{math.degrees(limits.max()):.0f}°: "
+                f"it needs {need:.0f}°",
+                reason="bend_limit", needed_bend_deg=need,
+            )
+        raise InfeasibleError(
+            f"target {target.name} is out of the robot's reach even with {math.degrees(wide[0]):.0f}° bends "
+            f"(closest tip approach {err_wide:.1f} mm)",
+            reason="out_of_reach", distance_mm=err_wide,
+        )

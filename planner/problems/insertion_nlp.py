@@ -1,0 +1,234 @@
+"""The transcription of the insertion problem (:mod:`planner.problems.insertion`) into one CasADi NLP.
+
+Knots. K knots along the push at depths ``d_k = d0 + (d_end - d0) * knot_fractions(K)[k]``: the
+start depth ``d0`` has the needle tip ``start_clearance_mm`` behind the entry plane; the final depth
+``d_end`` comes from the final-pose problem (:mod:`planner.problems.insertion_final_pose`), which
+also warm-starts the bends. With the depths fixed, which body samples are ahead of the entry plane
+is known, and enters as a 0/1 mask.
+
+Variables: one tube roll ``v_roll`` (rad) and the bends ``v_theta (2, K)`` (rad). Parameters:
+entry2phantom, the target point and direction, the margin, the knot depths and the inside mask, so
+the problem is built once per robot and clearance model (:func:`planner.core.casadi_tools.bake`)
+and re-solved for every target. Body samples every ``body_spacing_mm`` of arclength
+(:func:`body_samples`) are placed in the phantom by
+:func:`planner.model.body.centreline_in_phantom_fn`; the clearance model is the scene's
+``clearance_fn`` (a smooth SDF, positive inside the lumen).
+
+Start here: ``InsertionProblem(robot, clearance_fn, settings).solve(scene, target) -> InsertionSolution``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import casadi as ca
+import numpy as np
+
+from planner.core.casadi_tools import bake, expandable
+from planner.core.errors import InfeasibleError
+from planner.model.body import body_radius_mm, centreline_in_phantom_fn
+from planner.model.kinematics import base2phantom, frame_at_arclength, kinematics_for
+from planner.model.robot import Robot
+from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene
+from planner.problems.insertion_final_pose import FinalPose, FinalPoseProblem
+from planner.problems.insertion_solution import InsertionSolution
+
+
+def knot_fractions(K: int, late_weight: float = 0.6) -> np.ndarray:
+    """(K,) increasing fractions 0..1 of the push at which the optimiser's knots sit: about four
+    times denser at the end, where the robot bends into the branch, than at the start, where it
+    slides straight down the trachea."""
+    u = np.linspace(0.0, 1.0, K)
+    return (1 - late_weight) * u + late_weight * (1 - (1 - u) ** 2)
+
+
+def body_samples(robot: Robot, spacing_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Arclengths (N,) mm of the optimiser's body samples, evenly spaced at most ``spacing_mm``
+    apart from the base to the needle tip, and the body radius (N,) mm at each."""
+    n = max(2, int(math.ceil(robot.total_length_mm / spacing_mm)) + 1)
+    s = np.linspace(0.0, robot.total_length_mm, n)
+    return s, body_radius_mm(robot, s)
+
+
+def tip_in_phantom_fn(robot: Robot) -> ca.Function:
+    """CasADi Function (q (4,), entry2phantom (4, 4)) -> (tip_mm (3,), tip_dir (3,)) in the phantom frame."""
+    q = ca.SX.sym("q", 4)
+    E = ca.SX.sym("entry2phantom", 4, 4)
+    T = base2phantom(E, q[0], q[1]) @ frame_at_arclength(robot, robot.total_length_mm, q[2], q[3])
+    return ca.Function("tip_in_phantom", [q, E], [T[:3, 3], T[:3, 2]], ["q", "entry2phantom"], ["tip_mm", "tip_dir"])
+
+
+class InsertionProblem:
+    """The insertion NLP for one robot, built once and re-solved for many scenes and targets.
+
+    Parameters of the built problem: entry2phantom, target point and direction, margin, knot
+    depths and the inside mask. The clearance model is part of the structure, so build one problem
+    per phantom. ``body_fn`` and ``tip_fn`` are the CasADi Functions of the body samples and the
+    needle tip in the phantom frame (``tip_fn`` also gives the plan's ``tip_mm`` column).
+    """
+
+    def __init__(self, robot: Robot, clearance_fn: ca.Function, settings: InsertionSettings = InsertionSettings()):
+        self.robot = robot
+        self.settings = settings
+        self.kin = kinematics_for(robot)
+        self._s_body, r_body = body_samples(robot, settings.body_spacing_mm)
+        self.body_fn = centreline_in_phantom_fn(robot, self._s_body)
+        self.tip_fn = tip_in_phantom_fn(robot)
+        self.expand = expandable(clearance_fn)
+        # Exact Hessian: a quasi-Newton (limited-memory) one was tried and fails on the phantoms
+        # (declared infeasible), though the exact one costs most of an iteration with the MX
+        # B-spline (measured 2.5 of 4.4 s).
+        self._hessian = {}
+        self._fn = self._transcribe(clearance_fn, r_body)
+        self._final_problem = FinalPoseProblem(robot, clearance_fn, self.body_fn, self.tip_fn, r_body, settings)
+
+    # ---- the transcription -------------------------------------------------------------------
+    def _transcribe(self, clearance_fn: ca.Function, r_body: np.ndarray) -> ca.Function:
+        """The NLP as a Function (entry2phantom (4, 4), target (3,), direction (3,), margin,
+        depth (1, K), inside (1, N*K), roll0, theta0 (2, K)) -> (roll, theta (2, K), clearance (1, N*K))."""
+        st = self.settings
+        K = st.knots
+        n_body = len(self._s_body)
+        opti = ca.Opti()
+        # -- parameters (set per solve) --
+        # The depth schedule is fixed before this solve (from the final-pose problem): knots run
+        # from the start (robot outside) to the final depth. With depth known, which body samples
+        # are inside the anatomy (ahead of the entry plane) is known too, and goes in as a 0/1
+        # mask: no smooth blend across the entry plane, a much better conditioned NLP.
+        p_E = opti.parameter(4, 4)  # entry2phantom
+        p_target = opti.parameter(3)  # needle tip goal, phantom frame, mm
+        p_dir = opti.parameter(3)  # desired needle direction at the goal
+        p_margin = opti.parameter()  # clearance bound, mm
+        p_depth = opti.parameter(1, K)  # base depth of each knot, mm
+        p_inside = opti.parameter(1, n_body * K)  # 1 where a body sample is ahead of the entry plane
+        # -- decision variables --
+        v_roll = opti.variable()  # tube roll for the whole insertion, rad
+        v_theta = opti.variable(2, K)  # bends at each knot, rad
+        Q = ca.vertcat(p_depth, ca.repmat(v_roll, 1, K), v_theta)  # (4, K) configurations
+        pts, _ = self.body_fn.map(K)(Q, ca.repmat(p_E, 1, K))  # (3, N*K) body samples, phantom frame
+        radius = ca.DM(np.tile(r_body, K)).T
+        clearance = clearance_fn(pts) - radius  # (1, N*K), body surface to wall, mm
+        dth = v_theta[:, 1:] - v_theta[:, :-1]  # bend change between knots (2, K-1), rad
+        d2th = v_theta[:, 2:] - 2 * v_theta[:, 1:-1] + v_theta[:, :-2]  # second differences (2, K-2)
+        tip, tip_dir = self.tip_fn(Q[:, -1], p_E)  # needle tip and direction at the last knot
+        opti.minimize(self._objective(clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir))
+        self._constrain(opti, v_theta, v_roll, dth, p_depth, clearance, p_inside, p_margin, tip, p_target)
+        return bake(
+            opti, "insertion",
+            [p_E, p_target, p_dir, p_margin, p_depth, p_inside, v_roll, v_theta],
+            [v_roll, v_theta, clearance],
+            {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, **self._hessian},
+            self.expand,
+        )
+
+    def _objective(self, clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir):
+        """Squared hinge below the comfortable clearance (inside samples only), smooth bends, a
+        little effort, and the needle along the target direction at the end."""
+        st = self.settings
+        hinge = p_inside * ca.fmax(0, st.comfort_mm - clearance)
+        scale = 1.0 / st.knots
+        return (
+            st.w_clearance * scale * ca.sumsqr(hinge)
+            + st.w_smooth1 * ca.sumsqr(dth)
+            + st.w_smooth2 * ca.sumsqr(d2th)
+            + st.w_effort * scale * ca.sumsqr(v_theta)
+            + st.w_direction * (1 - ca.dot(tip_dir, p_dir))
+        )
+
+    def _constrain(self, opti, v_theta, v_roll, dth, p_depth, clearance, p_inside, p_margin, tip, p_target):
+        """Every constraint of the insertion, one line each."""
+        st = self.settings
+        lim1, lim2 = self.robot.bend_limits_rad
+        dd = p_depth[1:] - p_depth[:-1]  # depth step between knots (1, K-1), mm
+        opti.subject_to(opti.bounded(-lim1, v_theta[0, :], lim1))  # section-1 bend limit
+        opti.subject_to(opti.bounded(-lim2, v_theta[1, :], lim2))  # section-2 bend limit
+        step = ca.repmat(math.radians(st.max_bend_change_deg_per_mm) * dd, 2, 1)
+        opti.subject_to(opti.bounded(-step, dth, step))  # bend change per mm pushed
+        # Every body sample inside clears the wall. Samples outside get a constant slack of 10 mm, so
+        # their rows are strictly inactive (a 0 >= 0 row would be degenerate and stall IPOPT).
+        opti.subject_to(p_inside * (clearance - p_margin) + (1 - p_inside) * 10.0 >= 0)
+        opti.subject_to(ca.sumsqr(tip - p_target) <= st.tip_tolerance_mm**2)  # reach the target
+        opti.subject_to(v_theta[:, 0] == 0)  # start straight, outside the anatomy
+        if st.fixed_roll_rad is not None:
+            opti.subject_to(v_roll == st.fixed_roll_rad)  # the user fixed the tube's roll
+
+    # ---- solving -------------------------------------------------------------------------------
+    def _inside_mask(self, depth_mm: np.ndarray) -> np.ndarray:
+        """(1, N*K) 1.0 where a body sample lies ahead of the entry plane at that knot's depth.
+
+        The axial position of a sample is at most depth + arclength (bending only shortens it), so
+        a sample counts as inside as soon as it could be; a bent sample just behind the plane is
+        then constrained a little early, which is safe.
+        """
+        ahead = depth_mm[:, None] + self._s_body[None, :] > 0.0
+        return ahead.astype(float).reshape(1, -1)
+
+    def _warm_bends(self, final: FinalPose, depth_mm: np.ndarray) -> np.ndarray:
+        """(2, K) initial bends: straight until the needle nears the target, then a smoothstep
+        blend into the final pose's bends."""
+        ramp_len = self.robot.total_length_mm
+        ramp = np.clip((depth_mm - (final.depth_mm - ramp_len)) / ramp_len, 0.0, 1.0)
+        ramp = ramp * ramp * (3 - 2 * ramp)  # smoothstep
+        return np.vstack([final.theta1_rad * ramp, final.theta2_rad * ramp])
+
+    def _admissible(self, th: np.ndarray, depth: np.ndarray, clearance: np.ndarray, tip: np.ndarray,
+                    target: InsertionTarget, margin: float) -> bool:
+        """Whether bends (2, K) at ``depth`` (K,) satisfy every constraint of the problem."""
+        st = self.settings
+        lim = np.asarray(self.robot.bend_limits_rad)[:, None]
+        rate = math.radians(st.max_bend_change_deg_per_mm) * np.diff(depth)
+        return bool(
+            np.all(np.abs(th) <= lim + 1e-9)
+            and np.all(np.abs(np.diff(th, axis=1)) <= rate + 1e-7)
+            and np.all(np.abs(th[:, 0]) <= 1e-7)
+            and np.all(clearance >= margin - 1e-6)
+            and np.linalg.norm(tip - target.point_mm) <= st.tip_tolerance_mm + 1e-6
+        )
+
+    def solve(self, scene: Scene, target: InsertionTarget, margin_mm: float | None = None) -> InsertionSolution:
+        """Solve for ``target`` in ``scene``. Raises InfeasibleError when no admissible motion exists."""
+        st = self.settings
+        margin = st.margin_mm if margin_mm is None else margin_mm
+        d0 = -self.robot.total_length_mm - st.start_clearance_mm
+        dmax = min(scene.tube_free_depth_mm, 1e4)
+        t0 = time.perf_counter()
+        final = self._final_problem.solve(scene, target, margin, d0, dmax)
+        depth = d0 + (final.depth_mm - d0) * knot_fractions(st.knots)
+        inside = self._inside_mask(depth)
+        out = self._fn(scene.entry2phantom, target.point_mm, target.direction, margin, depth, inside,
+                       final.roll_rad, self._warm_bends(final, depth))
+        stats = self._fn.stats()
+        elapsed = time.perf_counter() - t0
+        return self._solution(out, stats, elapsed, depth, inside, scene, target, margin, final)
+
+    def _solution(self, out, stats: dict, elapsed: float, depth, inside, scene: Scene, target: InsertionTarget,
+                  margin: float, final: FinalPose) -> InsertionSolution:
+        """The InsertionSolution of the solver's output, or InfeasibleError if it failed and its
+        last iterate breaks a constraint."""
+        status = stats.get("return_status", "unknown")
+        roll = float(out[0])
+        th = np.asarray(out[1]).reshape(2, self.settings.knots)
+        clearance = np.asarray(out[2]).ravel()[inside.ravel() > 0]
+        q_end = np.array([depth[-1], roll, th[0, -1], th[1, -1]])
+        tip = np.asarray(self.tip_fn(q_end, scene.entry2phantom)[0]).ravel()
+        converged = stats.get("success", False) or status == "Solved_To_Acceptable_Level"
+        if not converged and not self._admissible(th, depth, clearance, tip, target, margin):
+            raise InfeasibleError(
+                f"solver failed ({status}) for target {target.name}; try a smaller --margin-mm or another target",
+                reason="solver_failed", status=status,
+            )
+        # An iterate that stopped short of optimal but satisfies every constraint is a usable plan:
+        # the FCL certificate, not optimality, is the verdict (the status says it was not optimal).
+        return InsertionSolution(
+            depth_mm=depth,
+            roll_rad=roll,
+            theta1_rad=th[0],
+            theta2_rad=th[1],
+            status=status,
+            iterations=int(stats.get("iter_count", -1)),
+            solve_time_s=elapsed,
+            min_sdf_clearance_mm=float(clearance.min()),
+            tip_error_mm=float(np.linalg.norm(tip - target.point_mm)),
+            stats={"final_pose_iterations": final.iterations},
+        )
