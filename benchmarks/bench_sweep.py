@@ -16,7 +16,8 @@ import numpy as np
 
 from benchmarks.output import bench_out_dir
 from planner.model.robot import load_robot
-from planner.problems.sweep import Ellipse, SweepProblem, SweepSettings, limit_violations
+from planner.problems.sweep import Ellipse, SweepSettings, limit_violations
+from planner.problems.sweep_problem import SweepProblem
 
 FIG_DIR = bench_out_dir()  # the harness's --out (imported after it is set)
 

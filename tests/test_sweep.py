@@ -7,6 +7,7 @@ import argparse
 import json
 import math
 from dataclasses import replace
+from importlib import resources
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from hypothesis import HealthCheck, given
 from hypothesis import settings as hsettings
 from hypothesis import strategies as st
 
+from planner.cli import main
 from planner.cli.plan import run_bench
 from planner.cli.sweep_options import add_sweep_arguments
 from planner.core.errors import ConfigError, InfeasibleError
@@ -25,7 +27,8 @@ from planner.model.actuation import (
 from planner.model.jet import jet_for
 from planner.model.robot import load_robot, robot_from_dict
 from planner.plan import load_plan
-from planner.problems.sweep import Ellipse, SweepProblem, SweepSettings, limit_violations
+from planner.problems.sweep import Ellipse, SweepSettings, limit_violations
+from planner.problems.sweep_problem import SweepProblem
 
 try:  # Python 3.11+
     import tomllib
@@ -148,8 +151,6 @@ def _slow_robot(robot_toml_text: str, accel_rad_s2: float):
 
 @pytest.fixture(scope="module")
 def slow_problem():
-    from importlib import resources
-
     text = resources.files("planner").joinpath("data").joinpath("robot.toml").read_text()
     # A motor 30x gentler than the default so that the acceleration limit really binds.
     return SweepProblem(_slow_robot(text, 2.0))
@@ -269,8 +270,6 @@ def test_points_option_needs_points_mode(tmp_path):
 
 
 def test_robot_toml_option_is_used(tmp_path, robot):
-    from importlib import resources
-
     text = resources.files("planner").joinpath("data").joinpath("robot.toml").read_text()
     p = tmp_path / "robot.toml"
     p.write_text(text.replace("wheel_radius_mm = 6.0", "wheel_radius_mm = 12.0"))
@@ -285,8 +284,6 @@ def test_robot_toml_option_is_used(tmp_path, robot):
 
 
 def test_rig_calibration_is_used_for_rounding(tmp_path, robot):
-    from importlib import resources
-
     text = resources.files("hw").joinpath("data").joinpath("rig.toml").read_text()
     rig = tmp_path / "rig.toml"
     # A rig whose section-2 servo is mounted the other way round and reads 2000 when straight.
@@ -301,65 +298,7 @@ def test_rig_calibration_is_used_for_rounding(tmp_path, robot):
     assert k["ticks2"][-1] < 2000  # +u needs theta2 > 0, which this servo reads as fewer ticks
 
 
-# ---- in-phantom mode -----------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def phantom_scene(robot):
-    """The default phantom, a pose inside the trachea, and the wall patch its straight jet hits
-    (tangent plane fitted to the wall vertices within 3 mm)."""
-    from planner.model.kinematics import base2phantom_batch, entry_frame
-    from planner.problems.sweep import WallPatch
-    from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
-
-    ph = load_phantom(DEFAULT_PHANTOM)
-    E = entry_frame(ph.entry.origin_mm, ph.entry.axis)
-    q0 = (40.0, 0.0, -0.1, 0.05)
-    B = base2phantom_batch(E, q0[0], q0[1])[0]
-    p, d = jet_for(robot).kin.tip(q0[2], q0[3])
-    tip, dd = B[:3, :3] @ p + B[:3, 3], B[:3, :3] @ d
-    loc, _, _ = ph.wall.ray.intersects_location([tip], [dd], multiple_hits=False)
-    near = ph.wall.vertices[np.linalg.norm(ph.wall.vertices - loc[0], axis=1) < 3.0]
-    n = np.linalg.svd(near - near.mean(0))[2][2]
-    n = n if n @ dd < 0 else -n
-    return ph, E, q0, WallPatch(tuple(loc[0]), tuple(n), 2.0, 1.5)
-
-
-def test_phantom_sweep_is_ray_cast_and_certified(robot, phantom_scene):
-    from planner.planning.assemble import sweep_segment
-    from planner.problems.sweep import plan_sweep_in_phantom
-
-    ph, E, q0, patch = phantom_scene
-    r = plan_sweep_in_phantom(robot, ph, E, q0, patch, SweepSettings(mode="trace", speed_mm_s=5.0))
-    k = sweep_segment(r.result, r.footprint_mm, r.q[0, 0], r.q[0, 1]).knots
-    assert np.all(k["depth_mm"] == q0[0]) and np.all(k["roll_rad"] == q0[1])
-    assert k["theta1_rad"][0] == pytest.approx(q0[2], abs=default_tick_maps(robot)[0].bend_per_tick_rad)
-    # The hits are on the wall mesh, and near the patch's tangent plane.
-    _, dist, _ = ph.wall.nearest.on_surface(r.hits_mm)
-    assert np.max(dist) < 1e-6
-    assert r.metrics["raycast_gap_max_mm"] < 2.0
-    assert r.certificate["ok"] and r.certificate["min_clearance_mm"] > 0
-    assert r.certificate["samples"] >= len(r.result.t_s)
-    # Tracking is measured on the wall (the hits), within a couple of ticks' footprint.
-    err = np.linalg.norm(r.footprint_mm - r.result.reference_mm, axis=1)
-    assert r.metrics["tracking_rms_mm"] == pytest.approx(np.sqrt(np.mean(err**2)))
-    assert r.metrics["tracking_rms_mm"] < 2 * r.metrics["tick_footprint_mm"]
-
-
-def test_phantom_sweep_errors(robot, phantom_scene):
-    from planner.core.errors import CertificationError
-    from planner.problems.sweep import WallPatch, plan_sweep_in_phantom
-
-    ph, E, q0, patch = phantom_scene
-    turned = WallPatch(patch.centre_mm, tuple(-np.asarray(patch.normal)), 2.0, 1.5)
-    with pytest.raises(InfeasibleError, match="does not point at the patch") as e:
-        plan_sweep_in_phantom(robot, ph, E, q0, turned)
-    assert e.value.reason == "jet_misses"
-    with pytest.raises(CertificationError, match="within .* mm of the wall"):
-        plan_sweep_in_phantom(robot, ph, E, q0, patch, SweepSettings(speed_mm_s=5.0), margin_mm=5.0)
-
-
 def test_espin_plan_bench_through_the_cli(tmp_path, capsys):
-    from planner.cli import main
-
     rc = main(["plan", "--bench", "--mode", "points", "--points", "5,5", "--dwell-s", "0.5", "--no-figures",
                "--out", str(tmp_path / "ok"), "--json"])
     assert rc == 0

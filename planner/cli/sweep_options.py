@@ -19,7 +19,8 @@ import math
 from hw.rig import load_rig  # the rig file format lives with the hardware code
 from planner.core.errors import ConfigError
 from planner.model.deposition import DepositionModel
-from planner.problems.sweep import MODES, Ellipse, SweepProblem, SweepSettings
+from planner.problems.sweep import MODES, Ellipse, SweepSettings
+from planner.problems.sweep_problem import SweepProblem
 
 
 def _pair(text: str, what: str) -> tuple[float, float]:

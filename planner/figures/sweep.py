@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.figures.canvas import figure, save_png
-from planner.problems.sweep import SweepResult
+from planner.problems.sweep_result import SweepResult
 
 DPI = 130
 

@@ -43,7 +43,7 @@ def auto_patch(phantom, insertion_planner, segment: Segment, a_mm: float, b_mm: 
     """The wall patch where the needle points at the end of the insertion: the first wall hit of
     the jet's ray, with the wall's normal turned into the lumen. InfeasibleError 'jet_misses' if
     the needle faces no wall."""
-    from planner.problems.sweep import WallPatch
+    from planner.planning.phantom_sweep import WallPatch
 
     q = final_pose(segment)
     B = segment.knots["base2phantom"][-1]
@@ -60,7 +60,7 @@ def auto_patch(phantom, insertion_planner, segment: Segment, a_mm: float, b_mm: 
 def sweep_after(robot, phantom, insertion_planner, result, patch, settings):
     """The certified sweep over ``patch`` from ``result``'s final pose (planner.problems.sweep), with the
     insertion's margin and collision model."""
-    from planner.problems.sweep import plan_sweep_in_phantom
+    from planner.planning.phantom_sweep import plan_sweep_in_phantom
 
     return plan_sweep_in_phantom(robot, phantom, insertion_planner.entry2phantom, final_pose(result.segment), patch,
                                  settings, margin_mm=insertion_planner.settings.margin_mm,

@@ -11,7 +11,9 @@ from planner.core.errors import InfeasibleError
 from planner.model.robot import Robot
 from planner.plan import Plan, robot_block
 from planner.planning.assemble import sweep_segment
-from planner.problems.sweep import SweepProblem, SweepResult, SweepSettings, limit_violations
+from planner.problems.sweep import SweepSettings, limit_violations
+from planner.problems.sweep_problem import SweepProblem
+from planner.problems.sweep_result import SweepResult
 
 BENCH_CHECKER = "bench-limits"
 """The certificate's checker of a bench plan: servo limits only (there is no wall)."""

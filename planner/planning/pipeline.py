@@ -26,8 +26,9 @@ from planner.model.robot import Robot
 from planner.plan import Plan
 from planner.planning.assemble import DEFAULT_PATCH_MM, assemble_plan, auto_patch, sweep_after
 from planner.planning.insertion import InsertionPlanner, InsertionResult, routes_for
+from planner.planning.phantom_sweep import WallPatch
 from planner.problems.insertion import InsertionSettings
-from planner.problems.sweep import SweepSettings, WallPatch
+from planner.problems.sweep import SweepSettings
 from planner.world.targets import ResolvedTarget
 
 
