@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from planner.core.errors import ConfigError
 from planner.model.deposition import (
     DepositionModel,
     Grid,
@@ -36,7 +37,7 @@ def test_cone_half_angle_sets_the_spread():
 @pytest.mark.parametrize("bad", [dict(cone_half_angle_rad=0.0), dict(flow_rate_ml_h=-1.0), dict(polymer_mass_fraction=1.2),
                                  dict(solvent_density_g_ml=0.0)])
 def test_bad_model_values_are_rejected_naming_the_field(bad):
-    with pytest.raises(ValueError, match=next(iter(bad))):
+    with pytest.raises(ConfigError, match=next(iter(bad))):
         DepositionModel(**bad)
 
 
@@ -95,3 +96,10 @@ def test_metrics_of_known_maps():
     m2 = deposition_metrics(rho2, inside, 1.0, emitted_mass_g=1.0)
     assert m2.coverage == pytest.approx(half.sum() / inside.sum())
     assert m2.uniformity_cv == pytest.approx(np.std(rho2[inside]) / np.mean(rho2[inside]))
+
+
+def test_bad_grid_and_empty_target_are_config_errors():
+    with pytest.raises(ConfigError, match="cell_mm"):
+        Grid.around(np.zeros(2), np.ones(2), 0.0)
+    with pytest.raises(ConfigError, match="covers no grid cell"):
+        deposition_metrics(np.ones((3, 3)), np.zeros((3, 3), bool), 1.0, 1.0)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from skimage.measure import points_in_poly
 
-from planner.core.errors import InfeasibleError
+from planner.core.errors import ConfigError, InfeasibleError
 from planner.model.actuation import default_tick_maps
 from planner.model.jet import (
     check_reachable,
@@ -117,3 +117,8 @@ def test_tick_footprint_at_the_straight_pose_is_one_tick_times_the_longer_lever(
     assert math.degrees(q) == pytest.approx(0.293, abs=1e-3)  # the robot fact: ~0.29 deg per tick
     g_u, g_v = small_angle_gains_mm_per_rad(robot, 120.0)
     assert tick_footprint_mm(jet, np.zeros((1, 2)), 120.0, (q, q)) == pytest.approx(max(g_u, g_v) * q, rel=1e-12)
+
+
+def test_a_plane_that_is_not_a_pose_is_a_config_error(jet):
+    with pytest.raises(ConfigError, match=r"\(4, 4\)"):
+        jet.plane(np.eye(3))

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.core.errors import ConfigError
+
 MM2_PER_M2 = 1e6
 
 
@@ -48,14 +50,14 @@ class DepositionModel:
 
     def __post_init__(self):
         if not 0.0 < self.cone_half_angle_rad < math.radians(60.0):
-            raise ValueError(f"cone_half_angle_rad must be in (0, 60 deg), got {self.cone_half_angle_rad!r}")
+            raise ConfigError(f"cone_half_angle_rad must be in (0, 60 deg), got {self.cone_half_angle_rad!r}")
         if not self.flow_rate_ml_h > 0:
-            raise ValueError(f"flow_rate_ml_h must be > 0, got {self.flow_rate_ml_h!r}")
+            raise ConfigError(f"flow_rate_ml_h must be > 0, got {self.flow_rate_ml_h!r}")
         if not 0.0 < self.polymer_mass_fraction < 1.0:
-            raise ValueError(f"polymer_mass_fraction must be in (0, 1), got {self.polymer_mass_fraction!r}")
+            raise ConfigError(f"polymer_mass_fraction must be in (0, 1), got {self.polymer_mass_fraction!r}")
         for k in ("solvent_density_g_ml", "polymer_density_g_ml"):
             if not getattr(self, k) > 0:
-                raise ValueError(f"{k} must be > 0, got {getattr(self, k)!r}")
+                raise ConfigError(f"{k} must be > 0, got {getattr(self, k)!r}")
 
     @property
     def solution_density_g_ml(self) -> float:
@@ -108,7 +110,7 @@ class Grid:
     def around(cls, lo_mm, hi_mm, cell_mm: float) -> Grid:
         """Cells of size ``cell_mm`` covering the box [lo, hi] (each (2,) u, v in mm)."""
         if not cell_mm > 0:
-            raise ValueError(f"cell_mm must be > 0, got {cell_mm!r}")
+            raise ConfigError(f"cell_mm must be > 0, got {cell_mm!r}")
         nu = int(np.ceil((hi_mm[0] - lo_mm[0]) / cell_mm)) + 1
         nv = int(np.ceil((hi_mm[1] - lo_mm[1]) / cell_mm)) + 1
         return cls(lo_mm[0] + cell_mm * np.arange(nu), lo_mm[1] + cell_mm * np.arange(nv))
@@ -163,7 +165,7 @@ def deposition_metrics(density_g_m2: np.ndarray, inside: np.ndarray, cell_area_m
                        emitted_mass_g: float) -> DepositionMetrics:
     """Metrics of a map ``density_g_m2 (nv, nu)`` for the target cells ``inside (nv, nu) bool``."""
     if not np.any(inside):
-        raise ValueError("the target covers no grid cell; use a finer grid")
+        raise ConfigError("the target covers no grid cell; use a finer grid")
     rho = density_g_m2[inside]
     mean = float(rho.mean())
     mass_in = float(rho.sum()) * cell_area_mm2 / MM2_PER_M2

@@ -22,7 +22,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from planner.core.errors import InfeasibleError
+from planner.core.errors import ConfigError, InfeasibleError
 from planner.model.kinematics import Kinematics, kinematics_for
 from planner.model.robot import Robot
 
@@ -77,7 +77,7 @@ class Jet:
             return bench_plane2base(self.robot, float(plane))
         P = np.asarray(plane, float)
         if P.shape != (4, 4):
-            raise ValueError(f"plane2base must be (4, 4), got shape {P.shape}")
+            raise ConfigError(f"plane2base must be (4, 4), got shape {P.shape}")
         return P
 
     def _mapped(self, n: int):
