@@ -105,6 +105,7 @@ class Scene:
     """
 
     entry2phantom: np.ndarray
+    """(4, 4) pose of the entry frame (origin at the entry, z along the inward axis) in the phantom."""
     clearance_fn: ca.Function
     route_points_mm: np.ndarray
     route_radius_mm: np.ndarray
@@ -113,10 +114,12 @@ class Scene:
 
     @property
     def entry_origin(self) -> np.ndarray:
+        """(3,) the entry point, phantom frame, mm."""
         return self.entry2phantom[:3, 3]
 
     @property
     def entry_axis(self) -> np.ndarray:
+        """(3,) the unit inward entry axis (the rigid tube's direction), phantom frame."""
         return self.entry2phantom[:3, 2]
 
 
@@ -125,9 +128,11 @@ class InsertionTarget:
     """Where the needle tip must end (phantom frame)."""
 
     name: str
+    """The target's name, as the messages and the plan give it."""
     point_mm: np.ndarray
+    """(3,) the point the needle tip must reach, phantom frame, mm."""
     direction: np.ndarray
-    """Unit vector the needle should point along at the end (the branch direction)."""
+    """(3,) unit vector the needle should point along at the end (the branch direction)."""
 
 
 ENTRY_SKIP_MM = 5.0

@@ -190,12 +190,17 @@ class Limits:
     """What the servos and the body allow, per section (rad, rad/s, rad/s^2)."""
 
     bend_rad: tuple[float, float]
+    """Bend limit of each section, rad (the bends stay within +-bend_rad)."""
     rate_rad_s: float
+    """Largest bend rate, rad/s (the MX-28's speed through the motor mapping, or a rig's cap)."""
     accel_rad_s2: float
+    """Largest bend acceleration, rad/s^2."""
     bend_per_tick_rad: tuple[float, float]
+    """Bend of one servo tick in each section, rad (the rounding step)."""
 
     @classmethod
     def for_robot(cls, robot: Robot, tick_maps: tuple[TickMap, TickMap]) -> Limits:
+        """The robot's bend limits and MX-28 rate and acceleration, with the tick maps' resolution."""
         return cls(robot.bend_limits_rad, bend_rate_limit_rad_s(robot), bend_accel_limit_rad_s2(robot),
                    (tick_maps[0].bend_per_tick_rad, tick_maps[1].bend_per_tick_rad))
 
