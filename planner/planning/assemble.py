@@ -10,6 +10,7 @@ import numpy as np
 from planner.core.errors import InfeasibleError
 from planner.model.actuation import default_tick_maps
 from planner.plan import Plan, Segment, robot_block
+from planner.planning.phantom_sweep import WallPatch, plan_sweep_in_phantom
 
 DEFAULT_PATCH_MM = (1.0, 0.75)
 """Semi-axes of the wall patch the jet sweeps after the insertion: small, because the airway wall
@@ -43,8 +44,6 @@ def auto_patch(phantom, insertion_planner, segment: Segment, a_mm: float, b_mm: 
     """The wall patch where the needle points at the end of the insertion: the first wall hit of
     the jet's ray, with the wall's normal turned into the lumen. InfeasibleError 'jet_misses' if
     the needle faces no wall."""
-    from planner.planning.phantom_sweep import WallPatch
-
     q = final_pose(segment)
     B = segment.knots["base2phantom"][-1]
     tip = segment.knots["tip_mm"][-1]
@@ -60,8 +59,6 @@ def auto_patch(phantom, insertion_planner, segment: Segment, a_mm: float, b_mm: 
 def sweep_after(robot, phantom, insertion_planner, result, patch, settings):
     """The certified sweep over ``patch`` from ``result``'s final pose (planner.problems.sweep), with the
     insertion's margin and collision model."""
-    from planner.planning.phantom_sweep import plan_sweep_in_phantom
-
     return plan_sweep_in_phantom(robot, phantom, insertion_planner.entry2phantom, final_pose(result.segment), patch,
                                  settings, margin_mm=insertion_planner.settings.margin_mm,
                                  collision_model=insertion_planner.collision)
