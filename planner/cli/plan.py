@@ -14,8 +14,8 @@ from planner.cli.sweep_options import add_sweep_arguments, problem_from_args, se
 from planner.core.atomic import atomic_write_json
 from planner.core.errors import ConfigError
 from planner.plan import save_plan
-from planner.planning.assemble import DEFAULT_PATCH_MM
 from planner.planning.bench import plan_bench
+from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
 from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch, insertion_settings
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 from planner.world.targets import resolve_target

@@ -124,7 +124,7 @@ def settings_from_args(args) -> SweepSettings:
             knot_dt_s=float(get("knot_dt_s", 0.05)),
             deposition=dep,
         )
-    except ValueError as e:  # DepositionModel's checks
+    except ConfigError as e:  # DepositionModel's checks: say where the options are explained
         raise ConfigError(f"{e}; see 'espin plan --help'") from None
 
 

@@ -7,15 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.core.errors import InfeasibleError
 from planner.model.actuation import default_tick_maps
 from planner.plan import Plan, Segment, robot_block
-from planner.planning.phantom_sweep import WallPatch, plan_sweep_in_phantom
-
-DEFAULT_PATCH_MM = (1.0, 0.75)
-"""Semi-axes of the wall patch the jet sweeps after the insertion: small, because the airway wall
-curves away from its tangent plane within a few millimetres (2 x 1.5 mm failed on most shipped
-phantoms in the batch; the jet spot, ~1 mm wide at these flight lengths, covers the rest)."""
 
 SWEEP_CONTRACT_METRICS = ("tracking_rms_mm", "tracking_max_mm", "coverage", "uniformity_cv", "overspray",
                           "max_bend_rate_deg_s", "tick_footprint_mm")
@@ -32,36 +25,6 @@ def sweep_segment(result, footprint_mm=None, depth_mm: float = 0.0, roll_rad: fl
         "ticks1": result.ticks[:, 0], "ticks2": result.ticks[:, 1],
         "footprint_mm": result.footprint_mm if footprint_mm is None else footprint_mm,
     })
-
-
-def final_pose(segment: Segment) -> np.ndarray:
-    """(4,) last (depth_mm, roll_rad, theta1_rad, theta2_rad) of an insertion segment."""
-    k = segment.knots
-    return np.array([k["depth_mm"][-1], k["roll_rad"][-1], k["theta1_rad"][-1], k["theta2_rad"][-1]], float)
-
-
-def auto_patch(phantom, insertion_planner, segment: Segment, a_mm: float, b_mm: float):
-    """The wall patch where the needle points at the end of the insertion: the first wall hit of
-    the jet's ray, with the wall's normal turned into the lumen. InfeasibleError 'jet_misses' if
-    the needle faces no wall."""
-    q = final_pose(segment)
-    B = segment.knots["base2phantom"][-1]
-    tip = segment.knots["tip_mm"][-1]
-    aim = B[:3, :3] @ insertion_planner.kin.tip(q[2], q[3])[1]
-    loc, _, tri = phantom.wall.ray.intersects_location([tip], [aim], multiple_hits=False)
-    if len(loc) == 0:
-        raise InfeasibleError("the needle points out of the airway at the end of the insertion: no wall ahead to "
-                              "spin onto; pick --patch NAME from the sidecar or another --target", reason="jet_misses")
-    n = -np.asarray(phantom.wall.face_normals[tri[0]], float)  # outward surface: inward is minus
-    return WallPatch(tuple(loc[0]), tuple(n / np.linalg.norm(n)), a_mm, b_mm)
-
-
-def sweep_after(robot, phantom, insertion_planner, result, patch, settings):
-    """The certified sweep over ``patch`` from ``result``'s final pose (planner.problems.sweep), with the
-    insertion's margin and collision model."""
-    return plan_sweep_in_phantom(robot, phantom, insertion_planner.entry2phantom, final_pose(result.segment), patch,
-                                 settings, margin_mm=insertion_planner.settings.margin_mm,
-                                 collision_model=insertion_planner.collision)
 
 
 def combine_certificates(a: dict, b: dict) -> dict:

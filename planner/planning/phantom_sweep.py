@@ -22,12 +22,18 @@ from planner.core.errors import CertificationError, ConfigError, InfeasibleError
 from planner.model.jet import Jet, jet_for
 from planner.model.kinematics import base2phantom_batch
 from planner.model.robot import Robot
+from planner.plan import Segment
 from planner.problems.sweep import Ellipse, SweepSettings
 from planner.problems.sweep_paths import Reference
 from planner.problems.sweep_problem import SweepProblem
 from planner.problems.sweep_result import SweepResult
 from planner.world.certify import certify_motion
 from planner.world.collision import CollisionModel
+
+DEFAULT_PATCH_MM = (1.0, 0.75)
+"""Semi-axes of the wall patch the jet sweeps after the insertion: small, because the airway wall
+curves away from its tangent plane within a few millimetres (2 x 1.5 mm failed on most shipped
+phantoms in the batch; the jet spot, ~1 mm wide at these flight lengths, covers the rest)."""
 
 
 @dataclass(frozen=True)
@@ -246,3 +252,33 @@ def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: 
     q = np.column_stack([np.full(K, q0[0]), np.full(K, q0[1]), result.theta_rad])
     cert = _certify(collision_model or CollisionModel.from_phantom(phantom), jet, q, E, margin_mm)
     return PhantomSweep(result, q, hits, fp, P_ph, cert.to_dict(), _wall_metrics(result, fp, gap, cert.min_clearance_mm))
+
+
+def final_pose(segment: Segment) -> np.ndarray:
+    """(4,) last (depth_mm, roll_rad, theta1_rad, theta2_rad) of an insertion segment."""
+    k = segment.knots
+    return np.array([k["depth_mm"][-1], k["roll_rad"][-1], k["theta1_rad"][-1], k["theta2_rad"][-1]], float)
+
+
+def auto_patch(phantom, kin, segment: Segment, a_mm: float, b_mm: float) -> WallPatch:
+    """The wall patch where the needle points at the end of the insertion: the first wall hit of
+    the jet's ray, with the wall's normal turned into the lumen. InfeasibleError 'jet_misses' if
+    the needle faces no wall."""
+    q = final_pose(segment)
+    B = segment.knots["base2phantom"][-1]
+    tip = segment.knots["tip_mm"][-1]
+    aim = B[:3, :3] @ kin.tip(q[2], q[3])[1]
+    loc, _, tri = phantom.wall.ray.intersects_location([tip], [aim], multiple_hits=False)
+    if len(loc) == 0:
+        raise InfeasibleError("the needle points out of the airway at the end of the insertion: no wall ahead to "
+                              "spin onto; pick --patch NAME from the sidecar or another --target", reason="jet_misses")
+    n = -np.asarray(phantom.wall.face_normals[tri[0]], float)  # outward surface: inward is minus
+    return WallPatch(tuple(loc[0]), tuple(n / np.linalg.norm(n)), a_mm, b_mm)
+
+
+def sweep_after(robot, phantom, insertion_planner, result, patch: WallPatch, settings: SweepSettings) -> PhantomSweep:
+    """The certified sweep over ``patch`` from the final pose of ``result`` (an InsertionResult),
+    with the insertion's margin and collision model."""
+    return plan_sweep_in_phantom(robot, phantom, insertion_planner.entry2phantom, final_pose(result.segment), patch,
+                                 settings, margin_mm=insertion_planner.settings.margin_mm,
+                                 collision_model=insertion_planner.collision)

@@ -24,9 +24,9 @@ import numpy as np
 from planner.core.errors import ConfigError, EspinError
 from planner.model.robot import Robot
 from planner.plan import Plan
-from planner.planning.assemble import DEFAULT_PATCH_MM, assemble_plan, auto_patch, sweep_after
+from planner.planning.assemble import assemble_plan
 from planner.planning.insertion import InsertionPlanner, InsertionResult, routes_for
-from planner.planning.phantom_sweep import WallPatch
+from planner.planning.phantom_sweep import DEFAULT_PATCH_MM, WallPatch, auto_patch, sweep_after
 from planner.problems.insertion import InsertionSettings
 from planner.problems.sweep import SweepSettings
 from planner.world.targets import ResolvedTarget
@@ -124,7 +124,7 @@ class PhantomPlanner:
         st = self.settings
         a, b = st.patch_a_mm, st.patch_b_mm
         if st.patch == "auto":
-            patch = auto_patch(self.phantom, self.insertion_planner, result.segment, a, b)
+            patch = auto_patch(self.phantom, self.insertion_planner.kin, result.segment, a, b)
         else:
             patch = WallPatch.from_target(self.phantom, st.patch, a, b)
         sweep = sweep_after(self.robot, self.phantom, self.insertion_planner, result, patch, st.sweep)
