@@ -38,7 +38,6 @@ bends, median <= 0.5 s per target including certification. ``met`` says which ho
 
 from __future__ import annotations
 
-import heapq
 import math
 import os
 import statistics
@@ -53,8 +52,8 @@ from planner.core.errors import ConfigError, EspinError
 from planner.core.tolerances import tol
 from planner.model.body import body_model_for
 from planner.model.kinematics import Kinematics, entry_frame, kinematics_for
-from planner.world.certify import certify_motion, interpolate
-from planner.world.collision import Capsules, CollisionModel
+from planner.world.certify import certify_motion, interpolate, motion_clears
+from planner.world.collision import CollisionModel
 
 FIG_DIR = bench_out_dir()  # the harness's --out (imported after it is set)
 TARGET_NAMES = ("RMB", "LMB", "BI", "RUL", "RML", "RLL", "LUL", "LLL")
@@ -135,59 +134,12 @@ class FCLChecker:
         return self.state_clearance(q) >= self.margin_mm
 
     def motion_ok(self, qa, qb) -> bool:
+        """The straight motion qa -> qb clears the wall by the margin at every sample: the same
+        samples and Lipschitz bounds as espin's certificate (planner.world.certify.motion_clears)."""
         self.motion_checks += 1
-        ca_, cb_ = self.capsule_clearance(qa), self.capsule_clearance(qb)
-        if min(ca_.min(), cb_.min()) < self.margin_mm:
+        if min(self.capsule_clearance(qa).min(), self.capsule_clearance(qb).min()) < self.margin_mm:
             return False
-        S, _, _ = interpolate(self.kin, np.array([qa, qb], float), self.E, self.step_mm)
-        n_s = len(S)
-        if n_s <= 2:
-            return True
-        caps = self.body.capsules(S, self.E)
-        n_m = caps.radius_mm.shape[1]
-        # Per capsule, the bound on its clearance change between consecutive samples (as certify).
-        step = np.maximum(np.linalg.norm(np.diff(caps.p0_mm, axis=0), axis=2),
-                          np.linalg.norm(np.diff(caps.p1_mm, axis=0), axis=2)) + np.abs(np.diff(caps.radius_mm, axis=0))
-        cum = np.vstack([np.zeros((1, n_m)), np.cumsum(step, axis=0)])
-        act_cum = np.vstack([np.zeros((1, n_m), int), np.cumsum(caps.active, axis=0)])  # active samples before i
-        c = np.full((n_s, n_m), np.nan)
-        c[0], c[-1] = ca_, cb_
-        margin = self.margin_mm
-
-        def bound(m, i, j):
-            if act_cum[j, m] - act_cum[i + 1, m] == 0:
-                return math.inf  # inactive at every sample strictly inside: nothing to hit
-            ci, cj, D = c[i, m], c[j, m], cum[j, m] - cum[i, m]
-            fi, fj = math.isfinite(ci), math.isfinite(cj)
-            if fi and fj:
-                return min(ci, cj, 0.5 * (ci + cj - D))
-            if fi:
-                return ci - D
-            if fj:
-                return cj - D
-            return -math.inf
-
-        heap = [(bound(m, 0, n_s - 1), m, 0, n_s - 1) for m in range(n_m)]
-        heap = [h for h in heap if h[0] < margin]
-        heapq.heapify(heap)
-        while heap:
-            batch = [heapq.heappop(heap) for _ in range(min(len(heap), 64))]
-            mids = [((i + j) // 2, m) for _, m, i, j in batch]
-            s_idx = np.array([p[0] for p in mids])
-            m_idx = np.array([p[1] for p in mids])
-            sub = Capsules(caps.p0_mm[s_idx, m_idx], caps.p1_mm[s_idx, m_idx], caps.radius_mm[s_idx, m_idx],
-                           caps.active[s_idx, m_idx], tuple(caps.parts[m] for m in m_idx))
-            cl = self.model.clearance(sub).clearance_mm
-            if np.min(cl) < margin:
-                return False
-            c[s_idx, m_idx] = cl
-            for (_, m, i, j), mid in zip(batch, s_idx, strict=True):
-                for a, b in ((i, int(mid)), (int(mid), j)):
-                    if b - a > 1:
-                        lb = bound(m, a, b)
-                        if lb < margin:
-                            heapq.heappush(heap, (lb, m, a, b))
-        return True
+        return motion_clears(self.model, self.kin, np.array([qa, qb], float), self.E, self.margin_mm, self.step_mm)
 
 
 # ---- the goal region -----------------------------------------------------------------------

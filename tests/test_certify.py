@@ -10,7 +10,7 @@ from lumens import bent_lumen, straight_lumen
 from planner.core.errors import ConfigError
 from planner.core.tolerances import tol
 from planner.model.body import body_model_for
-from planner.world.certify import certify_brute_force, certify_motion, interpolate
+from planner.world.certify import certify_brute_force, certify_motion, interpolate, motion_clears
 from planner.world.collision import CollisionModel
 
 
@@ -69,6 +69,19 @@ def test_branch_and_bound_equals_brute_force(kin, bent):
         assert np.isclose(cert.min_clearance_mm, C.min(), atol=1e-12)
         s, m = np.unravel_index(np.argmin(C), C.shape)
         assert np.isclose(C[s, m], cert.min_clearance_mm)
+
+
+def test_the_yes_no_check_agrees_with_brute_force_on_both_sides_of_the_margin(kin, bent):
+    """motion_clears (the sampling planners' motion check) against every capsule at every sample,
+    with the margin just below and just above the true minimum of each motion."""
+    L, cm = bent
+    g = rng(21)
+    for _ in range(3):
+        Q = np.column_stack([np.sort(g.uniform(0, 20, 2)), g.uniform(-0.5, 0.5, 2), g.uniform(-0.3, 0.5, 2),
+                             g.uniform(-0.3, 0.3, 2)])
+        true_min = certify_brute_force(cm, kin, Q, L.entry2phantom)[0].min()
+        assert motion_clears(cm, kin, Q, L.entry2phantom, true_min - 1e-6)
+        assert not motion_clears(cm, kin, Q, L.entry2phantom, true_min + 1e-6)
 
 
 def test_clipping_the_wall_only_between_knots_is_caught(kin, straight):

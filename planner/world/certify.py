@@ -222,9 +222,11 @@ class _MinimumSearch:
                 chains.remove(m_tube)
         return chains
 
-    def run(self, chains: list[int]) -> None:
+    def run(self, chains: list[int], below_mm: float | None = None, batch_size: int = 256) -> None:
         """Evaluate both ends of every chain, then bisect the intervals whose bound could beat the
-        best clearance, best bound first, 256 midpoints a batch."""
+        best clearance, best bound first, ``batch_size`` midpoints a batch. With ``below_mm`` the
+        search only decides whether some sample comes closer than that: intervals whose bound is
+        not below it are dropped, and it stops as soon as one sample is."""
         n_s = self.c.shape[0]
         ends = sorted({0, n_s - 1})
         self.evaluate([(s, m) for s in ends for m in chains])
@@ -232,9 +234,15 @@ class _MinimumSearch:
         if n_s > 2:
             for m in chains:
                 heapq.heappush(heap, (self.bound(m, 0, n_s - 1), m, 0, n_s - 1))
-        while heap and heap[0][0] < self.best["c"]:
+
+        def worth(lb: float) -> bool:
+            if below_mm is None:
+                return lb < self.best["c"]
+            return lb < below_mm <= self.best["c"]
+
+        while heap and worth(heap[0][0]):
             batch = []
-            while heap and heap[0][0] < self.best["c"] and len(batch) < 256:
+            while heap and worth(heap[0][0]) and len(batch) < batch_size:
                 batch.append(heapq.heappop(heap))
             mids = [((i + j) // 2, m) for _, m, i, j in batch]
             self.evaluate(mids)
@@ -242,8 +250,22 @@ class _MinimumSearch:
                 for a, b in ((i, mid), (mid, j)):
                     if b - a > 1:
                         lb = self.bound(m, a, b)
-                        if lb < self.best["c"]:
+                        if worth(lb):
                             heapq.heappush(heap, (lb, m, a, b))
+
+
+def motion_clears(model: CollisionModel, kin: Kinematics, Q, entry2phantom, margin_mm: float,
+                  step_mm: float = tol.certify_step_mm) -> bool:
+    """Whether every sample of the motion through ``Q`` (K, 4) clears the wall by ``margin_mm``: the
+    yes/no version of :func:`certify_motion` (same samples, same bounds), which stops at the first
+    sample closer than the margin and never refines an interval that cannot be. For sampling
+    planners that ask this of many short motions."""
+    Q = check_configurations(Q)
+    E = np.asarray(entry2phantom, float)
+    S, _, _ = interpolate(kin, Q, E, step_mm)
+    search = _MinimumSearch(model, body_model_for(kin).capsules(S, E))
+    search.run(list(range(search.c.shape[1])), below_mm=float(margin_mm), batch_size=64)
+    return bool(search.best["c"] >= margin_mm)
 
 
 def certify_brute_force(model: CollisionModel, kin: Kinematics, Q, entry2phantom, step_mm: float = tol.certify_step_mm):
@@ -255,4 +277,4 @@ def certify_brute_force(model: CollisionModel, kin: Kinematics, Q, entry2phantom
     return model.clearance(body_model_for(kin).capsules(S, E)).clearance_mm, S
 
 
-__all__ = ["Certificate", "certify_motion", "certify_brute_force", "interpolate", "RIGID_TUBE"]
+__all__ = ["Certificate", "certify_motion", "motion_clears", "certify_brute_force", "interpolate", "RIGID_TUBE"]
