@@ -105,34 +105,19 @@ def crc16(data: bytes, crc: int = 0) -> int:
     return crc
 
 
+HEADER_TAIL = b"\xff\xff\xfd"
+"""The byte run that may not appear inside a Protocol 2.0 packet body unstuffed."""
+
+
 def stuff(data: bytes) -> bytes:
-    """P2 byte stuffing: insert 0xFD after every ``FF FF FD`` in ``data`` (INST and parameters)."""
-    if b"\xff\xff\xfd" not in data:
-        return bytes(data)
-    out = bytearray()
-    i = 0
-    n = len(data)
-    while i < n:
-        out.append(data[i])
-        if i >= 2 and data[i] == 0xFD and data[i - 1] == 0xFF and data[i - 2] == 0xFF:
-            out.append(0xFD)
-        i += 1
-    return bytes(out)
+    """P2 byte stuffing: insert 0xFD after every ``FF FF FD`` in ``data`` (INST and parameters).
+    The run cannot overlap itself, so a left-to-right replace finds every one."""
+    return bytes(data).replace(HEADER_TAIL, HEADER_TAIL + b"\xfd")
 
 
 def unstuff(data: bytes) -> bytes:
     """Inverse of :func:`stuff`: drop the 0xFD that follows every ``FF FF FD``."""
-    if b"\xff\xff\xfd\xfd" not in data:
-        return bytes(data)
-    out = bytearray()
-    i = 0
-    n = len(data)
-    while i < n:
-        out.append(data[i])
-        if data[i] == 0xFD and len(out) >= 3 and out[-2] == 0xFF and out[-3] == 0xFF and i + 1 < n and data[i + 1] == 0xFD:
-            i += 1  # skip the stuffed byte
-        i += 1
-    return bytes(out)
+    return bytes(data).replace(HEADER_TAIL + b"\xfd", HEADER_TAIL)
 
 
 @dataclass(frozen=True)
