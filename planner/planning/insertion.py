@@ -86,7 +86,7 @@ class InsertionPlanner:
         self.sdf = build_sdf(self.collision, phantom.sha256, route_mm=pts, route_radius_mm=rad * 1.2 + 1.0,
                              use_cache=use_cache)
         self.tube_free_depth_mm = _tube_free_depth_mm(self.collision, self.entry2phantom, robot, settings.margin_mm)
-        self.problem = InsertionProblem(robot, self.sdf.sdf_fn, settings)
+        self.problem = InsertionProblem(robot, self.sdf, settings)
         self.prepare_time_s = time.perf_counter() - t0
 
     def scene(self, target: ResolvedTarget) -> Scene:

@@ -16,10 +16,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from planner.core.casadi_tools import bake, expandable
 from planner.core.errors import InfeasibleError
 from planner.model.robot import Robot
+from planner.model.kinematics import kinematics_for
+from planner.problems.final_pose_library import FinalPoseLibrary, distinct
 from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene, check_route_width
+from planner.problems.taylor_nlp import LocalSDF, SDFModel, TaylorNLP
 
 
 @dataclass(frozen=True)
@@ -36,21 +38,28 @@ class FinalPose:
 class FinalPoseProblem:
     """The final-pose NLP for one robot and clearance model, built once.
 
+    ``sdf`` the signed distance of the lumen (:class:`~planner.problems.taylor_nlp.LocalSDF`);
     ``body_fn`` and ``tip_fn`` are the insertion's CasADi Functions (q (4,), entry2phantom (4, 4))
     -> (points_mm (3, N), axial_mm (1, N)) and -> (tip_mm (3,), tip_dir (3,)), phantom frame;
     ``r_body (N,)`` the body radius at each point, mm.
     """
 
-    def __init__(self, robot: Robot, clearance_fn: ca.Function, body_fn: ca.Function, tip_fn: ca.Function,
+    def __init__(self, robot: Robot, sdf: LocalSDF, body_fn: ca.Function, tip_fn: ca.Function,
                  r_body: np.ndarray, st: InsertionSettings):
         self.robot = robot
         self.tip_fn = tip_fn
         self.tol = st.tip_tolerance_mm
-        self._fn = self._transcribe(clearance_fn, body_fn, r_body, st)
+        self.body_fn = body_fn
+        self.sdf = sdf
+        self.r_body = np.asarray(r_body, float)
+        self.settings = st
+        self._nlp = self._transcribe(body_fn, st)
+        self.library = FinalPoseLibrary(robot, kinematics_for(robot).tip_fn, body_fn,
+                                        lambda v, axial: self._clearance(v, axial, np.exp))
 
-    def _transcribe(self, clearance_fn, body_fn, r_body, st: InsertionSettings) -> ca.Function:
-        """Function (entry2phantom, target, direction, margin, d0, dmax, limits (2,), use_walls, q0 (4,))
-        -> (q (4,), smallest clearance mm)."""
+    def _transcribe(self, body_fn, st: InsertionSettings) -> TaylorNLP:
+        """The NLP: parameters (entry2phantom, target, direction, margin, d0, dmax, limits (2,),
+        use_walls), variable q (4,)."""
         opti = ca.Opti()
         p_E = opti.parameter(4, 4)  # entry2phantom
         p_target = opti.parameter(3)  # needle tip goal, phantom frame, mm
@@ -60,11 +69,10 @@ class FinalPoseProblem:
         p_dmax = opti.parameter()  # deepest base depth the straight rigid tube allows, mm
         p_limit = opti.parameter(2)  # bend limits, rad (relaxed to diagnose how much is needed)
         p_use_walls = opti.parameter()  # 1: clearance constraints on, 0: off
+        model = SDFModel(opti, len(self.r_body))  # the SDF's Taylor model at the body points (last parameters)
         q = opti.variable(4)  # depth_mm, roll_rad, theta1_rad, theta2_rad
         pts, axial = body_fn(q, p_E)
-        # Smooth 0..1 weight of "ahead of the entry plane": points behind it get a 50 mm clearance.
-        w_in = 1.0 / (1.0 + ca.exp(-(axial - 0.5) / 0.25))
-        clearance = w_in * (clearance_fn(pts) - ca.DM(r_body).T) + (1 - w_in) * 50.0
+        clearance = self._clearance(model.value(pts), axial)
         tip, tip_dir = self.tip_fn(q, p_E)
         opti.minimize(100 * ca.sumsqr(tip - p_target) + st.w_direction * (1 - ca.dot(tip_dir, p_dir))
                       + 0.01 * ca.sumsqr(q[2:]) + 0.1 * ca.sumsqr(ca.fmax(0, st.comfort_mm - clearance)))
@@ -74,13 +82,23 @@ class FinalPoseProblem:
         opti.subject_to(q[0] <= p_dmax)  # no deeper than the straight rigid tube allows
         if st.fixed_roll_rad is not None:
             opti.subject_to(q[1] == st.fixed_roll_rad)  # the user fixed the tube's roll
-        return bake(
-            opti, "final_pose",
-            [p_E, p_target, p_dir, p_margin, p_d0, p_dmax, p_limit, p_use_walls, q],
-            [q, ca.mmin(clearance)],
-            {"max_iter": 300, "tol": 1e-8},
-            expandable(clearance_fn),
-        )
+        return TaylorNLP(opti, model, pts, self.sdf, {"max_iter": 300, "tol": 1e-8}, "final_pose")
+
+    def _clearance(self, sdf, axial, exp=ca.exp):
+        """(1, N) clearance of the body points from their SDF values (1, N) and axial coordinates
+        (1, N), symbols (or numbers with ``exp=np.exp``): a smooth 0..1 weight of "ahead of the
+        entry plane"; points behind it get 50 mm."""
+        w_in = 1.0 / (1.0 + exp(-(axial - 0.5) / 0.25))
+        return w_in * (sdf - self.r_body[None, :]) + (1 - w_in) * 50.0
+
+    def _run(self, scene: Scene, target: InsertionTarget, margin, d0, dmax, limits, walls: bool, q0):
+        """One solve from ``q0`` (4,): (q (4,), smallest clearance mm, iterations)."""
+        p = np.concatenate([np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm, target.direction,
+                            [margin, d0, dmax], limits, [1.0 if walls else 0.0]])
+        q, stats = self._nlp.solve(p, q0)
+        pts, axial = (np.asarray(a) for a in self.body_fn(q, scene.entry2phantom))
+        v, _, _ = self.sdf.evaluate(pts.T)
+        return q, float(np.min(self._clearance(v[None, :], axial, np.exp))), int(stats.get("iter_count", 0))
 
     def solve(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float) -> FinalPose:
         """The final pose reaching ``target`` with every body point ``margin`` mm from the wall, the
@@ -91,8 +109,12 @@ class FinalPoseProblem:
             self._diagnose(scene, target, margin, d0, dmax, limits)
         return FinalPose(q[0], q[1], q[2], q[3], iters)
 
-    def _starts(self, scene: Scene, target: InsertionTarget, d0: float, dmax: float, limits) -> list[list[float]]:
-        """Initial configurations (4,) of the multi-start, in the order they are tried."""
+    def _starts(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float, limits,
+                walls: bool) -> list[np.ndarray]:
+        """Initial configurations (4,) of the multi-start, in the order they are tried: the best
+        distinct clear poses of the library (:mod:`planner.problems.final_pose_library`) when the
+        walls count, then the fixed guesses."""
+        starts = self._library_starts(scene, target, margin, d0, dmax) if walls else []
         # Initial depth: the target's distance along the entry axis minus the robot length.
         axial = float((target.point_mm - scene.entry_origin) @ scene.entry_axis)
         d_init = float(np.clip(axial - self.robot.total_length_mm * 0.9, d0 + 1.0, dmax))
@@ -102,9 +124,27 @@ class FinalPoseProblem:
         # (a pose at the bend limits is a different basin: found by RRT-Connect on a phantom where
         # the gentle starts all ended against the wall), and deeper.
         big = 0.8 * float(np.min(limits))
-        starts = [(0.0, 0.05, 0.0), (math.pi / 2, 0.05, 0.0), (-math.pi / 2, 0.05, 0.0), (math.pi, 0.05, 0.0),
-                  (0.0, big, 10.0), (math.pi / 2, big, 10.0), (-math.pi / 2, big, 10.0), (math.pi, big, 10.0)]
-        return [[min(d_init + deeper, dmax), roll_guess + droll, bend, bend] for droll, bend, deeper in starts]
+        guesses = [(0.0, 0.05, 0.0), (math.pi / 2, 0.05, 0.0), (-math.pi / 2, 0.05, 0.0), (math.pi, 0.05, 0.0),
+                   (0.0, big, 10.0), (math.pi / 2, big, 10.0), (-math.pi / 2, big, 10.0), (math.pi, big, 10.0)]
+        return starts + [np.array([min(d_init + deeper, dmax), roll_guess + droll, bend, bend])
+                         for droll, bend, deeper in guesses]
+
+    def _library_starts(self, scene, target, margin, d0, dmax, count: int = 3) -> list[np.ndarray]:
+        """The ``count`` best distinct library poses with the tip on the target; if none is clear,
+        with the tip anywhere on a shell at 0.9 x the tolerance around it (a user's pose there is
+        still admissible). Empty with a fixed roll (the library chooses the roll)."""
+        if self.settings.fixed_roll_rad is not None:
+            return []
+        lo, hi = d0 + 1.0, dmax
+        Q = self.library.candidates(scene, target.point_mm, lo, hi)
+        Q, least, _ = self.library.rank(scene, target, Q, self.sdf, margin, self.settings)
+        if not len(Q) or least[0] < margin:
+            # Nothing clear with the tip exactly on the target: points of the tolerance ball too.
+            R = scene.entry2phantom[:3, :3]
+            shell = [target.point_mm + 0.9 * self.tol * (R @ e) for e in np.vstack([np.eye(3), -np.eye(3)])]
+            Q = np.vstack([Q] + [self.library.candidates(scene, p, lo, hi) for p in shell])
+            Q, least, _ = self.library.rank(scene, target, Q, self.sdf, margin, self.settings)
+        return distinct(Q, count)
 
     def _best(self, scene, target, margin, d0, dmax, limits, walls: bool):
         """Best of the multi-start: ``(q (4,), tip error mm, smallest clearance mm, iterations)``,
@@ -112,14 +152,11 @@ class FinalPoseProblem:
         the first start that meets both."""
         best = None
         iters = 0
-        for q0 in self._starts(scene, target, d0, dmax, limits):
-            out = self._fn(scene.entry2phantom, target.point_mm, target.direction, margin, d0, dmax,
-                           limits, 1.0 if walls else 0.0, q0)
-            iters += int(self._fn.stats().get("iter_count", 0))
-            q = np.asarray(out[0]).ravel()
+        for q0 in self._starts(scene, target, margin, d0, dmax, limits, walls):
+            q, cl, n = self._run(scene, target, margin, d0, dmax, limits, walls, q0)
+            iters += n
             tip, _ = self.tip_fn(q, scene.entry2phantom)
             err = float(np.linalg.norm(np.asarray(tip).ravel() - target.point_mm))
-            cl = float(out[1])
             ok_walls = (not walls) or cl >= margin - 1e-3
             key = (not ok_walls, err)
             if best is None or key < best[0]:

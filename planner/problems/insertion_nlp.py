@@ -25,7 +25,6 @@ import time
 import casadi as ca
 import numpy as np
 
-from planner.core.casadi_tools import bake, expandable
 from planner.core.errors import InfeasibleError
 from planner.model.body import body_radius_mm, centreline_in_phantom_fn
 from planner.model.kinematics import base2phantom, frame_at_arclength, kinematics_for
@@ -33,6 +32,7 @@ from planner.model.robot import Robot
 from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene
 from planner.problems.insertion_final_pose import FinalPose, FinalPoseProblem
 from planner.problems.insertion_solution import InsertionSolution
+from planner.problems.taylor_nlp import SDFModel, TaylorNLP, as_local_sdf
 
 
 def knot_fractions(K: int, late_weight: float = 0.6) -> np.ndarray:
@@ -68,25 +68,27 @@ class InsertionProblem:
     needle tip in the phantom frame (``tip_fn`` also gives the plan's ``tip_mm`` column).
     """
 
-    def __init__(self, robot: Robot, clearance_fn: ca.Function, settings: InsertionSettings = InsertionSettings()):
+    def __init__(self, robot: Robot, clearance_fn, settings: InsertionSettings = InsertionSettings()):
         self.robot = robot
         self.settings = settings
         self.kin = kinematics_for(robot)
         self._s_body, r_body = body_samples(robot, settings.body_spacing_mm)
+        self._r_body = r_body
         self.body_fn = centreline_in_phantom_fn(robot, self._s_body)
         self.tip_fn = tip_in_phantom_fn(robot)
-        self.expand = expandable(clearance_fn)
-        # Exact Hessian: a quasi-Newton (limited-memory) one was tried and fails on the phantoms
-        # (declared infeasible), though the exact one costs most of an iteration with the MX
-        # B-spline (measured 2.5 of 4.4 s).
-        self._hessian = {}
-        self._fn = self._transcribe(clearance_fn, r_body)
-        self._final_problem = FinalPoseProblem(robot, clearance_fn, self.body_fn, self.tip_fn, r_body, settings)
+        # The SDF enters through its Taylor model at every iterate (planner.problems.taylor_nlp):
+        # IPOPT gets the exact Hessian, generated in SX, without differentiating the B-spline in MX
+        # (that cost 13 of 20 ms an iteration). A quasi-Newton Hessian was tried before and fails
+        # on the phantoms (declared infeasible).
+        self.sdf = as_local_sdf(clearance_fn)
+        self._body_map = self.body_fn.map(settings.knots)
+        self._nlp = self._transcribe(r_body)
+        self._final_problem = FinalPoseProblem(robot, self.sdf, self.body_fn, self.tip_fn, r_body, settings)
 
     # ---- the transcription -------------------------------------------------------------------
-    def _transcribe(self, clearance_fn: ca.Function, r_body: np.ndarray) -> ca.Function:
-        """The NLP as a Function (entry2phantom (4, 4), target (3,), direction (3,), margin,
-        depth (1, K), inside (1, N*K), roll0, theta0 (2, K)) -> (roll, theta (2, K), clearance (1, N*K))."""
+    def _transcribe(self, r_body: np.ndarray) -> TaylorNLP:
+        """The NLP: parameters (entry2phantom (4, 4), target (3,), direction (3,), margin, depth
+        (1, K), inside (1, N*K)), variables (roll, theta (2, K))."""
         st = self.settings
         K = st.knots
         n_body = len(self._s_body)
@@ -102,25 +104,23 @@ class InsertionProblem:
         p_margin = opti.parameter()  # clearance bound, mm
         p_depth = opti.parameter(1, K)  # base depth of each knot, mm
         p_inside = opti.parameter(1, n_body * K)  # 1 where a body sample is ahead of the entry plane
+        model = SDFModel(opti, n_body * K)  # the SDF's Taylor model at the body samples (last parameters)
         # -- decision variables --
         v_roll = opti.variable()  # tube roll for the whole insertion, rad
         v_theta = opti.variable(2, K)  # bends at each knot, rad
         Q = ca.vertcat(p_depth, ca.repmat(v_roll, 1, K), v_theta)  # (4, K) configurations
-        pts, _ = self.body_fn.map(K)(Q, ca.repmat(p_E, 1, K))  # (3, N*K) body samples, phantom frame
+        pts, _ = self._body_map(Q, ca.repmat(p_E, 1, K))  # (3, N*K) body samples, phantom frame
         radius = ca.DM(np.tile(r_body, K)).T
-        clearance = clearance_fn(pts) - radius  # (1, N*K), body surface to wall, mm
+        clearance = model.value(pts) - radius  # (1, N*K), body surface to wall, mm
         dth = v_theta[:, 1:] - v_theta[:, :-1]  # bend change between knots (2, K-1), rad
         d2th = v_theta[:, 2:] - 2 * v_theta[:, 1:-1] + v_theta[:, :-2]  # second differences (2, K-2)
         tip, tip_dir = self.tip_fn(Q[:, -1], p_E)  # needle tip and direction at the last knot
         opti.minimize(self._objective(clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir))
         self._constrain(opti, v_theta, v_roll, dth, p_depth, clearance, p_inside, p_margin, tip, p_target)
-        return bake(
-            opti, "insertion",
-            [p_E, p_target, p_dir, p_margin, p_depth, p_inside, v_roll, v_theta],
-            [v_roll, v_theta, clearance],
-            {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, **self._hessian},
-            self.expand,
-        )
+        # Adaptive barrier updates: half the iterations of the monotone default on the shipped
+        # phantoms (636 -> 324 over 14 targets), the same certified clearances to 1e-3 mm.
+        ipopt = {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, "mu_strategy": "adaptive"}
+        return TaylorNLP(opti, model, pts, self.sdf, ipopt, "insertion")
 
     def _objective(self, clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir):
         """Squared hinge below the comfortable clearance (inside samples only), smooth bends, a
@@ -196,11 +196,22 @@ class InsertionProblem:
         final = self._final_problem.solve(scene, target, margin, d0, dmax)
         depth = d0 + (final.depth_mm - d0) * knot_fractions(st.knots)
         inside = self._inside_mask(depth)
-        out = self._fn(scene.entry2phantom, target.point_mm, target.direction, margin, depth, inside,
-                       final.roll_rad, self._warm_bends(final, depth))
-        stats = self._fn.stats()
+        p = np.concatenate([np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm,
+                            target.direction, [margin], depth, inside.ravel()])
+        x0 = np.concatenate([[final.roll_rad], self._warm_bends(final, depth).ravel(order="F")])
+        x, stats = self._nlp.solve(p, x0)
+        out = self._outputs(x, scene, depth)
         elapsed = time.perf_counter() - t0
         return self._solution(out, stats, elapsed, depth, inside, scene, target, margin, final)
+
+    def _outputs(self, x: np.ndarray, scene: Scene, depth: np.ndarray):
+        """(roll, theta (2, K), clearance (1, N*K) mm) at the solver's answer ``x``."""
+        K = self.settings.knots
+        roll, th = float(x[0]), x[1:].reshape(2, K, order="F")
+        Q = np.vstack([depth, np.full(K, roll), th])
+        pts = np.asarray(self._body_map(Q, np.tile(scene.entry2phantom, (1, K)))[0])
+        v, _, _ = self.sdf.evaluate(pts.T)
+        return roll, th, (v - np.tile(self._r_body, K))[None, :]
 
     def _solution(self, out, stats: dict, elapsed: float, depth, inside, scene: Scene, target: InsertionTarget,
                   margin: float, final: FinalPose) -> InsertionSolution:

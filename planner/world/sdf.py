@@ -43,6 +43,7 @@ from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_arrays, sha256_json
 from planner.world.closest import closest_point_on_triangles
 from planner.world.collision import CollisionModel
+from planner.world.sdf_spline import Tricubic
 
 FORMAT = "espin.sdf/1"
 
@@ -71,8 +72,10 @@ class SDFSettings:
 
 class SmoothSDF:
     """The spline model. ``sdf_fn``: casadi.Function points (3, 1) -> sdf (1, 1) mm; call it with
-    (3, N) numbers or MX symbols to get (1, N) (CasADi maps over columns). ``__call__`` and
-    :meth:`gradient` are numpy wrappers taking points (N, 3)."""
+    (3, N) numbers or MX symbols to get (1, N) (CasADi maps over columns). :meth:`evaluate` gives
+    the same function's value, gradient and Hessian for many points at once in numpy (what the
+    optimisers use, :mod:`planner.problems.taylor_nlp`). ``__call__`` and :meth:`gradient` are
+    numpy wrappers taking points (N, 3)."""
 
     def __init__(self, coeffs: np.ndarray, origin_mm: np.ndarray, spacing_mm: float, band: np.ndarray,
                  meta: dict, from_cache: bool = False):
@@ -98,6 +101,28 @@ class SmoothSDF:
         self.sdf_fn = ca.Function("sdf", [p], [spline - out], ["points_mm"], ["sdf_mm"])
         self._grad_fn = None  # built on first use: differentiating the spline takes ~0.5 s
         self._maps: dict[tuple[str, int], ca.Function] = {}
+        self._tricubic = Tricubic(self.coeffs, self.origin_mm, h)
+
+    def evaluate(self, points_mm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(sdf (N,) mm, gradient (N, 3), Hessian (N, 3, 3) 1/mm) of points (N, 3): the values and
+        derivatives of ``sdf_fn`` (to rounding), all points in one numpy pass
+        (:mod:`planner.world.sdf_spline`); what the optimisers use."""
+        P = np.atleast_2d(np.asarray(points_mm, float))
+        pc = np.clip(P, self.lo_mm, self.hi_mm)
+        v, g, H = self._tricubic.evaluate(pc)
+        r = P - pc
+        if not np.any(r):
+            return v, g, H
+        # Outside the domain: the spline of the clamped point (flat along the clamped axes) minus
+        # the smoothed distance to the domain, o = sqrt(|r|^2 + 1e-6) - 1e-3.
+        free = (r == 0).astype(float)  # 1 along the axes the clamp leaves alone
+        g = g * free
+        H = H * free[:, :, None] * free[:, None, :]
+        o = np.sqrt(np.einsum("ij,ij->i", r, r) + 1e-6)
+        clamped = 1.0 - free
+        u = r / o[:, None]
+        H_o = (clamped[:, :, None] * np.eye(3)[None] * clamped[:, None, :] - u[:, :, None] * u[:, None, :]) / o[:, None, None]
+        return v - (o - 1e-3), g - u, H - H_o
 
     def _mapped(self, kind: str, n: int) -> ca.Function:
         if (kind, n) not in self._maps:

@@ -1,0 +1,137 @@
+"""A library of final poses: every bend pair on a grid whose needle tip can be put on the target by
+the push and the roll alone, ranked by how clear of the wall the body is there.
+
+In the entry frame the needle tip of configuration q = (depth, roll, theta1, theta2) is
+``Rz(roll) tip_base(theta) + (0, 0, depth)``. So a target at distance rho from the entry axis is
+reached exactly by any bend pair whose tip (in the base frame) is at distance rho from the base's
+z axis, with a closed-form roll and depth: the level set of rho over a table of ``tip_base`` on a
+grid of the bend limits (the goal sampler of the RRT-Connect baseline, benchmarks/bench_insertion,
+uses the same inverse kinematics). For one target that is a few hundred candidate final poses; the
+SDF at their body samples, for all of them in one numpy pass, ranks them by the final-pose
+problem's own objective (needle direction, bends, clearance below the comfortable band) among
+those clear by the margin.
+
+Why: the final-pose problem started from a handful of guesses (four rolls, straight or bent
+hard). From a guess with the body in the wall IPOPT crawled (55-200 iterations of a 4-variable
+problem, 0.4 s for one target of bronchus_s006), and where every guess ended against the wall the
+target was declared unreachable although a clear pose existed (the bug RRT-Connect's exact goal
+sampling once showed). From the best candidate it converges in a few iterations, and a target
+is refused only when no candidate on the whole grid is clear.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from planner.model.robot import Robot
+from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene
+from planner.problems.taylor_nlp import LocalSDF
+
+
+class FinalPoseLibrary:
+    """Tip positions of a (grid, grid) table of bend pairs over the bend limits, for one robot.
+
+    ``kin_tip`` is the CasADi Function theta (2,) -> (tip_mm (3,), tip_dir (3,)) in the base frame;
+    ``body_fn`` (q (4,), entry2phantom (4, 4)) -> (points_mm (3, N), axial_mm (1, N)) in the
+    phantom; ``r_body (N,)`` mm; ``clearance(sdf (1, N), axial (1, N))`` the final-pose problem's
+    clearance of the body samples (numbers).
+    """
+
+    def __init__(self, robot: Robot, kin_tip: ca.Function, body_fn: ca.Function, clearance, grid: int = 61):
+        lim1, lim2 = robot.bend_limits_rad
+        self.t1 = np.linspace(-lim1, lim1, grid)
+        self.t2 = np.linspace(-lim2, lim2, grid)
+        T1, T2 = np.meshgrid(self.t1, self.t2, indexing="ij")
+        tip = np.asarray(kin_tip.map(grid * grid)(np.vstack([T1.ravel(), T2.ravel()]))[0])  # (3, G*G)
+        self.rho = np.hypot(tip[0], tip[1]).reshape(grid, grid)
+        self.kin_tip = kin_tip
+        self.body_fn = body_fn
+        self.clearance = clearance
+        self._maps: dict[int, tuple[ca.Function, ca.Function]] = {}
+
+    def bend_pairs(self, rho: float) -> np.ndarray:
+        """(P, 2) bend pairs (theta1, theta2) whose tip is about ``rho`` mm from the base's z axis
+        (linear interpolation across the grid's cells, along both directions)."""
+        f = self.rho - rho
+        out = []
+        for axis in (1, 0):
+            a = f[:, :-1] if axis == 1 else f[:-1, :]
+            b = f[:, 1:] if axis == 1 else f[1:, :]
+            i, j = np.nonzero((a <= 0) != (b <= 0))
+            w = a[i, j] / (a[i, j] - b[i, j])
+            if axis == 1:
+                out.append(np.column_stack([self.t1[i], self.t2[j] + w * (self.t2[j + 1] - self.t2[j])]))
+            else:
+                out.append(np.column_stack([self.t1[i] + w * (self.t1[i + 1] - self.t1[i]), self.t2[j]]))
+        return np.vstack(out)
+
+    def _mapped(self, n: int):
+        if n not in self._maps:
+            self._maps[n] = (self.kin_tip.map(n), self.body_fn.map(n))
+        return self._maps[n]
+
+    def candidates(self, scene: Scene, point_mm: np.ndarray, d_lo: float, d_hi: float) -> np.ndarray:
+        """(C, 4) configurations whose needle tip is on ``point_mm`` (3,) (phantom frame) with the
+        base depth within [d_lo, d_hi] mm."""
+        local = np.linalg.solve(scene.entry2phantom, np.append(point_mm, 1.0))[:3]
+        pairs = self.bend_pairs(math.hypot(local[0], local[1]))
+        if not len(pairs):
+            return np.zeros((0, 4))
+        tip_fn, _ = self._mapped(len(pairs))
+        tip = np.asarray(tip_fn(pairs.T)[0])  # (3, P) base frame
+        roll = np.arctan2(local[1], local[0]) - np.arctan2(tip[1], tip[0])
+        roll = (roll + math.pi) % (2 * math.pi) - math.pi
+        depth = local[2] - tip[2]
+        # (roll + pi, -theta1, -theta2) is the same body (both bending planes flip): of the two,
+        # keep the one that rolls the tube less, |roll| <= 90 deg.
+        flip = np.abs(roll) > math.pi / 2
+        roll = np.where(flip, roll - math.pi * np.sign(roll), roll)
+        pairs = np.where(flip[:, None], -pairs, pairs)
+        Q = np.column_stack([depth, roll, pairs])
+        return Q[(depth >= d_lo) & (depth <= d_hi)]
+
+    def rank(self, scene: Scene, target: InsertionTarget, Q: np.ndarray, sdf: LocalSDF, margin: float,
+             st: InsertionSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Candidates ``Q`` (C, 4) sorted best first: (Q (C, 4), smallest clearance (C,) mm, score (C,)).
+
+        Score: the final-pose objective at an exact tip (needle direction, a little bend, squared
+        clearance below ``comfort_mm``), plus 1e3 for a candidate closer than ``margin`` to the wall
+        (those come last, the clearest first)."""
+        C = len(Q)
+        if not C:
+            return Q, np.zeros(0), np.zeros(0)
+        tip_fn, body = self._mapped(C)
+        pts, axial = (np.asarray(a) for a in body(Q.T, np.tile(scene.entry2phantom, (1, C))))
+        n = pts.shape[1] // C
+        v, _, _ = sdf.evaluate(pts.T)
+        cl = self.clearance(v.reshape(C, n), np.asarray(axial).reshape(C, n))  # (C, N)
+        least = cl.min(axis=1)
+        _, tip_dir = tip_fn(Q[:, 2:].T)
+        R = scene.entry2phantom[:3, :3]
+        # Needle direction in the phantom frame: the base-frame direction rolled about the entry axis.
+        d = np.asarray(tip_dir)
+        c, s = np.cos(Q[:, 1]), np.sin(Q[:, 1])
+        d_entry = np.vstack([c * d[0] - s * d[1], s * d[0] + c * d[1], d[2]])
+        cos = target.direction @ (R @ d_entry)
+        score = (st.w_direction * (1 - cos) + 0.01 * np.sum(Q[:, 2:] ** 2, axis=1)
+                 + 0.1 * np.sum(np.maximum(0.0, st.comfort_mm - cl) ** 2, axis=1))
+        score = np.where(least >= margin, score, 1e3 - least)
+        order = np.argsort(score, kind="stable")
+        return Q[order], least[order], score[order]
+
+
+def distinct(Q: np.ndarray, count: int, roll_rad: float = math.radians(20.0), bend_rad: float = math.radians(6.0)):
+    """The first ``count`` rows of ``Q`` (C, 4) that differ from every row kept before by more than
+    ``roll_rad`` of roll or ``bend_rad`` of either bend (different basins, not neighbours)."""
+    kept: list[np.ndarray] = []
+    for q in Q:
+        if any(abs((q[1] - k[1] + math.pi) % (2 * math.pi) - math.pi) <= roll_rad
+               and np.all(np.abs(q[2:] - k[2:]) <= bend_rad) for k in kept):
+            continue
+        kept.append(q)
+        if len(kept) == count:
+            break
+    return kept
