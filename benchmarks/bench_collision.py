@@ -48,7 +48,7 @@ def _plan_motion(ph, robot, target_name: str):
     from planner.world.targets import resolve_target
 
     target = resolve_target(ph, target_name)
-    planner = InsertionPlanner(ph, robot, routes=routes_for(ph, [target]))
+    planner = InsertionPlanner(ph, robot, routes=routes_for([target]))
     res = planner.plan(target)
     k = res.segment.knots
     Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])

@@ -424,7 +424,7 @@ def run(quick: bool = False) -> dict:
     for path in phantoms:
         phantom = load_phantom(path)
         targets = _targets(phantom, robot, QUICK_TARGETS if quick else None)
-        espin = InsertionPlanner(phantom, robot, settings, routes=routes_for(phantom, targets))
+        espin = InsertionPlanner(phantom, robot, settings, routes=routes_for(targets))
         d0 = -robot.total_length_mm - settings.start_clearance_mm
         rrt = RRTConnectBaseline.for_phantom(phantom, kin, (d0, espin.tube_free_depth_mm), [d0, 0.0, 0.0, 0.0],
                                              rrt_settings)

@@ -158,6 +158,7 @@ class TaylorNLP:
             "jac": ca.Function("nlp_jac", [X, Pu, Pm], [g, ca.jacobian(g, X)]),
             "hess": ca.Function("nlp_hess", [X, Pu, Pm, lam_f, lam_g], [ca.triu(hess)]),
         }
+        self._sx = sx
         pts = ca.Function("points", [opti.x, opti.p], [points]).expand()
         # The expansion points do not depend on the model's block: zeros there.
         self._points = ca.Function("points_x", [X, Pu], [pts(X, ca.vertcat(Pu, ca.DM.zeros(model.size)))])
