@@ -5,6 +5,7 @@ at the paper's bench set-up. Writes plan.json, the figures and summary.json unde
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -83,6 +84,7 @@ def run_phantom(args) -> int:
     target = resolve_target(phantom, args.target or DEFAULT_TARGET)
     if settings.sweep is not None and settings.patch != "auto":
         target = aim_at_patch(phantom, target, settings.patch)
+    t_loaded = time.perf_counter()
     _progress(args, f"preparing the collision model and the optimiser for {phantom_path.name} ...")
     prepared = PhantomPlanner(phantom, robot, settings, [target])
     _progress(args, f"planning the insertion to {target.name} ...")
@@ -93,18 +95,49 @@ def run_phantom(args) -> int:
                   f"use --no-sweep to keep the insertion alone",)
         raise e
     out = Path(args.out) if args.out else DEFAULT_OUT
+    t_planned = time.perf_counter()
     plan_path = save_plan(done.plan, out / "plan.json")
+    t_saved = time.perf_counter()
     figures = {} if args.no_figures else _phantom_figures(phantom, prepared, done, out)
+    timings = _timings(t_start, t_loaded, t_planned, t_saved, prepared, done)
     summary = {"plan_path": str(plan_path), "certificate": done.plan.certificate, "metrics": done.plan.metrics,
                "solver": done.plan.solver, "target": done.plan.target, "phantom": done.plan.phantom,
                "figures": figures, "prepare_time_s": prepared.prepare_time_s,
-               "wall_time_s": time.perf_counter() - t_start}
+               "wall_time_s": time.perf_counter() - t_start, "timings": timings}
     atomic_write_json(out / "summary.json", summary)
     if args.json:
-        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver")})
+        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver", "timings")})
     else:
-        _print_phantom_summary(done, phantom_path, plan_path, prepared.prepare_time_s, figures)
+        _print_phantom_summary(done, phantom_path, plan_path, prepared.prepare_time_s, figures, timings)
     return 0
+
+
+TIMING_LABELS = {"start_s": "start", "load_s": "load", "collision_s": "collision model", "sdf_s": "SDF",
+                 "tube_free_s": "tube", "problem_s": "problem build", "final_pose_s": "final pose",
+                 "nlp_s": "solve", "certify_s": "certify", "segment_s": "segment", "sweep_s": "sweep",
+                 "assemble_s": "assemble", "write_s": "writing", "figures_s": "figures"}
+"""The stages of ``espin plan`` in the order they run, and their names in the printed line."""
+
+
+def _process_age_s() -> float | None:
+    """Seconds since this process started (Linux /proc), or None where that is not known."""
+    try:
+        start_ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _timings(t_start, t_loaded, t_planned, t_saved, prepared, done) -> dict:
+    """Where the time of ``espin plan`` went, s, keyed as :data:`TIMING_LABELS` (``start_s``: the
+    interpreter and the imports before the command ran; ``total_s`` the whole command)."""
+    now = time.perf_counter()
+    age = _process_age_s()
+    t = {"start_s": None if age is None else max(0.0, age - (now - t_start)), "load_s": t_loaded - t_start,
+         **prepared.prepare_timings, **done.timings, "write_s": t_saved - t_planned, "figures_s": now - t_saved}
+    t["total_s"] = (t["start_s"] or 0.0) + (now - t_start)
+    return t
 
 
 def _phantom_figures(phantom, prepared, done, out: Path) -> dict:
@@ -125,7 +158,8 @@ def _phantom_figures(phantom, prepared, done, out: Path) -> dict:
     return figures
 
 
-def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_time_s: float, figures: dict) -> None:
+def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_time_s: float, figures: dict,
+                           timings: dict | None = None) -> None:
     certificate, result = done.plan.certificate, done.insertion
     m = result.metrics
     print(f"planned {done.target.name} in {phantom_path.name}: {plan_path}")
@@ -142,6 +176,9 @@ def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_ti
               f"body clearance {sm['min_clearance_mm']:.2f} mm")
     if figures:
         print(f"  figures: {', '.join(figures.values())}")
+    if timings:
+        parts = [f"{TIMING_LABELS[k]} {timings[k]:.2f}" for k in TIMING_LABELS if timings.get(k) is not None]
+        print(f"  time {timings['total_s']:.1f} s: {', '.join(parts)}")
 
 
 def run_bench(args) -> int:

@@ -53,3 +53,42 @@ class Buffered:
         if self._buffer.ret() != 0:
             raise RuntimeError(f"{self.f.name()}: evaluation failed (code {self._buffer.ret()})")
         return [r.reshape(shape, order="F").copy() for r, shape in zip(self._out, self._shape_out, strict=True)]
+
+
+class Chunked:
+    """``f`` mapped over any number of columns, in chunks of ``chunk`` calls of ``f`` (one
+    :class:`Buffered` ``f.map(chunk)``, built once): ``Chunked(f, 256)(a, b, ...)`` with each
+    argument either ``f``'s input shape (the same for every call) or n of them side by side
+    (``(n1, n * n2)``); returns the outputs side by side, ``(m1, n * m2)``. A map per n cost
+    10-17 ms to build and first call; certification asks for a new n on every plan."""
+
+    def __init__(self, f: ca.Function, chunk: int = 256):
+        self.f = f
+        self.chunk = int(chunk)
+        self._mapped = Buffered(f.map(self.chunk))
+        self._cols_in = [f.size2_in(i) for i in range(f.n_in())]
+        self._cols_out = [f.size2_out(i) for i in range(f.n_out())]
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        args = [np.asarray(a, dtype=np.float64) for a in args]
+        args = [a.reshape(self.f.size1_in(i), -1, order="F") for i, a in enumerate(args)]
+        counts = {a.shape[1] // c for a, c in zip(args, self._cols_in, strict=True) if a.shape[1] != c}
+        if len(counts) > 1:
+            raise ValueError(f"{self.f.name()}: the mapped arguments disagree on the number of calls {sorted(counts)}")
+        n = counts.pop() if counts else 1
+        C = self.chunk
+        outs: list[list[np.ndarray]] = [[] for _ in self._cols_out]
+        for start in range(0, n, C):
+            take = min(C, n - start)
+            chunk_args = []
+            for a, c in zip(args, self._cols_in, strict=True):
+                if a.shape[1] == c:
+                    chunk_args.append(a)  # the same for every call (repeated by Buffered)
+                    continue
+                part = a[:, start * c:(start + take) * c]
+                if take < C:  # pad the last chunk with its last call
+                    part = np.hstack([part, np.tile(part[:, -c:], (1, C - take))])
+                chunk_args.append(part)
+            for k, (o, c) in enumerate(zip(self._mapped(*chunk_args), self._cols_out, strict=True)):
+                outs[k].append(o[:, : take * c])
+        return [np.hstack(o) for o in outs]

@@ -28,7 +28,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from planner.core.casadi_buffer import Buffered
+from planner.core.casadi_buffer import Chunked
 from planner.core.errors import ConfigError
 from planner.model.kinematics import Kinematics, base2entry, frame_at_arclength
 from planner.model.robot import Robot
@@ -181,7 +181,7 @@ class BodyModel:
         # Dense points for the optimiser.
         points_mm, _ = centreline_in_phantom_fn(robot, kin.body_s_mm)(q, E)
         self.points_fn = ca.Function("body_points_phantom", [q, E], [points_mm], ["q", "entry2phantom"], ["points_mm"])
-        self._maps: dict[tuple[str, int], Buffered] = {}
+        self._maps: dict[str, Chunked] = {}
         self.point_radius_mm = body_radius_mm(robot, kin.body_s_mm)
 
     # ---- numeric -----------------------------------------------------------------------
@@ -194,7 +194,7 @@ class BodyModel:
         Q = check_configurations(q)
         E = _check_entry2phantom(entry2phantom)
         K = len(Q)
-        knots, zax, org = self._map(self._knots_fn, K)(Q.T)
+        knots, zax, org = self._numeric(self._knots_fn)(Q.T)
         knots = knots.reshape(3, K, -1).transpose(1, 2, 0) if K > 1 else knots.T[None]  # (K, P+1, 3)
         zax = zax.reshape(3, K).T
         org = org.reshape(3, K).T
@@ -244,24 +244,23 @@ class BodyModel:
     def body_points(self, q, entry2phantom) -> np.ndarray:
         """Dense centreline samples (P, 3) mm in the phantom frame for one configuration ``q`` (4,)."""
         Q = check_configurations(q)
-        return self._map(self.points_fn, 1)(Q[0], _check_entry2phantom(entry2phantom))[0].T
+        return self._numeric(self.points_fn)(Q[0], _check_entry2phantom(entry2phantom))[0].T
 
     def points_batch(self, Q: np.ndarray, entry2phantom) -> np.ndarray:
         """Dense centreline samples (K, P, 3) mm in the phantom frame for configurations (K, 4)."""
         Q = check_configurations(Q)
         E = _check_entry2phantom(entry2phantom)
-        out = self._map(self.points_fn, len(Q))(Q.T, E)[0]
+        out = self._numeric(self.points_fn)(Q.T, E)[0]
         return out.reshape(3, len(Q), -1).transpose(1, 2, 0)
 
-    def _map(self, f: ca.Function, n: int) -> Buffered:
-        """``f.map(n)`` on numpy arrays (no DM conversions: 7 of 7.2 ms for 781 configurations),
-        cached: building a map costs ~10 ms, certification calls it per plan."""
-        key = (f.name(), n)
-        if key not in self._maps:
-            if len(self._maps) > 64:
-                self._maps.clear()
-            self._maps[key] = Buffered(f if n == 1 else f.map(n))
-        return self._maps[key]
+    def _numeric(self, f: ca.Function) -> Chunked:
+        """``f`` mapped over any number of configurations on numpy arrays, in chunks of 64 (one map
+        per Function, built on first use: a map per count cost 10-17 ms to build and first call,
+        and certification asks for new counts on every plan; no DM conversions either, 7 of
+        7.2 ms for 781 configurations)."""
+        if f.name() not in self._maps:
+            self._maps[f.name()] = Chunked(f, 64)
+        return self._maps[f.name()]
 
 
 def _clip_to_entry_half_space(a: np.ndarray, b: np.ndarray):

@@ -19,8 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.core.casadi_buffer import Chunked
 from planner.core.errors import CertificationError
 from planner.model.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
+from planner.model.body import body_model_for
 from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics_for
 from planner.model.robot import Robot
 from planner.plan import Segment
@@ -31,7 +33,7 @@ from planner.problems.insertion import (
     Scene,
     check_route_width,
 )
-from planner.problems.insertion_nlp import InsertionProblem
+from planner.problems.insertion_nlp import insertion_problem_for
 from planner.problems.insertion_solution import InsertionSolution
 from planner.world.certify import certify_motion
 from planner.world.collision import CollisionModel
@@ -49,6 +51,23 @@ class InsertionResult:
     solver: dict
     solution: InsertionSolution
     target: ResolvedTarget
+
+
+class _Clock:
+    """Named laps of a stopwatch, s: ``lap(name)`` adds the time since the last lap to ``laps[name]``."""
+
+    def __init__(self):
+        self.t0 = self.last = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.laps[name] = self.laps.get(name, 0.0) + now - self.last
+        self.last = now
+
+    @property
+    def total(self) -> float:
+        return self.last - self.t0
 
 
 def _tube_free_depth_mm(collision, entry2phantom: np.ndarray, robot: Robot, margin_mm: float) -> float:
@@ -71,13 +90,14 @@ class InsertionPlanner:
 
     def __init__(self, phantom, robot: Robot, settings: InsertionSettings = InsertionSettings(),
                  routes: list[tuple[np.ndarray, np.ndarray]] | None = None, use_cache: bool = True):
-        t0 = time.perf_counter()
+        clock = _Clock()
         self.phantom = phantom
         self.robot = robot
         self.settings = settings
         self.kin = kinematics_for(robot)
         self.entry2phantom = entry_frame(phantom.entry.origin_mm, phantom.entry.axis)
         self.collision = CollisionModel.from_phantom(phantom)
+        clock.lap("collision_s")
         if not routes:
             routes = [(np.asarray(phantom.entry.origin_mm, float)[None], np.array([10.0]))]
         pts = np.vstack([r[0] for r in routes])
@@ -85,43 +105,30 @@ class InsertionPlanner:
         # The band must hold the whole body, which may sit off the centreline: pad the radius.
         self.sdf = build_sdf(self.collision, phantom.sha256, route_mm=pts, route_radius_mm=rad * 1.2 + 1.0,
                              use_cache=use_cache)
+        clock.lap("sdf_s")
         self.tube_free_depth_mm = _tube_free_depth_mm(self.collision, self.entry2phantom, robot, settings.margin_mm)
-        self.problem = InsertionProblem(robot, self.sdf, settings)
-        self.prepare_time_s = time.perf_counter() - t0
+        clock.lap("tube_free_s")
+        self.problem = insertion_problem_for(robot, settings)
+        self._tips = Chunked(self.problem.tip_fn, 64)  # the plan's tip_mm column, any knot count
+        body_model_for(self.kin)  # the certificate's capsules, built here rather than in the first plan
+        clock.lap("problem_s")
+        self.timings = clock.laps
+        """Where the preparation's time went, s: collision_s, sdf_s, tube_free_s, problem_s."""
+        self.prepare_time_s = clock.total
 
     def scene(self, target: ResolvedTarget) -> Scene:
-        return Scene(self.entry2phantom, self.sdf.sdf_fn, target.route_points_mm, target.route_radius_mm,
+        return Scene(self.entry2phantom, self.sdf, target.route_points_mm, target.route_radius_mm,
                      tube_free_depth_mm=self.tube_free_depth_mm)
 
     def plan(self, target: ResolvedTarget, tick_maps: tuple[TickMap, TickMap] | None = None) -> InsertionResult:
         """Solve, resample, certify; raise the margin and retry if the certificate fails."""
         st = self.settings
-        robot = self.robot
-        tick_maps = tick_maps or default_tick_maps(robot)
-        t0 = time.perf_counter()
-        scene = self.scene(target)
-        check_route_width(scene, robot, st.margin_mm)
-        goal = InsertionTarget(target.name, target.point_mm, target.direction)
-        margin = st.margin_mm
-        attempts = []
-        for _attempt in range(st.certify_retries + 1):
-            sol = self.problem.solve(scene, goal, margin_mm=margin)
-            knots = sol.sample(st.plan_step_mm)
-            Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]])
-            cert = certify_motion(self.collision, self.kin, Q, self.entry2phantom, margin_mm=st.margin_mm)
-            attempts.append({"margin_mm": margin, "min_clearance_mm": cert.min_clearance_mm, "ok": cert.ok})
-            if cert.ok:
-                break
-            # The smooth model was optimistic by (margin - found): ask for that much more.
-            margin = margin + max(0.1, st.margin_mm - cert.min_clearance_mm + 0.1)
-        else:
-            raise CertificationError(
-                f"no insertion to {target.name} passed exact collision certification after {len(attempts)} solves "
-                f"(best clearance {max(a['min_clearance_mm'] for a in attempts):.2f} mm, need {st.margin_mm:.2f} mm at "
-                f"{cert.where()}); the lumen is too tight for this margin",
-            )
-        elapsed = time.perf_counter() - t0
+        tick_maps = tick_maps or default_tick_maps(self.robot)
+        clock = _Clock()
+        sol, knots, cert, attempts = self._certified(target, clock)
+        elapsed = clock.total
         segment = self._segment(knots, tick_maps)
+        clock.lap("segment_s")
         tip_end = segment.knots["tip_mm"][-1]
         tip_dir = (segment.knots["base2phantom"][-1] @ self.kin.tip_pose(knots["theta1_rad"][-1], knots["theta2_rad"][-1]))[:3, 2]
         metrics = {
@@ -139,9 +146,40 @@ class InsertionPlanner:
         }
         solver = {"status": sol.status, "iterations": sol.iterations, "time_s": elapsed,
                   "solve_time_s": sol.solve_time_s, "attempts": attempts, "optimiser_knots": st.knots,
+                  "timings": dict(clock.laps),
                   "method": "casadi-opti-ipopt, B-spline SDF, FCL certification"}
         certificate = {**cert.to_dict(), "margin_mm": st.margin_mm}
         return InsertionResult(segment, certificate, metrics, solver, sol, target)
+
+    def _certified(self, target: ResolvedTarget, clock: _Clock):
+        """(solution, plan knots, certificate, attempts) of the first solve whose resampled plan
+        passes certification, raising the margin by the shortfall after each failure; the time of
+        the final-pose problem, the insertion NLP and certification goes to ``clock``."""
+        st = self.settings
+        scene = self.scene(target)
+        check_route_width(scene, self.robot, st.margin_mm)
+        goal = InsertionTarget(target.name, target.point_mm, target.direction)
+        margin = st.margin_mm
+        attempts = []
+        for _attempt in range(st.certify_retries + 1):
+            sol = self.problem.solve(scene, goal, margin_mm=margin)
+            clock.laps["final_pose_s"] = clock.laps.get("final_pose_s", 0.0) + sol.stats["final_pose_s"]
+            clock.lap("nlp_s")
+            clock.laps["nlp_s"] -= sol.stats["final_pose_s"]
+            knots = sol.sample(st.plan_step_mm)
+            Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]])
+            cert = certify_motion(self.collision, self.kin, Q, self.entry2phantom, margin_mm=st.margin_mm)
+            clock.lap("certify_s")
+            attempts.append({"margin_mm": margin, "min_clearance_mm": cert.min_clearance_mm, "ok": cert.ok})
+            if cert.ok:
+                return sol, knots, cert, attempts
+            # The smooth model was optimistic by (margin - found): ask for that much more.
+            margin = margin + max(0.1, st.margin_mm - cert.min_clearance_mm + 0.1)
+        raise CertificationError(
+            f"no insertion to {target.name} passed exact collision certification after {len(attempts)} solves "
+            f"(best clearance {max(a['min_clearance_mm'] for a in attempts):.2f} mm, need {st.margin_mm:.2f} mm at "
+            f"{cert.where()}); the lumen is too tight for this margin",
+        )
 
     def _segment(self, knots: dict, tick_maps: tuple[TickMap, TickMap]) -> Segment:
         """The plan's insertion segment: every column of the contract, times from the push speed."""
@@ -154,10 +192,9 @@ class InsertionPlanner:
         dt = np.maximum(np.diff(d) / st.insertion_speed_mm_s, np.maximum(np.abs(np.diff(t1)), np.abs(np.diff(t2))) / rate)
         t = np.concatenate([[0.0], np.cumsum(dt)])
         M = len(d)
-        # All knots in one mapped call each (a Python loop of CasADi calls cost ~0.25 s a plan).
+        # All knots in mapped calls (a Python loop of CasADi calls cost ~0.25 s a plan).
         B = base2phantom_batch(self.entry2phantom, d, roll)
-        tip_fn = self.problem.tip_fn.map(M)
-        tips = np.asarray(tip_fn(np.vstack([d, roll, t1, t2]), np.tile(self.entry2phantom, (1, M)))[0]).T
+        tips = self._tips(np.vstack([d, roll, t1, t2]), self.entry2phantom)[0].T
         return Segment("insertion", {
             "t_s": t, "depth_mm": d, "roll_rad": roll, "theta1_rad": t1, "theta2_rad": t2,
             "ticks1": tick_maps[0].to_ticks(t1), "ticks2": tick_maps[1].to_ticks(t2),

@@ -75,6 +75,9 @@ class PhantomPlan:
     """The espin.plan/1 document: the insertion, then the sweep when there is one."""
     sweep_time_s: float | None = None
     """Time spent on the sweep, s (None without a sweep)."""
+    timings: dict = field(default_factory=dict)
+    """Where this plan's time went, s: final_pose_s, nlp_s, certify_s, segment_s (the insertion,
+    :attr:`InsertionResult.solver` ``timings``), sweep_s, assemble_s."""
 
 
 def aim_at_patch(phantom, target: ResolvedTarget, name: str) -> ResolvedTarget:
@@ -103,10 +106,16 @@ class PhantomPlanner:
         """Time the preparation took (collision model, SDF, NLP), s."""
         return self.insertion_planner.prepare_time_s
 
+    @property
+    def prepare_timings(self) -> dict:
+        """Where the preparation's time went, s: collision_s, sdf_s, tube_free_s, problem_s."""
+        return dict(self.insertion_planner.timings)
+
     def plan(self, target: ResolvedTarget) -> PhantomPlan:
         """The certified insertion to ``target`` and the sweep after it, as one plan document.
         InfeasibleError / CertificationError when the insertion is refused."""
         result = self.insertion_planner.plan(target)
+        timings = dict(result.solver.get("timings", {}))
         sweep = patch = error = None
         sweep_time = None
         if self.settings.sweep is not None:
@@ -115,10 +124,12 @@ class PhantomPlanner:
                 sweep, patch = self._sweep(result)
             except EspinError as e:  # the sweep is the second question: its refusal keeps the insertion
                 error = e
-            sweep_time = time.perf_counter() - t0
+            sweep_time = timings["sweep_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
         plan = assemble_plan(self.robot, self.phantom, self.insertion_planner, target, result, sweep, patch,
                              self.display_path)
-        return PhantomPlan(target, result, sweep, patch, error, plan, sweep_time)
+        timings["assemble_s"] = time.perf_counter() - t0
+        return PhantomPlan(target, result, sweep, patch, error, plan, sweep_time, timings)
 
     def _sweep(self, result: InsertionResult):
         st = self.settings

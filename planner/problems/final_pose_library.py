@@ -26,6 +26,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from planner.core.casadi_buffer import Chunked
 from planner.model.robot import Robot
 from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene
 from planner.problems.taylor_nlp import LocalSDF
@@ -45,12 +46,11 @@ class FinalPoseLibrary:
         self.t1 = np.linspace(-lim1, lim1, grid)
         self.t2 = np.linspace(-lim2, lim2, grid)
         T1, T2 = np.meshgrid(self.t1, self.t2, indexing="ij")
-        tip = np.asarray(kin_tip.map(grid * grid)(np.vstack([T1.ravel(), T2.ravel()]))[0])  # (3, G*G)
+        self._tip = Chunked(kin_tip, 128)  # numbers, any count, no map per count
+        self._body = Chunked(body_fn, 128)
+        tip = self._tip(np.vstack([T1.ravel(), T2.ravel()]))[0]  # (3, G*G)
         self.rho = np.hypot(tip[0], tip[1]).reshape(grid, grid)
-        self.kin_tip = kin_tip
-        self.body_fn = body_fn
         self.clearance = clearance
-        self._maps: dict[int, tuple[ca.Function, ca.Function]] = {}
 
     def bend_pairs(self, rho: float) -> np.ndarray:
         """(P, 2) bend pairs (theta1, theta2) whose tip is about ``rho`` mm from the base's z axis
@@ -68,11 +68,6 @@ class FinalPoseLibrary:
                 out.append(np.column_stack([self.t1[i] + w * (self.t1[i + 1] - self.t1[i]), self.t2[j]]))
         return np.vstack(out)
 
-    def _mapped(self, n: int):
-        if n not in self._maps:
-            self._maps[n] = (self.kin_tip.map(n), self.body_fn.map(n))
-        return self._maps[n]
-
     def candidates(self, scene: Scene, point_mm: np.ndarray, d_lo: float, d_hi: float) -> np.ndarray:
         """(C, 4) configurations whose needle tip is on ``point_mm`` (3,) (phantom frame) with the
         base depth within [d_lo, d_hi] mm."""
@@ -80,8 +75,7 @@ class FinalPoseLibrary:
         pairs = self.bend_pairs(math.hypot(local[0], local[1]))
         if not len(pairs):
             return np.zeros((0, 4))
-        tip_fn, _ = self._mapped(len(pairs))
-        tip = np.asarray(tip_fn(pairs.T)[0])  # (3, P) base frame
+        tip = self._tip(pairs.T)[0]  # (3, P) base frame
         roll = np.arctan2(local[1], local[0]) - np.arctan2(tip[1], tip[0])
         roll = (roll + math.pi) % (2 * math.pi) - math.pi
         depth = local[2] - tip[2]
@@ -103,16 +97,15 @@ class FinalPoseLibrary:
         C = len(Q)
         if not C:
             return Q, np.zeros(0), np.zeros(0)
-        tip_fn, body = self._mapped(C)
-        pts, axial = (np.asarray(a) for a in body(Q.T, np.tile(scene.entry2phantom, (1, C))))
+        pts, axial = self._body(Q.T, scene.entry2phantom)
         n = pts.shape[1] // C
         v, _, _ = sdf.evaluate(pts.T)
         cl = self.clearance(v.reshape(C, n), np.asarray(axial).reshape(C, n))  # (C, N)
         least = cl.min(axis=1)
-        _, tip_dir = tip_fn(Q[:, 2:].T)
+        _, tip_dir = self._tip(Q[:, 2:].T)
         R = scene.entry2phantom[:3, :3]
         # Needle direction in the phantom frame: the base-frame direction rolled about the entry axis.
-        d = np.asarray(tip_dir)
+        d = tip_dir
         c, s = np.cos(Q[:, 1]), np.sin(Q[:, 1])
         d_entry = np.vstack([c * d[0] - s * d[1], s * d[0] + c * d[1], d[2]])
         cos = target.direction @ (R @ d_entry)

@@ -98,15 +98,17 @@ class InsertionSettings:
 class Scene:
     """What the insertion problem needs of a phantom, in the phantom frame (mm).
 
-    ``clearance_fn`` maps points (3, N) to the signed distance to the lumen wall (1, N), positive
-    inside; it must accept CasADi MX symbols (a B-spline SDF). ``route_points_mm`` (P, 3) and
-    ``route_radius_mm`` (P,) are the airway centreline from the entry to the target (warm start and
-    diagnosis).
+    ``clearance_fn`` is the signed distance to the lumen wall, positive inside: an object with
+    ``evaluate(points (M, 3)) -> (value (M,), gradient (M, 3), Hessian (M, 3, 3))`` (a
+    :class:`~planner.problems.taylor_nlp.LocalSDF`, e.g. the B-spline SDF of
+    :mod:`planner.world.sdf`), or a CasADi Function p (3, 1) -> (1, 1) with an SX form (a
+    closed-form lumen). ``route_points_mm`` (P, 3) and ``route_radius_mm`` (P,) are the airway
+    centreline from the entry to the target (warm start and diagnosis).
     """
 
     entry2phantom: np.ndarray
     """(4, 4) pose of the entry frame (origin at the entry, z along the inward axis) in the phantom."""
-    clearance_fn: ca.Function
+    clearance_fn: object
     route_points_mm: np.ndarray
     route_radius_mm: np.ndarray
     tube_free_depth_mm: float = math.inf

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from planner.core.casadi_buffer import Buffered
 from planner.core.errors import InfeasibleError
 from planner.model.robot import Robot
 from planner.model.kinematics import kinematics_for
@@ -44,13 +45,13 @@ class FinalPoseProblem:
     ``r_body (N,)`` the body radius at each point, mm.
     """
 
-    def __init__(self, robot: Robot, sdf: LocalSDF, body_fn: ca.Function, tip_fn: ca.Function,
-                 r_body: np.ndarray, st: InsertionSettings):
+    def __init__(self, robot: Robot, body_fn: ca.Function, tip_fn: ca.Function, r_body: np.ndarray,
+                 st: InsertionSettings):
         self.robot = robot
         self.tip_fn = tip_fn
         self.tol = st.tip_tolerance_mm
         self.body_fn = body_fn
-        self.sdf = sdf
+        self._body = Buffered(body_fn)
         self.r_body = np.asarray(r_body, float)
         self.settings = st
         self._nlp = self._transcribe(body_fn, st)
@@ -82,7 +83,7 @@ class FinalPoseProblem:
         opti.subject_to(q[0] <= p_dmax)  # no deeper than the straight rigid tube allows
         if st.fixed_roll_rad is not None:
             opti.subject_to(q[1] == st.fixed_roll_rad)  # the user fixed the tube's roll
-        return TaylorNLP(opti, model, pts, self.sdf, {"max_iter": 300, "tol": 1e-8}, "final_pose")
+        return TaylorNLP(opti, model, pts, {"max_iter": 300, "tol": 1e-8}, "final_pose")
 
     def _clearance(self, sdf, axial, exp=ca.exp):
         """(1, N) clearance of the body points from their SDF values (1, N) and axial coordinates
@@ -91,30 +92,33 @@ class FinalPoseProblem:
         w_in = 1.0 / (1.0 + exp(-(axial - 0.5) / 0.25))
         return w_in * (sdf - self.r_body[None, :]) + (1 - w_in) * 50.0
 
-    def _run(self, scene: Scene, target: InsertionTarget, margin, d0, dmax, limits, walls: bool, q0):
-        """One solve from ``q0`` (4,): (q (4,), smallest clearance mm, iterations)."""
+    def _run(self, scene: Scene, target: InsertionTarget, margin, d0, dmax, limits, walls: bool, q0, sdf: LocalSDF):
+        """One solve from ``q0`` (4,) in the signed distance ``sdf``: (q (4,), smallest clearance
+        mm, iterations)."""
         p = np.concatenate([np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm, target.direction,
                             [margin, d0, dmax], limits, [1.0 if walls else 0.0]])
-        q, stats = self._nlp.solve(p, q0)
-        pts, axial = (np.asarray(a) for a in self.body_fn(q, scene.entry2phantom))
-        v, _, _ = self.sdf.evaluate(pts.T)
+        q, stats = self._nlp.solve(p, q0, sdf)
+        pts, axial = self._body(q, scene.entry2phantom)
+        v, _, _ = sdf.evaluate(pts.T)
         return q, float(np.min(self._clearance(v[None, :], axial, np.exp))), int(stats.get("iter_count", 0))
 
-    def solve(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float) -> FinalPose:
-        """The final pose reaching ``target`` with every body point ``margin`` mm from the wall, the
-        base between ``d0`` and ``dmax`` mm deep; InfeasibleError saying why when there is none."""
+    def solve(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float,
+              sdf: LocalSDF) -> FinalPose:
+        """The final pose reaching ``target`` with every body point ``margin`` mm from the wall of
+        ``sdf``, the base between ``d0`` and ``dmax`` mm deep; InfeasibleError saying why when there
+        is none."""
         limits = np.array(self.robot.bend_limits_rad)
-        q, err, cl, iters = self._best(scene, target, margin, d0, dmax, limits, walls=True)
+        q, err, cl, iters = self._best(scene, target, margin, d0, dmax, limits, sdf, walls=True)
         if err > self.tol or cl < margin - 1e-3:
-            self._diagnose(scene, target, margin, d0, dmax, limits)
+            self._diagnose(scene, target, margin, d0, dmax, limits, sdf)
         return FinalPose(q[0], q[1], q[2], q[3], iters)
 
     def _starts(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float, limits,
-                walls: bool) -> list[np.ndarray]:
+                sdf: LocalSDF, walls: bool) -> list[np.ndarray]:
         """Initial configurations (4,) of the multi-start, in the order they are tried: the best
         distinct clear poses of the library (:mod:`planner.problems.final_pose_library`) when the
         walls count, then the fixed guesses."""
-        starts = self._library_starts(scene, target, margin, d0, dmax) if walls else []
+        starts = self._library_starts(scene, target, margin, d0, dmax, sdf) if walls else []
         # Initial depth: the target's distance along the entry axis minus the robot length.
         axial = float((target.point_mm - scene.entry_origin) @ scene.entry_axis)
         d_init = float(np.clip(axial - self.robot.total_length_mm * 0.9, d0 + 1.0, dmax))
@@ -129,7 +133,7 @@ class FinalPoseProblem:
         return starts + [np.array([min(d_init + deeper, dmax), roll_guess + droll, bend, bend])
                          for droll, bend, deeper in guesses]
 
-    def _library_starts(self, scene, target, margin, d0, dmax, count: int = 3) -> list[np.ndarray]:
+    def _library_starts(self, scene, target, margin, d0, dmax, sdf: LocalSDF, count: int = 3) -> list[np.ndarray]:
         """The ``count`` best distinct library poses with the tip on the target; if none is clear,
         with the tip anywhere on a shell at 0.9 x the tolerance around it (a user's pose there is
         still admissible). Empty with a fixed roll (the library chooses the roll)."""
@@ -137,23 +141,23 @@ class FinalPoseProblem:
             return []
         lo, hi = d0 + 1.0, dmax
         Q = self.library.candidates(scene, target.point_mm, lo, hi)
-        Q, least, _ = self.library.rank(scene, target, Q, self.sdf, margin, self.settings)
+        Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         if not len(Q) or least[0] < margin:
             # Nothing clear with the tip exactly on the target: points of the tolerance ball too.
             R = scene.entry2phantom[:3, :3]
             shell = [target.point_mm + 0.9 * self.tol * (R @ e) for e in np.vstack([np.eye(3), -np.eye(3)])]
             Q = np.vstack([Q] + [self.library.candidates(scene, p, lo, hi) for p in shell])
-            Q, least, _ = self.library.rank(scene, target, Q, self.sdf, margin, self.settings)
+            Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         return distinct(Q, count)
 
-    def _best(self, scene, target, margin, d0, dmax, limits, walls: bool):
+    def _best(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF, walls: bool):
         """Best of the multi-start: ``(q (4,), tip error mm, smallest clearance mm, iterations)``,
         preferring poses clear of the wall (when ``walls``), then the smallest tip error; stops at
         the first start that meets both."""
         best = None
         iters = 0
-        for q0 in self._starts(scene, target, margin, d0, dmax, limits, walls):
-            q, cl, n = self._run(scene, target, margin, d0, dmax, limits, walls, q0)
+        for q0 in self._starts(scene, target, margin, d0, dmax, limits, sdf, walls):
+            q, cl, n = self._run(scene, target, margin, d0, dmax, limits, walls, q0, sdf)
             iters += n
             tip, _ = self.tip_fn(q, scene.entry2phantom)
             err = float(np.linalg.norm(np.asarray(tip).ravel() - target.point_mm))
@@ -165,12 +169,12 @@ class FinalPoseProblem:
                 break
         return best[1], best[2], best[3], iters
 
-    def _diagnose(self, scene, target, margin, d0, dmax, limits):
+    def _diagnose(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF):
         """Raise the InfeasibleError that says why the final pose cannot be reached."""
         # 1. Ignoring the walls, is the target within the bend limits at all?
-        q_free, err_free, _, _ = self._best(scene, target, margin, d0, dmax, limits, walls=False)
+        q_free, err_free, _, _ = self._best(scene, target, margin, d0, dmax, limits, sdf, walls=False)
         if err_free > self.tol:
-            self._raise_out_of_reach(scene, target, margin, d0, dmax, limits, q_free, err_free)
+            self._raise_out_of_reach(scene, target, margin, d0, dmax, limits, q_free, err_free, sdf)
         # 2. Reachable without walls but not with them: the lumen is too tight somewhere.
         check_route_width(scene, self.robot, margin)
         # The needle can turn at most acos(cos(l1) cos(l2)) away from the tube's axis (both
@@ -186,12 +190,12 @@ class FinalPoseProblem:
             reason="no_clear_pose", turn_deg=turn, max_turn_deg=reach,
         )
 
-    def _raise_out_of_reach(self, scene, target, margin, d0, dmax, limits, q_free, err_free):
+    def _raise_out_of_reach(self, scene, target, margin, d0, dmax, limits, q_free, err_free, sdf: LocalSDF):
         """The target is missed even without walls: say whether the rigid tube, the bend limits or
         the robot's length is what stops it."""
         # How much bend would it need? Relax the limits to the joints' geometric range.
         wide = np.full(2, math.radians(89.0))
-        q_wide, err_wide, _, _ = self._best(scene, target, margin, d0, dmax, wide, walls=False)
+        q_wide, err_wide, _, _ = self._best(scene, target, margin, d0, dmax, wide, sdf, walls=False)
         need = math.degrees(max(abs(q_wide[2]), abs(q_wide[3])))
         if math.isfinite(dmax) and dmax < 1e3 and q_free[0] >= dmax - 0.5:
             # The base is pushed as deep as the straight tube allows: the tube is what stops us.

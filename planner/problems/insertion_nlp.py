@@ -21,10 +21,12 @@ from __future__ import annotations
 
 import math
 import time
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
+from planner.core.casadi_buffer import Buffered
 from planner.core.errors import InfeasibleError
 from planner.model.body import body_radius_mm, centreline_in_phantom_fn
 from planner.model.kinematics import base2phantom, frame_at_arclength, kinematics_for
@@ -32,7 +34,7 @@ from planner.model.robot import Robot
 from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene
 from planner.problems.insertion_final_pose import FinalPose, FinalPoseProblem
 from planner.problems.insertion_solution import InsertionSolution
-from planner.problems.taylor_nlp import SDFModel, TaylorNLP, as_local_sdf
+from planner.problems.taylor_nlp import LocalSDF, LocalSDFs, SDFModel, TaylorNLP
 
 
 def knot_fractions(K: int, late_weight: float = 0.6) -> np.ndarray:
@@ -68,7 +70,7 @@ class InsertionProblem:
     needle tip in the phantom frame (``tip_fn`` also gives the plan's ``tip_mm`` column).
     """
 
-    def __init__(self, robot: Robot, clearance_fn, settings: InsertionSettings = InsertionSettings()):
+    def __init__(self, robot: Robot, settings: InsertionSettings = InsertionSettings()):
         self.robot = robot
         self.settings = settings
         self.kin = kinematics_for(robot)
@@ -78,12 +80,13 @@ class InsertionProblem:
         self.tip_fn = tip_in_phantom_fn(robot)
         # The SDF enters through its Taylor model at every iterate (planner.problems.taylor_nlp):
         # IPOPT gets the exact Hessian, generated in SX, without differentiating the B-spline in MX
-        # (that cost 13 of 20 ms an iteration). A quasi-Newton Hessian was tried before and fails
-        # on the phantoms (declared infeasible).
-        self.sdf = as_local_sdf(clearance_fn)
+        # (that cost 13 of 20 ms an iteration), and the built problem holds nothing of a phantom.
+        # A quasi-Newton Hessian was tried before and fails on the phantoms (declared infeasible).
+        self._local_sdf = LocalSDFs()
         self._body_map = self.body_fn.map(settings.knots)
+        self._body_numbers = Buffered(self._body_map)  # the same, on numpy arrays
         self._nlp = self._transcribe(r_body)
-        self._final_problem = FinalPoseProblem(robot, self.sdf, self.body_fn, self.tip_fn, r_body, settings)
+        self._final_problem = FinalPoseProblem(robot, self.body_fn, self.tip_fn, r_body, settings)
 
     # ---- the transcription -------------------------------------------------------------------
     def _transcribe(self, r_body: np.ndarray) -> TaylorNLP:
@@ -120,7 +123,7 @@ class InsertionProblem:
         # Adaptive barrier updates: half the iterations of the monotone default on the shipped
         # phantoms (636 -> 324 over 14 targets), the same certified clearances to 1e-3 mm.
         ipopt = {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, "mu_strategy": "adaptive"}
-        return TaylorNLP(opti, model, pts, self.sdf, ipopt, "insertion")
+        return TaylorNLP(opti, model, pts, ipopt, "insertion")
 
     def _objective(self, clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir):
         """Squared hinge below the comfortable clearance (inside samples only), smooth bends, a
@@ -193,28 +196,30 @@ class InsertionProblem:
         d0 = -self.robot.total_length_mm - st.start_clearance_mm
         dmax = min(scene.tube_free_depth_mm, 1e4)
         t0 = time.perf_counter()
-        final = self._final_problem.solve(scene, target, margin, d0, dmax)
+        sdf = self._local_sdf(scene.clearance_fn)
+        final = self._final_problem.solve(scene, target, margin, d0, dmax, sdf)
+        t_final = time.perf_counter() - t0
         depth = d0 + (final.depth_mm - d0) * knot_fractions(st.knots)
         inside = self._inside_mask(depth)
         p = np.concatenate([np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm,
                             target.direction, [margin], depth, inside.ravel()])
         x0 = np.concatenate([[final.roll_rad], self._warm_bends(final, depth).ravel(order="F")])
-        x, stats = self._nlp.solve(p, x0)
-        out = self._outputs(x, scene, depth)
+        x, stats = self._nlp.solve(p, x0, sdf)
+        out = self._outputs(x, scene, depth, sdf)
         elapsed = time.perf_counter() - t0
-        return self._solution(out, stats, elapsed, depth, inside, scene, target, margin, final)
+        return self._solution(out, stats, elapsed, depth, inside, scene, target, margin, final, t_final)
 
-    def _outputs(self, x: np.ndarray, scene: Scene, depth: np.ndarray):
+    def _outputs(self, x: np.ndarray, scene: Scene, depth: np.ndarray, sdf: LocalSDF):
         """(roll, theta (2, K), clearance (1, N*K) mm) at the solver's answer ``x``."""
         K = self.settings.knots
         roll, th = float(x[0]), x[1:].reshape(2, K, order="F")
         Q = np.vstack([depth, np.full(K, roll), th])
-        pts = np.asarray(self._body_map(Q, np.tile(scene.entry2phantom, (1, K)))[0])
-        v, _, _ = self.sdf.evaluate(pts.T)
+        pts = self._body_numbers(Q, scene.entry2phantom)[0]
+        v, _, _ = sdf.evaluate(pts.T)
         return roll, th, (v - np.tile(self._r_body, K))[None, :]
 
     def _solution(self, out, stats: dict, elapsed: float, depth, inside, scene: Scene, target: InsertionTarget,
-                  margin: float, final: FinalPose) -> InsertionSolution:
+                  margin: float, final: FinalPose, t_final: float) -> InsertionSolution:
         """The InsertionSolution of the solver's output, or InfeasibleError if it failed and its
         last iterate breaks a constraint."""
         status = stats.get("return_status", "unknown")
@@ -241,5 +246,12 @@ class InsertionProblem:
             solve_time_s=elapsed,
             min_sdf_clearance_mm=float(clearance.min()),
             tip_error_mm=float(np.linalg.norm(tip - target.point_mm)),
-            stats={"final_pose_iterations": final.iterations},
+            stats={"final_pose_iterations": final.iterations, "final_pose_s": t_final},
         )
+
+
+@lru_cache(maxsize=4)
+def insertion_problem_for(robot: Robot, settings: InsertionSettings) -> InsertionProblem:
+    """The (cached) InsertionProblem of a robot and settings: nothing of a phantom is in it, so one
+    build (about 0.5 s) serves every phantom of a process (a batch worker's, a benchmark's)."""
+    return InsertionProblem(robot, settings)

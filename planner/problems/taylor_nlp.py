@@ -57,9 +57,20 @@ class FunctionSDF:
         return np.asarray(v).ravel(), np.asarray(g).T, np.asarray(H).T.reshape(-1, 3, 3)
 
 
-def as_local_sdf(clearance) -> LocalSDF:
-    """``clearance`` as a :class:`LocalSDF`: itself when it has ``evaluate``, else a CasADi Function."""
-    return clearance if hasattr(clearance, "evaluate") else FunctionSDF(clearance)
+class LocalSDFs:
+    """Scenes' clearance models as :class:`LocalSDF`: a model with ``evaluate`` as it is, a CasADi
+    Function through a :class:`FunctionSDF` (built once per Function)."""
+
+    def __init__(self):
+        self._made: dict[int, tuple[ca.Function, FunctionSDF]] = {}
+
+    def __call__(self, clearance) -> LocalSDF:
+        if hasattr(clearance, "evaluate"):
+            return clearance
+        made = self._made.get(id(clearance))
+        if made is None or made[0] is not clearance:
+            made = self._made[id(clearance)] = (clearance, FunctionSDF(clearance))
+        return made[1]
 
 
 class SDFModel:
@@ -100,15 +111,25 @@ class SDFModel:
 
 
 class _ModelAt(ca.Callback):
-    """CasADi Function points (3, M) -> the model's parameter block (13 M, 1); no derivatives (the
-    derivative functions hold the block fixed). Keeps its last answer: IPOPT evaluates f, g and
-    their derivatives at the same iterate."""
+    """CasADi Function points (3, M) -> the model's parameter block (13 M, 1) of the SDF ``sdf`` (set
+    before each solve); no derivatives (the derivative functions hold the block fixed). Keeps its
+    last answer: IPOPT evaluates f, g and their derivatives at the same iterate."""
 
-    def __init__(self, sdf: LocalSDF, m: int):
+    def __init__(self, m: int):
         ca.Callback.__init__(self)
-        self.sdf, self.m = sdf, m
+        self.m = m
+        self._sdf: LocalSDF | None = None
         self._last: tuple[np.ndarray, np.ndarray] | None = None
         self.construct(f"sdf_model_{m}", {})
+
+    @property
+    def sdf(self) -> LocalSDF | None:
+        return self._sdf
+
+    @sdf.setter
+    def sdf(self, sdf: LocalSDF) -> None:
+        if sdf is not self._sdf:
+            self._sdf, self._last = sdf, None
 
     def get_n_in(self):
         return 1
@@ -137,12 +158,13 @@ class TaylorNLP:
     """``opti`` (stated with an :class:`SDFModel` ``model`` whose expansion points are ``points``, an
     MX expression of the variables and the other parameters) as a solver of IPOPT.
 
-    ``solve(p, x0) -> (x, stats)``: ``p`` the other parameters (``opti.p`` without the model's
-    block, in declaration order), ``x0`` the initial ``opti.x``. ``outputs`` (MX of ``opti.x`` and
-    ``opti.p``) are evaluated at the solution by :meth:`evaluate`.
+    ``solve(p, x0, sdf) -> (x, stats)``: ``p`` the other parameters (``opti.p`` without the
+    model's block, in declaration order), ``x0`` the initial ``opti.x``, ``sdf`` the signed
+    distance of this solve. Nothing of the anatomy is in the built problem: one TaylorNLP serves
+    every phantom.
     """
 
-    def __init__(self, opti: ca.Opti, model: SDFModel, points, sdf: LocalSDF, ipopt: dict, name: str):
+    def __init__(self, opti: ca.Opti, model: SDFModel, points, ipopt: dict, name: str):
         nx, n_all = opti.nx, opti.np
         n_user = n_all - model.size
         self.n_user = n_user
@@ -158,11 +180,10 @@ class TaylorNLP:
             "jac": ca.Function("nlp_jac", [X, Pu, Pm], [g, ca.jacobian(g, X)]),
             "hess": ca.Function("nlp_hess", [X, Pu, Pm, lam_f, lam_g], [ca.triu(hess)]),
         }
-        self._sx = sx
         pts = ca.Function("points", [opti.x, opti.p], [points]).expand()
         # The expansion points do not depend on the model's block: zeros there.
         self._points = ca.Function("points_x", [X, Pu], [pts(X, ca.vertcat(Pu, ca.DM.zeros(model.size)))])
-        self._model = _ModelAt(sdf, model.m)
+        self._model = _ModelAt(model.m)
         x, p = ca.MX.sym("x", nx), ca.MX.sym("p", n_user)
         lf, lg = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
         m = self._model(self._points(x, p))
@@ -181,13 +202,11 @@ class TaylorNLP:
         self._bounds = ca.Function("bounds", [opti.p], [opti.lbg, opti.ubg])
         self._model_size = model.size
 
-    def solve(self, p: np.ndarray, x0: np.ndarray):
-        """IPOPT from ``x0`` (nx,) with the parameters ``p`` (n_user,): (x (nx,), stats dict)."""
+    def solve(self, p: np.ndarray, x0: np.ndarray, sdf: LocalSDF):
+        """IPOPT from ``x0`` (nx,) with the parameters ``p`` (n_user,) in the signed distance
+        ``sdf``: (x (nx,), stats dict)."""
+        self._model.sdf = sdf
         p = np.asarray(p, float).ravel()
         lbg, ubg = self._bounds(np.concatenate([p, np.zeros(self._model_size)]))
         out = self.solver(x0=np.asarray(x0, float).ravel(), p=p, lbg=lbg, ubg=ubg)
         return np.asarray(out["x"]).ravel(), self.solver.stats()
-
-    def model_at(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
-        """The model's parameter block (13 M,) at the iterate ``x`` (for outputs that need it)."""
-        return np.asarray(self._model(self._points(x, p))).ravel()
