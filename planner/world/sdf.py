@@ -92,16 +92,23 @@ class SmoothSDF:
         # Valid B-spline domain: nodes 1 .. n-2 (full partition of unity).
         self.lo_mm = self.origin_mm + h
         self.hi_mm = self.origin_mm + h * (n - 2)
-        knots = [list(self.origin_mm[d] + h * (np.arange(n[d] + 4) - 2.0)) for d in range(3)]
-        p = ca.MX.sym("p", 3)
-        pc = ca.fmin(ca.fmax(p, ca.DM(self.lo_mm)), ca.DM(self.hi_mm))
-        spline = ca.bspline(pc, ca.DM(self.coeffs.ravel(order="F")), knots, [3, 3, 3], 1, {})
-        # Outside the domain: subtract the (smoothed) distance to it.
-        out = ca.sqrt(ca.sumsqr(p - pc) + 1e-6) - 1e-3
-        self.sdf_fn = ca.Function("sdf", [p], [spline - out], ["points_mm"], ["sdf_mm"])
-        self._grad_fn = None  # built on first use: differentiating the spline takes ~0.5 s
-        self._maps: dict[tuple[str, int], ca.Function] = {}
+        self._sdf_fn = None  # built on first use (40-90 ms: the coefficients become a DM)
         self._tricubic = Tricubic(self.coeffs, self.origin_mm, h)
+
+    @property
+    def sdf_fn(self) -> ca.Function:
+        """casadi.Function points (3, 1) -> sdf (1, 1) mm, the ``casadi.bspline`` of the coefficients
+        (MX only; the optimisers use :meth:`evaluate`, the same numbers in numpy)."""
+        if self._sdf_fn is None:
+            h, n = self.spacing_mm, np.array(self.shape)
+            knots = [list(self.origin_mm[d] + h * (np.arange(n[d] + 4) - 2.0)) for d in range(3)]
+            p = ca.MX.sym("p", 3)
+            pc = ca.fmin(ca.fmax(p, ca.DM(self.lo_mm)), ca.DM(self.hi_mm))
+            spline = ca.bspline(pc, ca.DM(self.coeffs.ravel(order="F")), knots, [3, 3, 3], 1, {})
+            # Outside the domain: subtract the (smoothed) distance to it.
+            out = ca.sqrt(ca.sumsqr(p - pc) + 1e-6) - 1e-3
+            self._sdf_fn = ca.Function("sdf", [p], [spline - out], ["points_mm"], ["sdf_mm"])
+        return self._sdf_fn
 
     def evaluate(self, points_mm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(sdf (N,) mm, gradient (N, 3), Hessian (N, 3, 3) 1/mm) of points (N, 3): the values and
@@ -124,25 +131,14 @@ class SmoothSDF:
         H_o = (clamped[:, :, None] * np.eye(3)[None] * clamped[:, None, :] - u[:, :, None] * u[:, None, :]) / o[:, None, None]
         return v - (o - 1e-3), g - u, H - H_o
 
-    def _mapped(self, kind: str, n: int) -> ca.Function:
-        if (kind, n) not in self._maps:
-            if kind == "grad" and self._grad_fn is None:
-                p = ca.MX.sym("p", 3)
-                self._grad_fn = ca.Function("sdf_grad", [p], [self.sdf_fn(p), ca.gradient(self.sdf_fn(p), p)])
-            f = self.sdf_fn if kind == "value" else self._grad_fn
-            self._maps[(kind, n)] = f.map(n, "serial")
-        return self._maps[(kind, n)]
-
     def __call__(self, points_mm) -> np.ndarray:
         """Signed distance (N,) mm of points (N, 3) or (3,)."""
-        P = np.atleast_2d(np.asarray(points_mm, float))
-        return np.asarray(self._mapped("value", len(P))(P.T)).ravel()
+        return self.evaluate(points_mm)[0]
 
     def gradient(self, points_mm) -> tuple[np.ndarray, np.ndarray]:
         """(sdf (N,), gradient (N, 3)) of points (N, 3)."""
-        P = np.atleast_2d(np.asarray(points_mm, float))
-        v, g = self._mapped("grad", len(P))(P.T)
-        return np.asarray(v).ravel(), np.asarray(g).T
+        v, g, _ = self.evaluate(points_mm)
+        return v, g
 
     def in_band(self, points_mm, inset_nodes: int = 2) -> np.ndarray:
         """(N,) bool: points whose spline support lies in the exact band (``inset_nodes`` nodes in)."""
@@ -297,11 +293,11 @@ def exact_signed_distance(model: CollisionModel, points_mm: np.ndarray, k: int =
     tris, rho, nbr, rim, rim_tree = (wall.triangles_mm, wall.triangle_reach_mm, wall.edge_neighbours,
                                      wall.rim_faces, wall.rim_tree)
     kk = min(k, len(tris))
-    dk, ik = wall.centroid_tree.query(P, k=kk)
+    dk, ik = wall.centroid_tree.query(P, k=kk, workers=-1)  # exact (eps > 0 moved values by up to 1.2 mm)
     dk, ik = dk.reshape(len(P), kk), ik.reshape(len(P), kk)
     if rim_tree is not None:
         kr = min(2, len(rim))
-        _, ir = rim_tree.query(P, k=kr)
+        _, ir = rim_tree.query(P, k=kr, workers=-1)
         ik = np.concatenate([ik, rim[np.asarray(ir).reshape(len(P), kr)]], axis=1)
     best_t, best_d = _nearest_of(P, ik, tris)
     # Descend over edge neighbours until no neighbour is nearer: fixes seeds whose centroid was
