@@ -41,12 +41,15 @@ from __future__ import annotations
 import math
 import os
 import statistics
+import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.insertion_goals import goals, goals_table, whole_command
 from benchmarks.output import bench_out_dir
 from planner.core.errors import ConfigError, EspinError
 from planner.core.tolerances import tol
@@ -408,7 +411,6 @@ def run(quick: bool = False) -> dict:
     from ompl import util as ou
 
     from planner.model.robot import load_robot
-    from planner.planning.insertion import InsertionPlanner, routes_for
     from planner.problems.insertion import InsertionSettings
     from planner.world.phantom import load_phantom
 
@@ -421,46 +423,80 @@ def run(quick: bool = False) -> dict:
     settings = InsertionSettings()
     phantoms = QUICK_PHANTOMS if quick else tuple(sorted(str(p) for p in Path("phantoms").glob("*.stl")))
     rows, prep = [], []
-    for path in phantoms:
-        phantom = load_phantom(path)
-        targets = _targets(phantom, robot, QUICK_TARGETS if quick else None)
-        espin = InsertionPlanner(phantom, robot, settings, routes=routes_for(targets))
-        d0 = -robot.total_length_mm - settings.start_clearance_mm
-        rrt = RRTConnectBaseline.for_phantom(phantom, kin, (d0, espin.tube_free_depth_mm), [d0, 0.0, 0.0, 0.0],
-                                             rrt_settings)
-        prep.append({"phantom": Path(path).name, "espin_prepare_s": espin.prepare_time_s,
-                     "rrt_prepare_s": rrt.prepare_time_s, "targets": [t.name for t in targets]})
-        for target in targets:
-            row = {"phantom": Path(path).name, "target": target.name}
-            t0 = time.perf_counter()
-            try:
-                res = espin.plan(target)
-                Q = np.column_stack([res.segment.knots[k] for k in ("depth_mm", "roll_rad", "theta1_rad", "theta2_rad")])
-                row["espin"] = {"ok": True, "time_s": time.perf_counter() - t0,
-                                "certify_time_s": res.certificate.get("time_s"),
-                                "min_clearance_mm": res.certificate["min_clearance_mm"],
-                                "tip_error_mm": res.metrics["tip_error_mm"], "solves": len(res.solver["attempts"]),
-                                "iterations": res.solver["iterations"], "final_q": Q[-1].tolist(),
-                                **path_metrics(kin, Q, espin.entry2phantom), "Q": Q}
-            except EspinError as e:
-                row["espin"] = {"ok": False, "time_s": time.perf_counter() - t0,
-                                "reason": getattr(e, "reason", type(e).__name__), "message": str(e)}
-            r = rrt.plan(target.name, target.point_mm)
-            row["rrt"] = {"ok": r.ok, "found": r.found, "status": r.status, "time_s": r.time_s,
-                          "search_time_s": r.search_time_s, "simplify_time_s": r.simplify_time_s,
-                          "certify_time_s": r.certify_time_s, "state_checks": r.state_checks,
-                          "motion_checks": r.motion_checks, "goal_samples": r.goal_samples}
-            if r.found:
-                row["rrt"].update(min_clearance_mm=r.min_clearance_mm, tip_error_mm=r.tip_error_mm,
-                                  knots=len(r.Q), final_q=r.Q[-1].tolist(),
-                                  **path_metrics(kin, r.Q, rrt.entry2phantom), Q=r.Q)
-            rows.append(row)
+    with tempfile.TemporaryDirectory(prefix="espin-bench-insertion-") as cache:
+        for path in phantoms:
+            phantom = load_phantom(path)
+            targets = _targets(phantom, robot, QUICK_TARGETS if quick else None)
+            espin, espin_prep = _prepare_espin(phantom, robot, settings, targets, Path(cache))
+            d0 = -robot.total_length_mm - settings.start_clearance_mm
+            rrt = RRTConnectBaseline.for_phantom(phantom, kin, (d0, espin.tube_free_depth_mm), [d0, 0.0, 0.0, 0.0],
+                                                 rrt_settings)
+            prep.append({"phantom": Path(path).name, **espin_prep, "rrt_prepare_s": rrt.prepare_time_s,
+                         "targets": [t.name for t in targets]})
+            for target in targets:
+                rows.append({"phantom": Path(path).name, "target": target.name,
+                             "espin": _espin_row(espin, kin, target), "rrt": _rrt_row(rrt, kin, target)})
     out = {"loadavg_1min_before": round(load_before, 2), **summarise(rows, prep, rrt_settings, settings)}
+    out["whole_command"] = whole_command()
+    out["goals"] = goals(out, rows, prep)
+    print(goals_table(out["goals"], out), file=sys.stderr, flush=True)
     try:
         out["figure"] = str(figure(rows, FIG_DIR / "insertion_vs_rrt.png"))
     except Exception as e:  # a figure must never hide the numbers
         out["figure"] = {"error": str(e)}
     return _rounded(out)
+
+
+def _prepare_espin(phantom, robot, settings, targets, cache: Path):
+    """espin's planner for ``phantom`` and its preparation times: cold (a fresh disk cache, the SDF
+    built from the mesh; the NLP itself is built once per process, see ``problem_build_s``) and
+    cached (the same again, the SDF read from that cache)."""
+    from planner.planning.insertion import InsertionPlanner, routes_for
+    from planner.problems.insertion_nlp import insertion_problem_for
+
+    first_problem = insertion_problem_for.cache_info().currsize == 0
+    old = os.environ.get("ESPIN_CACHE_DIR")
+    os.environ["ESPIN_CACHE_DIR"] = str(cache / Path(phantom.path).stem)
+    try:
+        cold = InsertionPlanner(phantom, robot, settings, routes=routes_for(targets))
+        cached = InsertionPlanner(phantom, robot, settings, routes=routes_for(targets))
+    finally:
+        if old is None:
+            os.environ.pop("ESPIN_CACHE_DIR", None)
+        else:
+            os.environ["ESPIN_CACHE_DIR"] = old
+    return cached, {"espin_prepare_s": cold.prepare_time_s, "espin_prepare_cached_s": cached.prepare_time_s,
+                    "espin_prepare_timings": cold.timings, "espin_prepare_cached_timings": cached.timings,
+                    "problem_built_here": first_problem}
+
+
+def _espin_row(espin, kin, target) -> dict:
+    t0 = time.perf_counter()
+    try:
+        res = espin.plan(target)
+    except EspinError as e:
+        return {"ok": False, "time_s": time.perf_counter() - t0, "reason": getattr(e, "reason", type(e).__name__),
+                "message": str(e)}
+    elapsed = time.perf_counter() - t0
+    Q = np.column_stack([res.segment.knots[k] for k in ("depth_mm", "roll_rad", "theta1_rad", "theta2_rad")])
+    return {"ok": True, "time_s": elapsed, "certify_time_s": res.certificate.get("time_s"),
+            "timings": res.solver.get("timings"),
+            "min_clearance_mm": res.certificate["min_clearance_mm"],
+            "tip_error_mm": res.metrics["tip_error_mm"], "solves": len(res.solver["attempts"]),
+            "iterations": res.solver["iterations"], "final_q": Q[-1].tolist(),
+            **path_metrics(kin, Q, espin.entry2phantom), "Q": Q}
+
+
+def _rrt_row(rrt, kin, target) -> dict:
+    r = rrt.plan(target.name, target.point_mm)
+    row = {"ok": r.ok, "found": r.found, "status": r.status, "time_s": r.time_s,
+           "search_time_s": r.search_time_s, "simplify_time_s": r.simplify_time_s,
+           "certify_time_s": r.certify_time_s, "state_checks": r.state_checks,
+           "motion_checks": r.motion_checks, "goal_samples": r.goal_samples}
+    if r.found:
+        row.update(min_clearance_mm=r.min_clearance_mm, tip_error_mm=r.tip_error_mm,
+                   knots=len(r.Q), final_q=r.Q[-1].tolist(), **path_metrics(kin, r.Q, rrt.entry2phantom), Q=r.Q)
+    return row
 
 
 def summarise(rows: list[dict], prep: list[dict], rrt_settings: RRTSettings, settings) -> dict:
@@ -484,6 +520,7 @@ def summarise(rows: list[dict], prep: list[dict], rrt_settings: RRTSettings, set
             "max_bend_change_deg_per_mm_median": _stats([o["max_bend_change_deg_per_mm"] for o in ok])["median"],
         }
     out["espin"]["prepare_s_per_phantom"] = _stats([p["espin_prepare_s"] for p in prep])
+    out["espin"]["prepare_cached_s_per_phantom"] = _stats([p["espin_prepare_cached_s"] for p in prep])
     out["rrt"]["prepare_s_per_phantom"] = _stats([p["rrt_prepare_s"] for p in prep])
     both = [r for r in rows if r["espin"]["ok"] and r["rrt"]["ok"]]
     ratio = {"targets_both_solved": len(both)}

@@ -31,7 +31,6 @@ from planner.problems.insertion import (
     InsertionSettings,
     InsertionTarget,
     Scene,
-    check_route_width,
 )
 from planner.problems.insertion_nlp import insertion_problem_for
 from planner.problems.insertion_solution import InsertionSolution
@@ -156,8 +155,11 @@ class InsertionPlanner:
         passes certification, raising the margin by the shortfall after each failure; the time of
         the final-pose problem, the insertion NLP and certification goes to ``clock``."""
         st = self.settings
+        # No refusal on the centreline's measured width before trying: the body need not follow
+        # the centreline, and RRT-Connect found paths to two targets of a real airway (HuBMAP VH
+        # male, B2 and B4) that this check refused; the final-pose problem's diagnosis still
+        # names a narrow lumen when no clear pose exists.
         scene = self.scene(target)
-        check_route_width(scene, self.robot, st.margin_mm)
         goal = InsertionTarget(target.name, target.point_mm, target.direction)
         margin = st.margin_mm
         attempts = []

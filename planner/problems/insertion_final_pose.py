@@ -113,6 +113,20 @@ class FinalPoseProblem:
             self._diagnose(scene, target, margin, d0, dmax, limits, sdf)
         return FinalPose(q[0], q[1], q[2], q[3], iters)
 
+    def alternatives(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float,
+                     sdf: LocalSDF, count: int = 3) -> list[FinalPose]:
+        """Other clear final poses of the library, the least bent first: where the insertion from
+        the best final pose fails (a strong bend cannot be reached within the rate limit over a
+        short push), a gentler one may not. Each has the tip on the target (or within 0.9 x the
+        tolerance) and every body point ``margin`` mm clear by ``sdf``."""
+        if self.settings.fixed_roll_rad is not None:
+            return []
+        Q = self.library.candidates(scene, target.point_mm, d0 + 1.0, dmax)
+        Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
+        Q = Q[least >= margin]
+        Q = Q[np.argsort(np.max(np.abs(Q[:, 2:]), axis=1), kind="stable")]
+        return [FinalPose(q[0], q[1], q[2], q[3], 0) for q in distinct(Q, count)]
+
     def _starts(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float, limits,
                 sdf: LocalSDF, walls: bool) -> list[np.ndarray]:
         """Initial configurations (4,) of the multi-start, in the order they are tried: the best

@@ -107,6 +107,7 @@ class InsertionProblem:
         p_margin = opti.parameter()  # clearance bound, mm
         p_depth = opti.parameter(1, K)  # base depth of each knot, mm
         p_inside = opti.parameter(1, n_body * K)  # 1 where a body sample is ahead of the entry plane
+        p_step = opti.parameter(1, K - 1)  # largest bend change between knots, rad (see _steps)
         model = SDFModel(opti, n_body * K)  # the SDF's Taylor model at the body samples (last parameters)
         # -- decision variables --
         v_roll = opti.variable()  # tube roll for the whole insertion, rad
@@ -119,7 +120,7 @@ class InsertionProblem:
         d2th = v_theta[:, 2:] - 2 * v_theta[:, 1:-1] + v_theta[:, :-2]  # second differences (2, K-2)
         tip, tip_dir = self.tip_fn(Q[:, -1], p_E)  # needle tip and direction at the last knot
         opti.minimize(self._objective(clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir))
-        self._constrain(opti, v_theta, v_roll, dth, p_depth, clearance, p_inside, p_margin, tip, p_target)
+        self._constrain(opti, v_theta, v_roll, dth, p_step, clearance, p_inside, p_margin, tip, p_target)
         # Adaptive barrier updates: half the iterations of the monotone default on the shipped
         # phantoms (636 -> 324 over 14 targets), the same certified clearances to 1e-3 mm.
         ipopt = {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, "mu_strategy": "adaptive"}
@@ -139,14 +140,13 @@ class InsertionProblem:
             + st.w_direction * (1 - ca.dot(tip_dir, p_dir))
         )
 
-    def _constrain(self, opti, v_theta, v_roll, dth, p_depth, clearance, p_inside, p_margin, tip, p_target):
+    def _constrain(self, opti, v_theta, v_roll, dth, p_step, clearance, p_inside, p_margin, tip, p_target):
         """Every constraint of the insertion, one line each."""
         st = self.settings
         lim1, lim2 = self.robot.bend_limits_rad
-        dd = p_depth[1:] - p_depth[:-1]  # depth step between knots (1, K-1), mm
         opti.subject_to(opti.bounded(-lim1, v_theta[0, :], lim1))  # section-1 bend limit
         opti.subject_to(opti.bounded(-lim2, v_theta[1, :], lim2))  # section-2 bend limit
-        step = ca.repmat(math.radians(st.max_bend_change_deg_per_mm) * dd, 2, 1)
+        step = ca.repmat(p_step, 2, 1)
         opti.subject_to(opti.bounded(-step, dth, step))  # bend change per mm pushed
         # Every body sample inside clears the wall. Samples outside get a constant slack of 10 mm, so
         # their rows are strictly inactive (a 0 >= 0 row would be degenerate and stall IPOPT).
@@ -175,12 +175,23 @@ class InsertionProblem:
         ramp = ramp * ramp * (3 - 2 * ramp)  # smoothstep
         return np.vstack([final.theta1_rad * ramp, final.theta2_rad * ramp])
 
-    def _admissible(self, th: np.ndarray, depth: np.ndarray, clearance: np.ndarray, tip: np.ndarray,
+    def _steps(self, depth: np.ndarray, free_in_air: bool) -> np.ndarray:
+        """(K-1,) largest bend change between knots, rad: ``max_bend_change_deg_per_mm`` times the
+        depth step; with ``free_in_air``, the whole bend range where the needle tip is still behind
+        the entry plane at the interval's end (the robot bends in air before it enters)."""
+        step = math.radians(self.settings.max_bend_change_deg_per_mm) * np.diff(depth)
+        if free_in_air:
+            outside = depth[1:] + self.robot.total_length_mm <= 0.0
+            step = np.where(outside, 2.0 * max(self.robot.bend_limits_rad), step)
+        return step
+
+    def _admissible(self, th: np.ndarray, steps: np.ndarray, clearance: np.ndarray, tip: np.ndarray,
                     target: InsertionTarget, margin: float) -> bool:
-        """Whether bends (2, K) at ``depth`` (K,) satisfy every constraint of the problem."""
+        """Whether bends (2, K) satisfy every constraint of the problem (``steps`` (K-1,) the
+        largest bend change between knots)."""
         st = self.settings
         lim = np.asarray(self.robot.bend_limits_rad)[:, None]
-        rate = math.radians(st.max_bend_change_deg_per_mm) * np.diff(depth)
+        rate = steps
         return bool(
             np.all(np.abs(th) <= lim + 1e-9)
             and np.all(np.abs(np.diff(th, axis=1)) <= rate + 1e-7)
@@ -200,14 +211,36 @@ class InsertionProblem:
         final = self._final_problem.solve(scene, target, margin, d0, dmax, sdf)
         t_final = time.perf_counter() - t0
         depth = d0 + (final.depth_mm - d0) * knot_fractions(st.knots)
+        try:
+            return self._solve_from(final, depth, scene, target, margin, sdf, t0, t_final, free_in_air=False)
+        except InfeasibleError as e:
+            if e.reason != "solver_failed":
+                raise
+            failure = e
+        # A target just past the entry may need more bend than the push allows at the rate limit
+        # (RRT-Connect, which has no such limit, reached one on a real airway, HuBMAP VH male B2):
+        # let the robot bend in air before its needle enters, then try gentler final poses of the
+        # library, whose short push needs less bend.
+        for alt in [final] + self._final_problem.alternatives(scene, target, margin, d0, dmax, sdf):
+            depth = d0 + (alt.depth_mm - d0) * knot_fractions(st.knots)
+            try:
+                return self._solve_from(alt, depth, scene, target, margin, sdf, t0, t_final, free_in_air=True)
+            except InfeasibleError as e:
+                failure = e
+        raise failure
+
+    def _solve_from(self, final: FinalPose, depth: np.ndarray, scene: Scene, target: InsertionTarget, margin: float,
+                    sdf: LocalSDF, t0: float, t_final: float, free_in_air: bool) -> InsertionSolution:
+        """The insertion NLP from the final pose's warm start, knots at ``depth`` (K,)."""
         inside = self._inside_mask(depth)
+        steps = self._steps(depth, free_in_air)
         p = np.concatenate([np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm,
-                            target.direction, [margin], depth, inside.ravel()])
+                            target.direction, [margin], depth, inside.ravel(), steps])
         x0 = np.concatenate([[final.roll_rad], self._warm_bends(final, depth).ravel(order="F")])
         x, stats = self._nlp.solve(p, x0, sdf)
         out = self._outputs(x, scene, depth, sdf)
         elapsed = time.perf_counter() - t0
-        return self._solution(out, stats, elapsed, depth, inside, scene, target, margin, final, t_final)
+        return self._solution(out, stats, elapsed, depth, steps, inside, scene, target, margin, final, t_final)
 
     def _outputs(self, x: np.ndarray, scene: Scene, depth: np.ndarray, sdf: LocalSDF):
         """(roll, theta (2, K), clearance (1, N*K) mm) at the solver's answer ``x``."""
@@ -218,7 +251,7 @@ class InsertionProblem:
         v, _, _ = sdf.evaluate(pts.T)
         return roll, th, (v - np.tile(self._r_body, K))[None, :]
 
-    def _solution(self, out, stats: dict, elapsed: float, depth, inside, scene: Scene, target: InsertionTarget,
+    def _solution(self, out, stats: dict, elapsed: float, depth, steps, inside, scene: Scene, target: InsertionTarget,
                   margin: float, final: FinalPose, t_final: float) -> InsertionSolution:
         """The InsertionSolution of the solver's output, or InfeasibleError if it failed and its
         last iterate breaks a constraint."""
@@ -229,7 +262,7 @@ class InsertionProblem:
         q_end = np.array([depth[-1], roll, th[0, -1], th[1, -1]])
         tip = np.asarray(self.tip_fn(q_end, scene.entry2phantom)[0]).ravel()
         converged = stats.get("success", False) or status == "Solved_To_Acceptable_Level"
-        if not converged and not self._admissible(th, depth, clearance, tip, target, margin):
+        if not converged and not self._admissible(th, steps, clearance, tip, target, margin):
             raise InfeasibleError(
                 f"solver failed ({status}) for target {target.name}; try a smaller --margin-mm or another target",
                 reason="solver_failed", status=status,

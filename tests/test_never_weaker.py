@@ -1,0 +1,107 @@
+"""espin solves every target OMPL RRT-Connect solves (issue 12: never weaker than sampling).
+
+A small seeded set: targets of the shipped default phantom that RRT-Connect (the benchmark's
+baseline, benchmarks/bench_insertion.py, exact FCL validity, seeded) reaches or not, and targets of
+a real airway (HuBMAP VH male trachea and main bronchi, ../shared/data/real-airways/) where it
+reached targets espin refused. Wherever RRT-Connect finds a certified path, espin must plan a
+certified insertion. Skipped without ``ompl`` (the ``bench`` extra); the real mesh is skipped when
+the shared data is not there.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("ompl.base", reason="ompl is not installed (pip install -e '.[bench]')")
+
+from benchmarks.bench_insertion import RRTConnectBaseline, RRTSettings  # noqa: E402
+from planner.core.errors import EspinError  # noqa: E402
+from planner.planning.insertion import InsertionPlanner, routes_for  # noqa: E402
+from planner.world.phantom import load_phantom  # noqa: E402
+from planner.world.targets import resolve_target  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+REAL = REPO.parent / "shared" / "data" / "real-airways" / "hubmap-vh-male" / "trachea_mainbronchi.stl"
+RRT = RRTSettings(time_limit_s=3.0, simplify_time_s=0.2, seed=4)
+
+
+def _rrt_and_espin(path: Path, names: list[str], robot, kin):
+    """{name: (RRT-Connect certified?, espin certified?, espin's reason or '')} for the targets."""
+    from ompl import util as ou
+
+    ou.setLogLevel(ou.LOG_ERROR)
+    ou.RNG.setSeed(RRT.seed)
+    phantom = load_phantom(path)
+    targets = [resolve_target(phantom, n) for n in names]
+    espin = InsertionPlanner(phantom, robot, routes=routes_for(targets))
+    d0 = -robot.total_length_mm - espin.settings.start_clearance_mm
+    rrt = RRTConnectBaseline.for_phantom(phantom, kin, (d0, espin.tube_free_depth_mm), [d0, 0.0, 0.0, 0.0], RRT)
+    out = {}
+    for t in targets:
+        r = rrt.plan(t.name, t.point_mm)
+        try:
+            res = espin.plan(t)
+            ok, why = bool(res.certificate["ok"]), ""
+        except EspinError as e:
+            ok, why = False, getattr(e, "reason", type(e).__name__)
+        out[t.name] = (bool(r.ok), ok, why)
+    return out
+
+
+def test_espin_solves_every_shipped_target_rrt_connect_solves(robot, kin):
+    # RMB and BI: both planners reach them; LMB: beyond the bend limits for both (a target RRT
+    # cannot reach asks nothing of espin, but the test must not pass by RRT failing everywhere).
+    got = _rrt_and_espin(REPO / "phantoms" / "default.stl", ["RMB", "BI", "LMB"], robot, kin)
+    assert sum(r for r, _, _ in got.values()) >= 2, got
+    missed = {n: why for n, (r, e, why) in got.items() if r and not e}
+    assert not missed, f"RRT-Connect solves {missed} and espin does not"
+
+
+@pytest.mark.skipif(not REAL.is_file(), reason=f"real airway data not found at {REAL}")
+@pytest.mark.xfail(strict=True, reason=(
+    "bug (issue 12): on the HuBMAP mesh, B2 and B4 lie 3 mm past a flared entry; RRT-Connect, "
+    "checking with FCL, reaches them, while espin's plans fail certification at the entry rim "
+    "(the smooth SDF mirrors the field across the entry plane and misses the wall just behind "
+    "it, 1.7 mm optimistic there), and raising the margin then finds no clear pose"))
+def test_espin_solves_the_real_airway_targets_rrt_connect_solves(robot, kin):
+    got = _rrt_and_espin(REAL, ["B2", "B4"], robot, kin)
+    assert any(r for r, _, _ in got.values()), got  # the set is only a test while RRT-Connect solves some
+    missed = {n: why for n, (r, e, why) in got.items() if r and not e}
+    assert not missed, f"RRT-Connect solves {missed} and espin does not"
+
+
+def test_the_fallback_lets_the_robot_bend_in_air_and_offers_gentler_final_poses(robot):
+    """The insertion NLP's fallback (found with RRT-Connect on the real airway above, where the
+    best final pose needs more bend than 4 deg per mm over a 5 mm push): intervals that end with
+    the needle still behind the entry plane may change the bends by the whole range; the
+    library's alternative final poses are clear and sorted least bent first."""
+    from scenes import straight_scene
+
+    from planner.problems.insertion import InsertionTarget
+    from planner.problems.insertion_nlp import InsertionProblem, knot_fractions
+
+    problem = InsertionProblem(robot)
+    d0 = -robot.total_length_mm - problem.settings.start_clearance_mm
+    depth = d0 + 6.0 * knot_fractions(problem.settings.knots)
+    rate = np.radians(problem.settings.max_bend_change_deg_per_mm) * np.diff(depth)
+    outside = depth[1:] + robot.total_length_mm <= 0
+    assert outside.any() and not outside.all()
+    np.testing.assert_allclose(problem._steps(depth, free_in_air=False), rate)
+    free = problem._steps(depth, free_in_air=True)
+    assert np.all(free[outside] >= 2 * max(robot.bend_limits_rad)) and np.allclose(free[~outside], rate[~outside])
+    scene = straight_scene(radius_mm=12.0)
+    goal = InsertionTarget("near", np.array([0.0, 6.0, 4.0]), np.array([0.0, 0.6, 0.8]))
+    fp = problem._final_problem
+    sdf = problem._local_sdf(scene.clearance_fn)
+    alts = fp.alternatives(scene, goal, 0.3, d0, 1e4, sdf)
+    assert len(alts) >= 2
+    bends = [max(abs(a.theta1_rad), abs(a.theta2_rad)) for a in alts]
+    assert bends == sorted(bends)
+    for a in alts:
+        sol = problem._solve_from(a, d0 + (a.depth_mm - d0) * knot_fractions(problem.settings.knots), scene, goal,
+                                  0.3, sdf, 0.0, 0.0, free_in_air=True)
+        assert sol.tip_error_mm <= problem.settings.tip_tolerance_mm + 1e-6
+        assert sol.min_sdf_clearance_mm >= 0.3 - 1e-6
