@@ -131,8 +131,14 @@ class FinalPoseProblem:
                 sdf: LocalSDF, walls: bool) -> list[np.ndarray]:
         """Initial configurations (4,) of the multi-start, in the order they are tried: the best
         distinct clear poses of the library (:mod:`planner.problems.final_pose_library`) when the
-        walls count, then the fixed guesses."""
-        starts = self._library_starts(scene, target, margin, d0, dmax, sdf) if walls else []
+        walls count, then the fixed guesses (only the library's when it has no clear pose)."""
+        starts, clear = self._library_starts(scene, target, margin, d0, dmax, sdf) if walls else ([], False)
+        if walls and self.settings.fixed_roll_rad is None and not clear:
+            # No clear pose in the whole library: its least bad poses only (the NLP may still clear
+            # one within the tolerance), or, with no pose at all, straight to the diagnosis. The
+            # fixed guesses never found what the library missed on the 60 shipped targets (same
+            # verdicts, 37 -> 11 s of CPU for all of them: most targets are unreachable).
+            return starts
         # Initial depth: the target's distance along the entry axis minus the robot length.
         axial = float((target.point_mm - scene.entry_origin) @ scene.entry_axis)
         d_init = float(np.clip(axial - self.robot.total_length_mm * 0.9, d0 + 1.0, dmax))
@@ -147,22 +153,27 @@ class FinalPoseProblem:
         return starts + [np.array([min(d_init + deeper, dmax), roll_guess + droll, bend, bend])
                          for droll, bend, deeper in guesses]
 
-    def _library_starts(self, scene, target, margin, d0, dmax, sdf: LocalSDF, count: int = 3) -> list[np.ndarray]:
-        """The ``count`` best distinct library poses with the tip on the target; if none is clear,
-        with the tip anywhere on a shell at 0.9 x the tolerance around it (a user's pose there is
-        still admissible). Empty with a fixed roll (the library chooses the roll)."""
+    def _library_starts(self, scene, target, margin, d0, dmax, sdf: LocalSDF, count: int = 3):
+        """(the ``count`` best distinct library poses (4,), whether the best is clear): the tip on
+        the target; if none is clear, the tip anywhere on a shell at 0.9 x the tolerance around it
+        (a pose there is still admissible). Empty with a fixed roll (the library chooses the roll)."""
         if self.settings.fixed_roll_rad is not None:
-            return []
+            return [], False
         lo, hi = d0 + 1.0, dmax
         Q = self.library.candidates(scene, target.point_mm, lo, hi)
         Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         if not len(Q) or least[0] < margin:
             # Nothing clear with the tip exactly on the target: points of the tolerance ball too.
             R = scene.entry2phantom[:3, :3]
-            shell = [target.point_mm + 0.9 * self.tol * (R @ e) for e in np.vstack([np.eye(3), -np.eye(3)])]
+            local = np.linalg.solve(scene.entry2phantom, np.append(target.point_mm, 1.0))[:3]
+            radial = np.array([local[0], local[1], 0.0]) / max(np.hypot(local[0], local[1]), 1e-9)
+            # The entry frame's axes, and towards / away from the entry axis (a target at the edge
+            # of the reach is reached 0.9 tolerance nearer the axis).
+            dirs = np.vstack([np.eye(3), -np.eye(3), radial, -radial])
+            shell = [target.point_mm + 0.9 * self.tol * (R @ e) for e in dirs]
             Q = np.vstack([Q] + [self.library.candidates(scene, p, lo, hi) for p in shell])
             Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
-        return distinct(Q, count)
+        return distinct(Q, count), bool(len(Q)) and bool(least[0] >= margin)
 
     def _best(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF, walls: bool):
         """Best of the multi-start: ``(q (4,), tip error mm, smallest clearance mm, iterations)``,
@@ -181,16 +192,20 @@ class FinalPoseProblem:
                 best = (key, q, err, cl)
             if ok_walls and err <= self.tol:
                 break
+        if best is None:  # no start at all: nothing reaches the target (the diagnosis says why)
+            return np.full(4, np.nan), math.inf, -math.inf, iters
         return best[1], best[2], best[3], iters
 
     def _diagnose(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF):
         """Raise the InfeasibleError that says why the final pose cannot be reached."""
-        # 1. Ignoring the walls, is the target within the bend limits at all?
+        # 1. A centreline narrower than the robot says it first (it is no refusal before trying:
+        # the body need not follow the centreline, so a target is always tried).
+        check_route_width(scene, self.robot, margin)
+        # 2. Ignoring the walls, is the target within the bend limits at all?
         q_free, err_free, _, _ = self._best(scene, target, margin, d0, dmax, limits, sdf, walls=False)
         if err_free > self.tol:
             self._raise_out_of_reach(scene, target, margin, d0, dmax, limits, q_free, err_free, sdf)
-        # 2. Reachable without walls but not with them: the lumen is too tight somewhere.
-        check_route_width(scene, self.robot, margin)
+        # 3. Reachable without walls but not with them: no clear pose.
         # The needle can turn at most acos(cos(l1) cos(l2)) away from the tube's axis (both
         # sections at their limits in perpendicular planes); a branch that turns more is entered
         # only with the body pressed against the carina.

@@ -7,14 +7,18 @@ also warm-starts the bends. With the depths fixed, which body samples are ahead 
 is known, and enters as a 0/1 mask.
 
 Variables: one tube roll ``v_roll`` (rad) and the bends ``v_theta (2, K)`` (rad). Parameters:
-entry2phantom, the target point and direction, the margin, the knot depths and the inside mask, so
-the problem is built once per robot and clearance model (:func:`planner.core.casadi_tools.bake`)
-and re-solved for every target. Body samples every ``body_spacing_mm`` of arclength
-(:func:`body_samples`) are placed in the phantom by
+entry2phantom, the target point and direction, the margin, the knot depths, the inside mask and
+the largest bend change between knots, so the problem is built once per robot and settings
+(:func:`insertion_problem_for`) and re-solved for every target of every phantom. Body samples
+every ``body_spacing_mm`` of arclength (:func:`body_samples`) are placed in the phantom by
 :func:`planner.model.body.centreline_in_phantom_fn`; the clearance model is the scene's
-``clearance_fn`` (a smooth SDF, positive inside the lumen).
+``clearance_fn`` (a smooth SDF, positive inside the lumen), seen through its second-order Taylor
+model at every iterate (:mod:`planner.problems.taylor_nlp`: IPOPT's exact Hessian in SX).
 
-Start here: ``InsertionProblem(robot, clearance_fn, settings).solve(scene, target) -> InsertionSolution``.
+When IPOPT fails from the final pose's warm start, the robot may bend in air before its needle
+enters (no rate limit on those intervals) and the final-pose library's gentler poses are tried.
+
+Start here: ``InsertionProblem(robot, settings).solve(scene, target) -> InsertionSolution``.
 """
 
 from __future__ import annotations

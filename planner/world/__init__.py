@@ -13,5 +13,5 @@ and ``lumen_mesh`` (its surface).
 
 Geometry: ``wall`` (the one ``Wall``: triangles, pseudo-normals, KD-trees, rays), ``closest``
 (closest-point primitives), ``polyline``; ``collision`` (FCL ``CollisionModel``), ``sdf``
-(B-spline SDF), ``certify`` (certified motions), ``targets`` (``--target`` resolution).
+(B-spline SDF; ``sdf_spline`` evaluates it in numpy with its derivatives), ``certify`` (certified motions), ``targets`` (``--target`` resolution).
 """
