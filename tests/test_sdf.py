@@ -153,3 +153,47 @@ def test_bad_arguments(lumen, kw, cache):
 def test_bad_settings(kw):
     with pytest.raises(ConfigError):
         SDFSettings(**kw)
+
+
+def test_numpy_evaluation_equals_the_casadi_bspline(sdf, lumen):
+    """SmoothSDF.evaluate (the numpy tricubic the optimisers use) gives casadi.bspline's value,
+    gradient and Hessian to rounding, inside the grid and beyond its faces (the clamp and the
+    distance-to-domain term)."""
+    L, _ = lumen
+    P = np.vstack([band_points(L, 40, 35), sdf.hi_mm + [[3.0, -1.0, 2.0], [0.5, 0.5, 0.5]],
+                   sdf.lo_mm - [[2.0, -1.5, -2.5], [10.0, 4.0, 1.0]]])  # no point on a face (a tie)
+    p = ca.MX.sym("p", 3)
+    v = sdf.sdf_fn(p)
+    H, g = ca.hessian(v, p)
+    ref = ca.Function("ref", [p], [v, g, H])
+    got_v, got_g, got_H = sdf.evaluate(P)
+    for i, x in enumerate(P):
+        rv, rg, rH = (np.asarray(a) for a in ref(x))
+        assert got_v[i] == pytest.approx(rv.item(), abs=1e-9)
+        np.testing.assert_allclose(got_g[i], rg.ravel(), atol=1e-9)
+        np.testing.assert_allclose(got_H[i], rH, atol=1e-8)
+
+
+def test_tricubic_reproduces_a_cubic_polynomial_exactly():
+    """Closed form: a cubic B-spline interpolating a polynomial of degree <= 3 per axis (control
+    points by spline_filter on a large grid) is that polynomial away from the grid's ends, with its
+    exact gradient and Hessian."""
+    import scipy.ndimage as ndi
+
+    from planner.world.sdf_spline import Tricubic
+
+    h, n = 0.5, 40
+    axes = [np.arange(n) * h + o for o in (-3.0, 1.0, 2.0)]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    f = 0.3 * X**2 * Y - 0.1 * Z**3 + X * Z + 2.0
+    spline = Tricubic(ndi.spline_filter(f, order=3, mode="mirror"), np.array([-3.0, 1.0, 2.0]), h)
+    P = rng(36).uniform([3.0, 7.0, 8.0], [10.0, 14.0, 15.0], size=(50, 3))
+    v, g, H = spline.evaluate(P)
+    x, y, z = P.T
+    # The mirror boundary is exact only for even functions, so the ends differ; 8+ nodes in, the
+    # spline's influence of the ends is below 1e-4 of the values.
+    np.testing.assert_allclose(v, 0.3 * x**2 * y - 0.1 * z**3 + x * z + 2.0, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(g, np.column_stack([0.6 * x * y + z, 0.3 * x**2, -0.3 * z**2 + x]), atol=2e-3)
+    np.testing.assert_allclose(H[:, 0, 1], 0.6 * x, atol=5e-3)
+    np.testing.assert_allclose(H[:, 2, 2], -0.6 * z, atol=5e-3)
+    np.testing.assert_allclose(spline.value(P), v, atol=1e-12)
