@@ -132,10 +132,19 @@ def test_suggested_targets_respect_the_robot_diameter(default_tree):
     assert {t["name"] for t in tree.suggested_targets(5.0, max_generation=1)} <= {"RMB", "LMB"}
 
 
-def test_tree_is_cached_on_disk(default_tree):
+def test_tree_is_cached_on_disk(default_tree, monkeypatch):
+    import planner.world.airway as airway_module
+
     ph, tree = default_tree
-    a = airway_tree(ph)  # builds and writes the cache
-    b = airway_tree(ph)  # reads it
+    a = airway_tree(ph)  # builds and writes the cache (or finds it from the fixture's build)
+
+    def no_rebuild(*_a, **_k):
+        raise AssertionError("the tree was rebuilt instead of read from the cache")
+
+    monkeypatch.setattr(airway_module, "build_tree", no_rebuild)
+    b = airway_tree(ph)  # must read it
+    with pytest.raises(AssertionError, match="rebuilt"):
+        airway_tree(ph, use_cache=False)  # and the guard does bite when the cache is not used
     assert a.names() == b.names() == tree.names()
     for x, y in zip(a.branches, b.branches):
         np.testing.assert_allclose(x.points_mm, y.points_mm)

@@ -194,7 +194,8 @@ def test_resume_key_follows_inputs(cohort, robot):
 
 def test_dask_local_cluster_gives_the_same_summary(cohort, tmp_path):
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
+    # Two worker processes, as on a real cluster (threads would share one interpreter's state).
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         res = run_batch(cohort["small"], tmp_path / "dask", SETTINGS, scheduler=cluster.scheduler_address,
                         progress=False, report=False)
     assert res.executor.startswith("dask:")
@@ -290,3 +291,29 @@ def test_reference_batch_golden():
     for name in now["phantoms"]:
         fig = f"figures/map_{name}.png"
         assert (REFERENCE / fig).is_file() and fig in html and fig in md
+
+
+def test_replanning_a_shipped_phantom_reproduces_its_reference_rows(tmp_path):
+    """The reference batch is re-planned, not only re-read: one shipped phantom (11 targets, two of
+    them reachable) through the whole batch engine with the reference's settings must give the
+    rows results/batch/summary.csv and golden.json hold for it."""
+    name = "bronchus_s005.stl"
+    meta = json.loads((REFERENCE / "batch.json").read_text())
+    folder = tmp_path / "one"
+    folder.mkdir()
+    for suffix in (".stl", ".json"):
+        shutil.copy(REPO / "phantoms" / name.replace(".stl", suffix), folder)
+    settings = BatchSettings(**{**meta["settings"], "targets": tuple(meta["settings"]["targets"])})
+    res = run_batch(folder, tmp_path / "out", settings, workers=1, progress=False, report=False)
+    golden = json.loads((REFERENCE / GOLDEN_FILE).read_text())["phantoms"][name]
+    now = key_figures(res.rows)["phantoms"][name]
+    assert now["targets"] == golden["targets"]
+    assert now["reachable"] == golden["reachable"] and now["reasons"] == golden["reasons"]
+    assert now["median_clearance_mm"] == pytest.approx(golden["median_clearance_mm"], abs=0.05)
+    reference = {r["target"]: r for r in read_summary(REFERENCE / "summary.csv") if r["phantom"] == name}
+    for r in res.rows:
+        ref = reference[r["target"]]
+        assert (r["reachable"], r["reason"]) == (ref["reachable"], ref["reason"]), r["target"]
+        if r["reachable"]:
+            assert r["min_clearance_mm"] == pytest.approx(ref["min_clearance_mm"], abs=0.05)
+            assert r["depth_mm"] == pytest.approx(ref["depth_mm"], abs=1.0)

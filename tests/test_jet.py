@@ -101,9 +101,19 @@ def test_reachable_boundary_encloses_every_admissible_footprint(robot, jet):
     poly = jet.reachable_boundary_mm(120.0)
     lim = np.asarray(robot.bend_limits_rad)
     inside = jet.footprint(rng(4).uniform(-1, 1, size=(200, 2)) * lim * 0.98, 120.0)[0]
-    outside = jet.footprint(rng(5).uniform(1.03, 1.4, size=(200, 2)) * lim * rng(6).choice([-1, 1], size=(200, 2)), 120.0)[0]
+    # Just outside the bend box through one of its faces: one bend anywhere within its limit, the
+    # other 2-10 % beyond its limit. These land near the curved boundary, where a bounding box or a
+    # rectangle in (u, v) would still contain them.
+    g = rng(5)
+    th = g.uniform(-0.98, 0.98, size=(400, 2))
+    beyond = g.integers(0, 2, size=400)
+    th[np.arange(400), beyond] = g.choice([-1, 1], size=400) * g.uniform(1.02, 1.10, size=400)
+    outside = jet.footprint(th * lim, 120.0)[0]
     assert points_in_poly(inside, poly).all()
     assert not points_in_poly(outside, poly).any()
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    in_box = np.all((outside >= lo) & (outside <= hi), axis=1)
+    assert in_box.mean() > 0.3  # the test samples where a box is wrong, so it could catch one
 
 
 def test_check_reachable_names_the_point(jet):

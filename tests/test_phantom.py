@@ -192,14 +192,23 @@ def test_no_flat_cap_falls_back_to_the_widest_end(tmp_path):
     assert abs(abs(ph.entry.axis[2]) - 1.0) < 0.05
 
 
-def test_repaired_mesh_is_cached_by_hash(gen1, tmp_path):
+def test_repaired_mesh_is_cached_by_hash(gen1, tmp_path, monkeypatch):
+    import planner.world.phantom as phantom_module
+
     mesh, _ = gen1
     p = tmp_path / "c.stl"
     mesh.export(p)
     a = load_phantom(p)
     files = list(cache_dir().glob("mesh-*.npz"))
     assert len(files) == 1
-    b = load_phantom(p)
+
+    def no_reading(*_a, **_k):
+        raise AssertionError("the mesh was read and repaired again instead of taken from the cache")
+
+    monkeypatch.setattr(phantom_module, "read_mesh", no_reading)
+    b = load_phantom(p)  # must come from the cache
+    with pytest.raises(AssertionError, match="again"):
+        load_phantom(p, use_cache=False)  # and the guard does bite when the cache is not used
     assert np.array_equal(a.mesh.faces, b.mesh.faces) and np.allclose(a.entry.axis, b.entry.axis)
     assert np.array_equal(a.cap_faces, b.cap_faces)
 
