@@ -32,7 +32,8 @@ def empty_row(phantom: str, target: str) -> dict:
     return {c: None for c in ALL_COLUMNS} | {"phantom": phantom, "target": target, "reachable": False}
 
 
-def _cell(v) -> str:
+def format_cell(v) -> str:
+    """A summary.csv cell: booleans true/false, missing empty, floats to 6 significant digits."""
     if v is None:
         return ""
     if isinstance(v, bool):
@@ -50,7 +51,7 @@ def summary_csv_text(rows: list[dict]) -> str:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(ALL_COLUMNS)
     for r in rows:
-        w.writerow([_cell(r.get(c)) for c in ALL_COLUMNS])
+        w.writerow([format_cell(r.get(c)) for c in ALL_COLUMNS])
     return buf.getvalue()
 
 

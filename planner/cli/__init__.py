@@ -26,6 +26,8 @@ SUBCOMMANDS: dict = {
     "check": ("planner.cli.check", "re-certify a plan: schema, robot, phantom hash, kinematics, exact FCL clearance"),
     "batch": ("planner.cli.batch", "plan every phantom mesh in a folder x its targets; write summary.csv, each plan "
                                    "and an HTML/Markdown report"),
+    "design": ("planner.cli.design", "robot designs x phantoms x targets with the batch engine: which bend limits, "
+                                     "section lengths and diameters reach which airways"),
     "execute": ("planner.cli.execute",
                 "stream a certified plan to the servos (or the emulator) and stop safely on any fault"),
     "emulator": ("planner.cli.emulator",

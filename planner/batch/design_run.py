@@ -1,0 +1,173 @@
+"""``espin design``: every robot design x every phantom x its targets, with the batch engine.
+
+    designs (design_space) ─► per buildable design: its robot.toml, then run_batch (the same
+        pipeline, workers, Dask, resume and progress as ``espin batch``) into designs/<id>/
+    ─► the dominance check: a design that is at least as capable as another (a larger bend limit
+       or a thinner body, all else equal) must reach every target the other reaches; where the
+       optimiser missed one, the other design's certified motion is re-certified with this robot
+    ─► designs.csv (design x phantom x target), summary.csv (per design), figures, report.html
+
+The dominance check is honest bookkeeping, not a fudge: the motion of the less capable design
+is admissible for the more capable one (the same bends are within a larger limit; a thinner body
+inside the same lumen is farther from the wall), and it is certified again by exact FCL with the
+new robot before the row counts as reachable. Rows reached that way say so (``via_design``).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from planner.batch.design_report import write_design_outputs
+from planner.batch.design_space import Design, designs, robot_toml_text
+from planner.batch.jobs import BatchSettings
+from planner.batch.run import run_batch
+from planner.core.atomic import atomic_write_text
+from planner.core.errors import ConfigError, EspinError
+from planner.model.kinematics import kinematics_for
+from planner.plan import load_plan
+from planner.world.certify import certify_motion
+from planner.world.collision import CollisionModel
+from planner.world.phantom import load_phantom
+
+MORE_IS_BETTER = {"bend_limit_deg": 1, "sections.bend_limit_deg": 1, "outer_diameter_mm": -1,
+                  "body.outer_diameter_mm": -1, "tube_tilt_deg": 1}
+"""Fields along which a design can only gain reach: +1 more is never worse, -1 less is never worse."""
+
+
+@dataclass
+class DesignResult:
+    """What :func:`run_design` did."""
+
+    out_dir: Path
+    designs: list[Design]
+    rows: list[dict]
+    """One per design x phantom x target (one per refused design, with an empty phantom)."""
+    wall_time_s: float
+    via_dominance: int
+    """Rows reachable only through a less capable design's re-certified motion (optimiser misses)."""
+    executor: str
+    items_run: int
+    """Items planned in this run (the others were resumed from their design's batch files)."""
+    paths: dict
+    """What was written: designs_csv, summary_csv (and report_html, figures)."""
+
+
+def dominates(a: Design, b: Design) -> bool:
+    """Whether design ``a`` can do everything ``b`` can: equal in every varied field except the
+    :data:`MORE_IS_BETTER` ones, where ``a`` is at least as capable, and not the same design."""
+    if a.id == b.id:
+        return False
+    for (field, va), (_f, vb) in zip(a.values, b.values, strict=True):
+        sense = MORE_IS_BETTER.get(field)
+        if sense is None:
+            if va != vb:
+                return False
+        elif sense * (va - vb) < 0:
+            return False
+    return True
+
+
+def _design_rows(design: Design, batch_rows: list[dict]) -> list[dict]:
+    base = {"design": design.id, **{f: v for f, v in design.values}, "via_design": ""}
+    return [{**base, **r} for r in batch_rows]
+
+
+def _refused_row(design: Design) -> dict:
+    return {"design": design.id, **{f: v for f, v in design.values}, "phantom": "", "target": "",
+            "reachable": False, "reason": "unbuildable", "message": design.refusal, "via_design": ""}
+
+
+def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, list[float]]],
+               settings: BatchSettings = BatchSettings(sweep_mode="none"), *, robot_toml: str | None = None,
+               workers: int | None = None, scheduler: str | None = None, resume: bool = False,
+               progress: bool = True, report: bool = True) -> DesignResult:
+    """Plan every buildable design of the grid ``vary`` over the meshes of ``folder``; write
+    ``out_dir``/designs.csv, summary.csv, designs/<id>/ (robot.toml and its batch), figures/ and
+    report.html. Returns a DesignResult."""
+    t0 = time.perf_counter()
+    grid = designs(vary, robot_toml)
+    if not any(d.buildable for d in grid):
+        raise ConfigError(f"no design of the grid can be built ({grid[0].refusal}); change the --vary values")
+    out_dir = Path(out_dir)
+    rows, executor, items_run = [], "serial", 0
+    for n, d in enumerate(grid, 1):
+        if not d.buildable:
+            rows.append(_refused_row(d))
+            continue
+        ddir = out_dir / "designs" / d.id
+        toml = atomic_write_text(ddir / "robot.toml", robot_toml_text(d))
+        if progress:
+            print(f"espin design: {n}/{len(grid)} {d.id} {d.label()}", flush=True, file=sys.stderr)
+        res = run_batch(folder, ddir, _settings_for(settings, d), robot_toml=str(toml), workers=workers,
+                        scheduler=scheduler, resume=resume, progress=progress, report=False)
+        executor, items_run = res.executor, items_run + res.items_run
+        rows += _design_rows(d, res.rows)
+    via = fill_by_dominance(grid, rows, out_dir, settings.margin_mm)
+    meta = {"folder": str(folder), "executor": executor, "wall_time_s": time.perf_counter() - t0,
+            "via_dominance": via, "phantoms": len({r["phantom"] for r in rows if r.get("phantom")}),
+            "settings": asdict(settings), "designs": [{"id": d.id, "values": dict(d.values), "refusal": d.refusal}
+                                                      for d in grid]}
+    paths = write_design_outputs(out_dir, grid, rows, vary, meta, report)
+    return DesignResult(out_dir, grid, rows, time.perf_counter() - t0, via, executor, items_run, paths)
+
+
+def _settings_for(settings: BatchSettings, design: Design) -> BatchSettings:
+    """The batch settings of one design (its tube tilt, when the grid varies it)."""
+    if design.tube_tilt_deg:
+        raise ConfigError("--vary tube_tilt_deg: the insertion planner of this version keeps the rigid tube on the "
+                          "entry axis; leave tube_tilt_deg out (or at 0)")
+    return settings
+
+
+def fill_by_dominance(grid: list[Design], rows: list[dict], out_dir: Path, margin_mm: float) -> int:
+    """For every item a design missed but a design it dominates reached: re-certify that motion with
+    this design's robot; a certified one makes the row reachable (``via_design``). Returns how many."""
+    by_key = {(r["design"], r["phantom"], r["target"]): r for r in rows if r.get("phantom")}
+    design_of = {d.id: d for d in grid if d.buildable}
+    models: dict[str, CollisionModel] = {}
+    filled = 0
+    for (did, phantom, target), row in by_key.items():
+        if row["reachable"] or row.get("reason") in ("mesh", "no_target", "no_targets", "_resumed"):
+            continue
+        for other in design_of.values():
+            src = by_key.get((other.id, phantom, target))
+            if not (src and src["reachable"] and src.get("plan_file") and dominates(design_of[did], other)):
+                continue
+            cert = _recertify(out_dir / "designs" / other.id / src["plan_file"], design_of[did], margin_mm, models)
+            if cert is not None:
+                row.update(reachable=True, reason="", message=f"reached with the certified motion of design {other.id}",
+                           min_clearance_mm=cert.min_clearance_mm, depth_mm=src["depth_mm"], via_design=other.id)
+                filled += 1
+                break
+    return filled
+
+
+def _recertify(plan_path: Path, design: Design, margin_mm: float, models: dict):
+    """The certificate of a plan's motion (every segment) with ``design``'s robot, or None."""
+    try:
+        plan = load_plan(plan_path)
+        key = plan.phantom["path"]
+        if key not in models:
+            models[key] = CollisionModel.from_phantom(load_phantom(key))
+        E = np.asarray(plan.phantom["entry2phantom"], float).reshape(4, 4)
+        kin = kinematics_for(design.robot)
+        worst = None
+        for seg in plan.segments:
+            k = seg.knots
+            Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
+            if np.any(np.abs(Q[:, 2:]) > np.asarray(design.robot.bend_limits_rad) + 1e-9):
+                return None
+            c = certify_motion(models[key], kin, Q, E, margin_mm=margin_mm)
+            if not c.ok:
+                return None
+            worst = c if worst is None or c.min_clearance_mm < worst.min_clearance_mm else worst
+        return worst
+    except EspinError:
+        return None
+
+
