@@ -9,6 +9,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import re
+import signal
 import socket
 import uuid
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -43,11 +44,27 @@ def run_serial(jobs, on_done):
             on_done(job, None, e)
 
 
+def _ignore_interrupts() -> None:
+    """Worker initializer: Ctrl-C reaches the whole process group; only the parent acts on it (it
+    stops the workers), so no worker prints a traceback or interrupts IPOPT mid-solve."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _stop_workers(ex: ProcessPoolExecutor) -> None:
+    """Drop the queued phantoms and end the running ones now (their files are not written, so a
+    --resume plans them again); shutdown(wait=False) alone would still wait for them at exit."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())  # private, but the only handle on them
+    for proc in procs:
+        proc.terminate()
+    ex.shutdown(wait=False, cancel_futures=True)
+
+
 def run_processes(jobs, workers: int, on_done):
     old = _env_one_thread()
     try:
         # spawn: a clean interpreter per worker (no threads or CasADi state inherited from the parent)
-        ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_ignore_interrupts)
         try:
             futs = {ex.submit(plan_phantom, j): j for j in jobs}
             for fut in as_completed(futs):
@@ -57,9 +74,9 @@ def run_processes(jobs, workers: int, on_done):
                     out, err = None, e
                 on_done(futs[fut], out, err)
         except BaseException:
-            # Ctrl-C or a failing write: drop the queued phantoms instead of waiting for them all;
-            # what was written so far stays valid for --resume.
-            ex.shutdown(wait=False, cancel_futures=True)
+            # Ctrl-C or a failing write: stop instead of waiting for every phantom; what was
+            # written so far stays valid for --resume.
+            _stop_workers(ex)
             raise
         ex.shutdown(wait=True)
     finally:

@@ -26,7 +26,7 @@ from planner.batch.jobs import BATCH_VERSION, BatchSettings, PhantomJob, find_me
 from planner.batch.report import write_report
 from planner.batch.rows import empty_row, read_summary, summary_csv_text
 from planner.core.atomic import atomic_write_json, atomic_write_text, plain, read_json_or_none
-from planner.core.errors import ConfigError
+from planner.core.errors import ConfigError, Interrupted
 from planner.model.robot import load_robot
 
 
@@ -134,9 +134,16 @@ def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings =
             bar.set_postfix_str(f"{sum(r['reachable'] for r in all_rows)}/{len(all_rows)} reachable", refresh=False)
             bar.update(1)
 
-    executor = _dispatch(jobs, on_done, workers, scheduler)
-    if bar is not None:
-        bar.close()
+    try:
+        executor = _dispatch(jobs, on_done, workers, scheduler)
+    except KeyboardInterrupt:
+        done = len(results) - n_resumed
+        raise Interrupted(f"interrupted after {done + n_resumed} of {len(meshes)} phantoms ({done} planned in this run, "
+                          f"their plans and rows are in {out_dir}); rerun with --resume to plan the other "
+                          f"{len(meshes) - done - n_resumed}") from None
+    finally:
+        if bar is not None:
+            bar.close()
     rows = [r for m in meshes for r in results.get(m.name, [])]
     summary = atomic_write_text(out_dir / "summary.csv", summary_csv_text(rows))
     meta = {"folder": str(folder), "robot_sha256": robot.sha256, "robot_source": robot.source,

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 
 from planner.core.atomic import plain
@@ -109,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:  # the reader went away (e.g. `espin phantom info ... | head`): stop quietly
+        sys.stdout = open(os.devnull, "w")  # so the interpreter's own flush at exit has nowhere to fail
+        return 0
     except EspinError as e:
         if getattr(args, "json", False):
             print(json.dumps({"error": {"reason": e.reason, "message": str(e), **_jsonable(e.details)}}))

@@ -113,15 +113,19 @@ def _phantom_figures(phantom, prepared, done, out: Path) -> dict:
     from planner.figures import sweep as sweep_figures
 
     seg = done.insertion.segment
+    plan_name = str(out / "plan.json")
+    what = f"{Path(str(phantom.path)).name} to {done.target.name}; plan {plan_name}"
     figures = {
         "insertion": str(insertion_figures.insertion_figure(phantom, prepared.insertion_planner.kin, seg, done.target,
-                                                            out / "insertion.png", certificate=done.plan.certificate)),
-        "bends": str(insertion_figures.bends_figure(seg, out / "insertion_bends.png")),
+                                                            out / "insertion.png", certificate=done.plan.certificate,
+                                                            plan_name=plan_name)),
+        "bends": str(insertion_figures.bends_figure(seg, out / "insertion_bends.png", heading=f"Insertion bends: {what}")),
     }
     if done.sweep is not None:
-        figures["deposition"] = str(sweep_figures.deposition_figure(done.sweep.result, out / "sweep_deposition.png"))
-        figures["sweep_timeseries"] = str(sweep_figures.timeseries_figure(done.sweep.result,
-                                                                          out / "sweep_timeseries.png"))
+        figures["deposition"] = str(sweep_figures.deposition_figure(done.sweep.result, out / "sweep_deposition.png",
+                                                                    heading=f"Sweep on the wall: {what}"))
+        figures["sweep_timeseries"] = str(sweep_figures.timeseries_figure(done.sweep.result, out / "sweep_timeseries.png",
+                                                                          heading=f"Sweep bends: {what}"))
     return figures
 
 
@@ -157,8 +161,11 @@ def run_bench(args) -> int:
         # matplotlib is imported only when figures are drawn
         from planner.figures import sweep as sweep_figures
 
-        figs = {"deposition": str(sweep_figures.deposition_figure(result, out / "sweep_deposition.png")),
-                "timeseries": str(sweep_figures.timeseries_figure(result, out / "sweep_timeseries.png"))}
+        e = settings.ellipse
+        what = (f"bench sweep ({settings.mode}, {2 * e.a_mm:g} x {2 * e.b_mm:g} mm ellipse, {settings.standoff_mm:g} mm "
+                f"ahead); plan {out / 'plan.json'}")
+        figs = {"deposition": str(sweep_figures.deposition_figure(result, out / "sweep_deposition.png", heading=what)),
+                "timeseries": str(sweep_figures.timeseries_figure(result, out / "sweep_timeseries.png", heading=what))}
     plan_path = save_plan(plan, out / "plan.json")
     summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
                "solver": plan.solver, "target": plan.target, "bench": plan.bench, "figures": figs}

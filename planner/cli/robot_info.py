@@ -45,6 +45,9 @@ def robot_info(robot) -> dict:
     }
 
 
+PLANE_WORDS = {"yz": "bends up and down (y-z plane)", "xz": "bends left and right (x-z plane)"}
+
+
 def run(args) -> int:
     robot = robot_from_args(args)
     info = robot_info(robot)
@@ -52,12 +55,16 @@ def run(args) -> int:
         print_json(info)
         return 0
     print(f"{info['name']}  ({info['source']}, sha256 {info['sha256'][:12]})")
-    print(f"  {info['segments']} segments, OD {info['outer_diameter_mm']} mm, lumen {info['lumen_diameter_mm']} mm")
-    print(f"  base {info['base_length_mm']} mm | " + " | connector ".join(
-        f"{s['name']} arc {s['arc_length_mm']:.2f} mm, {s['joints']} joints, {s['plane']} plane, ±{s['bend_limit_deg']:.0f}°"
-        for s in info["sections"]) + f" | needle {info['needle_length_mm']} mm")
-    print(f"  connector {info['connector_length_mm']} mm; body {info['body_length_mm']:.2f} mm; base to needle tip {info['total_length_mm']:.2f} mm")
-    print(f"  tendon radius {info['tendon_radius_mm']} mm, wheel radius {info['wheel_radius_mm']} mm: "
-          f"{info['ticks_per_rad']:.1f} ticks/rad, {info['bend_per_tick_deg']:.3f}° bend per tick, "
-          f"up to {info['max_bend_rate_deg_s']:.0f}°/s")
+    print(f"  body: {info['segments']} segments, outer diameter {info['outer_diameter_mm']:g} mm, "
+          f"central lumen {info['lumen_diameter_mm']:g} mm, {info['body_length_mm']:.2f} mm long")
+    print(f"  from the tube end: base piece {info['base_length_mm']:g} mm")
+    for k, s in enumerate(info["sections"], 1):
+        print(f"    section {k}: arc {s['arc_length_mm']:.2f} mm of {s['joints']} joints, "
+              f"{PLANE_WORDS.get(s['plane'], s['plane'] + ' plane')}, up to ±{s['bend_limit_deg']:.0f}°")
+        if k == 1:
+            print(f"    connector {info['connector_length_mm']:g} mm")
+    print(f"    needle {info['needle_length_mm']:g} mm; base to needle tip {info['total_length_mm']:.2f} mm")
+    print(f"  tendons at {info['tendon_radius_mm']:g} mm from the axis, on a {info['wheel_radius_mm']:g} mm wheel: "
+          f"{info['ticks_per_rad']:.1f} ticks per radian, {info['bend_per_tick_deg']:.3f}° of bend per servo tick, "
+          f"at most {info['max_bend_rate_deg_s']:.0f}°/s")
     return 0

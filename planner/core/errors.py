@@ -60,3 +60,11 @@ class HardwareError(EspinError):
 
     exit_code = 7
     reason = "hardware"
+
+
+class Interrupted(EspinError):
+    """The user stopped a long run (Ctrl-C); what was finished is kept and the message says how to
+    go on (e.g. ``--resume``)."""
+
+    exit_code = 130
+    reason = "interrupted"

@@ -8,6 +8,9 @@ from pathlib import Path
 
 import matplotlib.cm as cm
 import numpy as np
+from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.lines import Line2D
+from trimesh.intersections import mesh_plane
 
 from planner.figures.canvas import figure, save_png
 from planner.model.kinematics import base2phantom_batch
@@ -24,71 +27,97 @@ def _view_basis(entry2phantom: np.ndarray, tip_end: np.ndarray):
     return x, y, z
 
 
-def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int = 6, certificate: dict | None = None) -> Path:
-    """Robot body at ``n_snapshots`` depths over the phantom wall, in two projections (mm).
+def _snapshots(tips: np.ndarray, along: np.ndarray, n: int) -> np.ndarray:
+    """Knot indices of ``n`` snapshots spread evenly over the needle tip's path inside the airway
+    (``tips`` (K, 3), ``along`` (K,) their depth below the entry plane), the last knot included:
+    equal steps of tip travel, so no two bodies sit on top of each other."""
+    inside = np.nonzero(along >= 0.0)[0]
+    first = int(inside[0]) if len(inside) else 0
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tips[first:], axis=0), axis=1))])
+    marks = np.linspace(0.0, s[-1], n + 1)[1:]
+    return np.unique(first + np.searchsorted(s, marks).clip(0, len(s) - 1))
 
-    ``segment`` is the plan's insertion Segment; ``target`` a ResolvedTarget.
-    """
+
+def _draw_airway(ax, wall, o, u, v, n) -> None:
+    """The wall as a faint silhouette (every triangle projected) and, darker, its outline in the
+    plane through the entry spanned by the view's axes (normal ``n``)."""
+    tri = np.asarray(wall.triangles) - o
+    ax.add_collection(PolyCollection(np.stack([tri @ u, tri @ v], axis=-1), facecolors="#9ecae1",
+                                     edgecolors="none", alpha=0.06, rasterized=True))
+    lines = mesh_plane(wall, n, o)
+    if len(lines):
+        seg = lines - o
+        ax.add_collection(LineCollection(np.stack([seg @ u, seg @ v], axis=-1), colors="#2c3e50", linewidths=0.9,
+                                         label="airway wall (section through the entry axis)"))
+
+
+def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int = 5, certificate: dict | None = None,
+                     plan_name: str | None = None) -> Path:
+    """The robot at ``n_snapshots`` moments of the push inside the airway, in two projections (mm):
+    the side view (the plane of the final bend) and the front view, each with the wall's outline
+    and silhouette, the centreline route from the entry to the target, and the rigid tube.
+
+    ``segment``: the plan's insertion Segment; ``target``: a ResolvedTarget; ``plan_name``: the
+    plan file named in the title."""
     B = segment.knots["base2phantom"]
-    t1, t2 = segment.knots["theta1_rad"], segment.knots["theta2_rad"]
-    depth = segment.knots["depth_mm"]
+    t1, t2, depth = segment.knots["theta1_rad"], segment.knots["theta2_rad"], segment.knots["depth_mm"]
     E = B[0] @ np.linalg.inv(base2phantom_batch(np.eye(4), depth[0], segment.knots["roll_rad"][0])[0])
-    tip_end = segment.knots["tip_mm"][-1]
-    x, y, z = _view_basis(E, tip_end)
+    tips = np.asarray(segment.knots["tip_mm"])
+    x, y, z = _view_basis(E, tips[-1])
     o = E[:3, 3]
-    # Show where the robot bends: from a little above the deepest tube end to past the target.
-    route = target.route_points_mm
-    z_top = max(0.0, float((B[-1][:3, 3] - o) @ z) - 25.0)
-    z_bot = float((target.point_mm - o) @ z) + 30.0
-    V = np.asarray(phantom.wall.vertices)
-    rel = V - o
-    along = rel @ z
-    near = (along >= z_top) & (along <= z_bot) & (np.linalg.norm(rel - np.outer(along, z), axis=1) < 60.0)
-    rng = np.random.default_rng(0)
-    idx = np.nonzero(near)[0]
-    if len(idx) > 25000:
-        idx = rng.choice(idx, 25000, replace=False)
-    W = rel[idx]
-    fig = figure((11, 7.5), dpi=110)
-    views = [("side view (bend plane)", x, z), ("front view", y, z)]
-
-    ks = np.unique(np.linspace(len(depth) * 0.35, len(depth) - 1, n_snapshots).astype(int))
-    colours = cm.viridis(np.linspace(0.1, 0.9, len(ks)))
-    for i, (title, u, v) in enumerate(views):
+    ks = _snapshots(tips, (tips - o) @ z, n_snapshots)
+    z_bot = max(float((target.point_mm - o) @ z), float(((tips - o) @ z).max())) + 25.0
+    fig = figure((11, 9.5), dpi=110)
+    colours = cm.viridis(np.linspace(0.15, 0.85, len(ks)))
+    for i, (title, u, v, n) in enumerate((("side view: the plane of the final bend", x, z, y),
+                                          ("front view", y, z, x))):
         ax = fig.add_subplot(1, 2, i + 1)
-        ax.scatter(W @ u, W @ v, s=0.2, c="0.75", alpha=0.5, linewidths=0, rasterized=True)
-        r = route - o
-        ax.plot(r @ u, r @ v, "--", color="0.4", lw=0.8, label="airway centreline")
-        for k, c in zip(ks, colours):
+        _draw_airway(ax, phantom.wall, o, u, v, n)
+        r = target.route_points_mm - o
+        ax.plot(r @ u, r @ v, "--", color="0.45", lw=0.9, label="airway centreline to the target")
+        for j, (k, c) in enumerate(zip(ks, colours)):
             pts = kin.body_points(t1[k], t2[k])
             P = (B[k] @ np.c_[pts, np.ones(len(pts))].T).T[:, :3] - o
-            keep = ((P @ z) > z_top - 5) & ((P @ z) > -1.0)  # the part inside the phantom and the view
-            ax.plot(P[keep] @ u, P[keep] @ v, "-", color=c, lw=2.4, solid_capstyle="round",
-                    label=f"depth {depth[k]:.0f} mm, θ1 {math.degrees(t1[k]):+.0f}°, θ2 {math.degrees(t2[k]):+.0f}°")
+            keep = (P @ z) > -1.0  # the part inside the airway
+            last = j == len(ks) - 1
+            ax.plot(P[keep] @ u, P[keep] @ v, "-", color=c, lw=3.0 if last else 2.2, alpha=1.0 if last else 0.75,
+                    solid_capstyle="round", label=f"pushed {depth[k] - depth[0]:.0f} mm: "
+                                                  f"θ1 {math.degrees(t1[k]):+.0f}°, θ2 {math.degrees(t2[k]):+.0f}°")
             tube_end = B[k][:3, 3] - o
-            tube_top = z * max(z_top - 5, 0.0)
-            ax.plot([tube_top @ u, tube_end @ u], [tube_top @ v, tube_end @ v], "-", color="#b08d57", lw=3.0, alpha=0.6)
+            if tube_end @ z > 0:
+                ax.plot([0.0, tube_end @ u], [0.0, tube_end @ v], "-", color="#b08d57", lw=3.2, alpha=0.5)
         g = target.point_mm - o
-        ax.plot(g @ u, g @ v, "*", color="crimson", ms=12, label=f"target {target.name}")
+        ax.plot(g @ u, g @ v, "*", color="crimson", ms=13, zorder=5, label=f"target {target.name}")
+        ax.plot(0.0, 0.0, "ks", ms=5, label="entry (where the tube enters)")
         ax.set_aspect("equal")
-        ax.set_ylim(z_bot, z_top)  # deeper is lower on the page, like an endoscopy view from above
-        ax.set_xlabel("mm")
-        ax.set_ylabel("depth along the entry axis, mm")
-        ax.set_title(title)
+        ax.autoscale_view()
+        ax.set_ylim(z_bot, -8.0)  # deeper is lower on the page, as seen by someone pushing from above
+        ax.set_xlabel("mm across the airway")
+        ax.set_ylabel("mm below the entry, along the tube")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.2)
     handles, labels = fig.axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, fontsize=7.5, loc="lower center", ncol=3, framealpha=0.9)
-    fig.subplots_adjust(bottom=0.2)
-    sub = ""
+    handles.insert(0, Line2D([], [], color="#b08d57", lw=3.2, alpha=0.5))
+    labels.insert(0, "rigid tube")
+    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=3, framealpha=0.9)
+    fig.subplots_adjust(bottom=0.17, top=0.9, wspace=0.25)
+    line2 = []
     if certificate:
-        sub = f"  |  certified: min clearance {certificate['min_clearance_mm']:.2f} mm over {certificate['samples']} configurations"
-    fig.suptitle(f"Insertion into {Path(str(phantom.path)).name} to {target.name}{sub}", fontsize=10)
+        line2.append(f"certified: min clearance {certificate['min_clearance_mm']:.2f} mm over "
+                     f"{certificate['samples']} configurations (exact FCL)")
+    if plan_name:
+        line2.append(f"plan {plan_name}")
+    fig.suptitle(f"Insertion into {Path(str(phantom.path)).name} to {target.name}\n" + "; ".join(line2), fontsize=10)
     return save_png(fig, Path(path), tight=True)
 
 
-def bends_figure(segment, path: Path) -> Path:
-    """θ1, θ2 (deg) and the servo ticks against insertion depth (mm)."""
-    d = segment.knots["depth_mm"]
-    fig = figure((8, 4.2), dpi=110)
+def bends_figure(segment, path: Path, heading: str | None = None) -> Path:
+    """θ1, θ2 (deg) and the servo ticks against how far the tube has been pushed (mm);
+    ``heading`` names what it is (phantom, target, plan)."""
+    d = segment.knots["depth_mm"] - segment.knots["depth_mm"][0]
+    fig = figure((8, 4.6), dpi=110)
+    if heading:
+        fig.suptitle(heading, fontsize=10)
     ax = fig.add_subplot(2, 1, 1)
     ax.plot(d, np.degrees(segment.knots["theta1_rad"]), label="θ1 (section 1, up/down)")
     ax.plot(d, np.degrees(segment.knots["theta2_rad"]), label="θ2 (section 2, left/right)")
@@ -98,7 +127,7 @@ def bends_figure(segment, path: Path) -> Path:
     ax2 = fig.add_subplot(2, 1, 2, sharex=ax)
     ax2.step(d, segment.knots["ticks1"], where="post", label="ticks1")
     ax2.step(d, segment.knots["ticks2"], where="post", label="ticks2")
-    ax2.set_xlabel("depth of the tube end along the entry axis, mm")
+    ax2.set_xlabel("pushed, mm (how far the tube has gone in since the start)")
     ax2.set_ylabel("servo ticks")
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)

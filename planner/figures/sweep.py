@@ -14,9 +14,11 @@ from planner.problems.sweep_result import SweepResult
 DPI = 130
 
 
-def deposition_figure(result: SweepResult, path: str | Path, title: str | None = None) -> Path:
+def deposition_figure(result: SweepResult, path: str | Path, title: str | None = None,
+                      heading: str | None = None) -> Path:
     """Deposit map (g/m^2) with the ellipse outline, the footprint path and, when there is one, the
-    reference; written atomically as PNG to ``path``."""
+    reference; written atomically as PNG to ``path``. ``heading``: a first line naming what it is
+    (phantom, target, plan); ``title``: replaces the metrics line under it."""
     s = result.settings
     g = result.grid
     fig = figure(figsize=(7.0, 5.6), dpi=DPI)
@@ -40,11 +42,14 @@ def deposition_figure(result: SweepResult, path: str | Path, title: str | None =
         f"{'jet flight' if on_wall else 'standoff'} {s.standoff_mm:.1f} mm, {m['duration_s']:.1f} s, 1 tick = {m['tick_footprint_mm']:.2f} mm"
     ), fontsize=9)
     ax.legend(loc="upper right", fontsize=7, framealpha=0.6)
+    if heading:
+        fig.suptitle(heading, fontsize=10)
     return save_png(fig, Path(path))
 
 
-def timeseries_figure(result: SweepResult, path: str | Path) -> Path:
-    """Bends (deg, solver and held) and servo ticks against time; PNG at ``path``."""
+def timeseries_figure(result: SweepResult, path: str | Path, heading: str | None = None) -> Path:
+    """Bends (deg, solver and held) and servo ticks against time; PNG at ``path``; ``heading``
+    names what it is (phantom, target, plan)."""
     fig = figure(figsize=(7.0, 5.0), dpi=DPI)
     a1, a2 = fig.subplots(2, 1, sharex=True)
     t = result.t_s
@@ -59,6 +64,8 @@ def timeseries_figure(result: SweepResult, path: str | Path) -> Path:
     a2.legend(fontsize=7)
     a1.set_title(f"max bend rate {result.metrics['max_bend_rate_deg_s']:.1f} deg/s "
                  f"(limit {math.degrees(result.limits.rate_rad_s):.0f} deg/s)", fontsize=9)
+    if heading:
+        fig.suptitle(heading, fontsize=10)
     fig.tight_layout()
     return save_png(fig, Path(path))
 
