@@ -317,3 +317,36 @@ def test_replanning_a_shipped_phantom_reproduces_its_reference_rows(tmp_path):
         if r["reachable"]:
             assert r["min_clearance_mm"] == pytest.approx(ref["min_clearance_mm"], abs=0.05)
             assert r["depth_mm"] == pytest.approx(ref["depth_mm"], abs=1.0)
+
+
+def test_ctrl_c_stops_the_workers_and_says_how_to_go_on(cohort, tmp_path):
+    """What a terminal's Ctrl-C does (SIGINT to the whole process group) once the first phantom is
+    written: exit 130, one line naming what finished and --resume, no traceback, no worker left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "planner.cli", "batch", str(cohort["mixed"]), "--out", str(out),
+                          "--workers", "2", "--max-generation", "1", "--no-progress"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 120
+    while not list(out.glob("items/*/_phantom.json")) and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.2)
+    assert p.poll() is None, "the batch finished before it could be interrupted"
+    os.killpg(p.pid, signal.SIGINT)
+    _out, err = p.communicate(timeout=60)
+    assert p.returncode == 130
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "--resume" in lines[0] and "Traceback" not in err, err
+    left = []
+    for _ in range(20):  # the terminated workers and multiprocessing's resource tracker take a moment to go
+        left = subprocess.run(["ps", "-s", str(p.pid), "-o", "pid=,stat=,args="], capture_output=True,
+                              text=True).stdout.strip().splitlines()
+        if not left:
+            break
+        time.sleep(0.25)
+    assert left == [], f"processes left running: {left}"
