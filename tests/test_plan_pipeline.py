@@ -130,3 +130,25 @@ def test_unreachable_target_is_one_line_with_reason(tmp_path):
     assert err["reason"] in ("bend_limit", "out_of_reach", "no_clear_pose", "rigid_tube")
     assert len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "o" / "plan.json").exists()
+
+
+@pytest.mark.parametrize("edit, words", [
+    ("nan", "theta1_rad[3] is not a number"),
+    ("ticks", "ticks1[0] = 4112 is outside 0..4095"),
+])
+def test_a_broken_plan_file_is_a_plan_file_error_not_a_certification_failure(straight_plan, tmp_path, edit, words):
+    """A plan whose numbers cannot be run (a NaN bend; ticks beyond the servo's 0..4095 through an
+    edited calibration) is a bad plan file: exit 4 with the field named, not exit 6."""
+    _, plan_path = straight_plan
+    d = json.loads(plan_path.read_text())
+    k = d["segments"][0]["knots"]
+    if edit == "nan":
+        k["theta1_rad"][3] = float("nan")
+    else:
+        d["calibration"]["section1"]["zero_ticks"] += 4112 - k["ticks1"][0]
+        k["ticks1"] = [t + 4112 - k["ticks1"][0] for t in k["ticks1"]]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(d))  # json writes NaN literally, as a careless script would
+    r = subprocess.run([sys.executable, "-m", "planner.cli", "check", str(bad)], capture_output=True, text=True)
+    assert r.returncode == 4, r.stderr
+    assert words in r.stderr and r.stderr.strip().count("\n") == 0 and "Traceback" not in r.stderr

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from planner.cli.common import print_json
-from planner.core.errors import CertificationError
+from planner.core.errors import CertificationError, PlanFileError
 from planner.model.robot import load_robot
 from planner.plan import load_plan
 from planner.planning.verify import check_plan
@@ -24,17 +24,26 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     plan = load_plan(args.plan)
     result = check_plan(plan, load_robot(args.robot), args.phantom, args.margin_mm)
+    name = Path(args.plan).name
     if args.json:
         print_json(result)
     else:
         if result["ok"]:
-            c = result["certificate"]
-            extra = f": min clearance {c['min_clearance_mm']:.3f} mm over {c['samples']} configurations (exact FCL)" if c else ""
+            segs = result["segments"]
+            extra = ""
+            if segs:
+                parts = ", ".join(f"{s['samples']} {s['kind']}" for s in segs)
+                extra = (f": min clearance {result['certificate']['min_clearance_mm']:.3f} mm over "
+                         f"{sum(s['samples'] for s in segs)} configurations ({parts}; exact FCL)")
             print(f"{args.plan}: ok{extra}")
         for f in result["findings"]:
             print(f"{args.plan}: FAIL {f}")
-    if not result["ok"]:
-        if args.json:
-            return CertificationError.exit_code
-        raise CertificationError(f"{Path(args.plan).name} failed {len(result['findings'])} check(s): {result['findings'][0]}")
-    return 0
+    if result["ok"]:
+        return 0
+    # A file that breaks a limit or disagrees with itself is a bad plan file (exit 4); one that is
+    # sound but would touch the wall failed certification (exit 6).
+    error = PlanFileError if result["plan_file_findings"] else CertificationError
+    if args.json:
+        return error.exit_code
+    first = (result["plan_file_findings"] or result["findings"])[0]
+    raise error(f"{name} failed {len(result['findings'])} check(s): {first}")

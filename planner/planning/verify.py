@@ -43,11 +43,14 @@ def _pose_findings(ins, E: np.ndarray, kin) -> list[str]:
 
 def check_plan(plan, robot, phantom_path: str | None = None, margin_mm: float | None = None,
                tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE)) -> dict:
-    """Every check of ``espin check``; returns {ok, findings: [str], certificate}. Raises nothing
-    for a failing plan (the findings say why); raises PlanFileError for an unusable one.
-    ``tick_ranges``: per section (min, max) ticks a rig allows (default the MX-28's 0..4095)."""
-    findings = _robot_findings(plan, robot, tick_ranges)
-    cert = None
+    """Every check of ``espin check``; returns {ok, findings: [str], plan_file_findings: [str] (the
+    ones that make the file itself unusable: limits, numbers, ticks, robot), certificate (the worst
+    segment's), segments: [{kind, samples, min_clearance_mm, ok}]}. Raises nothing for a failing
+    plan (the findings say why); raises PlanFileError for an unusable one. ``tick_ranges``: per
+    section (min, max) ticks a rig allows (default the MX-28's 0..4095)."""
+    file_findings = _robot_findings(plan, robot, tick_ranges)
+    findings = list(file_findings)
+    cert, segments = None, []
     ins = plan.segment("insertion")
     if ins is not None and not any(" is not a number" in f for f in findings):
         if plan.phantom is None:
@@ -61,17 +64,22 @@ def check_plan(plan, robot, phantom_path: str | None = None, margin_mm: float | 
                             f"{plan.phantom['sha256'][:12]})")
         E = np.asarray(plan.phantom.get("entry2phantom", np.eye(4).ravel()), float).reshape(4, 4)
         kin = kinematics_for(robot)
-        findings += _pose_findings(ins, E, kin)
+        pose = _pose_findings(ins, E, kin)
+        findings += pose
+        file_findings += pose
         margin = margin_mm if margin_mm is not None else float(plan.certificate.get("margin_mm", 0.3))
         model = CollisionModel.from_phantom(phantom)
         for seg in plan.segments:  # insertion, and the sweep that holds its final depth and roll
             k = seg.knots
             Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
             c = certify_motion(model, kin, Q, E, margin_mm=margin)
+            segments.append({"kind": seg.kind, "samples": c.samples, "min_clearance_mm": c.min_clearance_mm,
+                             "ok": c.ok})
             if not c.ok:
                 findings.append(f"{seg.kind}: clearance {c.min_clearance_mm:.3f} mm < {margin:.2f} mm at {c.where()}")
             if cert is None or c.min_clearance_mm < cert.min_clearance_mm:
                 cert = c
     if not plan.certificate.get("ok", False):
         findings.append("the plan's own certificate is not ok")
-    return {"ok": not findings, "findings": findings, "certificate": None if cert is None else cert.to_dict()}
+    return {"ok": not findings, "findings": findings, "plan_file_findings": file_findings,
+            "certificate": None if cert is None else cert.to_dict(), "segments": segments}
