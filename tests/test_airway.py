@@ -155,20 +155,23 @@ def test_oversized_grid_refused(tube):
         build_tree(m, settings=TreeSettings(max_voxels=1000))
 
 
-def test_systematic_ids_without_ground_truth(tmp_path):
+def test_anatomical_names_without_ground_truth(tmp_path):
+    # Issue 11 changes this (was: systematic ids B1, B2, B1.1 without a sidecar): with no ground
+    # truth the names come from the geometry (the right main bronchus is the shorter, wider,
+    # steeper one; the more superior daughter takes the first name) and are the generator's own.
     mesh, side = generate_phantom(21, 2)
     p = tmp_path / "anon.stl"
     mesh.export(p)  # no sidecar: no names to borrow
     tree = load_phantom(p).tree
     names = tree.names()
     assert names[0] == "Trachea"
-    assert set(names) == {"Trachea", "B1", "B2", "B1.1", "B1.2", "B2.1", "B2.2"}
-    # widest child first; the ids follow the topology
-    assert tree.branch("B1").mean_radius_mm >= tree.branch("B2").mean_radius_mm
-    assert tree.branch("B2.1").parent == "B2" and tree.branch("B2.1").generation == 2
-    # and the same tree as the generator's, whatever the names: every found core is on a true branch
-    gt = [np.asarray(g["points_mm"]) for g in side["ground_truth"]["branches"]]
+    assert set(names) == {"Trachea", "RMB", "LMB", "RUL", "BI", "LUL", "LLL"}
+    assert tree.branch("BI").parent == "RMB" and tree.branch("LLL").generation == 2
+    # every found branch runs along the true branch of the same name
+    gt = {g["name"]: np.asarray(g["points_mm"]) for g in side["ground_truth"]["branches"]}
     for b in tree.branches:
         core = b.points_mm[b.core[0]:b.core[1]]
-        d = np.min([polyline_distance(core, q) for q in gt], axis=0)
-        assert np.sqrt(np.mean(d ** 2)) < 0.5
+        assert np.sqrt(np.mean(polyline_distance(core, gt[b.name]) ** 2)) < 0.5, b.name
+    # the generator's frame is LPS: the right main bronchus is towards -x, no frame warning
+    assert tree.branch("RMB").points_mm[-1][0] < tree.branch("LMB").points_mm[-1][0]
+    assert not any("patient frame" in w for w in tree.warnings)

@@ -182,14 +182,21 @@ def test_bad_meshes_give_one_line_errors(tmp_path):
         assert "\n" not in str(ei.value)
 
 
-def test_no_flat_cap_falls_back_to_the_widest_end(tmp_path):
-    # a capsule-ended tube: no cap anywhere; the entry goes to the end of the (only) branch
+def test_rounded_end_without_flat_cap_is_still_the_entry(tmp_path):
+    # Issue 11 changes this (was: source 'tree'): a capsule-ended tube has no cap anywhere; its end
+    # is found by anatomy and the entry is where the lumen stops being a full tube, on the axis:
+    # radius 6 mm, so 0.8 x 6 = 4.8 mm is reached sqrt(36 - 4.8^2) = 3.6 mm into the hemisphere.
     tube = trimesh.creation.capsule(height=80.0, radius=6.0, count=[24, 24])
     p = tmp_path / "capsule.stl"
     tube.export(p)
     ph = load_phantom(p)
-    assert ph.entry.source == "tree" and any("no flat cap" in w for w in ph.warnings)
+    assert ph.entry.source == "end" and any("not a flat cap" in w for w in ph.warnings)
     assert abs(abs(ph.entry.axis[2]) - 1.0) < 0.05
+    assert abs(abs(ph.entry.origin_mm[2]) - 43.6) < 1.0 and np.linalg.norm(ph.entry.origin_mm[:2]) < 0.5
+    # the dome beyond the entry plane is opened: no wall face there, every other face kept
+    assert len(ph.cap_faces) > 0 and len(ph.wall.faces) == len(ph.mesh.faces) - len(ph.cap_faces)
+    beyond = (ph.wall.triangles_center - ph.entry.origin_mm) @ ph.entry.axis < -0.5
+    assert not beyond.any()
 
 
 def test_repaired_mesh_is_cached_by_hash(gen1, tmp_path):

@@ -16,7 +16,9 @@ from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_file, sha256_json, sha256_text
 from planner.planning.pipeline import PlanSettings, insertion_settings
 from planner.problems.sweep import SweepSettings
+from planner.world.mesh_io import is_mesh_file
 from planner.world.phantom import FORMATS
+from planner.world.sidecar import sidecar_path
 
 BATCH_VERSION = 1
 """Part of every input key: bump when the rows a batch computes would change for the same inputs."""
@@ -92,7 +94,7 @@ def find_meshes(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise ConfigError(f"{folder} is not a folder; give the folder that holds the phantom meshes")
-    meshes = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in FORMATS)
+    meshes = sorted(p for p in folder.iterdir() if p.is_file() and is_mesh_file(p))
     if not meshes:
         raise ConfigError(f"no mesh files ({', '.join(FORMATS)}) in {folder}; put the phantoms there or "
                           f"make some with 'espin phantom generate --seed 1..5 --out {folder}'")
@@ -108,7 +110,7 @@ def safe_name(text: str) -> str:
 def input_key(mesh_path: Path, robot_sha256: str, settings: BatchSettings) -> str:
     """sha256 of everything a phantom's rows depend on: the mesh bytes, its sidecar (if any), the
     robot, the batch settings and :data:`BATCH_VERSION`."""
-    side = mesh_path.with_suffix(".json")
+    side = sidecar_path(mesh_path)
     return sha256_json({
         "mesh": sha256_file(mesh_path),
         "sidecar": sha256_file(side) if side.is_file() else None,

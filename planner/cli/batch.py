@@ -17,7 +17,10 @@ DEFAULT_OUT = Path("results/tmp/batch")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("dir", metavar="DIR", help="folder of meshes (STL/OBJ/PLY/OFF/VTK/VTP/VTU, each with an optional NAME.json sidecar)")
+    p.add_argument("dir", metavar="DIR", help="folder of meshes (STL, OBJ, PLY, OFF, GLB/GLTF, VTK, VTP, VTU) and label "
+                                              "maps (NII, NII.GZ, NRRD, SEG.NRRD), each with an optional NAME.json "
+                                              "sidecar; a mesh's entry is given there as \"entry\": {\"origin_mm\": "
+                                              "[X, Y, Z], \"axis\": [AX, AY, AZ]} (axis optional)")
     p.add_argument("--targets", metavar="all|NAME,...", default="all",
                    help="'all' (default): every branch the robot fits, generations 1..--max-generation; "
                         "or branch names / NAME@fraction, comma-separated, asked of every phantom")

@@ -8,6 +8,7 @@ import numpy as np
 
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
+from planner.world.entry import parse_entry
 from planner.world.naming import compare_with_ground_truth
 from planner.world.phantom import load_phantom
 
@@ -15,7 +16,11 @@ EXAMPLE = "espin phantom info phantoms/default.stl --json"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("mesh", metavar="MESH", help="STL/OBJ/PLY/OFF/VTK/VTP airway surface (sidecar NAME.json optional)")
+    p.add_argument("mesh", metavar="MESH", help="airway surface (STL, OBJ, PLY, OFF, GLB/GLTF, VTK, VTP, VTU) or label "
+                                                "map (NII, NII.GZ, NRRD, SEG.NRRD); sidecar NAME.json optional")
+    p.add_argument("--entry", metavar="X,Y,Z[:AX,AY,AZ]", default=None,
+                   help="where the robot enters, mm (the centre of the trachea's end) and optionally the direction "
+                        "into the trachea; overrides the detected entry and the sidecar's")
     p.add_argument("--robot-diameter-mm", type=float, default=5.0, help="robot outer diameter for targets, mm (default 5)")
     p.add_argument("--max-generation", type=int, default=3, help="deepest generation offered as a target (default 3)")
     p.add_argument("--out", metavar="DIR", default=None, help="also write a figure DIR/<name>_tree.png")
@@ -54,7 +59,7 @@ def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3) ->
 def run(args) -> int:
     if args.robot_diameter_mm <= 0:
         raise ConfigError(f"--robot-diameter-mm must be positive, got {args.robot_diameter_mm}")
-    ph = load_phantom(args.mesh)
+    ph = load_phantom(args.mesh, entry=parse_entry(args.entry) if args.entry else None)
     info = phantom_info(ph, args.robot_diameter_mm, args.max_generation)
     fig = None
     if args.out:

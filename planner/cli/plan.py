@@ -12,11 +12,12 @@ from pathlib import Path
 from planner.cli.common import add_robot_option, print_json, robot_from_args
 from planner.cli.sweep_options import add_sweep_arguments, problem_from_args, settings_from_args
 from planner.core.atomic import atomic_write_json
-from planner.core.errors import ConfigError
+from planner.core.errors import ConfigError, SweepLeftOut
 from planner.plan import save_plan
 from planner.planning.bench import plan_bench
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
 from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch, insertion_settings
+from planner.world.entry import parse_entry
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 from planner.world.targets import resolve_target
 
@@ -31,7 +32,11 @@ def add_arguments(p) -> None:
     p.add_argument("--phantom", metavar="MESH", default=None,
                    help="airway mesh (STL/OBJ/PLY/OFF/VTK/VTP, optional NAME.json sidecar); default phantoms/default.stl")
     p.add_argument("--target", metavar="T", default=None,
-                   help="branch name (RMB), branch@fraction (RMB@0.8), sidecar target, or X,Y,Z in mm (default RMB)")
+                   help="branch name (RMB), branch@fraction (RMB@0.8), sidecar target, or X,Y,Z in mm (default RMB; "
+                        "where there is none, the first target phantom info suggests)")
+    p.add_argument("--entry", metavar="X,Y,Z[:AX,AY,AZ]", default=None,
+                   help="where the robot enters, mm (the centre of the trachea's end) and optionally the direction "
+                        "into the trachea; overrides the detected entry and the sidecar's")
     p.add_argument("--margin-mm", metavar="MM", type=float, default=None, help="least clearance of every body part, mm (default 0.3)")
     p.add_argument("--fixed-roll-deg", metavar="DEG", type=float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
     p.add_argument("--knots", metavar="N", type=int, default=None, help="optimiser knots along the insertion (default 24)")
@@ -77,21 +82,16 @@ def run_phantom(args) -> int:
     settings = plan_settings_from_args(args)
     phantom_path = Path(args.phantom) if args.phantom else DEFAULT_PHANTOM
     _progress(args, f"loading {phantom_path} ...")
-    phantom = load_phantom(phantom_path)
-    for w in phantom.warnings:
+    phantom = load_phantom(phantom_path, entry=parse_entry(args.entry) if args.entry else None)
+    for w in phantom.warnings + phantom.tree.warnings:
         _progress(args, f"note: {w}")
-    target = resolve_target(phantom, args.target or DEFAULT_TARGET)
+    target = resolve_target(phantom, args.target or default_target(phantom, robot, args))
     if settings.sweep is not None and settings.patch != "auto":
         target = aim_at_patch(phantom, target, settings.patch)
     _progress(args, f"preparing the collision model and the optimiser for {phantom_path.name} ...")
     prepared = PhantomPlanner(phantom, robot, settings, [target])
     _progress(args, f"planning the insertion to {target.name} ...")
     done = prepared.plan(target)
-    if done.sweep_error is not None:
-        e = done.sweep_error
-        e.args = (f"the insertion to {target.name} is certified, but the sweep failed: {e}; "
-                  f"use --no-sweep to keep the insertion alone",)
-        raise e
     out = Path(args.out) if args.out else DEFAULT_OUT
     plan_path = save_plan(done.plan, out / "plan.json")
     figures = {} if args.no_figures else _phantom_figures(phantom, prepared, done, out)
@@ -99,12 +99,44 @@ def run_phantom(args) -> int:
                "solver": done.plan.solver, "target": done.plan.target, "phantom": done.plan.phantom,
                "figures": figures, "prepare_time_s": prepared.prepare_time_s,
                "wall_time_s": time.perf_counter() - t_start}
+    left_out = _sweep_left_out(done, target)
+    if left_out is not None:
+        summary["sweep_error"] = {"reason": done.sweep_error.reason, "message": str(left_out)}
     atomic_write_json(out / "summary.json", summary)
     if args.json:
-        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver")})
+        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver", "sweep_error")
+                    if k in summary})
     else:
         _print_phantom_summary(done, phantom_path, plan_path, prepared.prepare_time_s, figures)
+    if left_out is not None:
+        print(f"espin plan: {left_out}", file=sys.stderr)
+        return left_out.exit_code
     return 0
+
+
+def default_target(phantom, robot, args) -> str:
+    """The target when --target is not given: the right main bronchus, else (a tree whose main
+    bronchi could not be told apart) the first branch the robot fits; said on stderr."""
+    tree = phantom.tree
+    if DEFAULT_TARGET in tree.names():
+        _progress(args, f"no --target given: planning to {DEFAULT_TARGET} (the right main bronchus)")
+        return DEFAULT_TARGET
+    suggested = tree.suggested_targets(robot_diameter_mm=robot.outer_diameter_mm)
+    if not suggested:
+        raise ConfigError(f"no --target given and {phantom.path.name} has no RMB and no branch a "
+                          f"{robot.outer_diameter_mm:g} mm robot fits; give --target NAME or X,Y,Z (mm)")
+    _progress(args, f"no --target given and no RMB in {phantom.path.name}: planning to {suggested[0]['name']}, "
+                    "the first target phantom info suggests")
+    return suggested[0]["name"]
+
+
+def _sweep_left_out(done, target) -> SweepLeftOut | None:
+    """The one-line note (exit code 8) when the insertion is certified but its sweep was refused."""
+    if done.sweep_error is None:
+        return None
+    return SweepLeftOut(f"the certified insertion to {target.name} was written without a sweep: "
+                        f"{str(done.sweep_error).rstrip('.')} ({done.sweep_error.reason}); "
+                        "try --patch NAME or a smaller --ellipse, or --no-sweep")
 
 
 def _phantom_figures(phantom, prepared, done, out: Path) -> dict:

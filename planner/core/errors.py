@@ -55,6 +55,14 @@ class CertificationError(EspinError):
     reason = "certification"
 
 
+class SweepLeftOut(EspinError):
+    """The insertion was certified and its plan written, but the sweep after it could not be
+    planned (``espin plan`` exits with this code after saving the insertion-only plan)."""
+
+    exit_code = 8
+    reason = "sweep_left_out"
+
+
 class HardwareError(EspinError):
     """The serial port or a servo failed; the rig was brought to a safe stop."""
 

@@ -60,6 +60,9 @@ def check_plan(plan, robot, phantom_path: str | None = None, margin_mm: float | 
             findings.append(f"phantom {path.name} differs from the one planned in (sha256 {phantom.sha256[:12]} vs "
                             f"{plan.phantom['sha256'][:12]})")
         E = np.asarray(plan.phantom.get("entry2phantom", np.eye(4).ravel()), float).reshape(4, 4)
+        if not (np.allclose(phantom.entry.origin_mm, E[:3, 3], atol=1e-6) and np.allclose(phantom.entry.axis, E[:3, 2],
+                                                                                             atol=1e-6)):
+            phantom = load_phantom(path, entry=(E[:3, 3], E[:3, 2]))  # planned with --entry: open the same cap
         kin = kinematics_for(robot)
         findings += _pose_findings(ins, E, kin)
         margin = margin_mm if margin_mm is not None else float(plan.certificate.get("margin_mm", 0.3))

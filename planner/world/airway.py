@@ -14,9 +14,10 @@ Method (one pass, a few seconds for a whole segmentation, cached on disk by mesh
    its radius by cross-sections (:mod:`planner.world.branches`), and move each junction to where
    the tube axes meet (:mod:`planner.world.junctions`);
 5. name the branches: from the sidecar's ground truth when there is one (each found branch takes
-   the name of the ground-truth centreline it runs along), else ``Trachea`` for the entry branch
-   and systematic ids ``B1``, ``B2``, ``B1.1``, ... (children ordered widest first)
-   (:mod:`planner.world.naming`).
+   the name of the ground-truth centreline it runs along), else by anatomy and the patient frame:
+   Trachea, RMB, LMB, RUL, BI, RML, RLL, LUL, LLL, ... (:mod:`planner.world.naming`,
+   :mod:`planner.world.lobar_names`); and check the trachea is an adult's (13-25 mm across,
+   90-150 mm long), with a warning naming the numbers when it is not.
 
 The result is an :class:`planner.world.tree.AirwayTree`; all geometry in mm, phantom frame.
 """
@@ -33,6 +34,7 @@ from planner.core.hashing import sha256_json
 from planner.world.branches import make_branches
 from planner.world.caps import flat_caps
 from planner.world.junctions import refine_junctions
+from planner.world.lobar_names import trachea_warnings
 from planner.world.naming import name_branches
 from planner.world.polyline import resample, smooth, unit
 from planner.world.skeleton import anchored_skeleton, segments, skeleton_graph
@@ -43,14 +45,16 @@ from planner.world.wall import Wall
 
 
 def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict | None = None,
-               settings: TreeSettings | None = None, caps: list | None = None) -> AirwayTree:
+               settings: TreeSettings | None = None, caps: list | None = None,
+               frame: tuple = ("LPS", "default")) -> AirwayTree:
     """Extract the AirwayTree of a closed lumen surface ``mesh`` (trimesh, mm).
 
     ``entry_origin_mm`` (3,) picks the root (the skeleton end nearest it); without it the root is
     the end of the widest terminal branch. ``entry_axis`` (3,) is the trachea's direction if its
     core is too short to fit one. ``caps``: the mesh's ``flat_caps`` if already known.
-    ``ground_truth`` (the sidecar's ``ground_truth``) names the branches. Raises MeshError if no
-    tree can be found.
+    ``ground_truth`` (the sidecar's ``ground_truth``) names the branches; without it they get
+    anatomical names from the geometry and ``frame`` ((frame, where from): the patient frame).
+    Raises MeshError if no tree can be found.
     """
     s = settings or TreeSettings()
     warns: list[str] = []
@@ -81,8 +85,8 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
         warns.append("the entry end of the skeleton branches immediately; the first branch is taken as the trachea")
     branches = make_branches(raw, raw_by_key, kids, root, wall, entry_origin_mm, entry_axis, h, anchored)
     refine_junctions(branches, wall, h)
-    branches, warns2 = name_branches(branches, ground_truth)
-    warns += warns2
+    branches, warns2 = name_branches(branches, ground_truth, *frame)
+    warns += warns2 + trachea_warnings(next(b for b in branches if b["parent"] is None))
     targets = _target_points(branches, wall)
     # Parent-first order, then right before left and by name: stable listings for the same tree.
     branches.sort(key=lambda b: (b["generation"], 0 if b["name"].startswith("R") else 1, b["name"]))
@@ -172,20 +176,23 @@ def _target_points(branches: list[dict], wall: Wall) -> dict:
     return targets
 
 
-def airway_tree(phantom, settings: TreeSettings | None = None, use_cache: bool = True) -> AirwayTree:
-    """The tree of a loaded Phantom, from the disk cache when this mesh (by sha256) was seen."""
+def airway_tree(phantom, settings: TreeSettings | None = None, use_cache: bool = True,
+                frame: tuple = ("LPS", "default")) -> AirwayTree:
+    """The tree of a loaded Phantom, from the disk cache when this mesh (by sha256) was seen;
+    ``frame``: (patient frame, where it came from) for the names."""
     s = settings or TreeSettings()
     gt = (phantom.sidecar or {}).get("ground_truth")
     cp = cache_path("tree", sha256_json({
         "mesh": phantom.sha256, "v": AIRWAY_VERSION, "settings": repr(s),
-        "entry": np.round(phantom.entry.origin_mm, 6).tolist(), "gt": gt, "units": phantom.units}), ".json")
+        "entry": np.round(phantom.entry.origin_mm, 6).tolist(), "gt": gt, "units": phantom.units,
+        "frame": list(frame), "axis": np.round(phantom.entry.axis, 6).tolist()}), ".json")
     cached = load_json(cp) if use_cache else None
     if cached is not None:
         try:
             return AirwayTree.from_json(cached, s)
         except (ValueError, KeyError, TypeError):
             pass  # an entry of another layout is rebuilt below
-    tree = build_tree(phantom.mesh, phantom.entry.origin_mm, phantom.entry.axis, gt, s, caps=phantom.caps)
+    tree = build_tree(phantom.mesh, phantom.entry.origin_mm, phantom.entry.axis, gt, s, caps=phantom.caps, frame=frame)
     if use_cache:
         store_json(cp, tree.to_json())
     return tree

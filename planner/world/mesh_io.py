@@ -1,63 +1,88 @@
-"""Mesh files in: STL, OBJ, PLY, OFF (trimesh) and VTK, VTP, VTU (meshio; what 3D Slicer and VMTK
-export), read as one triangle surface in the file's own units and frame, unrepaired.
+"""Mesh files in, read as one triangle surface in the file's own units and frame, unrepaired.
+
+- STL (ASCII, binary), OBJ, PLY, OFF, GLB/GLTF: trimesh (a GLB/GLTF scene is flattened with its
+  node transforms);
+- legacy VTK (POLYDATA or UNSTRUCTURED_GRID, ASCII or binary), XML VTP and VTU: VTK's own readers
+  (:mod:`planner.world.vtk_io`);
+- label maps NIfTI (``.nii``, ``.nii.gz``) and NRRD (``.nrrd``, ``.seg.nrrd``): the airway label meshed
+  by marching cubes in the image's physical frame (:mod:`planner.world.label_map`).
+
+Every reader error is a one-line MeshError saying what to do.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import meshio
 import numpy as np
 import trimesh
 
 from planner.core.errors import MeshError
+from planner.world.label_map import LABEL_FORMATS, read_label_map
+from planner.world.vtk_io import VTK_FORMATS, read_vtk
 
-TRIMESH_FORMATS = {".stl", ".obj", ".ply", ".off"}
-MESHIO_FORMATS = {".vtk", ".vtp", ".vtu"}
-FORMATS = tuple(sorted(TRIMESH_FORMATS | MESHIO_FORMATS))
-"""Every mesh file extension espin reads (lower case, with the dot)."""
-
-
-def read_mesh(path: Path) -> trimesh.Trimesh:
-    """The triangles of a mesh file, unprocessed (vertices as stored; quads and polygons split
-    into fans). MeshError, saying what to do, if it holds no triangle surface."""
-    if path.suffix.lower() in MESHIO_FORMATS:
-        return _read_meshio(path)
-    return _read_trimesh(path)
+TRIMESH_FORMATS = {".stl", ".obj", ".ply", ".off", ".glb", ".gltf"}
+FORMATS = tuple(sorted(TRIMESH_FORMATS | VTK_FORMATS | set(LABEL_FORMATS)))
+"""Every file extension espin reads (lower case, with the dot; two-part ones like .nii.gz too)."""
 
 
-def _read_meshio(path: Path) -> trimesh.Trimesh:
-    ext = path.suffix.lower()
-    try:
-        m = meshio.read(str(path))
-    except Exception as e:  # meshio raises many types for malformed files
-        raise MeshError(f"cannot read {path.name} as {ext[1:].upper()}: {e}; export it again from Slicer/VMTK") from e
-    tris = []
-    kinds = []
-    for block in m.cells:
-        kinds.append(block.type)
-        c = np.asarray(block.data)
-        if block.type == "triangle":
-            tris.append(c)
-        elif block.type == "quad":
-            tris.extend([c[:, [0, 1, 2]], c[:, [0, 2, 3]]])
-        elif block.type == "polygon" and c.ndim == 2 and c.shape[1] >= 3:
-            tris.extend([c[:, [0, i, i + 1]] for i in range(1, c.shape[1] - 1)])
-    if not tris:
-        if len(m.points) == 0:
-            raise MeshError(f"{path.name} is empty (no points, no faces); export the airway surface again")
-        raise MeshError(f"{path.name} is not a surface (cells: {', '.join(sorted(set(kinds))) or 'none'}); "
-                        "export the segmentation as a closed surface model")
-    return trimesh.Trimesh(np.asarray(m.points, float)[:, :3], np.vstack(tris), process=False)
+@dataclass
+class MeshRead:
+    """What a file held: its triangles, and what its header said about the frame."""
+
+    mesh: trimesh.Trimesh
+    """Triangles as stored (file units and frame)."""
+    frame: str | None = None
+    """'LPS' or 'RAS' when the file says (an image header), else None."""
+    notes: list = field(default_factory=list)
+    """Sentences about what the reader did (meshed a label map, dropped pieces)."""
 
 
-def _read_trimesh(path: Path) -> trimesh.Trimesh:
-    ext = path.suffix.lower()
+def mesh_format(path: str | Path) -> str:
+    """The format suffix of ``path``, lower case: '.seg.nrrd' and '.nii.gz' as one, else the last
+    suffix ('' for none)."""
+    name = Path(path).name.lower()
+    for two in (".seg.nrrd", ".nii.gz"):
+        if name.endswith(two) and len(name) > len(two):
+            return two
+    return Path(name).suffix
+
+
+def mesh_stem(path: str | Path) -> str:
+    """The file name without its format suffix (``airway`` for ``airway.nii.gz``)."""
+    name = Path(path).name
+    return name[: len(name) - len(mesh_format(path))]
+
+
+def is_mesh_file(path: str | Path) -> bool:
+    """Whether ``path`` has a format espin reads (by its name only)."""
+    return mesh_format(path) in FORMATS
+
+
+def read_mesh(path: Path, label: int | None = None) -> MeshRead:
+    """The triangles of a mesh file or label map, unprocessed (vertices as stored; quads and
+    polygons split). ``label``: the airway's value in a multi-label map. MeshError, saying what to
+    do, if it holds no triangle surface."""
+    fmt = mesh_format(path)
+    if fmt in VTK_FORMATS:
+        v, f = read_vtk(path)
+        return MeshRead(trimesh.Trimesh(v, f, process=False))
+    if fmt in LABEL_FORMATS:
+        v, f, frame, notes = read_label_map(path, fmt, label)
+        return MeshRead(trimesh.Trimesh(v, f, process=False), frame, notes)
+    return MeshRead(_read_trimesh(path, fmt))
+
+
+def _read_trimesh(path: Path, fmt: str) -> trimesh.Trimesh:
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as e:
-        raise MeshError(f"cannot read {path.name} as {ext[1:].upper()}: {e}; check the file is a mesh") from e
-    if not isinstance(loaded, trimesh.Trimesh):
+    except Exception as e:  # trimesh raises many types for malformed files
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise MeshError(f"cannot read {path.name} as {fmt[1:].upper()}: {msg}; check the file is a mesh") from e
+    if isinstance(loaded, list):  # some loaders return one mesh per part
+        loaded = trimesh.util.concatenate([m for m in loaded if isinstance(m, trimesh.Trimesh)] or [trimesh.Trimesh()])
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise MeshError(f"{path.name} holds no triangle surface (a point cloud or an empty scene); "
                         "export the segmentation as a closed surface model")
-    return loaded
+    return trimesh.Trimesh(np.asarray(loaded.vertices, float), np.asarray(loaded.faces), process=False)

@@ -1,6 +1,7 @@
 """Branch names and the ground truth: every found branch takes the name of the ground-truth
 centreline it runs along (the sidecar's ``ground_truth`` of a generated phantom, Hungarian
-assignment), else a systematic id; and the score of a tree against that ground truth.
+assignment), else a systematic id; without a ground truth, the anatomical names of
+:mod:`planner.world.lobar_names` (any tree); and the score of a tree against that ground truth.
 """
 
 from __future__ import annotations
@@ -8,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from planner.world.lobar_names import anatomical_names
 from planner.world.polyline import polyline_distance
 from planner.world.tree import AirwayTree
 
@@ -32,10 +34,14 @@ def match_ground_truth(branches: list, ground_truth: dict) -> dict:
     return out
 
 
-def name_branches(branches: list, ground_truth: dict | None):
-    """Name the branch dicts (parents first) in place: the ground-truth name a branch runs along
-    when there is one, else ``Trachea`` for the root and ``B1``, ``B2``, ``B1.1``, ... below it
-    (siblings widest first). Parents and children are renamed too. Returns (branches, warnings)."""
+def name_branches(branches: list, ground_truth: dict | None, frame: str = "LPS", frame_source: str = "default"):
+    """Name the branch dicts (parents first) in place: with a ground truth, the name a branch runs
+    along, else ``B1``, ``B2``, ``B1.1``, ... (siblings widest first); without one, anatomical
+    names from the geometry and the patient ``frame`` ('LPS' or 'RAS', from ``frame_source``).
+    Parents and children are renamed too. Returns (branches, warnings)."""
+    if not ground_truth:
+        key2name, warns = anatomical_names(branches, frame, frame_source)
+        return _rename(branches, key2name), warns
     warns = []
     key2name = {}
     matched = match_ground_truth(branches, ground_truth) if ground_truth else {}
@@ -58,11 +64,16 @@ def name_branches(branches: list, ground_truth: dict | None):
                 warns.append(f"branch {name} has no counterpart in the sidecar ground truth")
         key2name[b["key"]] = name
         used.add(name)
+    return _rename(branches, key2name), warns
+
+
+def _rename(branches: list, key2name: dict) -> list:
+    """Set ``name``, ``parent`` and ``children`` of the branch dicts from {key: name}."""
     for b in branches:
         b["name"] = key2name[b["key"]]
         b["parent"] = None if b["parent"] is None else key2name[b["parent"]]
         b["children"] = tuple(key2name[c] for c in b["children"])
-    return branches, warns
+    return branches
 
 
 def compare_with_ground_truth(tree: AirwayTree, ground_truth: dict, max_generation: int = 3) -> dict:

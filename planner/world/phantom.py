@@ -1,22 +1,27 @@
 """Phantom meshes in: read an airway lumen surface, repair what can be repaired, refuse what cannot,
 and find where the robot enters.
 
-Formats (:mod:`planner.world.mesh_io`): STL, OBJ, PLY, OFF and VTK, VTP, VTU. A sidecar
-``NAME.json`` beside ``NAME.stl`` (:mod:`planner.world.sidecar`) may give the units, the entry,
-named targets and provenance. Without a sidecar everything is derived:
+Formats (:mod:`planner.world.mesh_io`): STL, OBJ, PLY, OFF, GLB/GLTF, VTK, VTP, VTU, and label maps
+(NIfTI, NRRD, Slicer .seg.nrrd) meshed by marching cubes. A sidecar ``NAME.json`` beside
+``NAME.stl`` (:mod:`planner.world.sidecar`) may give the units, the patient frame, the entry, named
+targets and provenance. Without a sidecar everything is derived:
 
 - units: an adult airway tree spans 100-300 mm, so a mesh 0.05-0.6 units across is in metres
   (scaled by 1000, with a warning; :mod:`planner.world.units`);
-- components and defects (:mod:`planner.world.repair`): the largest component is the airway, the
-  others are dropped with a warning; vertices merged, degenerate and duplicate faces removed, open
-  boundary loops closed by fans, normals made consistent and outward;
-- entry (:mod:`planner.world.caps`, :mod:`planner.world.entry`): the largest flat cap is the
-  trachea's; its centre is ``entry.origin_mm`` and ``entry.axis`` runs down the trachea. The cap
-  is removed from ``wall``: the robot enters through it.
+- components and defects (:mod:`planner.world.repair`): the largest component is the airway (the
+  inner one of a hollow phantom), the others are dropped with a warning; vertices merged,
+  degenerate and duplicate faces removed, open boundary loops closed by fans, normals made
+  consistent and outward;
+- entry (:mod:`planner.world.entry`): the trachea is the widest, longest, straightest end of the
+  tree; its end (flat cap, rough cut, rounded end or open boundary) is ``entry.origin_mm`` and
+  ``entry.axis`` runs down the trachea. ``entry=`` (``--entry``) or the sidecar's entry override it;
+- frame: 'LPS' (3D Slicer's default and the generator's), unless the sidecar's ``frame`` or an
+  image header says 'RAS'. The names (:mod:`planner.world.naming`) check it against the anatomy.
 
-Everything returned is in millimetres in the phantom frame (the mesh file's own frame: LPS for
-3D Slicer exports and generated phantoms). The repaired mesh is cached on disk by the file's
-sha256 (with its sidecar).
+However the entry was found, its cap (the faces of the trachea's end in the entry disk) is
+removed from ``wall``: the robot enters through it. Everything returned is in millimetres in the
+phantom frame (the mesh file's own frame). The repaired mesh is cached on disk by the file's
+sha256 (with its sidecar and the entry override).
 """
 
 from __future__ import annotations
@@ -34,15 +39,15 @@ from planner.core.cache import cache_path, load_npz, store_npz
 from planner.core.errors import MeshError
 from planner.core.hashing import sha256_file, sha256_json
 from planner.world.airway import AirwayTree, airway_tree
-from planner.world.caps import cap_faces_at, flat_caps
-from planner.world.entry import Entry, detect_entry, entry_from_tree
-from planner.world.mesh_io import FORMATS, MESHIO_FORMATS, TRIMESH_FORMATS, read_mesh
+from planner.world.caps import flat_caps
+from planner.world.entry import Entry, detect_entry, entry_from_options
+from planner.world.mesh_io import FORMATS, mesh_format, read_mesh
 from planner.world.repair import repair_mesh
 from planner.world.sidecar import read_sidecar, sidecar_targets
 from planner.world.units import detect_units
 from planner.world.wall import Wall
 
-LOADER_VERSION = 4
+LOADER_VERSION = 5
 """Bump when the repair or entry detection changes: it is part of the cache key."""
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -77,11 +82,15 @@ class Phantom:
     """Indices into ``mesh.faces`` of the entry cap."""
     caps: list | None = None
     """Every flat cap found (``flat_caps`` dicts), or None when loaded from the cache."""
+    frame: str = "LPS"
+    """Patient frame of the coordinates: 'LPS' (+x left, +y posterior, +z superior) or 'RAS'."""
+    frame_source: str = "default"
+    """Where ``frame`` came from: 'sidecar', 'header' (an image's) or 'default'."""
 
     @functools.cached_property
     def tree(self) -> AirwayTree:
         """The AirwayTree (computed on first use, cached on disk by sha256)."""
-        return airway_tree(self)
+        return airway_tree(self, frame=(self.frame, self.frame_source))
 
     @functools.cached_property
     def wall_geometry(self) -> Wall:
@@ -91,25 +100,29 @@ class Phantom:
         return Wall.from_surface(self.wall, self.mesh)
 
 
-def load_phantom(path: str | Path, use_cache: bool = True) -> Phantom:
-    """Load, repair and validate an airway mesh (and its sidecar), find the entry.
+def load_phantom(path: str | Path, use_cache: bool = True, entry: tuple | None = None) -> Phantom:
+    """Load, repair and validate an airway mesh or label map (and its sidecar), find the entry.
 
-    ``use_cache``: reuse the repaired mesh from ``cache_dir()`` when this exact file (and sidecar)
-    was loaded before. Raises MeshError (one line, saying what to do) if it cannot be used.
+    ``use_cache``: reuse the repaired mesh from ``cache_dir()`` when this exact file (and sidecar,
+    and entry) was loaded before. ``entry``: (origin_mm (3,), axis (3,) or None), the ``--entry``
+    override (wins over the sidecar's and the detected one). Raises MeshError (one line, saying
+    what to do) if it cannot be used.
     """
     path = Path(path)
     _check_file(path)
     sha = sha256_file(path)
     side = read_sidecar(path)
-    cached = cache_path("mesh", sha256_json({"mesh": sha, "sidecar": side, "v": LOADER_VERSION}), ".npz") \
-        if use_cache else None
-    entry = load_npz(cached) if cached is not None else None
-    if entry is not None:
+    override = None if entry is None else (np.asarray(entry[0], float).round(6).tolist(),
+                                           None if entry[1] is None else np.asarray(entry[1], float).round(9).tolist())
+    cached = cache_path("mesh", sha256_json({"mesh": sha, "sidecar": side, "v": LOADER_VERSION,
+                                             "entry": override}), ".npz") if use_cache else None
+    z = load_npz(cached) if cached is not None else None
+    if z is not None:
         try:
-            return _from_cache(entry, path, sha, side)
+            return _from_cache(z, path, sha, side)
         except (KeyError, ValueError):
             pass  # an entry of another layout is rebuilt below
-    ph = _load_fresh(path, sha, side)
+    ph = _load_fresh(path, sha, side, override)
     if cached is not None:
         _to_cache(cached, ph)
     return ph
@@ -119,66 +132,91 @@ def _check_file(path: Path) -> None:
     """MeshError unless ``path`` is a non-empty file of a supported format."""
     if not path.is_file():
         raise MeshError(f"no such mesh file: {path}")
-    ext = path.suffix.lower()
-    if ext not in TRIMESH_FORMATS | MESHIO_FORMATS:
+    ext = mesh_format(path)
+    if ext not in FORMATS:
         raise MeshError(f"{path.name}: unsupported mesh format {ext or '(none)'}; use one of {', '.join(FORMATS)}")
     if path.stat().st_size == 0:
         raise MeshError(f"{path.name} is empty (0 bytes); export the airway surface again")
 
 
-def _load_fresh(path: Path, sha: str, side: dict | None) -> Phantom:
+def _load_fresh(path: Path, sha: str, side: dict | None, override=None) -> Phantom:
     """Read, scale to mm, repair and check the mesh, find its caps and entry."""
     name = path.name
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore")
-        mesh = read_mesh(path)
+        read = read_mesh(path, label=(side or {}).get("label"))
+    mesh, warns = read.mesh, list(read.notes)
     if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
         raise MeshError(f"{name} is empty (no faces); export the airway surface again")
     if not np.all(np.isfinite(mesh.vertices)):
         raise MeshError(f"{name} has non-finite vertex coordinates; export it again")
     extent = float(np.ptp(mesh.vertices, axis=0).max())
-    units, scale, warns = detect_units(extent, side.get("units") if side else None, name)
+    units, scale, more = detect_units(extent, side.get("units") if side else None, name)
+    warns += more
     if scale != 1.0:
         mesh.apply_scale(scale)
     with np.errstate(all="ignore"):  # a flat sheet has zero volume: trimesh divides by it
-        mesh, more = repair_mesh(mesh, name)
+        mesh, more, open_ends = repair_mesh(mesh, name)
         volume = float(mesh.volume)
     warns += more
     min_volume = np.pi * 1.0 ** 2 * 10.0  # a 2 mm x 10 mm tube: anything smaller is no airway
     if not volume >= min_volume:
         raise MeshError(f"{name} encloses no lumen ({volume:.3g} mm^3 after repair); it must be a closed airway surface")
     caps = flat_caps(mesh)
-    entry, cap_faces = _find_entry(mesh, side, caps, name, warns)
-    return _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps)
+    caps = _with_open_ends(caps, open_ends)
+    entry, cap_faces = _find_entry(mesh, side, caps, name, warns, override)
+    frame, frame_source = _frame(side, read.frame)
+    ph = _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps, frame, frame_source)
+    return ph
+
+
+def _with_open_ends(caps: list[dict], open_ends: list[dict]) -> list[dict]:
+    """The flat caps plus the fans of open ends that flat_caps did not find (an open end is where
+    a segmentation stopped, flat or not), largest first."""
+    extra = [o for o in open_ends if o["radius_mm"] >= 0.75
+             and not any(np.linalg.norm(c["centre_mm"] - o["centre_mm"]) < c["radius_mm"] for c in caps)]
+    return sorted(caps + extra, key=lambda c: -c["radius_mm"])
+
+
+def _frame(side: dict | None, header: str | None) -> tuple[str, str]:
+    """(frame, where from): the sidecar's, else the image header's, else LPS by default."""
+    if side and side.get("frame"):
+        return str(side["frame"]).upper(), "sidecar"
+    if header:
+        return header, "header"
+    return "LPS", "default"
 
 
 def _find_entry(mesh: trimesh.Trimesh, side: dict | None, caps: list[dict], name: str,
-                warns: list[str]) -> tuple[Entry, np.ndarray]:
-    """(Entry, its cap's face indices): the sidecar's entry (with the flat cap there, if any),
-    else the largest flat cap, else the end of the widest terminal branch (with a warning)."""
+                warns: list[str], override=None) -> tuple[Entry, np.ndarray]:
+    """(Entry, its cap's face indices): the --entry override, else the sidecar's entry, else the
+    trachea's end found by anatomy (with a warning when it is not a flat cap)."""
+    wall = Wall(mesh)
+    if override is not None:
+        return entry_from_options(mesh, wall, override[0], override[1], caps, "option")
     if side and side.get("entry"):
-        o = np.asarray(side["entry"]["origin_mm"], float)
-        a = np.asarray(side["entry"]["axis"], float)
-        return Entry(origin_mm=o, axis=a / np.linalg.norm(a), source="sidecar"), cap_faces_at(o, caps)
-    if caps:
-        return detect_entry(mesh, caps)
-    entry = entry_from_tree(mesh)
-    warns.append(f"{name}: no flat cap found; entry placed at the end of the widest terminal branch")
-    return entry, np.zeros(0, int)
+        e = side["entry"]
+        return entry_from_options(mesh, wall, e["origin_mm"], e.get("axis"), caps, "sidecar")
+    entry, faces, _end = detect_entry(mesh, caps, wall)
+    if entry.source == "end":
+        warns.append(f"{name}: the trachea's end is not a flat cap (a rough cut, a rounded or an open end): the entry "
+                     f"is where its lumen stops being a full tube, {len(faces)} faces opened there")
+    return entry, faces
 
 
-def _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps=None) -> Phantom:
+def _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps=None, frame="LPS",
+              frame_source="default") -> Phantom:
     mask = np.ones(len(mesh.faces), bool)
     mask[cap_faces] = False
     wall = trimesh.Trimesh(mesh.vertices.copy(), mesh.faces[mask], process=False)
     return Phantom(path=path, sha256=sha, units=units, mesh=mesh, wall=wall, entry=entry,
                    targets=sidecar_targets(side), warnings=list(warns), sidecar=side,
-                   cap_faces=np.asarray(cap_faces, int), caps=caps)
+                   cap_faces=np.asarray(cap_faces, int), caps=caps, frame=frame, frame_source=frame_source)
 
 
 def _to_cache(cached: Path, ph: Phantom) -> None:
     meta = {"units": ph.units, "warnings": ph.warnings, "entry_source": ph.entry.source,
-            "entry_radius_mm": ph.entry.radius_mm}
+            "entry_radius_mm": ph.entry.radius_mm, "frame": ph.frame, "frame_source": ph.frame_source}
     store_npz(cached, vertices=ph.mesh.vertices, faces=ph.mesh.faces, cap_faces=ph.cap_faces,
               origin=ph.entry.origin_mm, axis=ph.entry.axis, meta=np.array(json.dumps(meta)))
 
@@ -187,4 +225,5 @@ def _from_cache(z: dict, path: Path, sha: str, side: dict | None) -> Phantom:
     meta = json.loads(str(z["meta"]))
     mesh = trimesh.Trimesh(z["vertices"], z["faces"], process=False)
     entry = Entry(origin_mm=z["origin"], axis=z["axis"], radius_mm=meta["entry_radius_mm"], source=meta["entry_source"])
-    return _assemble(path, sha, meta["units"], mesh, entry, z["cap_faces"], side, meta["warnings"])
+    return _assemble(path, sha, meta["units"], mesh, entry, z["cap_faces"], side, meta["warnings"],
+                     frame=meta["frame"], frame_source=meta["frame_source"])

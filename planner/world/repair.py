@@ -2,8 +2,11 @@
 is refused (MeshError, saying what to do).
 
 - vertices merged, degenerate and duplicate faces removed;
-- components: the largest one is the airway, the others are dropped;
-- open boundary loops closed by fans (a warning says how many and how wide);
+- components: the largest one is the airway, the others are dropped; but a hollow phantom (a
+  printed or cast wall exported with its outer surface around the lumen) keeps the inner surface,
+  the lumen, whatever its size;
+- open boundary loops closed by fans (a warning says how many and how wide); the fans are
+  returned as caps, since an open end is where a segmentation stopped;
 - normals made consistent and outward.
 """
 
@@ -16,9 +19,10 @@ import trimesh
 from planner.core.errors import MeshError
 
 
-def repair_mesh(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh, list[str]]:
-    """(closed, outward-oriented mesh, warnings); ``mesh`` may be modified, ``name`` is the file
-    name for messages."""
+def repair_mesh(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh, list[str], list[dict]]:
+    """(closed, outward-oriented mesh, warnings, open-end caps); ``mesh`` may be modified, ``name``
+    is the file name for messages. Each open-end cap is a ``flat_caps``-style dict (``faces``,
+    ``centre_mm``, ``normal`` outward, ``radius_mm``) of the fan that closed an open loop."""
     warns: list[str] = []
     mesh.merge_vertices()
     keep = mesh.nondegenerate_faces()
@@ -33,9 +37,14 @@ def repair_mesh(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh, list
         raise MeshError(f"{name} has no usable faces (all degenerate); export the surface again")
     mesh = _largest_component(mesh, name, warns)
     loops = boundary_loops(mesh)
+    fans = []
     if loops:
         spans = [float(np.ptp(mesh.vertices[lp], axis=0).max()) for lp in loops]
+        n0 = len(mesh.faces)
         mesh = close_loops(mesh, loops)
+        for lp in loops:  # close_loops appends one fan of len(loop) faces per loop, in order
+            fans.append(np.arange(n0, n0 + len(lp)))
+            n0 += len(lp)
         warns.append(f"{name}: closed {len(loops)} open boundary loop(s) (largest {max(spans):.1f} mm across) with fan caps")
         mesh.merge_vertices()
     trimesh.repair.fix_winding(mesh)
@@ -44,20 +53,54 @@ def repair_mesh(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh, list
                         "simple loops); fill the holes in Slicer or MeshLab and export again")
     if mesh.volume < 0:
         mesh.invert()
-    return mesh, warns
+    return mesh, warns, [_fan_cap(mesh, f) for f in fans]
+
+
+def _fan_cap(mesh: trimesh.Trimesh, faces: np.ndarray) -> dict:
+    """The cap dict of a closing fan (outward normal, equivalent radius sqrt(area / pi))."""
+    area = mesh.area_faces[faces]
+    centre = (mesh.triangles_center[faces] * area[:, None]).sum(0) / max(area.sum(), 1e-12)
+    n = (mesh.face_normals[faces] * area[:, None]).sum(0)
+    return {"faces": faces, "centre_mm": centre, "normal": n / max(np.linalg.norm(n), 1e-12),
+            "radius_mm": float(np.sqrt(area.sum() / np.pi)), "open_end": True}
 
 
 def _largest_component(mesh: trimesh.Trimesh, name: str, warns: list[str]) -> trimesh.Trimesh:
-    """The component of largest area (the airway); a warning when others are dropped."""
+    """The component of largest area (the airway), or the lumen inside it when it is the outer
+    wall of a hollow phantom; a warning when others are dropped."""
     parts = mesh.split(only_watertight=False)
     if len(parts) <= 1:
         return mesh
     sizes = np.array([p.area for p in parts])
     order = np.argsort(-sizes)
-    dropped = int(sum(len(parts[i].faces) for i in order[1:]))
-    warns.append(f"{name}: {len(parts)} separate components; kept the airway (largest, "
-                 f"{len(parts[order[0]].faces)} faces), dropped {len(parts) - 1} others ({dropped} faces)")
-    return parts[order[0]]
+    keep = order[0]
+    inner = _inner_surface(parts, order)
+    if inner is not None:
+        keep = inner
+        warns.append(f"{name}: a hollow phantom (an outer wall around the lumen): kept the inner, lumen surface "
+                     f"({len(parts[inner].faces)} faces), dropped the outer wall ({len(parts[order[0]].faces)} faces)")
+    dropped = int(sum(len(parts[i].faces) for i in order if i != keep))
+    warns.append(f"{name}: {len(parts)} separate components; kept the airway ({len(parts[keep].faces)} faces), "
+                 f"dropped {len(parts) - 1} others ({dropped} faces)")
+    return parts[keep]
+
+
+def _inner_surface(parts: list, order: np.ndarray) -> int | None:
+    """Index of the largest component that lies inside the largest one (a hollow phantom's lumen:
+    at least a fifth of its area, every sampled vertex inside the outer surface), else None."""
+    outer = parts[order[0]]
+    if not outer.is_watertight:
+        return None
+    for i in order[1:]:
+        p = parts[i]
+        if p.area < 0.2 * outer.area:
+            break
+        if not np.all(p.bounds[0] >= outer.bounds[0]) or not np.all(p.bounds[1] <= outer.bounds[1]):
+            continue
+        sample = p.vertices[np.linspace(0, len(p.vertices) - 1, min(64, len(p.vertices))).astype(int)]
+        if np.all(outer.contains(sample)):
+            return int(i)
+    return None
 
 
 def boundary_loops(mesh: trimesh.Trimesh) -> list[np.ndarray]:

@@ -1,7 +1,9 @@
 """The sidecar ``NAME.json`` beside a mesh ``NAME.stl``: what the mesh file cannot say.
 
-It may give ``units`` ('mm' or 'm'), the ``entry`` {``origin_mm``, ``axis``}, named ``targets``
-{name: {``point_mm``, ``normal``}}, ``provenance`` and (for generated phantoms) ``ground_truth``;
+It may give ``units`` ('mm' or 'm'), ``frame`` ('LPS' or 'RAS': which way the patient's left,
+posterior and superior point), ``label`` (the airway's value in a multi-label map), the ``entry``
+{``origin_mm``, optional ``axis``}, named ``targets`` {name: {``point_mm``, ``normal``}},
+``provenance`` and (for generated phantoms) ``ground_truth``;
 coordinates in a sidecar are always millimetres in the phantom frame (the names say so), whatever
 unit the mesh file uses.
 """
@@ -14,11 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from planner.core.errors import MeshError
+from planner.world.mesh_io import mesh_stem
 
 
 def sidecar_path(mesh_path: str | Path) -> Path:
-    """``NAME.json`` beside ``NAME.stl`` (any mesh extension)."""
-    return Path(mesh_path).with_suffix(".json")
+    """``NAME.json`` beside ``NAME.stl`` (any mesh extension; ``NAME.nii.gz`` and ``NAME.seg.nrrd``
+    too)."""
+    p = Path(mesh_path)
+    return p.with_name(mesh_stem(p) + ".json")
 
 
 def read_sidecar(mesh_path: str | Path) -> dict | None:
@@ -35,6 +40,12 @@ def read_sidecar(mesh_path: str | Path) -> dict | None:
     units = side.get("units")
     if units is not None and units not in ("mm", "m"):
         raise MeshError(f"sidecar {jp.name}: units must be 'mm' or 'm', got {units!r}")
+    frame = side.get("frame")
+    if frame is not None and str(frame).upper() not in ("LPS", "RAS"):
+        raise MeshError(f"sidecar {jp.name}: frame must be 'LPS' or 'RAS', got {frame!r}")
+    label = side.get("label")
+    if label is not None and (isinstance(label, bool) or not isinstance(label, int)):
+        raise MeshError(f"sidecar {jp.name}: label must be an integer (the airway's value in the label map), got {label!r}")
     _check_entry(side.get("entry"), jp.name)
     _check_targets(side.get("targets") or {}, jp.name)
     return side
@@ -45,9 +56,9 @@ def _check_entry(entry: dict | None, name: str) -> None:
         return
     try:
         o = np.asarray(entry["origin_mm"], float).reshape(3)
-        a = np.asarray(entry["axis"], float).reshape(3)
-    except (KeyError, TypeError, ValueError) as e:
-        raise MeshError(f"sidecar {name}: entry needs origin_mm [x, y, z] and axis [x, y, z]") from e
+        a = np.asarray(entry.get("axis") if entry.get("axis") is not None else [0, 0, 1.0], float).reshape(3)
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise MeshError(f"sidecar {name}: entry needs origin_mm [x, y, z] (and optionally axis [x, y, z])") from e
     if not (np.all(np.isfinite(o)) and np.all(np.isfinite(a)) and np.linalg.norm(a) > 1e-9):
         raise MeshError(f"sidecar {name}: entry origin_mm/axis must be finite and axis non-zero")
 

@@ -23,7 +23,7 @@ def tree_edges(S, node_vox, node_pos, dist_fn, root, spur_mm: float, h: float, w
     are appended to ``warns``. Returns the directed edges {child key: (parent key, voxel path
     from parent to child)}.
     """
-    pruned = _prune_spurs(S, node_pos, dist_fn, root, spur_mm, h, keep)
+    pruned = prune_spurs(S, node_pos, dist_fn, root, spur_mm, h, keep)
     if S.number_of_edges() == 0:
         raise MeshError("the airway skeleton is empty: the lumen is thinner than two voxels; use a finer pitch")
     if root is None or root not in S:
@@ -39,7 +39,7 @@ def tree_edges(S, node_vox, node_pos, dist_fn, root, spur_mm: float, h: float, w
     return edges
 
 
-def _prune_spurs(S, node_pos, dist_fn, root, spur_mm: float, h: float, keep) -> int:
+def prune_spurs(S, node_pos, dist_fn, root, spur_mm: float, h: float, keep) -> int:
     """Remove spur leaves from ``S`` in place (iterated: removing a spur can turn a junction into
     a chain) and the nodes left without edges. Returns how many spurs went."""
 

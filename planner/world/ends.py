@@ -1,0 +1,108 @@
+"""The ends of an airway and the one that is the trachea's, from a coarse skeleton of the lumen.
+
+The trachea is the widest, longest and straightest end of the tree: its terminal segment (from the
+end to the first bifurcation, the carina) is about 18 mm across and 110 mm long, where a main
+bronchus is 12 mm x 45 mm and a distal branch a few mm. Each end of the pruned skeleton is scored
+by length x radius^2 x straightness (the volume of its terminal tube, discounted when it curls), so
+the trachea wins whether its end is a flat cap, a rough cut, a rounded blind end or an open
+boundary: nothing here looks at the shape of the end itself.
+
+The grid is coarse (at least 0.8 mm, at most 2 M voxels): it only has to resolve the trachea and
+the main bronchi. All geometry in mm, phantom frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.world.polyline import path_length, unit
+from planner.world.skeleton import anchored_skeleton, segments, skeleton_graph
+from planner.world.topology import prune_spurs
+from planner.world.voxels import voxelize_interior
+from planner.world.wall import Wall
+
+COARSE_VOXELS = 2_000_000
+"""Voxel budget of the coarse skeleton that finds the ends."""
+
+
+@dataclass(frozen=True)
+class AirwayEnd:
+    """One end of the airway skeleton and its terminal segment (end -> first junction)."""
+
+    tip_mm: np.ndarray
+    """(3,) the skeleton end (about one radius short of the real end), mm."""
+    points_mm: np.ndarray
+    """(M, 3) the terminal segment from the end to the first junction, mm."""
+    length_mm: float
+    """Length of the terminal segment, mm."""
+    radius_mm: float
+    """Median distance from the segment to the wall, mm."""
+    straightness: float
+    """Chord over length of the segment (1 = straight)."""
+
+    @property
+    def inward(self) -> np.ndarray:
+        """(3,) unit: from the end into the airway, fitted over the segment's middle."""
+        p = self.points_mm
+        m = len(p)
+        core = p[m // 6: max(m // 6 + 2, (5 * m) // 6)]
+        if len(core) < 2:
+            return unit(p[-1] - p[0])
+        d = np.linalg.svd(core - core.mean(0))[2][0]
+        return unit(d if d @ (p[-1] - p[0]) > 0 else -d)
+
+    @property
+    def score(self) -> float:
+        """length x radius^2 x straightness^2: the trachea's is the largest."""
+        return self.length_mm * self.radius_mm ** 2 * self.straightness ** 2
+
+
+def airway_ends(mesh, caps: list[dict], wall: Wall | None = None) -> list[AirwayEnd]:
+    """Every end of the pruned coarse skeleton of the closed lumen ``mesh``, highest score first
+    (the trachea's first); ``caps`` are the mesh's flat caps (anchors, so stubby cut ends keep
+    their skeleton end). Empty when the lumen has no skeleton with two ends."""
+    wall = wall or Wall(mesh)
+    ext = np.asarray(mesh.extents, float)
+    h = max(0.8, float(np.cbrt(np.prod(ext + 8.0) / COARSE_VOXELS)))
+    big = [c for c in caps if c["radius_mm"] >= 2.0 * h]
+    inside, lo = voxelize_interior(mesh, h, margin_mm=max([c["radius_mm"] for c in big], default=0.0) + 3 * h)
+    if inside.sum() < 27:
+        return []
+    S, node_vox = segments(skeleton_graph(anchored_skeleton(inside, lo, h, big)))
+    node_pos = {k: lo + h * np.mean(np.asarray(v, float), axis=0) for k, v in node_vox.items()}
+    prune_spurs(S, node_pos, wall.vertex_distance, None, 1.5, h, frozenset())
+    ends = []
+    for leaf in [n for n in S.nodes if S.degree(n) == 1]:
+        vox = _terminal_path(S, node_vox, leaf)
+        if len(vox) < 3:
+            continue
+        pts = lo + h * np.asarray(vox, float)
+        L = path_length(pts)
+        r = float(np.median(wall.vertex_distance(pts)))
+        chord = float(np.linalg.norm(pts[-1] - pts[0]))
+        ends.append(AirwayEnd(tip_mm=pts[0], points_mm=pts, length_mm=L, radius_mm=r,
+                              straightness=min(1.0, chord / max(L, 1e-9))))
+    ends.sort(key=lambda e: -e.score)
+    return ends
+
+
+def _terminal_path(S, node_vox: dict, leaf) -> list:
+    """Voxel tuples from ``leaf`` through degree-2 key nodes to the first junction (or to the
+    other end of an unbranched tube)."""
+    out: list = []
+    prev, cur = None, leaf
+    while True:
+        edges = [(v, d) for _u, v, d in S.edges(cur, data=True) if v != prev]
+        if not edges:
+            break
+        nxt, data = edges[0]
+        path = list(data["path"])
+        if path[0] not in set(node_vox[cur]):
+            path = path[::-1]  # stored from the other key node
+        out.extend(path if not out else path[1:])
+        prev, cur = cur, nxt
+        if S.degree(cur) != 2 or cur == leaf:
+            break
+    return out
