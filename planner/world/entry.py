@@ -68,19 +68,30 @@ def _section_centre(mesh: trimesh.Trimesh, origin: np.ndarray, axis: np.ndarray,
 def fit_axis(mesh: trimesh.Trimesh, origin: np.ndarray, axis: np.ndarray, radius: float) -> np.ndarray:
     """The trachea's inward axis: a line through the section centres 1-3 radii down from
     ``origin`` along the first guess ``axis``; the guess when the sections go astray."""
-    axis = unit(axis)
+    guess = unit(axis)
+    axis = guess
+    for _ in range(3):  # sections normal to a wrong guess are ellipses: refit on the fitted axis
+        d = _axis_through_sections(mesh, origin, axis, radius)
+        if d is None or d @ guess < np.cos(np.radians(45)):  # the sections went astray
+            break
+        if d @ axis > np.cos(np.radians(0.5)):
+            return d
+        axis = d
+    return axis
+
+
+def _axis_through_sections(mesh, origin: np.ndarray, axis: np.ndarray, radius: float) -> np.ndarray | None:
+    """(3,) unit line direction through ``origin`` and the section centres 1-3 radii down."""
     centres = [origin]
     for k in (1.0, 1.5, 2.0, 2.5, 3.0):
         c = _section_centre(mesh, origin, axis, k * radius, radius)
         if c is not None:
             centres.append(c)
-    if len(centres) >= 3:
-        pts = np.asarray(centres)
-        d = np.linalg.svd(pts - pts.mean(0))[2][0]
-        d = d if d @ axis > 0 else -d
-        if d @ axis > np.cos(np.radians(45)):  # trust the fit unless the sections went astray
-            return unit(d)
-    return axis
+    if len(centres) < 3:
+        return None
+    pts = np.asarray(centres)
+    d = np.linalg.svd(pts - pts.mean(0))[2][0]
+    return unit(d if d @ axis > 0 else -d)
 
 
 def lumen_radius(wall: Wall, point: np.ndarray, axis: np.ndarray, rays: int = 12) -> float:
@@ -114,7 +125,14 @@ def detect_entry(mesh: trimesh.Trimesh, caps: list[dict], wall: Wall | None = No
     if cap is not None:
         origin, r = cap["centre_mm"], float(cap["radius_mm"])
         axis = fit_axis(mesh, origin, -np.asarray(cap["normal"]), r)
-        return Entry(origin, axis, r, "cap"), np.asarray(cap["faces"], int), end
+        r_lumen = lumen_radius(wall, origin + axis * r, axis)
+        faces = np.asarray(cap["faces"], int)
+        if np.isfinite(r_lumen) and r < 0.85 * r_lumen:
+            # only part of a rough cap is flat: centre it on the trachea's axis, open all of it
+            origin, r = _on_axis(mesh, origin, axis, cap["normal"], r_lumen), r_lumen
+            axis = fit_axis(mesh, origin, axis, r)
+            faces = np.union1d(faces, entry_cap_faces(mesh, origin, axis, r))
+        return Entry(origin, axis, r, "cap"), faces, end
     origin, r = _end_of_tube(wall, end, a0)
     axis = fit_axis(mesh, origin, a0, r)
     return Entry(origin, axis, r, "end"), entry_cap_faces(mesh, origin, axis, r), end
@@ -133,6 +151,22 @@ def _cap_at_end(end: AirwayEnd, caps: list[dict], inward: np.ndarray) -> dict | 
                 and c["radius_mm"] >= 0.4 * r and (best is None or c["radius_mm"] > best["radius_mm"]):
             best = c
     return best
+
+
+def _on_axis(mesh, origin: np.ndarray, axis: np.ndarray, normal: np.ndarray, radius: float) -> np.ndarray:
+    """Where the line through the section centres 1-3 radii down meets the cap plane
+    (``origin``, outward ``normal``)."""
+    centres = [c for k in (1.0, 1.5, 2.0, 2.5, 3.0)
+               if (c := _section_centre(mesh, origin, axis, k * radius, radius)) is not None]
+    if len(centres) < 2:
+        return origin
+    pts = np.asarray(centres)
+    mid = pts.mean(0)
+    d = unit(np.linalg.svd(pts - mid)[2][0])
+    den = float(d @ normal)
+    if abs(den) < 1e-6:
+        return origin
+    return mid + d * float((origin - mid) @ normal) / den
 
 
 def _end_of_tube(wall: Wall, end: AirwayEnd, inward: np.ndarray) -> tuple[np.ndarray, float]:

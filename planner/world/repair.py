@@ -53,6 +53,9 @@ def repair_mesh(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh, list
                         "simple loops); fill the holes in Slicer or MeshLab and export again")
     if mesh.volume < 0:
         mesh.invert()
+    # a fresh mesh: normals read from the file (an STL's, stale after fix_winding or invert on an
+    # inside-out export) must not outlive the winding they no longer match
+    mesh = trimesh.Trimesh(np.array(mesh.vertices), np.array(mesh.faces), process=False)
     return mesh, warns, [_fan_cap(mesh, f) for f in fans]
 
 
