@@ -76,7 +76,7 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
     wall = Wall(mesh)
     anchored = _cap_ends(S, node_pos, caps, h)
     root = _root(S, node_pos, entry_origin_mm, wall, lo, h)
-    edges = tree_edges(S, node_vox, node_pos, wall.vertex_distance, root, s.spur_mm, h, warns, keep=anchored)
+    edges = tree_edges(S, node_vox, node_pos, wall.vertex_distance, root, s.spur_mm, h, warns, keep=anchored, lo=lo)
     if not edges:
         raise MeshError("the airway skeleton has a single end; the mesh is not a tube-like airway")
     raw, raw_by_key, kids = _smoothed_paths(edges, root, node_pos, lo, h, s.smooth_window)

@@ -72,7 +72,7 @@ def airway_ends(mesh, caps: list[dict], wall: Wall | None = None) -> list[Airway
         return []
     S, node_vox = segments(skeleton_graph(anchored_skeleton(inside, lo, h, big)))
     node_pos = {k: lo + h * np.mean(np.asarray(v, float), axis=0) for k, v in node_vox.items()}
-    prune_spurs(S, node_pos, wall.vertex_distance, None, 1.5, h, frozenset())
+    prune_spurs(S, node_pos, wall.vertex_distance, None, 1.5, h, frozenset(), lo)
     ends = []
     for leaf in [n for n in S.nodes if S.degree(n) == 1]:
         vox = _terminal_path(S, node_vox, leaf)

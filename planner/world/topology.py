@@ -9,21 +9,24 @@ bump of the wall, not an airway. The graphs are the networkx MultiGraph of
 from __future__ import annotations
 
 import networkx as nx
+import numpy as np
 
 from planner.core.errors import MeshError
 from planner.world.skeleton import edge_length
 
 
 def tree_edges(S, node_vox, node_pos, dist_fn, root, spur_mm: float, h: float, warns: list,
-               keep=frozenset()) -> dict:
+               keep=frozenset(), lo=None) -> dict:
     """Prune spurs, break loops from ``root``, merge chains.
 
     ``node_pos``: key id -> (3,) position, mm; ``dist_fn``: points (N, 3) -> (N,) wall distance,
-    mm; ``keep``: leaves never pruned (the cap anchors). ``S`` is pruned in place and sentences
+    mm; ``keep``: leaves never pruned (the cap anchors) unless they are whiskers; ``lo`` (3,): the
+    grid's corner, mm (voxel v is at ``lo + h * v``), to measure whiskers by (None: no whisker
+    test). ``S`` is pruned in place and sentences
     are appended to ``warns``. Returns the directed edges {child key: (parent key, voxel path
     from parent to child)}.
     """
-    pruned = prune_spurs(S, node_pos, dist_fn, root, spur_mm, h, keep)
+    pruned = prune_spurs(S, node_pos, dist_fn, root, spur_mm, h, keep, lo)
     if S.number_of_edges() == 0:
         raise MeshError("the airway skeleton is empty: the lumen is thinner than two voxels; use a finer pitch")
     if root is None or root not in S:
@@ -39,9 +42,10 @@ def tree_edges(S, node_vox, node_pos, dist_fn, root, spur_mm: float, h: float, w
     return edges
 
 
-def prune_spurs(S, node_pos, dist_fn, root, spur_mm: float, h: float, keep) -> int:
+def prune_spurs(S, node_pos, dist_fn, root, spur_mm: float, h: float, keep, lo=None) -> int:
     """Remove spur leaves from ``S`` in place (iterated: removing a spur can turn a junction into
-    a chain) and the nodes left without edges. Returns how many spurs went."""
+    a chain) and the nodes left without edges. ``lo``: grid corner, mm, for the whisker test (see
+    :func:`tree_edges`). Returns how many spurs went."""
 
     def radius_at(key):
         return float(dist_fn(node_pos[key][None])[0])
@@ -55,19 +59,34 @@ def prune_spurs(S, node_pos, dist_fn, root, spur_mm: float, h: float, keep) -> i
             if (du == 1) == (dv == 1):
                 continue  # not a leaf edge (or an isolated segment: kept, handled below)
             leaf, junc = (u, v) if du == 1 else (v, u)
-            if leaf == root or leaf in keep:
+            if leaf == root:
                 continue
             length = edge_length(data["path"], h)
             rj = radius_at(junc)
             protrude = length + radius_at(leaf) - rj
+            # a short whisker a fifth as wide as the airway it leaves is a blob on a real
+            # segmentation's wall (no bronchus leaves the trachea or a main bronchus that thin),
+            # even where a terrace of the CT slices looked like a cap
+            whisker = lo is not None and length < 2.5 * rj and \
+                _width(data["path"], lo, h, dist_fn, node_pos[junc], rj) < 0.2 * rj
+            if leaf in keep and not whisker:
+                continue
             # a spur sticks out less than spur_mm beyond the lumen, or never leaves the junction's ball
-            if protrude < spur_mm or length < rj:
+            if protrude < spur_mm or length < rj or whisker:
                 S.remove_edge(u, v, kk)
                 S.remove_node(leaf)
                 pruned += 1
                 changed = True
         S.remove_nodes_from([n for n in list(S.nodes) if S.degree(n) == 0])
     return pruned
+
+
+def _width(path, lo, h: float, dist_fn, junction_mm, rj: float) -> float:
+    """Median wall distance along a voxel path outside the junction's ball (radius ``rj`` mm
+    around ``junction_mm``), mm: the radius of the branch it runs along (inf if none is outside)."""
+    p = np.asarray(lo, float) + h * np.asarray(path, float)
+    out = p[np.linalg.norm(p - np.asarray(junction_mm, float), axis=1) > rj]
+    return float(np.median(dist_fn(out))) if len(out) else np.inf
 
 
 def _shortest_path_tree(S, n_nodes: int, root, h: float, warns: list):
