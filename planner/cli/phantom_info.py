@@ -38,7 +38,9 @@ def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3) ->
         "faces": int(len(ph.mesh.faces)),
         "extent_mm": np.ptp(ph.mesh.bounds, axis=0).round(3).tolist(),
         "entry": {"origin_mm": np.round(ph.entry.origin_mm, 4).tolist(), "axis": np.round(ph.entry.axis, 6).tolist(),
-                  "source": ph.entry.source},
+                  "source": ph.entry.source,
+                  "radius_mm": None if ph.entry.radius_mm is None else round(float(ph.entry.radius_mm), 3)},
+        "frame": {"name": ph.frame, "source": ph.frame_source},
         "branches": [b.summary() for b in tree.branches],
         "targets": [{k: (np.round(v, 4).tolist() if isinstance(v, (list, np.ndarray)) and k.endswith("mm") else v)
                      for k, v in t.items()} for t in targets],
@@ -74,7 +76,8 @@ def run(args) -> int:
     print(f"{info['path']}  ({info['units']}, {info['faces']} faces, extent "
           f"{' x '.join(f'{v:.0f}' for v in info['extent_mm'])} mm, sha256 {info['sha256'][:12]})")
     print(f"  entry ({e['source']}): origin_mm [{', '.join(f'{v:.2f}' for v in e['origin_mm'])}], "
-          f"axis [{', '.join(f'{v:.3f}' for v in e['axis'])}]")
+          f"axis [{', '.join(f'{v:.3f}' for v in e['axis'])}]; patient frame {info['frame']['name']} "
+          f"({info['frame']['source']})")
     print(f"  {'branch':16s} {'parent':12s} gen  length_mm  min_radius_mm  mean_radius_mm  angle_deg")
     for b in info["branches"]:
         ang = "" if b["branching_angle_deg"] is None else f"{b['branching_angle_deg']:.1f}"

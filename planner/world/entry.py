@@ -9,8 +9,10 @@ of the tree), then its end is located whatever shape it has:
   stops being a full tube, i.e. where rays across the axis first come back shorter than 0.8
   trachea radii, or the wall straight ahead is reached.
 
-The inward axis is fitted through cross-section centres down the trachea (a CT cut need not be
-perpendicular to it). The *entry cap* is what the robot passes through, however the entry was
+The inward axis is the line from the entry to the trachea's centreline just above the carina: the
+rigid tube is straight and a real trachea curves, so this is the line it can follow deepest (a
+CT cut need not be perpendicular to it either). An entry given without an axis gets the line
+through cross-section centres down the trachea. The *entry cap* is what the robot passes through, however the entry was
 found (detected, sidecar, ``--entry``): the faces of the trachea's end within the entry disk (the
 trachea's radius around the axis, at or outside the entry plane). Everything in mm, phantom frame.
 """
@@ -132,10 +134,26 @@ def detect_entry(mesh: trimesh.Trimesh, caps: list[dict], wall: Wall | None = No
             origin, r = _on_axis(mesh, origin, axis, cap["normal"], r_lumen), r_lumen
             axis = fit_axis(mesh, origin, axis, r)
             faces = np.union1d(faces, entry_cap_faces(mesh, origin, axis, r))
-        return Entry(origin, axis, r, "cap"), faces, end
+        return Entry(origin, _tube_axis(origin, end, axis), r, "cap"), faces, end
     origin, r = _end_of_tube(wall, end, a0)
     axis = fit_axis(mesh, origin, a0, r)
-    return Entry(origin, axis, r, "end"), entry_cap_faces(mesh, origin, axis, r), end
+    return Entry(origin, _tube_axis(origin, end, axis), r, "end"), entry_cap_faces(mesh, origin, axis, r), end
+
+
+def _tube_axis(origin: np.ndarray, end: AirwayEnd, fitted: np.ndarray) -> np.ndarray:
+    """The axis the rigid tube should follow: from the entry to the trachea's centreline 1.5
+    radii above the carina. A real trachea curves (its first centimetres can lean 10 deg more than
+    the rest), and the tube is straight: the local tangent at the cut would drive it into the wall
+    half-way down. ``fitted`` (the tangent fitted at the end) is kept when the chord disagrees by
+    more than 30 deg (a skeleton gone astray)."""
+    p = end.points_mm
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    k = int(np.searchsorted(s, max(s[-1] - 1.5 * end.radius_mm, 0.5 * s[-1])))
+    chord = p[min(k, len(p) - 1)] - origin
+    if np.linalg.norm(chord) < 3.0 * end.radius_mm:
+        return fitted
+    chord = unit(chord)
+    return chord if chord @ fitted > np.cos(np.radians(30.0)) else fitted
 
 
 def _cap_at_end(end: AirwayEnd, caps: list[dict], inward: np.ndarray) -> dict | None:

@@ -1,0 +1,74 @@
+"""Planning on real anatomy (issue 11): a batch over a folder of a real mesh whose trachea end is
+not a flat cap, a corrupt mesh, a damaged label map and a non-mesh file finishes with a row for
+each mesh; the real mesh's right main bronchus gets a certified insertion; espin plan's default
+target and its insertion-only outcome (exit code 8)."""
+
+from __future__ import annotations
+
+import csv
+import os
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import trimesh
+from realdata import decimate, real_dir, rough_cap
+
+from conftest import rng
+from planner.batch.jobs import BatchSettings
+from planner.batch.run import run_batch
+from planner.cli.plan import _sweep_left_out
+from planner.core.errors import InfeasibleError, SweepLeftOut
+from planner.plan import load_plan
+from planner.world.phantom import load_phantom
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    old = os.environ.get("ESPIN_CACHE_DIR")
+    root = tmp_path_factory.mktemp("realbatch")
+    os.environ["ESPIN_CACHE_DIR"] = str(root / "cache")
+    d = root / "in"
+    d.mkdir()
+    mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
+    rough_cap(mesh, rng(5), 1.5).export(d / "lidc_rough.stl")  # the cut is no longer flat
+    (d / "corrupt.stl").write_text("solid x\nfacet normal 0 0 1\nendsolid\n")
+    (d / "label.nii.gz").write_bytes(b"\x1f\x8b not a label map")
+    (d / "notes.txt").write_text("not a mesh\n")
+    yield d, root
+    if old is None:
+        os.environ.pop("ESPIN_CACHE_DIR")
+    else:
+        os.environ["ESPIN_CACHE_DIR"] = old
+
+
+def test_batch_over_real_and_broken_files(folder):
+    d, root = folder
+    ph = load_phantom(d / "lidc_rough.stl")
+    assert ph.entry.source == "end"  # not detected as a flat cap: opened by the entry disk
+    res = run_batch(d, root / "out", BatchSettings(targets=("RMB",), sweep_mode="none"), workers=1,
+                    progress=False, report=False)
+    rows = {r["phantom"]: r for r in csv.DictReader(open(res.summary_csv))}
+    assert set(rows) == {"lidc_rough.stl", "corrupt.stl", "label.nii.gz"}  # a row per mesh, notes.txt ignored
+    assert rows["corrupt.stl"]["reason"] == "mesh" and rows["label.nii.gz"]["reason"] == "mesh"
+    rmb = rows["lidc_rough.stl"]
+    assert rmb["reachable"] == "true" and float(rmb["min_clearance_mm"]) >= 0.3
+    plan = load_plan(next((root / "out" / "plans").rglob("*.json")))
+    assert plan.certificate["ok"]
+    # the rigid tube passed through the entry plane: its base starts at the entry, inside the old cap
+    E = np.asarray(plan.phantom["entry2phantom"]).reshape(4, 4)
+    np.testing.assert_allclose(E[:3, 3], ph.entry.origin_mm, atol=1e-9)
+
+
+def test_default_target_and_insertion_only_outcome(folder):
+    d, _ = folder
+    ph = load_phantom(d / "lidc_rough.stl")
+    from planner.cli.plan import default_target
+    from planner.model.robot import load_robot
+
+    assert default_target(ph, load_robot(), SimpleNamespace(json=True)) == "RMB"
+    done = SimpleNamespace(sweep_error=InfeasibleError("the jet misses the wall", reason="jet_misses"))
+    e = _sweep_left_out(done, SimpleNamespace(name="RMB"))
+    assert isinstance(e, SweepLeftOut) and e.exit_code == 8 and "\n" not in str(e)
+    assert "without a sweep" in str(e) and "jet_misses" in str(e)
+    assert _sweep_left_out(SimpleNamespace(sweep_error=None), None) is None
