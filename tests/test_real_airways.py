@@ -9,6 +9,7 @@ import os
 import numpy as np
 import pytest
 import trimesh
+from conftest import rng
 from realdata import (
     RAS2LPS,
     decimate,
@@ -21,7 +22,6 @@ from realdata import (
     tilted_cut,
 )
 
-from conftest import rng
 from planner.world.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM
 from planner.world.phantom import load_phantom
 

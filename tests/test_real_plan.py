@@ -12,9 +12,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import trimesh
+from conftest import rng
 from realdata import decimate, real_dir, rough_cap
 
-from conftest import rng
 from planner.batch.jobs import BatchSettings
 from planner.batch.run import run_batch
 from planner.cli.plan import _sweep_left_out
