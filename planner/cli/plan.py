@@ -53,6 +53,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ConfigError(f"--out {args.out} is a file; give a folder (plan.json, the figures and summary.json go "
+                          "into it)")
     if args.bench:
         if args.phantom or args.target:
             raise ConfigError("--bench plans the sweep on the bench fixture: drop --phantom/--target, or drop --bench")

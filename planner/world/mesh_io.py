@@ -74,7 +74,26 @@ def read_mesh(path: Path, label: int | None = None) -> MeshRead:
     return MeshRead(_read_trimesh(path, fmt))
 
 
+def check_binary_stl(path: Path) -> None:
+    """MeshError for a binary STL whose size disagrees with its face count (a cut-off download or
+    copy); ASCII STL (which starts with 'solid' and has no count) passes through."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(84)
+    if len(head) < 84:
+        if not head.lstrip().startswith(b"solid"):
+            raise MeshError(f"{path.name} is too short to be a binary STL ({size} bytes); export it again")
+        return
+    n = int(np.frombuffer(head[80:84], "<u4")[0])
+    if size == 84 + 50 * n or head.lstrip().startswith(b"solid"):
+        return  # a whole binary STL, or an ASCII one
+    raise MeshError(f"truncated binary STL {path.name}: header says {n} faces, file holds {(size - 84) // 50}; "
+                    "copy or export it again")
+
+
 def _read_trimesh(path: Path, fmt: str) -> trimesh.Trimesh:
+    if fmt == ".stl":
+        check_binary_stl(path)
     try:
         loaded = trimesh.load(str(path), force="mesh", process=False)
     except Exception as e:  # trimesh raises many types for malformed files

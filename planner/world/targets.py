@@ -15,11 +15,12 @@ The needle should point along the branch at the goal (the jet then travels down 
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass
 
 import numpy as np
 
-from planner.core.errors import ConfigError, MeshError
+from planner.core.errors import ConfigError, InfeasibleError
 from planner.world.polyline import arclength, unit
 
 DEFAULT_FRACTION = 0.6
@@ -88,7 +89,8 @@ def _nearest_branch(tree, point: np.ndarray) -> tuple[str, float]:
 
 
 def resolve_target(phantom, spec: str) -> ResolvedTarget:
-    """Resolve ``spec`` (see module docstring) against ``phantom``; MeshError/ConfigError otherwise."""
+    """Resolve ``spec`` (see module docstring) against ``phantom``: ConfigError for a spec that names no
+    branch or is no point, InfeasibleError (reason outside_airway) for a point outside the lumen."""
     tree = phantom.tree
     text = spec.strip()
     patch = phantom.targets.get(text) if phantom.targets else None
@@ -99,6 +101,9 @@ def resolve_target(phantom, spec: str) -> ResolvedTarget:
             point = None
         if point is None or point.shape != (3,):
             raise ConfigError(f"--target {spec!r}: a point must be three numbers X,Y,Z in mm (phantom frame)")
+        if not np.all(np.isfinite(point)):
+            raise ConfigError(f"--target {spec!r}: target coordinates must be finite numbers (mm)")
+        check_inside_airway(phantom, point)
         name, frac = _nearest_branch(tree, point)
         base = _point_on_branch(tree, name, frac)
         k = int(np.argmin(np.linalg.norm(base.route_points_mm - point, axis=1)))
@@ -106,7 +111,10 @@ def resolve_target(phantom, spec: str) -> ResolvedTarget:
         radius = np.concatenate([base.route_radius_mm[: k + 1], [base.route_radius_mm[k]]])
         return ResolvedTarget(name=f"point({text})", branch=name, point_mm=point, direction=base.direction,
                               route_points_mm=route, route_radius_mm=radius, spec=spec)
-    name, _, frac_text = text.partition("@")
+    name, at, frac_text = text.partition("@")
+    if at and not frac_text:
+        raise ConfigError(f"--target {spec!r}: a fraction must follow @ (0 at the branch's start, 1 at its end), "
+                          f"e.g. {name}@0.8")
     if frac_text:
         try:
             frac = float(frac_text)
@@ -126,7 +134,32 @@ def resolve_target(phantom, spec: str) -> ResolvedTarget:
         t = _point_on_branch(tree, bname, bfrac)
         return ResolvedTarget(**{**t.__dict__, "name": text, "spec": spec, "patch": patch,
                                  "direction": unit(wall_pt - t.point_mm)})
-    raise MeshError(
-        f"--target {spec!r} is neither a branch nor a sidecar target of {phantom.path.name}; "
-        f"branches: {', '.join(tree.names())}; or give a point X,Y,Z in mm"
+    known = tree.names() + sorted(set(phantom.targets or {}) - set(tree.names()))
+    near = nearest_names(name, known)
+    raise ConfigError(
+        f"--target {spec!r} is neither a branch nor a sidecar target of {phantom.path.name}; nearest names: "
+        f"{', '.join(near)}{' ...' if len(known) > len(near) else ''} (see `espin phantom info "
+        f"{phantom.path.name}`), or give a point X,Y,Z in mm"
     )
+
+
+def nearest_names(text: str, names: list[str], n: int = 10) -> list[str]:
+    """The ``n`` names most like ``text``: letters swapped (RBM for RMB) count as the same name,
+    then by difflib's similarity, ties in the tree's own order."""
+    def likeness(name: str) -> float:
+        a, b = text.lower(), name.lower()
+        return 1.0 if sorted(a) == sorted(b) else difflib.SequenceMatcher(None, a, b).ratio()
+
+    return sorted(names, key=lambda name: -likeness(name))[:n]
+
+
+def check_inside_airway(phantom, point_mm: np.ndarray) -> None:
+    """InfeasibleError (reason 'outside_airway') unless the point lies inside the lumen surface."""
+    mesh = phantom.mesh
+    if bool(mesh.contains(np.asarray(point_mm, float)[None])[0]):
+        return
+    _closest, dist, _tri = mesh.nearest.on_surface(np.asarray(point_mm, float)[None])
+    raise InfeasibleError(
+        f"target [{point_mm[0]:.1f}, {point_mm[1]:.1f}, {point_mm[2]:.1f}] mm is outside the airway, "
+        f"{float(dist[0]):.1f} mm from the nearest lumen point; give a point inside the lumen (phantom frame, mm)",
+        reason="outside_airway", distance_mm=float(dist[0]))
