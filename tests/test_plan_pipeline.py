@@ -122,12 +122,13 @@ def test_bent_tube_plan_bends_and_is_certified(tmp_path, robot):
 def test_unreachable_target_is_one_line_with_reason(tmp_path):
     lumen = straight_lumen(radius_mm=8.0, length_mm=200.0)
     mesh = _write_phantom(lumen, tmp_path / "tube.stl")
-    # A point beyond the closed far end of the lumen: no pose reaches it without piercing the cap.
+    # A point beyond the closed far end of the lumen: no pose reaches it without piercing the cap,
+    # and the true reason is that it lies outside the airway (the far cap is at z = 200 mm).
     r = subprocess.run([sys.executable, "-m", "planner.cli", "plan", "--phantom", str(mesh), "--target", "0,0,260",
                         "--out", str(tmp_path / "o"), "--json"], capture_output=True, text=True)
     assert r.returncode == 5
     err = json.loads(r.stdout.strip().splitlines()[-1])["error"]
-    assert err["reason"] in ("bend_limit", "out_of_reach", "no_clear_pose", "rigid_tube")
+    assert err["reason"] == "outside_airway" and err["distance_mm"] == pytest.approx(60.0, abs=0.5)
     assert len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "o" / "plan.json").exists()
 

@@ -34,6 +34,7 @@ REASON_TEXT = {
     "certification": "failed exact collision certification",
     "mesh": "the mesh cannot be used",
     "no_target": "no such target in this phantom",
+    "outside_airway": "the target point lies outside the lumen",
     "no_targets": "no branch wide enough for the robot",
     "worker_failed": "the worker process failed",
     "error": "unexpected error (see message)",
