@@ -75,8 +75,16 @@ def plan_settings_from_args(args) -> PlanSettings:
 
 
 def _progress(args, text: str) -> None:
-    if not args.json:
+    """What espin is doing, for a person watching a terminal (scripts and --json see none of it)."""
+    if not args.json and sys.stderr.isatty():
         print(text, file=sys.stderr, flush=True)
+
+
+def _note(args, text: str) -> None:
+    """Something the user should know about the input (a repaired mesh, an implausible trachea):
+    always on stderr, except with --json (where it is in the output)."""
+    if not args.json:
+        print(f"espin plan: note: {text}", file=sys.stderr, flush=True)
 
 
 def run_phantom(args) -> int:
@@ -87,7 +95,7 @@ def run_phantom(args) -> int:
     _progress(args, f"loading {phantom_path} ...")
     phantom = load_phantom(phantom_path, entry=parse_entry(args.entry) if args.entry else None)
     for w in phantom.warnings + phantom.tree.warnings:
-        _progress(args, f"note: {w}")
+        _note(args, w)
     target = resolve_target(phantom, args.target or default_target(phantom, robot, args))
     if settings.sweep is not None and settings.patch != "auto":
         target = aim_at_patch(phantom, target, settings.patch)

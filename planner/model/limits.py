@@ -30,6 +30,9 @@ SERVO_TICK_RANGE = (0, 4095)
 TICK_SLACK = 1
 """Ticks a plan's integer columns may differ from its bends under its own calibration (rounding)."""
 
+MAX_SEGMENT_S = 24 * 3600.0
+"""Longest a segment may last, s: no procedure takes a day, and a clock that does is a broken file."""
+
 
 def plan_tick_maps(plan: Plan, robot: Robot) -> tuple[TickMap, TickMap]:
     """The tick maps the plan's ``ticks1/ticks2`` were made with (its calibration block, else the
@@ -70,6 +73,20 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
     if len(t) > 1 and np.any(np.diff(t) <= 0):
         i = int(np.argmax(np.diff(t) <= 0))
         out.append(f"{kind} time stamps do not increase: t_s[{i}] = {t[i]:g} s, t_s[{i + 1}] = {t[i + 1]:g} s")
+    elif len(t) and t[-1] - t[0] > MAX_SEGMENT_S:
+        out.append(f"{kind} lasts {t[-1] - t[0]:.3g} s (t_s from {t[0]:g} to {t[-1]:g}), more than a day")
+    roll = np.asarray(knots["roll_rad"], float)
+    spun = np.nonzero(np.abs(roll) > 2 * math.pi)[0]
+    if len(spun):
+        i = int(spun[0])
+        out.append(f"{kind} roll_rad[{i}] = {roll[i]:g} rad is more than a turn of the tube")
+    depth = np.asarray(knots["depth_mm"], float)
+    reach = robot.rigid_tube_length_mm + robot.total_length_mm
+    far = np.nonzero(np.abs(depth) > reach)[0]
+    if len(far):
+        i = int(far[0])
+        out.append(f"{kind} depth_mm[{i}] = {depth[i]:g} mm is beyond the {robot.rigid_tube_length_mm:g} mm rigid "
+                   "tube and the robot on it")
     for k, sec in enumerate(robot.sections):
         theta = np.asarray(knots[f"theta{k + 1}_rad"], float)
         over = np.nonzero(np.abs(theta) > sec.bend_limit_rad + 1e-9)[0]

@@ -41,6 +41,24 @@ def _pose_findings(ins, E: np.ndarray, kin) -> list[str]:
     return findings
 
 
+def _certify_segments(plan, phantom, kin, E, margin_mm, findings: list[str]):
+    """Exact FCL certificate of every segment: (the worst, [{kind, samples, min_clearance_mm, ok}]),
+    a finding appended for each that does not clear the margin."""
+    margin = margin_mm if margin_mm is not None else float(plan.certificate.get("margin_mm", 0.3))
+    model = CollisionModel.from_phantom(phantom)
+    worst, segments = None, []
+    for seg in plan.segments:  # insertion, and the sweep that holds its final depth and roll
+        k = seg.knots
+        Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
+        c = certify_motion(model, kin, Q, E, margin_mm=margin)
+        segments.append({"kind": seg.kind, "samples": c.samples, "min_clearance_mm": c.min_clearance_mm, "ok": c.ok})
+        if not c.ok:
+            findings.append(f"{seg.kind}: clearance {c.min_clearance_mm:.3f} mm < {margin:.2f} mm at {c.where()}")
+        if worst is None or c.min_clearance_mm < worst.min_clearance_mm:
+            worst = c
+    return worst, segments
+
+
 def check_plan(plan, robot, phantom_path: str | None = None, margin_mm: float | None = None,
                tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE)) -> dict:
     """Every check of ``espin check``; returns {ok, findings: [str], plan_file_findings: [str] (the
@@ -52,7 +70,7 @@ def check_plan(plan, robot, phantom_path: str | None = None, margin_mm: float | 
     findings = list(file_findings)
     cert, segments = None, []
     ins = plan.segment("insertion")
-    if ins is not None and not any(" is not a number" in f for f in findings):
+    if ins is not None and not findings:  # a file that breaks a limit may not even be a motion
         if plan.phantom is None:
             raise PlanFileError("the plan has an insertion segment but no phantom block")
         path = Path(phantom_path or plan.phantom["path"])
@@ -70,18 +88,8 @@ def check_plan(plan, robot, phantom_path: str | None = None, margin_mm: float | 
         pose = _pose_findings(ins, E, kin)
         findings += pose
         file_findings += pose
-        margin = margin_mm if margin_mm is not None else float(plan.certificate.get("margin_mm", 0.3))
-        model = CollisionModel.from_phantom(phantom)
-        for seg in plan.segments:  # insertion, and the sweep that holds its final depth and roll
-            k = seg.knots
-            Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
-            c = certify_motion(model, kin, Q, E, margin_mm=margin)
-            segments.append({"kind": seg.kind, "samples": c.samples, "min_clearance_mm": c.min_clearance_mm,
-                             "ok": c.ok})
-            if not c.ok:
-                findings.append(f"{seg.kind}: clearance {c.min_clearance_mm:.3f} mm < {margin:.2f} mm at {c.where()}")
-            if cert is None or c.min_clearance_mm < cert.min_clearance_mm:
-                cert = c
+        if not pose:
+            cert, segments = _certify_segments(plan, phantom, kin, E, margin_mm, findings)
     if not plan.certificate.get("ok", False):
         findings.append("the plan's own certificate is not ok")
     return {"ok": not findings, "findings": findings, "plan_file_findings": file_findings,

@@ -1,0 +1,221 @@
+"""The bad-input catalogue: every subcommand on inputs a careless or hostile user gives.
+
+Each case asserts the exit-code class of the README's contract (2 option or settings file, 3 mesh,
+4 plan file, 5 infeasible target, 6 certification, 7 hardware), exactly one stderr line saying
+what is wrong (argparse's usage block may precede argparse's own line), no traceback, and an
+--out folder left as it was. Plan files also get a hypothesis test that mutates their fields.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from planner.cli import main
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT = REPO / "phantoms" / "default.stl"
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """The inputs: a good plan and bench plan, broken copies of them, damaged meshes, odd paths."""
+    d = tmp_path_factory.mktemp("bad")
+    assert main(["plan", "--out", str(d / "good"), "--no-figures", "--json"]) == 0
+    assert main(["plan", "--bench", "--out", str(d / "bench"), "--no-figures", "--json", "--ellipse", "20,10"]) == 0
+    plan = json.loads((d / "good" / "plan.json").read_text())
+    f = {"plan": d / "good" / "plan.json", "bench": d / "bench" / "plan.json", "dir": d}
+
+    def variant(name, edit):
+        p = json.loads(json.dumps(plan))
+        edit(p)
+        (d / name).write_text(json.dumps(p))
+        f[name] = d / name
+
+    variant("nan_plan", lambda p: p["segments"][0]["knots"]["theta1_rad"].__setitem__(17, math.nan))
+    variant("uncertified", lambda p: p["certificate"].__setitem__("ok", False))
+    variant("other_format", lambda p: p.__setitem__("format", "espin.plan/0"))
+
+    def bent_beyond(p):  # 35 deg on section 2 with ticks that match: a limit, not a hardware fault
+        k = p["segments"][-1]["knots"]
+        cal = p["calibration"]["section2"]
+        k["theta2_rad"] = [math.radians(35.0)] * len(k["theta2_rad"])
+        k["ticks2"] = [cal["zero_ticks"] + cal["direction"] * round(math.radians(35.0) * cal["ticks_per_rad"])] * len(k["ticks2"])
+
+    variant("too_bent", bent_beyond)
+    (d / "empty.stl").write_bytes(b"")
+    data = DEFAULT.read_bytes()
+    (d / "cut.stl").write_bytes(data[: len(data) // 2])
+    (d / "junk.stl").write_bytes(os.urandom(1 << 20) * 50)  # 50 MB of noise
+    (d / "text.stl").write_text("this is not a mesh\n")
+    (d / "notjson.json").write_text("{not json")
+    (d / "empty.json").write_text("")
+    (d / "mesh.txt").write_text("x")
+    (d / "a folder.stl").mkdir()
+    (d / "emptydir").mkdir()
+    uni = d / "ünïcödé phantom.stl"
+    shutil.copy(DEFAULT, uni)
+    shutil.copy(DEFAULT.with_suffix(".json"), uni.with_suffix(".json"))
+    f["unicode"] = uni
+    (d / "bad_robot.toml").write_text("[body\nnot toml")
+    (d / "pairs.csv").write_text("section,ticks,bend_deg\nsection1,abc,3\n")
+    return f
+
+
+def _run(argv, capsys):
+    """main(argv) in this process: (exit code, stderr lines). A traceback would fail the test."""
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as e:  # argparse
+        code = e.code
+    err = capsys.readouterr().err.strip().splitlines()
+    return code, err
+
+
+def _one_line(err: list[str]) -> None:
+    """One error line (after argparse's usage block, if any), naming the command."""
+    if err and err[0].startswith("usage:"):
+        err = [line for line in err if not line.startswith(("usage:", " "))]
+    assert len(err) == 1, err
+    assert err[0].startswith("espin") and "error:" in err[0] and "Traceback" not in err[0], err
+
+
+CASES = [
+    # espin plan: targets
+    ("plan --target foo", ["plan", "--target", "foo"], 2, "espin phantom info"),
+    ("plan --target NaN", ["plan", "--target", "NaN"], 2, "nearest names"),
+    ("plan --target nan,nan,nan", ["plan", "--target=nan,nan,nan"], 2, "finite numbers"),
+    ("plan --target inf,0,-100", ["plan", "--target=inf,0,-100"], 2, "finite numbers"),
+    ("plan --target far away", ["plan", "--target=1000,1000,1000"], 5, "outside the airway"),
+    ("plan --target outside", ["plan", "--target=200,0,-100"], 5, "outside the airway"),
+    ("plan --target RMB@", ["plan", "--target", "RMB@"], 2, "must follow @"),
+    ("plan --target RMB@2", ["plan", "--target", "RMB@2"], 2, "[0, 1]"),
+    ("plan --target 1,2", ["plan", "--target", "1,2"], 2, "three numbers"),
+    # espin plan: options and files
+    ("plan --margin-mm nan", ["plan", "--margin-mm", "nan"], 2, "margin_mm"),
+    ("plan --margin-mm -1", ["plan", "--margin-mm", "-1"], 2, "margin_mm"),
+    ("plan --knots 1", ["plan", "--knots", "1"], 2, "knots"),
+    ("plan --ellipse 0,1", ["plan", "--bench", "--ellipse", "0,1"], 2, "> 0"),
+    ("plan --bench --phantom", ["plan", "--bench", "--phantom", "{DEFAULT}"], 2, "--bench"),
+    ("plan --bench unreachable", ["plan", "--bench", "--ellipse", "150,100"], 5, "reachable"),
+    ("plan --robot missing", ["plan", "--robot", "{dir}/nope.toml"], 2, "not found"),
+    ("plan --robot bad TOML", ["plan", "--robot", "{dir}/bad_robot.toml"], 2, "TOML"),
+    ("plan --phantom missing", ["plan", "--phantom", "{dir}/nope.stl"], 3, "no such"),
+    ("plan --phantom empty", ["plan", "--phantom", "{dir}/empty.stl"], 3, "empty"),
+    ("plan --phantom cut", ["plan", "--phantom", "{dir}/cut.stl"], 3, "truncated binary STL"),
+    ("plan --phantom 50 MB junk", ["plan", "--phantom", "{dir}/junk.stl"], 3, "junk.stl"),
+    ("plan --phantom text", ["plan", "--phantom", "{dir}/text.stl"], 3, "text.stl"),
+    ("plan --phantom folder", ["plan", "--phantom", "{dir}/a folder.stl"], 3, "a folder.stl"),
+    ("plan --phantom .txt", ["plan", "--phantom", "{dir}/mesh.txt"], 3, "format"),
+    ("plan --out a file", ["plan", "--out", "{plan}"], 2, "is a file"),
+    # espin check
+    ("check missing", ["check", "{dir}/nope.json"], 4, "not found"),
+    ("check not JSON", ["check", "{dir}/notjson.json"], 4, "JSON"),
+    ("check empty", ["check", "{dir}/empty.json"], 4, "JSON"),
+    ("check folder", ["check", "{dir}/emptydir"], 4, "not found"),
+    ("check other format", ["check", "{other_format}"], 4, "espin.plan/1"),
+    ("check NaN", ["check", "{nan_plan}"], 4, "theta1_rad[17] is not a number"),
+    ("check too bent", ["check", "{too_bent}"], 4, "beyond the ±30.0° bend limit"),
+    ("check uncertified", ["check", "{uncertified}"], 6, "certificate is not ok"),
+    ("check --phantom missing", ["check", "{plan}", "--phantom", "{dir}/nope.stl"], 4, "not found"),
+    # espin batch
+    ("batch missing folder", ["batch", "{dir}/nowhere"], 2, "not a folder"),
+    ("batch a file", ["batch", "{plan}"], 2, "not a folder"),
+    ("batch empty folder", ["batch", "{dir}/emptydir"], 2, "no mesh files"),
+    ("batch --workers 0", ["batch", "{dir}", "--workers", "0"], 2, "--workers"),
+    ("batch --patch-mm 2", ["batch", "{dir}", "--patch-mm", "2"], 2, "--patch-mm"),
+    ("batch --margin-mm 9", ["batch", "{dir}", "--margin-mm", "9"], 2, "margin_mm"),
+    ("batch --targets ,", ["batch", "{dir}", "--targets", ","], 2, "--targets"),
+    # espin design
+    ("design no --vary", ["design", "{dir}"], 2, "--vary"),
+    ("design --vary bad", ["design", "{dir}", "--vary", "bend_limit_deg"], 2, "FIELD=V1"),
+    ("design --vary unknown", ["design", "{dir}", "--vary", "colour=1"], 2, "no numeric field"),
+    # espin phantom
+    ("phantom info missing", ["phantom", "info", "{dir}/nope.stl"], 3, "no such"),
+    ("phantom info junk", ["phantom", "info", "{dir}/junk.stl"], 3, "junk.stl"),
+    ("phantom info folder", ["phantom", "info", "{dir}"], 3, ""),
+    ("phantom info --robot-diameter-mm -1", ["phantom", "info", "{DEFAULT}", "--robot-diameter-mm", "-1"], 2, "positive"),
+    ("phantom generate --seed x", ["phantom", "generate", "--seed", "x", "--out", "{dir}/g.stl"], 2, "--seed"),
+    ("phantom generate --seed 5..1", ["phantom", "generate", "--seed", "5..1", "--out", "{dir}/g"], 2, "empty"),
+    ("phantom generate range to a file", ["phantom", "generate", "--seed", "1..2", "--out", "{dir}/g.stl"], 2, "folder"),
+    ("phantom generate --generations 9", ["phantom", "generate", "--seed", "1", "--generations", "9",
+                                          "--out", "{dir}/g.stl"], 2, "generations"),
+    # espin robot
+    ("robot info --robot missing", ["robot", "info", "--robot", "{dir}/nope.toml"], 2, "not found"),
+    ("robot fk --robot bad", ["robot", "fk", "--robot", "{dir}/bad_robot.toml"], 2, "TOML"),
+    ("robot profile --N -1", ["robot", "profile", "--N", "-1", "--no-figures"], 2, "N ="),
+    # espin execute, emulator, calibrate
+    ("execute missing plan", ["execute", "{dir}/nope.json", "--port", "sim", "--dry-run"], 4, "not found"),
+    ("execute uncertified", ["execute", "{uncertified}", "--port", "sim", "--dry-run"], 6, "not certified"),
+    ("execute too bent", ["execute", "{too_bent}", "--port", "sim", "--dry-run"], 4, "bend limit"),
+    ("execute NaN", ["execute", "{nan_plan}", "--port", "sim", "--dry-run"], 4, "not a number"),
+    ("execute --rig missing", ["execute", "{plan}", "--port", "sim", "--rig", "{dir}/nope.toml", "--dry-run"], 2,
+     "not found"),
+    ("execute --segments foo", ["execute", "{plan}", "--port", "sim", "--segments", "foo", "--dry-run"], 2, "--segments"),
+    ("execute no such port", ["execute", "{bench}", "--port", "/dev/nonexistent-espin", "--yes"], 7, "nonexistent"),
+    ("emulator --fault bad", ["emulator", "--fault", "melt:1@2"], 2, "--fault"),
+    ("calibrate --csv missing", ["calibrate", "--csv", "{dir}/nope.csv", "--out", "{dir}/r.toml"], 2, "nope.csv"),
+    ("calibrate --csv junk", ["calibrate", "--csv", "{dir}/pairs.csv", "--out", "{dir}/r.toml"], 2, "pairs.csv"),
+]
+
+
+@pytest.mark.parametrize("name, argv, code, words", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_is_one_line_with_the_right_exit_code(files, name, argv, code, words, capsys, tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("the user's")
+    subs = {"DEFAULT": DEFAULT, **{k: v for k, v in files.items()}}
+    args = [a.format(**subs) if "{" in a else a for a in argv]
+    if args[0] in ("plan", "batch", "design") and "--out" not in args:
+        args += ["--out", str(out)]
+    if args[0] == "plan":
+        args += ["--no-figures"]
+    got, err = _run(args, capsys)
+    assert got == code, (name, err)
+    _one_line(err)
+    assert words in err[-1], (words, err[-1])
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"] and (out / "keep.txt").read_text() == "the user's"
+
+
+def test_a_unicode_path_with_spaces_just_works(files, tmp_path, capsys):
+    code, err = _run(["phantom", "info", files["unicode"], "--json"], capsys)
+    assert code == 0 and not err
+
+
+def test_a_closed_pipe_is_a_quiet_exit():
+    p = subprocess.run(f"{sys.executable} -m planner.cli phantom info {DEFAULT} | head -1", shell=True,
+                       capture_output=True, text=True)
+    assert p.stdout.count("\n") == 1 and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr
+
+
+PLAN_FIELDS = ["t_s", "depth_mm", "roll_rad", "theta1_rad", "theta2_rad", "ticks1", "ticks2"]
+ODD = st.one_of(st.just(math.nan), st.just(math.inf), st.just(-1e12), st.just(1e12), st.just("x"), st.just(None),
+                st.just([]), st.integers(-10**6, 10**6), st.floats(-10, 10, allow_nan=False))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seg=st.integers(0, 1), field=st.sampled_from(PLAN_FIELDS), index=st.integers(0, 10), value=ODD)
+def test_a_mutated_plan_file_is_refused_in_one_line_or_passes(files, seg, field, index, value, capsys):
+    """Any one knot of any column set to an odd value: espin check ends in 0, 4 or 6, one line,
+    never a traceback; and a plan it passes is one the executor accepts (dry run)."""
+    plan = json.loads(files["plan"].read_text())
+    seg = min(seg, len(plan["segments"]) - 1)
+    plan["segments"][seg]["knots"][field][index] = value
+    path = files["dir"] / "mutated.json"
+    path.write_text(json.dumps(plan))
+    code, err = _run(["check", path], capsys)
+    assert code in (0, 4, 6), err
+    if code:
+        _one_line(err)
+    else:
+        dry, err2 = _run(["execute", path, "--port", "sim", "--dry-run"], capsys)
+        assert dry == 0, err2
