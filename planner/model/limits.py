@@ -30,8 +30,9 @@ SERVO_TICK_RANGE = (0, 4095)
 TICK_SLACK = 1
 """Ticks a plan's integer columns may differ from its bends under its own calibration (rounding)."""
 
-MAX_SEGMENT_S = 24 * 3600.0
-"""Longest a segment may last, s: no procedure takes a day, and a clock that does is a broken file."""
+MAX_SEGMENT_S = 2 * 3600.0
+"""Longest a segment may last, s: spinning takes minutes; a segment of hours is a broken clock (and
+its setpoints at the stream rate would not fit in memory)."""
 
 
 def plan_tick_maps(plan: Plan, robot: Robot) -> tuple[TickMap, TickMap]:
@@ -74,7 +75,7 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
         i = int(np.argmax(np.diff(t) <= 0))
         out.append(f"{kind} time stamps do not increase: t_s[{i}] = {t[i]:g} s, t_s[{i + 1}] = {t[i + 1]:g} s")
     elif len(t) and t[-1] - t[0] > MAX_SEGMENT_S:
-        out.append(f"{kind} lasts {t[-1] - t[0]:.3g} s (t_s from {t[0]:g} to {t[-1]:g}), more than a day")
+        out.append(f"{kind} lasts {t[-1] - t[0]:.3g} s (t_s from {t[0]:g} to {t[-1]:g}), more than two hours")
     roll = np.asarray(knots["roll_rad"], float)
     spun = np.nonzero(np.abs(roll) > 2 * math.pi)[0]
     if len(spun):
