@@ -50,6 +50,22 @@ def ftdi_latency_ms(port: str, sysfs: Path | None = None) -> int | None:
         return None
 
 
+def open_error(port: str, e: Exception) -> PortError:
+    """The one-line PortError for pyserial's failure ``e`` to open ``port`` (it carries the OS
+    errno: EBUSY/a lock = busy, EACCES = permission, ENOENT = missing)."""
+    eno = getattr(e, "errno", None)
+    text = str(e)
+    if eno == errno.EBUSY or "lock" in text.lower() or "busy" in text.lower():
+        return PortError(f"serial port {port} is busy (another program has it open: close the Arduino "
+                         "serial monitor, Dynamixel Wizard or another espin)", port=port)
+    if eno == errno.EACCES or "permission" in text.lower():
+        return PortError(f"no permission to open {port}; add yourself to the 'dialout' group "
+                         "(sudo usermod -aG dialout $USER, then log in again)", port=port)
+    if eno == errno.ENOENT:
+        return PortError(f"serial port {port} does not exist; check the cable", port=port)
+    return PortError(f"cannot open serial port {port}: {text}", port=port)
+
+
 def _open_serial(port: str, baud: int):
     p = Path(port)
     if not p.exists():
@@ -62,16 +78,7 @@ def _open_serial(port: str, baud: int):
         # exclusive=True takes an flock so two espin processes never share one bus
         ser = serial.Serial(port, baudrate=baud, timeout=0, write_timeout=0.5, exclusive=True)
     except serial.SerialException as e:
-        eno = getattr(e, "errno", None)
-        text = str(e)
-        if eno == errno.EBUSY or "lock" in text.lower() or "busy" in text.lower():
-            raise PortError(f"serial port {port} is busy (another program has it open: close the Arduino "
-                            "serial monitor, Dynamixel Wizard or another espin)", port=port) from None
-        if eno == errno.EACCES or "permission" in text.lower():
-            raise PortError(f"no permission to open {port}; add yourself to the 'dialout' group", port=port) from None
-        if eno == errno.ENOENT:
-            raise PortError(f"serial port {port} does not exist; check the cable", port=port) from None
-        raise PortError(f"cannot open serial port {port}: {text}", port=port) from None
+        raise open_error(port, e) from None
     except (ValueError, OSError) as e:
         raise PortError(f"cannot open serial port {port} at {baud} baud: {e}", port=port) from None
     return ser

@@ -38,6 +38,10 @@ from planner.core.errors import ConfigError
 DEVICE_FAULTS = ("vanish", "banner")
 """Faults of the whole device (the OpenCM and its USB link), not of one servo."""
 FAULTS = SERVO_FAULTS + DEVICE_FAULTS
+POLL_S = 0.002
+"""Longest wait for host bytes before the serve loop looks at the clock again, s."""
+STALL_S = 0.008
+"""A gap in the emulator's own schedule at least this long is recorded as a stall, s."""
 OPENCM_BANNER = b"\r\n[DXL Tosser] CM-904 Orders receiver started\r\n"
 
 _BAUD_CONST = {getattr(termios, n): int(n[1:]) for n in dir(termios) if n.startswith("B") and n[1:].isdigit()}
@@ -59,16 +63,27 @@ class Emulator:
     """MX-28 servos ``ids`` speaking ``protocol`` on a new pseudo-terminal at ``baud``.
 
     Use as a context manager or call :meth:`start` / :meth:`stop`. ``return_delay_us`` sets every
-    servo's return delay (None keeps the factory 500 us). Thread-safe :meth:`inject`/:meth:`clear`."""
+    servo's return delay (None keeps the factory 500 us). Thread-safe :meth:`inject`/:meth:`clear`.
+
+    ``clock`` is the servos' time (s; default ``time.monotonic``): their motion, and the time
+    stamps of :attr:`EmulatedServo.goal_log`. A test that passes its own clock decides how far the
+    servos have moved, whatever the machine's load. The wire timing of the answers always runs on
+    the real monotonic clock.
+
+    :attr:`stalls` lists every time the emulator itself was not run on time: (monotonic start s,
+    length s) of each gap of at least STALL_S between its wake-ups, or of an answer written that
+    much after it was due. A read-back that timed out during one is the machine's doing, not the
+    bus's; tests use it as the proof that allows a re-run."""
 
     def __init__(self, protocol: int = 1, ids=(1, 2), baud: int = 1_000_000, return_delay_us: float | None = None,
-                 position_ticks: int = 2048, realtime: bool = True):
+                 position_ticks: int = 2048, realtime: bool = True, clock=time.monotonic):
         if protocol not in (1, 2):
             raise ConfigError(f"protocol must be 1 or 2, got {protocol!r}")
         self.protocol = protocol
         self.baud = int(baud)
         self.realtime = realtime
-        self.servos = {i: EmulatedServo(i, protocol, position_ticks) for i in ids}
+        self.clock = clock
+        self.servos = {i: EmulatedServo(i, protocol, position_ticks, clock()) for i in ids}
         if return_delay_us is not None:
             for s in self.servos.values():
                 s.set("return_delay", int(round(return_delay_us / 2)))
@@ -83,6 +98,7 @@ class Emulator:
         self.bytes_in = 0
         self.bytes_out = 0
         self.wrong_baud_bytes = 0
+        self.stalls: list[tuple[float, float]] = []
 
     # ---- lifetime --------------------------------------------------------------------------------
     def start(self) -> Emulator:
@@ -148,7 +164,15 @@ class Emulator:
         except (termios.error, OSError):
             return None
 
+    def _note_gap(self, since: float, expected_s: float) -> float:
+        """Record a stall if more than ``expected_s`` + STALL_S passed since ``since``; return now."""
+        now = time.monotonic()
+        if now - since - expected_s >= STALL_S:
+            self.stalls.append((since + expected_s, now - since - expected_s))
+        return now
+
     def _serve(self) -> None:
+        awake = time.monotonic()
         while True:
             stopping = self._stop.is_set()
             fd = self._master
@@ -156,8 +180,11 @@ class Emulator:
                 return
             try:
                 # when asked to stop, still take what the host already wrote (its last command,
-                # e.g. the executor's hold-position broadcast), then leave
-                ready, _, _ = select.select([fd], [], [], 0.0 if stopping else 0.05)
+                # e.g. the executor's hold-position broadcast), then leave; otherwise wake up
+                # every POLL_S so that a pause of this thread shows as a gap (a stall)
+                wait = 0.0 if stopping else POLL_S
+                ready, _, _ = select.select([fd], [], [], wait)
+                awake = self._note_gap(awake, wait if not ready else 0.0)
                 if not ready:
                     if stopping:
                         return
@@ -167,8 +194,9 @@ class Emulator:
                 if self.vanished or stopping:
                     return
                 time.sleep(0.005)  # no host has the slave open yet (EIO); wait for one
+                awake = time.monotonic()
                 continue
-            t_rx = time.monotonic()
+            t_rx = self.clock()
             self.bytes_in += len(data)
             host = self._host_baud()
             if host is not None and host != self.baud:
@@ -176,12 +204,14 @@ class Emulator:
                 continue
             for pkt in self.parser.feed(data):
                 self.packets_in += 1
-                self._handle(pkt, t_rx)
+                self._handle(pkt, t_rx, time.monotonic())
+            awake = time.monotonic()
 
     def _byte_s(self) -> float:
         return 10.0 / self.baud
 
-    def _handle(self, pkt: dx.Packet, t_rx: float) -> None:
+    def _handle(self, pkt: dx.Packet, t_rx: float, t_wall: float) -> None:
+        """Answer ``pkt``, received at ``t_rx`` on the servos' clock and ``t_wall`` on the real one."""
         with self.lock:
             replies = answer(self.servos, self.protocol, pkt, t_rx)
             if self._banner_pending and replies:
@@ -190,7 +220,7 @@ class Emulator:
         if not replies:
             return
         # the instruction was on the wire for len * 10 / baud; the pty delivered it at once
-        t = t_rx + self._byte_s() * len(dx.encode_instruction(self.protocol, pkt.id, pkt.instruction, pkt.params))
+        t = t_wall + self._byte_s() * len(dx.encode_instruction(self.protocol, pkt.id, pkt.instruction, pkt.params))
         for delay, data in replies:
             t += delay + self._byte_s() * len(data)
         # one write when the last answer of the chain would be complete: the host needs all of them
@@ -209,6 +239,8 @@ class Emulator:
                 self.bytes_out += len(data)
             except OSError:
                 return
+        if self.realtime:
+            self._note_gap(t, 0.0)  # the answer went out late: this thread was not run on time
 
 
 # ---- the command line (python -m hw.emulator, espin emulator) ------------------------------------

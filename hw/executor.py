@@ -111,6 +111,8 @@ class Executor:
         self.log_path = log_path
         self.prompt = prompt
         self.plan_path = plan_path
+        self.emulator: Emulator | None = None
+        """The in-process emulator of a ``--port sim`` run (its stalls go into the summary)."""
         self._goal_field: mx28.Field | None = None
         """The goal position register; set once the servos are connected."""
         check_plan_for_rig(plan, rig, robot, self.segments)
@@ -144,6 +146,7 @@ class Executor:
         self._log, self._st, self._bus = log, _State(t0=time.monotonic()), bus
         self._monitor = FaultMonitor(self.rig)
         log.write({"event": "start", "utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds"),
+                   "t0_monotonic_s": self._st.t0,
                    "plan": self.plan_path, "robot_sha256": self.robot.sha256, "rig": self.rig.source,
                    "port": bus.port, "protocol": bus.protocol, "baud": bus.baud, "ids": self.rig.ids,
                    "rate_hz": self.rig.stream_rate_hz, "segments": [sp.kind for sp in self.setpoints],
@@ -365,7 +368,15 @@ class Executor:
                 "late_ms_max": round(float(late.max()), 4), "max_tracking_error_ticks": mon.max_err,
                 "timeouts": mon.timeouts, "checksum_errors": mon.checksum_errors, "duration_s": round(self._now(), 4),
                 "bus_tx_bytes": bus.stats.tx_bytes, "bus_rx_bytes": bus.stats.rx_bytes,
-                "log": None if self.log_path is None else str(self.log_path), "warnings": self.warnings, **extra}
+                "log": None if self.log_path is None else str(self.log_path), "warnings": self.warnings,
+                **self._emulator_stalls(), **extra}
+
+    def _emulator_stalls(self) -> dict:
+        """For a ``--port sim`` run: when the emulator itself was paused (s since start, ms), which
+        explains read-back timeouts on a busy computer; real servos never pause."""
+        if self.emulator is None:
+            return {}
+        return {"emulator_stalls": [[round(t - self._st.t0, 4), round(d * 1e3, 2)] for t, d in self.emulator.stalls]}
 
 
 def _cycle_record(phase: str, k: int, now: float, plan_t, late_ms, goal, sent, rb: ReadBack, depth_mm) -> dict:
@@ -391,6 +402,7 @@ def execute(plan: Plan, rig: Rig, robot: Robot, port: str, *, segments=SEGMENT_K
     emu = None
     if port == "sim":
         emu = Emulator(rig.protocol, rig.ids, rig.baud).start()
+        ex.emulator = emu
         port = emu.port
         if emulator_hook is not None:
             emulator_hook(emu)

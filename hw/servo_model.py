@@ -48,7 +48,8 @@ class ServoFaults:
 class EmulatedServo:
     """One MX-28: its control table and its motion. Not thread-safe; the Emulator holds a lock."""
 
-    def __init__(self, servo_id: int, protocol: int, position_ticks: int = 2048):
+    def __init__(self, servo_id: int, protocol: int, position_ticks: int = 2048, now: float | None = None):
+        """``now``: the emulator clock's time at power-on, s (default ``time.monotonic()``)."""
         self.protocol = protocol
         self.table = mx28.table(protocol)
         self.mem = bytearray(mx28.TABLE_SIZE[protocol])
@@ -61,11 +62,11 @@ class EmulatedServo:
             self._store(self.table["baud"], 3)
         self.position = float(position_ticks)
         self._store(self.table["goal_position"], position_ticks)
-        self._t = time.monotonic()
+        self._t = time.monotonic() if now is None else now
         self.faults = ServoFaults()
         self.hardware_error = 0  # P2 bits / the P1 error bits it maps to
         self.goal_log: list[tuple[float, int]] = []
-        """Every goal position this servo accepted: (monotonic time, ticks)."""
+        """Every goal position this servo accepted: (emulator clock s when its packet arrived, ticks)."""
         self.rejected_goals: list[int] = []
         """Goal positions refused because they lay outside the angle limits."""
 
@@ -171,7 +172,7 @@ class EmulatedServo:
     def reboot(self) -> None:
         pid = self.id
         pos = self.position
-        self.__init__(pid, self.protocol, int(round(pos)))
+        self.__init__(pid, self.protocol, int(round(pos)), self._t)
 
 
 def inject_servo_fault(servo: EmulatedServo, fault: str, **kw) -> None:

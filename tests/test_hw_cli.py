@@ -13,7 +13,9 @@ from test_hw_plans import make_plan
 
 from hw.emulator import Emulator
 from hw.emulator import main as emulator_main
-from hw.rig import load_rig
+from hw.rig import load_rig, save_rig
+from hw.runlog import read_log
+from hw_runs import note_retry, stall_explains_timeout
 from planner.cli import main
 from planner.plan import save_plan
 
@@ -24,14 +26,30 @@ def plan_file(robot, tmp_path):
 
 
 def _main_clean(argv, capsys):
-    """planner.cli.main for a run that should complete; once more if it stopped on read-back
-    timeouts (the shared machine paused the in-process emulator), see test_hw_executor._clean_run."""
+    """planner.cli.main for a ``--port sim`` run that should complete. Re-run once only when its
+    log proves the in-process emulator stalled during the timed-out read-backs (the summary's
+    ``emulator_stalls``; tests/hw_runs.py); any other failure is returned as it is."""
     rc = main(argv)
     out, err = capsys.readouterr()
-    if rc == 7 and "without an answer in time" in out + err:
-        rc = main(argv)
-        out, err = capsys.readouterr()
+    if rc == 7:
+        log = argv[argv.index("--log") + 1]
+        why = stall_explains_timeout(read_log(log), SIM_TIMEOUT_S)
+        if why is not None:
+            note_retry(f"espin {' '.join(argv[:1])}", why)
+            rc = main(argv)
+            out, err = capsys.readouterr()
     return rc, out, err
+
+
+SIM_TIMEOUT_S = 0.05
+"""The read-back timeout of a ``--port sim`` run (planner/cli/execute.rig_from_args)."""
+
+
+@pytest.fixture
+def patient_rig(tmp_path):
+    """A rig file with a 100 ms read-back timeout, for an emulator in another process: it takes a
+    pause of over 300 ms (three misses in a row) to stop the run, and a silent servo still does."""
+    return str(save_rig(load_rig().with_changes(timeout_s=0.1), tmp_path / "patient-rig.toml"))
 
 
 def _one_line(capsys):
@@ -107,17 +125,19 @@ def test_fault_exit_code_and_json_error(plan_file, tmp_path, capsys):
     assert out["error"]["summary"]["ok"] is False
 
 
-def test_emulator_process_and_execute_on_its_pty(plan_file, tmp_path, capsys):
+def test_emulator_process_and_execute_on_its_pty(plan_file, tmp_path, capsys, patient_rig):
     proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "emulator", "--protocol", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
     try:
         port = proc.stdout.readline().strip()
         assert port.startswith("/dev/pts/")
-        assert _main_clean(["execute", plan_file, "--port", port, "--yes", "--log", str(tmp_path / "l.jsonl")], capsys)[0] == 0
+        rc = main(["execute", plan_file, "--port", port, "--yes", "--rig", patient_rig, "--log", str(tmp_path / "l.jsonl")])
+        assert rc == 0, capsys.readouterr().err
         proc.stdin.write("mute 2\n")  # the emulator's console: now see what a fault looks like
         proc.stdin.flush()
         assert "ok: mute 2" in proc.stderr.readline() + proc.stderr.readline()
-        assert main(["execute", plan_file, "--port", port, "--yes", "--log", str(tmp_path / "m.jsonl")]) == 7
+        assert main(["execute", plan_file, "--port", port, "--yes", "--rig", patient_rig,
+                     "--log", str(tmp_path / "m.jsonl")]) == 7
         assert "servo 2 (section2) does not answer" in capsys.readouterr().err
     finally:
         proc.send_signal(signal.SIGINT)

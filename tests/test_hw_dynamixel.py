@@ -42,12 +42,30 @@ def test_byte_stuffing_example():
     assert dx.unstuff(b"\x03\xff\xff\xfd\xfd\x01") == b"\x03\xff\xff\xfd\x01"
 
 
+HEADER_BYTES = st.lists(st.sampled_from([0xFF, 0xFD, 0x00, 0x01]), max_size=64).map(bytes)
+"""Byte strings made of the header's own bytes: FF FF FD 00 turns up in most of them."""
+
+
 @settings(max_examples=300, deadline=None)
-@given(st.binary(max_size=64))
+@given(HEADER_BYTES)
 def test_stuffing_round_trip_and_no_header_inside(data):
     s = dx.stuff(data)
     assert dx.unstuff(s) == data
-    assert dx.P2_HEADER[:3] + b"\x00" not in s[:-1] or dx.P2_HEADER[:3] + b"\x00" in data
+    assert dx.P2_HEADER not in s  # no header can start inside a stuffed body
+    # every FF FF FD is followed by the stuffing byte, and exactly one was added per run
+    assert all(s[i + 3:i + 4] == b"\xfd" for i in range(len(s) - 2) if s[i:i + 3] == dx.HEADER_TAIL)
+    assert len(s) - len(data) == data.count(dx.HEADER_TAIL)
+
+
+@settings(max_examples=300, deadline=None)
+@given(sid=st.integers(0, 252), inst=st.sampled_from([dx.WRITE, dx.SYNC_WRITE]), params=HEADER_BYTES)
+def test_p2_packet_body_holds_no_header_and_parses_back(sid, inst, params):
+    """In a whole P2 packet the header appears only at the start of the stuffed part (the CRC,
+    the last two bytes, is outside the stuffing), and the parser gives the parameters back."""
+    pkt = dx.encode_instruction(2, sid, inst, params)
+    assert pkt.find(dx.P2_HEADER, 1, len(pkt) - 2) == -1
+    (p,) = dx.PacketParser(2).feed(pkt)
+    assert (p.id, p.instruction, p.params) == (sid, inst, params)
 
 
 @settings(max_examples=200, deadline=None)

@@ -5,13 +5,11 @@ log's own monotonic time stamps) with the right message and an intact log."""
 from __future__ import annotations
 
 import json
-import os
 import re
-import signal
-import threading
 
 import numpy as np
 import pytest
+from hw_runs import InjectWhenStreaming, abs_t, clean_run, note_retry, stall_explains_timeout
 from test_hw_plans import make_plan
 
 from hw.bus import Bus
@@ -30,18 +28,11 @@ def _rig(**kw):
     return load_rig().with_changes(**kw)
 
 
-def _clean_run(*args, reset=None, **kw):
-    """``execute`` for a run that should complete. If it stopped on read-back timeouts (the OS
-    paused the in-process emulator for > 45 ms on this shared machine), run it once more (after
-    ``reset()``): the second run must complete. Any other stop fails at once."""
-    try:
-        return execute(*args, **kw)
-    except ExecutionAborted as e:
-        if e.details["summary"].get("fault") != "timeout":
-            raise
-    if reset is not None:
-        reset()
-    return execute(*args, **kw)
+def _clean_run(plan, rig, robot, port, *, log_path, reset=None, **kw):
+    """``execute`` for a run that should complete; re-run once only after a proven emulator
+    stall (tests/hw_runs.py), any other stop fails."""
+    return clean_run(lambda: execute(plan, rig, robot, port, log_path=log_path, **kw), log_path, rig.timeout_s,
+                     "a clean executor run", reset)
 
 
 def _check_log_intact(path):
@@ -57,7 +48,7 @@ def test_complete_run_tracks_the_plan_and_logs_every_cycle(robot, tmp_path, prot
     plan = make_plan(robot, duration_s=0.5)
     seen = {}
     log = tmp_path / "run.jsonl"
-    s = _clean_run(plan, rig, robot, "sim", yes=True, log_path=log, emulator_hook=lambda e: seen.setdefault("emu", e))
+    s = _clean_run(plan, rig, robot, "sim", yes=True, log_path=log, emulator_hook=lambda e: seen.update(emu=e))
     assert s["ok"] and s["reason"] == "completed"
     recs = _check_log_intact(log)
     cyc = [r for r in recs if r["event"] == "cycle" and r["phase"] == "sweep"]
@@ -81,28 +72,6 @@ def test_complete_run_tracks_the_plan_and_logs_every_cycle(robot, tmp_path, prot
     assert all(b >= a for a, b in zip(ts, ts[1:], strict=False))
 
 
-def _inject_later(kind, sid=None, at_s=0.25, **kw):
-    """An emulator hook that starts a timer injecting ``kind`` after ``at_s`` (kept in
-    ``hook.timers``: cancel them after the run
-    — a stray SIGINT from a run that ended early must never reach the next one)."""
-    def later(emu):
-        if kind == "interrupt":
-            os.kill(os.getpid(), signal.SIGINT)
-        elif kind == "push":  # somebody pulls the tendon: the section is displaced by 60 ticks
-            with emu.lock:
-                emu.servos[sid].position += 60
-        else:
-            emu.inject(kind, sid, **kw)
-
-    def hook(emu):
-        timer = threading.Timer(at_s, later, args=(emu,))
-        timer.start()
-        hook.timers.append(timer)
-
-    hook.timers = []
-    return hook
-
-
 FAULTS = [
     ("mute", 2, {}, "read-backs without an answer in time", "timeout"),
     ("corrupt", 1, {}, "corrupted read-backs in a row", "checksum"),
@@ -116,70 +85,72 @@ FAULTS = [
 
 
 def _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt):
+    """One run with ``kind`` injected once the stream is 40 goals in; (error, log records, abort
+    record, emulator, injector)."""
     log = tmp_path / f"{kind}-{attempt}.jsonl"
-    seen = {}
-    inject = _inject_later(kind, sid, **kw)
-
-    def hook(emu):
-        seen["emu"] = emu
-        inject(emu)
-
+    inject = InjectWhenStreaming(kind, sid, after_goals=40, **kw)
     try:
         with pytest.raises(ExecutionAborted) as ei:
-            execute(make_plan(robot, duration_s=0.8), rig, robot, "sim", yes=True, log_path=log, emulator_hook=hook)
+            execute(make_plan(robot, duration_s=0.8), rig, robot, "sim", yes=True, log_path=log, emulator_hook=inject)
     finally:
-        for timer in inject.timers:
-            timer.cancel()
+        inject.finish()
     recs = _check_log_intact(log)  # whole JSON lines, start ... summary, after every kind of stop
     (abort,) = [r for r in recs if r["event"] == "abort"]
-    return ei.value, recs, abort, seen["emu"]
+    return ei.value, recs, abort, inject.emu, inject
+
+
+def _servo_side_stop_s(recs, abort, rig, emu, kind) -> float:
+    """When the stop reached the servos, on the emulator's clock: the time stamp of the hold goal
+    in each servo's own goal log (the last goal it took, equal to the held ticks). A vanished
+    device hears nothing: then the executor's detection time, on the same clock."""
+    if kind == "vanish":
+        return abs_t(recs, abort["detected_t_s"])
+    held = abort["held_ticks"]
+    assert held is not None
+    times = []
+    for servo, h in zip(rig.servos, held, strict=True):  # every servo hears the broadcast, muted or not
+        t_goal, goal = emu.servos[servo.id].goal_log[-1]
+        assert goal == int(np.clip(h, servo.min_ticks, servo.max_ticks))
+        times.append(t_goal)
+    return max(times)
 
 
 @pytest.mark.parametrize("protocol", [1, 2])
 @pytest.mark.parametrize("kind,sid,kw,message,fault", FAULTS, ids=[f[0] for f in FAULTS])
 def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol, kind, sid, kw, message, fault):
+    """The stop is timed from the servos' side: injection (emulator clock) to the hold goal in the
+    emulator's goal log. A run is repeated only if it stopped *before* the injection on timeouts
+    that an emulator stall explains; a wrong class, message or a slow stop fails at once."""
     rig = _rig(protocol=protocol)
     for attempt in (1, 2):
-        err, recs, abort, emu = _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt)
-        latency = abort["stopped_t_s"] - (abort["last_ok_t_s"] if abort["last_ok_t_s"] is not None else 0.0)
-        print(f"safe stop after {kind} (P{protocol}, attempt {attempt}): {latency * 1e3:.1f} ms, {abort['fault']}")
-        # This machine is shared: if the OS paused the emulator or us for tens of ms (seen as a
-        # stop on timeouts before the injected fault, or a slow stop), run once more; the
-        # second run must meet every assertion.
-        if attempt == 1 and (abort["last_ok_t_s"] is None or latency > SAFE_STOP_S or abort["fault"] != fault
-                             or not re.search(message, str(err))):
-            continue
-        break
+        err, recs, abort, emu, inject = _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt)
+        early = inject.t_inject is None or abs_t(recs, abort["detected_t_s"]) < inject.t_inject
+        if not early:
+            break
+        why = stall_explains_timeout(recs, rig.timeout_s, emu)
+        assert attempt == 1 and why is not None, f"stopped before the fault was injected: {abort['reason']}"
+        note_retry(f"fault run {kind} P{protocol}", why)
     assert re.search(message, str(err)), str(err)
     assert err.exit_code == (130 if kind == "interrupt" else 7)
     assert abort["fault"] == fault and recs[-1]["ok"] is False and recs[-1]["fault"] == fault
-    # the bound: from the last cycle that was fine (the fault came after it) to the stop command
-    assert abort["last_ok_t_s"] is not None and latency <= SAFE_STOP_S
+    latency = _servo_side_stop_s(recs, abort, rig, emu, kind) - inject.t_inject
+    print(f"safe stop after {kind} (P{protocol}): {latency * 1e3:.1f} ms from injection to the servos' hold goal")
+    assert 0.0 <= latency <= SAFE_STOP_S
     # nothing was streamed after the stop
     assert not [r for r in recs if r["event"] == "cycle" and r["t_s"] > abort["stopped_t_s"]]
-    if kind != "vanish":
-        held = abort["held_ticks"]
-        assert held is not None
-        for servo, h in zip(rig.servos, held, strict=False):  # the hold command reached every servo still listening
-            es = emu.servos[servo.id]
-            if not es.faults.mute:
-                assert es.get("goal_position") == int(np.clip(h, servo.min_ticks, servo.max_ticks))
 
 
 def test_torque_off_on_abort_when_configured(robot, tmp_path):
     rig = _rig(torque_off_on_abort=True)
-    seen = {}
-
-    inject = _inject_later("mute", 2, at_s=0.15)
-
-    def hook(emu):
-        seen["emu"] = emu
-        inject(emu)
-
-    with pytest.raises(ExecutionAborted, match="torque off"):
-        execute(make_plan(robot, duration_s=0.5), rig, robot, "sim", yes=True, log_path=tmp_path / "l.jsonl",
-                emulator_hook=hook)
-    assert seen["emu"].servos[1].get("torque_enable") == 0
+    inject = InjectWhenStreaming("mute", 2, after_goals=20)
+    try:
+        with pytest.raises(ExecutionAborted, match="torque off"):
+            execute(make_plan(robot, duration_s=0.5), rig, robot, "sim", yes=True, log_path=tmp_path / "l.jsonl",
+                    emulator_hook=inject)
+    finally:
+        inject.finish()
+    assert inject.t_inject is not None
+    assert inject.emu.servos[1].get("torque_enable") == inject.emu.servos[2].get("torque_enable") == 0
 
 
 def test_refuses_a_servo_that_is_already_shut_down(robot, tmp_path):
@@ -246,17 +217,17 @@ def test_dry_run_opens_no_port(robot):
 
 def test_emulator_with_a_separate_process_port(robot, tmp_path):
     """The executor on a /dev/pts/N that another Emulator owns (the 'espin emulator' workflow)."""
-    def once():
-        with Emulator(2, ids=(1, 2)) as emu, Bus(emu.port, 1_000_000, 2) as bus:
-            return Executor(make_plan(robot, duration_s=0.2), _rig(protocol=2), robot, yes=True,
-                            log_path=tmp_path / "l.jsonl").run(bus)
+    rig = _rig(protocol=2)
+    emus = []
 
-    try:
-        s = once()
-    except ExecutionAborted as e:  # see _clean_run
-        if e.details["summary"].get("fault") != "timeout":
-            raise
-        s = once()
+    def once():
+        with Emulator(2, ids=(1, 2)) as emu, Bus(emu.port, 1_000_000, 2, timeout_s=rig.timeout_s) as bus:
+            emus.append(emu)
+            ex = Executor(make_plan(robot, duration_s=0.2), rig, robot, yes=True, log_path=tmp_path / "l.jsonl")
+            ex.emulator = emu  # its stalls go into the summary: the proof a re-run needs
+            return ex.run(bus)
+
+    s = clean_run(once, tmp_path / "l.jsonl", rig.timeout_s, "an executor run on another emulator's pty")
     assert s["ok"] and s["stream_cycles"] + s["skipped_setpoints"] == 41
 
 

@@ -160,6 +160,73 @@ def test_backlash_pushing_past_the_tick_limit_is_refused(robot):
         Executor(plan, rig2, robot, yes=True)
 
 
+def _random_sweep_plan(robot, t, th) -> Plan:
+    """A certified bench plan whose one sweep segment has bends ``th (K, 2)`` at times ``t (K,)``,
+    ticks from the nominal maps."""
+    maps = default_tick_maps(robot)
+    K = len(t)
+    kn = {"t_s": t, "depth_mm": np.zeros(K), "roll_rad": np.zeros(K), "theta1_rad": th[:, 0],
+          "theta2_rad": th[:, 1], "ticks1": maps[0].to_ticks(th[:, 0]), "ticks2": maps[1].to_ticks(th[:, 1]),
+          "footprint_mm": np.zeros((K, 2))}
+    return Plan(robot=robot_block(robot), target={}, segments=[Segment("sweep", kn)],
+                certificate={"ok": True, "checker": "t", "min_clearance_mm": 1.0, "samples": 1},
+                bench={"standoff_mm": 120.0})
+
+
+def _allowed_bends(rig, robot, k: int) -> tuple[float, float]:
+    """The bend range (rad) of section ``k`` whose rig ticks, backlash compensation included, lie
+    inside the rig's [min_ticks, max_ticks] and whose bends lie inside the robot's limit,
+    recomputed here from the rig's numbers (not by the code under test)."""
+    s = rig.servos[k]
+    tpr = rig.tick_map(robot, k).ticks_per_rad
+    half = round(s.backlash_ticks / 2)
+    lim = robot.sections[k].bend_limit_rad
+    # ticks = zero + round(tpr * theta) (direction +1) +- half: keep half a tick clear of each end
+    lo = (s.min_ticks + half + 0.5 - s.zero_ticks) / tpr
+    hi = (s.max_ticks - half - 0.5 - s.zero_ticks) / tpr
+    return max(lo, -lim), min(hi, lim)
+
+
+@settings(max_examples=60, deadline=None)
+@given(duration=st.floats(0.05, 3.0), knots=st.integers(2, 40), backlash=st.floats(0, 30),
+       zero=st.integers(1990, 2100), rate_share=st.floats(0.05, 0.95), seed=st.integers(0, 2**16))
+def test_random_plans_within_the_limits_are_accepted_and_sent_unchanged(robot, duration, knots, backlash, zero,
+                                                                        rate_share, seed):
+    """Property: a plan that keeps every limit by construction (bends inside the range whose rig
+    ticks fit, bend rates at most ``rate_share`` of the rig's maximum) is accepted, and every
+    tick it would send is the rig's tick of its own bend plus the backlash compensation, inside
+    the rig's limits. (An executor that refused every plan, or clamped, would fail here.)"""
+    rng = np.random.default_rng(seed)
+    rig = load_rig()
+    s1 = rig.servos[0]
+    rig = rig.with_changes(servos=(type(s1)(**{**s1.__dict__, "zero_ticks": zero, "backlash_ticks": backlash}),
+                                   rig.servos[1]))
+    gaps = rng.uniform(0.2, 1.0, knots - 1)
+    t = np.concatenate([[0.0], np.cumsum(gaps / gaps.sum() * duration)])
+    th = np.empty((knots, 2))
+    for k in range(2):
+        lo, hi = _allowed_bends(rig, robot, k)
+        assert lo < 0 < hi
+        x = rng.uniform(lo, hi)
+        th[0, k] = x
+        for i in range(1, knots):  # a random walk whose steps keep the rate, kept inside [lo, hi]
+            step = rng.uniform(-1, 1) * rate_share * rig.max_bend_rate_rad_s * (t[i] - t[i - 1])
+            x = float(np.clip(x + step, lo, hi))  # a shorter step: the rate still holds
+            th[i, k] = x
+    plan = _random_sweep_plan(robot, t, th)
+    ex = Executor(plan, rig, robot, yes=True)  # must not raise: every limit is kept
+    (sp,) = ex.setpoints
+    maps = rig.tick_maps(robot)
+    for k, servo in enumerate(rig.servos):
+        goal = maps[k].to_ticks(sp.theta_rad[:, k])
+        assert np.array_equal(sp.goal_ticks[:, k], goal)
+        assert np.all(np.abs(sp.sent_ticks[:, k] - goal) == round(servo.backlash_ticks / 2))
+        assert np.all(sp.sent_ticks[:, k] >= servo.min_ticks) and np.all(sp.sent_ticks[:, k] <= servo.max_ticks)
+    # the setpoints interpolate the plan's own bends (nothing was clamped or reshaped)
+    for k in range(2):
+        assert np.allclose(sp.theta_rad[:, k], np.interp(sp.t_s, t, th[:, k]), atol=1e-12)
+
+
 @settings(max_examples=60, deadline=None)
 @given(amp1=st.floats(-40, 40), amp2=st.floats(-40, 40), duration=st.floats(0.05, 3.0),
        knots=st.integers(2, 40), backlash=st.floats(0, 30), zero=st.integers(1990, 2100), seed=st.integers(0, 2**16))

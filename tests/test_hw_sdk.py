@@ -98,11 +98,17 @@ def test_sdk_p2_sync_read_and_hardware_error():
             port.closePort()
 
 
-def test_sdk_sees_corruption_as_a_bad_packet():
-    with Emulator(2, ids=(1,), return_delay_us=0) as emu:
+@pytest.mark.parametrize("protocol", [1, 2])
+def test_sdk_sees_corruption_as_a_bad_packet(protocol):
+    """A corrupted answer is COMM_RX_CORRUPT to the SDK (a silent servo would be COMM_RX_TIMEOUT,
+    which _retry does not accept as an answer), and the same servo answers cleanly once the
+    corruption is cleared."""
+    with Emulator(protocol, ids=(1,), return_delay_us=0) as emu:
         port, ph = _open(emu)
         try:
             emu.inject("corrupt", 1, count=-1)
-            assert _retry(lambda: ph.read1ByteTxRx(port, 1, 7))[1] != sdk.COMM_SUCCESS
+            assert _retry(lambda: ph.read1ByteTxRx(port, 1, 3 if protocol == 1 else 7))[1] == sdk.COMM_RX_CORRUPT
+            emu.clear(1)
+            assert _retry(lambda: ph.read1ByteTxRx(port, 1, 3 if protocol == 1 else 7))[:2] == (1, sdk.COMM_SUCCESS)
         finally:
             port.closePort()

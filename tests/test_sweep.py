@@ -78,12 +78,34 @@ def test_trace_metrics_are_computed_after_rounding(robot, problem, trace):
     assert np.sqrt(np.mean(np.linalg.norm(uv_c - r.reference_mm, axis=1) ** 2)) < 0.2 * r.metrics["tracking_rms_mm"]
 
 
-def test_trace_tracks_within_the_tick_resolution_limit(trace):
+def _best_whole_tick_error_mm(robot, reference_uv, standoff_mm, reach: int = 2):
+    """(K,) the smallest footprint error any whole-tick pose has for each reference point,
+    recomputed here from the jet model alone: the exact inverse bends of each point, then every
+    tick pair within ``reach`` ticks of their rounding, each put through the forward jet map."""
+    jet = jet_for(robot)
+    maps = default_tick_maps(robot)
+    th, res = jet.bend_for_footprint(reference_uv, standoff_mm)
+    assert np.max(res) < 1e-6
+    base = np.column_stack([maps[i].to_ticks(th[:, i]) for i in range(2)])
+    best = np.full(len(th), np.inf)
+    for d1 in range(-reach, reach + 1):
+        for d2 in range(-reach, reach + 1):
+            held = np.column_stack([maps[0].to_bend(base[:, 0] + d1), maps[1].to_bend(base[:, 1] + d2)])
+            uv, _, _ = jet.footprint(held, standoff_mm)
+            best = np.minimum(best, np.linalg.norm(uv - reference_uv, axis=1))
+    return best
+
+
+def test_trace_tracks_within_the_tick_resolution_limit(robot, trace):
     m = trace.metrics
     assert m["knots"] >= 200
-    # No whole-tick plan can beat the per-knot best-of-four limit; ours stays within 1.2 x of it.
-    assert m["tracking_limit_rms_mm"] <= m["tracking_rms_mm"] + 1e-12
-    assert m["tracking_rms_mm"] <= 1.2 * m["tracking_limit_rms_mm"]
+    limit = _best_whole_tick_error_mm(robot, trace.reference_mm, 120.0)
+    limit_rms = float(np.sqrt(np.mean(limit**2)))
+    err = np.linalg.norm(trace.footprint_mm - trace.reference_mm, axis=1)
+    # No whole-tick plan can beat the per-knot best whole-tick pose; ours stays within 1.2 x of it.
+    assert np.all(err >= limit - 1e-9)
+    assert limit_rms <= m["tracking_rms_mm"] <= 1.2 * limit_rms
+    assert m["tracking_limit_rms_mm"] == pytest.approx(limit_rms, rel=1e-6)  # the planner's own figure agrees
     # One tick is ~0.29 deg; at 12 cm on the longer lever that is ~0.86 mm.
     assert 0.8 < m["tick_footprint_mm"] < 0.95
     assert m["tracking_max_mm"] < m["tick_footprint_mm"]
