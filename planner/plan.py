@@ -4,6 +4,14 @@ A plan is a list of segments (``insertion`` then ``sweep``), each a table of equ
 columns (``t_s``, ``depth_mm``, ``roll_rad``, ``theta1_rad``, ``theta2_rad``, ``ticks1``,
 ``ticks2``, plus ``tip_mm``/``base2phantom`` for insertion and ``footprint_mm`` for sweep), and the
 certificate that exact FCL collision checking gave it. JSON only, never pickle.
+
+Jet phases: an optional boolean column ``jet`` says, per knot, whether the high voltage (the
+electrospinning jet) is on from that knot to the next; the executor switches it at the changes.
+A segment without the column has its kind's default (:data:`JET_DEFAULT`: off during an
+insertion, on during a sweep), which is what every plan written before the column existed
+meant, so old plans read as they always did; readers that do not know the column ignore it
+(the schema allows extra columns), which is why the format stays ``espin.plan/1``. The sweep
+planner writes it for every sweep: its lead-in from the start pose to the target is jet-off.
 """
 
 from __future__ import annotations
@@ -25,6 +33,9 @@ from planner.core.version import __version__
 FORMAT = "espin.plan/1"
 SCALAR_COLUMNS = ("t_s", "depth_mm", "roll_rad", "theta1_rad", "theta2_rad")
 INT_COLUMNS = ("ticks1", "ticks2")
+BOOL_COLUMNS = ("jet",)
+JET_DEFAULT = {"insertion": False, "sweep": True}
+"""Whether the jet is on at a knot of a segment that has no ``jet`` column, by kind."""
 REQUIRED_COLUMNS = SCALAR_COLUMNS + INT_COLUMNS
 KIND_COLUMNS = {"insertion": ("tip_mm", "base2phantom"), "sweep": ("footprint_mm",)}
 
@@ -59,11 +70,20 @@ class Segment:
     def __len__(self) -> int:
         return len(self.knots["t_s"])
 
+    @property
+    def jet(self) -> np.ndarray:
+        """(K,) bool: the jet on from each knot to the next (the column, or the kind's default)."""
+        if "jet" in self.knots:
+            return np.asarray(self.knots["jet"], bool)
+        return np.full(len(self), JET_DEFAULT[self.kind], bool)
+
     def to_dict(self) -> dict:
         out = {}
         for k, v in self.knots.items():
             if k in INT_COLUMNS:
                 out[k] = [int(x) for x in v]
+            elif k in BOOL_COLUMNS:
+                out[k] = [bool(x) for x in v]
             elif k == "base2phantom":
                 out[k] = np.asarray(v, float).reshape(len(v), 16).tolist()
             else:
@@ -74,7 +94,7 @@ class Segment:
     def from_dict(cls, d: dict) -> Segment:
         knots = {}
         for k, v in d["knots"].items():
-            arr = np.asarray(v, dtype=np.int64 if k in INT_COLUMNS else float)
+            arr = np.asarray(v, dtype=np.int64 if k in INT_COLUMNS else bool if k in BOOL_COLUMNS else float)
             if k == "base2phantom":
                 arr = arr.reshape(-1, 4, 4)
             knots[k] = arr

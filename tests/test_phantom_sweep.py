@@ -39,14 +39,18 @@ def test_phantom_sweep_is_ray_cast_and_certified(robot, phantom_scene):
     k = sweep_segment(r.result, r.footprint_mm, r.q[0, 0], r.q[0, 1]).knots
     assert np.all(k["depth_mm"] == q0[0]) and np.all(k["roll_rad"] == q0[1])
     assert k["theta1_rad"][0] == pytest.approx(q0[2], abs=default_tick_maps(robot)[0].bend_per_tick_rad)
-    # The hits are on the wall mesh, and near the patch's tangent plane.
-    _, dist, _ = ph.wall.nearest.on_surface(r.hits_mm)
+    # The jet goes on after a jet-off lead-in from the start pose to the trace; the segment says so.
+    on = r.result.jet
+    assert np.array_equal(k["jet"], on) and not on[0] and on[-1]
+    assert np.all(on[r.result.lead_in_knots:]) and not np.any(on[:r.result.lead_in_knots])
+    # The hits of the jet-on knots are on the wall mesh, and near the patch's tangent plane.
+    _, dist, _ = ph.wall.nearest.on_surface(r.hits_mm[on])
     assert np.max(dist) < 1e-6
     assert r.metrics["raycast_gap_max_mm"] < 2.0
     assert r.certificate["ok"] and r.certificate["min_clearance_mm"] > 0
     assert r.certificate["samples"] >= len(r.result.t_s)
-    # Tracking is measured on the wall (the hits), within a couple of ticks' footprint.
-    err = np.linalg.norm(r.footprint_mm - r.result.reference_mm, axis=1)
+    # Tracking is measured on the wall (the hits) over the jet-on knots, within a couple of ticks' footprint.
+    err = np.linalg.norm(r.footprint_mm[on] - r.result.reference_mm[on], axis=1)
     assert r.metrics["tracking_rms_mm"] == pytest.approx(np.sqrt(np.mean(err**2)))
     assert r.metrics["tracking_rms_mm"] < 2 * r.metrics["tick_footprint_mm"]
 

@@ -68,14 +68,15 @@ def test_trace_metrics_are_computed_after_rounding(robot, problem, trace):
     th = _independent_limit_check(robot, r.t_s, r.ticks)
     assert np.allclose(r.theta_rad, th, atol=1e-15)
     assert np.max(np.abs(r.theta_rad - r.theta_continuous_rad)) > 1e-4
-    # Recompute the tracking error from the ticks through the jet model.
+    # Recompute the tracking error from the ticks through the jet model, over the jet-on knots.
+    on = r.jet
     uv, _, _ = jet_for(robot).footprint(th, 120.0)
-    err = np.linalg.norm(uv - r.reference_mm, axis=1)
+    err = np.linalg.norm(uv[on] - r.reference_mm[on], axis=1)
     assert r.metrics["tracking_rms_mm"] == pytest.approx(np.sqrt(np.mean(err**2)), rel=1e-12)
     assert r.metrics["tracking_max_mm"] == pytest.approx(err.max(), rel=1e-12)
     # The rounding error is visible: the continuous solution tracks far better than the ticks can.
-    uv_c, _, _ = jet_for(robot).footprint(r.theta_continuous_rad, 120.0)
-    assert np.sqrt(np.mean(np.linalg.norm(uv_c - r.reference_mm, axis=1) ** 2)) < 0.2 * r.metrics["tracking_rms_mm"]
+    uv_c, _, _ = jet_for(robot).footprint(r.theta_continuous_rad[on], 120.0)
+    assert np.sqrt(np.mean(np.linalg.norm(uv_c - r.reference_mm[on], axis=1) ** 2)) < 0.2 * r.metrics["tracking_rms_mm"]
 
 
 def _best_whole_tick_error_mm(robot, reference_uv, standoff_mm, reach: int = 2):
@@ -97,11 +98,13 @@ def _best_whole_tick_error_mm(robot, reference_uv, standoff_mm, reach: int = 2):
 
 
 def test_trace_tracks_within_the_tick_resolution_limit(robot, trace):
+    """The jet-on knots (all of them but the lead-in) against the best whole-tick pose per point."""
     m = trace.metrics
-    assert m["knots"] >= 200
-    limit = _best_whole_tick_error_mm(robot, trace.reference_mm, 120.0)
+    on = trace.jet
+    assert m["knots"] >= 200 and on.sum() == len(on) - m["lead_in_knots"]
+    limit = _best_whole_tick_error_mm(robot, trace.reference_mm[on], 120.0)
     limit_rms = float(np.sqrt(np.mean(limit**2)))
-    err = np.linalg.norm(trace.footprint_mm - trace.reference_mm, axis=1)
+    err = np.linalg.norm(trace.footprint_mm[on] - trace.reference_mm[on], axis=1)
     # No whole-tick plan can beat the per-knot best whole-tick pose; ours stays within 1.2 x of it.
     assert np.all(err >= limit - 1e-9)
     assert limit_rms <= m["tracking_rms_mm"] <= 1.2 * limit_rms
@@ -113,19 +116,45 @@ def test_trace_tracks_within_the_tick_resolution_limit(robot, trace):
 
 def test_trace_starts_at_rest_from_the_straight_pose_and_goes_round(trace):
     assert np.all(trace.ticks[0] == 2048)
-    # The footprint's angle about the centre covers a full turn.
-    ang = np.unwrap(np.arctan2(trace.reference_mm[:, 1] / 25, trace.reference_mm[:, 0] / 40)[5:])
+    # The footprint's angle about the centre covers a full turn while the jet is on.
+    ref = trace.reference_mm[trace.jet]
+    ang = np.unwrap(np.arctan2(ref[:, 1] / 25, ref[:, 0] / 40))
     assert abs(ang[-1] - ang[0]) == pytest.approx(2 * math.pi, abs=0.05)
     assert trace.metrics["duration_s"] == pytest.approx(trace.t_s[-1])
 
 
 def test_emitted_mass_and_map_agree(trace):
+    """Polymer is spun only while the jet is on: the lead-in adds time, not mass."""
     m = trace.metrics
-    assert m["polymer_mass_g"] == pytest.approx(trace.settings.deposition.mass_rate_g_s * m["duration_s"], rel=1e-12)
+    assert m["jet_on_s"] == pytest.approx(m["duration_s"] - m["lead_in_s"], abs=1e-9)
+    assert m["polymer_mass_g"] == pytest.approx(trace.settings.deposition.mass_rate_g_s * m["jet_on_s"], rel=1e-12)
     on_map = trace.density_g_m2.sum() * trace.grid.cell_area_mm2 / 1e6
     # The map holds all of it but the far tails (it spans 4 sigma beyond the path).
     assert on_map == pytest.approx(m["polymer_mass_g"], rel=1e-3)
     assert 0 < m["overspray"] < 1 and 0 < m["coverage"] <= 1
+
+
+def test_bench_trace_lead_in_is_jet_off_and_as_short_as_the_limits_allow(robot, problem, trace):
+    """The straight pose points at the centre; the jet goes on where the trace meets the ellipse.
+    The lead-in there is the fastest rest-to-rest move the (rounding-tightened) limits allow,
+    recomputed here: a trapezoid or triangle per section, the slower one setting the time."""
+    n = trace.metrics["lead_in_knots"]
+    assert n >= 2 and not trace.jet[:n].any() and trace.jet[n:].all()
+    # the jet goes on at rest on the ellipse (within a whole tick's footprint of its boundary)
+    fp = trace.footprint_mm[n]
+    assert abs(np.hypot(fp[0] / 40, fp[1] / 25) - 1) * 25 < trace.metrics["tick_footprint_mm"]
+    assert np.array_equal(trace.ticks[n - 1], trace.ticks[n])
+    # the fastest move to that pose under the lead-in's limits, one knot step of slack
+    dt = float(trace.t_s[1] - trace.t_s[0])
+    q = 1.01 / np.array([m.ticks_per_rad for m in default_tick_maps(robot)])
+    rate = min(bend_rate_limit_rad_s(robot), trace.settings.lead_in_rate_rad_s) - q / dt
+    acc = bend_accel_limit_rad_s2(robot) - 2 * q / dt**2
+    d = np.abs(trace.theta_rad[n] - trace.theta_rad[0])
+    t_min = max(2 * math.sqrt(di / a) if di <= r * r / a else di / r + r / a for di, r, a in zip(d, rate, acc))
+    assert t_min <= trace.metrics["lead_in_s"] - dt + 1e-9 <= t_min + dt
+    # ... and it breaks no limit: the whole sweep was checked with the lead-in in it
+    _independent_limit_check(robot, trace.t_s, trace.ticks)
+    assert np.abs(np.diff(trace.theta_rad[:n + 1], axis=0)).max() / dt <= trace.settings.lead_in_rate_rad_s
 
 
 def test_unreachable_ellipse_names_the_largest_reachable_size(problem):

@@ -8,7 +8,9 @@ a plan that ``espin check`` fails, and for the same reason. What is checked, per
 - time stamps strictly increase;
 - |theta| within each section's bend limit;
 - ticks within the MX-28's 0..4095 and within the rig's calibrated range when one is given;
-- ticks equal the bends under the plan's own calibration block (a hand-edited plan is refused).
+- ticks equal the bends under the plan's own calibration block (a hand-edited plan is refused);
+- the jet (the high voltage) is never on during an insertion (the ``jet`` column);
+- the depth within an insertion stage's travel, when the executor names one.
 
 Geometry (collision) is not checked here: that is :mod:`planner.world.certify`'s job.
 """
@@ -54,9 +56,10 @@ def _first_bad(values: np.ndarray) -> int | None:
 
 
 def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, TickMap],
-                     tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE)) -> list[str]:
+                     tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE), depth_range_mm=None) -> list[str]:
     """Every way one segment's knot table breaks a limit (empty: none). ``tick_ranges``: per
-    section (min_ticks, max_ticks) the servo may be sent, within 0..4095."""
+    section (min_ticks, max_ticks) the servo may be sent, within 0..4095; ``depth_range_mm``:
+    (lowest, highest) depth_mm an insertion stage can reach, or None (no stage)."""
     out: list[str] = []
     for name, col in knots.items():
         if name in INT_COLUMNS:
@@ -88,24 +91,43 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
             i = int(np.argmax(off))
             out.append(f"{kind} ticks{k + 1}[{i}] = {int(ticks[i])} does not match theta{k + 1}_rad under the "
                        f"plan's calibration ({int(maps[k].to_ticks(theta[i]))} expected)")
+    return out + _jet_and_depth_findings(kind, knots, depth_range_mm)
+
+
+def _jet_and_depth_findings(kind: str, knots: dict, depth_range_mm) -> list[str]:
+    """The jet on during an insertion; a depth beyond the stage's travel."""
+    out = []
+    jet = knots.get("jet")
+    if jet is not None and kind == "insertion" and np.any(np.asarray(jet, bool)):
+        i = int(np.argmax(np.asarray(jet, bool)))
+        out.append(f"insertion jet[{i}] is on: the high voltage may be on only during a sweep")
+    if depth_range_mm is not None:
+        lo, hi = depth_range_mm
+        d = np.asarray(knots["depth_mm"], float)
+        outside = np.nonzero((d < lo - 1e-9) | (d > hi + 1e-9))[0]
+        if len(outside):
+            i = int(outside[0])
+            out.append(f"{kind} depth_mm[{i}] = {d[i]:.1f} mm is beyond the insertion stage's travel "
+                       f"({lo:.1f} .. {hi:.1f} mm of depth)")
     return out
 
 
 def motion_findings(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE),
-                    kinds: tuple[str, ...] | None = None) -> list[str]:
-    """Every limit the plan's segments (of ``kinds``, default all) break, one line each."""
+                    kinds: tuple[str, ...] | None = None, depth_range_mm=None) -> list[str]:
+    """Every limit the plan's segments (of ``kinds``, default all) break, one line each;
+    ``depth_range_mm`` as in :func:`segment_findings`."""
     maps = plan_tick_maps(plan, robot)
     out: list[str] = []
     for seg in plan.segments:
         if kinds is None or seg.kind in kinds:
-            out += segment_findings(seg.kind, seg.knots, robot, maps, tick_ranges)
+            out += segment_findings(seg.kind, seg.knots, robot, maps, tick_ranges, depth_range_mm)
     return out
 
 
 def check_plan_motion(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE),
-                      kinds: tuple[str, ...] | None = None) -> None:
+                      kinds: tuple[str, ...] | None = None, depth_range_mm=None) -> None:
     """PlanFileError (exit 4) naming the first limit the plan breaks, and how many in all."""
-    found = motion_findings(plan, robot, tick_ranges, kinds)
+    found = motion_findings(plan, robot, tick_ranges, kinds, depth_range_mm)
     if found:
         more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
         raise PlanFileError(f"plan file: {found[0]}{more}; plan again with 'espin plan'")

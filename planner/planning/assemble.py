@@ -17,9 +17,11 @@ SWEEP_CONTRACT_METRICS = ("tracking_rms_mm", "tracking_max_mm", "coverage", "uni
 def sweep_segment(result, footprint_mm=None, depth_mm: float = 0.0, roll_rad: float = 0.0) -> Segment:
     """The plan's sweep segment (*contract*) of a solved sweep ``result`` (a SweepResult): its
     whole-tick knots, the tube held at ``depth_mm`` and ``roll_rad`` (0 at the bench),
-    ``footprint_mm (K, 2)`` where the jet lands (default: the result's plane footprints)."""
+    ``footprint_mm (K, 2)`` where the jet lands (default: the result's plane footprints) and the
+    ``jet`` column (off on the lead-in, on from where the trace, fill or points begin)."""
     K = len(result.t_s)
     return Segment("sweep", {
+        "jet": np.asarray(result.jet, bool),
         "t_s": result.t_s, "depth_mm": np.full(K, float(depth_mm)), "roll_rad": np.full(K, float(roll_rad)),
         "theta1_rad": result.theta_rad[:, 0], "theta2_rad": result.theta_rad[:, 1],
         "ticks1": result.ticks[:, 0], "ticks2": result.ticks[:, 1],

@@ -124,9 +124,9 @@ class _WallCast:
     max_gap_mm: float
     """How far a hit may lie from its tangent-plane footprint before the jet counts as landing elsewhere."""
 
-    def __call__(self, res: SweepResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Wall hits (K, 3) mm phantom frame, their patch coordinates (K, 2) mm and gap to the plane
-        footprint (K,) mm; InfeasibleError 'jet_blocked' when a knot's jet misses the patch."""
+    def locate(self, res: SweepResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Wall hits (K, 3) mm phantom frame (NaN where a ray misses), their patch coordinates
+        (K, 2) mm and the gap to the plane footprint (K,) mm (inf for a miss)."""
         B, P_ph = self.base2phantom, self.plane2phantom
         K = len(res.t_s)
         tips, dirs = np.empty((K, 3)), np.empty((K, 3))
@@ -138,13 +138,20 @@ class _WallCast:
         hits[idx_ray] = loc
         plane_pts = (P_ph @ np.column_stack([res.footprint_mm, np.zeros(K), np.ones(K)]).T).T[:, :3]
         gap = np.linalg.norm(hits - plane_pts, axis=1)
-        bad = ~np.isfinite(gap) | (gap > self.max_gap_mm)
+        gap[~np.isfinite(gap)] = np.inf
+        return hits, ((hits - P_ph[:3, 3]) @ P_ph[:3, :3])[:, :2], gap
+
+    def __call__(self, res: SweepResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`locate`, and InfeasibleError 'jet_blocked' when a jet-on knot's jet misses the
+        patch (the jet-off lead-in may point anywhere)."""
+        hits, fp, gap = self.locate(res)
+        bad = res.jet & (gap > self.max_gap_mm)
         if bad.any():
             k = int(np.argmax(bad))
             where = "nowhere on the wall" if not np.isfinite(gap[k]) else f"{gap[k]:.1f} mm off the patch plane"
             raise InfeasibleError(f"at knot {k} (t = {res.t_s[k]:.2f} s) the jet lands {where}: something is in the "
                                   f"way or the wall is not flat over the patch; choose a smaller patch", reason="jet_blocked")
-        return hits, ((hits - P_ph[:3, 3]) @ P_ph[:3, :3])[:, :2], gap
+        return hits, fp, gap
 
 
 def _start_pose(start_q) -> np.ndarray:
@@ -205,14 +212,16 @@ def _certify(model: CollisionModel, jet: Jet, q: np.ndarray, entry2phantom: np.n
 
 
 def _wall_metrics(result: SweepResult, footprint_mm: np.ndarray, gap_mm: np.ndarray, min_clearance_mm: float) -> dict:
-    """The plane metrics with tracking measured on the wall (the hits' patch coordinates)."""
+    """The plane metrics with tracking measured on the wall (the hits' patch coordinates), over
+    the jet-on knots."""
     metrics = dict(result.metrics)
+    on = result.jet
     if result.reference_mm is not None:
-        err = np.linalg.norm(footprint_mm - result.reference_mm, axis=1)
+        err = np.linalg.norm(footprint_mm[on] - result.reference_mm[on], axis=1)
         metrics["tracking_rms_mm"] = float(np.sqrt(np.mean(err**2)))
         metrics["tracking_max_mm"] = float(err.max())
         metrics["tracking_limit_rms_mm"] = None  # the whole-tick limit is a plane notion; see the plane value
-    metrics["raycast_gap_max_mm"] = float(gap_mm.max())
+    metrics["raycast_gap_max_mm"] = float(gap_mm[on].max())
     metrics["min_clearance_mm"] = float(min_clearance_mm)
     return metrics
 
@@ -245,7 +254,13 @@ def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: 
     problem = SweepProblem(robot, tick_maps)
     limit = max_gap_mm if max_gap_mm is not None else max(2.0, min(patch.a_mm, patch.b_mm))
     cast = _WallCast(phantom.wall, jet, B, P_ph, limit)
-    result, hits, fp, gap = _correct_aim(problem, settings, problem.solve(settings), cast)
+    problem.check_target(settings)
+    lead, main_settings = problem.lead_in(settings)  # jet off: aimed on the plane, not on the wall
+    main, _, _, _ = _correct_aim(problem, main_settings, problem.solve_main(main_settings), cast)
+    result = problem.join(settings, lead, main)
+    hits, fp, gap = cast(result)
+    # jet-off knots may miss the wall: their footprint is the tangent plane's
+    fp = np.where(np.isfinite(fp), fp, result.footprint_mm)
     if result.violations:
         raise InfeasibleError(f"the rounded sweep breaks a limit ({result.violations[0]})", reason="limits")
     K = len(result.t_s)

@@ -153,6 +153,10 @@ class SweepSettings:
     """Cell size of the deposition map used for the metrics, mm."""
     deposition: DepositionModel = field(default_factory=DepositionModel)
     """Spot spread and polymer mass rate."""
+    lead_in_rate_rad_s: float = math.radians(60.0)
+    """Largest bend rate of the jet-off lead-in, rad/s, on top of the servos' own limit: the
+    lead-in is otherwise as fast as the limits allow, and the shipped rig runs nothing faster
+    than 90 deg/s (rig.toml ``limits.max_bend_rate_deg_s``)."""
     plane2base: tuple | None = None
     """Target plane pose (16 numbers, row-major 4 x 4 plane2base) instead of the bench plane; set
     by :func:`planner.planning.phantom_sweep.plan_sweep_in_phantom` (the wall patch's tangent plane). ``standoff_mm`` then is the
@@ -166,7 +170,8 @@ class SweepSettings:
         if not (isinstance(self.loops, int) and 1 <= self.loops <= 100):
             raise ConfigError(f"loops must be an integer in [1, 100], got {self.loops!r}")
         for k, lo, hi in (("speed_mm_s", 0.1, 500.0), ("dwell_s", 0.0, 600.0), ("knot_dt_s", 0.005, 1.0),
-                          ("ramp_accel_mm_s2", 1.0, 1e5), ("overspray_weight", 0.0, 1e3), ("grid_cell_mm", 0.1, 10.0)):
+                          ("ramp_accel_mm_s2", 1.0, 1e5), ("overspray_weight", 0.0, 1e3), ("grid_cell_mm", 0.1, 10.0),
+                          ("lead_in_rate_rad_s", 1e-3, 100.0)):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
                 raise ConfigError(f"{k} must be in [{lo}, {hi}], got {v!r}")

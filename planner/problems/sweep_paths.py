@@ -96,12 +96,19 @@ def moves_reference(legs: list[tuple[np.ndarray, float]], speed: float, accel: f
     return Reference(t, uv, float(t[1] - t[0]))
 
 
-def trace_path(ellipse: Ellipse, loops: int, start_uv, n_per_loop: int = 720) -> np.ndarray:
-    """Polyline (P, 2) mm: straight in from ``start_uv`` to the nearest boundary point, then
-    ``loops`` times round the ellipse counter-clockwise."""
+def nearest_boundary_phi(ellipse: Ellipse, start_uv, n_per_loop: int = 720) -> float:
+    """The parameter angle (rad) of the boundary point nearest ``start_uv (2,)`` mm, among
+    ``n_per_loop`` equally spaced ones: where a trace joins the ellipse."""
     phi = np.linspace(0, 2 * np.pi, n_per_loop, endpoint=False)
     b = ellipse.boundary(phi)
-    phi0 = phi[int(np.argmin(np.linalg.norm(b - np.asarray(start_uv), axis=1)))]
+    return float(phi[int(np.argmin(np.linalg.norm(b - np.asarray(start_uv), axis=1)))])
+
+
+def trace_path(ellipse: Ellipse, loops: int, start_uv, n_per_loop: int = 720) -> np.ndarray:
+    """Polyline (P, 2) mm: straight in from ``start_uv`` to the nearest boundary point, then
+    ``loops`` times round the ellipse counter-clockwise. (After the jet-off lead-in, ``start_uv``
+    is on the boundary already and the straight part has no length.)"""
+    phi0 = nearest_boundary_phi(ellipse, start_uv, n_per_loop)
     loop = ellipse.boundary(phi0 + np.linspace(0, 2 * np.pi * loops, n_per_loop * loops + 1))
     return np.vstack([np.asarray(start_uv, float)[None, :], loop])
 

@@ -25,10 +25,12 @@ from planner.model.jet import Jet, jet_for, tick_footprint_mm
 from planner.model.robot import Robot
 from planner.problems.sweep import Ellipse, Limits, SweepSettings, limit_violations
 from planner.problems.sweep_nlp import fill_nlp, tightened_bounds, tracking_nlp
+from planner.problems.sweep_lead_in import LeadIn, join_lead_in, plan_lead_in
 from planner.problems.sweep_paths import (
     Reference,
     knot_count,
     moves_reference,
+    nearest_boundary_phi,
     raster_path,
     speed_for_duration,
     spiral_path,
@@ -36,6 +38,13 @@ from planner.problems.sweep_paths import (
     vogel_disc,
 )
 from planner.problems.sweep_result import SweepResult
+
+
+def _warm_bends(warm_start) -> np.ndarray | None:
+    """The jet-on part's continuous bends (K, 2) of a previous result, for a warm start."""
+    if warm_start is None:
+        return None
+    return warm_start.theta_continuous_rad[warm_start.lead_in_knots:]
 
 
 class SweepProblem:
@@ -205,8 +214,9 @@ class SweepProblem:
             raise InfeasibleError("the reference path leaves the reachable footprint; move the target inwards",
                                   reason="unreachable")
         th0[0] = settings.start_theta_rad
-        if warm_start is not None and warm_start.theta_continuous_rad.shape == th0.shape:
-            th0 = warm_start.theta_continuous_rad
+        warm = _warm_bends(warm_start)
+        if warm is not None and warm.shape == th0.shape:
+            th0 = warm
         bend, rate, acc = tightened_bounds(self.limits, ref.dt_s)
         g = self._footprint_gain(settings)
         solver = self._tracking_solver(K)
@@ -234,8 +244,9 @@ class SweepProblem:
         C = len(cells)
         wts = np.full(K, 1.0 / (K - 1))  # trapezoid mass shares of the knots
         wts[[0, -1]] *= 0.5
-        if warm_start is not None and warm_start.theta_continuous_rad.shape == (K, 2):
-            th0 = warm_start.theta_continuous_rad
+        warm = _warm_bends(warm_start)
+        if warm is not None and warm.shape == (K, 2):
+            th0 = warm
         else:
             # Start from the plain spiral of the same duration, tracked within the limits.
             th0 = self.track(settings, self.reference(settings, "spiral")).theta_continuous_rad
@@ -252,11 +263,54 @@ class SweepProblem:
         return self._finish(settings, t, np.asarray(X).T, None, solver.stats(), t_solve)
 
     def solve(self, settings: SweepSettings, warm_start: SweepResult | None = None) -> SweepResult:
-        """Check the target is reachable, solve the mode, round to ticks, measure."""
+        """Check the target is reachable, plan the jet-off lead-in, solve the mode's jet-on part
+        from its end, round to ticks, measure (the jet-on knots) and join the two."""
         self.check_target(settings)
+        lead, main_settings = self.lead_in(settings)
+        main = self.solve_main(main_settings, warm_start)
+        return self.join(settings, lead, main)
+
+    def solve_main(self, settings: SweepSettings, warm_start: SweepResult | None = None) -> SweepResult:
+        """The jet-on part alone, from ``settings.start_theta_rad`` at rest (no lead-in)."""
         if settings.mode == "fill":
             return self.solve_fill(settings, warm_start)
         return self.track(settings, self.reference(settings), warm_start)
+
+    def lead_in_target_mm(self, settings: SweepSettings) -> np.ndarray | None:
+        """(2,) where the jet goes on, mm on the target plane, or None (it is on from the start):
+        trace: the boundary point nearest the start footprint; points: the first point; fill: the
+        ellipse's centre when the start footprint lies outside the ellipse."""
+        start = self.start_footprint_mm(settings)
+        if settings.mode == "trace":
+            return settings.ellipse.boundary([nearest_boundary_phi(settings.ellipse, start)])[0]
+        if settings.mode == "points":
+            return np.asarray(settings.points_mm[0], float)
+        return None if settings.ellipse.contains(start[None, :])[0] else settings.ellipse.centre_mm
+
+    def lead_in(self, settings: SweepSettings, dt_s: float | None = None) -> tuple[LeadIn | None, SweepSettings]:
+        """The time-optimal jet-off lead-in of ``settings`` (on knots ``dt_s`` apart, default the
+        mode's largest knot spacing) and the settings of the jet-on part that starts at its end."""
+        target = self.lead_in_target_mm(settings)
+        if target is None:
+            return None, settings
+        th, _ = self.inverse(settings, target[None, :])
+        dt = dt_s or (self.fill_dt_max_s(settings) if settings.mode == "fill" else settings.knot_dt_s)
+        lead = plan_lead_in(settings.start_theta_rad, th[0], self._lead_in_limits(settings), self.tick_maps, dt)
+        if lead is None:
+            return None, settings
+        return lead, replace(settings, start_theta_rad=lead.end_theta_rad)
+
+    def _lead_in_limits(self, settings: SweepSettings) -> Limits:
+        return replace(self.limits, rate_rad_s=min(self.limits.rate_rad_s, settings.lead_in_rate_rad_s))
+
+    def join(self, settings: SweepSettings, lead: LeadIn | None, main: SweepResult) -> SweepResult:
+        """``lead`` then ``main`` as one result (:func:`planner.problems.sweep_lead_in.join_lead_in`);
+        the lead-in is re-sampled at the jet-on part's knot spacing first (same end pose)."""
+        if lead is not None and len(main.t_s) > 1:
+            dt = float(main.t_s[1] - main.t_s[0])
+            target = self.inverse(settings, self.lead_in_target_mm(settings)[None, :])[0][0]
+            lead = plan_lead_in(settings.start_theta_rad, target, self._lead_in_limits(settings), self.tick_maps, dt)
+        return join_lead_in(settings, lead, main, self.limits, lambda th: self.jet.footprint(th, self.plane(settings))[0])
 
     # -- rounding and metrics ------------------------------------------------------------------
     def quantise(self, theta_rad) -> tuple[np.ndarray, np.ndarray]:

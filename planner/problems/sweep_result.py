@@ -16,8 +16,11 @@ class SweepResult:
 
     Knot tables (K knots, equal steps): ``t_s (K,)`` s, ``theta_rad (K, 2)`` rad = the bends the
     servos will hold (after rounding), ``ticks (K, 2)`` int, ``footprint_mm (K, 2)`` of the rounded
-    bends in target-plane coordinates (u, v), ``reference_mm (K, 2)`` or None (fill),
-    ``theta_continuous_rad (K, 2)`` the solver's bends. ``density_g_m2 (nv, nu)`` on ``grid``;
+    bends in target-plane coordinates (u, v), ``reference_mm (K, 2)`` or None (fill; NaN on the
+    jet-off lead-in), ``theta_continuous_rad (K, 2)`` the solver's bends, ``jet (K,)`` bool: the
+    jet is on from that knot to the next. The first ``lead_in_knots`` knots are the jet-off
+    lead-in (:mod:`planner.problems.sweep_lead_in`); the deposit, coverage, overspray and
+    tracking metrics count only the jet-on knots. ``density_g_m2 (nv, nu)`` on ``grid``;
     ``metrics`` and ``solver`` as they go into the plan.
     """
 
@@ -37,4 +40,12 @@ class SweepResult:
     without error in normal use; the plan is certified only if it is empty)."""
     limits: Limits
     """The limits the knots were checked against."""
+    jet: np.ndarray | None = None
+    """(K,) bool, the jet on from each knot to the next (None: on throughout)."""
+    lead_in_knots: int = 0
+    """How many first knots are the jet-off lead-in."""
+
+    def __post_init__(self):
+        if self.jet is None:
+            self.jet = np.ones(len(self.t_s), bool)
 
