@@ -287,6 +287,25 @@ class Bus:
             raise BusTimeout(f"{self.port}: servo(s) {missing} did not answer the read", port=self.port)
         return [by_id[i] for i in ids]
 
+    def read_items(self, items: list[tuple[int, int, int]], timeout_s: float | None = None,
+                   retries: int | None = None) -> list[dx.Packet]:
+        """One read of several servos, each its own ``(id, address, length)``: BULK_READ (P1, any
+        address per servo) or SYNC_READ (P2, which needs the same address and length for all).
+        One status packet per item, in ``items`` order (BusTimeout if any is missing)."""
+        if self.protocol == 1:
+            params, inst = dx.bulk_read_params_p1(items), dx.BULK_READ
+        else:
+            if len({(a, n) for _, a, n in items}) != 1:
+                raise ValueError("Protocol 2.0 SYNC_READ reads the same address and length of every servo")
+            params, inst = dx.sync_read_params_p2(items[0][1], items[0][2], [i for i, _, _ in items]), dx.SYNC_READ
+        ids = [i for i, _, _ in items]
+        got = self.transact(dx.BROADCAST_ID, inst, params, replies=len(ids), timeout_s=timeout_s, retries=retries)
+        by_id = {p.id: p for p in got}
+        missing = [i for i in ids if i not in by_id]
+        if missing:
+            raise BusTimeout(f"{self.port}: servo(s) {missing} did not answer the read", port=self.port)
+        return [by_id[i] for i in ids]
+
     def reboot(self, servo_id: int) -> None:
         if self.protocol != 2:
             raise PortError("REBOOT exists only in Protocol 2.0; power-cycle a Protocol 1.0 servo")

@@ -1,11 +1,16 @@
 """Bring a rig's servos up for a run: find each one, refuse what is not safe to drive, set the
 servo's own limits from the rig, and switch torque on holding where it stands.
 
-Per servo, in rig order: PING (no answer: wrong ID, baud or protocol, or unpowered), the model
-number (an MX-28 is 29 under Protocol 1.0, 30 under 2.0), a shutdown state (overload,
+Per section servo, in rig order: PING (no answer: wrong ID, baud or protocol, or unpowered), the
+model number (an MX-28 is 29 under Protocol 1.0, 30 under 2.0), a shutdown state (overload,
 overheating: a person must recover it first), then with torque off (Protocol 2.0 writes EEPROM
 only then) the angle limits = the rig's calibrated ``[min_ticks, max_ticks]``, the return delay,
 the torque cap, and the goal = the present position. Torque comes on for all servos last.
+
+The insertion stage (:func:`connect_stage`): the same checks, then multi-turn mode (P1: both
+angle limits 4095; P2: extended position mode). A stage whose torque is still on from an earlier
+espin run keeps its position reading (it is *trusted*: espin homed it and it kept power); any
+other must be homed (:func:`home_stage`) before it may move the tube.
 """
 
 from __future__ import annotations
@@ -46,37 +51,112 @@ def connect_servos(bus: Bus, rig: Rig, log: RunLog, now: Callable[[], float]) ->
     return present
 
 
-def torque_on(bus: Bus, rig: Rig) -> None:
-    """Torque on for every servo of ``rig`` (each holds the goal :func:`connect_servos` set)."""
-    for servo in rig.servos:
-        bus.write_field(servo.id, "torque_enable", 1, **connect_kw(rig))
+def torque_on(bus: Bus, rig: Rig, ids=None) -> None:
+    """Torque on for the servos ``ids`` (default the sections'); each holds the goal connecting set."""
+    for i in rig.ids if ids is None else ids:
+        bus.write_field(i, "torque_enable", 1, **connect_kw(rig))
+
+
+def _torque_cap(bus: Bus, rig: Rig, servo_id: int, kw: dict) -> None:
+    if bus.protocol == 1:
+        bus.write_field(servo_id, "torque_limit", int(round(rig.torque_limit_fraction * P1_TORQUE_LIMIT_MAX)), **kw)
+    else:
+        bus.write_field(servo_id, "goal_pwm", int(round(rig.torque_limit_fraction * P2_GOAL_PWM_MAX)), **kw)
+
+
+def _stage_position(bus: Bus, sid: int, kw: dict) -> int:
+    """The stage's present position, signed (multi-turn), ticks."""
+    raw = bus.read_field(sid, "present_position", **kw)
+    return mx28.signed16(raw) if bus.protocol == 1 else raw
+
+
+def _multi_turn(bus: Bus, sid: int, kw: dict) -> bool:
+    if bus.protocol == 1:
+        return bus.read_field(sid, "min_position", **kw) == bus.read_field(sid, "max_position", **kw) == mx28.MAX_TICK
+    return bus.read_field(sid, "operating_mode", **kw) == mx28.P2_EXTENDED_POSITION_MODE
+
+
+def connect_stage(bus: Bus, rig: Rig, log: RunLog, now: Callable[[], float]) -> tuple[int, bool]:
+    """Connect the insertion stage: (present ticks, trusted). Trusted = torque still on in
+    multi-turn mode (its reading is espin's homed one); otherwise it is set up with torque off
+    and must be homed. StopRun for a servo that cannot be driven."""
+    kw = connect_kw(rig)
+    st = rig.stage
+    model, firmware = _identify_id(bus, st.id, "the insertion stage", kw)
+    _refuse_shut_down_id(bus, st.id, "the insertion stage", kw)
+    trusted = bool(bus.read_field(st.id, "torque_enable", **kw)) and _multi_turn(bus, st.id, kw)
+    if not trusted:
+        bus.write_field(st.id, "torque_enable", 0, **kw)
+        if bus.protocol == 1:
+            for name in ("min_position", "max_position"):
+                bus.write_field(st.id, name, mx28.MAX_TICK, **kw)
+        else:
+            bus.write_field(st.id, "operating_mode", mx28.P2_EXTENDED_POSITION_MODE, **kw)
+        bus.write_field(st.id, "return_delay", int(round(rig.return_delay_us / 2)), **kw)
+    _torque_cap(bus, rig, st.id, kw)
+    pos = _stage_position(bus, st.id, kw)
+    if trusted:  # hold exactly where it is
+        bus.write_field(st.id, "goal_position", pos, **kw)
+    log.write({"event": "connect", "t_s": now(), "id": st.id, "section": "stage", "model": model,
+               "firmware": firmware, "present": pos, "trusted": trusted})
+    return pos, trusted
+
+
+def home_stage(bus: Bus, rig: Rig) -> int:
+    """Take where the stage stands as home: write the multi-turn / homing offset so that it reads
+    ``stage.home_ticks`` here, hold there, torque on. Returns the new reading (ticks)."""
+    kw = connect_kw(rig)
+    st = rig.stage
+    bus.write_field(st.id, "torque_enable", 0, **kw)
+    name = "multi_turn_offset" if bus.protocol == 1 else "homing_offset"
+    old = bus.read_field(st.id, name, **kw)
+    new = old + (st.home_ticks - _stage_position(bus, st.id, kw))
+    if bus.protocol == 1 and abs(new) > mx28.P1_MULTI_TURN_OFFSET_LIMIT:
+        raise StopRun(f"the insertion stage's offset {new} needed for home is beyond the MX-28's "
+                      f"+-{mx28.P1_MULTI_TURN_OFFSET_LIMIT}; power-cycle the stage servo and home again", "stage", st.id)
+    bus.write_field(st.id, name, new, **kw)
+    pos = _stage_position(bus, st.id, kw)
+    bus.write_field(st.id, "goal_position", pos, **kw)
+    bus.write_field(st.id, "torque_enable", 1, **kw)
+    return pos
 
 
 def _identify(bus: Bus, servo: ServoConfig, kw: dict) -> tuple[int, int]:
-    """(model number, firmware version) of ``servo``; StopRun unless it answers as an MX-28."""
+    return _identify_id(bus, servo.id, f"servo {servo.id} ({servo.section})", kw)
+
+
+def _identify_id(bus: Bus, sid: int, name: str, kw: dict) -> tuple[int, int]:
+    """(model number, firmware version) of servo ``sid`` (``name`` in messages); StopRun unless
+    it answers as an MX-28."""
     expect = mx28.MODEL_NUMBER[bus.protocol]
     try:
-        model = bus.ping(servo.id, **kw)
+        model = bus.ping(sid, **kw)
     except BusTimeout:
-        raise StopRun(f"servo {servo.id} ({servo.section}) does not answer on {bus.port} at {bus.baud} baud, "
-                      f"protocol {bus.protocol}; check power, ID, --baud and --protocol", "timeout", servo.id) from None
+        hint = ("; a rig without an insertion stage: pass --manual-insertion, or delete [stage] from rig.toml"
+                if "stage" in name else "")
+        raise StopRun(f"{name} does not answer on {bus.port} at {bus.baud} baud, protocol {bus.protocol}; check power, "
+                      f"ID, --baud and --protocol{hint}", "timeout", sid) from None
     if model != expect:
-        raise StopRun(f"servo {servo.id} ({servo.section}) is model {model}, expected an MX-28 under protocol "
-                      f"{bus.protocol} (model {expect}); check --protocol or the servo", "model", servo.id)
-    return model, bus.read_field(servo.id, "firmware", **kw)
+        raise StopRun(f"{name} is model {model}, expected an MX-28 under protocol {bus.protocol} (model {expect}); "
+                      "check --protocol or the servo", "model", sid)
+    return model, bus.read_field(sid, "firmware", **kw)
 
 
 def _refuse_shut_down(bus: Bus, servo: ServoConfig, kw: dict) -> None:
+    _refuse_shut_down_id(bus, servo.id, f"servo {servo.id} ({servo.section})", kw)
+
+
+def _refuse_shut_down_id(bus: Bus, sid: int, name: str, kw: dict) -> None:
     """A servo that has shut down (overload, overheating) must be recovered by a person first."""
     if bus.protocol == 2:
-        faults = dx.hardware_error_faults(bus.read_field(servo.id, "hardware_error", **kw))
+        faults = dx.hardware_error_faults(bus.read_field(sid, "hardware_error", **kw))
     else:
-        (status,) = bus.transact(servo.id, dx.PING, b"", **kw)
+        (status,) = bus.transact(sid, dx.PING, b"", **kw)
         faults = [f for f in status.faults() if f in dx.SHUTDOWN_FAULTS]
     if faults:
-        raise StopRun(f"servo {servo.id} ({servo.section}) reports {', '.join(faults)} before the start; "
+        raise StopRun(f"{name} reports {', '.join(faults)} before the start; "
                       + ("reboot it (Protocol 2.0) or " if bus.protocol == 2 else "") + "power-cycle it and let it cool",
-                      faults[0], servo.id)
+                      faults[0], sid)
 
 
 def _configure(bus: Bus, rig: Rig, servo: ServoConfig, kw: dict) -> int:
@@ -87,10 +167,7 @@ def _configure(bus: Bus, rig: Rig, servo: ServoConfig, kw: dict) -> int:
                         ("return_delay", int(round(rig.return_delay_us / 2)))):
         if bus.read_field(servo.id, name, **kw) != value:  # spare the EEPROM
             bus.write_field(servo.id, name, value, **kw)
-    if bus.protocol == 1:
-        bus.write_field(servo.id, "torque_limit", int(round(rig.torque_limit_fraction * P1_TORQUE_LIMIT_MAX)), **kw)
-    else:
-        bus.write_field(servo.id, "goal_pwm", int(round(rig.torque_limit_fraction * P2_GOAL_PWM_MAX)), **kw)
+    _torque_cap(bus, rig, servo.id, kw)
     pos = bus.read_field(servo.id, "present_position", **kw)
     # hold where it is when torque comes on
     bus.write_field(servo.id, "goal_position", min(max(pos, servo.min_ticks), servo.max_ticks), **kw)

@@ -15,13 +15,15 @@ tables, motion, answers), then writes the answers back on time:
   (the device disappears: the pty is closed) and ``banner`` (the OpenCM legacy sketch's boot
   text before the next answer).
 
-``python -m hw.emulator`` / ``espin emulator`` print the pty path and serve until Ctrl-C; faults
-are injected with ``--fault KIND:ID@SECONDS`` or by typing ``mute 2`` / ``clear`` on its stdin.
+``python -m hw.emulator`` / ``espin emulator`` print the pty path (``--json``: the port and the
+settings as one JSON object) and serve until Ctrl-C or SIGTERM; faults are injected with
+``--fault KIND:ID@SECONDS`` or by typing ``mute 2`` / ``stall 3`` / ``clear`` on its stdin.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import select
 import signal
@@ -32,6 +34,7 @@ import time
 import tty
 
 from hw import dynamixel as dx
+from hw.board_model import EmulatedBoard
 from hw.servo_model import SERVO_FAULTS, EmulatedServo, ServoFaults, answer, inject_servo_fault
 from planner.core.errors import ConfigError
 
@@ -76,7 +79,7 @@ class Emulator:
     bus's; tests use it as the proof that allows a re-run."""
 
     def __init__(self, protocol: int = 1, ids=(1, 2), baud: int = 1_000_000, return_delay_us: float | None = None,
-                 position_ticks: int = 2048, realtime: bool = True, clock=time.monotonic):
+                 position_ticks: int = 2048, realtime: bool = True, clock=time.monotonic, board_id: int | None = None):
         if protocol not in (1, 2):
             raise ConfigError(f"protocol must be 1 or 2, got {protocol!r}")
         self.protocol = protocol
@@ -84,6 +87,8 @@ class Emulator:
         self.realtime = realtime
         self.clock = clock
         self.servos = {i: EmulatedServo(i, protocol, position_ticks, clock()) for i in ids}
+        self.board = EmulatedBoard(board_id, protocol, clock()) if board_id is not None else None
+        """The espin sketch's own device (the high-voltage output), or None."""
         if return_delay_us is not None:
             for s in self.servos.values():
                 s.set("return_delay", int(round(return_delay_us / 2)))
@@ -213,7 +218,11 @@ class Emulator:
     def _handle(self, pkt: dx.Packet, t_rx: float, t_wall: float) -> None:
         """Answer ``pkt``, received at ``t_rx`` on the servos' clock and ``t_wall`` on the real one."""
         with self.lock:
-            replies = answer(self.servos, self.protocol, pkt, t_rx)
+            devices = self.servos
+            if self.board is not None:
+                self.board.heard(t_rx)
+                devices = {**self.servos, self.board.id: self.board}
+            replies = answer(devices, self.protocol, pkt, t_rx)
             if self._banner_pending and replies:
                 replies.insert(0, (0.0, OPENCM_BANNER))
                 self._banner_pending = False
@@ -245,7 +254,7 @@ class Emulator:
 
 # ---- the command line (python -m hw.emulator, espin emulator) ------------------------------------
 def main(argv=None) -> int:
-    """``python -m hw.emulator [--protocol 1|2] [--ids 1,2] [--baud B] [--return-delay-us US]``."""
+    """``python -m hw.emulator [--protocol 1|2] [--ids 1,2,3] [--baud B] [--json] ...``."""
     ap = argparse.ArgumentParser(prog="python -m hw.emulator", description="MX-28 emulator on a pty")
     add_emulator_arguments(ap)
     try:
@@ -257,13 +266,18 @@ def main(argv=None) -> int:
 
 def add_emulator_arguments(ap) -> None:
     ap.add_argument("--protocol", type=int, choices=(1, 2), default=1, help="Dynamixel protocol (default 1)")
-    ap.add_argument("--ids", default="1,2", help="servo IDs, comma-separated (default 1,2)")
+    ap.add_argument("--ids", default="1,2,3",
+                    help="servo IDs, comma-separated (default 1,2,3: the two sections and the insertion stage)")
+    ap.add_argument("--board-id", type=int, default=200,
+                    help="ID of the espin sketch's own device, the high-voltage output (default 200; -1: none)")
     ap.add_argument("--baud", type=int, default=1_000_000, help="bus baud rate (default 1000000)")
     ap.add_argument("--return-delay-us", type=float, default=None,
                     help="return delay of every servo, us (default: the factory 500 us)")
     ap.add_argument("--fault", action="append", default=[], metavar="KIND:ID@SECONDS",
                     help=f"inject a fault after SECONDS (KIND: {', '.join(FAULTS)}; ID optional), e.g. mute:1@5")
     ap.add_argument("--for-s", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    ap.add_argument("--json", action="store_true",
+                    help="print the port and the settings as one JSON object (instead of the bare port path)")
 
 
 def _parse_fault(text: str) -> tuple[str, int | None, float]:
@@ -278,34 +292,48 @@ def _parse_fault(text: str) -> tuple[str, int | None, float]:
         raise ConfigError(f"--fault {text!r}: expected KIND:ID@SECONDS, e.g. mute:1@5") from None
 
 
-def run_emulator_cli(args) -> int:
-    """Serve until Ctrl-C, SIGTERM or ``args.for_s``; the pty path on stdout, news on stderr."""
+def _ids(text: str) -> tuple[int, ...]:
     try:
-        ids = tuple(int(x) for x in str(args.ids).split(",") if x.strip())
+        ids = tuple(int(x) for x in str(text).split(",") if x.strip())
     except ValueError:
-        print(f"--ids {args.ids!r}: expected integers like 1,2", file=sys.stderr)
-        return 2
+        raise ConfigError(f"--ids {text!r}: expected integers like 1,2,3") from None
+    if not ids or any(not 0 <= i <= 252 for i in ids) or len(set(ids)) != len(ids):
+        raise ConfigError(f"--ids {text!r}: expected distinct IDs in 0..252, like 1,2,3")
+    return ids
+
+
+def run_emulator_cli(args) -> int:
+    """Serve until SIGINT (Ctrl-C), SIGTERM or ``args.for_s``: the port (or, with ``--json``, one
+    JSON object) on stdout, news on stderr; exit 0 after a clean stop."""
+    ids = _ids(args.ids)
     faults = [_parse_fault(f) for f in args.fault]
-    # SIGTERM (kill, a closing terminal) stops it like Ctrl-C; also when started in the
-    # background, where the shell ignores SIGINT
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    emu = Emulator(args.protocol, ids, args.baud, args.return_delay_us).start()
-    print(emu.port, flush=True)
-    print(f"MX-28 emulator: protocol {args.protocol}, IDs {list(ids)}, {args.baud} baud on {emu.port}; "
-          "Ctrl-C to stop", file=sys.stderr, flush=True)
-    if sys.stdin is not None and not sys.stdin.closed:
-        threading.Thread(target=_console, args=(emu,), daemon=True).start()
+    board = args.board_id if args.board_id >= 0 else None
+    if board is not None and board in ids:
+        raise ConfigError(f"--board-id {board} is also a servo ID; choose another (or -1 for none)")
+    stop = threading.Event()
+    # SIGINT and SIGTERM (kill, a closing terminal; in the background the shell ignores SIGINT)
+    # both end the serve loop; the emulator then closes its pty and says so
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    emu = Emulator(args.protocol, ids, args.baud, args.return_delay_us, board_id=board).start()
     try:
-        _inject_on_time(emu, faults, args.for_s)
-    except KeyboardInterrupt:
-        pass
+        info = {"port": emu.port, "protocol": args.protocol, "ids": list(ids), "board_id": board, "baud": args.baud,
+                "return_delay_us": args.return_delay_us, "faults": args.fault, "pid": os.getpid()}
+        print(json.dumps(info) if args.json else emu.port, flush=True)
+        print(f"MX-28 emulator: protocol {args.protocol}, IDs {list(ids)}" + (f", espin board {board}" if board else "")
+              + f", {args.baud} baud on {emu.port}; Ctrl-C to stop", file=sys.stderr, flush=True)
+        if sys.stdin is not None and not sys.stdin.closed:
+            threading.Thread(target=_console, args=(emu,), daemon=True).start()
+        _inject_on_time(emu, faults, args.for_s, stop)
     finally:
         emu.stop()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    print("MX-28 emulator stopped", file=sys.stderr, flush=True)
     return 0
 
 
 def _console(emu: Emulator) -> None:
-    """Type 'mute 2', 'overload 1', 'clear', 'vanish' ... in the emulator's terminal."""
+    """Type 'mute 2', 'stall 3', 'clear', 'vanish' ... in the emulator's terminal."""
     for line in sys.stdin:
         words = line.split()
         if not words:
@@ -320,17 +348,18 @@ def _console(emu: Emulator) -> None:
             print(f"? {e}; commands: {', '.join(FAULTS)} [ID], clear [ID]", file=sys.stderr, flush=True)
 
 
-def _inject_on_time(emu: Emulator, faults: list[tuple[str, int | None, float]], for_s: float | None) -> None:
-    """Inject each of ``faults`` at its time; return after ``for_s`` s (None: never)."""
+def _inject_on_time(emu: Emulator, faults: list[tuple[str, int | None, float]], for_s: float | None,
+                    stop: threading.Event) -> None:
+    """Inject each of ``faults`` at its time; return after ``for_s`` s (None: never) or on ``stop``."""
     t0 = time.monotonic()
     pending = sorted(faults, key=lambda f: f[2])
-    while for_s is None or time.monotonic() - t0 < for_s:
+    while not stop.is_set() and (for_s is None or time.monotonic() - t0 < for_s):
         now = time.monotonic() - t0
         while pending and pending[0][2] <= now:
             kind, sid, _ = pending.pop(0)
             emu.inject(kind, sid)
             print(f"injected {kind}" + (f" into servo {sid}" if sid else ""), file=sys.stderr, flush=True)
-        time.sleep(0.02)
+        stop.wait(0.02)
 
 
 if __name__ == "__main__":  # pragma: no cover

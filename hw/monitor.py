@@ -1,15 +1,17 @@
 """What the executor concludes from each read-back: the servos' answers, the faults they show, and
 whether the run must stop.
 
-Every cycle reads the present position of every servo with one BULK_READ (P1) / SYNC_READ (P2).
-:class:`FaultMonitor` keeps the counts across cycles and decides, in this order:
+Every cycle reads the present position of every axis (:mod:`hw.axes`: the sections, and the
+insertion stage with its load) with one BULK_READ (P1) / SYNC_READ (P2). :class:`FaultMonitor`
+keeps the counts across cycles and decides, in this order:
 
 - a servo reporting an error bit (overload, overheating, a P2 hardware alert) stops the run;
 - ``max_consecutive_timeouts`` read-backs in a row without an answer stop it, and so do
   ``max_consecutive_checksum_errors`` corrupted ones; a single miss does not;
 - the tracking error (|present - reference| beyond what the servo could cover at its speed cap)
-  above ``tracking_tolerance_ticks`` for two cycles in a row stops it: a jammed tendon stays off,
-  one late answer does not.
+  above the axis's tolerance for two cycles in a row stops it: a jammed tendon, or a stage whose
+  tube stopped following its goal (stalled, obstructed), stays off; one late answer does not;
+- the stage's load above its limit for two cycles in a row stops it (pushing against something).
 
 After a miss the first answer may be a late answer to the earlier request, so it is logged but
 not trusted (``stale``); the second good answer in a row clears the miss counts.
@@ -22,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hw import dynamixel as dx
-from hw import mx28
+from hw.axes import Axis, decode, read_items
 from hw.bus import Bus
 from hw.errors import BusChecksumError, BusTimeout, StopRun
 from hw.rig import Rig
@@ -53,14 +55,16 @@ class ReadBack:
     """One cycle's read-back."""
 
     present: list[int] | None
-    """Present position of each servo, ticks, in rig order (None: no usable answer)."""
+    """Present position of each axis, ticks, in axis order (None: no usable answer)."""
     faults: list[dict] = field(default_factory=list)
     """What went wrong: ``{"id", "faults"}`` per servo reporting error bits, ``{"fault":
     "timeout"|"checksum", "message"}`` for the bus, ``{"fault": "tracking", "err_ticks"}``."""
     stale: bool = False
     """The first answer after a miss: perhaps a late answer to the earlier request, not trusted."""
     err_ticks: list[int] | None = None
-    """Tracking error of each servo, ticks (None when not measured this cycle)."""
+    """Tracking error of each axis, ticks (None when not measured this cycle)."""
+    loads: list[float | None] | None = None
+    """Present load of each axis, % of the maximum torque (None where it was not read)."""
 
     @property
     def fresh(self) -> bool:
@@ -71,8 +75,9 @@ class ReadBack:
 class FaultMonitor:
     """The read-back of every cycle of one run, its fault counts, and the decision to stop."""
 
-    def __init__(self, rig: Rig):
+    def __init__(self, rig: Rig, axes: list[Axis]):
         self.rig = rig
+        self.axes = axes
         self.timeouts = 0
         """Read-backs without an answer in time, in all."""
         self.checksum_errors = 0
@@ -82,15 +87,18 @@ class FaultMonitor:
         self.timeouts_in_row = 0
         self.checksum_in_row = 0
         self.tracking_in_row = 0
+        self.load_in_row = 0
+        self.max_load = 0.0
+        """Largest |stage load| seen, %."""
         self.probation = False
         """An answer came after a miss; one more good answer and the bus is trusted again."""
 
     # ---- read back -------------------------------------------------------------------------------
-    def read_back(self, bus: Bus, position: mx28.Field) -> ReadBack:
-        """Read ``position`` of every servo once (no retry: the next cycle is the retry)."""
+    def read_back(self, bus: Bus) -> ReadBack:
+        """Read every axis once (no retry: the next cycle is the retry)."""
         rig = self.rig
         try:
-            pkts = bus.read_many(position.address, position.size, rig.ids, timeout_s=rig.timeout_s, retries=0)
+            pkts = bus.read_items(read_items(self.axes, bus.protocol), timeout_s=rig.timeout_s, retries=0)
         except BusTimeout as e:
             self.timeouts += 1
             self.timeouts_in_row += 1
@@ -101,9 +109,9 @@ class FaultMonitor:
             self.checksum_in_row += 1
             self.probation = False
             return ReadBack(None, [{"fault": "checksum", "message": str(e)}])
-        present = [dx.from_le(p.params, signed=position.signed) for p in pkts]
+        present, loads = decode(self.axes, bus.protocol, pkts)
         faults = [{"id": p.id, "faults": fl} for p in pkts if (fl := p.faults())]
-        return ReadBack(present, faults, stale=self._after_miss())
+        return ReadBack(present, faults, stale=self._after_miss(), loads=loads)
 
     def _after_miss(self) -> bool:
         """True when this answer follows a miss and cannot be trusted yet."""
@@ -120,16 +128,24 @@ class FaultMonitor:
 
     # ---- classify --------------------------------------------------------------------------------
     def classify(self, rb: ReadBack, tracking_ref=None) -> None:
-        """Measure the tracking error of a fresh answer when ``tracking_ref`` = (ticks, allowance)
-        per servo is given: max(0, |present - ticks| - allowance); a 'tracking' fault above the
-        tolerance."""
-        if tracking_ref is None or not rb.fresh:
+        """Mark the faults of a fresh answer: a 'load' fault for an axis pushing harder than its
+        limit, and (when ``tracking_ref`` = (ticks, allowance) per axis is given) the tracking
+        error max(0, |present - ticks| - allowance), a 'tracking' fault above the tolerance."""
+        if not rb.fresh:
+            return
+        for ax, load in zip(self.axes, rb.loads or [], strict=False):
+            if ax.load_limit_percent is not None and load is not None:
+                self.max_load = max(self.max_load, abs(load))
+                if abs(load) > ax.load_limit_percent:
+                    rb.faults.append({"fault": "load", "id": ax.id, "load_percent": round(abs(load), 1)})
+        if tracking_ref is None:
             return
         ref, allowance = tracking_ref
-        # |present - the command the servo has had a cycle for|, less what the servo could not
-        # yet cover at its speed cap (after a skipped stretch the step is larger)
+        # |present - where a servo moving at its speed cap towards the goals would be|, less a
+        # cycle's allowance
         rb.err_ticks = [max(0, abs(int(a) - int(b)) - int(c)) for a, b, c in zip(rb.present, ref, allowance, strict=False)]
-        if max(rb.err_ticks) > self.rig.tracking_tolerance_ticks:
+        over = [e > ax.tolerance_ticks for e, ax in zip(rb.err_ticks, self.axes, strict=False)]
+        if any(over):
             rb.faults.append({"fault": "tracking", "err_ticks": max(rb.err_ticks)})
 
     # ---- decide ----------------------------------------------------------------------------------
@@ -137,12 +153,24 @@ class FaultMonitor:
         """StopRun when this read-back ends the run; ``last_sent`` = the ticks sent last."""
         self._stop_on_servo_error(bus, rb.faults)
         self._stop_on_bus_errors(rb.faults)
+        if rb.fresh:
+            self._stop_on_load(rb)
         if rb.err_ticks is not None:
             self._stop_on_tracking(rb, last_sent)
 
+    def _stop_on_load(self, rb: ReadBack) -> None:
+        """Two read-backs in a row with an axis's |load| above its limit: stalled or obstructed."""
+        over = [f for f in rb.faults if f.get("fault") == "load"]
+        self.load_in_row = self.load_in_row + 1 if over else 0
+        if self.load_in_row >= 2:
+            f = over[0]
+            ax = next(a for a in self.axes if a.id == f["id"])
+            raise StopRun(f"the insertion stage (id {ax.id}) pushes with {f['load_percent']:.0f} % of its torque, above "
+                          f"its {ax.load_limit_percent:.0f} % limit: the tube is stalled or obstructed", "stage_load", ax.id)
+
     def _stop_on_servo_error(self, bus: Bus, faults: list[dict]) -> None:
         for f in faults:
-            if "id" not in f:
+            if "faults" not in f:
                 continue
             names = f["faults"]
             if "hardware_alert" in names and bus.protocol == 2:
@@ -151,7 +179,7 @@ class FaultMonitor:
                     names = dx.hardware_error_faults(hw_error) or names
                 except (BusTimeout, BusChecksumError):
                     pass
-            sec = next(s.section for s in self.rig.servos if s.id == f["id"])
+            sec = next(a.name for a in self.axes if a.id == f["id"])
             raise StopRun(f"servo {f['id']} ({sec}) reports {', '.join(names)}", names[0], f["id"])
 
     def _stop_on_bus_errors(self, faults: list[dict]) -> None:
@@ -166,14 +194,21 @@ class FaultMonitor:
                           "and termination", "checksum")
 
     def _stop_on_tracking(self, rb: ReadBack, last_sent) -> None:
-        rig = self.rig
-        worst = max(rb.err_ticks)
-        self.max_err = max(self.max_err, worst)
+        bends = [e for e, a in zip(rb.err_ticks, self.axes, strict=False) if not a.is_stage]
+        self.max_err = max(self.max_err, max(bends))
+        # each axis against its own tolerance; the worst in its tolerance's units
+        ratio = [e / a.tolerance_ticks for e, a in zip(rb.err_ticks, self.axes, strict=False)]
+        j = int(np.argmax(ratio))
         # two cycles in a row: a jammed tendon stays off, a single late answer does not
-        self.tracking_in_row = self.tracking_in_row + 1 if worst > rig.tracking_tolerance_ticks else 0
-        if self.tracking_in_row >= 2:
-            j = int(np.argmax(rb.err_ticks))
-            s = rig.servos[j]
-            raise StopRun(f"tracking error of {s.section} (id {s.id}) is {worst} ticks > tolerance "
-                          f"{rig.tracking_tolerance_ticks} (commanded {last_sent[j]}, present {rb.present[j]}); "
-                          "the tendon may be jammed or the load too high", "tracking", s.id)
+        self.tracking_in_row = self.tracking_in_row + 1 if ratio[j] > 1 else 0
+        if self.tracking_in_row < 2:
+            return
+        a, worst = self.axes[j], rb.err_ticks[j]
+        if a.is_stage:
+            st = self.rig.stage
+            raise StopRun(f"the insertion stage (id {a.id}) does not follow its goal: the tube is "
+                          f"{worst * st.mm_per_tick:.1f} mm off it (tolerance {st.tracking_tolerance_mm:g} mm; commanded "
+                          f"{last_sent[j]}, present {rb.present[j]} ticks): stalled, obstructed or too slow", "stage", a.id)
+        raise StopRun(f"tracking error of {a.name} (id {a.id}) is {worst} ticks > tolerance "
+                      f"{a.tolerance_ticks} (commanded {last_sent[j]}, present {rb.present[j]}); "
+                      "the tendon may be jammed or the load too high", "tracking", a.id)

@@ -174,3 +174,34 @@ def baud_code(protocol: int, bps: int) -> int | None:
     """Baud register value for ``bps`` (None if the MX-28 has no such rate)."""
     codes = P1_BAUD if protocol == 1 else P2_BAUD
     return next((c for c, b in codes.items() if abs(b - bps) <= 0.03 * bps), None)
+
+
+# ---- multi-turn (the insertion stage) and load ------------------------------------------------
+MULTI_TURN_LIMIT_TICKS = 28672
+"""Protocol 1.0 multi-turn mode (both angle limits 4095): goals and positions within +-this."""
+P1_MULTI_TURN_OFFSET_LIMIT = 24576
+"""Protocol 1.0 multi-turn offset register range, +- ticks."""
+P2_POSITION_MODE = 3
+P2_EXTENDED_POSITION_MODE = 4
+"""Protocol 2.0 operating modes: position (one turn) and extended position (multi-turn)."""
+
+
+def load_percent(protocol: int, raw: int) -> float:
+    """Present load in % of the maximum torque, signed (+ = CCW / positive direction).
+    P1: 0..1023 CCW and 1024..2047 CW (bit 10 = direction), 0.1 % per unit; P2: signed 0.1 %."""
+    if protocol == 1:
+        return (raw & 0x3FF) / 10.23 * (-1.0 if raw & 0x400 else 1.0)
+    return (raw - 0x10000 if raw & 0x8000 else raw) / 10.0
+
+
+def load_raw(protocol: int, percent: float) -> int:
+    """Register value for a signed load ``percent`` (the inverse of :func:`load_percent`)."""
+    if protocol == 1:
+        v = min(1023, int(round(abs(percent) * 10.23)))
+        return v | (0x400 if percent < 0 else 0)
+    return int(round(percent * 10)) & 0xFFFF
+
+
+def signed16(raw: int) -> int:
+    """A 2-byte register read as two's complement (P1 multi-turn positions)."""
+    return raw - 0x10000 if raw & 0x8000 else raw

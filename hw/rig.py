@@ -15,6 +15,8 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from hw.hv import HvConfig, hv_from_dict, hv_to_toml
+from hw.stage import StageConfig, stage_from_dict, stage_to_toml
 from planner.core.atomic import atomic_write_text
 from planner.core.errors import ConfigError
 from planner.core.settings_file import read_toml, tomllib
@@ -99,9 +101,11 @@ class Rig:
     max_consecutive_checksum_errors: int = 3
     """Corrupted read-backs in a row before the run stops."""
     depth_step_mm: float = 5.0
-    """Tube advance between operator prompts during insertion, mm."""
-    insertion_stage_id: int | None = None
-    """ID of an optional insertion-stage servo (None: the tube is pushed by hand)."""
+    """Tube advance between operator prompts during a manual insertion or retraction, mm."""
+    stage: StageConfig | None = None
+    """The motorised insertion stage ([stage]); None: the tube is pushed by hand at prompts."""
+    hv: HvConfig = field(default_factory=HvConfig)
+    """How the high voltage is switched at the plan's jet phases ([hv])."""
     source: str = field(default="<defaults>", compare=False)
     """Where the configuration came from (for messages)."""
 
@@ -133,12 +137,20 @@ class Rig:
         for key, v, lo, hi in checks:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
                 raise ConfigError(f"rig.toml: '{key}' = {v!r} is outside the allowed range [{lo}, {hi}]")
-        if self.insertion_stage_id is not None and self.insertion_stage_id in (s.id for s in self.servos):
-            raise ConfigError(f"rig.toml: insertion.stage_id {self.insertion_stage_id} is already a section servo")
+        taken = {s.id: s.section for s in self.servos}
+        if self.stage is not None and self.stage.id in taken:
+            raise ConfigError(f"rig.toml: stage.id {self.stage.id} is already {taken[self.stage.id]}'s servo")
+        if self.hv.output and (self.hv.board_id in taken or (self.stage is not None and self.hv.board_id == self.stage.id)):
+            raise ConfigError(f"rig.toml: hv.board_id {self.hv.board_id} is already a servo's ID")
 
     @property
     def ids(self) -> list[int]:
+        """The bending sections' servo IDs, section 1 first."""
         return [s.id for s in self.servos]
+
+    def bus_ids(self) -> list[int]:
+        """Every Dynamixel ID on the bus: the sections', the stage's, the espin board's (hv output)."""
+        return self.ids + ([self.stage.id] if self.stage else []) + ([self.hv.board_id] if self.hv.output else [])
 
     def tick_map(self, robot: Robot, k: int) -> TickMap:
         """TickMap of section ``k`` (0 or 1) for ``robot``."""
@@ -203,9 +215,11 @@ def rig_from_dict(cfg: dict, source: str = "<dict>") -> Rig:
     torque_off = safety.get("torque_off_on_abort", False)
     if not isinstance(torque_off, bool):
         raise ConfigError(f"rig.toml: 'safety.torque_off_on_abort' must be true or false, got {torque_off!r}")
-    stage = ins.get("stage_id")
-    if stage is not None and (isinstance(stage, bool) or not isinstance(stage, int) or not 0 <= stage <= 252):
-        raise ConfigError(f"rig.toml: 'insertion.stage_id' must be an integer in [0, 252], got {stage!r}")
+    if "stage_id" in ins:
+        raise ConfigError("rig.toml: 'insertion.stage_id' has moved: an insertion stage is a [stage] table with its id, "
+                          "mm_per_rev, travel (min_mm, max_mm) and homing; copy it from the shipped hw/data/rig.toml")
+    stage = stage_from_dict(cfg["stage"]) if "stage" in cfg else None
+    hv = hv_from_dict(cfg.get("hv", {}))
     return Rig(
         robot_sha256=str(cfg["robot_sha256"]),
         servos=tuple(svs),
@@ -224,7 +238,7 @@ def rig_from_dict(cfg: dict, source: str = "<dict>") -> Rig:
         max_consecutive_timeouts=_int(safety, "max_consecutive_timeouts", "safety.", 3),
         max_consecutive_checksum_errors=_int(safety, "max_consecutive_checksum_errors", "safety.", 3),
         depth_step_mm=float(_num(ins, "depth_step_mm", "insertion.", 5.0)),
-        insertion_stage_id=stage,
+        stage=stage, hv=hv,
         source=source,
     )
 
@@ -258,9 +272,9 @@ def rig_to_toml(rig: Rig, header: str = "") -> str:
               f"torque_off_on_abort = {'true' if rig.torque_off_on_abort else 'false'}",
               f"max_consecutive_timeouts = {rig.max_consecutive_timeouts}",
               f"max_consecutive_checksum_errors = {rig.max_consecutive_checksum_errors}", "", "[insertion]",
-              f"depth_step_mm = {_f(rig.depth_step_mm)}"]
-    if rig.insertion_stage_id is not None:
-        lines.append(f"stage_id = {rig.insertion_stage_id}")
+              f"depth_step_mm = {_f(rig.depth_step_mm)}", ""] + hv_to_toml(rig.hv)
+    if rig.stage is not None:
+        lines += [""] + stage_to_toml(rig.stage)
     for s in rig.servos:
         lines += ["", "[[servos]]", f'section = "{s.section}"', f"id = {s.id}", f"zero_ticks = {s.zero_ticks}",
                   f"direction = {s.direction}", f"gain = {_f(s.gain)}", f"backlash_ticks = {_f(s.backlash_ticks)}",

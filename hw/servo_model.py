@@ -5,12 +5,18 @@ and the status packets a chain of them sends back for an instruction packet.
   angle limits enforced on goal positions (P1 'angle limit' bit / P2 'data limit' error);
 - motion: the present position moves towards the goal at the moving speed (P1 moving speed,
   P2 profile velocity; 0 = the 55 rpm no-load speed), only with torque on and a torque limit > 0;
+  present speed and present load follow (a free move costs FREE_LOAD_PERCENT of the torque);
+- multi-turn mode (P1: both angle limits 4095; P2: operating mode 4, extended position) for the
+  insertion stage: signed goals within +-28672 ticks (P1), the multi-turn / homing offset added
+  to every position the servo reports and takes;
 - answers: status return level 0/1/2; broadcast instructions get no answer (PING always
   does); chained replies of BULK_READ/SYNC_READ come in request order and a silent servo breaks
   the chain, as on a real bus; each answer comes after the servo's return delay (2 us per unit,
   factory 250 = 0.5 ms) and any injected delay;
 - servo faults (:func:`inject_servo_fault`): ``mute``, ``corrupt`` its answers, ``slow``
-  answers, ``overload`` or ``overheating`` (shutdown: torque off).
+  answers, ``overload`` or ``overheating`` (shutdown: torque off), ``stall`` (an obstruction:
+  the axis stops where it is and its load rises to the torque limit), ``drag`` (it moves at a
+  fraction of its speed, as against friction).
 
 The pty server that feeds packets in and writes answers out on time is :mod:`hw.emulator`.
 """
@@ -20,14 +26,20 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from hw import dynamixel as dx
 from hw import mx28
 
-SERVO_FAULTS = ("mute", "corrupt", "overload", "overheating", "slow")
+SERVO_FAULTS = ("mute", "corrupt", "overload", "overheating", "slow", "stall", "drag")
 """Faults injected into one servo (or every servo)."""
 
 P1_OVERLOAD, P1_OVERHEATING = 0x20, 0x04
 """P1 status error bits (also the P2 hardware error bits) of the two shutdown faults."""
+FREE_LOAD_PERCENT = 8.0
+"""Load of a free move (friction), % of the maximum torque."""
+P2_EXTENDED_LIMIT_TICKS = 1_048_575
+"""P2 extended position mode goal range, +- ticks."""
 
 Reply = tuple[float, bytes]
 """One status packet on the wire: (delay after the previous byte on the bus, s; its bytes)."""
@@ -43,6 +55,10 @@ class ServoFaults:
     """Corrupt this many further answers (flip the last byte); -1 = all."""
     slow_s: float = 0.0
     """Extra delay before every answer, s."""
+    stall: bool = False
+    """The axis is blocked where it stands (its load rises to the torque limit)."""
+    drag: float = 1.0
+    """The axis moves at this fraction of its speed (a heavy load, friction); 1 = free."""
 
 
 class EmulatedServo:
@@ -89,22 +105,63 @@ class EmulatedServo:
     def speed_ticks_s(self) -> float:
         return mx28.speed_ticks_per_s(self.protocol, self.get("speed"))
 
+    @property
+    def multi_turn(self) -> bool:
+        """P1: both angle limits 4095; P2: extended position mode."""
+        if self.protocol == 1:
+            return self.get("min_position") == self.get("max_position") == mx28.MAX_TICK
+        return self.get("operating_mode") == mx28.P2_EXTENDED_POSITION_MODE
+
+    @property
+    def offset(self) -> int:
+        """Added to the actual position in everything the servo reports and takes, ticks."""
+        if self.protocol == 1:
+            return self.get("multi_turn_offset") if self.multi_turn else 0
+        return self.get("homing_offset")
+
+    def goal(self) -> int:
+        """The goal register in the reported frame (signed in multi-turn mode)."""
+        g = self.get("goal_position")
+        return mx28.signed16(g) if self.protocol == 1 and self.multi_turn else g
+
+    def goal_range(self) -> tuple[int, int]:
+        """Goals this servo takes (others get the angle-limit / data-limit error)."""
+        if not self.multi_turn:
+            return self.get("min_position"), self.get("max_position")
+        lim = mx28.MULTI_TURN_LIMIT_TICKS if self.protocol == 1 else P2_EXTENDED_LIMIT_TICKS
+        return -lim, lim
+
+    def _torque_cap_percent(self) -> float:
+        if self.protocol == 1:
+            return 100.0 * self.get("torque_limit") / 1023
+        return 100.0 * self.get("goal_pwm") / 885
+
     def update(self, now: float) -> None:
-        """Advance the motion to ``now`` (monotonic s)."""
+        """Advance the motion to ``now`` (emulator clock, s) and refresh position, speed, load."""
         dt = max(0.0, now - self._t)
         self._t = now
-        moving = False
-        limit_name = "torque_limit" if self.protocol == 1 else "goal_pwm"
-        if self.get("torque_enable") and self.get(limit_name) > 0:
-            err = self.get("goal_position") - self.position
-            step = self.speed_ticks_s() * dt
-            if abs(err) <= step:
-                self.position = float(self.get("goal_position"))
+        moving, velocity, load = False, 0.0, 0.0
+        if self.get("torque_enable") and self._torque_cap_percent() > 0:
+            err = (self.goal() - self.offset) - self.position
+            if self.faults.stall and abs(err) > 0.5:  # blocked: it pushes with all it may, and stays
+                moving, load = True, float(np.sign(err)) * self._torque_cap_percent()
             else:
-                self.position += step if err > 0 else -step
-                moving = True
-        self.set("present_position", int(round(self.position)))
+                step = self.speed_ticks_s() * self.faults.drag * dt
+                if abs(err) <= step:
+                    self.position += err
+                else:
+                    self.position += step if err > 0 else -step
+                    moving, velocity = True, float(np.sign(err)) * self.speed_ticks_s() * self.faults.drag
+                    load = float(np.sign(err)) * min(FREE_LOAD_PERCENT, self._torque_cap_percent())
+        self.set("present_position", int(round(self.position)) + self.offset)
         self.set("moving", int(moving))
+        self.set("present_load", mx28.load_raw(self.protocol, load))
+        rpm = velocity * 60 / mx28.TICKS_PER_REV
+        if self.protocol == 1:
+            units = min(1023, int(round(abs(rpm) / mx28.P1_SPEED_RPM_PER_UNIT)))
+            self.set("present_speed", units | (0x400 if rpm < 0 else 0))
+        else:
+            self.set("present_velocity", int(round(rpm / mx28.P2_VELOCITY_RPM_PER_UNIT)))
 
     def shutdown(self, bit: int) -> None:
         """A shutdown fault: torque off (P1 also drops the torque limit to 0)."""
@@ -157,8 +214,9 @@ class EmulatedServo:
                 return 0x07  # P2: EEPROM is locked while torque is on
         goal = self.table["goal_position"]
         if any(f.name == "goal_position" for f in fields):
-            value = dx.from_le(bytes(data[goal.address - address:goal.address - address + goal.size]), signed=goal.signed)
-            lo, hi = self.get("min_position"), self.get("max_position")
+            raw = bytes(data[goal.address - address:goal.address - address + goal.size])
+            value = dx.from_le(raw, signed=goal.signed or self.multi_turn)
+            lo, hi = self.goal_range()
             if value < lo or value > hi:
                 self.rejected_goals.append(value)
                 return 0x02 if p1 else 0x06  # angle limit / data limit: the goal is not taken
@@ -177,7 +235,8 @@ class EmulatedServo:
 
 def inject_servo_fault(servo: EmulatedServo, fault: str, **kw) -> None:
     """Inject ``fault`` (one of SERVO_FAULTS) into ``servo``. ``corrupt`` takes ``count``
-    (default -1 = every answer); ``slow`` takes ``delay_s`` (default 0.05)."""
+    (default -1 = every answer); ``slow`` takes ``delay_s`` (default 0.05); ``drag`` takes
+    ``fraction`` of the speed left (default 0.3)."""
     if fault == "mute":
         servo.faults.mute = True
     elif fault == "corrupt":
@@ -188,6 +247,10 @@ def inject_servo_fault(servo: EmulatedServo, fault: str, **kw) -> None:
         servo.shutdown(P1_OVERLOAD)
     elif fault == "overheating":
         servo.shutdown(P1_OVERHEATING)
+    elif fault == "stall":
+        servo.faults.stall = True
+    elif fault == "drag":
+        servo.faults.drag = float(kw.get("fraction", 0.3))
 
 
 # ---- a chain of servos answering one packet ------------------------------------------------------

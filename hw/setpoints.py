@@ -4,16 +4,21 @@
    for the robot the rig was calibrated for, and its motion keeps every limit of the one plan
    checker, :func:`planner.model.limits.check_plan_motion` (the check ``espin check`` makes):
    finite numbers, increasing times, bend limits, ticks in 0..4095 and equal to the bends under
-   the plan's own calibration. A plan that breaks one is a PlanFileError (exit 4).
-2. **Resample** (:func:`build_setpoints`): the bend angles, interpolated linearly between knots on
-   a grid of ``rig.stream_rate_hz``, become goal ticks through the *rig's* calibration
-   (``rig.tick_map(k).to_ticks(theta_k)``). The plan's own ``ticks1/ticks2`` are only compared:
-   made with another calibration, they give a warning and the rig's ticks are used.
+   the plan's own calibration, the jet off during insertions, and (with an insertion stage) every
+   depth within the stage's travel. A plan that breaks one is a PlanFileError (exit 4).
+2. **Phases** (:mod:`hw.phases`): each segment is cut where its ``jet`` column changes, and the
+   retraction is the insertion reversed; each phase becomes a :class:`Setpoints` whose bends,
+   interpolated linearly between knots on a grid of ``rig.stream_rate_hz``, are goal ticks
+   through the *rig's* calibration (``rig.tick_map(k).to_ticks(theta_k)``), and whose depth is
+   the stage's ticks. The plan's own ``ticks1/ticks2`` are only compared: made with another
+   calibration, they give a warning and the rig's ticks are used.
 3. **Backlash** (:func:`compensate_backlash`): the ticks sent land on the goal from either side.
 4. **Check the setpoints** (:func:`check_setpoints` before anything moves, :func:`check_goal` right
-   before each write): ticks within the rig's ``[min_ticks, max_ticks]``, bends within the
-   robot's limits, bend rate <= ``max_bend_rate``. A setpoint outside is a LimitError (exit 7),
-   never clamped. These use the rig's calibration, which the plan checker does not know.
+   before each write): ticks within the rig's ``[min_ticks, max_ticks]`` and the stage's travel,
+   bends within the robot's limits, bend rate <= ``max_bend_rate``, tube speed <= the stage's
+   ``max_speed_mm_s``. A setpoint outside is a LimitError (exit 7), never clamped.
+5. **Between grid points** (:meth:`Setpoints.at`): the executor sends the goal of the current
+   time, interpolated on the checked grid, so it always lies between two checked setpoints.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import numpy as np
 
 from hw.errors import LimitError
 from hw.rig import Rig
+from hw.stage import StageConfig
 from planner.core.errors import CertificationError, ConfigError, PlanFileError
 from planner.model.limits import check_plan_motion
 from planner.model.robot import Robot
@@ -34,31 +40,104 @@ SEGMENT_KINDS = ("insertion", "sweep")
 """Segment kinds the executor runs, in plan order."""
 
 
+@dataclass(frozen=True)
+class Goal:
+    """What one cycle sends: the bends (2,) rad, the depth mm, the goal and sent ticks (2,) of the
+    sections, and the stage's ticks (None without a stage)."""
+
+    theta_rad: np.ndarray
+    depth_mm: float
+    goal_ticks: list[int]
+    sent_ticks: list[int]
+    stage_ticks: int | None
+
+
 @dataclass
 class Setpoints:
-    """The setpoints of one plan segment on the streaming grid (M setpoints)."""
+    """The setpoints of one phase of the run (M setpoints at the stream rate): a stretch of one
+    plan segment with one jet state, or the retraction."""
 
     kind: str
-    """'insertion' or 'sweep'."""
+    """'insertion', 'sweep' or 'retraction'."""
     t_s: np.ndarray
-    """(M,) time of each setpoint from the segment start, s."""
+    """(M,) time of each setpoint from the phase's start, s."""
     theta_rad: np.ndarray
     """(M, 2) section bends, rad."""
     depth_mm: np.ndarray
-    """(M,) insertion depth of the tube, mm."""
+    """(M,) insertion depth of the tube (the plan's depth_mm), mm."""
     goal_ticks: np.ndarray
     """(M, 2) goal ticks from the rig's tick maps (before backlash compensation)."""
     sent_ticks: np.ndarray | None = None
     """(M, 2) ticks actually sent (goal + backlash compensation); filled by apply_backlash()."""
+    jet: bool = False
+    """Whether the jet (high voltage) is on during this phase."""
+    segment: int = 0
+    """Index of the plan segment it comes from."""
+    part: tuple[int, int] = (1, 1)
+    """(n, of): the phase's place among its segment's phases."""
+    t_offset_s: float = 0.0
+    """Where the phase starts in its segment's time, s."""
+    tick_maps: tuple | None = None
+    """The rig's TickMaps of the sections (what :meth:`at` rounds the interpolated bends with)."""
+    stage: StageConfig | None = None
+    """The insertion stage, or None (the stage is not driven in this run)."""
+    home_depth_mm: float = 0.0
+    """The depth at which the stage is home (its tube mark reads 0), mm."""
 
     def __len__(self) -> int:
         return len(self.t_s)
 
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1])
 
-# ---- plan -> setpoints ------------------------------------------------------------------------
-def check_plan_for_rig(plan: Plan, rig: Rig, robot: Robot, kinds=SEGMENT_KINDS) -> None:
+    def pushed_mm(self) -> np.ndarray:
+        """(M,) how far ahead of home the tube is at each setpoint, mm (what its mark reads)."""
+        return self.depth_mm - self.home_depth_mm
+
+    def stage_ticks(self) -> np.ndarray | None:
+        """(M,) the stage's goal ticks, or None."""
+        return None if self.stage is None else self.stage.ticks(self.pushed_mm())
+
+    def index_at(self, s: float) -> tuple[int, float]:
+        """(k, a): ``s`` lies a of the way from setpoint k to k + 1 (a = 0 at a grid point)."""
+        t = self.t_s
+        if s <= t[0] or len(t) == 1:
+            return 0, 0.0
+        if s >= t[-1]:
+            return len(t) - 1, 0.0
+        k = int(np.searchsorted(t, s, side="right") - 1)
+        return k, float((s - t[k]) / (t[k + 1] - t[k]))
+
+    def at(self, s: float) -> Goal:
+        """The goal at ``s`` s into the phase, interpolated between the two checked setpoints
+        around it: the bends and the depth linearly, rounded to ticks by the same maps (monotone,
+        so the ticks lie between their neighbours'), with the backlash compensation of the move
+        towards the next setpoint. At a grid point it is exactly that setpoint."""
+        k, a = self.index_at(s)
+        if a == 0.0:
+            stage = None if self.stage is None else int(self.stage.ticks(self.depth_mm[k] - self.home_depth_mm))
+            return Goal(self.theta_rad[k], float(self.depth_mm[k]), [int(v) for v in self.goal_ticks[k]],
+                        [int(v) for v in self.sent_ticks[k]], stage)
+        theta = self.theta_rad[k] + a * (self.theta_rad[k + 1] - self.theta_rad[k])
+        depth = float(self.depth_mm[k] + a * (self.depth_mm[k + 1] - self.depth_mm[k]))
+        goal = [int(m.to_ticks(x)) for m, x in zip(self.tick_maps, theta, strict=True)]
+        comp = self.sent_ticks[k + 1] - self.goal_ticks[k + 1]
+        stage = None if self.stage is None else int(self.stage.ticks(depth - self.home_depth_mm))
+        return Goal(theta, depth, goal, [int(g + c) for g, c in zip(goal, comp, strict=True)], stage)
+
+
+# ---- accepting a plan ----------------------------------------------------------------------------
+def home_depth_mm(plan: Plan) -> float | None:
+    """The depth at which the tube's mark reads 0: the plan's first insertion depth (None: no insertion)."""
+    seg = plan.segment("insertion")
+    return None if seg is None else float(seg.knots["depth_mm"][0])
+
+
+def check_plan_for_rig(plan: Plan, rig: Rig, robot: Robot, kinds=SEGMENT_KINDS, with_stage: bool = False) -> None:
     """Refuse (before any connection) a plan that is uncertified, made for another robot, or
-    whose segments of ``kinds`` break a limit of the robot or the servos (PlanFileError)."""
+    whose segments of ``kinds`` break a limit of the robot, the servos or (``with_stage``) the
+    stage's travel (PlanFileError)."""
     cert = plan.certificate or {}
     if not cert.get("ok", False):
         raise CertificationError(
@@ -70,9 +149,13 @@ def check_plan_for_rig(plan: Plan, rig: Rig, robot: Robot, kinds=SEGMENT_KINDS) 
             f"the plan was made for robot {plan_sha[:12]}, but the rig ({rig.source}) is calibrated for robot "
             f"{rig.robot_sha256[:12]}; re-plan with the rig's robot.toml or pass the matching --rig")
     rig.check_robot(robot)
+    travel = None
+    home = home_depth_mm(plan)
+    if with_stage and home is not None:
+        travel = (home + rig.stage.min_mm, home + rig.stage.max_mm)
     # the plan's own ticks are checked against 0..4095 only: they may come from another
     # calibration; the rig's range is checked on the rig's setpoints (check_setpoints)
-    check_plan_motion(plan, robot, kinds=tuple(kinds))
+    check_plan_motion(plan, robot, kinds=tuple(kinds), depth_range_mm=travel)
 
 
 def resample(t_s: np.ndarray, values: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
@@ -90,38 +173,6 @@ def resample(t_s: np.ndarray, values: np.ndarray, rate_hz: float) -> tuple[np.nd
     v = np.asarray(values, float)
     out = np.stack([np.interp(grid, t, v[:, j]) for j in range(v.shape[1])], axis=1)
     return grid - t[0], out
-
-
-def _calibration_warnings(kind: str, knots: dict, theta: np.ndarray, maps) -> list[str]:
-    """A warning per section whose plan ticks differ from the rig's ticks of the same bends."""
-    out = []
-    for k in range(2):
-        diff = int(np.max(np.abs(maps[k].to_ticks(theta[:, k]) - np.asarray(knots[f"ticks{k + 1}"]))))
-        if diff > 0:
-            out.append(f"{kind} segment: the plan's ticks{k + 1} were made with another calibration "
-                       f"(up to {diff} ticks off the rig's); using the rig's calibration of the bend angles")
-    return out
-
-
-def build_setpoints(plan: Plan, rig: Rig, robot: Robot, kinds=SEGMENT_KINDS) -> tuple[list[Setpoints], list[str]]:
-    """Setpoints of the plan's segments whose kind is in ``kinds``, and warnings (list of lines).
-    The plan is one :func:`check_plan_for_rig` accepted."""
-    maps = rig.tick_maps(robot)
-    chosen = [s for s in plan.segments if s.kind in kinds]
-    if not chosen:
-        have = sorted({s.kind for s in plan.segments})
-        raise PlanFileError(f"the plan has no {'/'.join(kinds)} segment (it has {', '.join(have)}); "
-                            "change --segments")
-    out, warnings = [], []
-    for seg in chosen:
-        kn = seg.knots
-        theta = np.stack([np.asarray(kn["theta1_rad"], float), np.asarray(kn["theta2_rad"], float)], axis=1)
-        warnings += _calibration_warnings(seg.kind, kn, theta, maps)
-        t, vals = resample(kn["t_s"], np.column_stack([theta, np.asarray(kn["depth_mm"], float)]), rig.stream_rate_hz)
-        th = vals[:, :2]
-        goal = np.stack([maps[k].to_ticks(th[:, k]) for k in range(2)], axis=1)
-        out.append(Setpoints(seg.kind, t, th, vals[:, 2], goal))
-    return out, warnings
 
 
 # ---- backlash -----------------------------------------------------------------------------------
@@ -146,7 +197,7 @@ def compensate_backlash(goal_ticks: np.ndarray, backlash_ticks: float, start_tic
 
 
 def apply_backlash(setpoints: list[Setpoints], rig: Rig) -> None:
-    """Fill ``sent_ticks`` of each segment in run order: each starts where the previous one
+    """Fill ``sent_ticks`` of each phase in run order: each starts where the previous one
     ended, the first from the zero pose (which sets the sign of the first compensation)."""
     start = [s.zero_ticks for s in rig.servos]
     for sp in setpoints:
@@ -158,7 +209,7 @@ def apply_backlash(setpoints: list[Setpoints], rig: Rig) -> None:
 # ---- limits of the setpoints ----------------------------------------------------------------------
 def check_setpoints(sp: Setpoints, rig: Rig, robot: Robot) -> None:
     """LimitError naming the first setpoint of ``sp`` outside a limit: bend limit, tick range,
-    bend rate. Checks ``sp.sent_ticks`` (what goes on the wire) when set."""
+    bend rate, the stage's travel and speed. Checks ``sp.sent_ticks`` (what goes on the wire) when set."""
     sent = sp.goal_ticks if sp.sent_ticks is None else sp.sent_ticks
     for k, servo in enumerate(rig.servos):
         lim = robot.sections[k].bend_limit_rad
@@ -177,44 +228,50 @@ def check_setpoints(sp: Setpoints, rig: Rig, robot: Robot) -> None:
                              f"{int(sent[i, k])} ticks, outside [{servo.min_ticks}, {servo.max_ticks}] of {rig.source}; "
                              "nothing was sent — re-plan or recalibrate", section=servo.section)
         if len(sp) > 1:
-            _check_bend_rate(sp, k, rig)
+            _check_rate(sp, sp.theta_rad[:, k], rig.max_bend_rate_rad_s, f"bends {servo.section}", "deg/s",
+                        math.degrees, f"max_bend_rate {math.degrees(rig.max_bend_rate_rad_s):.1f} deg/s", rig)
+    if sp.stage is not None:
+        _check_stage(sp, rig)
 
 
-def _check_bend_rate(sp: Setpoints, k: int, rig: Rig) -> None:
-    servo = rig.servos[k]
-    rate = np.abs(np.diff(sp.theta_rad[:, k])) / np.maximum(np.diff(sp.t_s), 1e-12)
-    fast = np.nonzero(rate > rig.max_bend_rate_rad_s * (1 + 1e-6) + 1e-9)[0]
+def _check_rate(sp: Setpoints, x: np.ndarray, limit: float, what: str, unit: str, shown, name: str, rig: Rig) -> None:
+    rate = np.abs(np.diff(x)) / np.maximum(np.diff(sp.t_s), 1e-12)
+    fast = np.nonzero(rate > limit * (1 + 1e-6) + 1e-9)[0]
     if len(fast):
         i = int(fast[0])
-        raise LimitError(f"{sp.kind} at t = {sp.t_s[i]:.3f} s bends {servo.section} at "
-                         f"{math.degrees(rate[i]):.1f} deg/s, faster than max_bend_rate "
-                         f"{math.degrees(rig.max_bend_rate_rad_s):.1f} deg/s of {rig.source}; re-plan slower",
-                         section=servo.section)
+        raise LimitError(f"{sp.kind} at t = {sp.t_s[i]:.3f} s {what} at {shown(rate[i]):.1f} {unit}, faster than "
+                         f"{name} of {rig.source}; re-plan slower")
 
 
-def check_goal(ticks, rig: Rig) -> None:
-    """The last-moment check of one goal (ticks per servo) right before it is sent."""
+def _check_stage(sp: Setpoints, rig: Rig) -> None:
+    st = rig.stage
+    lo, hi = st.ticks_range
+    ticks = sp.stage_ticks()
+    bad = np.nonzero((ticks < lo) | (ticks > hi))[0]
+    if len(bad):
+        i = int(bad[0])
+        raise LimitError(f"{sp.kind} at t = {sp.t_s[i]:.3f} s would push the tube to {float(st.pushed_mm(ticks[i])):.1f} mm, "
+                         f"outside the stage's travel {st.min_mm:g}..{st.max_mm:g} mm of {rig.source}; nothing was sent")
+    if len(sp) > 1:
+        _check_rate(sp, sp.depth_mm, st.max_speed_mm_s, "moves the tube", "mm/s", float,
+                    f"the stage's max_speed_mm_s {st.max_speed_mm_s:g} mm/s", rig)
+
+
+def check_goal(ticks, rig: Rig, stage_ticks: int | None = None) -> None:
+    """The last-moment check of one goal (ticks per section, and the stage's) right before it is sent."""
     for t, servo in zip(ticks, rig.servos, strict=False):
         if not servo.min_ticks <= int(t) <= servo.max_ticks:
             raise LimitError(f"refusing to send {int(t)} ticks to {servo.section} (id {servo.id}): outside "
                              f"[{servo.min_ticks}, {servo.max_ticks}]", section=servo.section)
+    if stage_ticks is not None:
+        lo, hi = rig.stage.ticks_range
+        if not lo <= int(stage_ticks) <= hi:
+            raise LimitError(f"refusing to send {int(stage_ticks)} ticks to the insertion stage (id {rig.stage.id}): "
+                             f"outside its travel [{lo}, {hi}]")
 
 
-def summarize_setpoints(sp: Setpoints, rig: Rig, prompted: bool) -> dict:
-    """What ``sp`` would send (one segment of the ``--dry-run`` result); ``prompted``: the
-    operator is asked at each depth step of an insertion."""
-    rate = np.abs(np.diff(sp.theta_rad, axis=0)) / np.maximum(np.diff(sp.t_s), 1e-12)[:, None] if len(sp) > 1 else np.zeros((1, 2))
-    return {"kind": sp.kind, "setpoints": len(sp), "duration_s": float(sp.t_s[-1]),
-            "ticks_min": sp.sent_ticks.min(axis=0).tolist(), "ticks_max": sp.sent_ticks.max(axis=0).tolist(),
-            "max_bend_rate_deg_s": np.degrees(rate.max(axis=0)).tolist(),
-            "depth_mm": [float(sp.depth_mm[0]), float(sp.depth_mm[-1])],
-            "operator_prompts": len(depth_steps(sp.depth_mm, rig.depth_step_mm))
-            if sp.kind == "insertion" and prompted else 0}
-
-
-# ---- insertion ------------------------------------------------------------------------------------
 def depth_steps(depth_mm, step_mm: float) -> list[int]:
-    """Setpoint indices where the operator is asked to advance the tube: the first, every one
+    """Setpoint indices where the operator is asked to move the tube: the first, every one
     ``step_mm`` or more past the previous step, and the last."""
     steps = [0]
     for i in range(1, len(depth_mm)):

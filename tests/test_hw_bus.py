@@ -276,3 +276,42 @@ def test_ftdi_latency_timer_of_16ms_is_warned_about(monkeypatch, tmp_path):
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             Bus(emu.port, 1_000_000, 1).close()
+
+
+@pytest.mark.parametrize("protocol", [1, 2])
+def test_the_emulated_stage_turns_many_times_reports_its_load_and_stalls(protocol):
+    """The third axis on the emulator's clock: multi-turn goals (P1: both angle limits 4095; P2:
+    extended position mode), the offset that homing writes, the load of a free move and of a
+    stall (the axis stays put, the load rises to the torque cap)."""
+    clock = ManualClock()
+    with Emulator(protocol, ids=(3,), return_delay_us=0, clock=clock) as emu, _bus(emu) as bus:
+        signed = (lambda r: mx28.signed16(r)) if protocol == 1 else (lambda r: r)
+        with pytest.raises(HardwareError, match="angle_limit|data_limit"):
+            bus.write_field(3, "goal_position", 20000)  # joint / one-turn position mode: refused
+        if protocol == 1:
+            bus.write_field(3, "min_position", 4095)
+            bus.write_field(3, "max_position", 4095)
+            offset = "multi_turn_offset"
+        else:
+            bus.write_field(3, "operating_mode", mx28.P2_EXTENDED_POSITION_MODE)
+            offset = "homing_offset"
+        bus.write_field(3, offset, -2048)  # homed: it reads 0 where it stands
+        assert signed(bus.read_field(3, "present_position")) == 0
+        bus.write_field(3, "torque_limit" if protocol == 1 else "goal_pwm", 614 if protocol == 1 else 531)  # 60 %
+        bus.write_field(3, "speed", 100)
+        bus.write_field(3, "torque_enable", 1)
+        bus.write_field(3, "goal_position", -20000)  # five turns back: fine in multi-turn mode
+        clock.t += 1.0
+        speed = mx28.speed_ticks_per_s(protocol, 100)
+        p = bus.table["present_position"]
+        assert signed(bus.read_field(3, "present_position")) == round(-speed * 1.0)
+        load = mx28.load_percent(protocol, dx.from_le(bus.read(3, bus.table["present_load"].address, 2)))
+        assert load == pytest.approx(-8.0, abs=0.1)  # a free move, in the negative direction
+        emu.inject("stall", 3)
+        clock.t += 1.0
+        assert signed(bus.read_field(3, "present_position")) == round(-speed * 1.0)  # blocked where it was
+        load = mx28.load_percent(protocol, dx.from_le(bus.read(3, bus.table["present_load"].address, 2)))
+        assert load == pytest.approx(-60.0, abs=0.2)
+        emu.clear(3)
+        clock.t += 100.0
+        assert signed(bus.read_field(3, "present_position")) == -20000 and p.size in (2, 4)

@@ -4,6 +4,8 @@ the two-terminal workflow (an emulator process, the executor on its /dev/pts pat
 from __future__ import annotations
 
 import json
+import os
+import re
 import signal
 import subprocess
 import sys
@@ -11,6 +13,7 @@ import sys
 import pytest
 from test_hw_plans import make_plan
 
+from hw.bus import Bus
 from hw.emulator import Emulator
 from hw.emulator import main as emulator_main
 from hw.rig import load_rig, save_rig
@@ -63,7 +66,7 @@ def test_execute_sim_json(plan_file, tmp_path, capsys):
     rc, out, _ = _main_clean(["execute", plan_file, "--port", "sim", "--yes", "--log", str(log), "--json"], capsys)
     assert rc == 0
     out = json.loads(out)
-    assert out["ok"] and out["log"] == str(log) and out["stream_cycles"] + out["skipped_setpoints"] == 61
+    assert out["ok"] and out["log"] == str(log) and 61 <= out["stream_cycles"] + out["missed_deadlines"] <= 62
     assert json.loads(log.read_text().splitlines()[-1])["event"] == "summary"
 
 
@@ -125,6 +128,28 @@ def test_fault_exit_code_and_json_error(plan_file, tmp_path, capsys):
     assert out["error"]["summary"]["ok"] is False
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_emulator_json_and_a_clean_stop_on_a_signal(sig):
+    """``espin emulator --json``: one JSON object with the port and the settings; SIGINT and
+    SIGTERM both end it with exit 0, a closed pty, no traceback."""
+    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "emulator", "--json", "--protocol", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    try:
+        info = json.loads(proc.stdout.readline())
+        assert info["port"].startswith("/dev/pts/") and info["protocol"] == 2 and info["ids"] == [1, 2, 3]
+        assert info["board_id"] == 200 and info["baud"] == 1_000_000 and info["pid"] == proc.pid
+        with Bus(info["port"], 1_000_000, 2, timeout_s=0.5, retries=0) as bus:
+            assert bus.ping(3) == 30  # the stage's servo answers
+        proc.send_signal(sig)
+        assert proc.wait(timeout=10) == 0
+        err = proc.stderr.read()
+        assert "Traceback" not in err and "emulator stopped" in err
+        assert not os.path.exists(info["port"])  # the pty is gone
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 def test_emulator_process_and_execute_on_its_pty(plan_file, tmp_path, capsys, patient_rig):
     proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "emulator", "--protocol", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
@@ -142,3 +167,46 @@ def test_emulator_process_and_execute_on_its_pty(plan_file, tmp_path, capsys, pa
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0
+
+
+def _execute_on_a_terminal(plan_file, tmp_path, *extra) -> tuple[int, str]:
+    """``espin execute --port sim --yes`` in a subprocess whose stderr is a terminal (a pty):
+    (exit code, everything it wrote there)."""
+    master, slave = os.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "execute", plan_file, "--port", "sim", "--yes",
+                             "--log", str(tmp_path / "t.jsonl"), *extra], stdout=subprocess.PIPE, stderr=slave,
+                            stdin=subprocess.DEVNULL, text=True)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # EIO: the process closed its end
+            break
+        if not data:
+            break
+        chunks.append(data)
+    rc = proc.wait(timeout=30)
+    os.close(master)
+    return rc, b"".join(chunks).decode(errors="replace") + proc.stdout.read()
+
+
+def test_execute_shows_live_progress_on_a_terminal(robot, tmp_path):
+    plan = make_plan(robot, duration_s=1.5)
+    p = str(save_plan(plan, tmp_path / "plan.json"))
+    rc, out = _execute_on_a_terminal(p, tmp_path)
+    assert rc == 0, out
+    lines = [x.strip() for x in out.split("\r") if "left" in x]
+    assert len(lines) >= 5  # refreshed ~10 times a second over the 1.5 s sweep
+    assert re.search(r"sweep 1/1 jet on +\d+% +0:0\d left +tracking (\d+ ticks|-) +late \d+", lines[-1]), lines[-1]
+    pct = [int(re.search(r"(\d+)%", x).group(1)) for x in lines]
+    assert pct == sorted(pct) and pct[-1] >= 80
+    assert re.search(r"done: \d+ cycles in [0-9.]+ s, \d+ late \(p99 [0-9.]+ ms\), max tracking error \d+ ticks", out)
+
+
+def test_no_progress_and_non_terminal_output_stay_quiet(robot, tmp_path, capsys):
+    p = str(save_plan(make_plan(robot, duration_s=0.5), tmp_path / "plan.json"))
+    rc, out = _execute_on_a_terminal(p, tmp_path, "--no-progress")
+    assert rc == 0 and "\r" not in out.replace("\r\n", "\n") and "left" not in out
+    rc, _, err = _main_clean(["execute", p, "--port", "sim", "--yes", "--log", str(tmp_path / "q.jsonl")], capsys)
+    assert rc == 0 and "left" not in err and "\r" not in err  # stderr is not a terminal here

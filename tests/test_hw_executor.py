@@ -18,6 +18,7 @@ from hw.errors import ExecutionAborted
 from hw.executor import Executor, execute
 from hw.rig import load_rig
 from hw.runlog import read_log
+from planner.core.errors import ConfigError
 from planner.model.actuation import default_tick_maps
 
 SAFE_STOP_S = 0.100
@@ -52,7 +53,13 @@ def test_complete_run_tracks_the_plan_and_logs_every_cycle(robot, tmp_path, prot
     assert s["ok"] and s["reason"] == "completed"
     recs = _check_log_intact(log)
     cyc = [r for r in recs if r["event"] == "cycle" and r["phase"] == "sweep"]
-    assert len(cyc) + s["skipped_setpoints"] == int(round(0.5 * rig.stream_rate_hz)) + 1
+    # every deadline of the 0.5 s had a cycle or is counted as missed (the next cycle then sent the
+    # goal of its own time: nothing is skipped), and the last cycle sent the plan's last setpoint
+    assert s["skipped_setpoints"] == 0 and len(cyc) == s["stream_cycles"]
+    assert 0.5 * rig.stream_rate_hz + 1 <= len(cyc) + s["missed_deadlines"] <= 0.5 * rig.stream_rate_hz + 2
+    assert cyc[-1]["plan_t_s"] == pytest.approx(0.5) and cyc[-1]["sent"] == [
+        int(v) for v in default_tick_maps(robot)[0].to_ticks(plan.segments[0].knots["theta1_rad"][-1:])] + \
+        [int(default_tick_maps(robot)[1].to_ticks(plan.segments[0].knots["theta2_rad"][-1]))]
     assert s["max_tracking_error_ticks"] <= rig.tracking_tolerance_ticks
     # every missing read-back is accounted for as a timeout or a checksum error (a busy machine has some)
     assert sum(r["present"] is None for r in cyc) <= s["timeouts"] + s["checksum_errors"]
@@ -181,32 +188,44 @@ def test_slow_move_to_an_offset_start_pose(robot, tmp_path):
     assert np.all(np.diff(p) >= 0) and p[-1] >= approach[-1]["sent"][1] - 1
 
 
-def test_insertion_prompts_at_each_depth_step(robot, tmp_path):
-    plan = make_plan(robot, kinds=("insertion", "sweep"), duration_s=0.3, depth_mm=(0.0, 20.0))
+def test_manual_insertion_prompts_in_the_benchs_words(robot, tmp_path):
+    """--manual-insertion: the operator pushes the tube at every depth step, told what the mark on
+    the tube must read (from 0 at home, never the plan's negative depth); the bends are set for a
+    depth once it is confirmed."""
+    plan = make_plan(robot, kinds=("insertion", "sweep"), duration_s=0.3, depth_mm=(-73.3, -53.3))
     asked = []
     s = _clean_run(plan, _rig(), robot, "sim", log_path=tmp_path / "l.jsonl", prompt=lambda q: asked.append(q) or "",
-                   reset=asked.clear)
+                   reset=asked.clear, manual_insertion=True, stay=True)
     assert s["ok"]
-    # 0 -> 20 mm in 5 mm steps: 0, 5, 10, 15, 20
-    assert len(asked) == 5 and "20.0 mm" in asked[-1]
+    tube = [q for q in asked if "mark reads" in q]
+    # -73.3 -> -53.3 mm in 5 mm steps: the mark reads 0, 5, 10, 15, 20
+    assert tube[2] == "push the tube in until the mark reads 10 mm (step 3 of 5), then press Enter (q + Enter stops): "
+    assert len(tube) == 5 and "mark reads 20 mm (step 5 of 5)" in tube[-1]
+    assert not any("-" in q.split("reads")[1].split("mm")[0] for q in tube)
+    # the sweep's jet phase: the high voltage asked for by name, on before it and off after
+    hv = [q for q in asked if "high voltage" in q]
+    assert hv[0].startswith("switch the high voltage ON") and hv[-1].startswith("switch the high voltage OFF")
     recs = read_log(tmp_path / "l.jsonl")
-    assert [r["depth_mm"] for r in recs if r["event"] == "prompt"] == pytest.approx([0, 5, 10, 15, 20], abs=0.6)
+    assert [r["pushed_mm"] for r in recs if r["event"] == "prompt" and "pushed_mm" in r] == pytest.approx(
+        [0, 5, 10, 15, 20], abs=0.6)
 
 
 def test_operator_can_stop_at_a_prompt(robot, tmp_path):
     plan = make_plan(robot, kinds=("insertion",), duration_s=0.3)
     answers = iter(["", "q"])
-    with pytest.raises(ExecutionAborted, match="stopped by the operator at insertion step 2"):
-        execute(plan, _rig(), robot, "sim", log_path=tmp_path / "l.jsonl", prompt=lambda q: next(answers))
+    with pytest.raises(ExecutionAborted, match="stopped by the operator at insertion step 2") as e:
+        execute(plan, _rig(), robot, "sim", log_path=tmp_path / "l.jsonl", prompt=lambda q: next(answers),
+                manual_insertion=True)
     _check_log_intact(tmp_path / "l.jsonl")
+    assert "to take the tube out: espin execute PLAN --retract --manual-insertion" in str(e.value)
 
 
 def test_segments_option_selects_sweep_only(robot, tmp_path):
     plan = make_plan(robot, kinds=("insertion", "sweep"), duration_s=0.2)
-    s = _clean_run(plan, _rig(), robot, "sim", segments=("sweep",), log_path=tmp_path / "l.jsonl")
+    s = _clean_run(plan, _rig(), robot, "sim", segments=("sweep",), log_path=tmp_path / "l.jsonl", stay=True, yes=True)
     recs = read_log(tmp_path / "l.jsonl")
     assert s["ok"] and not [r for r in recs if r["event"] == "prompt"]
-    assert recs[0]["segments"] == ["sweep"]
+    assert recs[0]["segments"] == ["sweep"] and recs[0]["phases"] == [["sweep", True]]
 
 
 def test_dry_run_opens_no_port(robot):
@@ -228,13 +247,13 @@ def test_emulator_with_a_separate_process_port(robot, tmp_path):
             return ex.run(bus)
 
     s = clean_run(once, tmp_path / "l.jsonl", rig.timeout_s, "an executor run on another emulator's pty")
-    assert s["ok"] and s["stream_cycles"] + s["skipped_setpoints"] == 41
+    assert s["ok"] and 41 <= s["stream_cycles"] + s["missed_deadlines"] <= 42
 
 
-def test_unattended_insertion_streams_and_logs_the_depth(robot, tmp_path):
-    plan = make_plan(robot, kinds=("insertion",), duration_s=0.3, depth_mm=(0.0, 12.0))
-    s = _clean_run(plan, _rig(), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")
-    recs = read_log(tmp_path / "l.jsonl")
-    assert s["ok"] and not [r for r in recs if r["event"] == "prompt"]
-    depth = [r["depth_mm"] for r in recs if r["event"] == "cycle" and r["phase"] == "insertion"]
-    assert depth[0] == pytest.approx(0.0) and depth[-1] == pytest.approx(12.0) and np.all(np.diff(depth) >= 0)
+def test_without_a_stage_yes_cannot_push_the_tube(robot, tmp_path):
+    """Regression (issue 15): --yes used to stream an insertion at its time stamps and assume the
+    tube arrived; with nobody to push it and no stage it is refused before anything moves."""
+    plan = make_plan(robot, kinds=("insertion",), duration_s=0.3)
+    with pytest.raises(ConfigError, match="moved by hand .* which --yes cannot do"):
+        execute(plan, _rig(stage=None), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")
+    assert not (tmp_path / "l.jsonl").exists()

@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 from hw.errors import LimitError
 from hw.executor import Executor
 from hw.rig import load_rig
+from hw.phases import build_setpoints
 from hw.setpoints import (
-    build_setpoints,
     check_plan_for_rig,
     check_setpoints,
     compensate_backlash,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -35,7 +36,9 @@ def test_shipped_rig_is_for_the_shipped_robot(robot):
 
 
 def test_rig_toml_round_trip(tmp_path):
-    rig = load_rig().with_changes(insertion_stage_id=5, torque_off_on_abort=True)
+    base = load_rig()
+    rig = base.with_changes(stage=replace(base.stage, id=5, mm_per_rev=8.0, max_mm=50.0),
+                            hv=replace(base.hv, mode="output", pin=4), torque_off_on_abort=True)
     p = save_rig(rig, tmp_path / "r.toml", header="test")
     again = load_rig(p)
     assert again == rig
@@ -49,6 +52,13 @@ def test_rig_toml_round_trip(tmp_path):
     (("servos", 1, "id"), 1, "both servos have id 1"),
     (("servos", 0, "max_ticks"), 2000, "min_ticks < zero_ticks < max_ticks"),
     (("safety", "torque_off_on_abort"), "yes", "true or false"),
+    (("stage", "mm_per_rev"), 1.0, "travel -5..200 mm at 1 mm/rev needs ticks"),
+    (("stage", "direction"), 0, "stage.direction' = 0"),
+    (("stage", "homing"), "switch", "choose from mark"),
+    (("stage", "id"), 2, "stage.id 2 is already section2's servo"),
+    (("hv", "mode"), "relay", "hv.mode' = 'relay'"),
+    (("hv", "pin"), 28, "hv.pin' = 28"),
+    (("insertion", "stage_id"), 3, "'insertion.stage_id' has moved"),
 ])
 def test_bad_values_name_the_key(path, value, needle):
     cfg = tomllib.loads(rig_to_toml(load_rig()))

@@ -1,5 +1,7 @@
-"""``espin execute PLAN --port DEV|sim``: stream a certified plan to the servos and stop safely on
-any fault, with a JSON-lines log of every cycle."""
+"""``espin execute PLAN --port DEV|sim``: run a certified plan on the rig (the insertion stage pushes
+the tube while the bends follow its measured depth, the sweep with the high voltage switched at the
+plan's jet phases, the retraction at the end) and stop safely on any fault, with a JSON-lines log
+of every cycle and a live progress line on a terminal."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ from pathlib import Path
 from hw.bus import Bus, probe
 from hw.errors import BusChecksumError, BusTimeout, PortError
 from hw.executor import execute
+from hw.progress import Progress
 from hw.rig import load_rig
 from hw.runlog import default_log_path
 from planner.cli.common import print_json
@@ -16,7 +19,9 @@ from planner.model.robot import load_robot
 from planner.plan import load_plan
 
 EXAMPLE = ("espin execute results/plan/plan.json --port sim --yes\n"
-           "  espin execute plan.json --port /dev/ttyACM0 --rig my-rig.toml --segments sweep")
+           "  espin execute plan.json --port /dev/ttyACM0 --rig my-rig.toml --stay   # leave the tube in\n"
+           "  espin execute plan.json --port /dev/ttyACM0 --rig my-rig.toml --retract  # take it out\n"
+           "  espin execute plan.json --port /dev/ttyACM0 --manual-insertion         # push the tube by hand")
 
 COMMON_BAUDS = (1_000_000, 57_600, 115_200, 2_000_000, 3_000_000)
 """Bus rates tried when no servo answers at the rig's own (factory 57,600; espin's 1 Mbps)."""
@@ -33,7 +38,15 @@ def add_arguments(p) -> None:
     p.add_argument("--rig", metavar="RIG_TOML", default=None, help="rig configuration (default: the shipped hw/data/rig.toml)")
     p.add_argument("--segments", default="insertion,sweep",
                    help="segment kinds to run, comma-separated (default insertion,sweep)")
-    p.add_argument("--yes", action="store_true", help="run unattended: no operator prompt at insertion depth steps")
+    p.add_argument("--yes", action="store_true",
+                   help="run unattended: no prompts (the tube taken to be at its home mark, high-voltage phases only "
+                        "announced); needs the insertion stage for an insertion")
+    p.add_argument("--manual-insertion", action="store_true",
+                   help="push and pull the tube by hand at prompts even if rig.toml has a [stage]")
+    p.add_argument("--retract", action="store_true",
+                   help="only take the tube out: the plan's insertion backwards, from where the tube is")
+    p.add_argument("--stay", action="store_true", help="leave the tube in at the end (no retraction)")
+    p.add_argument("--no-progress", action="store_true", help="no live progress line (it is shown only on a terminal)")
     p.add_argument("--dry-run", action="store_true", help="check the plan against the rig and show what would be sent; "
                                                            "no port is opened")
     p.add_argument("--log", metavar="PATH", default=None,
@@ -87,28 +100,49 @@ def run(args) -> int:
     log_path = None if args.dry_run else Path(args.log) if args.log else default_log_path(args.plan)
     if not args.dry_run and args.port != "sim":
         check_port(args.port, rig)
+    progress = Progress(enabled=False if (args.no_progress or args.json) else None)
     summary = execute(plan, rig, robot, args.port, segments=kinds, yes=args.yes, dry_run=args.dry_run,
-                      log_path=log_path, plan_path=args.plan)
+                      log_path=log_path, plan_path=args.plan, manual_insertion=args.manual_insertion,
+                      retract=args.retract, stay=args.stay, progress=progress, retract_hint=_retract_hint(args))
     if args.json:
         print_json(summary)
     elif args.dry_run:
         print_dry_run(summary, rig)
     else:
-        total = summary["stream_cycles"] + summary["skipped_setpoints"]
-        skipped = f" ({summary['skipped_setpoints']} skipped: the computer was busy)" if summary["skipped_setpoints"] else ""
-        print(f"done: {summary['stream_cycles']} of {total} setpoints sent{skipped} in {summary['duration_s']:.2f} s, "
-              f"{summary['deadline_misses']} deadline misses, p99 lateness {summary['late_ms_p99']:.2f} ms, "
-              f"max tracking error {summary['max_tracking_error_ticks']} ticks; log {summary['log']}")
+        print(summary_line(summary))
     return 0
 
 
+def _retract_hint(args) -> str:
+    """The options a retraction command needs to reach the same rig (for the abort message)."""
+    out = f" --port {args.port}"
+    if args.rig:
+        out += f" --rig {args.rig}"
+    for opt in ("protocol", "baud"):
+        if getattr(args, opt) is not None:
+            out += f" --{opt} {getattr(args, opt)}"
+    return out
+
+
+def summary_line(s: dict) -> str:
+    """The one line a completed run ends with."""
+    stage = f", bends at most {s['max_bend_lead_mm']:.2f} mm ahead of the tube" if s.get("max_bend_lead_mm") is not None else ""
+    jet = f", {s['jet_changes']} high-voltage switches" if s.get("jet_changes") else ""
+    return (f"done: {s['stream_cycles']} cycles in {s['duration_s']:.2f} s, {s['late_cycles']} late (p99 "
+            f"{s['late_ms_p99']:.2f} ms), max tracking error {s['max_tracking_error_ticks']} ticks{stage}{jet}; "
+            f"log {s['log']}")
+
+
 def print_dry_run(summary: dict, rig) -> None:
-    print(f"dry run: plan fits {rig.source} (protocol {rig.protocol}, IDs {rig.ids}, {rig.stream_rate_hz:g} Hz); "
-          "nothing was sent")
+    stage = f", stage ID {summary['stage']}" if summary["stage"] is not None else ", tube by hand"
+    print(f"dry run: plan fits {rig.source} (protocol {rig.protocol}, IDs {rig.ids}{stage}, high voltage "
+          f"{summary['hv']}, {rig.stream_rate_hz:g} Hz); nothing was sent")
     for s in summary["segments"]:
-        print(f"  {s['kind']}: {s['setpoints']} setpoints over {s['duration_s']:.2f} s, ticks "
-              f"{s['ticks_min']}..{s['ticks_max']}, max bend rate {max(s['max_bend_rate_deg_s']):.1f} deg/s"
-              + (f", {s['operator_prompts']} operator prompts ({s['depth_mm'][0]:.0f} -> {s['depth_mm'][1]:.0f} mm)"
-                 if s["operator_prompts"] else ""))
+        a, b = s["pushed_mm"]
+        tube = f", tube mark {a:.0f} -> {b:.0f} mm" if s["kind"] != "sweep" else ""
+        print(f"  {s['kind']} {s['part'][0]}/{s['part'][1]} (jet {'on' if s['jet'] else 'off'}): {s['setpoints']} "
+              f"setpoints over {s['duration_s']:.2f} s, ticks {s['ticks_min']}..{s['ticks_max']}, max bend rate "
+              f"{max(s['max_bend_rate_deg_s']):.1f} deg/s{tube}"
+              + (f", {s['operator_prompts']} operator prompts" if s["operator_prompts"] else ""))
     for w in summary.get("warnings", []):
         print(f"  warning: {w}")

@@ -1,0 +1,119 @@
+"""One bus cycle of a run, and what the run keeps from cycle to cycle.
+
+A cycle: check the goals one last time (:func:`hw.setpoints.check_goal`), send them to every axis
+in one SYNC_WRITE, read every axis back in one BULK_READ/SYNC_READ (:mod:`hw.axes`), let the
+:class:`hw.monitor.FaultMonitor` mark the faults, write one JSON line to the log, and stop the run
+(StopRun) if the faults say so.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hw import mx28
+from hw.axes import Axis
+from hw.bus import Bus
+from hw.monitor import FaultMonitor, ReadBack
+from hw.rig import Rig
+from hw.runlog import RunLog
+from hw.setpoints import check_goal
+
+
+@dataclass
+class RunState:
+    """Timing and positions of one run (the fault counts are the FaultMonitor's)."""
+
+    t0: float = 0.0
+    """time.monotonic() at the start of the run, s."""
+    cycles: int = 0
+    stream_cycles: int = 0
+    late: int = 0
+    """Streaming cycles that started more than half a period after their deadline."""
+    missed_deadlines: int = 0
+    """Deadlines that passed with no cycle at all (the next cycle sent the goal of its own time)."""
+    late_ms: list = field(default_factory=list)
+    last_ok_t: float | None = None
+    first_fault_t: float | None = None
+    present: list | None = None
+    """Last fresh present position per axis, ticks."""
+    last_sent: list | None = None
+    """Last goals sent per axis, ticks."""
+    max_lead_mm: float = 0.0
+    """Largest lead of the bends' plan depth over the measured depth (stage runs), mm."""
+    phase: str = ""
+    """What is running (for the progress line and the abort record)."""
+    tube_moved: bool = False
+    """An insertion or retraction has started: the tube may be inside."""
+
+
+class Cycler:
+    """The bus cycles of one run over ``axes`` (the sections, then the stage if it is driven)."""
+
+    def __init__(self, bus: Bus, rig: Rig, axes: list[Axis], log: RunLog, st: RunState):
+        self.bus, self.rig, self.axes, self.log, self.st = bus, rig, axes, log, st
+        self.monitor = FaultMonitor(rig, axes)
+        self.goal_field = bus.table["goal_position"]
+        self.has_stage = any(a.is_stage for a in axes)
+
+    def now(self) -> float:
+        """Seconds since the run's start."""
+        return time.monotonic() - self.st.t0
+
+    def send(self, sent) -> None:
+        """Check ``sent`` (ticks per axis) one last time and write it to every axis at once."""
+        check_goal(sent[:2], self.rig, sent[2] if self.has_stage else None)
+        self.bus.sync_write(self.goal_field.address, self.goal_field.size,
+                            {a.id: int(v) for a, v in zip(self.axes, sent, strict=True)})
+        self.st.last_sent = [int(v) for v in sent]
+
+    def cycle(self, phase: str, k: int, plan_t, goal, sent, late_ms, tracking_ref=None, write: bool = True,
+              extra: dict | None = None) -> ReadBack:
+        """Send ``sent`` (if ``write``), read back, classify (tracking against ``tracking_ref`` =
+        (ticks, allowance) per axis when given), log one line (with ``extra`` fields), then stop
+        the run if the faults say so. Returns the read-back."""
+        st = self.st
+        if write:
+            self.send(sent)
+        rb = self.monitor.read_back(self.bus)
+        now = self.now()
+        if rb.fresh:
+            st.present = rb.present
+        self.monitor.classify(rb, tracking_ref)
+        self.log.write(cycle_record(phase, k, now, plan_t, late_ms, goal, sent, rb, extra))
+        st.cycles += 1
+        if rb.faults and st.first_fault_t is None:
+            st.first_fault_t = now
+        self.monitor.decide(self.bus, rb, st.last_sent)
+        if not rb.faults and not rb.stale:
+            st.last_ok_t = now
+            st.first_fault_t = None  # a fault streak ended; the next one starts afresh
+        return rb
+
+    # ---- servo-side speed caps ------------------------------------------------------------------
+    def set_speeds(self, motor_rad_s) -> None:
+        """Each axis's speed register for a motor speed (rad/s), in one broadcast."""
+        f = self.bus.table["speed"]
+        self.bus.sync_write(f.address, f.size, {a.id: mx28.speed_units(self.bus.protocol, v)
+                                                for a, v in zip(self.axes, motor_rad_s, strict=True)})
+
+    def caps_ticks_s(self, motor_rad_s) -> np.ndarray:
+        """(axes,) ticks/s at the speed registers :meth:`set_speeds` writes (rounded to register
+        units, as the servo sees them)."""
+        p = self.bus.protocol
+        return np.array([mx28.speed_ticks_per_s(p, mx28.speed_units(p, v)) for v in motor_rad_s])
+
+
+def cycle_record(phase: str, k: int, now: float, plan_t, late_ms, goal, sent, rb: ReadBack, extra) -> dict:
+    """The log line of one cycle."""
+    rec = {"event": "cycle", "phase": phase, "k": k, "t_s": round(now, 6),
+           "plan_t_s": None if plan_t is None else round(float(plan_t), 6),
+           "late_ms": None if late_ms is None else round(late_ms, 3),
+           "goal": [int(v) for v in goal], "sent": [int(v) for v in sent], "present": rb.present,
+           "err_ticks": rb.err_ticks, "faults": rb.faults, **({"stale_suspect": True} if rb.stale else {})}
+    if rb.loads is not None and any(x is not None for x in rb.loads):
+        rec["load_pct"] = [None if x is None else round(x, 1) for x in rb.loads]
+    rec.update(extra or {})
+    return rec
