@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 
@@ -10,6 +11,7 @@ import pytest
 import tomllib
 from conftest import rng
 
+from hw.bus import Bus
 from hw.calibrate import (
     approach_signs,
     calibrated_rig,
@@ -17,6 +19,8 @@ from hw.calibrate import (
     parse_pair_line,
     read_pairs_csv,
 )
+from hw.calibrate_step import fit_stage, run_steps, section_steps, stage_steps
+from hw.emulator import Emulator
 from hw.rig import load_rig, rig_from_dict, rig_to_toml, save_rig
 from hw.setpoints import compensate_backlash
 from planner.cli import main
@@ -172,3 +176,72 @@ def test_calibrated_rig_changes_only_fitted_sections(robot):
     ticks, theta = _synthetic_pairs(2070, nominal, 1, 0.0)
     new = calibrated_rig(rig, robot, {"section1": fit_section("section1", ticks, theta, nominal)})
     assert new.servos[1] == rig.servos[1] and new.servos[0].zero_ticks == 2070
+
+
+# ---- espin calibrate --step ----------------------------------------------------------------------
+def _true_bend_deg(ticks, zero, tpr, direction, backlash):
+    """What a protractor would read on a section with this true calibration, for commanded ``ticks``."""
+    t = np.asarray(ticks, float)
+    return np.degrees(direction * (t - approach_signs(t) * backlash / 2 - zero) / tpr)
+
+
+def _true_mark_mm(ticks, mm_per_rev, backlash_mm):
+    t = np.asarray(ticks, float)
+    return t * mm_per_rev / 4096 - approach_signs(t) * backlash_mm / 2
+
+
+def _quick_stage_rig():
+    """The shipped rig with a stage that steps at 50 mm/s (the tests wait for every step)."""
+    rig = load_rig()
+    return rig.with_changes(stage=replace(rig.stage, max_speed_mm_s=50.0))
+
+
+def test_step_moves_each_axis_through_its_ticks_and_fits_what_was_measured(robot):
+    rig = _quick_stage_rig()
+    plans = {"section1": section_steps(2048, rig.tick_map(robot, 0).ticks_per_rad, 20, 5),
+             "stage": stage_steps(0, rig.stage.mm_per_tick, 30, 10)}
+    assert plans["stage"] == [0, 1024, 2048, 3072, 2048, 1024, 0]  # out 30 mm in 10 mm steps and back
+    asked = []
+
+    def measure(axis, step, of, ticks):
+        asked.append((axis, step, of, ticks))
+        if axis == "stage":
+            return float(_true_mark_mm(plans["stage"], 41.3, 0.2)[step - 1])
+        return float(_true_bend_deg(plans["section1"], 2055, 1.08 * 195.57, 1, 6.0)[step - 1])
+
+    with Emulator(1, ids=(1, 2, 3)) as emu, Bus(emu.port, 1_000_000, 1, timeout_s=0.1, retries=1) as bus:
+        got = run_steps(bus, rig, robot, plans, measure)
+        # espin moved the servos itself, to every step in turn (and the stage counts from its home)
+        for sid, axis in ((1, "section1"), (3, "stage")):
+            goals = [g for _, g in emu.servos[sid].goal_log]
+            assert goals[-len(plans[axis]):] == plans[axis]
+    assert [a[:3] for a in asked][:3] == [("section1", 1, 17), ("section1", 2, 17), ("section1", 3, 17)]
+    fit = fit_section("section1", got["section1"][0], np.radians(got["section1"][1]), 195.57)
+    assert fit.zero_ticks == 2055 and fit.gain == pytest.approx(1.08, rel=2e-3) and fit.backlash_ticks == pytest.approx(6, abs=0.6)
+    sf = fit_stage(*got["stage"], rig.stage.mm_per_rev)
+    assert sf.mm_per_rev == pytest.approx(41.3, rel=1e-6) and sf.direction == 1 and sf.backlash_mm == pytest.approx(0.2)
+
+
+def test_calibrate_step_cli_with_a_camera_csv_writes_the_rig(robot, tmp_path, capsys):
+    rig = _quick_stage_rig()
+    rig_file = save_rig(rig, tmp_path / "quick.toml")
+    ticks1 = section_steps(2048, rig.tick_map(robot, 0).ticks_per_rad, 25, 5)
+    stage = stage_steps(0, rig.stage.mm_per_tick, 40, 10)
+    rows = ["axis,step,value"]
+    rows += [f"section1,{n + 1},{v:.4f}" for n, v in enumerate(_true_bend_deg(ticks1, 2040, 0.95 * 195.57, -1, 4.0))]
+    rows += [f"stage,{n + 1},{v:.4f}" for n, v in enumerate(_true_mark_mm(stage, 39.0, 0.0))]
+    cam = tmp_path / "cam.csv"
+    cam.write_text("\n".join(rows) + "\n")  # the camera tool would append these as the steps come
+    out = tmp_path / "rig.toml"
+    assert main(["calibrate", "--step", "--port", "sim", "--rig", str(rig_file), "--axes", "section1,stage",
+                 "--camera-csv", str(cam), "--out", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["fits"]["section1"]["zero_ticks"] == 2040 and res["fits"]["section1"]["direction"] == -1
+    new = load_rig(out)
+    assert new.servos[0].gain == pytest.approx(0.95, rel=2e-3) and new.servos[0].backlash_ticks == pytest.approx(4, abs=0.6)
+    assert new.stage.mm_per_rev == pytest.approx(39.0, rel=1e-4) and new.servos[1] == rig.servos[1]
+
+
+def test_calibrate_step_needs_a_port(tmp_path, capsys):
+    assert main(["calibrate", "--step", "--out", str(tmp_path / "r.toml")]) == 2
+    assert "give --port" in capsys.readouterr().err
