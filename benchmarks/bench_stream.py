@@ -1,26 +1,33 @@
-"""Stream rate and jitter against the MX-28 emulator at 1 Mbps, and bus occupancy vs the wire limit.
+"""Streaming against the MX-28 emulator at 1 Mbps: lateness, tracking and the bus limit, with the
+insertion stage (three servos), at 200 and 500 Hz, on an idle and on a busy machine.
 
 Set-up: the emulator runs in its own process (``python -m hw.emulator``, as ``espin emulator``
 would), on a pseudo-terminal, with realistic wire time (bytes x 10 / baud) and return delay 0 (what
-``espin execute`` writes on connect). Three measurements, in one run:
+``espin execute`` writes on connect). Measured in one run:
 
-1. **Executor streaming** (the real ``hw.executor`` loop: SYNC_WRITE + BULK_READ/SYNC_READ of two
-   servos per cycle, monotonic deadlines, JSON-lines log) of a sweep at 500 Hz and 1000 Hz: the
-   achieved setpoint rate, the lateness of each cycle start (jitter: p50/p99/max) and deadline misses.
-2. **Unpaced round trips**, write + read-back of two servos as fast as possible, with our driver and
-   with ROBOTIS's ``dynamixel-sdk`` (the alternative a user would pick) on the same emulator: the
-   ceiling each reaches, and the ratio.
-3. **Bus occupancy**: bytes per cycle x 10 bits / baud, as a fraction of the cycle period, and the
-   theoretical cycle rate of the wire alone.
+1. **The executor** (the real ``hw.executor``: one SYNC_WRITE of three goals and one
+   BULK_READ/SYNC_READ of three servos per cycle, the goal of the current time, the bends
+   following the stage's measured depth, the JSON-lines log) running a hands-free insertion:
+   p50/p99/max lateness of the cycle starts, late cycles (more than half a period), missed
+   deadlines, setpoints skipped (none by construction), the tracking error of the bends (ticks,
+   against a servo moving at its speed cap) and how far the tube lagged its goal and the bends
+   led the tube (mm). "Busy": two processes spinning on the CPU for the whole run (this machine
+   has two cores, shared with others: the load average is recorded).
+2. **Unpaced round trips**, write + read-back as fast as possible, with our driver (two and
+   three servos) and with ROBOTIS's ``dynamixel-sdk`` (the alternative a user would pick; two
+   servos) on the same emulator: the ceiling each reaches, and the ratio.
+3. **The bus limit**: bytes per cycle x 10 bits / baud for two servos and for three (the stage
+   reads position, speed and load), and the cycle rate of the wire alone.
 
 On the real rig the OpenCM's USB full-speed frames (1 ms) add to each round trip; the emulator on a
 pty has none, so these are upper bounds for the host side. ``python -m benchmarks.bench_stream
---plot-docs`` also redraws ``docs/img/rig-run.png`` (commanded vs present ticks of a logged run).
+--plot-docs`` also redraws ``docs/img/rig-run.png`` and ``rig-fault.png`` from fresh emulator runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -33,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from hw import dynamixel as dx
+from hw.axes import read_items, rig_axes
 from hw.bus import Bus
 from hw.errors import ExecutionAborted
 from hw.executor import Executor, execute
@@ -44,10 +52,13 @@ from planner.model.robot import load_robot
 from planner.plan import Plan, Segment, robot_block
 
 BAUD = 1_000_000
+HOME_MM = -73.3
+"""The insertion starts with the base 73.3 mm behind the entry (the needle at it), as the planner's plans do."""
 
 
-def _start_emulator(protocol: int):
-    proc = subprocess.Popen([sys.executable, "-m", "hw.emulator", "--protocol", str(protocol), "--return-delay-us", "0"],
+def _start_emulator(protocol: int, ids: str = "1,2,3"):
+    proc = subprocess.Popen([sys.executable, "-m", "hw.emulator", "--protocol", str(protocol), "--ids", ids,
+                             "--board-id", "-1", "--return-delay-us", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, text=True)
     port = proc.stdout.readline().strip()
     if not port.startswith("/dev/"):
@@ -64,65 +75,118 @@ def _stop(proc) -> None:
         proc.kill()
 
 
-def _sweep_plan(robot, duration_s: float):
+@contextlib.contextmanager
+def _busy(on: bool, n: int = 2):
+    """``n`` processes spinning on the CPU while the block runs (a busy machine), if ``on``."""
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n if on else 0)]
+    try:
+        time.sleep(0.3 if on else 0.0)  # let them take their share first
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def _segment(kind: str, t, th1, th2, depth) -> Segment:
+    m = default_tick_maps(load_robot())
+    n = len(t)
+    kn = {"t_s": t, "depth_mm": depth, "roll_rad": np.zeros(n), "theta1_rad": th1, "theta2_rad": th2,
+          "ticks1": m[0].to_ticks(th1), "ticks2": m[1].to_ticks(th2)}
+    if kind == "insertion":
+        kn.update(tip_mm=np.zeros((n, 3)), base2phantom=np.tile(np.eye(4), (n, 1, 1)))
+    else:
+        kn["footprint_mm"] = np.zeros((n, 2))
+    return Segment(kind, kn)
+
+
+def _insertion_plan(robot, duration_s: float, push_mm_s: float = 5.0):
+    """An insertion at ``push_mm_s`` with both sections bending along one ellipse a second
+    (6 and 4 deg: 38 deg/s peak, under the shipped rig's 90), then a short sweep there."""
     n = int(duration_s * 50) + 1
     t = np.linspace(0, duration_s, n)
-    ph = 2 * np.pi * t / 1.0  # one ellipse a second, 6 and 4 deg: 38 deg/s peak, under the 90 limit
-    th1, th2 = np.radians(6.0) * np.sin(ph), np.radians(4.0) * (1 - np.cos(ph))
-    m = default_tick_maps(robot)
-    kn = {"t_s": t, "depth_mm": np.zeros(n), "roll_rad": np.zeros(n), "theta1_rad": th1, "theta2_rad": th2,
-          "ticks1": m[0].to_ticks(th1), "ticks2": m[1].to_ticks(th2), "footprint_mm": np.zeros((n, 2))}
-    return Plan(robot=robot_block(robot), target={"name": "bench"}, segments=[Segment("sweep", kn)],
+    ph = 2 * np.pi * t
+    ins = _segment("insertion", t, np.radians(6.0) * np.sin(ph), np.radians(4.0) * (1 - np.cos(ph)),
+                   HOME_MM + push_mm_s * t)
+    sw = _segment("sweep", t[:2] * 0.1 / t[1], np.zeros(2), np.zeros(2), np.full(2, HOME_MM + push_mm_s * duration_s))
+    return Plan(robot=robot_block(robot), target={"name": "bench"}, segments=[ins, sw],
                 certificate={"ok": True, "checker": "bench", "min_clearance_mm": 1.0, "samples": n},
-                bench={"standoff_mm": 120.0})
+                phantom={"path": "bench", "sha256": "0" * 64, "units": "mm"})
 
 
-def stream_with_executor(protocol: int, rate_hz: float, duration_s: float, log_path: Path) -> dict:
+def _figures(recs: list[dict], summary: dict, rig) -> dict:
+    """What one logged run says about lateness and tracking."""
+    cyc = [r for r in recs if r["event"] == "cycle" and r["phase"] == "insertion"]
+    t = np.array([r["t_s"] for r in cyc])
+    err = np.array([max(r["err_ticks"][:2]) for r in cyc if r["err_ticks"]])
+    lag = np.array([r["goal_mm"] - r["measured_mm"] for r in cyc])
+    lead = np.array([r["bends_at_mm"] - r["measured_mm"] for r in cyc])
+    late = np.array([r["late_ms"] for r in cyc])
+    deadlines = len(cyc) + summary["missed_deadlines"]
+    return {"cycles": len(cyc), "achieved_hz": round(float((len(t) - 1) / (t[-1] - t[0])), 1),
+            "late_ms_p50": round(float(np.percentile(late, 50)), 4), "late_ms_p99": round(float(np.percentile(late, 99)), 4),
+            "late_ms_max": round(float(late.max()), 4),
+            "late_cycles_fraction": round(float(np.mean(late > 1e3 / rig.stream_rate_hz / 2)), 4),
+            "missed_deadlines_fraction": round(summary["missed_deadlines"] / max(1, deadlines), 4),
+            "skipped_setpoints": summary["skipped_setpoints"],
+            "tracking_ticks_p50": int(np.percentile(err, 50)), "tracking_ticks_p99": int(np.percentile(err, 99)),
+            "tracking_ticks_max": int(err.max()), "tube_lag_mm_p99": round(float(np.percentile(lag, 99)), 3),
+            "bends_lead_mm_max": round(float(lead.max()), 4), "timeouts": summary["timeouts"],
+            "bytes_per_cycle": round((summary["bus_tx_bytes"] + summary["bus_rx_bytes"]) / max(1, summary["cycles"]), 1)}
+
+
+def stream_with_executor(protocol: int, rate_hz: float, duration_s: float, log_path: Path, busy: bool = False) -> dict:
+    """The executor on a hands-free insertion with the stage, against an emulator process."""
     robot = load_robot()
-    # 50 ms read-back timeout as for --port sim: measure rate and jitter, not how long the OS may
-    # pause the emulator process on a shared machine
+    # 50 ms read-back timeout as for --port sim: measure lateness and tracking, not how long the OS
+    # may pause the emulator process on a shared machine
     rig = load_rig().with_changes(protocol=protocol, stream_rate_hz=rate_hz, timeout_s=0.05)
     proc, port = _start_emulator(protocol)
     aborted = None
+    load0 = os.getloadavg()[0]
     try:
-        with Bus(port, BAUD, protocol, timeout_s=rig.timeout_s) as bus:
+        with _busy(busy), Bus(port, BAUD, protocol, timeout_s=rig.timeout_s) as bus:
             try:
-                s = Executor(_sweep_plan(robot, duration_s), rig, robot, yes=True, log_path=log_path).run(bus)
+                s = Executor(_insertion_plan(robot, duration_s), rig, robot, yes=True, stay=True,
+                             segments=("insertion",), log_path=log_path).run(bus)
             except ExecutionAborted as e:  # report it: a stop under load is a result too
                 s, aborted = e.details["summary"], str(e)
+            load1 = os.getloadavg()[0]
     finally:
         _stop(proc)
-    cyc = [r for r in read_log(log_path) if r["event"] == "cycle" and r["phase"] == "sweep"]
-    t = np.array([r["t_s"] for r in cyc])
-    achieved = (len(t) - 1) / (t[-1] - t[0])
-    return {"protocol": protocol, "target_hz": rate_hz, "achieved_hz": round(float(achieved), 1),
-            "setpoints": len(cyc), "skipped": s["skipped_setpoints"], "deadline_misses": s["deadline_misses"],
-            "late_ms_p50": s["late_ms_p50"], "late_ms_p99": s["late_ms_p99"], "late_ms_max": s["late_ms_max"],
-            "timeouts": s["timeouts"], "max_tracking_error_ticks": s["max_tracking_error_ticks"],
-            "bytes_per_cycle": round((s["bus_tx_bytes"] + s["bus_rx_bytes"]) / max(1, s["cycles"]), 1),
-            "miss_fraction": round(s["deadline_misses"] / max(1, len(cyc) + s["skipped_setpoints"]), 4),
+    return {"protocol": protocol, "target_hz": rate_hz, "machine": "busy" if busy else "idle",
+            "loadavg_1min": [round(load0, 2), round(load1, 2)], **_figures(read_log(log_path), s, rig),
             "aborted": aborted}
 
 
-def roundtrips_ours(protocol: int, n: int) -> dict:
+def _read_spec(protocol: int, stage: bool) -> list[tuple[int, int, int]]:
+    """What the executor reads each cycle: the sections, and the stage's position, speed and load."""
+    return read_items(rig_axes(load_rig(), stage), protocol)
+
+
+def roundtrips_ours(protocol: int, n: int, stage: bool = False) -> dict:
+    """Unpaced SYNC_WRITE + read-back of two servos (or three, the stage's as the executor reads it)."""
     proc, port = _start_emulator(protocol)
+    ids = [1, 2, 3] if stage else [1, 2]
     try:
         with Bus(port, BAUD, protocol, timeout_s=0.05) as bus:
-            g, p = table(protocol)["goal_position"], table(protocol)["present_position"]
-            for i in (1, 2):
+            g = table(protocol)["goal_position"]
+            for i in ids:
                 bus.write_field(i, "torque_enable", 1)
+            items = _read_spec(protocol, stage)
             dt = []
             tx0, rx0 = bus.stats.tx_bytes, bus.stats.rx_bytes
             for k in range(n):
                 t0 = time.perf_counter()
-                bus.sync_write(g.address, g.size, {1: 2048 + k % 50, 2: 2048 - k % 50})
-                bus.read_many(p.address, p.size, [1, 2])
+                bus.sync_write(g.address, g.size, {i: 2048 + (k % 50) * (-1) ** i for i in ids})
+                bus.read_items(items)
                 dt.append(time.perf_counter() - t0)
             nbytes = (bus.stats.tx_bytes - tx0 + bus.stats.rx_bytes - rx0) / n
     finally:
         _stop(proc)
     dt = np.array(dt)
-    return {"rate_hz": round(float(1 / dt.mean()), 1), "roundtrip_ms_p50": round(float(np.median(dt) * 1e3), 4),
+    return {"servos": len(ids), "rate_hz": round(float(1 / dt.mean()), 1),
+            "roundtrip_ms_p50": round(float(np.median(dt) * 1e3), 4),
             "roundtrip_ms_p99": round(float(np.percentile(dt, 99) * 1e3), 4), "bytes_per_cycle": nbytes}
 
 
@@ -167,20 +231,35 @@ def roundtrips_sdk(protocol: int, n: int) -> dict:
             "roundtrip_ms_p99": round(float(np.percentile(dt, 99) * 1e3), 4), "failed_reads": fails}
 
 
-def wire_bytes(protocol: int) -> int:
-    """Bytes on the wire for one cycle: SYNC_WRITE of two goals + the read-back and its two answers."""
-    g, p = table(protocol)["goal_position"], table(protocol)["present_position"]
-    sw = dx.encode_instruction(protocol, 0xFE, dx.SYNC_WRITE, dx.sync_write_params(protocol, g.address, g.size, {1: 0, 2: 0}))
+def wire_bytes(protocol: int, stage: bool = False) -> int:
+    """Bytes on the wire for one cycle: SYNC_WRITE of the goals + the read-back and its answers
+    (two servos, or three with the stage's position, speed and load)."""
+    g = table(protocol)["goal_position"]
+    items = _read_spec(protocol, stage)
+    ids = [i for i, _, _ in items]
+    sw = dx.encode_instruction(protocol, 0xFE, dx.SYNC_WRITE, dx.sync_write_params(protocol, g.address, g.size,
+                                                                                    {i: 0 for i in ids}))
     if protocol == 1:
-        rd = dx.encode_instruction(1, 0xFE, dx.BULK_READ, dx.bulk_read_params_p1([(1, p.address, p.size), (2, p.address, p.size)]))
+        rd = dx.encode_instruction(1, 0xFE, dx.BULK_READ, dx.bulk_read_params_p1(items))
     else:
-        rd = dx.encode_instruction(2, 0xFE, dx.SYNC_READ, dx.sync_read_params_p2(p.address, p.size, [1, 2]))
-    st = dx.encode_status(protocol, 1, 0, bytes(p.size))
-    return len(sw) + len(rd) + 2 * len(st)
+        rd = dx.encode_instruction(2, 0xFE, dx.SYNC_READ, dx.sync_read_params_p2(items[0][1], items[0][2], ids))
+    return len(sw) + len(rd) + sum(len(dx.encode_status(protocol, i, 0, bytes(n))) for i, _, n in items)
+
+
+def _sweep_plan(robot, duration_s: float):
+    """A bench sweep (two servos): one ellipse a second, 6 and 4 deg (for the docs' figures)."""
+    n = int(duration_s * 50) + 1
+    t = np.linspace(0, duration_s, n)
+    ph = 2 * np.pi * t
+    seg = _segment("sweep", t, np.radians(6.0) * np.sin(ph), np.radians(4.0) * (1 - np.cos(ph)), np.zeros(n))
+    return Plan(robot=robot_block(robot), target={"name": "bench"}, segments=[seg],
+                certificate={"ok": True, "checker": "bench", "min_clearance_mm": 1.0, "samples": n},
+                bench={"standoff_mm": 120.0})
 
 
 def plot_log(log_path, out_png, title: str = "") -> Path:
-    """Commanded vs present ticks of both servos from a JSON-lines execute log."""
+    """Commanded vs present ticks of the section servos, the stage's goal, measured depth and the
+    depth the bends were at (when the log has a stage), and the lateness, from an execute log."""
     # matplotlib only for --plot-docs: the benchmark run itself draws nothing
     import matplotlib
 
@@ -190,22 +269,31 @@ def plot_log(log_path, out_png, title: str = "") -> Path:
     recs = read_log(log_path)
     cyc = [r for r in recs if r["event"] == "cycle" and r["present"] is not None]
     t = np.array([r["t_s"] for r in cyc])
-    sent = np.array([r["sent"] for r in cyc])
-    pres = np.array([r["present"] for r in cyc])
-    fig, axes = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True, gridspec_kw={"height_ratios": [2, 2, 1]})
+    sent, pres = np.array([r["sent"] for r in cyc]), np.array([r["present"] for r in cyc])
+    stage = [r for r in cyc if "bends_at_mm" in r]
+    n = 3 + bool(stage)
+    fig, axes = plt.subplots(n, 1, figsize=(8, 2.2 * n + 0.5), sharex=True, gridspec_kw={"height_ratios": [2] * (n - 1) + [1]})
     for k, ax in enumerate(axes[:2]):
         ax.plot(t, sent[:, k], lw=1.2, label="commanded (sent) ticks")
         ax.plot(t, pres[:, k], lw=1.0, ls="--", label="present ticks (read back)")
-        ax.set_ylabel(f"servo {k + 1} (section{k + 1}) [ticks]")
+        ax.set_ylabel(f"servo {k + 1} (section{k + 1})\n[ticks]")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
+    if stage:
+        ts = np.array([r["t_s"] for r in stage])
+        for key, label, ls in (("goal_mm", "stage goal (by the clock)", "-"), ("measured_mm", "tube measured", "--"),
+                               ("bends_at_mm", "depth the bends are at", ":")):
+            axes[2].plot(ts, [r[key] for r in stage], ls=ls, lw=1.1, label=label)
+        axes[2].set_ylabel("tube mark [mm]")
+        axes[2].legend(loc="upper left", fontsize=8)
+        axes[2].grid(alpha=0.3)
     late = [(r["t_s"], r["late_ms"]) for r in cyc if r.get("late_ms") is not None]
     if late:
         lt = np.array(late)
-        axes[2].plot(lt[:, 0], lt[:, 1], ".", ms=2)
-    axes[2].set_ylabel("cycle lateness [ms]")
-    axes[2].set_xlabel("time since start [s]")
-    axes[2].grid(alpha=0.3)
+        axes[-1].plot(lt[:, 0], lt[:, 1], ".", ms=2)
+    axes[-1].set_ylabel("cycle lateness [ms]")
+    axes[-1].set_xlabel("time since start [s]")
+    axes[-1].grid(alpha=0.3)
     for r in recs:
         if r["event"] == "abort":
             for ax in axes:
@@ -220,30 +308,41 @@ def plot_log(log_path, out_png, title: str = "") -> Path:
     return out
 
 
+def bus_limits() -> dict:
+    """The wire's cycle-rate ceiling for two and for three servos, both protocols."""
+    out = {}
+    for protocol in (1, 2):
+        for stage in (False, True):
+            wb = wire_bytes(protocol, stage)
+            out[f"p{protocol}_{3 if stage else 2}_servos"] = {"wire_bytes_per_cycle": wb,
+                                                              "wire_ms_per_cycle": round(wb * 10 / BAUD * 1e3, 3),
+                                                              "wire_limit_hz": round(BAUD / (10 * wb), 1)}
+    return out
+
+
 def run(quick: bool = False) -> dict:
     duration = 2.0 if quick else 6.0
     n = 500 if quick else 3000
     out: dict = {"baud": BAUD, "emulator": "hw.emulator in its own process, return delay 0, wire time modelled",
-                 "cpus": os.cpu_count(), "loadavg_1min_before": round(os.getloadavg()[0], 2)}
+                 "workload": f"hands-free insertion with the stage, {duration:g} s at 5 mm/s, both sections bending",
+                 "cpus": os.cpu_count(), "loadavg_1min_before": round(os.getloadavg()[0], 2),
+                 "bus_limits": bus_limits()}
     with tempfile.TemporaryDirectory() as tmp:
         for protocol in (1, 2):
-            key = f"p{protocol}"
-            wb = wire_bytes(protocol)
-            wire_s = wb * 10 / BAUD
-            res = {"wire_bytes_per_cycle": wb, "wire_ms_per_cycle": round(wire_s * 1e3, 3),
-                   "wire_limit_hz": round(1 / wire_s, 1)}
-            for rate in (500.0, 1000.0):
-                s = stream_with_executor(protocol, rate, duration, Path(tmp) / f"{key}-{int(rate)}.jsonl")
-                s["bus_occupancy"] = round(wire_s * s["achieved_hz"], 3)  # fraction of the time the wire is busy
-                res[f"executor_{int(rate)}hz"] = s
-            ours, theirs = roundtrips_ours(protocol, n), roundtrips_sdk(protocol, n)
-            res["unpaced_ours"] = ours
-            res["unpaced_dynamixel_sdk"] = theirs
-            res["ours_over_sdk_rate"] = round(ours["rate_hz"] / theirs["rate_hz"], 2)
-            res["ours_fraction_of_wire_limit"] = round(ours["rate_hz"] / res["wire_limit_hz"], 3)
-            out[key] = res
+            res = {}
+            for rate in (200.0, 500.0):
+                for busy in (False, True):
+                    key = f"executor_{int(rate)}hz_{'busy' if busy else 'idle'}"
+                    res[key] = stream_with_executor(protocol, rate, duration, Path(tmp) / f"p{protocol}-{key}.jsonl", busy)
+            ours2, ours3, theirs = roundtrips_ours(protocol, n), roundtrips_ours(protocol, n, stage=True), \
+                roundtrips_sdk(protocol, n)
+            res.update(unpaced_ours_2_servos=ours2, unpaced_ours_3_servos=ours3, unpaced_dynamixel_sdk_2_servos=theirs,
+                       ours_over_sdk_rate=round(ours2["rate_hz"] / theirs["rate_hz"], 2),
+                       ours_3_servos_fraction_of_wire_limit=round(
+                           ours3["rate_hz"] / out["bus_limits"][f"p{protocol}_3_servos"]["wire_limit_hz"], 3))
+            out[f"p{protocol}"] = res
     out["loadavg_1min_after"] = round(os.getloadavg()[0], 2)
-    e = out["p1"]["executor_500hz"]
+    e = out["p1"]["executor_500hz_idle"]
     out["goal_500hz_with_readback_met"] = bool(e["achieved_hz"] >= 495 and e["late_ms_p99"] <= 1.0)
     return out
 
@@ -256,8 +355,9 @@ def main(argv=None) -> int:
     if args.plot_docs:
         with tempfile.TemporaryDirectory() as tmp:
             log = Path(tmp) / "run.jsonl"
-            stream_with_executor(1, 200.0, 2.0, log)
-            plot_log(log, "docs/img/rig-run.png", "espin execute on the emulator: 2 s sweep at 200 Hz, protocol 1")
+            stream_with_executor(1, 200.0, 3.0, log)
+            plot_log(log, "docs/img/rig-run.png", "espin execute on the emulator: a 3 s hands-free insertion at 200 Hz, "
+                                                  "protocol 1 (the stage: servo 3)")
             # the same run with servo 2 overloading after 1.2 s: the stop, as the log shows it
             robot = load_robot()
             log2 = Path(tmp) / "fault.jsonl"

@@ -152,9 +152,10 @@ class Bus:
         return PortVanished(f"serial port {self.port} vanished ({e}); check the USB cable and the 12 V supply",
                             port=self.port)
 
-    def send(self, servo_id: int, instruction: int, params: bytes = b"") -> int:
-        """Write one instruction packet; return its length in bytes."""
-        pkt = dx.encode_instruction(self.protocol, servo_id, instruction, params)
+    def send(self, servo_id: int, instruction: int, params: bytes = b"", prefix: bytes = b"") -> int:
+        """Write one instruction packet, after the whole packets ``prefix`` (sent in the same
+        write: one USB transfer to the OpenCM instead of two); return the bytes written."""
+        pkt = prefix + dx.encode_instruction(self.protocol, servo_id, instruction, params)
         try:
             if self._flush_next:
                 # drop late answers to an earlier, timed-out request before asking again
@@ -168,7 +169,7 @@ class Bus:
             raise self._vanished(e) from None
         self.parser.reset()
         self.stats.tx_bytes += len(pkt)
-        self.stats.packets_sent += 1
+        self.stats.packets_sent += 1 + bool(prefix)
         return len(pkt)
 
     def receive(self, count: int, timeout_s: float | None = None, expect_id: int | None = None) -> list[dx.Packet]:
@@ -220,12 +221,13 @@ class Bus:
                          f"(got {len(got)} of {count} status packets)", port=self.port, received=len(got))
 
     def transact(self, servo_id: int, instruction: int, params: bytes = b"", replies: int = 1,
-                 timeout_s: float | None = None, retries: int | None = None) -> list[dx.Packet]:
-        """Send and collect ``replies`` status packets, retrying on timeout/checksum up to
-        ``retries`` (default ``self.retries``) times. Raises the last error."""
+                 timeout_s: float | None = None, retries: int | None = None, prefix: bytes = b"") -> list[dx.Packet]:
+        """Send (after the packets ``prefix``, in the same write) and collect ``replies`` status
+        packets, retrying on timeout/checksum up to ``retries`` (default ``self.retries``) times.
+        Raises the last error."""
         tries = self.retries if retries is None else retries
         for attempt in range(tries + 1):
-            self.send(servo_id, instruction, params)
+            self.send(servo_id, instruction, params, prefix)
             if replies == 0:
                 return []
             try:
@@ -288,9 +290,10 @@ class Bus:
         return [by_id[i] for i in ids]
 
     def read_items(self, items: list[tuple[int, int, int]], timeout_s: float | None = None,
-                   retries: int | None = None) -> list[dx.Packet]:
+                   retries: int | None = None, prefix: bytes = b"") -> list[dx.Packet]:
         """One read of several servos, each its own ``(id, address, length)``: BULK_READ (P1, any
-        address per servo) or SYNC_READ (P2, which needs the same address and length for all).
+        address per servo) or SYNC_READ (P2, which needs the same address and length for all),
+        sent after the packets ``prefix`` (e.g. the cycle's SYNC_WRITE) in one write.
         One status packet per item, in ``items`` order (BusTimeout if any is missing)."""
         if self.protocol == 1:
             params, inst = dx.bulk_read_params_p1(items), dx.BULK_READ
@@ -299,12 +302,18 @@ class Bus:
                 raise ValueError("Protocol 2.0 SYNC_READ reads the same address and length of every servo")
             params, inst = dx.sync_read_params_p2(items[0][1], items[0][2], [i for i, _, _ in items]), dx.SYNC_READ
         ids = [i for i, _, _ in items]
-        got = self.transact(dx.BROADCAST_ID, inst, params, replies=len(ids), timeout_s=timeout_s, retries=retries)
+        got = self.transact(dx.BROADCAST_ID, inst, params, replies=len(ids), timeout_s=timeout_s, retries=retries,
+                            prefix=prefix)
         by_id = {p.id: p for p in got}
         missing = [i for i in ids if i not in by_id]
         if missing:
             raise BusTimeout(f"{self.port}: servo(s) {missing} did not answer the read", port=self.port)
         return [by_id[i] for i in ids]
+
+    def sync_write_packet(self, address: int, size: int, values: dict[int, int]) -> bytes:
+        """The bytes of a SYNC_WRITE (to send as another request's ``prefix``)."""
+        return dx.encode_instruction(self.protocol, dx.BROADCAST_ID, dx.SYNC_WRITE,
+                                     dx.sync_write_params(self.protocol, address, size, values))
 
     def reboot(self, servo_id: int) -> None:
         if self.protocol != 2:

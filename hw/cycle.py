@@ -1,7 +1,8 @@
 """One bus cycle of a run, and what the run keeps from cycle to cycle.
 
 A cycle: check the goals one last time (:func:`hw.setpoints.check_goal`), send them to every axis
-in one SYNC_WRITE, read every axis back in one BULK_READ/SYNC_READ (:mod:`hw.axes`), let the
+in one SYNC_WRITE and read every axis back in one BULK_READ/SYNC_READ (:mod:`hw.axes`), both
+packets in one write (one USB transfer to the OpenCM, whose full-speed frames are 1 ms), let the
 :class:`hw.monitor.FaultMonitor` mark the faults, write one JSON line to the log, and stop the run
 (StopRun) if the faults say so.
 """
@@ -62,12 +63,12 @@ class Cycler:
         """Seconds since the run's start."""
         return time.monotonic() - self.st.t0
 
-    def send(self, sent) -> None:
-        """Check ``sent`` (ticks per axis) one last time and write it to every axis at once."""
+    def goals_packet(self, sent) -> bytes:
+        """Check ``sent`` (ticks per axis) one last time; the SYNC_WRITE that sends it to every axis."""
         check_goal(sent[:2], self.rig, sent[2] if self.has_stage else None)
-        self.bus.sync_write(self.goal_field.address, self.goal_field.size,
-                            {a.id: int(v) for a, v in zip(self.axes, sent, strict=True)})
         self.st.last_sent = [int(v) for v in sent]
+        return self.bus.sync_write_packet(self.goal_field.address, self.goal_field.size,
+                                          {a.id: int(v) for a, v in zip(self.axes, sent, strict=True)})
 
     def cycle(self, phase: str, k: int, plan_t, goal, sent, late_ms, tracking_ref=None, write: bool = True,
               extra: dict | None = None) -> ReadBack:
@@ -75,9 +76,8 @@ class Cycler:
         (ticks, allowance) per axis when given), log one line (with ``extra`` fields), then stop
         the run if the faults say so. Returns the read-back."""
         st = self.st
-        if write:
-            self.send(sent)
-        rb = self.monitor.read_back(self.bus)
+        # the goals and the read-back in one write: one USB transfer to the OpenCM per cycle
+        rb = self.monitor.read_back(self.bus, self.goals_packet(sent) if write else b"")
         now = self.now()
         if rb.fresh:
             st.present = rb.present

@@ -207,16 +207,18 @@ class Emulator:
             if host is not None and host != self.baud:
                 self.wrong_baud_bytes += len(data)  # framing errors on a real bus: nobody answers
                 continue
+            bus_free = time.monotonic()  # packets that came in one write follow each other on the bus
             for pkt in self.parser.feed(data):
                 self.packets_in += 1
-                self._handle(pkt, t_rx, time.monotonic())
+                bus_free = self._handle(pkt, t_rx, max(bus_free, time.monotonic()))
             awake = time.monotonic()
 
     def _byte_s(self) -> float:
         return 10.0 / self.baud
 
-    def _handle(self, pkt: dx.Packet, t_rx: float, t_wall: float) -> None:
-        """Answer ``pkt``, received at ``t_rx`` on the servos' clock and ``t_wall`` on the real one."""
+    def _handle(self, pkt: dx.Packet, t_rx: float, t_wall: float) -> float:
+        """Answer ``pkt``, received at ``t_rx`` on the servos' clock, on the bus from ``t_wall`` on
+        the real one; return when the bus is free again (real clock)."""
         with self.lock:
             devices = self.servos
             if self.board is not None:
@@ -226,10 +228,10 @@ class Emulator:
             if self._banner_pending and replies:
                 replies.insert(0, (0.0, OPENCM_BANNER))
                 self._banner_pending = False
-        if not replies:
-            return
         # the instruction was on the wire for len * 10 / baud; the pty delivered it at once
         t = t_wall + self._byte_s() * len(dx.encode_instruction(self.protocol, pkt.id, pkt.instruction, pkt.params))
+        if not replies:
+            return t
         for delay, data in replies:
             t += delay + self._byte_s() * len(data)
         # one write when the last answer of the chain would be complete: the host needs all of them
@@ -242,14 +244,15 @@ class Emulator:
         data = b"".join(d for _, d in replies)
         with self.lock:
             if self._master < 0:
-                return
+                return t
             try:
                 os.write(self._master, data)
                 self.bytes_out += len(data)
             except OSError:
-                return
+                return t
         if self.realtime:
             self._note_gap(t, 0.0)  # the answer went out late: this thread was not run on time
+        return t
 
 
 # ---- the command line (python -m hw.emulator, espin emulator) ------------------------------------

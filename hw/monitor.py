@@ -94,11 +94,12 @@ class FaultMonitor:
         """An answer came after a miss; one more good answer and the bus is trusted again."""
 
     # ---- read back -------------------------------------------------------------------------------
-    def read_back(self, bus: Bus) -> ReadBack:
-        """Read every axis once (no retry: the next cycle is the retry)."""
+    def read_back(self, bus: Bus, prefix: bytes = b"") -> ReadBack:
+        """Read every axis once (no retry: the next cycle is the retry), after the packets
+        ``prefix`` (the cycle's goals) in the same write."""
         rig = self.rig
         try:
-            pkts = bus.read_items(read_items(self.axes, bus.protocol), timeout_s=rig.timeout_s, retries=0)
+            pkts = bus.read_items(read_items(self.axes, bus.protocol), timeout_s=rig.timeout_s, retries=0, prefix=prefix)
         except BusTimeout as e:
             self.timeouts += 1
             self.timeouts_in_row += 1
