@@ -366,8 +366,19 @@ def main(argv=None) -> int:
                         emulator_hook=lambda emu: threading.Timer(1.2, lambda: emu.inject("overload", 2)).start())
             except ExecutionAborted:
                 pass
-            plot_log(log2, "docs/img/rig-fault.png", "the same sweep, servo 2 overloads at 1.2 s: safe stop")
-        print("wrote docs/img/rig-run.png, docs/img/rig-fault.png")
+            plot_log(log2, "docs/img/rig-fault.png", "a sweep, servo 2 overloads at 1.2 s: safe stop")
+            # the insertion again, the stage dragging at 40 % of its speed from 1 s on: the bends wait
+            # for the tube, and once it is 1 mm behind its goal the run stops (the stage first)
+            log3 = Path(tmp) / "drag.jsonl"
+            try:
+                execute(_insertion_plan(robot, 3.0), load_rig(), robot, "sim", yes=True, stay=True,
+                        segments=("insertion",), log_path=log3,
+                        emulator_hook=lambda emu: threading.Timer(1.0, lambda: emu.inject("drag", 3, fraction=0.4)).start())
+            except ExecutionAborted:
+                pass
+            plot_log(log3, "docs/img/rig-stage-drag.png",
+                     "the insertion, the stage dragging at 40 % of its speed from 1 s: the bends wait, then a safe stop")
+        print("wrote docs/img/rig-run.png, docs/img/rig-fault.png, docs/img/rig-stage-drag.png")
         return 0
     print(json.dumps(run(args.quick), indent=1))
     return 0

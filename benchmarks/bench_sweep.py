@@ -47,8 +47,10 @@ def run(quick: bool = False) -> dict:
     for _ in range(reps):
         ipopt_times.append(problem.solve(trace_s).solver["time_s"])
     m = res.metrics
-    # The user's alternative: inverse kinematics of every reference point, rounded to ticks.
-    ref = problem.reference(trace_s)
+    # The user's alternative: inverse kinematics of every reference point, rounded to ticks
+    # (of the jet-on trace, after the jet-off lead-in, as ours is measured: issue 15).
+    _, main_s = problem.lead_in(trace_s)
+    ref = problem.reference(main_s)
 
     def ik_round():
         th, _ = problem.jet.bend_for_footprint(ref.uv_mm, trace_s.standoff_mm)
@@ -68,7 +70,8 @@ def run(quick: bool = False) -> dict:
         "tracking_over_tick_limit": m["tracking_rms_mm"] / m["tracking_limit_rms_mm"],
         "tick_footprint_mm": m["tick_footprint_mm"],
         "ik_round_s_median": ik_med, "ik_round_tracking_rms_mm": ik_rms,
-        "ik_round_limit_violations": len(limit_violations(ref.t_s, held_ik, problem.limits, (0.0, 0.0))),
+        "ik_round_limit_violations": len(limit_violations(ref.t_s, held_ik, problem.limits, main_s.start_theta_rad)),
+        "lead_in_s": m["lead_in_s"], "jet_on_s": m["jet_on_s"], "coverage": m["coverage"], "overspray": m["overspray"],
         "violations": len(res.violations),
     }
     del first
