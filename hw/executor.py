@@ -97,6 +97,7 @@ class Executor:
         """What would be sent (the ``--dry-run`` result)."""
         return {"ok": True, "dry_run": True, "protocol": self.rig.protocol, "ids": self.rig.ids,
                 "stage": self.rig.stage.id if self.with_stage else None, "hv": self.rig.hv.mode,
+                "tube": "stage" if self.with_stage else ("by hand" if self.plan.segment("insertion") else "not moved"),
                 "rate_hz": self.rig.stream_rate_hz, "segments": [self._describe(sp) for sp in self.setpoints],
                 "warnings": self.warnings}
 
@@ -122,9 +123,20 @@ class Executor:
             raise ConfigError("the tube must be moved by hand at every depth step (no [stage] in the rig, or "
                               "--manual-insertion), which --yes cannot do: run without --yes, add --stay to skip "
                               "the retraction, or --segments sweep")
-        if not self.yes and self.prompt is None and not sys.stdin.isatty():
-            raise ConfigError("the run needs the operator at its prompts (tube, home mark, high voltage): run it in a "
+        if not self.yes and self.prompt is None and self._needs_operator() and not sys.stdin.isatty():
+            raise ConfigError(f"the run needs the operator at its prompts ({self._needs_operator()}): run it in a "
                               "terminal, or pass --yes")
+
+    def _needs_operator(self) -> str:
+        """What the operator will be asked during the run ('' = nothing)."""
+        asks = []
+        if any(self._manual(sp) for sp in self.setpoints):
+            asks.append("the tube at every depth step")
+        if self.with_stage and self.setpoints[0].kind == "insertion":
+            asks.append("the tube at its home mark")
+        if not self.rig.hv.output and any(sp.jet for sp in self.setpoints):
+            asks.append("the high voltage on and off")
+        return ", ".join(asks)
 
     # ---- run -----------------------------------------------------------------------------------
     def run(self, bus: Bus) -> dict:

@@ -22,7 +22,7 @@ from hw.follow import DepthFollower
 from hw.phases import jet_runs
 from hw.rig import load_rig
 from hw.runlog import read_log
-from planner.core.errors import PlanFileError
+from planner.core.errors import ConfigError, PlanFileError
 
 SAFE_STOP_S = 0.100
 LOG_MM = 0.0005
@@ -253,3 +253,16 @@ def test_between_grid_points_the_goal_lies_between_the_checked_setpoints(robot):
         lo, hi = sorted((sp.stage_ticks()[k], sp.stage_ticks()[j]))
         assert lo <= g.stage_ticks <= hi
     assert sp.at(sp.t_s[7]).sent_ticks == [int(v) for v in sp.sent_ticks[7]]  # on the grid: exactly the setpoint
+
+
+def test_only_a_run_with_questions_needs_the_operator(robot, monkeypatch):
+    """Without --yes and no terminal to ask on: refused when there is something to ask (the high
+    voltage by hand, the home mark), fine when there is not (the HV output, a bench sweep)."""
+    monkeypatch.setattr("sys.stdin.isatty", lambda: False, raising=False)
+    rig = load_rig()
+    sweep = make_plan(robot, kinds=("sweep",), duration_s=1.0)
+    with pytest.raises(ConfigError, match=r"prompts \(the high voltage on and off\)"):
+        Executor(sweep, rig, robot).check_operator()
+    Executor(sweep, rig.with_changes(hv=replace(rig.hv, mode="output")), robot).check_operator()
+    with pytest.raises(ConfigError, match="the tube at its home mark"):
+        Executor(_plan(robot), rig.with_changes(hv=replace(rig.hv, mode="output")), robot).check_operator()

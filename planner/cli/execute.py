@@ -134,7 +134,8 @@ def summary_line(s: dict) -> str:
 
 
 def print_dry_run(summary: dict, rig) -> None:
-    stage = f", stage ID {summary['stage']}" if summary["stage"] is not None else ", tube by hand"
+    stage = {"stage": f", the insertion stage (ID {summary['stage']}) moves the tube", "by hand": ", the tube by hand",
+             "not moved": ""}[summary["tube"]]
     print(f"dry run: plan fits {rig.source} (protocol {rig.protocol}, IDs {rig.ids}{stage}, high voltage "
           f"{summary['hv']}, {rig.stream_rate_hz:g} Hz); nothing was sent")
     for s in summary["segments"]:

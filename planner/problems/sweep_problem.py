@@ -40,13 +40,6 @@ from planner.problems.sweep_paths import (
 from planner.problems.sweep_result import SweepResult
 
 
-def _warm_bends(warm_start) -> np.ndarray | None:
-    """The jet-on part's continuous bends (K, 2) of a previous result, for a warm start."""
-    if warm_start is None:
-        return None
-    return warm_start.theta_continuous_rad[warm_start.lead_in_knots:]
-
-
 class SweepProblem:
     """Sweeps on a target plane (the bench plane, or a wall patch's tangent plane) for one robot
     and one pair of tick maps. Solvers are built on first use per (mode, knot count, target
@@ -214,7 +207,7 @@ class SweepProblem:
             raise InfeasibleError("the reference path leaves the reachable footprint; move the target inwards",
                                   reason="unreachable")
         th0[0] = settings.start_theta_rad
-        warm = _warm_bends(warm_start)
+        warm = None if warm_start is None else warm_start.jet_on_continuous_rad
         if warm is not None and warm.shape == th0.shape:
             th0 = warm
         bend, rate, acc = tightened_bounds(self.limits, ref.dt_s)
@@ -244,7 +237,7 @@ class SweepProblem:
         C = len(cells)
         wts = np.full(K, 1.0 / (K - 1))  # trapezoid mass shares of the knots
         wts[[0, -1]] *= 0.5
-        warm = _warm_bends(warm_start)
+        warm = None if warm_start is None else warm_start.jet_on_continuous_rad
         if warm is not None and warm.shape == (K, 2):
             th0 = warm
         else:

@@ -49,3 +49,8 @@ class SweepResult:
         if self.jet is None:
             self.jet = np.ones(len(self.t_s), bool)
 
+    @property
+    def jet_on_continuous_rad(self) -> np.ndarray:
+        """(K - lead_in_knots, 2) the solver's bends after the lead-in (what a warm start re-uses)."""
+        return self.theta_continuous_rad[self.lead_in_knots:]
+
