@@ -184,6 +184,7 @@ class Executor:
                 self._run_phase(sp)
                 self.progress.phase_done(sp.duration_s)
             self._hv.set(False, "the end of the run")
+            self._settle(self.setpoints[-1])
         except KeyboardInterrupt:
             raise StopRun("interrupted by the operator (Ctrl-C)", "interrupt", exit_code=130) from None
         except LimitError as e:
@@ -209,6 +210,14 @@ class Executor:
         start = sp.at(s0)
         self._mover.move_slowly(sp.kind, start.sent_ticks + ([start.stage_ticks] if self.with_stage else []))
         self._mover.stream(sp, follow=self.with_stage and sp.kind != "sweep", s0=s0)
+
+    def _settle(self, sp: Setpoints) -> None:
+        """After the last phase: wait until every axis holds its last goal (the run ends where the
+        plan does, confirmed by the read-back; a prompted phase has settled already)."""
+        if self._manual(sp):
+            return
+        end = sp.at(sp.duration_s)
+        self._mover.move_slowly("end", end.sent_ticks + ([end.stage_ticks] if self.with_stage else []))
 
     # ---- connect, home -------------------------------------------------------------------------------
     def _connect(self) -> None:

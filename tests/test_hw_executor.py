@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 
 import numpy as np
 import pytest
@@ -124,10 +125,14 @@ def _servo_side_stop_s(recs, abort, rig, emu, kind) -> float:
 
 @pytest.mark.parametrize("protocol", [1, 2])
 @pytest.mark.parametrize("kind,sid,kw,message,fault", FAULTS, ids=[f[0] for f in FAULTS])
-def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol, kind, sid, kw, message, fault):
+def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol, kind, sid, kw, message, fault,
+                                                      request):
     """The stop is timed from the servos' side: injection (emulator clock) to the hold goal in the
     emulator's goal log. A run is repeated only if it stopped *before* the injection on timeouts
     that an emulator stall explains; a wrong class, message or a slow stop fails at once."""
+    if kind == "interrupt":  # Ctrl-C as Python sees it, even where SIGINT is ignored (a background job)
+        old = signal.signal(signal.SIGINT, signal.default_int_handler)
+        request.addfinalizer(lambda: signal.signal(signal.SIGINT, old))
     rig = _rig(protocol=protocol)
     for attempt in (1, 2):
         err, recs, abort, emu, inject = _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt)

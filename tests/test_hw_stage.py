@@ -83,8 +83,9 @@ def test_hands_free_insertion_bends_follow_the_measured_depth_and_retraction_ret
     assert back and back[0]["measured_mm"] == pytest.approx(6.0, abs=0.05)
     assert max(r["measured_mm"] - r["bends_at_mm"] for r in back) <= tick + LOG_MM  # straightened no earlier than the tube
     first = ins[0]["sent"]
-    assert back[-1]["present"][2] == rig.stage.home_ticks and st.get("present_position") == rig.stage.home_ticks
-    assert back[-1]["present"][:2] == pytest.approx(first[:2], abs=1)
+    end = _cycles(recs, "approach_end")[-1]  # the run waited until every axis held its last goal
+    assert end["present"][2] == rig.stage.home_ticks and st.get("present_position") == rig.stage.home_ticks
+    assert end["present"][:2] == pytest.approx(first[:2], abs=1)
     for k, servo in enumerate(rig.servos):
         assert emu.servos[servo.id].goal_log[-1][1] == first[k]
 
