@@ -48,7 +48,14 @@ from hw.progress import Progress
 from hw.rig import Rig
 from hw.runlog import RunLog
 from hw.safestop import command_stop
-from hw.setpoints import SEGMENT_KINDS, Setpoints, apply_backlash, check_plan_for_rig, check_setpoints, depth_steps
+from hw.setpoints import (
+    SEGMENT_KINDS,
+    Setpoints,
+    apply_backlash,
+    check_plan_for_rig,
+    check_setpoints,
+    depth_steps,
+)
 from hw.sim import prepare_inserted
 from hw.stream import Mover
 from planner.core.errors import ConfigError, HardwareError

@@ -11,6 +11,7 @@ import subprocess
 import sys
 
 import pytest
+from hw_runs import note_retry, stall_explains_timeout
 from test_hw_plans import make_plan
 
 from hw.bus import Bus
@@ -18,7 +19,6 @@ from hw.emulator import Emulator
 from hw.emulator import main as emulator_main
 from hw.rig import load_rig, save_rig
 from hw.runlog import read_log
-from hw_runs import note_retry, stall_explains_timeout
 from planner.cli import main
 from planner.plan import save_plan
 

@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 
 from hw.errors import LimitError
 from hw.executor import Executor
-from hw.rig import load_rig
 from hw.phases import build_setpoints
+from hw.rig import load_rig
 from hw.setpoints import (
     check_plan_for_rig,
     check_setpoints,

@@ -11,7 +11,14 @@ import sys
 
 from hw.bus import Bus
 from hw.calibrate import calibrated_rig, fit_section, parse_pair_line, read_pairs_csv
-from hw.calibrate_step import CameraCsv, calibrated_stage, fit_stage, run_steps, section_steps, stage_steps
+from hw.calibrate_step import (
+    CameraCsv,
+    calibrated_stage,
+    fit_stage,
+    run_steps,
+    section_steps,
+    stage_steps,
+)
 from hw.emulator import Emulator
 from hw.rig import load_rig, save_rig
 from planner.cli.common import print_json

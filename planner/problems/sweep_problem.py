@@ -24,8 +24,8 @@ from planner.model.deposition import Grid, deposit_map, deposition_metrics
 from planner.model.jet import Jet, jet_for, tick_footprint_mm
 from planner.model.robot import Robot
 from planner.problems.sweep import Ellipse, Limits, SweepSettings, limit_violations
-from planner.problems.sweep_nlp import fill_nlp, tightened_bounds, tracking_nlp
 from planner.problems.sweep_lead_in import LeadIn, join_lead_in, plan_lead_in
+from planner.problems.sweep_nlp import fill_nlp, tightened_bounds, tracking_nlp
 from planner.problems.sweep_paths import (
     Reference,
     knot_count,
