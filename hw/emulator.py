@@ -15,13 +15,15 @@ tables, motion, answers), then writes the answers back on time:
   (the device disappears: the pty is closed) and ``banner`` (the OpenCM legacy sketch's boot
   text before the next answer).
 
-``python -m hw.emulator`` / ``espin emulator`` print the pty path and serve until Ctrl-C; faults
-are injected with ``--fault KIND:ID@SECONDS`` or by typing ``mute 2`` / ``clear`` on its stdin.
+``python -m hw.emulator`` / ``espin emulator`` print the pty path (``--json``: the port and the
+settings as one JSON object) and serve until Ctrl-C or SIGTERM; faults are injected with
+``--fault KIND:ID@SECONDS`` or by typing ``mute 2`` / ``stall 3`` / ``clear`` on its stdin.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import select
 import signal
@@ -32,12 +34,17 @@ import time
 import tty
 
 from hw import dynamixel as dx
+from hw.board_model import EmulatedBoard
 from hw.servo_model import SERVO_FAULTS, EmulatedServo, ServoFaults, answer, inject_servo_fault
 from planner.core.errors import ConfigError
 
 DEVICE_FAULTS = ("vanish", "banner")
 """Faults of the whole device (the OpenCM and its USB link), not of one servo."""
 FAULTS = SERVO_FAULTS + DEVICE_FAULTS
+POLL_S = 0.002
+"""Longest wait for host bytes before the serve loop looks at the clock again, s."""
+STALL_S = 0.008
+"""A gap in the emulator's own schedule at least this long is recorded as a stall, s."""
 OPENCM_BANNER = b"\r\n[DXL Tosser] CM-904 Orders receiver started\r\n"
 
 _BAUD_CONST = {getattr(termios, n): int(n[1:]) for n in dir(termios) if n.startswith("B") and n[1:].isdigit()}
@@ -59,16 +66,29 @@ class Emulator:
     """MX-28 servos ``ids`` speaking ``protocol`` on a new pseudo-terminal at ``baud``.
 
     Use as a context manager or call :meth:`start` / :meth:`stop`. ``return_delay_us`` sets every
-    servo's return delay (None keeps the factory 500 us). Thread-safe :meth:`inject`/:meth:`clear`."""
+    servo's return delay (None keeps the factory 500 us). Thread-safe :meth:`inject`/:meth:`clear`.
+
+    ``clock`` is the servos' time (s; default ``time.monotonic``): their motion, and the time
+    stamps of :attr:`EmulatedServo.goal_log`. A test that passes its own clock decides how far the
+    servos have moved, whatever the machine's load. The wire timing of the answers always runs on
+    the real monotonic clock.
+
+    :attr:`stalls` lists every time the emulator itself was not run on time: (monotonic start s,
+    length s) of each gap of at least STALL_S between its wake-ups, or of an answer written that
+    much after it was due. A read-back that timed out during one is the machine's doing, not the
+    bus's; tests use it as the proof that allows a re-run."""
 
     def __init__(self, protocol: int = 1, ids=(1, 2), baud: int = 1_000_000, return_delay_us: float | None = None,
-                 position_ticks: int = 2048, realtime: bool = True):
+                 position_ticks: int = 2048, realtime: bool = True, clock=time.monotonic, board_id: int | None = None):
         if protocol not in (1, 2):
             raise ConfigError(f"protocol must be 1 or 2, got {protocol!r}")
         self.protocol = protocol
         self.baud = int(baud)
         self.realtime = realtime
-        self.servos = {i: EmulatedServo(i, protocol, position_ticks) for i in ids}
+        self.clock = clock
+        self.servos = {i: EmulatedServo(i, protocol, position_ticks, clock()) for i in ids}
+        self.board = EmulatedBoard(board_id, protocol, clock()) if board_id is not None else None
+        """The espin sketch's own device (the high-voltage output), or None."""
         if return_delay_us is not None:
             for s in self.servos.values():
                 s.set("return_delay", int(round(return_delay_us / 2)))
@@ -83,6 +103,7 @@ class Emulator:
         self.bytes_in = 0
         self.bytes_out = 0
         self.wrong_baud_bytes = 0
+        self.stalls: list[tuple[float, float]] = []
 
     # ---- lifetime --------------------------------------------------------------------------------
     def start(self) -> Emulator:
@@ -148,7 +169,15 @@ class Emulator:
         except (termios.error, OSError):
             return None
 
+    def _note_gap(self, since: float, expected_s: float) -> float:
+        """Record a stall if more than ``expected_s`` + STALL_S passed since ``since``; return now."""
+        now = time.monotonic()
+        if now - since - expected_s >= STALL_S:
+            self.stalls.append((since + expected_s, now - since - expected_s))
+        return now
+
     def _serve(self) -> None:
+        awake = time.monotonic()
         while True:
             stopping = self._stop.is_set()
             fd = self._master
@@ -156,8 +185,11 @@ class Emulator:
                 return
             try:
                 # when asked to stop, still take what the host already wrote (its last command,
-                # e.g. the executor's hold-position broadcast), then leave
-                ready, _, _ = select.select([fd], [], [], 0.0 if stopping else 0.05)
+                # e.g. the executor's hold-position broadcast), then leave; otherwise wake up
+                # every POLL_S so that a pause of this thread shows as a gap (a stall)
+                wait = 0.0 if stopping else POLL_S
+                ready, _, _ = select.select([fd], [], [], wait)
+                awake = self._note_gap(awake, wait if not ready else 0.0)
                 if not ready:
                     if stopping:
                         return
@@ -167,30 +199,39 @@ class Emulator:
                 if self.vanished or stopping:
                     return
                 time.sleep(0.005)  # no host has the slave open yet (EIO); wait for one
+                awake = time.monotonic()
                 continue
-            t_rx = time.monotonic()
+            t_rx = self.clock()
             self.bytes_in += len(data)
             host = self._host_baud()
             if host is not None and host != self.baud:
                 self.wrong_baud_bytes += len(data)  # framing errors on a real bus: nobody answers
                 continue
+            bus_free = time.monotonic()  # packets that came in one write follow each other on the bus
             for pkt in self.parser.feed(data):
                 self.packets_in += 1
-                self._handle(pkt, t_rx)
+                bus_free = self._handle(pkt, t_rx, max(bus_free, time.monotonic()))
+            awake = time.monotonic()
 
     def _byte_s(self) -> float:
         return 10.0 / self.baud
 
-    def _handle(self, pkt: dx.Packet, t_rx: float) -> None:
+    def _handle(self, pkt: dx.Packet, t_rx: float, t_wall: float) -> float:
+        """Answer ``pkt``, received at ``t_rx`` on the servos' clock, on the bus from ``t_wall`` on
+        the real one; return when the bus is free again (real clock)."""
         with self.lock:
-            replies = answer(self.servos, self.protocol, pkt, t_rx)
+            devices = self.servos
+            if self.board is not None:
+                self.board.heard(t_rx)
+                devices = {**self.servos, self.board.id: self.board}
+            replies = answer(devices, self.protocol, pkt, t_rx)
             if self._banner_pending and replies:
                 replies.insert(0, (0.0, OPENCM_BANNER))
                 self._banner_pending = False
-        if not replies:
-            return
         # the instruction was on the wire for len * 10 / baud; the pty delivered it at once
-        t = t_rx + self._byte_s() * len(dx.encode_instruction(self.protocol, pkt.id, pkt.instruction, pkt.params))
+        t = t_wall + self._byte_s() * len(dx.encode_instruction(self.protocol, pkt.id, pkt.instruction, pkt.params))
+        if not replies:
+            return t
         for delay, data in replies:
             t += delay + self._byte_s() * len(data)
         # one write when the last answer of the chain would be complete: the host needs all of them
@@ -203,17 +244,20 @@ class Emulator:
         data = b"".join(d for _, d in replies)
         with self.lock:
             if self._master < 0:
-                return
+                return t
             try:
                 os.write(self._master, data)
                 self.bytes_out += len(data)
             except OSError:
-                return
+                return t
+        if self.realtime:
+            self._note_gap(t, 0.0)  # the answer went out late: this thread was not run on time
+        return t
 
 
 # ---- the command line (python -m hw.emulator, espin emulator) ------------------------------------
 def main(argv=None) -> int:
-    """``python -m hw.emulator [--protocol 1|2] [--ids 1,2] [--baud B] [--return-delay-us US]``."""
+    """``python -m hw.emulator [--protocol 1|2] [--ids 1,2,3] [--baud B] [--json] ...``."""
     ap = argparse.ArgumentParser(prog="python -m hw.emulator", description="MX-28 emulator on a pty")
     add_emulator_arguments(ap)
     try:
@@ -225,13 +269,18 @@ def main(argv=None) -> int:
 
 def add_emulator_arguments(ap) -> None:
     ap.add_argument("--protocol", type=int, choices=(1, 2), default=1, help="Dynamixel protocol (default 1)")
-    ap.add_argument("--ids", default="1,2", help="servo IDs, comma-separated (default 1,2)")
+    ap.add_argument("--ids", default="1,2,3",
+                    help="servo IDs, comma-separated (default 1,2,3: the two sections and the insertion stage)")
+    ap.add_argument("--board-id", type=int, default=200,
+                    help="ID of the espin sketch's own device, the high-voltage output (default 200; -1: none)")
     ap.add_argument("--baud", type=int, default=1_000_000, help="bus baud rate (default 1000000)")
     ap.add_argument("--return-delay-us", type=float, default=None,
                     help="return delay of every servo, us (default: the factory 500 us)")
     ap.add_argument("--fault", action="append", default=[], metavar="KIND:ID@SECONDS",
                     help=f"inject a fault after SECONDS (KIND: {', '.join(FAULTS)}; ID optional), e.g. mute:1@5")
     ap.add_argument("--for-s", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
+    ap.add_argument("--json", action="store_true",
+                    help="print the port and the settings as one JSON object (instead of the bare port path)")
 
 
 def _parse_fault(text: str) -> tuple[str, int | None, float]:
@@ -246,34 +295,48 @@ def _parse_fault(text: str) -> tuple[str, int | None, float]:
         raise ConfigError(f"--fault {text!r}: expected KIND:ID@SECONDS, e.g. mute:1@5") from None
 
 
-def run_emulator_cli(args) -> int:
-    """Serve until Ctrl-C, SIGTERM or ``args.for_s``; the pty path on stdout, news on stderr."""
+def _ids(text: str) -> tuple[int, ...]:
     try:
-        ids = tuple(int(x) for x in str(args.ids).split(",") if x.strip())
+        ids = tuple(int(x) for x in str(text).split(",") if x.strip())
     except ValueError:
-        print(f"--ids {args.ids!r}: expected integers like 1,2", file=sys.stderr)
-        return 2
+        raise ConfigError(f"--ids {text!r}: expected integers like 1,2,3") from None
+    if not ids or any(not 0 <= i <= 252 for i in ids) or len(set(ids)) != len(ids):
+        raise ConfigError(f"--ids {text!r}: expected distinct IDs in 0..252, like 1,2,3")
+    return ids
+
+
+def run_emulator_cli(args) -> int:
+    """Serve until SIGINT (Ctrl-C), SIGTERM or ``args.for_s``: the port (or, with ``--json``, one
+    JSON object) on stdout, news on stderr; exit 0 after a clean stop."""
+    ids = _ids(args.ids)
     faults = [_parse_fault(f) for f in args.fault]
-    # SIGTERM (kill, a closing terminal) stops it like Ctrl-C; also when started in the
-    # background, where the shell ignores SIGINT
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
-    emu = Emulator(args.protocol, ids, args.baud, args.return_delay_us).start()
-    print(emu.port, flush=True)
-    print(f"MX-28 emulator: protocol {args.protocol}, IDs {list(ids)}, {args.baud} baud on {emu.port}; "
-          "Ctrl-C to stop", file=sys.stderr, flush=True)
-    if sys.stdin is not None and not sys.stdin.closed:
-        threading.Thread(target=_console, args=(emu,), daemon=True).start()
+    board = args.board_id if args.board_id >= 0 else None
+    if board is not None and board in ids:
+        raise ConfigError(f"--board-id {board} is also a servo ID; choose another (or -1 for none)")
+    stop = threading.Event()
+    # SIGINT and SIGTERM (kill, a closing terminal; in the background the shell ignores SIGINT)
+    # both end the serve loop; the emulator then closes its pty and says so
+    old = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    emu = Emulator(args.protocol, ids, args.baud, args.return_delay_us, board_id=board).start()
     try:
-        _inject_on_time(emu, faults, args.for_s)
-    except KeyboardInterrupt:
-        pass
+        info = {"port": emu.port, "protocol": args.protocol, "ids": list(ids), "board_id": board, "baud": args.baud,
+                "return_delay_us": args.return_delay_us, "faults": args.fault, "pid": os.getpid()}
+        print(json.dumps(info) if args.json else emu.port, flush=True)
+        print(f"MX-28 emulator: protocol {args.protocol}, IDs {list(ids)}" + (f", espin board {board}" if board else "")
+              + f", {args.baud} baud on {emu.port}; Ctrl-C to stop", file=sys.stderr, flush=True)
+        if sys.stdin is not None and not sys.stdin.closed:
+            threading.Thread(target=_console, args=(emu,), daemon=True).start()
+        _inject_on_time(emu, faults, args.for_s, stop)
     finally:
         emu.stop()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    print("MX-28 emulator stopped", file=sys.stderr, flush=True)
     return 0
 
 
 def _console(emu: Emulator) -> None:
-    """Type 'mute 2', 'overload 1', 'clear', 'vanish' ... in the emulator's terminal."""
+    """Type 'mute 2', 'stall 3', 'clear', 'vanish' ... in the emulator's terminal."""
     for line in sys.stdin:
         words = line.split()
         if not words:
@@ -288,17 +351,18 @@ def _console(emu: Emulator) -> None:
             print(f"? {e}; commands: {', '.join(FAULTS)} [ID], clear [ID]", file=sys.stderr, flush=True)
 
 
-def _inject_on_time(emu: Emulator, faults: list[tuple[str, int | None, float]], for_s: float | None) -> None:
-    """Inject each of ``faults`` at its time; return after ``for_s`` s (None: never)."""
+def _inject_on_time(emu: Emulator, faults: list[tuple[str, int | None, float]], for_s: float | None,
+                    stop: threading.Event) -> None:
+    """Inject each of ``faults`` at its time; return after ``for_s`` s (None: never) or on ``stop``."""
     t0 = time.monotonic()
     pending = sorted(faults, key=lambda f: f[2])
-    while for_s is None or time.monotonic() - t0 < for_s:
+    while not stop.is_set() and (for_s is None or time.monotonic() - t0 < for_s):
         now = time.monotonic() - t0
         while pending and pending[0][2] <= now:
             kind, sid, _ = pending.pop(0)
             emu.inject(kind, sid)
             print(f"injected {kind}" + (f" into servo {sid}" if sid else ""), file=sys.stderr, flush=True)
-        time.sleep(0.02)
+        stop.wait(0.02)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -194,7 +194,8 @@ def test_resume_key_follows_inputs(cohort, robot):
 
 def test_dask_local_cluster_gives_the_same_summary(cohort, tmp_path):
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
+    # Two worker processes, as on a real cluster (threads would share one interpreter's state).
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
         res = run_batch(cohort["small"], tmp_path / "dask", SETTINGS, scheduler=cluster.scheduler_address,
                         progress=False, report=False)
     assert res.executor.startswith("dask:")
@@ -290,3 +291,62 @@ def test_reference_batch_golden():
     for name in now["phantoms"]:
         fig = f"figures/map_{name}.png"
         assert (REFERENCE / fig).is_file() and fig in html and fig in md
+
+
+def test_replanning_a_shipped_phantom_reproduces_its_reference_rows(tmp_path):
+    """The reference batch is re-planned, not only re-read: one shipped phantom (11 targets, two of
+    them reachable) through the whole batch engine with the reference's settings must give the
+    rows results/batch/summary.csv and golden.json hold for it."""
+    name = "bronchus_s005.stl"
+    meta = json.loads((REFERENCE / "batch.json").read_text())
+    folder = tmp_path / "one"
+    folder.mkdir()
+    for suffix in (".stl", ".json"):
+        shutil.copy(REPO / "phantoms" / name.replace(".stl", suffix), folder)
+    settings = BatchSettings(**{**meta["settings"], "targets": tuple(meta["settings"]["targets"])})
+    res = run_batch(folder, tmp_path / "out", settings, workers=1, progress=False, report=False)
+    golden = json.loads((REFERENCE / GOLDEN_FILE).read_text())["phantoms"][name]
+    now = key_figures(res.rows)["phantoms"][name]
+    assert now["targets"] == golden["targets"]
+    assert now["reachable"] == golden["reachable"] and now["reasons"] == golden["reasons"]
+    assert now["median_clearance_mm"] == pytest.approx(golden["median_clearance_mm"], abs=0.05)
+    reference = {r["target"]: r for r in read_summary(REFERENCE / "summary.csv") if r["phantom"] == name}
+    for r in res.rows:
+        ref = reference[r["target"]]
+        assert (r["reachable"], r["reason"]) == (ref["reachable"], ref["reason"]), r["target"]
+        if r["reachable"]:
+            assert r["min_clearance_mm"] == pytest.approx(ref["min_clearance_mm"], abs=0.05)
+            assert r["depth_mm"] == pytest.approx(ref["depth_mm"], abs=1.0)
+
+
+def test_ctrl_c_stops_the_workers_and_says_how_to_go_on(cohort, tmp_path):
+    """What a terminal's Ctrl-C does (SIGINT to the whole process group) once the first phantom is
+    written: exit 130, one line naming what finished and --resume, no traceback, no worker left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "planner.cli", "batch", str(cohort["mixed"]), "--out", str(out),
+                          "--workers", "2", "--max-generation", "1", "--no-progress"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 120
+    while not list(out.glob("items/*/_phantom.json")) and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.2)
+    assert p.poll() is None, "the batch finished before it could be interrupted"
+    os.killpg(p.pid, signal.SIGINT)
+    _out, err = p.communicate(timeout=60)
+    assert p.returncode == 130
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "--resume" in lines[0] and "Traceback" not in err, err
+    left = []
+    for _ in range(20):  # the terminated workers and multiprocessing's resource tracker take a moment to go
+        left = subprocess.run(["ps", "-s", str(p.pid), "-o", "pid=,stat=,args="], capture_output=True,
+                              text=True).stdout.strip().splitlines()
+        if not left:
+            break
+        time.sleep(0.25)
+    assert left == [], f"processes left running: {left}"

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 
 from planner.core.atomic import plain
@@ -26,6 +27,8 @@ SUBCOMMANDS: dict = {
     "check": ("planner.cli.check", "re-certify a plan: schema, robot, phantom hash, kinematics, exact FCL clearance"),
     "batch": ("planner.cli.batch", "plan every phantom mesh in a folder x its targets; write summary.csv, each plan "
                                    "and an HTML/Markdown report"),
+    "design": ("planner.cli.design", "robot designs x phantoms x targets with the batch engine: which bend limits, "
+                                     "section lengths and diameters reach which airways"),
     "execute": ("planner.cli.execute",
                 "stream a certified plan to the servos (or the emulator) and stop safely on any fault"),
     "emulator": ("planner.cli.emulator",
@@ -107,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:  # the reader went away (e.g. `espin phantom info ... | head`): stop quietly
+        sys.stdout = open(os.devnull, "w")  # so the interpreter's own flush at exit has nowhere to fail
+        return 0
     except EspinError as e:
         if getattr(args, "json", False):
             print(json.dumps({"error": {"reason": e.reason, "message": str(e), **_jsonable(e.details)}}))

@@ -8,6 +8,7 @@ import numpy as np
 
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
+from planner.world.entry import parse_entry
 from planner.world.naming import compare_with_ground_truth
 from planner.world.phantom import load_phantom
 
@@ -15,7 +16,11 @@ EXAMPLE = "espin phantom info phantoms/default.stl --json"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("mesh", metavar="MESH", help="STL/OBJ/PLY/OFF/VTK/VTP airway surface (sidecar NAME.json optional)")
+    p.add_argument("mesh", metavar="MESH", help="airway surface (STL, OBJ, PLY, OFF, GLB/GLTF, VTK, VTP, VTU) or label "
+                                                "map (NII, NII.GZ, NRRD, SEG.NRRD); sidecar NAME.json optional")
+    p.add_argument("--entry", metavar="X,Y,Z[:AX,AY,AZ]", default=None,
+                   help="where the robot enters, mm (the centre of the trachea's end) and optionally the direction "
+                        "into the trachea; overrides the detected entry and the sidecar's")
     p.add_argument("--robot-diameter-mm", type=float, default=5.0, help="robot outer diameter for targets, mm (default 5)")
     p.add_argument("--max-generation", type=int, default=3, help="deepest generation offered as a target (default 3)")
     p.add_argument("--out", metavar="DIR", default=None, help="also write a figure DIR/<name>_tree.png")
@@ -33,7 +38,9 @@ def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3) ->
         "faces": int(len(ph.mesh.faces)),
         "extent_mm": np.ptp(ph.mesh.bounds, axis=0).round(3).tolist(),
         "entry": {"origin_mm": np.round(ph.entry.origin_mm, 4).tolist(), "axis": np.round(ph.entry.axis, 6).tolist(),
-                  "source": ph.entry.source},
+                  "source": ph.entry.source,
+                  "radius_mm": None if ph.entry.radius_mm is None else round(float(ph.entry.radius_mm), 3)},
+        "frame": {"name": ph.frame, "source": ph.frame_source},
         "branches": [b.summary() for b in tree.branches],
         "targets": [{k: (np.round(v, 4).tolist() if isinstance(v, (list, np.ndarray)) and k.endswith("mm") else v)
                      for k, v in t.items()} for t in targets],
@@ -54,7 +61,7 @@ def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3) ->
 def run(args) -> int:
     if args.robot_diameter_mm <= 0:
         raise ConfigError(f"--robot-diameter-mm must be positive, got {args.robot_diameter_mm}")
-    ph = load_phantom(args.mesh)
+    ph = load_phantom(args.mesh, entry=parse_entry(args.entry) if args.entry else None)
     info = phantom_info(ph, args.robot_diameter_mm, args.max_generation)
     fig = None
     if args.out:
@@ -69,7 +76,8 @@ def run(args) -> int:
     print(f"{info['path']}  ({info['units']}, {info['faces']} faces, extent "
           f"{' x '.join(f'{v:.0f}' for v in info['extent_mm'])} mm, sha256 {info['sha256'][:12]})")
     print(f"  entry ({e['source']}): origin_mm [{', '.join(f'{v:.2f}' for v in e['origin_mm'])}], "
-          f"axis [{', '.join(f'{v:.3f}' for v in e['axis'])}]")
+          f"axis [{', '.join(f'{v:.3f}' for v in e['axis'])}]; patient frame {info['frame']['name']} "
+          f"({info['frame']['source']})")
     print(f"  {'branch':16s} {'parent':12s} gen  length_mm  min_radius_mm  mean_radius_mm  angle_deg")
     for b in info["branches"]:
         ang = "" if b["branching_angle_deg"] is None else f"{b['branching_angle_deg']:.1f}"

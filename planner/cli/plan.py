@@ -13,11 +13,12 @@ from pathlib import Path
 from planner.cli.common import add_robot_option, print_json, robot_from_args
 from planner.cli.sweep_options import add_sweep_arguments, problem_from_args, settings_from_args
 from planner.core.atomic import atomic_write_json
-from planner.core.errors import ConfigError
+from planner.core.errors import ConfigError, SweepLeftOut
 from planner.plan import save_plan
 from planner.planning.bench import plan_bench
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
 from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch, insertion_settings
+from planner.world.entry import parse_entry
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 from planner.world.targets import resolve_target
 
@@ -32,7 +33,11 @@ def add_arguments(p) -> None:
     p.add_argument("--phantom", metavar="MESH", default=None,
                    help="airway mesh (STL/OBJ/PLY/OFF/VTK/VTP, optional NAME.json sidecar); default phantoms/default.stl")
     p.add_argument("--target", metavar="T", default=None,
-                   help="branch name (RMB), branch@fraction (RMB@0.8), sidecar target, or X,Y,Z in mm (default RMB)")
+                   help="branch name (RMB), branch@fraction (RMB@0.8), sidecar target, or X,Y,Z in mm (default RMB; "
+                        "where there is none, the first target phantom info suggests)")
+    p.add_argument("--entry", metavar="X,Y,Z[:AX,AY,AZ]", default=None,
+                   help="where the robot enters, mm (the centre of the trachea's end) and optionally the direction "
+                        "into the trachea; overrides the detected entry and the sidecar's")
     p.add_argument("--margin-mm", metavar="MM", type=float, default=None, help="least clearance of every body part, mm (default 0.3)")
     p.add_argument("--fixed-roll-deg", metavar="DEG", type=float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
     p.add_argument("--knots", metavar="N", type=int, default=None, help="optimiser knots along the insertion (default 24)")
@@ -49,6 +54,9 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ConfigError(f"--out {args.out} is a file; give a folder (plan.json, the figures and summary.json go "
+                          "into it)")
     if args.bench:
         if args.phantom or args.target:
             raise ConfigError("--bench plans the sweep on the bench fixture: drop --phantom/--target, or drop --bench")
@@ -68,8 +76,16 @@ def plan_settings_from_args(args) -> PlanSettings:
 
 
 def _progress(args, text: str) -> None:
-    if not args.json:
+    """What espin is doing, for a person watching a terminal (scripts and --json see none of it)."""
+    if not args.json and sys.stderr.isatty():
         print(text, file=sys.stderr, flush=True)
+
+
+def _note(args, text: str) -> None:
+    """Something the user should know about the input (a repaired mesh, an implausible trachea):
+    always on stderr, except with --json (where it is in the output)."""
+    if not args.json:
+        print(f"espin plan: note: {text}", file=sys.stderr, flush=True)
 
 
 def run_phantom(args) -> int:
@@ -78,10 +94,10 @@ def run_phantom(args) -> int:
     settings = plan_settings_from_args(args)
     phantom_path = Path(args.phantom) if args.phantom else DEFAULT_PHANTOM
     _progress(args, f"loading {phantom_path} ...")
-    phantom = load_phantom(phantom_path)
-    for w in phantom.warnings:
-        _progress(args, f"note: {w}")
-    target = resolve_target(phantom, args.target or DEFAULT_TARGET)
+    phantom = load_phantom(phantom_path, entry=parse_entry(args.entry) if args.entry else None)
+    for w in phantom.warnings + phantom.tree.warnings:
+        _note(args, w)
+    target = resolve_target(phantom, args.target or default_target(phantom, robot, args))
     if settings.sweep is not None and settings.patch != "auto":
         target = aim_at_patch(phantom, target, settings.patch)
     t_loaded = time.perf_counter()
@@ -89,11 +105,6 @@ def run_phantom(args) -> int:
     prepared = PhantomPlanner(phantom, robot, settings, [target])
     _progress(args, f"planning the insertion to {target.name} ...")
     done = prepared.plan(target)
-    if done.sweep_error is not None:
-        e = done.sweep_error
-        e.args = (f"the insertion to {target.name} is certified, but the sweep failed: {e}; "
-                  f"use --no-sweep to keep the insertion alone",)
-        raise e
     out = Path(args.out) if args.out else DEFAULT_OUT
     t_planned = time.perf_counter()
     plan_path = save_plan(done.plan, out / "plan.json")
@@ -104,12 +115,44 @@ def run_phantom(args) -> int:
                "solver": done.plan.solver, "target": done.plan.target, "phantom": done.plan.phantom,
                "figures": figures, "prepare_time_s": prepared.prepare_time_s,
                "wall_time_s": time.perf_counter() - t_start, "timings": timings}
+    left_out = _sweep_left_out(done, target)
+    if left_out is not None:
+        summary["sweep_error"] = {"reason": done.sweep_error.reason, "message": str(left_out)}
     atomic_write_json(out / "summary.json", summary)
     if args.json:
-        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver", "timings")})
+        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver", "sweep_error", "timings")
+                    if k in summary})
     else:
         _print_phantom_summary(done, phantom_path, plan_path, prepared.prepare_time_s, figures, timings)
+    if left_out is not None:
+        print(f"espin plan: {left_out}", file=sys.stderr)
+        return left_out.exit_code
     return 0
+
+
+def default_target(phantom, robot, args) -> str:
+    """The target when --target is not given: the right main bronchus, else (a tree whose main
+    bronchi could not be told apart) the first branch the robot fits; said on stderr."""
+    tree = phantom.tree
+    if DEFAULT_TARGET in tree.names():
+        _progress(args, f"no --target given: planning to {DEFAULT_TARGET} (the right main bronchus)")
+        return DEFAULT_TARGET
+    suggested = tree.suggested_targets(robot_diameter_mm=robot.outer_diameter_mm)
+    if not suggested:
+        raise ConfigError(f"no --target given and {phantom.path.name} has no RMB and no branch a "
+                          f"{robot.outer_diameter_mm:g} mm robot fits; give --target NAME or X,Y,Z (mm)")
+    _progress(args, f"no --target given and no RMB in {phantom.path.name}: planning to {suggested[0]['name']}, "
+                    "the first target phantom info suggests")
+    return suggested[0]["name"]
+
+
+def _sweep_left_out(done, target) -> SweepLeftOut | None:
+    """The one-line note (exit code 8) when the insertion is certified but its sweep was refused."""
+    if done.sweep_error is None:
+        return None
+    return SweepLeftOut(f"the certified insertion to {target.name} was written without a sweep: "
+                        f"{str(done.sweep_error).rstrip('.')} ({done.sweep_error.reason}); "
+                        "try --patch NAME or a smaller --ellipse, or --no-sweep")
 
 
 TIMING_LABELS = {"start_s": "start", "load_s": "load", "collision_s": "collision model", "sdf_s": "SDF",
@@ -146,15 +189,19 @@ def _phantom_figures(phantom, prepared, done, out: Path) -> dict:
     from planner.figures import sweep as sweep_figures
 
     seg = done.insertion.segment
+    plan_name = str(out / "plan.json")
+    what = f"{Path(str(phantom.path)).name} to {done.target.name}; plan {plan_name}"
     figures = {
         "insertion": str(insertion_figures.insertion_figure(phantom, prepared.insertion_planner.kin, seg, done.target,
-                                                            out / "insertion.png", certificate=done.plan.certificate)),
-        "bends": str(insertion_figures.bends_figure(seg, out / "insertion_bends.png")),
+                                                            out / "insertion.png", certificate=done.plan.certificate,
+                                                            plan_name=plan_name)),
+        "bends": str(insertion_figures.bends_figure(seg, out / "insertion_bends.png", heading=f"Insertion bends: {what}")),
     }
     if done.sweep is not None:
-        figures["deposition"] = str(sweep_figures.deposition_figure(done.sweep.result, out / "sweep_deposition.png"))
-        figures["sweep_timeseries"] = str(sweep_figures.timeseries_figure(done.sweep.result,
-                                                                          out / "sweep_timeseries.png"))
+        figures["deposition"] = str(sweep_figures.deposition_figure(done.sweep.result, out / "sweep_deposition.png",
+                                                                    heading=f"Sweep on the wall: {what}"))
+        figures["sweep_timeseries"] = str(sweep_figures.timeseries_figure(done.sweep.result, out / "sweep_timeseries.png",
+                                                                          heading=f"Sweep bends: {what}"))
     return figures
 
 
@@ -194,8 +241,11 @@ def run_bench(args) -> int:
         # matplotlib is imported only when figures are drawn
         from planner.figures import sweep as sweep_figures
 
-        figs = {"deposition": str(sweep_figures.deposition_figure(result, out / "sweep_deposition.png")),
-                "timeseries": str(sweep_figures.timeseries_figure(result, out / "sweep_timeseries.png"))}
+        e = settings.ellipse
+        what = (f"bench sweep ({settings.mode}, {2 * e.a_mm:g} x {2 * e.b_mm:g} mm ellipse, {settings.standoff_mm:g} mm "
+                f"ahead); plan {out / 'plan.json'}")
+        figs = {"deposition": str(sweep_figures.deposition_figure(result, out / "sweep_deposition.png", heading=what)),
+                "timeseries": str(sweep_figures.timeseries_figure(result, out / "sweep_timeseries.png", heading=what))}
     plan_path = save_plan(plan, out / "plan.json")
     summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
                "solver": plan.solver, "target": plan.target, "bench": plan.bench, "figures": figs}

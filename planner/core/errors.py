@@ -55,8 +55,24 @@ class CertificationError(EspinError):
     reason = "certification"
 
 
+class SweepLeftOut(EspinError):
+    """The insertion was certified and its plan written, but the sweep after it could not be
+    planned (``espin plan`` exits with this code after saving the insertion-only plan)."""
+
+    exit_code = 8
+    reason = "sweep_left_out"
+
+
 class HardwareError(EspinError):
     """The serial port or a servo failed; the rig was brought to a safe stop."""
 
     exit_code = 7
     reason = "hardware"
+
+
+class Interrupted(EspinError):
+    """The user stopped a long run (Ctrl-C); what was finished is kept and the message says how to
+    go on (e.g. ``--resume``)."""
+
+    exit_code = 130
+    reason = "interrupted"

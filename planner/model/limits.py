@@ -8,7 +8,9 @@ a plan that ``espin check`` fails, and for the same reason. What is checked, per
 - time stamps strictly increase;
 - |theta| within each section's bend limit;
 - ticks within the MX-28's 0..4095 and within the rig's calibrated range when one is given;
-- ticks equal the bends under the plan's own calibration block (a hand-edited plan is refused).
+- ticks equal the bends under the plan's own calibration block (a hand-edited plan is refused);
+- the jet (the high voltage) is never on during an insertion (the ``jet`` column);
+- the depth within an insertion stage's travel, when the executor names one.
 
 Geometry (collision) is not checked here: that is :mod:`planner.world.certify`'s job.
 """
@@ -29,6 +31,10 @@ SERVO_TICK_RANGE = (0, 4095)
 
 TICK_SLACK = 1
 """Ticks a plan's integer columns may differ from its bends under its own calibration (rounding)."""
+
+MAX_SEGMENT_S = 2 * 3600.0
+"""Longest a segment may last, s: spinning takes minutes; a segment of hours is a broken clock (and
+its setpoints at the stream rate would not fit in memory)."""
 
 
 def plan_tick_maps(plan: Plan, robot: Robot) -> tuple[TickMap, TickMap]:
@@ -54,9 +60,10 @@ def _first_bad(values: np.ndarray) -> int | None:
 
 
 def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, TickMap],
-                     tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE)) -> list[str]:
+                     tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE), depth_range_mm=None) -> list[str]:
     """Every way one segment's knot table breaks a limit (empty: none). ``tick_ranges``: per
-    section (min_ticks, max_ticks) the servo may be sent, within 0..4095."""
+    section (min_ticks, max_ticks) the servo may be sent, within 0..4095; ``depth_range_mm``:
+    (lowest, highest) depth_mm an insertion stage can reach, or None (no stage)."""
     out: list[str] = []
     for name, col in knots.items():
         if name in INT_COLUMNS:
@@ -70,6 +77,20 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
     if len(t) > 1 and np.any(np.diff(t) <= 0):
         i = int(np.argmax(np.diff(t) <= 0))
         out.append(f"{kind} time stamps do not increase: t_s[{i}] = {t[i]:g} s, t_s[{i + 1}] = {t[i + 1]:g} s")
+    elif len(t) and t[-1] - t[0] > MAX_SEGMENT_S:
+        out.append(f"{kind} lasts {t[-1] - t[0]:.3g} s (t_s from {t[0]:g} to {t[-1]:g}), more than two hours")
+    roll = np.asarray(knots["roll_rad"], float)
+    spun = np.nonzero(np.abs(roll) > 2 * math.pi)[0]
+    if len(spun):
+        i = int(spun[0])
+        out.append(f"{kind} roll_rad[{i}] = {roll[i]:g} rad is more than a turn of the tube")
+    depth = np.asarray(knots["depth_mm"], float)
+    reach = robot.rigid_tube_length_mm + robot.total_length_mm
+    far = np.nonzero(np.abs(depth) > reach)[0]
+    if len(far):
+        i = int(far[0])
+        out.append(f"{kind} depth_mm[{i}] = {depth[i]:g} mm is beyond the {robot.rigid_tube_length_mm:g} mm rigid "
+                   "tube and the robot on it")
     for k, sec in enumerate(robot.sections):
         theta = np.asarray(knots[f"theta{k + 1}_rad"], float)
         over = np.nonzero(np.abs(theta) > sec.bend_limit_rad + 1e-9)[0]
@@ -88,24 +109,43 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
             i = int(np.argmax(off))
             out.append(f"{kind} ticks{k + 1}[{i}] = {int(ticks[i])} does not match theta{k + 1}_rad under the "
                        f"plan's calibration ({int(maps[k].to_ticks(theta[i]))} expected)")
+    return out + _jet_and_depth_findings(kind, knots, depth_range_mm)
+
+
+def _jet_and_depth_findings(kind: str, knots: dict, depth_range_mm) -> list[str]:
+    """The jet on during an insertion; a depth beyond the stage's travel."""
+    out = []
+    jet = knots.get("jet")
+    if jet is not None and kind == "insertion" and np.any(np.asarray(jet, bool)):
+        i = int(np.argmax(np.asarray(jet, bool)))
+        out.append(f"insertion jet[{i}] is on: the high voltage may be on only during a sweep")
+    if depth_range_mm is not None:
+        lo, hi = depth_range_mm
+        d = np.asarray(knots["depth_mm"], float)
+        outside = np.nonzero((d < lo - 1e-9) | (d > hi + 1e-9))[0]
+        if len(outside):
+            i = int(outside[0])
+            out.append(f"{kind} depth_mm[{i}] = {d[i]:.1f} mm is beyond the insertion stage's travel "
+                       f"({lo:.1f} .. {hi:.1f} mm of depth)")
     return out
 
 
 def motion_findings(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE),
-                    kinds: tuple[str, ...] | None = None) -> list[str]:
-    """Every limit the plan's segments (of ``kinds``, default all) break, one line each."""
+                    kinds: tuple[str, ...] | None = None, depth_range_mm=None) -> list[str]:
+    """Every limit the plan's segments (of ``kinds``, default all) break, one line each;
+    ``depth_range_mm`` as in :func:`segment_findings`."""
     maps = plan_tick_maps(plan, robot)
     out: list[str] = []
     for seg in plan.segments:
         if kinds is None or seg.kind in kinds:
-            out += segment_findings(seg.kind, seg.knots, robot, maps, tick_ranges)
+            out += segment_findings(seg.kind, seg.knots, robot, maps, tick_ranges, depth_range_mm)
     return out
 
 
 def check_plan_motion(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE),
-                      kinds: tuple[str, ...] | None = None) -> None:
+                      kinds: tuple[str, ...] | None = None, depth_range_mm=None) -> None:
     """PlanFileError (exit 4) naming the first limit the plan breaks, and how many in all."""
-    found = motion_findings(plan, robot, tick_ranges, kinds)
+    found = motion_findings(plan, robot, tick_ranges, kinds, depth_range_mm)
     if found:
         more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
         raise PlanFileError(f"plan file: {found[0]}{more}; plan again with 'espin plan'")
