@@ -20,8 +20,10 @@ from pathlib import Path
 
 from benchmarks.output import bench_out_dir
 
-DEFAULT_PLAN_CLEARANCE_BEFORE_MM = 1.2970702847061157
-"""The default ``espin plan``'s certified minimum clearance before issue 12 (main at e7c161d)."""
+DEFAULT_PLAN_CLEARANCE_BEFORE_MM = 1.2955806110017845
+"""The default ``espin plan``'s certified minimum clearance without issue 12's changes: main at
+32dac6a (its jet-off lead-in moved the sweep after the insertion; 1.2970702847 at e7c161d, where
+issue 12's branch gave 1.2970852689)."""
 
 
 def whole_command(runs: int = 2) -> dict:

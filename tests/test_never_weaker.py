@@ -1,9 +1,9 @@
 """espin solves every target OMPL RRT-Connect solves (issue 12: never weaker than sampling).
 
 A small seeded set: targets of the shipped default phantom that RRT-Connect (the benchmark's
-baseline, benchmarks/bench_insertion.py, exact FCL validity, seeded) reaches or not, and targets of
-a real airway (HuBMAP VH male trachea and main bronchi, ../shared/data/real-airways/) where it
-reached targets espin refused. Wherever RRT-Connect finds a certified path, espin must plan a
+baseline, benchmarks/bench_insertion.py, exact FCL validity, seeded) reaches or not, of a real
+patient airway (LIDC-IDRI 0066, ../shared/data/real-airways/), and of the HuBMAP VH male trachea
+and main bronchi, where it once reached targets espin refused. Wherever RRT-Connect finds a certified path, espin must plan a
 certified insertion. Skipped without ``ompl`` (the ``bench`` extra); the real mesh is skipped when
 the shared data is not there.
 """
@@ -25,6 +25,7 @@ from planner.world.targets import resolve_target  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 REAL = REPO.parent / "shared" / "data" / "real-airways" / "hubmap-vh-male" / "trachea_mainbronchi.stl"
+LIDC = REPO.parent / "shared" / "data" / "real-airways" / "lidc-idri-0066" / "airway.stl"
 RRT = RRTSettings(time_limit_s=3.0, simplify_time_s=0.2, seed=4)
 
 
@@ -60,15 +61,24 @@ def test_espin_solves_every_shipped_target_rrt_connect_solves(robot, kin):
     assert not missed, f"RRT-Connect solves {missed} and espin does not"
 
 
+@pytest.mark.skipif(not LIDC.is_file(), reason=f"real airway data not found at {LIDC}")
+def test_espin_solves_every_real_airway_target_rrt_connect_solves(robot, kin):
+    # LIDC-IDRI 0066 (patient CT): both main bronchi are reached by both planners; RUL is beyond
+    # the bend limits for both.
+    got = _rrt_and_espin(LIDC, ["RMB", "LMB", "RUL"], robot, kin)
+    assert sum(r for r, _, _ in got.values()) >= 2, got  # only a test while RRT-Connect solves some
+    missed = {n: why for n, (r, e, why) in got.items() if r and not e}
+    assert not missed, f"RRT-Connect solves {missed} and espin does not"
+
+
 @pytest.mark.skipif(not REAL.is_file(), reason=f"real airway data not found at {REAL}")
-@pytest.mark.xfail(strict=True, reason=(
-    "bug (issue 12): on the HuBMAP mesh, B2 and B4 lie 3 mm past a flared entry; RRT-Connect, "
-    "checking with FCL, reaches them, while espin's plans fail certification at the entry rim "
-    "(the smooth SDF mirrors the field across the entry plane and misses the wall just behind "
-    "it, 1.7 mm optimistic there), and raising the margin then finds no clear pose"))
-def test_espin_solves_the_real_airway_targets_rrt_connect_solves(robot, kin):
-    got = _rrt_and_espin(REAL, ["B2", "B4"], robot, kin)
-    assert any(r for r, _, _ in got.values()), got  # the set is only a test while RRT-Connect solves some
+def test_espin_solves_the_targets_near_the_cap_rrt_connect_solves(robot, kin):
+    """The regression this test was written for: on the HuBMAP mesh, targets a few mm past the
+    entry that RRT-Connect reached were refused by the centreline-width pre-check (now gone) and,
+    with the entry the loader found before real airways were supported, failed certification at
+    the rim. Trachea.3 is such a target with today's loader."""
+    got = _rrt_and_espin(REAL, ["Trachea.3", "RMB"], robot, kin)
+    assert all(r for r, _, _ in got.values()), got
     missed = {n: why for n, (r, e, why) in got.items() if r and not e}
     assert not missed, f"RRT-Connect solves {missed} and espin does not"
 

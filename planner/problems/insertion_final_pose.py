@@ -111,7 +111,8 @@ class FinalPoseProblem:
         q, err, cl, iters = self._best(scene, target, margin, d0, dmax, limits, sdf, walls=True)
         if err > self.tol or cl < margin - 1e-3:
             self._diagnose(scene, target, margin, d0, dmax, limits, sdf)
-        return FinalPose(q[0], q[1], q[2], q[3], iters)
+        roll = q[1] if -math.pi < q[1] <= math.pi else math.pi - (math.pi - q[1]) % (2 * math.pi)  # in (-pi, pi]
+        return FinalPose(q[0], roll, q[2], q[3], iters)
 
     def alternatives(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float,
                      sdf: LocalSDF, count: int = 3) -> list[FinalPose]:

@@ -41,6 +41,12 @@ from planner.problems.insertion_solution import InsertionSolution
 from planner.problems.taylor_nlp import LocalSDF, LocalSDFs, SDFModel, TaylorNLP
 
 
+def wrap_angle(a: float) -> float:
+    """``a`` rad as the same angle in (-pi, pi]; an angle already there is returned as it is (the
+    wrap's rounding, 1e-16, once moved a sweep's figures: the sweep is that sensitive)."""
+    return a if -math.pi < a <= math.pi else math.pi - (math.pi - a) % (2 * math.pi)
+
+
 def knot_fractions(K: int, late_weight: float = 0.6) -> np.ndarray:
     """(K,) increasing fractions 0..1 of the push at which the optimiser's knots sit: about four
     times denser at the end, where the robot bends into the branch, than at the start, where it
@@ -225,7 +231,8 @@ class InsertionProblem:
         # (RRT-Connect, which has no such limit, reached one on a real airway, HuBMAP VH male B2):
         # let the robot bend in air before its needle enters, then try gentler final poses of the
         # library, whose short push needs less bend.
-        for alt in [final] + self._final_problem.alternatives(scene, target, margin, d0, dmax, sdf):
+        # At most two more solves: each failing one costs up to max_iter iterations (0.7-2.5 s).
+        for alt in [final] + self._final_problem.alternatives(scene, target, margin, d0, dmax, sdf, count=1):
             depth = d0 + (alt.depth_mm - d0) * knot_fractions(st.knots)
             try:
                 return self._solve_from(alt, depth, scene, target, margin, sdf, t0, t_final, free_in_air=True)
@@ -260,7 +267,9 @@ class InsertionProblem:
         """The InsertionSolution of the solver's output, or InfeasibleError if it failed and its
         last iterate breaks a constraint."""
         status = stats.get("return_status", "unknown")
-        roll = float(out[0])
+        # The roll enters only through its sine and cosine; where nothing fixes it (a straight
+        # tube) IPOPT lets it drift by turns (68 rad seen): report it within (-pi, pi].
+        roll = wrap_angle(float(out[0]))
         th = np.asarray(out[1]).reshape(2, self.settings.knots)
         clearance = np.asarray(out[2]).ravel()[inside.ravel() > 0]
         q_end = np.array([depth[-1], roll, th[0, -1], th[1, -1]])
