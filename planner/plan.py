@@ -12,6 +12,16 @@ insertion, on during a sweep), which is what every plan written before the colum
 meant, so old plans read as they always did; readers that do not know the column ignore it
 (the schema allows extra columns), which is why the format stays ``espin.plan/1``. The sweep
 planner writes it for every sweep: its lead-in from the start pose to the target is jet-off.
+
+Tube tilt: optional constant columns ``tilt_x_rad``/``tilt_y_rad`` on every segment of a plan
+whose rigid tube pivots about the entry point (``base2phantom = entry2phantom @
+base2entry(depth_mm, roll_rad, tilt_x_rad, tilt_y_rad)``, planner.model.kinematics), and the
+phantom block's ``tube_tilt_limit_rad`` (how far the planner was allowed to tilt it) and
+``frame`` (LPS/RAS, for the operator's words). Absent, the tilt is 0: the tube on the entry axis,
+as in every plan written before the columns existed, so the format stays ``espin.plan/1``. A
+reader that does not know the columns but recomputes ``base2phantom`` from depth and roll finds
+a tilted plan inconsistent and refuses it, rather than certifying a tube the plan does not hold
+(see docs/planning.md).
 """
 
 from __future__ import annotations
@@ -34,6 +44,8 @@ FORMAT = "espin.plan/1"
 SCALAR_COLUMNS = ("t_s", "depth_mm", "roll_rad", "theta1_rad", "theta2_rad")
 INT_COLUMNS = ("ticks1", "ticks2")
 BOOL_COLUMNS = ("jet",)
+TILT_COLUMNS = ("tilt_x_rad", "tilt_y_rad")
+"""Optional constant columns of a plan whose tube is tilted about the entry point (absent: 0)."""
 JET_DEFAULT = {"insertion": False, "sweep": True}
 """Whether the jet is on at a knot of a segment that has no ``jet`` column, by kind."""
 REQUIRED_COLUMNS = SCALAR_COLUMNS + INT_COLUMNS

@@ -14,6 +14,7 @@ from planner.cli.common import add_robot_option, print_json, robot_from_args
 from planner.cli.sweep_options import add_sweep_arguments, problem_from_args, settings_from_args
 from planner.core.atomic import atomic_write_json
 from planner.core.errors import ConfigError, SweepLeftOut
+from planner.model.tube_tilt import tilt_instruction
 from planner.plan import save_plan
 from planner.planning.bench import plan_bench
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
@@ -41,6 +42,9 @@ def add_arguments(p) -> None:
     p.add_argument("--margin-mm", metavar="MM", type=float, default=None, help="least clearance of every body part, mm (default 0.3)")
     p.add_argument("--fixed-roll-deg", metavar="DEG", type=float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
     p.add_argument("--knots", metavar="N", type=int, default=None, help="optimiser knots along the insertion (default 24)")
+    p.add_argument("--tube-tilt-deg", metavar="DEG", type=float, default=0.0,
+                   help="let the rigid tube pivot about the entry point by up to DEG degrees (default 0: on the entry "
+                        "axis); the plan says how to set the tilt, by hand, before pushing")
     p.add_argument("--out", metavar="DIR", default=None, help=f"where plan.json, figures and summary.json go (default {DEFAULT_OUT}/)")
     p.add_argument("--patch", metavar="NAME|auto", default="auto",
                    help="wall patch the jet sweeps after the insertion: a sidecar target name, or 'auto' (default) = "
@@ -67,7 +71,7 @@ def run(args) -> int:
 def plan_settings_from_args(args) -> PlanSettings:
     """The pipeline's settings from ``espin plan``'s options (defaults: the shipped ones)."""
     insertion = insertion_settings(
-        args.margin_mm,
+        args.margin_mm, getattr(args, "tube_tilt_deg", 0.0) or 0.0,
         **({} if args.fixed_roll_deg is None else {"fixed_roll_rad": math.radians(args.fixed_roll_deg)}),
         **({} if args.knots is None else {"knots": args.knots}))
     a, b = args.ellipse if args.ellipse else DEFAULT_PATCH_MM
@@ -216,6 +220,8 @@ def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_ti
           f"needle {m['tip_error_mm']:.2f} mm from the goal, {m['tip_angle_to_branch_deg']:.0f}° off the branch axis")
     print(f"  {m['knots']} knots, {m['duration_s']:.0f} s of pushing; solved in {result.solver['time_s']:.2f} s "
           f"({result.solver['iterations']} IPOPT iterations), preparation {prepare_time_s:.1f} s")
+    if "tube_tilt_deg" in m:
+        print(f"  tube tilt (limit {m['tube_tilt_limit_deg']:g}°): {tilt_instruction(done.plan)}")
     if done.sweep is not None:
         sm, patch = done.sweep.metrics, done.patch
         print(f"  sweep over a {patch.a_mm:g} x {patch.b_mm:g} mm wall patch: coverage {sm['coverage']:.2f}, "

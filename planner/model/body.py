@@ -2,6 +2,8 @@
 
 A configuration is ``q = (depth_mm, roll_rad, theta1_rad, theta2_rad)``; the base frame sits in the
 phantom at ``base2phantom = entry2phantom @ base2entry(depth_mm, roll_rad)`` (planner.model.kinematics).
+A tilted tube (``tilt_rad = (tilt_x_rad, tilt_y_rad)``, one for a whole motion) pivots about the
+entry origin: ``base2entry(depth_mm, roll_rad, tilt_x_rad, tilt_y_rad)``.
 
 The body is cut into *pieces* along the centreline arclength: the straight base piece, every joint
 pitch of each bending arc, the straight connector, and the needle. Each piece becomes one capsule
@@ -15,6 +17,8 @@ flat ends: conservative, never optimistic. Each capsule names the segment S0..S1
 The rigid tube (OD ``robot.rigid_tube_diameter_mm``) runs from the base back along the base's -z
 axis; only its part in front of the entry plane (``z_entry >= 0``) is inside the anatomy. Every
 capsule is clipped to that half-space; capsules wholly behind it are inactive and never collide.
+The half-space is the anatomy's, so it does not tilt with the tube: a tilted tube still runs back
+to the entry plane, which it crosses at the pivot (its axis passes through the entry origin).
 
 Positions come from the one CasADi FK (``planner.model.kinematics.frame_at_arclength``) through
 ``casadi.Function`` objects, evaluated in batches with ``Function.map``.
@@ -30,7 +34,7 @@ import numpy as np
 
 from planner.core.casadi_buffer import Chunked
 from planner.core.errors import ConfigError
-from planner.model.kinematics import Kinematics, base2entry, frame_at_arclength
+from planner.model.kinematics import Kinematics, base2entry, frame_at_arclength, tube2phantom
 from planner.model.robot import Robot
 
 RIGID_TUBE = "rigid_tube"
@@ -147,7 +151,7 @@ def check_configurations(q) -> np.ndarray:
 class BodyModel:
     """Capsule and point models of one robot's body. Build with :func:`body_model_for` (cached).
 
-    - :meth:`capsules` ``(q (4,) or (K, 4), entry2phantom (4, 4)) -> Capsules``
+    - :meth:`capsules` ``(q (4,) or (K, 4), entry2phantom (4, 4), tilt_rad=(0, 0)) -> Capsules``
     - :attr:`points_fn` CasADi ``(q (4,), entry2phantom (4, 4)) -> points_mm (3, P)``: the dense
       centreline samples ``kin.body_s_mm`` in the phantom frame (for the optimiser's SDF
       constraints); :attr:`point_radius_mm` (P,) the body radius at each sample.
@@ -172,6 +176,12 @@ class BodyModel:
         hom = ca.vertcat(base_knots, ca.DM.ones(1, len(s_knots)))
         knots_entry = (B2E @ hom)[:3, :]
         self._knots_fn = ca.Function("knots_entry", [q], [knots_entry, B2E[:3, 2], B2E[:3, 3]])
+        # The same with the tube tilted (tilt (2,) rad): a second Function, so that an untilted
+        # motion is evaluated exactly as before the tilt existed.
+        tilt = ca.SX.sym("tilt", 2)
+        B2E_t = base2entry(q[0], q[1], tilt[0], tilt[1])
+        self._knots_tilt_fn = ca.Function("knots_entry_tilted", [q, tilt], [(B2E_t @ hom)[:3, :], B2E_t[:3, 2],
+                                                                              B2E_t[:3, 3]])
         self.parts = tuple(p.part for p in self._pieces) + (RIGID_TUBE,)
         self._piece_len = np.array([p.s1_mm - p.s0_mm for p in self._pieces])
         self._piece_r = np.array([p.radius_mm for p in self._pieces])
@@ -185,16 +195,21 @@ class BodyModel:
         self.point_radius_mm = body_radius_mm(robot, kin.body_s_mm)
 
     # ---- numeric -----------------------------------------------------------------------
-    def capsules(self, q, entry2phantom) -> Capsules:
-        """Capsules (phantom frame) of configuration(s) ``q`` (4,) or (K, 4).
+    def capsules(self, q, entry2phantom, tilt_rad=(0.0, 0.0)) -> Capsules:
+        """Capsules (phantom frame) of configuration(s) ``q`` (4,) or (K, 4), the tube tilted by
+        ``tilt_rad`` (tilt_x_rad, tilt_y_rad) about the entry origin (the same for every q).
 
         Returns a single-configuration :class:`Capsules` for ``q`` of shape (4,), a batch otherwise.
         """
         single = np.asarray(q).ndim == 1
         Q = check_configurations(q)
         E = _check_entry2phantom(entry2phantom)
+        tilt = check_tilt(tilt_rad)
         K = len(Q)
-        knots, zax, org = self._numeric(self._knots_fn)(Q.T)
+        if tilt is None:
+            knots, zax, org = self._numeric(self._knots_fn)(Q.T)
+        else:
+            knots, zax, org = self._numeric(self._knots_tilt_fn)(Q.T, tilt)
         knots = knots.reshape(3, K, -1).transpose(1, 2, 0) if K > 1 else knots.T[None]  # (K, P+1, 3)
         zax = zax.reshape(3, K).T
         org = org.reshape(3, K).T
@@ -207,7 +222,7 @@ class BodyModel:
         sag = np.where(small, self._piece_len * phi / 8, self._piece_len * (1 - np.cos(phi / 2)) / np.where(small, 1, phi))
         r = self._piece_r[None] + sag
         # Rigid tube: from the base back along -z_base to the entry plane (z_entry = 0), at most
-        # its physical length.
+        # its physical length (tilted, it meets the plane at the pivot: t_plane = depth).
         with np.errstate(divide="ignore", invalid="ignore"):
             t_plane = np.where(zax[:, 2] > 1e-12, org[:, 2] / zax[:, 2], np.inf)
         t_tube = np.clip(np.minimum(t_plane, self.robot.rigid_tube_length_mm), 0.0, None)
@@ -241,15 +256,18 @@ class BodyModel:
             cols.append(E[:3, 3] + E[:3, 2] * z)
         return ca.horzcat(*cols)
 
-    def body_points(self, q, entry2phantom) -> np.ndarray:
-        """Dense centreline samples (P, 3) mm in the phantom frame for one configuration ``q`` (4,)."""
+    def body_points(self, q, entry2phantom, tilt_rad=(0.0, 0.0)) -> np.ndarray:
+        """Dense centreline samples (P, 3) mm in the phantom frame for one configuration ``q`` (4,),
+        the tube tilted by ``tilt_rad``."""
         Q = check_configurations(q)
-        return self._numeric(self.points_fn)(Q[0], _check_entry2phantom(entry2phantom))[0].T
+        E = _tube_frame(_check_entry2phantom(entry2phantom), check_tilt(tilt_rad))
+        return self._numeric(self.points_fn)(Q[0], E)[0].T
 
-    def points_batch(self, Q: np.ndarray, entry2phantom) -> np.ndarray:
-        """Dense centreline samples (K, P, 3) mm in the phantom frame for configurations (K, 4)."""
+    def points_batch(self, Q: np.ndarray, entry2phantom, tilt_rad=(0.0, 0.0)) -> np.ndarray:
+        """Dense centreline samples (K, P, 3) mm in the phantom frame for configurations (K, 4), the
+        tube tilted by ``tilt_rad`` (tilt_x_rad, tilt_y_rad)."""
         Q = check_configurations(Q)
-        E = _check_entry2phantom(entry2phantom)
+        E = _tube_frame(_check_entry2phantom(entry2phantom), check_tilt(tilt_rad))
         out = self._numeric(self.points_fn)(Q.T, E)[0]
         return out.reshape(3, len(Q), -1).transpose(1, 2, 0)
 
@@ -261,6 +279,24 @@ class BodyModel:
         if f.name() not in self._maps:
             self._maps[f.name()] = Chunked(f, 64)
         return self._maps[f.name()]
+
+
+def check_tilt(tilt_rad) -> np.ndarray | None:
+    """``tilt_rad`` (tilt_x_rad, tilt_y_rad) as a finite (2,) array, None for no tilt (0, 0 or
+    None); ConfigError naming what is wrong."""
+    if tilt_rad is None:
+        return None
+    t = np.asarray(tilt_rad, float).ravel()
+    if t.shape != (2,) or not np.all(np.isfinite(t)):
+        raise ConfigError(f"tilt_rad must be two finite angles (tilt_x_rad, tilt_y_rad), got {tilt_rad!r}")
+    if abs(t[0]) >= np.pi / 2 or abs(t[1]) >= np.pi / 2:
+        raise ConfigError(f"tilt_rad {t.tolist()} turns the tube out of the entry half-space; a tilt is a few degrees")
+    return None if not t.any() else t
+
+
+def _tube_frame(E: np.ndarray, tilt: np.ndarray | None) -> np.ndarray:
+    """The entry frame ``E`` (4, 4) tilted by ``tilt`` about its origin (``E`` itself for None)."""
+    return E if tilt is None else tube2phantom(E, float(tilt[0]), float(tilt[1]))
 
 
 def _clip_to_entry_half_space(a: np.ndarray, b: np.ndarray):

@@ -227,36 +227,65 @@ def kinematics_for(robot: Robot) -> Kinematics:
 
 
 # ---- base pose ---------------------------------------------------------------------------
+def tilt_rotation(tilt_x_rad, tilt_y_rad):
+    """(4, 4) rotation of the rigid tube about the entry origin: ``rot_x(tilt_x) @ rot_y(tilt_y)``.
+
+    Its z column, (sin ty, -sin tx cos ty, cos tx cos ty) in the entry frame, is the tilted tube's
+    axis; the angle from the entry axis is acos(cos tx cos ty) (:func:`planner.model.tube_tilt.
+    tilt_angle_rad`). Numbers or CasADi symbols."""
+    return rot_x(tilt_x_rad) @ rot_y(tilt_y_rad)
+
+
 def base2entry(depth_mm, roll_rad, tilt_x_rad=0.0, tilt_y_rad=0.0):
     """(4, 4) pose of the base frame in the entry frame.
 
     The tube pivots (small tilt) about the entry origin, is pushed ``depth_mm`` along its own z and
     rolled by ``roll_rad`` about it. Works for numbers and CasADi symbols.
     """
-    return rot_x(tilt_x_rad) @ rot_y(tilt_y_rad) @ translation_z(depth_mm) @ rot_z(roll_rad)
+    return tilt_rotation(tilt_x_rad, tilt_y_rad) @ translation_z(depth_mm) @ rot_z(roll_rad)
 
 
-def base2phantom(entry2phantom, depth_mm, roll_rad):
-    """(4, 4) pose of the base frame in the phantom: the entry frame pushed ``depth_mm`` along its
-    z and rolled by ``roll_rad`` about it (numbers or CasADi symbols; the plan's ``base2phantom``)."""
-    return entry2phantom @ base2entry(depth_mm, roll_rad)
+def base2phantom(entry2phantom, depth_mm, roll_rad, tilt_x_rad=0.0, tilt_y_rad=0.0):
+    """(4, 4) pose of the base frame in the phantom: the entry frame tilted about its origin by
+    ``tilt_x_rad``/``tilt_y_rad``, pushed ``depth_mm`` along the tube's z and rolled by ``roll_rad``
+    about it (numbers or CasADi symbols; the plan's ``base2phantom``)."""
+    return entry2phantom @ base2entry(depth_mm, roll_rad, tilt_x_rad, tilt_y_rad)
 
 
-def base2phantom_batch(entry2phantom, depth_mm, roll_rad) -> np.ndarray:
-    """(K, 4, 4) :func:`base2phantom` of ``entry2phantom (4, 4)`` for depths and rolls (K,): the
-    base2entry poses in one mapped CasADi call (a Python loop of calls costs ~1 ms a knot), then
-    one numpy product with the entry frame (the plan's recorded poses are computed this way)."""
+def tube2phantom(entry2phantom, tilt_x_rad: float = 0.0, tilt_y_rad: float = 0.0) -> np.ndarray:
+    """(4, 4) numbers: the frame of the tilted tube at the pivot (origin at the entry point, z
+    along the tube inwards) in the phantom, ``entry2phantom @ tilt_rotation(tilt_x, tilt_y)``.
+    With it in place of the entry frame, ``base2phantom(tube2phantom(E, tx, ty), d, roll)`` is
+    ``base2phantom(E, d, roll, tx, ty)``. Zero tilt returns ``entry2phantom`` itself (as floats)."""
+    E = np.asarray(entry2phantom, float)
+    if tilt_x_rad == 0.0 and tilt_y_rad == 0.0:
+        return E
+    return E @ np.asarray(_tilt_fn()(float(tilt_x_rad), float(tilt_y_rad)))
+
+
+def base2phantom_batch(entry2phantom, depth_mm, roll_rad, tilt_x_rad: float = 0.0,
+                       tilt_y_rad: float = 0.0) -> np.ndarray:
+    """(K, 4, 4) :func:`base2phantom` of ``entry2phantom (4, 4)`` for depths and rolls (K,) and one
+    tilt of the tube for all of them (rad): the base2entry poses in one mapped CasADi call (a
+    Python loop of calls costs ~1 ms a knot), then one numpy product with the (tilted) entry frame
+    (the plan's recorded poses are computed this way)."""
     d = np.atleast_1d(np.asarray(depth_mm, float))
     r = np.atleast_1d(np.asarray(roll_rad, float))
     K = len(d)
     b2e = np.asarray(_base2entry_fn().map(K)(d[None], r[None])).reshape(4, K, 4).transpose(1, 0, 2)
-    return np.asarray(entry2phantom, float) @ b2e
+    return tube2phantom(entry2phantom, tilt_x_rad, tilt_y_rad) @ b2e
 
 
 @lru_cache(maxsize=1)
 def _base2entry_fn() -> ca.Function:
     d, r = ca.SX.sym("depth_mm"), ca.SX.sym("roll_rad")
     return ca.Function("base2entry", [d, r], [base2entry(d, r)])
+
+
+@lru_cache(maxsize=1)
+def _tilt_fn() -> ca.Function:
+    tx, ty = ca.SX.sym("tilt_x_rad"), ca.SX.sym("tilt_y_rad")
+    return ca.Function("tilt_rotation", [tx, ty], [tilt_rotation(tx, ty)])
 
 
 def entry_frame(origin_mm, axis) -> np.ndarray:

@@ -10,7 +10,11 @@ a plan that ``espin check`` fails, and for the same reason. What is checked, per
 - ticks within the MX-28's 0..4095 and within the rig's calibrated range when one is given;
 - ticks equal the bends under the plan's own calibration block (a hand-edited plan is refused);
 - the jet (the high voltage) is never on during an insertion (the ``jet`` column);
-- the depth within an insertion stage's travel, when the executor names one.
+- the depth within an insertion stage's travel, when the executor names one;
+- the rigid tube's tilt (``tilt_x_rad``/``tilt_y_rad``, :mod:`planner.model.tube_tilt`): the same at
+  every knot of every segment (it is set by hand before pushing), within the limit the plan was
+  made with (its phantom block's ``tube_tilt_limit_rad``; none: no tilt) and within what the robot
+  allows (:data:`~planner.model.tube_tilt.MAX_TUBE_TILT_DEG`).
 
 Geometry (collision) is not checked here: that is :mod:`planner.world.certify`'s job.
 """
@@ -24,7 +28,8 @@ import numpy as np
 from planner.core.errors import PlanFileError
 from planner.model.actuation import TickMap, default_tick_maps
 from planner.model.robot import Robot
-from planner.plan import INT_COLUMNS, Plan
+from planner.model.tube_tilt import MAX_TUBE_TILT_DEG, plan_tilt_limit_rad, segment_tilt, tilt_angle_rad
+from planner.plan import INT_COLUMNS, TILT_COLUMNS, Plan
 
 SERVO_TICK_RANGE = (0, 4095)
 """Goal positions an MX-28 accepts in joint mode, ticks."""
@@ -139,6 +144,43 @@ def motion_findings(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SER
     for seg in plan.segments:
         if kinds is None or seg.kind in kinds:
             out += segment_findings(seg.kind, seg.knots, robot, maps, tick_ranges, depth_range_mm)
+    return out + tilt_findings(plan, kinds)
+
+
+def tilt_findings(plan: Plan, kinds: tuple[str, ...] | None = None) -> list[str]:
+    """Every way the tube's tilt in the plan's segments (of ``kinds``) breaks a limit: a tilt that
+    changes (the rig has no tilt actuator: it is set once by hand), or an angle from the entry axis
+    beyond the plan's own ``tube_tilt_limit_rad`` or :data:`MAX_TUBE_TILT_DEG`."""
+    out: list[str] = []
+    segments = [s for s in plan.segments if kinds is None or s.kind in kinds]
+    tilts = []
+    for seg in segments:
+        for name in TILT_COLUMNS:
+            col = np.asarray(seg.knots.get(name, [0.0]), float)
+            if not np.all(np.isfinite(col)):
+                return out  # segment_findings says so
+            if np.ptp(col) > 1e-12:
+                i = int(np.argmax(np.abs(col - col[0]) > 1e-12))
+                out.append(f"{seg.kind} {name} changes at knot {i} ({col[0]:g} -> {col[i]:g} rad): the tube's tilt is "
+                           "set once by hand before pushing and must be the same at every knot")
+        tilts.append(segment_tilt(seg.knots))
+    if out or not tilts:
+        return out
+    if any(max(abs(a - b) for a, b in zip(t, tilts[0], strict=True)) > 1e-12 for t in tilts):
+        out.append(f"the segments hold different tube tilts ({', '.join(f'{t[0]:g}/{t[1]:g}' for t in tilts)} rad): "
+                   "the tilt is set once for the whole plan")
+        return out
+    angle = float(tilt_angle_rad(*tilts[0]))
+    limit = plan_tilt_limit_rad(plan)
+    robot_limit = math.radians(MAX_TUBE_TILT_DEG)
+    if not math.isfinite(limit) or limit < 0:
+        out.append("plan phantom block: tube_tilt_limit_rad is not a non-negative number")
+    elif angle > robot_limit + 1e-9:
+        out.append(f"the tube is tilted {math.degrees(angle):.2f}° from the entry axis, beyond the "
+                   f"{MAX_TUBE_TILT_DEG:g}° the robot allows")
+    elif angle > limit + 1e-9:
+        out.append(f"the tube is tilted {math.degrees(angle):.2f}° from the entry axis, beyond the plan's own limit "
+                   f"of {math.degrees(limit):g}° (tube_tilt_limit_rad)")
     return out
 
 

@@ -9,6 +9,11 @@ insertion NLP, how deep the straight rigid tube may go) and then plans any numbe
 
 A segment is returned only with an ok certificate; otherwise InfeasibleError/CertificationError
 says why.
+
+With ``InsertionSettings.max_tilt_rad > 0`` the rigid tube may pivot about the entry point: the
+problem chooses its tilt (planner.problems.insertion_tube), the segment carries it as the constant
+knot columns ``tilt_x_rad``/``tilt_y_rad`` with ``base2phantom`` tilted accordingly, and the whole
+tilted tube is certified. The straight tube's depth limit is then the deepest of any tilt.
 """
 
 from __future__ import annotations
@@ -23,8 +28,9 @@ from planner.core.casadi_buffer import Chunked
 from planner.core.errors import CertificationError
 from planner.model.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
 from planner.model.body import body_model_for
-from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics_for
+from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics_for, tube2phantom
 from planner.model.robot import Robot
+from planner.model.tube_tilt import tilt_angle_rad
 from planner.plan import Segment
 from planner.problems.insertion import (
     ENTRY_SKIP_MM,
@@ -34,6 +40,7 @@ from planner.problems.insertion import (
 )
 from planner.problems.insertion_nlp import insertion_problem_for
 from planner.problems.insertion_solution import InsertionSolution
+from planner.problems.insertion_tube import deepest_tilt
 from planner.world.certify import certify_motion
 from planner.world.collision import CollisionModel
 from planner.world.sdf import build_sdf
@@ -70,8 +77,9 @@ class _Clock:
 
 
 def _tube_free_depth_mm(collision, entry2phantom: np.ndarray, robot: Robot, margin_mm: float) -> float:
-    """Deepest base depth (mm) at which the straight rigid tube on the entry axis clears the wall
-    by ``margin_mm`` (exact FCL point distances every 0.5 mm along the axis)."""
+    """Deepest base depth (mm) at which the straight rigid tube on the z axis of ``entry2phantom``
+    (the entry axis, or a tilted tube's frame at the pivot) clears the wall by ``margin_mm`` (exact
+    FCL point distances every 0.5 mm along the axis)."""
     a = np.arange(0.0, robot.rigid_tube_length_mm + 1e-9, 0.5)
     pts = entry2phantom[:3, 3] + a[:, None] * entry2phantom[:3, 2]
     clearance = collision.point_signed_distance(pts) - robot.rigid_tube_diameter_mm / 2
@@ -106,6 +114,10 @@ class InsertionPlanner:
                              use_cache=use_cache)
         clock.lap("sdf_s")
         self.tube_free_depth_mm = _tube_free_depth_mm(self.collision, self.entry2phantom, robot, settings.margin_mm)
+        self.tube_tilt_rad = (0.0, 0.0)
+        """The tilt along which the straight tube goes deepest (``tube_free_depth_mm`` is its depth)."""
+        if settings.max_tilt_rad > 0:
+            self.tube_free_depth_mm, self.tube_tilt_rad = self._deepest_tube(settings)
         clock.lap("tube_free_s")
         self.problem = insertion_problem_for(robot, settings)
         self._tips = Chunked(self.problem.tip_fn, 64)  # the plan's tip_mm column, any knot count
@@ -115,9 +127,22 @@ class InsertionPlanner:
         """Where the preparation's time went, s: collision_s, sdf_s, tube_free_s, problem_s."""
         self.prepare_time_s = clock.total
 
+    def _deepest_tube(self, st: InsertionSettings) -> tuple[float, tuple[float, float]]:
+        """(depth_mm, tilt): how deep the straight tube goes tilted within ``st.max_tilt_rad``: the
+        deepest direction by the smooth SDF (problems.insertion_tube.deepest_tilt), measured again
+        with exact FCL like the untilted one; the entry axis's when that goes as deep."""
+        robot = self.robot
+        tilt, _ = deepest_tilt(self.sdf, self.entry2phantom, st.max_tilt_rad, robot.rigid_tube_diameter_mm / 2,
+                               st.margin_mm, robot.rigid_tube_length_mm)
+        tilt = (float(tilt[0]), float(tilt[1]))
+        depth = _tube_free_depth_mm(self.collision, tube2phantom(self.entry2phantom, *tilt), robot, st.margin_mm)
+        if depth <= self.tube_free_depth_mm:
+            return self.tube_free_depth_mm, (0.0, 0.0)
+        return depth, tilt
+
     def scene(self, target: ResolvedTarget) -> Scene:
         return Scene(self.entry2phantom, self.sdf, target.route_points_mm, target.route_radius_mm,
-                     tube_free_depth_mm=self.tube_free_depth_mm)
+                     tube_free_depth_mm=self.tube_free_depth_mm, tube_tilt_rad=self.tube_tilt_rad)
 
     def plan(self, target: ResolvedTarget, tick_maps: tuple[TickMap, TickMap] | None = None) -> InsertionResult:
         """Solve, resample, certify; raise the margin and retry if the certificate fails."""
@@ -126,7 +151,7 @@ class InsertionPlanner:
         clock = _Clock()
         sol, knots, cert, attempts = self._certified(target, clock)
         elapsed = clock.total
-        segment = self._segment(knots, tick_maps)
+        segment = self._segment(knots, tick_maps, sol.tilt_rad)
         clock.lap("segment_s")
         tip_end = segment.knots["tip_mm"][-1]
         tip_dir = (segment.knots["base2phantom"][-1] @ self.kin.tip_pose(knots["theta1_rad"][-1], knots["theta2_rad"][-1]))[:3, 2]
@@ -143,6 +168,9 @@ class InsertionPlanner:
             "plan_time_s": elapsed,
             "tube_free_depth_mm": self.tube_free_depth_mm,
         }
+        if sol.tilt_rad is not None:  # only a plan that was allowed to tilt says so (untilted plans stay as they were)
+            metrics["tube_tilt_deg"] = math.degrees(float(tilt_angle_rad(*sol.tilt_rad)))
+            metrics["tube_tilt_limit_deg"] = math.degrees(st.max_tilt_rad)
         solver = {"status": sol.status, "iterations": sol.iterations, "time_s": elapsed,
                   "solve_time_s": sol.solve_time_s, "attempts": attempts, "optimiser_knots": st.knots,
                   "timings": dict(clock.laps),
@@ -170,7 +198,8 @@ class InsertionPlanner:
             clock.laps["nlp_s"] -= sol.stats["final_pose_s"]
             knots = sol.sample(st.plan_step_mm)
             Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]])
-            cert = certify_motion(self.collision, self.kin, Q, self.entry2phantom, margin_mm=st.margin_mm)
+            cert = certify_motion(self.collision, self.kin, Q, self.entry2phantom, margin_mm=st.margin_mm,
+                                  tilt_rad=sol.tilt_rad or (0.0, 0.0))
             clock.lap("certify_s")
             attempts.append({"margin_mm": margin, "min_clearance_mm": cert.min_clearance_mm, "ok": cert.ok})
             if cert.ok:
@@ -183,8 +212,9 @@ class InsertionPlanner:
             f"{cert.where()}); the lumen is too tight for this margin",
         )
 
-    def _segment(self, knots: dict, tick_maps: tuple[TickMap, TickMap]) -> Segment:
-        """The plan's insertion segment: every column of the contract, times from the push speed."""
+    def _segment(self, knots: dict, tick_maps: tuple[TickMap, TickMap], tilt_rad=None) -> Segment:
+        """The plan's insertion segment: every column of the contract, times from the push speed
+        (and the constant ``tilt_x_rad``/``tilt_y_rad`` of a tube allowed to tilt, ``tilt_rad``)."""
         st = self.settings
         robot = self.robot
         d, roll, t1, t2 = knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]
@@ -193,15 +223,18 @@ class InsertionPlanner:
         rate = bend_rate_limit_rad_s(robot)
         dt = np.maximum(np.diff(d) / st.insertion_speed_mm_s, np.maximum(np.abs(np.diff(t1)), np.abs(np.diff(t2))) / rate)
         t = np.concatenate([[0.0], np.cumsum(dt)])
-        M = len(d)
+        tilt = (0.0, 0.0) if tilt_rad is None else tuple(float(a) for a in tilt_rad)
         # All knots in mapped calls (a Python loop of CasADi calls cost ~0.25 s a plan).
-        B = base2phantom_batch(self.entry2phantom, d, roll)
-        tips = self._tips(np.vstack([d, roll, t1, t2]), self.entry2phantom)[0].T
-        return Segment("insertion", {
+        B = base2phantom_batch(self.entry2phantom, d, roll, *tilt)
+        tips = self._tips(np.vstack([d, roll, t1, t2]), tube2phantom(self.entry2phantom, *tilt))[0].T
+        columns = {
             "t_s": t, "depth_mm": d, "roll_rad": roll, "theta1_rad": t1, "theta2_rad": t2,
             "ticks1": tick_maps[0].to_ticks(t1), "ticks2": tick_maps[1].to_ticks(t2),
             "tip_mm": tips, "base2phantom": B,
-        })
+        }
+        if tilt_rad is not None:
+            columns.update(tilt_x_rad=knots["tilt_x_rad"], tilt_y_rad=knots["tilt_y_rad"])
+        return Segment("insertion", columns)
 
 
 def routes_for(targets: list[ResolvedTarget]) -> list[tuple[np.ndarray, np.ndarray]]:

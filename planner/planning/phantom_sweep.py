@@ -201,9 +201,10 @@ def _correct_aim(problem: SweepProblem, settings: SweepSettings, result: SweepRe
     return result, hits, fp, gap
 
 
-def _certify(model: CollisionModel, jet: Jet, q: np.ndarray, entry2phantom: np.ndarray, margin_mm: float):
+def _certify(model: CollisionModel, jet: Jet, q: np.ndarray, entry2phantom: np.ndarray, margin_mm: float,
+             tilt_rad=(0.0, 0.0)):
     """The FCL certificate of the body over configurations ``q (K, 4)``; CertificationError if it fails."""
-    cert = certify_motion(model, jet.kin, q, entry2phantom, margin_mm=margin_mm)
+    cert = certify_motion(model, jet.kin, q, entry2phantom, margin_mm=margin_mm, tilt_rad=tilt_rad)
     if not cert.ok:
         raise CertificationError(
             f"the body comes within {cert.min_clearance_mm:.2f} mm of the wall during the sweep (needs {margin_mm:g} mm) at "
@@ -228,7 +229,8 @@ def _wall_metrics(result: SweepResult, footprint_mm: np.ndarray, gap_mm: np.ndar
 
 def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: WallPatch,
                           settings: SweepSettings | None = None, *, tick_maps=None, margin_mm: float = 0.0,
-                          collision_model: CollisionModel | None = None, max_gap_mm: float | None = None) -> PhantomSweep:
+                          collision_model: CollisionModel | None = None, max_gap_mm: float | None = None,
+                          tilt_rad=(0.0, 0.0)) -> PhantomSweep:
     """Plan a sweep over a wall patch from the insertion's final pose and certify it.
 
     - ``phantom``: a :class:`planner.world.phantom.Phantom` (its ``wall`` is ray-cast and certified against);
@@ -240,14 +242,16 @@ def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: 
     - ``margin_mm``: clearance the certificate requires; ``collision_model``: a prebuilt
       :class:`planner.world.collision.CollisionModel` (default: built from the phantom);
     - ``max_gap_mm``: how far a knot's wall hit may lie from its tangent-plane footprint before the
-      jet counts as landing elsewhere (default: max(2 mm, the smaller semi-axis)).
+      jet counts as landing elsewhere (default: max(2 mm, the smaller semi-axis));
+    - ``tilt_rad``: the rigid tube's tilt about the entry point (tilt_x_rad, tilt_y_rad), held as
+      the insertion left it.
 
     Raises InfeasibleError (reason 'jet_misses', 'unreachable', 'jet_blocked', 'limits') or
     CertificationError (the body would touch the wall), each with one line saying why.
     """
     q0 = _start_pose(start_q)
     E = np.asarray(entry2phantom, float)
-    B = base2phantom_batch(E, q0[0], q0[1])[0]
+    B = base2phantom_batch(E, q0[0], q0[1], *map(float, tilt_rad))[0]
     P_ph = patch.plane2phantom()
     jet = jet_for(robot)
     settings = _patch_settings(jet, q0, np.linalg.inv(B) @ P_ph, patch, settings or SweepSettings())
@@ -265,7 +269,7 @@ def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: 
         raise InfeasibleError(f"the rounded sweep breaks a limit ({result.violations[0]})", reason="limits")
     K = len(result.t_s)
     q = np.column_stack([np.full(K, q0[0]), np.full(K, q0[1]), result.theta_rad])
-    cert = _certify(collision_model or CollisionModel.from_phantom(phantom), jet, q, E, margin_mm)
+    cert = _certify(collision_model or CollisionModel.from_phantom(phantom), jet, q, E, margin_mm, tilt_rad)
     return PhantomSweep(result, q, hits, fp, P_ph, cert.to_dict(), _wall_metrics(result, fp, gap, cert.min_clearance_mm))
 
 
@@ -296,4 +300,5 @@ def sweep_after(robot, phantom, insertion_planner, result, patch: WallPatch, set
     with the insertion's margin and collision model."""
     return plan_sweep_in_phantom(robot, phantom, insertion_planner.entry2phantom, final_pose(result.segment), patch,
                                  settings, margin_mm=insertion_planner.settings.margin_mm,
-                                 collision_model=insertion_planner.collision)
+                                 collision_model=insertion_planner.collision,
+                                 tilt_rad=result.solution.tilt_rad or (0.0, 0.0))

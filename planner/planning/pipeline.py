@@ -12,10 +12,18 @@ so a target planned by either gives the same plan document for the same settings
 A refused insertion raises InfeasibleError / CertificationError (the reason is the caller's row or
 exit code); a refused sweep does not: the certified insertion stands on its own and the caller
 decides what to do with ``sweep_error``.
+
+The rigid tube's tilt (``PlanSettings.tube_tilt_deg``, i.e. ``InsertionSettings.max_tilt_rad``):
+with a tilt allowed, every segment of the plan carries the tube's tilt as the constant knot
+columns ``tilt_x_rad``/``tilt_y_rad``, and the phantom block says how far it was allowed to tilt
+(``tube_tilt_limit_rad``) and in which patient frame the phantom is (``frame``), so that the
+executor can tell the operator how to set it. A plan not allowed to tilt has none of these: it is
+the plan this pipeline wrote before the tilt existed.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -23,6 +31,7 @@ import numpy as np
 
 from planner.core.errors import ConfigError, EspinError
 from planner.model.robot import Robot
+from planner.model.tube_tilt import MAX_TUBE_TILT_DEG, TILT_COLUMNS
 from planner.plan import Plan
 from planner.planning.assemble import assemble_plan
 from planner.planning.insertion import InsertionPlanner, InsertionResult, routes_for
@@ -32,10 +41,16 @@ from planner.problems.sweep import SweepSettings
 from planner.world.targets import ResolvedTarget
 
 
-def insertion_settings(margin_mm: float | None = None, **changes) -> InsertionSettings:
+def insertion_settings(margin_mm: float | None = None, tube_tilt_deg: float = 0.0, **changes) -> InsertionSettings:
     """InsertionSettings with a user's margin: the comfort band (where the objective starts pushing
-    the body off the wall) is kept at least 0.5 mm above the margin. ``changes``: other fields."""
+    the body off the wall) is kept at least 0.5 mm above the margin; ``tube_tilt_deg``: how far the
+    rigid tube may pivot about the entry point (0: on the entry axis). ``changes``: other fields."""
     base = InsertionSettings()
+    if not (isinstance(tube_tilt_deg, (int, float)) and 0.0 <= tube_tilt_deg <= MAX_TUBE_TILT_DEG):
+        raise ConfigError(f"--tube-tilt-deg {tube_tilt_deg!r}: the tube may tilt 0 to {MAX_TUBE_TILT_DEG:g}° about "
+                          "the entry point")
+    if tube_tilt_deg:
+        changes = {"max_tilt_rad": math.radians(tube_tilt_deg), **changes}
     if margin_mm is not None and margin_mm != base.margin_mm:
         changes = {"margin_mm": margin_mm, "comfort_mm": max(base.comfort_mm, margin_mm + 0.5), **changes}
     return replace(base, **changes) if changes else base
@@ -56,6 +71,11 @@ class PlanSettings:
     """Semi-axis of the swept wall patch along v, mm."""
     patch: str = "auto"
     """'auto': the wall patch the needle faces at the end of the insertion; else a sidecar target name."""
+
+    @property
+    def tube_tilt_deg(self) -> float:
+        """How far the rigid tube may pivot about the entry point, deg (the insertion's ``max_tilt_rad``)."""
+        return math.degrees(self.insertion.max_tilt_rad)
 
 
 @dataclass
@@ -87,6 +107,17 @@ def aim_at_patch(phantom, target: ResolvedTarget, name: str) -> ResolvedTarget:
                           f"{', '.join(sorted(phantom.targets or {})) or 'none'}; or use --patch auto")
     d = np.asarray(phantom.targets[name]["point_mm"], float) - target.point_mm
     return replace(target, direction=d / np.linalg.norm(d), patch=phantom.targets[name])
+
+
+def record_tilt(plan: Plan, tilt_rad, limit_rad: float, frame: str) -> None:
+    """Write the tube's tilt into ``plan`` (in place): the constant ``tilt_x_rad``/``tilt_y_rad``
+    columns on every segment that lacks them (the insertion has them already), the limit it was
+    planned with and the patient frame (LPS/RAS) in the phantom block."""
+    for seg in plan.segments:
+        n = len(seg)
+        for name, value in zip(TILT_COLUMNS, tilt_rad, strict=True):
+            seg.knots.setdefault(name, np.full(n, float(value)))
+    plan.phantom = {**plan.phantom, "tube_tilt_limit_rad": float(limit_rad), "frame": str(frame)}
 
 
 class PhantomPlanner:
@@ -128,6 +159,8 @@ class PhantomPlanner:
         t0 = time.perf_counter()
         plan = assemble_plan(self.robot, self.phantom, self.insertion_planner, target, result, sweep, patch,
                              self.display_path)
+        if result.solution.tilt_rad is not None:
+            record_tilt(plan, result.solution.tilt_rad, self.settings.insertion.max_tilt_rad, self.phantom.frame)
         timings["assemble_s"] = time.perf_counter() - t0
         return PhantomPlan(target, result, sweep, patch, error, plan, sweep_time, timings)
 

@@ -12,6 +12,7 @@ import numpy as np
 from planner.core.errors import PlanFileError
 from planner.model.kinematics import base2phantom_batch, kinematics_for
 from planner.model.limits import SERVO_TICK_RANGE, motion_findings
+from planner.model.tube_tilt import segment_tilt
 from planner.world.certify import certify_motion
 from planner.world.collision import CollisionModel
 from planner.world.phantom import load_phantom
@@ -28,11 +29,13 @@ def _pose_findings(ins, E: np.ndarray, kin) -> list[str]:
     """base2phantom and tip_mm of the insertion against the entry frame and the kinematics."""
     findings = []
     k = ins.knots
-    # base2phantom must be the entry frame pushed and rolled: the body anyone recomputes from
-    # it is then the body certified below.
-    B = base2phantom_batch(E, k["depth_mm"], k["roll_rad"])
+    # base2phantom must be the entry frame tilted, pushed and rolled: the body anyone recomputes
+    # from it is then the body certified below.
+    tilt = segment_tilt(k)
+    B = base2phantom_batch(E, k["depth_mm"], k["roll_rad"], *tilt)
     if np.max(np.abs(B - k["base2phantom"])) > 1e-6:
-        findings.append("insertion: base2phantom does not match depth_mm/roll_rad")
+        findings.append("insertion: base2phantom does not match depth_mm/roll_rad" +
+                        ("/tilt_x_rad/tilt_y_rad" if any(tilt) else ""))
     tips = np.stack([(Bk @ np.append(kin.tip(a, b)[0], 1.0))[:3]
                      for Bk, a, b in zip(k["base2phantom"], k["theta1_rad"], k["theta2_rad"])])
     err = float(np.max(np.linalg.norm(tips - k["tip_mm"], axis=1)))
@@ -47,10 +50,10 @@ def _certify_segments(plan, phantom, kin, E, margin_mm, findings: list[str]):
     margin = margin_mm if margin_mm is not None else float(plan.certificate.get("margin_mm", 0.3))
     model = CollisionModel.from_phantom(phantom)
     worst, segments = None, []
-    for seg in plan.segments:  # insertion, and the sweep that holds its final depth and roll
+    for seg in plan.segments:  # insertion, and the sweep that holds its final depth, roll and tilt
         k = seg.knots
         Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
-        c = certify_motion(model, kin, Q, E, margin_mm=margin)
+        c = certify_motion(model, kin, Q, E, margin_mm=margin, tilt_rad=segment_tilt(k))
         segments.append({"kind": seg.kind, "samples": c.samples, "min_clearance_mm": c.min_clearance_mm, "ok": c.ok})
         if not c.ok:
             findings.append(f"{seg.kind}: clearance {c.min_clearance_mm:.3f} mm < {margin:.2f} mm at {c.where()}")

@@ -17,6 +17,12 @@ problem, 0.4 s for one target of bronchus_s006), and where every guess ended aga
 target was declared unreachable although a clear pose existed (the bug RRT-Connect's exact goal
 sampling once showed). From the best candidate it converges in a few iterations, and a target
 is refused only when no candidate on the whole grid is clear.
+
+A tilted tube (``InsertionSettings.max_tilt_rad > 0``) is the same inverse kinematics in the
+tilted tube's frame at the pivot (``planner.model.kinematics.tube2phantom``) instead of the entry
+frame: :meth:`FinalPoseLibrary.candidates_tilted` stacks the candidates of a few tilts as (C, 6)
+configurations (depth, roll, theta1, theta2, tilt_x, tilt_y), each tilt's depth capped where its
+straight tube meets the wall, and :meth:`FinalPoseLibrary.rank` ranks them together.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from planner.core.casadi_buffer import Chunked
+from planner.model.kinematics import tube2phantom
 from planner.model.robot import Robot
 from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene
 from planner.problems.taylor_nlp import LocalSDF
@@ -68,10 +75,11 @@ class FinalPoseLibrary:
                 out.append(np.column_stack([self.t1[i] + w * (self.t1[i + 1] - self.t1[i]), self.t2[j]]))
         return np.vstack(out)
 
-    def candidates(self, scene: Scene, point_mm: np.ndarray, d_lo: float, d_hi: float) -> np.ndarray:
+    def candidates(self, scene: Scene, point_mm: np.ndarray, d_lo: float, d_hi: float, tilt_rad=None) -> np.ndarray:
         """(C, 4) configurations whose needle tip is on ``point_mm`` (3,) (phantom frame) with the
-        base depth within [d_lo, d_hi] mm."""
-        local = np.linalg.solve(scene.entry2phantom, np.append(point_mm, 1.0))[:3]
+        base depth within [d_lo, d_hi] mm (the tube tilted by ``tilt_rad`` (2,), if given)."""
+        frame = scene.entry2phantom if tilt_rad is None else tube2phantom(scene.entry2phantom, *map(float, tilt_rad))
+        local = np.linalg.solve(frame, np.append(point_mm, 1.0))[:3]
         pairs = self.bend_pairs(math.hypot(local[0], local[1]))
         if not len(pairs):
             return np.zeros((0, 4))
@@ -87,38 +95,68 @@ class FinalPoseLibrary:
         Q = np.column_stack([depth, roll, pairs])
         return Q[(depth >= d_lo) & (depth <= d_hi)]
 
+    def candidates_tilted(self, scene: Scene, point_mm: np.ndarray, d_lo: float, d_hi, tilts: np.ndarray) -> np.ndarray:
+        """(C, 6) configurations (depth, roll, theta1, theta2, tilt_x, tilt_y) with the needle tip on
+        ``point_mm`` for each of ``tilts`` (T, 2), the depth within [d_lo, d_hi[t]] (``d_hi`` (T,)
+        per tilt: where its straight tube meets the wall)."""
+        out = [np.zeros((0, 6))]
+        for t, hi in zip(np.atleast_2d(tilts), np.broadcast_to(d_hi, (len(np.atleast_2d(tilts)),)), strict=True):
+            Q = self.candidates(scene, point_mm, d_lo, float(hi), t)
+            out.append(np.column_stack([Q, np.tile(t, (len(Q), 1))]))
+        return np.vstack(out)
+
     def rank(self, scene: Scene, target: InsertionTarget, Q: np.ndarray, sdf: LocalSDF, margin: float,
              st: InsertionSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Candidates ``Q`` (C, 4) sorted best first: (Q (C, 4), smallest clearance (C,) mm, score (C,)).
+        """Candidates ``Q`` (C, 4), or (C, 6) with the tube's tilt, sorted best first: (Q, smallest
+        clearance (C,) mm, score (C,)).
 
-        Score: the final-pose objective at an exact tip (needle direction, a little bend, squared
-        clearance below ``comfort_mm``), plus 1e3 for a candidate closer than ``margin`` to the wall
-        (those come last, the clearest first)."""
+        Score: the final-pose objective at an exact tip (needle direction, a little bend, a little
+        tilt, squared clearance below ``comfort_mm``), plus 1e3 for a candidate closer than
+        ``margin`` to the wall (those come last, the clearest first)."""
         C = len(Q)
         if not C:
             return Q, np.zeros(0), np.zeros(0)
-        pts, axial = self._body(Q.T, scene.entry2phantom)
-        n = pts.shape[1] // C
+        tilted = Q.shape[1] == 6
+        if tilted:
+            frames = _frames(scene.entry2phantom, Q[:, 4:6])  # (C, 4, 4) the tilted tubes at the pivot
+            pts, _ = self._body(Q[:, :4].T, frames.transpose(1, 0, 2).reshape(4, 4 * C))
+            n = pts.shape[1] // C
+            # Ahead of the entry plane is the anatomy's, not the tilted frame's: measure along the entry axis.
+            axial = (scene.entry_axis @ (pts - scene.entry_origin[:, None])).reshape(C, n)
+            R = frames[:, :3, :3]
+        else:
+            pts, axial = self._body(Q.T, scene.entry2phantom)
+            n = pts.shape[1] // C
+            R = scene.entry2phantom[:3, :3]
         v, _, _ = sdf.evaluate(pts.T)
         cl = self.clearance(v.reshape(C, n), np.asarray(axial).reshape(C, n))  # (C, N)
         least = cl.min(axis=1)
-        _, tip_dir = self._tip(Q[:, 2:].T)
-        R = scene.entry2phantom[:3, :3]
-        # Needle direction in the phantom frame: the base-frame direction rolled about the entry axis.
+        _, tip_dir = self._tip(Q[:, 2:4].T)
+        # Needle direction in the phantom frame: the base-frame direction rolled about the tube's axis.
         d = tip_dir
         c, s = np.cos(Q[:, 1]), np.sin(Q[:, 1])
         d_entry = np.vstack([c * d[0] - s * d[1], s * d[0] + c * d[1], d[2]])
-        cos = target.direction @ (R @ d_entry)
-        score = (st.w_direction * (1 - cos) + 0.01 * np.sum(Q[:, 2:] ** 2, axis=1)
+        cos = target.direction @ (R @ d_entry) if not tilted else np.einsum("j,cjk,kc->c", target.direction, R, d_entry)
+        score = (st.w_direction * (1 - cos) + 0.01 * np.sum(Q[:, 2:4] ** 2, axis=1)
                  + 0.1 * np.sum(np.maximum(0.0, st.comfort_mm - cl) ** 2, axis=1))
+        if tilted:
+            score = score + st.w_tilt * np.sum(Q[:, 4:6] ** 2, axis=1)
         score = np.where(least >= margin, score, 1e3 - least)
         order = np.argsort(score, kind="stable")
         return Q[order], least[order], score[order]
 
 
+def _frames(entry2phantom: np.ndarray, tilts: np.ndarray) -> np.ndarray:
+    """(C, 4, 4) the tilted tube's frame for each row of ``tilts`` (C, 2) (one evaluation per
+    distinct tilt: the candidates share a few)."""
+    uniq, inv = np.unique(tilts, axis=0, return_inverse=True)
+    F = np.stack([tube2phantom(entry2phantom, float(tx), float(ty)) for tx, ty in uniq])
+    return F[np.asarray(inv).ravel()]
+
+
 def distinct(Q: np.ndarray, count: int, roll_rad: float = math.radians(20.0), bend_rad: float = math.radians(6.0)):
     """The first ``count`` rows of ``Q`` (C, 4) that differ from every row kept before by more than
-    ``roll_rad`` of roll or ``bend_rad`` of either bend (different basins, not neighbours)."""
+    ``roll_rad`` of roll or ``bend_rad`` of either bend or tilt (different basins, not neighbours)."""
     kept: list[np.ndarray] = []
     for q in Q:
         if any(abs((q[1] - k[1] + math.pi) % (2 * math.pi) - math.pi) <= roll_rad

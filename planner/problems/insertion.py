@@ -2,10 +2,15 @@
 
 What is asked (solved with CasADi Opti + IPOPT):
 
-- The rigid tube is pushed along the entry axis (the paper pushes it by hand), so the plan is
+- The rigid tube is pushed along its axis (the paper pushes it by hand), so the plan is
   indexed by depth: K knots at depths d_k from a start depth (robot outside) to a final depth
   ``d_end`` chosen first by the final-pose problem. The tube's roll about its axis is one variable
   for the whole insertion (set once before pushing; it can be fixed instead).
+- With ``max_tilt_rad > 0`` the tube may pivot about the entry point: its tilt (tilt_x, tilt_y,
+  ``planner.model.kinematics.tilt_rotation``) is two more variables for the whole insertion,
+  like the roll, within ``max_tilt_rad`` of the entry axis, and the straight tube from the entry
+  to the base must clear the wall by the margin too (:mod:`planner.problems.insertion_tube`).
+  With ``max_tilt_rad = 0`` (the default) the problem is the untilted one, unchanged.
 - At every knot the two section bends (theta1_k, theta2_k) are free within the bend limits, change
   by at most ``max_bend_change_deg_per_mm`` per mm of insertion, and keep every body sample at
   least ``margin_mm`` from the wall (smooth B-spline SDF of the lumen; FCL certifies afterwards).
@@ -32,11 +37,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 
 from planner.core.errors import ConfigError, InfeasibleError
 from planner.model.robot import Robot
+from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
 
 
 @dataclass(frozen=True)
@@ -77,6 +82,11 @@ class InsertionSettings:
     """IPOPT iteration limit of the full insertion problem."""
     certify_retries: int = 3
     """How often the margin is raised and the problem re-solved after a failed certificate."""
+    max_tilt_rad: float = 0.0
+    """How far the rigid tube may pivot about the entry point, rad (the angle between its axis and
+    the entry axis); 0 keeps it on the entry axis (the problem without tilt variables)."""
+    w_tilt: float = 2.0
+    """Weight of the squared tilt angles (rad^-2): the tilt is set by hand, so none where none helps."""
 
     def __post_init__(self):
         checks = {
@@ -88,6 +98,7 @@ class InsertionSettings:
             "max_bend_change_deg_per_mm": (self.max_bend_change_deg_per_mm, 0.01, 90.0),
             "insertion_speed_mm_s": (self.insertion_speed_mm_s, 0.01, 100.0),
             "body_spacing_mm": (self.body_spacing_mm, 0.2, 20.0),
+            "max_tilt_rad": (self.max_tilt_rad, 0.0, math.radians(MAX_TUBE_TILT_DEG) + 1e-12),
         }
         for name, (v, lo, hi) in checks.items():
             if not (lo <= v <= hi):
@@ -112,7 +123,11 @@ class Scene:
     route_points_mm: np.ndarray
     route_radius_mm: np.ndarray
     tube_free_depth_mm: float = math.inf
-    """Deepest base depth at which the straight rigid tube still clears the wall by the margin."""
+    """Deepest base depth at which the straight rigid tube still clears the wall by the margin (on
+    the entry axis; with a tilt allowed, the deepest of any tilt within the limit)."""
+    tube_tilt_rad: tuple = (0.0, 0.0)
+    """(tilt_x_rad, tilt_y_rad) of the tube that goes deepest (the one ``tube_free_depth_mm`` is
+    measured along; (0, 0) without tilt): a start of the tilted final-pose problem."""
 
     @property
     def entry_origin(self) -> np.ndarray:

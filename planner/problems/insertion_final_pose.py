@@ -1,6 +1,8 @@
 """The last knot alone: can the needle tip reach the target, clear of the wall? And if not, why?
 
-A small NLP in one configuration ``q = (depth_mm, roll_rad, theta1_rad, theta2_rad)``, solved from
+A small NLP in one configuration ``q = (depth_mm, roll_rad, theta1_rad, theta2_rad)`` (and, when the
+tube may tilt, ``tilt_x_rad, tilt_y_rad``: q (6,), the straight tube from the entry to the base
+kept clear of the wall too, :mod:`planner.problems.insertion_tube`), solved from
 several starts before the full insertion (:mod:`planner.problems.insertion_nlp`): its answer is the
 final depth of the push and the warm start of the bends. When no start reaches the target clear of
 the wall, the same problem, with the walls switched off and the bend limits relaxed, tells the
@@ -18,10 +20,11 @@ import numpy as np
 
 from planner.core.casadi_buffer import Buffered
 from planner.core.errors import InfeasibleError
+from planner.model.kinematics import kinematics_for, tube2phantom
 from planner.model.robot import Robot
-from planner.model.kinematics import kinematics_for
 from planner.problems.final_pose_library import FinalPoseLibrary, distinct
-from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene, check_route_width
+from planner.problems.insertion import ENTRY_SKIP_MM, InsertionSettings, InsertionTarget, Scene, check_route_width
+from planner.problems.insertion_tube import TUBE_POINTS, library_tilts, tilted_frame, tube_axis_points, tube_depths
 from planner.problems.taylor_nlp import LocalSDF, SDFModel, TaylorNLP
 
 
@@ -34,6 +37,16 @@ class FinalPose:
     theta1_rad: float
     theta2_rad: float
     iterations: int
+    tilt_x_rad: float = 0.0
+    """The tube's tilt about the entry point (0 when it may not tilt)."""
+    tilt_y_rad: float = 0.0
+
+
+def _pose(q: np.ndarray, iterations: int) -> FinalPose:
+    """A FinalPose of q (4,) or (6,), its roll within (-pi, pi]."""
+    roll = q[1] if -math.pi < q[1] <= math.pi else math.pi - (math.pi - q[1]) % (2 * math.pi)
+    tilt = (float(q[4]), float(q[5])) if len(q) == 6 else (0.0, 0.0)
+    return FinalPose(q[0], roll, q[2], q[3], iterations, *tilt)
 
 
 class FinalPoseProblem:
@@ -42,7 +55,8 @@ class FinalPoseProblem:
     ``sdf`` the signed distance of the lumen (:class:`~planner.problems.taylor_nlp.LocalSDF`);
     ``body_fn`` and ``tip_fn`` are the insertion's CasADi Functions (q (4,), entry2phantom (4, 4))
     -> (points_mm (3, N), axial_mm (1, N)) and -> (tip_mm (3,), tip_dir (3,)), phantom frame;
-    ``r_body (N,)`` the body radius at each point, mm.
+    ``r_body (N,)`` the body radius at each point, mm. With ``st.max_tilt_rad > 0`` the
+    configuration is q (6,): the tube's tilt last, the tube itself constrained like the body.
     """
 
     def __init__(self, robot: Robot, body_fn: ca.Function, tip_fn: ca.Function, r_body: np.ndarray,
@@ -54,13 +68,15 @@ class FinalPoseProblem:
         self._body = Buffered(body_fn)
         self.r_body = np.asarray(r_body, float)
         self.settings = st
+        self.tilted = st.max_tilt_rad > 0
+        self.r_tube = robot.rigid_tube_diameter_mm / 2
         self._nlp = self._transcribe(body_fn, st)
         self.library = FinalPoseLibrary(robot, kinematics_for(robot).tip_fn, body_fn,
                                         lambda v, axial: self._clearance(v, axial, np.exp))
 
     def _transcribe(self, body_fn, st: InsertionSettings) -> TaylorNLP:
         """The NLP: parameters (entry2phantom, target, direction, margin, d0, dmax, limits (2,),
-        use_walls), variable q (4,)."""
+        use_walls), variable q (4,) (or (6,) with the tube's tilt)."""
         opti = ca.Opti()
         p_E = opti.parameter(4, 4)  # entry2phantom
         p_target = opti.parameter(3)  # needle tip goal, phantom frame, mm
@@ -70,20 +86,39 @@ class FinalPoseProblem:
         p_dmax = opti.parameter()  # deepest base depth the straight rigid tube allows, mm
         p_limit = opti.parameter(2)  # bend limits, rad (relaxed to diagnose how much is needed)
         p_use_walls = opti.parameter()  # 1: clearance constraints on, 0: off
-        model = SDFModel(opti, len(self.r_body))  # the SDF's Taylor model at the body points (last parameters)
-        q = opti.variable(4)  # depth_mm, roll_rad, theta1_rad, theta2_rad
-        pts, axial = body_fn(q, p_E)
-        clearance = self._clearance(model.value(pts), axial)
-        tip, tip_dir = self.tip_fn(q, p_E)
-        opti.minimize(100 * ca.sumsqr(tip - p_target) + st.w_direction * (1 - ca.dot(tip_dir, p_dir))
-                      + 0.01 * ca.sumsqr(q[2:]) + 0.1 * ca.sumsqr(ca.fmax(0, st.comfort_mm - clearance)))
-        opti.subject_to(opti.bounded(-p_limit, q[2:], p_limit))  # bend limits (possibly relaxed)
+        n_tube = TUBE_POINTS if self.tilted else 0
+        model = SDFModel(opti, len(self.r_body) + n_tube)  # the SDF's Taylor model (last parameters)
+        q = opti.variable(6 if self.tilted else 4)  # depth_mm, roll_rad, theta1_rad, theta2_rad[, tilt_x, tilt_y]
+        frame = tilted_frame(p_E, q[4:6]) if self.tilted else p_E  # the tube's frame at the pivot
+        pts, axial = body_fn(q[:4], frame)
+        if self.tilted:
+            # Ahead of the entry plane is the anatomy's: measured along the entry axis, not the tube's.
+            axial = p_E[:3, 2].T @ (pts - ca.repmat(p_E[:3, 3], 1, pts.shape[1]))
+            tube = tube_axis_points(frame, q[0])  # the straight tube at this depth, (3, T)
+            values = model.value(ca.horzcat(pts, tube))
+            # Only a tube that reaches past the cap's rim is constrained (a smooth switch, as the body's).
+            w_tube = 1.0 / (1.0 + ca.exp(-(q[0] - ENTRY_SKIP_MM - 1.0) / 0.25))
+            tube_clear = w_tube * (values[0, len(self.r_body):] - self.r_tube) + (1 - w_tube) * 50.0
+            clearance = ca.horzcat(self._clearance(values[0, :len(self.r_body)], axial), tube_clear)
+            points = ca.horzcat(pts, tube)
+        else:
+            clearance = self._clearance(model.value(pts), axial)
+            points = pts
+        tip, tip_dir = self.tip_fn(q[:4], frame)
+        objective = (100 * ca.sumsqr(tip - p_target) + st.w_direction * (1 - ca.dot(tip_dir, p_dir))
+                     + 0.01 * ca.sumsqr(q[2:4]) + 0.1 * ca.sumsqr(ca.fmax(0, st.comfort_mm - clearance)))
+        if self.tilted:
+            objective = objective + st.w_tilt * ca.sumsqr(q[4:6])
+            # Within the limit of the entry axis: cos(angle) = cos(tilt_x) cos(tilt_y).
+            opti.subject_to(ca.cos(q[4]) * ca.cos(q[5]) >= math.cos(st.max_tilt_rad))
+        opti.minimize(objective)
+        opti.subject_to(opti.bounded(-p_limit, q[2:4], p_limit))  # bend limits (possibly relaxed)
         opti.subject_to(p_use_walls * (clearance - p_margin) >= 0)  # every body point clears the wall
         opti.subject_to(q[0] >= p_d0 + 1.0)  # at least 1 mm pushed beyond the start
         opti.subject_to(q[0] <= p_dmax)  # no deeper than the straight rigid tube allows
         if st.fixed_roll_rad is not None:
             opti.subject_to(q[1] == st.fixed_roll_rad)  # the user fixed the tube's roll
-        return TaylorNLP(opti, model, pts, {"max_iter": 300, "tol": 1e-8}, "final_pose")
+        return TaylorNLP(opti, model, points, {"max_iter": 300, "tol": 1e-8}, "final_pose")
 
     def _clearance(self, sdf, axial, exp=ca.exp):
         """(1, N) clearance of the body points from their SDF values (1, N) and axial coordinates
@@ -92,15 +127,34 @@ class FinalPoseProblem:
         w_in = 1.0 / (1.0 + exp(-(axial - 0.5) / 0.25))
         return w_in * (sdf - self.r_body[None, :]) + (1 - w_in) * 50.0
 
+    def frame(self, scene: Scene, q: np.ndarray) -> np.ndarray:
+        """(4, 4) the tube's frame at the pivot for configuration ``q`` (4,) or (6,) (the entry frame
+        without a tilt)."""
+        return tube2phantom(scene.entry2phantom, float(q[4]), float(q[5])) if len(q) == 6 else scene.entry2phantom
+
+    def _least_clearance(self, scene: Scene, q: np.ndarray, sdf: LocalSDF) -> float:
+        """The smallest clearance (mm) of the problem's body points, and of the tube when it tilts."""
+        frame = self.frame(scene, q)
+        pts, axial = self._body(q[:4], frame)
+        if not self.tilted:
+            v, _, _ = sdf.evaluate(pts.T)
+            return float(np.min(self._clearance(v[None, :], axial, np.exp)))
+        axial = scene.entry_axis @ (pts - scene.entry_origin[:, None])
+        v, _, _ = sdf.evaluate(pts.T)
+        least = float(np.min(self._clearance(v[None, :], axial[None, :], np.exp)))
+        if q[0] > ENTRY_SKIP_MM + 1.0:
+            tube = np.asarray(tube_axis_points(ca.DM(frame), float(q[0])))
+            vt, _, _ = sdf.evaluate(tube.T)
+            least = min(least, float(np.min(vt)) - self.r_tube)
+        return least
+
     def _run(self, scene: Scene, target: InsertionTarget, margin, d0, dmax, limits, walls: bool, q0, sdf: LocalSDF):
-        """One solve from ``q0`` (4,) in the signed distance ``sdf``: (q (4,), smallest clearance
-        mm, iterations)."""
+        """One solve from ``q0`` (4,) (or (6,)) in the signed distance ``sdf``: (q, smallest
+        clearance mm, iterations)."""
         p = np.concatenate([np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm, target.direction,
                             [margin, d0, dmax], limits, [1.0 if walls else 0.0]])
         q, stats = self._nlp.solve(p, q0, sdf)
-        pts, axial = self._body(q, scene.entry2phantom)
-        v, _, _ = sdf.evaluate(pts.T)
-        return q, float(np.min(self._clearance(v[None, :], axial, np.exp))), int(stats.get("iter_count", 0))
+        return q, self._least_clearance(scene, q, sdf), int(stats.get("iter_count", 0))
 
     def solve(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float,
               sdf: LocalSDF) -> FinalPose:
@@ -111,8 +165,7 @@ class FinalPoseProblem:
         q, err, cl, iters = self._best(scene, target, margin, d0, dmax, limits, sdf, walls=True)
         if err > self.tol or cl < margin - 1e-3:
             self._diagnose(scene, target, margin, d0, dmax, limits, sdf)
-        roll = q[1] if -math.pi < q[1] <= math.pi else math.pi - (math.pi - q[1]) % (2 * math.pi)  # in (-pi, pi]
-        return FinalPose(q[0], roll, q[2], q[3], iters)
+        return _pose(q, iters)
 
     def alternatives(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float,
                      sdf: LocalSDF, count: int = 3) -> list[FinalPose]:
@@ -122,17 +175,27 @@ class FinalPoseProblem:
         tolerance) and every body point ``margin`` mm clear by ``sdf``."""
         if self.settings.fixed_roll_rad is not None:
             return []
-        Q = self.library.candidates(scene, target.point_mm, d0 + 1.0, dmax)
+        Q = self._candidates(scene, target, target.point_mm, d0 + 1.0, dmax, margin, sdf)
         Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         Q = Q[least >= margin]
-        Q = Q[np.argsort(np.max(np.abs(Q[:, 2:]), axis=1), kind="stable")]
-        return [FinalPose(q[0], q[1], q[2], q[3], 0) for q in distinct(Q, count)]
+        Q = Q[np.argsort(np.max(np.abs(Q[:, 2:4]), axis=1), kind="stable")]
+        return [_pose(q, 0) for q in distinct(Q, count)]
+
+    def _candidates(self, scene: Scene, target: InsertionTarget, point_mm, lo: float, hi: float, margin: float,
+                    sdf: LocalSDF) -> np.ndarray:
+        """The library's candidates with the tip on ``point_mm``: (C, 4), or (C, 6) over the tilts of
+        :func:`~planner.problems.insertion_tube.library_tilts`, each no deeper than its tube allows."""
+        if not self.tilted:
+            return self.library.candidates(scene, point_mm, lo, hi)
+        tilts = library_tilts(scene, target, self.settings.max_tilt_rad)
+        deepest, _ = tube_depths(sdf, scene.entry2phantom, tilts, self.r_tube, margin, self.robot.rigid_tube_length_mm)
+        return self.library.candidates_tilted(scene, point_mm, lo, np.minimum(hi, deepest), tilts)
 
     def _starts(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float, limits,
                 sdf: LocalSDF, walls: bool) -> list[np.ndarray]:
-        """Initial configurations (4,) of the multi-start, in the order they are tried: the best
-        distinct clear poses of the library (:mod:`planner.problems.final_pose_library`) when the
-        walls count, then the fixed guesses (only the library's when it has no clear pose)."""
+        """Initial configurations (4,) (or (6,)) of the multi-start, in the order they are tried:
+        the best distinct clear poses of the library (:mod:`planner.problems.final_pose_library`)
+        when the walls count, then the fixed guesses (only the library's when it has no clear pose)."""
         starts, clear = self._library_starts(scene, target, margin, d0, dmax, sdf) if walls else ([], False)
         if walls and self.settings.fixed_roll_rad is None and not clear:
             # No clear pose in the whole library: its least bad poses only (the NLP may still clear
@@ -151,17 +214,19 @@ class FinalPoseProblem:
         big = 0.8 * float(np.min(limits))
         guesses = [(0.0, 0.05, 0.0), (math.pi / 2, 0.05, 0.0), (-math.pi / 2, 0.05, 0.0), (math.pi, 0.05, 0.0),
                    (0.0, big, 10.0), (math.pi / 2, big, 10.0), (-math.pi / 2, big, 10.0), (math.pi, big, 10.0)]
-        return starts + [np.array([min(d_init + deeper, dmax), roll_guess + droll, bend, bend])
+        tilt = list(scene.tube_tilt_rad) if self.tilted else []  # the tube that goes deepest
+        return starts + [np.array([min(d_init + deeper, dmax), roll_guess + droll, bend, bend] + tilt)
                          for droll, bend, deeper in guesses]
 
     def _library_starts(self, scene, target, margin, d0, dmax, sdf: LocalSDF, count: int = 3):
-        """(the ``count`` best distinct library poses (4,), whether the best is clear): the tip on
-        the target; if none is clear, the tip anywhere on a shell at 0.9 x the tolerance around it
-        (a pose there is still admissible). Empty with a fixed roll (the library chooses the roll)."""
+        """(the ``count`` best distinct library poses (4,) (or (6,)), whether the best is clear): the
+        tip on the target; if none is clear, the tip anywhere on a shell at 0.9 x the tolerance
+        around it (a pose there is still admissible). Empty with a fixed roll (the library chooses
+        the roll)."""
         if self.settings.fixed_roll_rad is not None:
             return [], False
         lo, hi = d0 + 1.0, dmax
-        Q = self.library.candidates(scene, target.point_mm, lo, hi)
+        Q = self._candidates(scene, target, target.point_mm, lo, hi, margin, sdf)
         Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         if not len(Q) or least[0] < margin:
             # Nothing clear with the tip exactly on the target: points of the tolerance ball too.
@@ -172,20 +237,20 @@ class FinalPoseProblem:
             # of the reach is reached 0.9 tolerance nearer the axis).
             dirs = np.vstack([np.eye(3), -np.eye(3), radial, -radial])
             shell = [target.point_mm + 0.9 * self.tol * (R @ e) for e in dirs]
-            Q = np.vstack([Q] + [self.library.candidates(scene, p, lo, hi) for p in shell])
+            Q = np.vstack([Q] + [self._candidates(scene, target, p, lo, hi, margin, sdf) for p in shell])
             Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         return distinct(Q, count), bool(len(Q)) and bool(least[0] >= margin)
 
     def _best(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF, walls: bool):
-        """Best of the multi-start: ``(q (4,), tip error mm, smallest clearance mm, iterations)``,
-        preferring poses clear of the wall (when ``walls``), then the smallest tip error; stops at
-        the first start that meets both."""
+        """Best of the multi-start: ``(q (4,) or (6,), tip error mm, smallest clearance mm,
+        iterations)``, preferring poses clear of the wall (when ``walls``), then the smallest tip
+        error; stops at the first start that meets both."""
         best = None
         iters = 0
         for q0 in self._starts(scene, target, margin, d0, dmax, limits, sdf, walls):
             q, cl, n = self._run(scene, target, margin, d0, dmax, limits, walls, q0, sdf)
             iters += n
-            tip, _ = self.tip_fn(q, scene.entry2phantom)
+            tip, _ = self.tip_fn(q[:4], self.frame(scene, q))
             err = float(np.linalg.norm(np.asarray(tip).ravel() - target.point_mm))
             ok_walls = (not walls) or cl >= margin - 1e-3
             key = (not ok_walls, err)
@@ -194,7 +259,7 @@ class FinalPoseProblem:
             if ok_walls and err <= self.tol:
                 break
         if best is None:  # no start at all: nothing reaches the target (the diagnosis says why)
-            return np.full(4, np.nan), math.inf, -math.inf, iters
+            return np.full(6 if self.tilted else 4, np.nan), math.inf, -math.inf, iters
         return best[1], best[2], best[3], iters
 
     def _diagnose(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF):
@@ -213,11 +278,14 @@ class FinalPoseProblem:
         l1, l2 = limits
         reach = math.degrees(math.acos(math.cos(l1) * math.cos(l2)))
         turn = math.degrees(math.acos(float(np.clip(target.direction @ scene.entry_axis, -1.0, 1.0))))
+        tilt = math.degrees(self.settings.max_tilt_rad)
+        # A tilted tube turns the needle that much further (the tilt and the bends add up at most).
+        also = f" (and the tube's tilt {tilt:.0f}° more)" if self.tilted else ""
         raise InfeasibleError(
             f"target {target.name}: every final pose that reaches it comes closer than {margin:.2f} mm to the wall; "
             f"the airway there turns {turn:.0f}° from the tube's axis and the two sections turn the needle at most "
-            f"{reach:.0f}°; try a point nearer the branch's start, a smaller --margin-mm, or larger bend limits",
-            reason="no_clear_pose", turn_deg=turn, max_turn_deg=reach,
+            f"{reach:.0f}°{also}; try a point nearer the branch's start, a smaller --margin-mm, or larger bend limits",
+            reason="no_clear_pose", turn_deg=turn, max_turn_deg=reach + (tilt if self.tilted else 0.0),
         )
 
     def _raise_out_of_reach(self, scene, target, margin, d0, dmax, limits, q_free, err_free, sdf: LocalSDF):
@@ -231,8 +299,10 @@ class FinalPoseProblem:
             # The base is pushed as deep as the straight tube allows: the tube is what stops us.
             how = (f"from there it needs {need:.0f}° of bend (limit ±{math.degrees(limits.max()):.0f}°)"
                    if err_wide <= self.tol else f"from there the needle stays {err_free:.1f} mm short")
+            tilted = f" (tilted as far as {math.degrees(self.settings.max_tilt_rad):g}° about the entry)" \
+                if self.tilted else ""
             raise InfeasibleError(
-                f"target {target.name} is unreachable: the rigid tube meets the wall at depth {dmax:.1f} mm "
+                f"target {target.name} is unreachable: the rigid tube{tilted} meets the wall at depth {dmax:.1f} mm "
                 f"before the target, and {how}",
                 reason="rigid_tube", depth_mm=dmax, needed_bend_deg=need,
             )

@@ -15,6 +15,12 @@ every ``body_spacing_mm`` of arclength (:func:`body_samples`) are placed in the 
 ``clearance_fn`` (a smooth SDF, positive inside the lumen), seen through its second-order Taylor
 model at every iterate (:mod:`planner.problems.taylor_nlp`: IPOPT's exact Hessian in SX).
 
+With a tilt allowed (``InsertionSettings.max_tilt_rad > 0``) two more variables ``v_tilt`` (rad),
+held over the push like the roll, pivot the tube about the entry point: the body is placed in the
+tilted tube's frame, the straight tube from the entry to the base at the final depth (the longest
+it is over the push) is kept ``margin`` clear too, and cos(tilt_x) cos(tilt_y) >= cos(max_tilt)
+(:mod:`planner.problems.insertion_tube`). Without it the problem is built as it always was.
+
 When IPOPT fails from the final pose's warm start, the robot may bend in air before its needle
 enters (no rate limit on those intervals) and the final-pose library's gentler poses are tried.
 
@@ -33,11 +39,12 @@ import numpy as np
 from planner.core.casadi_buffer import Buffered
 from planner.core.errors import InfeasibleError
 from planner.model.body import body_radius_mm, centreline_in_phantom_fn
-from planner.model.kinematics import base2phantom, frame_at_arclength, kinematics_for
+from planner.model.kinematics import base2phantom, frame_at_arclength, kinematics_for, tube2phantom
 from planner.model.robot import Robot
-from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene
+from planner.problems.insertion import ENTRY_SKIP_MM, InsertionSettings, InsertionTarget, Scene
 from planner.problems.insertion_final_pose import FinalPose, FinalPoseProblem
 from planner.problems.insertion_solution import InsertionSolution
+from planner.problems.insertion_tube import TUBE_POINTS, tilted_frame, tube_axis_points
 from planner.problems.taylor_nlp import LocalSDF, LocalSDFs, SDFModel, TaylorNLP
 
 
@@ -86,6 +93,8 @@ class InsertionProblem:
         self.kin = kinematics_for(robot)
         self._s_body, r_body = body_samples(robot, settings.body_spacing_mm)
         self._r_body = r_body
+        self.tilted = settings.max_tilt_rad > 0
+        self._r_tube = robot.rigid_tube_diameter_mm / 2
         self.body_fn = centreline_in_phantom_fn(robot, self._s_body)
         self.tip_fn = tip_in_phantom_fn(robot)
         # The SDF enters through its Taylor model at every iterate (planner.problems.taylor_nlp):
@@ -101,7 +110,7 @@ class InsertionProblem:
     # ---- the transcription -------------------------------------------------------------------
     def _transcribe(self, r_body: np.ndarray) -> TaylorNLP:
         """The NLP: parameters (entry2phantom (4, 4), target (3,), direction (3,), margin, depth
-        (1, K), inside (1, N*K)), variables (roll, theta (2, K))."""
+        (1, K), inside (1, N*K), step (1, K-1)[, tube_on]), variables (roll[, tilt (2,)], theta (2, K))."""
         st = self.settings
         K = st.knots
         n_body = len(self._s_body)
@@ -118,23 +127,51 @@ class InsertionProblem:
         p_depth = opti.parameter(1, K)  # base depth of each knot, mm
         p_inside = opti.parameter(1, n_body * K)  # 1 where a body sample is ahead of the entry plane
         p_step = opti.parameter(1, K - 1)  # largest bend change between knots, rad (see _steps)
-        model = SDFModel(opti, n_body * K)  # the SDF's Taylor model at the body samples (last parameters)
+        p_tube_on = opti.parameter() if self.tilted else None  # 1 when the tube reaches past the cap's rim
+        n_tube = TUBE_POINTS if self.tilted else 0
+        model = SDFModel(opti, n_body * K + n_tube)  # the SDF's Taylor model at the body samples (last parameters)
         # -- decision variables --
         v_roll = opti.variable()  # tube roll for the whole insertion, rad
+        v_tilt = opti.variable(2) if self.tilted else None  # tube tilt about the entry point, rad
         v_theta = opti.variable(2, K)  # bends at each knot, rad
+        frame = tilted_frame(p_E, v_tilt) if self.tilted else p_E  # the tube's frame at the pivot
         Q = ca.vertcat(p_depth, ca.repmat(v_roll, 1, K), v_theta)  # (4, K) configurations
-        pts, _ = self._body_map(Q, ca.repmat(p_E, 1, K))  # (3, N*K) body samples, phantom frame
+        pts, _ = self._body_map(Q, ca.repmat(frame, 1, K))  # (3, N*K) body samples, phantom frame
         radius = ca.DM(np.tile(r_body, K)).T
-        clearance = model.value(pts) - radius  # (1, N*K), body surface to wall, mm
+        tube = None
+        if self.tilted:
+            # The straight tube at the final depth: at every earlier knot it is part of this one.
+            tube_pts = tube_axis_points(frame, p_depth[0, K - 1])
+            values = model.value(ca.horzcat(pts, tube_pts))
+            clearance = values[0, :n_body * K] - radius  # (1, N*K), body surface to wall, mm
+            tube = (values[0, n_body * K:] - self._r_tube, p_tube_on)  # (1, T) tube surface to wall, mm
+            points = ca.horzcat(pts, tube_pts)
+        else:
+            clearance = model.value(pts) - radius  # (1, N*K), body surface to wall, mm
+            points = pts
         dth = v_theta[:, 1:] - v_theta[:, :-1]  # bend change between knots (2, K-1), rad
         d2th = v_theta[:, 2:] - 2 * v_theta[:, 1:-1] + v_theta[:, :-2]  # second differences (2, K-2)
-        tip, tip_dir = self.tip_fn(Q[:, -1], p_E)  # needle tip and direction at the last knot
-        opti.minimize(self._objective(clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir))
+        tip, tip_dir = self.tip_fn(Q[:, -1], frame)  # needle tip and direction at the last knot
+        objective = self._objective(clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir)
         self._constrain(opti, v_theta, v_roll, dth, p_step, clearance, p_inside, p_margin, tip, p_target)
+        if self.tilted:
+            objective = objective + self._tilt_terms(opti, v_tilt, tube, p_margin)
+        opti.minimize(objective)
         # Adaptive barrier updates: half the iterations of the monotone default on the shipped
         # phantoms (636 -> 324 over 14 targets), the same certified clearances to 1e-3 mm.
         ipopt = {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, "mu_strategy": "adaptive"}
-        return TaylorNLP(opti, model, pts, ipopt, "insertion")
+        return TaylorNLP(opti, model, points, ipopt, "insertion")
+
+    def _tilt_terms(self, opti, v_tilt, tube, p_margin):
+        """The tilt's constraints (within ``max_tilt_rad`` of the entry axis; the straight tube
+        ``margin`` clear while it reaches past the cap's rim) and its objective terms (a little
+        tilt, the tube's clearance hinge like one knot of the body's)."""
+        st = self.settings
+        tube_clearance, on = tube
+        opti.subject_to(ca.cos(v_tilt[0]) * ca.cos(v_tilt[1]) >= math.cos(st.max_tilt_rad))
+        opti.subject_to(on * (tube_clearance - p_margin) + (1 - on) * 10.0 >= 0)
+        hinge = on * ca.fmax(0, st.comfort_mm - tube_clearance)
+        return st.w_tilt * ca.sumsqr(v_tilt) + st.w_clearance / st.knots * ca.sumsqr(hinge)
 
     def _objective(self, clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir):
         """Squared hinge below the comfortable clearance (inside samples only), smooth bends, a
@@ -172,9 +209,13 @@ class InsertionProblem:
 
         The axial position of a sample is at most depth + arclength (bending only shortens it), so
         a sample counts as inside as soon as it could be; a bent sample just behind the plane is
-        then constrained a little early, which is safe.
+        then constrained a little early, which is safe. A tube tilted by up to ``max_tilt_rad``
+        puts a base behind the entry (depth < 0) only depth cos(max_tilt) behind it.
         """
-        ahead = depth_mm[:, None] + self._s_body[None, :] > 0.0
+        d = depth_mm
+        if self.tilted:
+            d = np.where(d < 0, d * math.cos(self.settings.max_tilt_rad), d)
+        ahead = d[:, None] + self._s_body[None, :] > 0.0
         return ahead.astype(float).reshape(1, -1)
 
     def _warm_bends(self, final: FinalPose, depth_mm: np.ndarray) -> np.ndarray:
@@ -198,7 +239,7 @@ class InsertionProblem:
     def _admissible(self, th: np.ndarray, steps: np.ndarray, clearance: np.ndarray, tip: np.ndarray,
                     target: InsertionTarget, margin: float) -> bool:
         """Whether bends (2, K) satisfy every constraint of the problem (``steps`` (K-1,) the
-        largest bend change between knots)."""
+        largest bend change between knots; ``clearance`` the body's, and the tube's when it tilts)."""
         st = self.settings
         lim = np.asarray(self.robot.bend_limits_rad)[:, None]
         rate = steps
@@ -245,22 +286,33 @@ class InsertionProblem:
         """The insertion NLP from the final pose's warm start, knots at ``depth`` (K,)."""
         inside = self._inside_mask(depth)
         steps = self._steps(depth, free_in_air)
-        p = np.concatenate([np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm,
-                            target.direction, [margin], depth, inside.ravel(), steps])
-        x0 = np.concatenate([[final.roll_rad], self._warm_bends(final, depth).ravel(order="F")])
-        x, stats = self._nlp.solve(p, x0, sdf)
+        p = [np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm,
+             target.direction, [margin], depth, inside.ravel(), steps]
+        x0 = [[final.roll_rad], self._warm_bends(final, depth).ravel(order="F")]
+        if self.tilted:
+            p.append([1.0 if depth[-1] > ENTRY_SKIP_MM + 1.0 else 0.0])  # the tube reaches past the cap's rim
+            x0.insert(1, [final.tilt_x_rad, final.tilt_y_rad])
+        x, stats = self._nlp.solve(np.concatenate(p), np.concatenate(x0), sdf)
         out = self._outputs(x, scene, depth, sdf)
         elapsed = time.perf_counter() - t0
         return self._solution(out, stats, elapsed, depth, steps, inside, scene, target, margin, final, t_final)
 
     def _outputs(self, x: np.ndarray, scene: Scene, depth: np.ndarray, sdf: LocalSDF):
-        """(roll, theta (2, K), clearance (1, N*K) mm) at the solver's answer ``x``."""
+        """(roll, theta (2, K), clearance (1, N*K) mm, tilt (2,) or None, the tube's least
+        clearance mm or None) at the solver's answer ``x``."""
         K = self.settings.knots
-        roll, th = float(x[0]), x[1:].reshape(2, K, order="F")
+        roll = float(x[0])
+        tilt = x[1:3].copy() if self.tilted else None
+        th = x[3:].reshape(2, K, order="F") if self.tilted else x[1:].reshape(2, K, order="F")
         Q = np.vstack([depth, np.full(K, roll), th])
-        pts = self._body_numbers(Q, scene.entry2phantom)[0]
+        frame = scene.entry2phantom if tilt is None else tube2phantom(scene.entry2phantom, *map(float, tilt))
+        pts = self._body_numbers(Q, frame)[0]
         v, _, _ = sdf.evaluate(pts.T)
-        return roll, th, (v - np.tile(self._r_body, K))[None, :]
+        tube = None
+        if tilt is not None and depth[-1] > ENTRY_SKIP_MM + 1.0:
+            tube_pts = np.asarray(tube_axis_points(ca.DM(frame), float(depth[-1])))
+            tube = float(sdf.evaluate(tube_pts.T)[0].min()) - self._r_tube
+        return roll, th, (v - np.tile(self._r_body, K))[None, :], tilt, tube
 
     def _solution(self, out, stats: dict, elapsed: float, depth, steps, inside, scene: Scene, target: InsertionTarget,
                   margin: float, final: FinalPose, t_final: float) -> InsertionSolution:
@@ -272,9 +324,14 @@ class InsertionProblem:
         roll = wrap_angle(float(out[0]))
         th = np.asarray(out[1]).reshape(2, self.settings.knots)
         clearance = np.asarray(out[2]).ravel()[inside.ravel() > 0]
+        tilt, tube = out[3], out[4]
         q_end = np.array([depth[-1], roll, th[0, -1], th[1, -1]])
-        tip = np.asarray(self.tip_fn(q_end, scene.entry2phantom)[0]).ravel()
+        frame = scene.entry2phantom if tilt is None else tube2phantom(scene.entry2phantom, *map(float, tilt))
+        tip = np.asarray(self.tip_fn(q_end, frame)[0]).ravel()
         converged = stats.get("success", False) or status == "Solved_To_Acceptable_Level"
+        if tilt is not None:  # the tube's rows and the tilt's bound are constraints too
+            within = math.cos(tilt[0]) * math.cos(tilt[1]) >= math.cos(self.settings.max_tilt_rad) - 1e-9
+            clearance = np.append(clearance, tube if tube is not None else np.inf) if within else np.append(clearance, -np.inf)
         if not converged and not self._admissible(th, steps, clearance, tip, target, margin):
             raise InfeasibleError(
                 f"solver failed ({status}) for target {target.name}; try a smaller --margin-mm or another target",
@@ -293,6 +350,7 @@ class InsertionProblem:
             min_sdf_clearance_mm=float(clearance.min()),
             tip_error_mm=float(np.linalg.norm(tip - target.point_mm)),
             stats={"final_pose_iterations": final.iterations, "final_pose_s": t_final},
+            tilt_rad=None if tilt is None else (float(tilt[0]), float(tilt[1])),
         )
 
 

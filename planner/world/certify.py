@@ -92,9 +92,10 @@ class Certificate:
         }
 
 
-def interpolate(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, step_mm: float):
+def interpolate(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, step_mm: float, tilt_rad=(0.0, 0.0)):
     """Fine interpolation of knots ``Q`` (K, 4): samples (S, 4), their knot index (S,) and
-    parameter t (S,), such that no body point moves more than ``step_mm`` between samples.
+    parameter t (S,), such that no body point moves more than ``step_mm`` between samples (the
+    tube tilted by ``tilt_rad`` (tilt_x_rad, tilt_y_rad) about the entry origin throughout).
 
     Body-point motion between two configurations is bounded by the motion of the dense centreline
     samples plus the body radius times the summed change of roll and bends (a surface point sits
@@ -114,7 +115,7 @@ def interpolate(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, step_
         t = np.concatenate(t_list + [[0.0]])
         nxt = np.minimum(knot + 1, K - 1)
         S = Q[knot] + (Q[nxt] - Q[knot]) * t[:, None]
-        pts = bm.points_batch(S, entry2phantom).transpose(2, 0, 1)  # (3, S, P)
+        pts = bm.points_batch(S, entry2phantom, tilt_rad).transpose(2, 0, 1)  # (3, S, P)
         move = np.linalg.norm(np.diff(pts, axis=1), axis=0).max(axis=1)
         dq = np.abs(np.diff(S, axis=0))
         move = np.maximum(move, dq[:, 0]) + r_max * (dq[:, 1] + dq[:, 2] + dq[:, 3])
@@ -128,12 +129,14 @@ def interpolate(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, step_
 
 
 def certify_motion(model: CollisionModel, kin: Kinematics, Q, entry2phantom, margin_mm: float = 0.0,
-                   step_mm: float = tol.certify_step_mm) -> Certificate:
+                   step_mm: float = tol.certify_step_mm, tilt_rad=(0.0, 0.0)) -> Certificate:
     """Certify the motion through configurations ``Q`` (K, 4) in the phantom of ``model``.
 
     ``entry2phantom`` (4, 4) places the entry frame; ``margin_mm`` is the clearance the verdict
     requires (ok means min clearance >= margin_mm); ``step_mm`` bounds body-point motion between
-    checks. Returns a :class:`Certificate`.
+    checks; ``tilt_rad`` (tilt_x_rad, tilt_y_rad) the rigid tube's tilt about the entry origin,
+    held over the whole motion (the whole tube, to the entry plane, is certified). Returns a
+    :class:`Certificate`.
     """
     t0 = time.perf_counter()
     Q = check_configurations(Q)
@@ -142,8 +145,8 @@ def certify_motion(model: CollisionModel, kin: Kinematics, Q, entry2phantom, mar
     if not (0 < step_mm <= 5.0):
         raise ConfigError(f"step_mm = {step_mm} is outside (0, 5] mm")
     E = np.asarray(entry2phantom, float)
-    S, knot_of, t_of = interpolate(kin, Q, E, step_mm)
-    caps = body_model_for(kin).capsules(S, E)
+    S, knot_of, t_of = interpolate(kin, Q, E, step_mm, tilt_rad)
+    caps = body_model_for(kin).capsules(S, E, tilt_rad)
     q0 = model.queries
     search = _MinimumSearch(model, caps)
     search.run(search.chains(S, kin.robot.rigid_tube_length_mm))
@@ -209,7 +212,8 @@ class _MinimumSearch:
         """The capsules whose samples must be searched (``S`` (S, 4) the samples): all but the
         rigid tube when one query settles it.
 
-        The rigid tube lies on the entry axis from the entry plane to the base: at any sample it is
+        The rigid tube lies on its axis (the entry axis, or one line through the entry origin when
+        tilted: the tilt is held over a motion) from the entry plane to the base: at any sample it is
         a sub-segment of the tube at the deepest sample, so (while that one is not penetrating, i.e.
         no tube is ever wholly outside) its clearance there is the tube's minimum: one query."""
         caps = self.caps
@@ -255,26 +259,27 @@ class _MinimumSearch:
 
 
 def motion_clears(model: CollisionModel, kin: Kinematics, Q, entry2phantom, margin_mm: float,
-                  step_mm: float = tol.certify_step_mm) -> bool:
+                  step_mm: float = tol.certify_step_mm, tilt_rad=(0.0, 0.0)) -> bool:
     """Whether every sample of the motion through ``Q`` (K, 4) clears the wall by ``margin_mm``: the
     yes/no version of :func:`certify_motion` (same samples, same bounds), which stops at the first
     sample closer than the margin and never refines an interval that cannot be. For sampling
     planners that ask this of many short motions."""
     Q = check_configurations(Q)
     E = np.asarray(entry2phantom, float)
-    S, _, _ = interpolate(kin, Q, E, step_mm)
-    search = _MinimumSearch(model, body_model_for(kin).capsules(S, E))
+    S, _, _ = interpolate(kin, Q, E, step_mm, tilt_rad)
+    search = _MinimumSearch(model, body_model_for(kin).capsules(S, E, tilt_rad))
     search.run(list(range(search.c.shape[1])), below_mm=float(margin_mm), batch_size=64)
     return bool(search.best["c"] >= margin_mm)
 
 
-def certify_brute_force(model: CollisionModel, kin: Kinematics, Q, entry2phantom, step_mm: float = tol.certify_step_mm):
+def certify_brute_force(model: CollisionModel, kin: Kinematics, Q, entry2phantom, step_mm: float = tol.certify_step_mm,
+                        tilt_rad=(0.0, 0.0)):
     """Reference: exact clearance of every capsule at every sample (S, M) and the samples (S, 4).
     Slow; for tests and benchmarks of :func:`certify_motion`."""
     Q = check_configurations(Q)
     E = np.asarray(entry2phantom, float)
-    S, _, _ = interpolate(kin, Q, E, step_mm)
-    return model.clearance(body_model_for(kin).capsules(S, E)).clearance_mm, S
+    S, _, _ = interpolate(kin, Q, E, step_mm, tilt_rad)
+    return model.clearance(body_model_for(kin).capsules(S, E, tilt_rad)).clearance_mm, S
 
 
 __all__ = ["Certificate", "certify_motion", "motion_clears", "certify_brute_force", "interpolate", "RIGID_TUBE"]
