@@ -12,6 +12,9 @@ What happens, in order (``Executor.run``); each step's module says more:
 3. **Connect** (:mod:`hw.connect`): the sections; the insertion stage (multi-turn) when it drives
    the tube; the espin board when the high voltage is an output (:mod:`hw.jet_switch`). Home the
    stage (the operator confirms the tube at its 0 mark) or trust its reading.
+   A plan whose rigid tube is tilted about the entry point (the rig has no tilt actuator) first
+   asks the operator to set the tilt (:meth:`hw.operator.Operator.tilt_tube`), before homing or
+   pushing; unattended (``--yes``) such a plan is refused, nobody could confirm it.
 4. Per phase: the high voltage to the phase's jet state (a prompt, an announcement, or the
    output; logged), a slow move to the phase's start pose, then the stream (:mod:`hw.stream`:
    the goal of the current time every cycle; in an insertion or retraction with the stage the
@@ -29,6 +32,7 @@ any and a ``summary`` record.
 from __future__ import annotations
 
 import datetime as _dt
+import math
 import sys
 import time
 from pathlib import Path
@@ -60,6 +64,7 @@ from hw.sim import prepare_inserted
 from hw.stream import Mover
 from planner.core.errors import ConfigError, HardwareError
 from planner.model.robot import Robot
+from planner.model.tube_tilt import tilt_direction, tilt_instruction
 from planner.plan import Plan
 
 
@@ -96,6 +101,10 @@ class Executor:
         self.setpoints, self.warnings = build_phases(plan, rig, robot, self.segments, with_stage=self.with_stage,
                                                      retract=retract or self.retract_after, only_retract=retract)
         apply_backlash(self.setpoints, rig)
+        # The tube's tilt is set by hand before an insertion (a retraction or a sweep finds it set).
+        angle, _ = tilt_direction(plan)
+        self.tilt_deg = math.degrees(angle) if "insertion" in self.segments and not retract else 0.0
+        """How far the operator must tilt the tube before the push, deg (0: not at all)."""
         for sp in self.setpoints:  # every setpoint checked before anything moves
             check_setpoints(sp, rig, robot)
 
@@ -106,7 +115,7 @@ class Executor:
                 "stage": self.rig.stage.id if self.with_stage else None, "hv": self.rig.hv.mode,
                 "tube": "stage" if self.with_stage else ("by hand" if self.plan.segment("insertion") else "not moved"),
                 "rate_hz": self.rig.stream_rate_hz, "segments": [self._describe(sp) for sp in self.setpoints],
-                "warnings": self.warnings}
+                "warnings": self.warnings} | ({"tube_tilt": tilt_instruction(self.plan)} if self.tilt_deg else {})
 
     def _describe(self, sp: Setpoints) -> dict:
         rate = np.abs(np.diff(sp.theta_rad, axis=0)) / np.maximum(np.diff(sp.t_s), 1e-12)[:, None] \
@@ -126,6 +135,10 @@ class Executor:
     def check_operator(self) -> None:
         """ConfigError when the tube must be moved by hand but nobody can answer the prompts."""
         manual = any(self._manual(sp) for sp in self.setpoints)
+        if self.tilt_deg and self.yes:
+            raise ConfigError(f"the plan tilts the rigid tube {self.tilt_deg:.1f}° about the entry point and the rig "
+                              "cannot tilt it: the operator must set it and confirm, which --yes cannot do; run "
+                              "without --yes (or plan again without --tube-tilt-deg)")
         if manual and self.yes:
             raise ConfigError("the tube must be moved by hand at every depth step (no [stage] in the rig, or "
                               "--manual-insertion), which --yes cannot do: run without --yes, add --stay to skip "
@@ -137,6 +150,8 @@ class Executor:
     def _needs_operator(self) -> str:
         """What the operator will be asked during the run ('' = nothing)."""
         asks = []
+        if self.tilt_deg:
+            asks.append("the tube's tilt")
         if any(self._manual(sp) for sp in self.setpoints):
             asks.append("the tube at every depth step")
         if self.with_stage and self.setpoints[0].kind == "insertion":
@@ -186,6 +201,8 @@ class Executor:
     def _run_or_stop(self) -> None:
         """Connect and run every phase; any way this can end early becomes a StopRun."""
         try:
+            if self.tilt_deg:  # before anything moves: the push follows the tilted axis
+                self._op.tilt_tube(tilt_instruction(self.plan), self.tilt_deg)
             self._connect()
             for sp in self.setpoints:
                 self._run_phase(sp)

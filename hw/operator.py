@@ -3,7 +3,10 @@
 The tube carries a scale whose 0 is home (the needle at the entry, where the insertion starts),
 so every depth is said as what the mark reads: "push the tube in until the mark reads 26 mm
 (step 3 of 20)", never a depth below the entry plane. The high voltage is asked for by name:
-"switch the high voltage ON". Any answer q/quit/stop/n/no stops the run (a safe stop).
+"switch the high voltage ON". The rig has no tilt actuator: a plan whose rigid tube is tilted about
+the entry point is preceded by "tilt the tube 4.2° about the entry point, its inner end towards
+the patient's right (phantom direction ...)" (planner.model.tube_tilt.tilt_instruction). Any
+answer q/quit/stop/n/no stops the run (a safe stop).
 """
 
 from __future__ import annotations
@@ -47,6 +50,12 @@ class Operator:
         self._ask(f"{verb} until the mark reads {mark_text(pushed_mm)} (step {step} of {of})" + ENTER,
                   {"step": step, "of": of, "pushed_mm": round(pushed_mm, 3), "what": what},
                   f"at {what} step {step}/{of} ({mark_text(pushed_mm)})")
+
+    def tilt_tube(self, instruction: str, angle_deg: float) -> None:
+        """Ask for the tube's tilt about the entry point before anything is pushed (``instruction``:
+        the plan's words for it)."""
+        self._ask(f"{instruction}, and lock it there before the push" + ENTER,
+                  {"what": "tube_tilt", "tilt_deg": round(angle_deg, 3)}, "before setting the tube's tilt")
 
     def home(self) -> None:
         """Ask for the tube at its home mark before the stage takes it as home."""

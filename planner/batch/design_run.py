@@ -15,9 +15,10 @@ new robot before the row counts as reachable. Rows reached that way say so (``vi
 
 from __future__ import annotations
 
+import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from planner.batch.run import run_batch
 from planner.core.atomic import atomic_write_text
 from planner.core.errors import ConfigError, EspinError
 from planner.model.kinematics import kinematics_for
+from planner.model.tube_tilt import plan_tilt, segment_tilt, tilt_angle_rad
 from planner.plan import load_plan
 from planner.world.certify import certify_motion
 from planner.world.collision import CollisionModel
@@ -103,11 +105,12 @@ def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, li
         toml = atomic_write_text(ddir / "robot.toml", robot_toml_text(d))
         if progress:
             print(f"espin design: {n}/{len(grid)} {d.id} {d.label()}", flush=True, file=sys.stderr)
-        res = run_batch(folder, ddir, _settings_for(settings, d), robot_toml=str(toml), workers=workers,
+        res = run_batch(folder, ddir, _settings_for(settings, d, vary), robot_toml=str(toml), workers=workers,
                         scheduler=scheduler, resume=resume, progress=progress, report=False)
         executor, items_run = res.executor, items_run + res.items_run
         rows += _design_rows(d, res.rows)
-    via = fill_by_dominance(grid, rows, out_dir, settings.margin_mm)
+    varied = any(field == "tube_tilt_deg" for field, _ in vary)
+    via = fill_by_dominance(grid, rows, out_dir, settings.margin_mm, None if varied else settings.tube_tilt_deg)
     meta = {"folder": str(folder), "executor": executor, "wall_time_s": time.perf_counter() - t0,
             "via_dominance": via, "phantoms": len({r["phantom"] for r in rows if r.get("phantom")}),
             "settings": asdict(settings), "designs": [{"id": d.id, "values": dict(d.values), "refusal": d.refusal}
@@ -116,17 +119,20 @@ def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, li
     return DesignResult(out_dir, grid, rows, time.perf_counter() - t0, via, executor, items_run, paths)
 
 
-def _settings_for(settings: BatchSettings, design: Design) -> BatchSettings:
-    """The batch settings of one design (its tube tilt, when the grid varies it)."""
-    if design.tube_tilt_deg:
-        raise ConfigError("--vary tube_tilt_deg: the insertion planner of this version keeps the rigid tube on the "
-                          "entry axis; leave tube_tilt_deg out (or at 0)")
+def _settings_for(settings: BatchSettings, design: Design, vary: list[tuple[str, list[float]]]) -> BatchSettings:
+    """The batch settings of one design (its tube tilt, when the grid varies it; the given
+    settings' tilt otherwise)."""
+    if any(field == "tube_tilt_deg" for field, _ in vary):
+        return replace(settings, tube_tilt_deg=float(design.tube_tilt_deg))
     return settings
 
 
-def fill_by_dominance(grid: list[Design], rows: list[dict], out_dir: Path, margin_mm: float) -> int:
+def fill_by_dominance(grid: list[Design], rows: list[dict], out_dir: Path, margin_mm: float,
+                      tube_tilt_deg: float | None = None) -> int:
     """For every item a design missed but a design it dominates reached: re-certify that motion with
-    this design's robot; a certified one makes the row reachable (``via_design``). Returns how many."""
+    this design's robot; a certified one makes the row reachable (``via_design``). Returns how many.
+    ``tube_tilt_deg``: the tilt every design may use when the grid does not vary it (None: each
+    design's own ``tube_tilt_deg``); a motion whose tube leans further is not admissible."""
     by_key = {(r["design"], r["phantom"], r["target"]): r for r in rows if r.get("phantom")}
     design_of = {d.id: d for d in grid if d.buildable}
     models: dict[str, CollisionModel] = {}
@@ -138,7 +144,9 @@ def fill_by_dominance(grid: list[Design], rows: list[dict], out_dir: Path, margi
             src = by_key.get((other.id, phantom, target))
             if not (src and src["reachable"] and src.get("plan_file") and dominates(design_of[did], other)):
                 continue
-            cert = _recertify(out_dir / "designs" / other.id / src["plan_file"], design_of[did], margin_mm, models)
+            allowed = design_of[did].tube_tilt_deg if tube_tilt_deg is None else tube_tilt_deg
+            cert = _recertify(out_dir / "designs" / other.id / src["plan_file"], design_of[did], margin_mm, models,
+                              allowed)
             if cert is not None:
                 row.update(reachable=True, reason="", message=f"reached with the certified motion of design {other.id}",
                            min_clearance_mm=cert.min_clearance_mm, depth_mm=src["depth_mm"], via_design=other.id)
@@ -147,8 +155,9 @@ def fill_by_dominance(grid: list[Design], rows: list[dict], out_dir: Path, margi
     return filled
 
 
-def _recertify(plan_path: Path, design: Design, margin_mm: float, models: dict):
-    """The certificate of a plan's motion (every segment) with ``design``'s robot, or None."""
+def _recertify(plan_path: Path, design: Design, margin_mm: float, models: dict, tilt_deg: float = 0.0):
+    """The certificate of a plan's motion (every segment) with ``design``'s robot, its tube tilted
+    as the plan holds it, or None (also when that tilt is beyond ``tilt_deg``)."""
     try:
         plan = load_plan(plan_path)
         key = plan.phantom["path"]
@@ -157,12 +166,14 @@ def _recertify(plan_path: Path, design: Design, margin_mm: float, models: dict):
         E = np.asarray(plan.phantom["entry2phantom"], float).reshape(4, 4)
         kin = kinematics_for(design.robot)
         worst = None
+        if float(tilt_angle_rad(*plan_tilt(plan))) > math.radians(tilt_deg) + 1e-9:
+            return None  # the other design's tube leans further than this one may
         for seg in plan.segments:
             k = seg.knots
             Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
             if np.any(np.abs(Q[:, 2:]) > np.asarray(design.robot.bend_limits_rad) + 1e-9):
                 return None
-            c = certify_motion(models[key], kin, Q, E, margin_mm=margin_mm)
+            c = certify_motion(models[key], kin, Q, E, margin_mm=margin_mm, tilt_rad=segment_tilt(k))
             if not c.ok:
                 return None
             worst = c if worst is None or c.min_clearance_mm < worst.min_clearance_mm else worst

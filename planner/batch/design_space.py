@@ -29,6 +29,7 @@ from planner.core.hashing import sha256_json
 from planner.core.settings_file import read_toml
 from planner.model.joint_profile import closing_angle_rad, critical_N
 from planner.model.robot import DEFAULT_ROBOT_TOML, Robot, robot_from_dict
+from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
 
 ALIASES = {
     "bend_limit_deg": "sections.bend_limit_deg",
@@ -37,7 +38,7 @@ ALIASES = {
 }
 """Short field names -> the robot.toml key they change (see the module docstring)."""
 
-PLANNING_FIELDS = {"tube_tilt_deg": (0.0, 30.0)}
+PLANNING_FIELDS = {"tube_tilt_deg": (0.0, MAX_TUBE_TILT_DEG)}
 """Fields that are planning options, not robot parameters, with their allowed range."""
 
 

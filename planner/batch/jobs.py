@@ -14,6 +14,7 @@ from pathlib import Path
 
 from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_file, sha256_json, sha256_text
+from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
 from planner.planning.pipeline import PlanSettings, insertion_settings
 from planner.problems.sweep import SweepSettings
 from planner.world.mesh_io import is_mesh_file
@@ -46,6 +47,8 @@ class BatchSettings:
     """Semi-axis of the wall patch along v, mm."""
     sweep_speed_mm_s: float = 5.0
     """Footprint speed of the sweep on the wall, mm/s."""
+    tube_tilt_deg: float = 0.0
+    """How far the rigid tube may pivot about the entry point, deg (0: on the entry axis)."""
 
     def __post_init__(self):
         if not isinstance(self.targets, tuple) or not all(isinstance(t, str) and t.strip() for t in self.targets):
@@ -57,6 +60,8 @@ class BatchSettings:
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
                 raise ConfigError(f"{k} must be in [{lo}, {hi}], got {v!r}")
+        if not (isinstance(self.tube_tilt_deg, (int, float)) and 0.0 <= self.tube_tilt_deg <= MAX_TUBE_TILT_DEG):
+            raise ConfigError(f"tube_tilt_deg must be in [0, {MAX_TUBE_TILT_DEG:g}], got {self.tube_tilt_deg!r}")
         if self.sweep_mode not in SWEEP_MODES:
             raise ConfigError(f"sweep_mode must be one of {'|'.join(SWEEP_MODES)}, got {self.sweep_mode!r}")
 
@@ -64,7 +69,7 @@ class BatchSettings:
         """The settings of the one pipeline (planner.planning.pipeline) for every target."""
         sweep = None if self.sweep_mode == "none" else SweepSettings(mode=self.sweep_mode,
                                                                       speed_mm_s=self.sweep_speed_mm_s)
-        return PlanSettings(insertion=insertion_settings(self.margin_mm), sweep=sweep,
+        return PlanSettings(insertion=insertion_settings(self.margin_mm, self.tube_tilt_deg), sweep=sweep,
                             patch_a_mm=self.patch_a_mm, patch_b_mm=self.patch_b_mm)
 
 
@@ -109,13 +114,17 @@ def safe_name(text: str) -> str:
 
 def input_key(mesh_path: Path, robot_sha256: str, settings: BatchSettings) -> str:
     """sha256 of everything a phantom's rows depend on: the mesh bytes, its sidecar (if any), the
-    robot, the batch settings and :data:`BATCH_VERSION`."""
+    robot, the batch settings and :data:`BATCH_VERSION`. An untilted batch's settings are hashed
+    without ``tube_tilt_deg``, as before the field existed: its finished phantoms stay resumable."""
     side = sidecar_path(mesh_path)
+    asked = asdict(settings)
+    if not asked["tube_tilt_deg"]:
+        del asked["tube_tilt_deg"]
     return sha256_json({
         "mesh": sha256_file(mesh_path),
         "sidecar": sha256_file(side) if side.is_file() else None,
         "robot": robot_sha256,
-        "settings": asdict(settings),
+        "settings": asked,
         "batch_version": BATCH_VERSION,
     })
 
