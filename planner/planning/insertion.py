@@ -193,7 +193,6 @@ class InsertionPlanner:
         rate = bend_rate_limit_rad_s(robot)
         dt = np.maximum(np.diff(d) / st.insertion_speed_mm_s, np.maximum(np.abs(np.diff(t1)), np.abs(np.diff(t2))) / rate)
         t = np.concatenate([[0.0], np.cumsum(dt)])
-        M = len(d)
         # All knots in mapped calls (a Python loop of CasADi calls cost ~0.25 s a plan).
         B = base2phantom_batch(self.entry2phantom, d, roll)
         tips = self._tips(np.vstack([d, roll, t1, t2]), self.entry2phantom)[0].T

@@ -18,8 +18,8 @@ import numpy as np
 
 from planner.core.casadi_buffer import Buffered
 from planner.core.errors import InfeasibleError
-from planner.model.robot import Robot
 from planner.model.kinematics import kinematics_for
+from planner.model.robot import Robot
 from planner.problems.final_pose_library import FinalPoseLibrary, distinct
 from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene, check_route_width
 from planner.problems.taylor_nlp import LocalSDF, SDFModel, TaylorNLP
