@@ -8,8 +8,9 @@ from pathlib import Path
 
 import matplotlib.cm as cm
 import numpy as np
-from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.collections import LineCollection
 from matplotlib.lines import Line2D
+from scipy.ndimage import gaussian_filter
 from trimesh.intersections import mesh_plane
 
 from planner.figures.canvas import figure, save_png
@@ -38,12 +39,17 @@ def _snapshots(tips: np.ndarray, along: np.ndarray, n: int) -> np.ndarray:
     return np.unique(first + np.searchsorted(s, marks).clip(0, len(s) - 1))
 
 
-def _draw_airway(ax, wall, o, u, v, n) -> None:
-    """The wall as a faint silhouette (every triangle projected) and, darker, its outline in the
-    plane through the entry spanned by the view's axes (normal ``n``)."""
-    tri = np.asarray(wall.triangles) - o
-    ax.add_collection(PolyCollection(np.stack([tri @ u, tri @ v], axis=-1), facecolors="#9ecae1",
-                                     edgecolors="none", alpha=0.06, rasterized=True))
+def _draw_airway(ax, wall, o, u, v, n, extent) -> None:
+    """The wall as a shaded silhouette (its vertices projected onto the view and blurred: an X-ray
+    of the airway, cheap to draw for any mesh size) and, dark, its outline in the plane through the
+    entry spanned by the view's axes (normal ``n``). ``extent``: (u0, u1, v0, v1) mm shown."""
+    V = np.asarray(wall.vertices) - o
+    bins = (np.arange(extent[0], extent[1] + 0.5, 0.5), np.arange(extent[2], extent[3] + 0.5, 0.5))
+    image, _, _ = np.histogram2d(V @ u, V @ v, bins=bins)
+    image = gaussian_filter(image.T, 1.5)
+    ax.imshow(np.ma.masked_less(image, 1e-3), extent=extent, origin="lower", cmap="Blues", alpha=0.45,
+              vmin=0.0, vmax=max(float(np.percentile(image[image > 0], 97)), 1e-9) if np.any(image > 0) else 1.0,
+              aspect="auto", interpolation="bilinear", zorder=0)
     lines = mesh_plane(wall, n, o)
     if len(lines):
         seg = lines - o
@@ -72,7 +78,10 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
     for i, (title, u, v, n) in enumerate((("side view: the plane of the final bend", x, z, y),
                                           ("front view", y, z, x))):
         ax = fig.add_subplot(1, 2, i + 1)
-        _draw_airway(ax, phantom.wall, o, u, v, n)
+        W = np.asarray(phantom.wall.vertices) - o
+        near = (W @ z > -8.0) & (W @ z < z_bot)
+        span = W[near] @ u if near.any() else np.zeros(1)
+        _draw_airway(ax, phantom.wall, o, u, v, n, (float(span.min()) - 3, float(span.max()) + 3, -8.0, z_bot))
         r = target.route_points_mm - o
         ax.plot(r @ u, r @ v, "--", color="0.45", lw=0.9, label="airway centreline to the target")
         for j, (k, c) in enumerate(zip(ks, colours)):
@@ -108,7 +117,7 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
     if plan_name:
         line2.append(f"plan {plan_name}")
     fig.suptitle(f"Insertion into {Path(str(phantom.path)).name} to {target.name}\n" + "; ".join(line2), fontsize=10)
-    return save_png(fig, Path(path), tight=True)
+    return save_png(fig, Path(path))
 
 
 def bends_figure(segment, path: Path, heading: str | None = None) -> Path:
