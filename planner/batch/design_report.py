@@ -25,6 +25,8 @@ from planner.figures.design import front_figure, heatmap_figure, reach_by_field_
 ROW_COLUMNS = ("phantom", "target", "branch", "generation", "reachable", "reason", "message", "min_clearance_mm",
                "depth_mm", "plan_time_s", "via_design")
 NAMED_BRANCHES = ("RMB", "LMB", "BI", "RUL", "RML", "RLL", "LUL", "LLL", "Lingula")
+LOBAR = ("RUL", "RML", "RLL", "LUL", "LLL")
+"""The lobar bronchi: ``reach_lobar`` is the share of (phantom, lobar bronchus) items reached."""
 HARDER_WHEN = {"bend_limit_deg": 1, "sections.bend_limit_deg": 1, "outer_diameter_mm": -1,
                "body.outer_diameter_mm": -1, "tube_tilt_deg": 1}
 """Fields that make a robot harder to build (or a procedure harder to do): +1 larger is harder."""
@@ -55,6 +57,9 @@ def design_summary(design: Design, rows: list[dict]) -> dict:
         items = [r for r in mine if r.get("branch") == name]
         if items:
             out[f"reach_{name}"] = sum(r["reachable"] for r in items) / len(items)
+    lobar = [r for r in mine if r.get("branch") in LOBAR]
+    if lobar:
+        out["reach_lobar"] = sum(r["reachable"] for r in lobar) / len(lobar)
     clr = [r["min_clearance_mm"] for r in reach if r.get("min_clearance_mm") is not None]
     out["median_clearance_mm"] = float(np.median(clr)) if clr else None
     out["via_design"] = sum(1 for r in mine if r.get("via_design"))
@@ -83,7 +88,8 @@ def write_design_outputs(out_dir: Path, grid: list[Design], rows: list[dict], va
     summaries = [design_summary(d, rows) for d in grid]
     gens = sorted({k for s in summaries for k in s if k.startswith("reach_gen")})
     branches = [f"reach_{b}" for b in NAMED_BRANCHES if any(f"reach_{b}" in s for s in summaries)]
-    sum_cols = ["design", *fields, "buildable", "refusal", "items", "reach", *gens, *branches,
+    lobar = ["reach_lobar"] if any("reach_lobar" in s for s in summaries) else []
+    sum_cols = ["design", *fields, "buildable", "refusal", "items", "reach", *gens, *lobar, *branches,
                 "median_clearance_mm", "via_design"]
     paths = {"designs_csv": atomic_write_text(out_dir / "designs.csv",
                                               _csv(["design", *fields, *ROW_COLUMNS], rows)),
@@ -131,7 +137,7 @@ def _html(fields, summaries, fronts, front_joints, gens, meta, figs, out_dir: Pa
           "motion (the optimiser missed them)</li></ul>"]
     for name, path in figs.items():
         H.append(f"<img src='{e(str(Path(path).relative_to(out_dir)))}' alt='{e(name)}'>")
-    cols = ["design", *fields, "reach", *gens, "median_clearance_mm", "refusal"]
+    cols = ["design", *fields, "reach", *gens, "reach_lobar", "median_clearance_mm", "refusal"]
     H.append("<h2>Designs</h2><table><tr>" + "".join(f"<th>{e(c)}</th>" for c in cols) + "</tr>")
     for s in summaries:
         cells = [e(format_cell(s.get(c))) if not c.startswith("reach") else _pct(s.get(c)) for c in cols]
