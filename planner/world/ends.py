@@ -85,7 +85,22 @@ def airway_ends(mesh, caps: list[dict], wall: Wall | None = None) -> list[Airway
         ends.append(AirwayEnd(tip_mm=pts[0], points_mm=pts, length_mm=L, radius_mm=r,
                               straightness=min(1.0, chord / max(L, 1e-9))))
     ends.sort(key=lambda e: -e.score)
-    return ends
+    return _lone_tube_cut_first(ends, caps)
+
+
+def _lone_tube_cut_first(ends: list[AirwayEnd], caps: list[dict]) -> list[AirwayEnd]:
+    """``ends``, the cut end first when they are the two ends of one unbranched tube (a lone
+    trachea: both score the same, and the end that was cut (the larger flat cap at its tip; an
+    organ model's mouth) is where a tube is entered; the other is rounded or a stub)."""
+    if len(ends) != 2 or not np.allclose(ends[0].tip_mm, ends[1].points_mm[-1]):
+        return ends
+
+    def cut(e: AirwayEnd) -> float:
+        near = [c["radius_mm"] for c in caps
+                if np.linalg.norm(np.asarray(c["centre_mm"]) - e.tip_mm) <= 3.0 * e.radius_mm + 2.0]
+        return max(near, default=0.0)
+
+    return sorted(ends, key=lambda e: -cut(e))
 
 
 def _terminal_path(S, node_vox: dict, leaf) -> list:

@@ -42,12 +42,13 @@ from planner.world.airway import AirwayTree, airway_tree
 from planner.world.caps import flat_caps
 from planner.world.entry import Entry, detect_entry, entry_from_options
 from planner.world.mesh_io import FORMATS, mesh_format, read_mesh
+from planner.world.organ_wall import organ_lumen
 from planner.world.repair import repair_mesh
 from planner.world.sidecar import read_sidecar, sidecar_targets
 from planner.world.units import detect_units
 from planner.world.wall import Wall
 
-LOADER_VERSION = 5
+LOADER_VERSION = 6
 """Bump when the repair or entry detection changes: it is part of the cache key."""
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -157,8 +158,13 @@ def _load_fresh(path: Path, sha: str, side: dict | None, override=None) -> Phant
         mesh.apply_scale(scale)
     with np.errstate(all="ignore"):  # a flat sheet has zero volume: trimesh divides by it
         mesh, more, open_ends = repair_mesh(mesh, name)
+        warns += more
+        if mesh.is_watertight and mesh.volume > 0:
+            lumen, more = organ_lumen(mesh, name)
+            if lumen is not None:  # an organ wall: its airway, a surface of our making, replaces it
+                mesh, _, open_ends = repair_mesh(lumen, name)
+                warns += more
         volume = float(mesh.volume)
-    warns += more
     min_volume = np.pi * 1.0 ** 2 * 10.0  # a 2 mm x 10 mm tube: anything smaller is no airway
     if not volume >= min_volume:
         raise MeshError(f"{name} encloses no lumen ({volume:.3g} mm^3 after repair); it must be a closed airway surface")
