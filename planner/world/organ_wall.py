@@ -11,12 +11,15 @@ long axis, make the model an organ wall; anything less is a lumen and is left as
 
 Derivation of the airway, on the same voxels:
 
-- the cavity: the holes enclosed by tissue in the sections across each of the three principal
-  axes (their union: a hollow branch at right angles to the long axis is a ring across its own);
-- the solid tubes: long-axis section pieces of tissue that touch no cavity (a bronchus drawn
-  solid); a piece that touches one is the wall of a tube, whole or cut obliquely;
-- the airway is the largest connected piece of cavity + solid tubes, meshed by marching cubes
-  (:func:`planner.world.label_map.mesh_mask`) in the mesh's own frame.
+- the cavity: what the model holds with its mouth plugged (a cup's whole cavity, every closed
+  branch whatever its direction), and the holes enclosed by tissue in the sections across each
+  of the three principal axes (a hollow branch open at its end, at right angles to the long
+  axis, is a ring across its own);
+- the solid tubes: the tissue farther than a wall's thickness from the cavity, in long-axis
+  section pieces that touch no cavity (a bronchus drawn solid); a piece that touches one is
+  the wall of a tube, whole or cut obliquely, and the tissue closing a cavity's end is wall too;
+- the airway is the largest connected piece of cavity + solid tubes, smoothed and meshed by
+  marching cubes in the mesh's own frame.
 
 Everything in mm, in the mesh's frame.
 """
@@ -28,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 from scipy import ndimage
+from skimage.measure import marching_cubes
 
-from planner.world.label_map import mesh_mask
 from planner.world.voxels import voxelize_interior
 
 MIN_CAVITY_MM = 2.0
@@ -38,9 +41,12 @@ narrowest airway worth following; voxel slivers inside a solid are smaller."""
 MIN_RUN_MM = 15.0
 """Rings must run at least this long (and two cavity diameters) along the long axis: a tube's
 lumen, not a pit or a fold of a lumen surface."""
-SMOOTH_MM = 1.0
-"""Gaussian (sigma, mm) on the derived airway before meshing: the voxel steps of a model
-voxelised before us (blocky cut ends) would fork the skeleton."""
+SMOOTH_MM = 1.5
+"""Gaussian (sigma, mm) on the derived airway before meshing, three voxels of the 0.5 mm grid
+such models are voxelised on: it rounds the terraced, faceted ends of solid tubes (each flat
+facet would anchor a skeleton end and fork the branch) and shrinks a 12 mm bronchus by
+sigma^2 / 2R ~ 0.2 mm. The price: cut ends under ~3 mm radius round off too, so a whole-tree
+organ model keeps its branches to the lobar bronchi, and segmental stubs merge into them."""
 VOXEL_BUDGET = 4_000_000
 """The detection grid's bound: the pitch grows on large meshes (a whole tree gets ~1 mm)."""
 MIN_PITCH_MM = 0.5
@@ -162,23 +168,39 @@ def _wall_thickness(tissue: np.ndarray, cav: np.ndarray, pitch_mm: float) -> flo
 
 
 def derive_airway(tissue: np.ndarray, cav_main: np.ndarray, found: OrganWall) -> np.ndarray:
-    """(same shape) bool: the airway of an organ-wall model: the section cavities across all
-    three axes, and the solid tubes: the long-axis section pieces of tissue that touch no
-    cavity (a piece that does is a tube's wall, whole or cut obliquely), their pinholes filled;
-    its ends shaped (:func:`_shape_ends`); the largest 26-connected piece."""
+    """(same shape) bool: the airway of an organ-wall model (``tissue``: its voxelised inside,
+    long axis first; ``cav_main``: the long-axis section cavities): the cavity (what the cup
+    holds, and the section cavities across all three axes), and the solid tubes: the tissue
+    farther than ``found.wall_mm`` from the cavity in long-axis section pieces that touch no
+    cavity (a piece that does is a tube's wall, whole or cut obliquely; the tissue closing a
+    blind end is wall), their pinholes filled; its ends shaped (:func:`_shape_ends`); the
+    largest 26-connected piece."""
     h = found.pitch_mm
-    cavity = cav_main | section_cavities(tissue, 1, h) | section_cavities(tissue, 2, h)
+    cavity = cav_main | section_cavities(tissue, 1, h) | section_cavities(tissue, 2, h) \
+        | _held_by_cup(tissue, cav_main, found)
     cavity &= ~tissue
     lab, n = ndimage.label(tissue, structure=_plane_structure(0, True))
     walled = np.zeros(n + 1, bool)
     walled[np.unique(lab[ndimage.binary_dilation(cavity) & tissue])] = True
-    solid = ~walled[lab] & tissue
+    near = ndimage.distance_transform_edt(~cavity, sampling=h) <= found.wall_mm
+    solid = ~walled[lab] & tissue & ~near
     solid = ndimage.binary_fill_holes(solid, structure=_plane_structure(0, False))
     airway = _shape_ends(cavity | solid, tissue, cav_main, found)
     lab3, n3 = ndimage.label(airway, structure=np.ones((3, 3, 3), bool))
     if n3 > 1:
         airway = lab3 == int(np.argmax(np.bincount(lab3.ravel())[1:])) + 1
     return airway
+
+
+def _held_by_cup(tissue: np.ndarray, cav: np.ndarray, found: OrganWall) -> np.ndarray:
+    """(same shape) bool: what the model would hold with its mouths plugged (a plug of the
+    mouth's lip, one section beyond it): the whole cavity of a cup, its branches too whatever
+    their direction, as long as their ends are closed (sections find those that are open)."""
+    plugged = tissue.copy()
+    for end, step, is_open in ((found.run[0], -1, found.open_ends[0]), (found.run[1], 1, found.open_ends[1])):
+        if is_open and 0 <= end + step < len(tissue):
+            plugged[end + step] |= _mouth_lip(tissue, cav, end, found)
+    return ndimage.binary_fill_holes(plugged) & ~plugged
 
 
 def _shape_ends(airway: np.ndarray, tissue: np.ndarray, cav: np.ndarray, found: OrganWall) -> np.ndarray:
@@ -221,9 +243,10 @@ def _mouth_lip(tissue: np.ndarray, cav: np.ndarray, end: int, found: OrganWall) 
 
 
 def smooth_airway(airway: np.ndarray, tissue: np.ndarray, cav: np.ndarray, found: OrganWall) -> np.ndarray:
-    """``airway`` smoothed by a Gaussian of :data:`SMOOTH_MM` (thresholded at a half) with each
-    mouth kept a flat cut: the tube is mirrored beyond the mouth before smoothing and cut there
-    after, so only the rest is rounded (a flat end is what the entry is found by)."""
+    """(same shape) float32 in [0, 1]: ``airway`` smoothed by a Gaussian of :data:`SMOOTH_MM`
+    (its surface is the 0.5 level), each mouth kept a flat cut: the tube is mirrored beyond the
+    mouth before smoothing and cut there after, so only the rest is rounded (a flat end is what
+    the entry is found by)."""
     h = found.pitch_mm
     k = int(np.ceil(3.0 * SMOOTH_MM / h)) + 1
     ext = np.pad(airway, ((k, k), (0, 0), (0, 0)))
@@ -233,12 +256,24 @@ def smooth_airway(airway: np.ndarray, tissue: np.ndarray, cav: np.ndarray, found
     for e, step, lip in mouths:
         for j in range(1, k + 1):
             ext[e + step * j] = (ext[e + step * j] & ~lip) | (ext[e - step * (j - 1)] & lip)
-    out = ndimage.gaussian_filter(ext.astype(np.float32), SMOOTH_MM / h) > 0.5
+    out = ndimage.gaussian_filter(ext.astype(np.float32), SMOOTH_MM / h)
     for e, step, lip in mouths:
-        out[e + step: None if step > 0 else 0: step] &= ~lip
-        if step < 0:
-            out[0] &= ~lip
+        # the cut: a shallow ramp through the 0.5 level half-way past the mouth section, so every
+        # voxel edge across it meets the level on that plane (a step to 0 would move the crossing
+        # with the smoothed value, terracing the cap); it only ever lowers the field
+        beyond = (np.arange(len(out)) - (e + 0.5 * step)) * step
+        ramp = (0.5 - 0.1 * beyond).astype(np.float32)
+        out[:, lip] = np.minimum(out[:, lip], ramp[:, None])
     return out[k:-k]
+
+
+def mesh_field(field: np.ndarray, vox2phys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (N, 3) mm, faces (F, 3)) of the 0.5 level of ``field`` (voxel (i, j, k) at
+    ``vox2phys @ (i, j, k, 1)``) by marching cubes on its own grid: a closed surface. (Not on a
+    coarser one: marching cubes bevels a crease across one cell, and a mouth's rim bevelled
+    0.7 mm deep no longer reads as a cut end.)"""
+    verts, faces, _n, _v = marching_cubes(np.pad(field, 1), 0.5)
+    return (verts - 1.0) @ vox2phys[:3, :3].T + vox2phys[:3, 3], faces.astype(np.int64)
 
 
 def _closing(mask: np.ndarray, radius_mm: float, pitch_mm: float) -> np.ndarray:
@@ -267,7 +302,7 @@ def organ_lumen(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh | Non
     vox2phys = np.eye(4)
     vox2phys[:3, :3] = h * rows.T
     vox2phys[:3, 3] = rows.T @ lo + centre
-    verts, faces = mesh_mask(smooth_airway(airway, tissue, cav, found), vox2phys, name, [])
+    verts, faces = mesh_field(smooth_airway(airway, tissue, cav, found), vox2phys)
     solid_ml = float((airway & tissue).sum()) * h ** 3 / 1000.0
     cavity_ml = float((airway & ~tissue).sum()) * h ** 3 / 1000.0
     ends = ["closed at both ends", "open at one end (a cup)", "open at both ends"][sum(found.open_ends)]
