@@ -1,9 +1,18 @@
 """Pictures of a phantom: the lumen, its centreline tree with branch names, entry and targets.
 
+The views are anatomical, whatever the mesh's frame: up the page is up the trachea, the coronal
+view is seen from the front (the patient's right on the viewer's left, as radiologists look at
+a chest), the sagittal one from the patient's left (anterior on the left). The axis words come
+from the phantom's patient frame (``phantom.frame``: LPS, +x the patient's left, +y posterior;
+RAS, +x right, +y anterior; +z superior in both) when a sidecar or an image header declared
+it, else from the anatomy (the side of the right main bronchus: an undeclared RAS file gets RAS
+words); a mesh whose trachea does not run along z (a y-up glTF or CCF model) gets plain axis
+names, since its frame is not a patient frame.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -11,52 +20,87 @@ from matplotlib.collections import PolyCollection
 from matplotlib.lines import Line2D
 
 from planner.figures.canvas import figure, save_png
+from planner.world.lobar_names import superior_axis
+from planner.world.polyline import unit
 
 GEN_COLOURS = ["#1b1b1b", "#c0392b", "#2874a6", "#229954", "#b9770e", "#7d3c98", "#5d6d7e", "#a04000"]
+FRAME_WORDS = {"LPS": ("patient left", "posterior", "superior"), "RAS": ("patient right", "anterior", "superior")}
+"""What +x, +y and +z point to in each patient frame."""
+
+
+@dataclass(frozen=True)
+class View:
+    """One panel: mesh axes ``i`` (horizontal) and ``j`` (vertical), flipped where the
+    anatomical view needs the axis to decrease to the right (or up)."""
+
+    title: str
+    i: int
+    j: int
+    flip_i: bool
+    flip_j: bool
+    xlabel: str
+    ylabel: str
+    zoom: bool = False
+
+
+def figure_frame(phantom, tree) -> tuple[str, str]:
+    """(patient frame the labels use, a note for the axis labels): the phantom's, when a sidecar
+    or an image header declared it; when it is only the default (LPS), the one the anatomy says
+    (the right main bronchus on the patient's right: a RAS file read without a sidecar gets RAS
+    labels, noted "by the bronchi")."""
+    frame = phantom.frame.upper()
+    if phantom.frame_source != "default" or not {"RMB", "LMB"} <= set(tree.names()):
+        return frame, ""
+    superior = -unit(tree.branches[0].direction)
+    lateral = tree.branch("LMB").points_mm[-1] - tree.branch("RMB").points_mm[-1]  # towards the left
+    lateral -= (lateral @ superior) * superior
+    anatomy = "LPS" if lateral[0] > 0 else "RAS"
+    return anatomy, ("" if anatomy == frame else "by the bronchi")
+
+
+def anatomical_views(frame: str, superior: np.ndarray, note: str = "") -> list[View]:
+    """The coronal, sagittal and zoomed coronal views of a mesh in patient ``frame`` whose (3,)
+    ``superior`` direction (up the trachea) is known; ``note`` qualifies the frame's words."""
+    up = superior_axis(superior)
+    j = "xyz".index(up[1])
+    flip_j = up[0] == "-"
+    if j == 2 and frame.upper() in FRAME_WORDS:
+        words = FRAME_WORDS[frame.upper()]
+        # seen from the front: the patient's right on the left (LPS +x is left: x increases to
+        # the right; RAS +x is right: flipped); from the left side: anterior on the left (LPS
+        # +y is posterior: increases to the right; RAS +y is anterior: flipped)
+        flip = frame.upper() == "RAS"
+        by = f", {note}" if note else ""
+        lab = [f"{a}_mm (+{a}: {w}{by if a != 'z' else ''})" for a, w in zip("xyz", words)]
+        coronal = f"coronal, from the front: x ({words[0]}) - z (superior)"
+        sagittal = f"sagittal, from the left: y ({words[1]}) - z (superior)"
+        return [View(coronal, 0, 2, flip, flip_j, lab[0], lab[2]),
+                View(sagittal, 1, 2, flip, flip_j, lab[1], lab[2]),
+                View("coronal, bronchi (names to generation 3)", 0, 2, flip, flip_j, lab[0], lab[2], True)]
+    # not a patient frame: up the trachea is up the page, the other two axes in their order
+    i, k = [a for a in range(3) if a != j]
+    lab = [f"{a}_mm" for a in "xyz"]
+    lab[j] = f"{'xyz'[j]}_mm ({up}: up the trachea)"
+    return [View(f"{'xyz'[i]} - {'xyz'[j]} (up the trachea)", i, j, False, flip_j, lab[i], lab[j]),
+            View(f"{'xyz'[k]} - {'xyz'[j]} (up the trachea)", k, j, False, flip_j, lab[k], lab[j]),
+            View("bronchi (names to generation 3)", i, j, False, flip_j, lab[i], lab[j], True)]
 
 
 def render_phantom(phantom, out_path: str | Path, robot_diameter_mm: float = 5.0, title: str | None = None) -> Path:
-    """Write a PNG with a coronal (x-z) and a sagittal (y-z) view of ``phantom``: the lumen as a
-    translucent silhouette, the centreline coloured by generation, branch names (generation <= 3),
-    the entry and its inward axis, and the suggested targets. Returns the path written."""
+    """Write a PNG with a coronal and a sagittal view of ``phantom`` (and a coronal zoom on the
+    bronchi): the lumen as a translucent silhouette, the centreline coloured by generation,
+    branch names (generation <= 3), the entry and its inward axis, and the suggested targets.
+    Returns the path written."""
     tree = phantom.tree
     tri = phantom.mesh.triangles
     targets = tree.suggested_targets(robot_diameter_mm=robot_diameter_mm)
     fig = figure(figsize=(15, 8.5), dpi=110)
     axes = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.1, 0.8, 1.6]})
-    views = (("coronal: x (patient left) - z (superior)", 0, 2, False),
-             ("sagittal: y (posterior) - z (superior)", 1, 2, False),
-             ("coronal, bronchi (names to generation 3)", 0, 2, True))
+    frame, note = figure_frame(phantom, tree)
+    views = anatomical_views(frame, -unit(tree.branches[0].direction), note)
     bronchi = np.vstack([b.points_mm for b in tree.branches if b.generation >= 1] or [tree.branches[0].points_mm])
-    for ax, (label, i, j, zoom) in zip(axes, views):
-        # Silhouette: every triangle projected, drawn faintly; overlaps darken where the lumen is deep.
-        ax.add_collection(PolyCollection(tri[:, :, [i, j]], facecolors="#9ecae1", edgecolors="none", alpha=0.05))
-        for b in tree.branches:
-            c = GEN_COLOURS[min(b.generation, len(GEN_COLOURS) - 1)]
-            ax.plot(b.points_mm[:, i], b.points_mm[:, j], "-", color=c, lw=1.6 if b.generation < 3 else 1.1)
-            if b.generation <= 3 and zoom:
-                # mid-branch for the long ones; the tip for segmental stubs, which crowd at their junction
-                m = b.points_mm[-1] if b.generation >= 3 else b.points_mm[len(b.points_mm) // 2]
-                ax.annotate(b.name, (m[i], m[j]), fontsize=7, color=c, xytext=(3, 2), textcoords="offset points")
-        e = phantom.entry
-        ax.plot([e.origin_mm[i]], [e.origin_mm[j]], "o", color="k", ms=6)
-        ax.annotate("", xy=(e.origin_mm[i] + 20 * e.axis[i], e.origin_mm[j] + 20 * e.axis[j]),
-                    xytext=(e.origin_mm[i], e.origin_mm[j]), arrowprops=dict(arrowstyle="->", color="k"))
-        for t in targets:
-            p = t["point_mm"]
-            ax.plot([p[i]], [p[j]], "*", color="#e67e22", ms=7, mec="k", mew=0.4)
-        lo, hi = phantom.mesh.bounds[0], phantom.mesh.bounds[1]
-        pad = 5.0
-        if zoom:
-            lo, hi = bronchi.min(0) - 6.0, bronchi.max(0) + 6.0
-            pad = 0.0
-        ax.set_xlim(lo[i] - pad, hi[i] + pad)
-        ax.set_ylim(lo[j] - pad, hi[j] + pad)
-        ax.set_aspect("equal")
-        ax.set_title(label, fontsize=9)
-        ax.set_xlabel(["x_mm", "y_mm", "z_mm"][i])
-        ax.set_ylabel(["x_mm", "y_mm", "z_mm"][j])
-        ax.grid(alpha=0.2)
+    for ax, v in zip(axes, views):
+        _draw_view(ax, v, phantom, tree, tri, targets, bronchi)
     handles = [Line2D([], [], color=GEN_COLOURS[g], lw=2, label=f"generation {g}") for g in range(4)]
     handles.append(Line2D([], [], ls="", marker="*", color="#e67e22", mec="k", label=f"target (>= {robot_diameter_mm:g} mm)"))
     handles.append(Line2D([], [], ls="", marker="o", color="k", label="entry + inward axis"))
@@ -66,3 +110,37 @@ def render_phantom(phantom, out_path: str | Path, robot_diameter_mm: float = 5.0
                  f"{len(targets)} targets for a {robot_diameter_mm:g} mm robot", fontsize=10)
     fig.tight_layout()
     return save_png(fig, Path(out_path))
+
+
+def _draw_view(ax, v: View, phantom, tree, tri: np.ndarray, targets: list, bronchi: np.ndarray) -> None:
+    """One panel: silhouette, centrelines (names on the zoom), entry, targets, limits, labels."""
+    i, j = v.i, v.j
+    # Silhouette: every triangle projected, drawn faintly; overlaps darken where the lumen is deep.
+    ax.add_collection(PolyCollection(tri[:, :, [i, j]], facecolors="#9ecae1", edgecolors="none", alpha=0.05))
+    for b in tree.branches:
+        c = GEN_COLOURS[min(b.generation, len(GEN_COLOURS) - 1)]
+        ax.plot(b.points_mm[:, i], b.points_mm[:, j], "-", color=c, lw=1.6 if b.generation < 3 else 1.1)
+        if b.generation <= 3 and v.zoom:
+            # mid-branch for the long ones; the tip for segmental stubs, which crowd at their junction
+            m = b.points_mm[-1] if b.generation >= 3 else b.points_mm[len(b.points_mm) // 2]
+            ax.annotate(b.name, (m[i], m[j]), fontsize=7, color=c, xytext=(3, 2), textcoords="offset points")
+    e = phantom.entry
+    ax.plot([e.origin_mm[i]], [e.origin_mm[j]], "o", color="k", ms=6)
+    ax.annotate("", xy=(e.origin_mm[i] + 20 * e.axis[i], e.origin_mm[j] + 20 * e.axis[j]),
+                xytext=(e.origin_mm[i], e.origin_mm[j]), arrowprops=dict(arrowstyle="->", color="k"))
+    for t in targets:
+        p = t["point_mm"]
+        ax.plot([p[i]], [p[j]], "*", color="#e67e22", ms=7, mec="k", mew=0.4)
+    lo, hi = phantom.mesh.bounds[0], phantom.mesh.bounds[1]
+    pad = 5.0
+    if v.zoom:
+        lo, hi = bronchi.min(0) - 6.0, bronchi.max(0) + 6.0
+        pad = 0.0
+    xl, yl = (lo[i] - pad, hi[i] + pad), (lo[j] - pad, hi[j] + pad)
+    ax.set_xlim(xl[::-1] if v.flip_i else xl)
+    ax.set_ylim(yl[::-1] if v.flip_j else yl)
+    ax.set_aspect("equal")
+    ax.set_title(v.title, fontsize=9)
+    ax.set_xlabel(v.xlabel)
+    ax.set_ylabel(v.ylabel)
+    ax.grid(alpha=0.2)

@@ -1,7 +1,9 @@
 """Anatomical names on any airway tree, from its geometry and the patient frame, and the
 plausibility of its trachea.
 
-- The trachea is the root branch; superior is up the trachea (against its direction).
+- The trachea is the root branch; superior is up the trachea (against its direction). A
+  patient frame has +z superior; a trachea running along another axis (a y-up glTF or CCF
+  organ model) gets a warning saying which.
 - Of the trachea's two widest children, the right main bronchus is the shorter, the wider and the
   steeper (the smaller angle to the trachea's axis; Tu, Inthavong & Ahmadi, Table 3.3 and the
   carinal-angle studies: right 20-30 deg, left 40-50 deg). Each of the three votes; the majority
@@ -40,6 +42,11 @@ def anatomical_names(branches: list[dict], frame: str = "LPS", frame_source: str
     names = {root["key"]: "Trachea"}
     warns: list[str] = []
     superior = -unit(root["direction"])
+    up = superior_axis(superior)
+    if up != "+z":
+        warns.append(f"the trachea runs along {up} (up to the larynx), not +z: this mesh is not in a patient frame with "
+                     "z superior (glTF and CCF organ models are y-up); names follow the anatomy, figures are drawn "
+                     "up the trachea")
     kids = [by[k] for k in root["children"] if k in by]
     if len(kids) >= 2:
         main = sorted(kids, key=lambda b: -b["mean_radius_mm"])[:2]
@@ -55,6 +62,13 @@ def anatomical_names(branches: list[dict], frame: str = "LPS", frame_source: str
             continue
         _name_children(b, by, names, superior)
     return names, warns
+
+
+def superior_axis(superior: np.ndarray) -> str:
+    """The mesh axis nearest the (3,) unit ``superior`` (up the trachea), signed: '+z' in a
+    patient frame (LPS, RAS); '+y' for a y-up model."""
+    k = int(np.argmax(np.abs(superior)))
+    return ("+" if superior[k] > 0 else "-") + "xyz"[k]
 
 
 def _right_and_left(main: list[dict], trachea: dict, superior: np.ndarray, frame: str, frame_source: str):

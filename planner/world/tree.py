@@ -16,7 +16,7 @@ import numpy as np
 
 from planner.core.errors import ConfigError, MeshError
 
-AIRWAY_VERSION = 5
+AIRWAY_VERSION = 6
 """Bump when the method changes: it is part of the tree cache key."""
 
 
