@@ -22,6 +22,7 @@ from realdata import (
     tilted_cut,
 )
 
+from planner.figures.phantom import figure_frame
 from planner.world.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM
 from planner.world.phantom import load_phantom
 
@@ -83,6 +84,9 @@ def test_full_patient_tree_entry_trachea_and_names(lidc_full):
     deep = [b for b in tree.branches if b.generation >= 4]
     assert deep and all(b.name.startswith(b.parent + ".") for b in deep)
     assert {"RMB", "LMB", "BI"} <= {s["name"] for s in tree.suggested_targets()}
+    # the tree figure labels the axes by the anatomy when no frame was declared: RAS words
+    assert ph.frame_source == "default" and figure_frame(ph, tree) == ("RAS", "by the bronchi")
+    assert not any("organ-wall" in w for w in ph.warnings) and not any("runs along" in w for w in tree.warnings)
 
 
 def _copies(mesh):
@@ -136,3 +140,5 @@ def test_degraded_copies_say_what_was_done(degraded):
     assert degraded["metres"][0].units == "m"
     # in LPS the right main bronchus is at -x as the default frame expects: no frame warning
     assert not any("patient frame" in w for w in degraded["lps"][0].tree.warnings)
+    # a lumen, however degraded (the hollow phantom's outer wall is a separate surface), is no organ wall
+    assert not any("organ-wall" in w for ph, _ in degraded.values() for w in ph.warnings)

@@ -155,8 +155,8 @@ def _section_edt(mask: np.ndarray, axis: int, pitch_mm: float) -> np.ndarray:
 
 
 def _wall_thickness(tissue: np.ndarray, cav: np.ndarray, pitch_mm: float) -> float:
-    """Median over sections of twice the largest inscribed half-width of the tissue around the
-    cavity (section pieces touching a cavity), mm."""
+    """Median over sections of the thickness of the tissue around the cavity (section pieces
+    touching a cavity), mm: twice its largest inscribed half-width."""
     edt = _section_edt(tissue, 0, pitch_mm)
     lab, n = ndimage.label(tissue, structure=_plane_structure(0, True))
     near = ndimage.binary_dilation(cav, structure=_plane_structure(0, True)) & tissue
@@ -164,7 +164,9 @@ def _wall_thickness(tissue: np.ndarray, cav: np.ndarray, pitch_mm: float) -> flo
     rings = rings[rings > 0]
     if len(rings) == 0:
         return 0.0
-    return float(2.0 * np.median(ndimage.maximum(edt, lab, rings)))
+    # the distance transform reaches the nearest outside voxel's centre, half a voxel beyond
+    # the surface on either side: a wall of t voxels has 2 * max = t + 1 voxel
+    return float(2.0 * np.median(ndimage.maximum(edt, lab, rings)) - pitch_mm)
 
 
 def derive_airway(tissue: np.ndarray, cav_main: np.ndarray, found: OrganWall) -> np.ndarray:
