@@ -20,6 +20,7 @@ from planner.core.errors import InfeasibleError
 from planner.model.kinematics import kinematics_for
 from planner.planning.insertion import InsertionPlanner, routes_for
 from planner.problems.insertion import InsertionSettings
+from planner.world.airway import airway_tree
 from planner.world.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM
 from planner.world.phantom import load_phantom
 from planner.world.targets import resolve_target
@@ -59,6 +60,8 @@ def test_merged_organ_wall_gives_the_top_of_the_trachea_and_both_main_bronchi(me
     # the entry is the top of the trachea (y up in this model), a flat cut, its axis down the trachea
     assert ph.entry.source == "cap" and ph.entry.origin_mm[1] > 640.0 and ph.entry.axis[1] < -0.85
     assert 2 * ph.entry.radius_mm > TRACHEA_DIAMETER_MM[0]
+    # the derived surface's only cut is its mouth: the blocky ends of the solid bronchi are no caps
+    assert len(ph.caps) == 1 and np.linalg.norm(ph.caps[0]["centre_mm"] - ph.entry.origin_mm) < 1.0
     tree = ph.tree
     assert set(tree.names()) == NAMES
     t = tree.branch("Trachea")
@@ -73,6 +76,15 @@ def test_merged_organ_wall_gives_the_top_of_the_trachea_and_both_main_bronchi(me
     assert not any("patient frame is" in w or "trachea found is" in w for w in tree.warnings)
     assert any("runs along +y" in w for w in tree.warnings)
     assert {s["name"] for s in tree.suggested_targets()} == {"RMB", "LMB"}
+
+
+def test_from_the_cache_the_same_caps_and_tree(merged):
+    """Regression: a phantom read back from the disk cache had no caps, and a tree built on it
+    then anchored every facet of the bronchi's blocky ends (forking them into 'lobar' stubs)."""
+    again = load_phantom(_hubmap() / "trachea_mainbronchi.stl")
+    assert again.caps is not None and len(again.caps) == len(merged.caps) == 1
+    np.testing.assert_array_equal(again.caps[0]["faces"], merged.caps[0]["faces"])
+    assert set(airway_tree(again, use_cache=False, frame=("LPS", "default")).names()) == NAMES
 
 
 @pytest.fixture(scope="module")

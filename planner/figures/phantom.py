@@ -19,8 +19,11 @@ import numpy as np
 from matplotlib.collections import PolyCollection
 from matplotlib.lines import Line2D
 
+from planner.core.errors import MeshError
 from planner.figures.canvas import figure, save_png
 from planner.world.lobar_names import superior_axis
+from planner.world.organ_wall import organ_sections
+from planner.world.phantom import read_surface
 from planner.world.polyline import unit
 
 GEN_COLOURS = ["#1b1b1b", "#c0392b", "#2874a6", "#229954", "#b9770e", "#7d3c98", "#5d6d7e", "#a04000"]
@@ -144,3 +147,42 @@ def _draw_view(ax, v: View, phantom, tree, tri: np.ndarray, targets: list, bronc
     ax.set_xlabel(v.xlabel)
     ax.set_ylabel(v.ylabel)
     ax.grid(alpha=0.2)
+
+
+def render_organ_sections(mesh_path: str | Path, out_path: str | Path) -> Path:
+    """Write a PNG of how an organ-wall model's airway is read (``planner.world.organ_wall``):
+    the model's inside (tissue, grey) and the airway derived from it (blue: the cavity light, the
+    solid tubes dark) in a section along the long axis through the cavity, across the ring run's
+    middle, and across the solid tubes beyond its floor. MeshError when the model is a lumen."""
+    mesh, *_ = read_surface(Path(mesh_path))
+    sec = organ_sections(mesh)
+    if sec is None:
+        raise MeshError(f"{Path(mesh_path).name} is a lumen, not an organ-wall model: nothing to show")
+    t, a, h = sec.tissue, sec.airway, sec.found.pitch_mm
+    first, last = sec.found.run
+    k = int(np.argmax(sec.cavity.sum(axis=(0, 1))))  # the long section through the cavity's middle
+    floor = last if not sec.found.open_ends[1] else first
+    beyond = floor + (1 if floor == last else -1) * int(round(2.5 * sec.found.wall_mm / h))
+    up = 1 if sec.found.open_ends[1] else -1  # the long section drawn with the mouth at the top
+    panels = [("along the long axis, the mouth up", t[::up, :, k], a[::up, :, k]),
+              (f"across the rings, {0.5 * (last - first) * h:.0f} mm into the run", t[(first + last) // 2].T,
+               a[(first + last) // 2].T),
+              ("across the solid tubes, beyond the floor", t[beyond].T, a[beyond].T)]
+    fig = figure(figsize=(12, 8), dpi=110)
+    axes = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1, 1.3, 1.3]})
+    for ax, (title, tis, air) in zip(axes, panels):
+        img = np.ones(tis.shape + (3,))
+        img[tis] = (0.72, 0.72, 0.72)
+        img[air & ~tis] = (0.62, 0.80, 0.93)
+        img[air & tis] = (0.16, 0.45, 0.70)
+        ax.imshow(img, origin="lower", extent=(0, tis.shape[1] * h, 0, tis.shape[0] * h))
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("mm")
+        ax.set_ylabel("mm")
+    f = sec.found
+    fig.suptitle(f"{Path(mesh_path).name}: an organ-wall model, read on {h:.2f} mm voxels in its principal frame\n"
+                 f"grey: the inside of its surface (tissue); light blue: the cavity ({f.cavity_diameter_mm:.0f} mm, "
+                 f"rings over {f.ring_run_mm:.0f} mm, wall {f.wall_mm:.1f} mm)\ndark blue: the solid tubes (and the "
+                 "floor opened into them); all blue: the airway espin plans in", fontsize=9)
+    fig.tight_layout()
+    return save_png(fig, Path(out_path))

@@ -19,7 +19,7 @@ Derivation of the airway, on the same voxels:
   section pieces that touch no cavity (a bronchus drawn solid); a piece that touches one is
   the wall of a tube, whole or cut obliquely, and the tissue closing a cavity's end is wall too;
 - the airway is the largest connected piece of cavity + solid tubes, smoothed and meshed by
-  marching cubes in the mesh's own frame.
+  marching cubes in the mesh's own frame; its only cuts are its mouths (:func:`mouth_caps`).
 
 Everything in mm, in the mesh's frame.
 """
@@ -43,10 +43,12 @@ MIN_RUN_MM = 15.0
 lumen, not a pit or a fold of a lumen surface."""
 SMOOTH_MM = 1.5
 """Gaussian (sigma, mm) on the derived airway before meshing, three voxels of the 0.5 mm grid
-such models are voxelised on: it rounds the terraced, faceted ends of solid tubes (each flat
-facet would anchor a skeleton end and fork the branch) and shrinks a 12 mm bronchus by
-sigma^2 / 2R ~ 0.2 mm. The price: cut ends under ~3 mm radius round off too, so a whole-tree
-organ model keeps its branches to the lobar bronchi, and segmental stubs merge into them."""
+such models are voxelised on: it rounds the terraced, faceted ends of solid tubes, so the
+skeleton ends where the tube does (at 1.0 mm the left main bronchus's end moved 7 mm between
+degraded copies of the HuBMAP model, at 1.5 and 2.0 mm under 2 mm), and shrinks a 12 mm
+bronchus by sigma^2 / 2R ~ 0.2 mm. The price: cut ends under ~3 mm radius round off too, so a
+whole-tree organ model keeps its branches to the lobar bronchi and segmental stubs merge into
+them."""
 VOXEL_BUDGET = 4_000_000
 """The detection grid's bound: the pitch grows on large meshes (a whole tree gets ~1 mm)."""
 MIN_PITCH_MM = 0.5
@@ -180,7 +182,7 @@ def derive_airway(tissue: np.ndarray, cav_main: np.ndarray, found: OrganWall) ->
     h = found.pitch_mm
     cavity = cav_main | section_cavities(tissue, 1, h) | section_cavities(tissue, 2, h) \
         | _held_by_cup(tissue, cav_main, found)
-    cavity &= ~tissue
+    cavity = _thick_pieces(cavity & ~tissue, 0.5 * MIN_CAVITY_MM, h)
     lab, n = ndimage.label(tissue, structure=_plane_structure(0, True))
     walled = np.zeros(n + 1, bool)
     walled[np.unique(lab[ndimage.binary_dilation(cavity) & tissue])] = True
@@ -192,6 +194,17 @@ def derive_airway(tissue: np.ndarray, cav_main: np.ndarray, found: OrganWall) ->
     if n3 > 1:
         airway = lab3 == int(np.argmax(np.bincount(lab3.ravel())[1:])) + 1
     return airway
+
+
+def _thick_pieces(mask: np.ndarray, radius_mm: float, pitch_mm: float) -> np.ndarray:
+    """``mask`` without its 26-connected pieces that hold no ball of ``radius_mm`` (a hole in one
+    section of a blocky end is a sliver, not a lumen)."""
+    lab, n = ndimage.label(mask, structure=np.ones((3, 3, 3), bool))
+    if n == 0:
+        return mask
+    inscribed = np.asarray(ndimage.maximum(ndimage.distance_transform_edt(mask, sampling=pitch_mm), lab,
+                                           np.arange(1, n + 1)))
+    return np.concatenate([[False], inscribed >= radius_mm + 0.5 * pitch_mm])[lab]
 
 
 def _held_by_cup(tissue: np.ndarray, cav: np.ndarray, found: OrganWall) -> np.ndarray:
@@ -288,10 +301,25 @@ def _closing(mask: np.ndarray, radius_mm: float, pitch_mm: float) -> np.ndarray:
     return closed[pad:-pad, pad:-pad, pad:-pad]
 
 
-def organ_lumen(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh | None, list[str]]:
-    """(the derived airway surface, one warning) when the closed surface ``mesh`` (mm) is an
-    organ wall or a solid organ with a cavity along its long axis; (None, []) for a lumen. The
-    airway comes back closed, in ``mesh``'s frame, mm (not yet repaired or oriented)."""
+@dataclass(frozen=True)
+class OrganSections:
+    """The voxels an organ-wall model was read on (long axis first) and what was derived."""
+
+    tissue: np.ndarray
+    """(nx, ny, nz) bool: the inside of the model's surface."""
+    cavity: np.ndarray
+    """(nx, ny, nz) bool: the long-axis section cavities (the rings' holes)."""
+    airway: np.ndarray
+    """(nx, ny, nz) bool: the derived airway (:func:`derive_airway`)."""
+    found: OrganWall
+    """What the sections showed."""
+    vox2phys: np.ndarray
+    """(4, 4): voxel (i, j, k, 1) to the mesh's frame, mm."""
+
+
+def organ_sections(mesh: trimesh.Trimesh) -> OrganSections | None:
+    """The voxel analysis of a closed surface ``mesh`` (mm) in its principal frame, with the
+    derived airway when it is an organ wall; None for a lumen."""
     rows, centre = _principal_frame(mesh)
     local = trimesh.Trimesh((np.asarray(mesh.vertices) - centre) @ rows.T, mesh.faces, process=False)
     ext = np.asarray(local.extents, float)
@@ -299,17 +327,58 @@ def organ_lumen(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh | Non
     tissue, lo = voxelize_interior(local, h, margin_mm=2 * h)
     found, cav = detect_organ_wall(tissue, h)
     if found is None:
-        return None, []
-    airway = derive_airway(tissue, cav, found)
+        return None
     vox2phys = np.eye(4)
     vox2phys[:3, :3] = h * rows.T
     vox2phys[:3, 3] = rows.T @ lo + centre
-    verts, faces = mesh_field(smooth_airway(airway, tissue, cav, found), vox2phys)
-    solid_ml = float((airway & tissue).sum()) * h ** 3 / 1000.0
-    cavity_ml = float((airway & ~tissue).sum()) * h ** 3 / 1000.0
+    return OrganSections(tissue, cav, derive_airway(tissue, cav, found), found, vox2phys)
+
+
+def organ_lumen(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh | None, list[str], list]:
+    """(the derived airway surface, one warning, its mouths) when the closed surface ``mesh``
+    (mm) is an organ wall or a solid organ with a cavity along its long axis; (None, [], []) for
+    a lumen. The airway comes back closed, in ``mesh``'s frame, mm (not yet repaired or
+    oriented). Each mouth is (point (3,), outward unit normal (3,)) of the plane it was cut in:
+    the surface's only cut (:func:`mouth_caps`)."""
+    sec = organ_sections(mesh)
+    if sec is None:
+        return None, [], []
+    found, h = sec.found, sec.found.pitch_mm
+    verts, faces = mesh_field(smooth_airway(sec.airway, sec.tissue, sec.cavity, found), sec.vox2phys)
+    solid_ml = float((sec.airway & sec.tissue).sum()) * h ** 3 / 1000.0
+    cavity_ml = float((sec.airway & ~sec.tissue).sum()) * h ** 3 / 1000.0
     ends = ["closed at both ends", "open at one end (a cup)", "open at both ends"][sum(found.open_ends)]
     what = "its cavity" + (f" ({cavity_ml:.1f} mL) and its solid tubes ({solid_ml:.1f} mL)" if solid_ml >= 0.05 else "")
+    axis = sec.vox2phys[:3, 0] / h
+    mouths = [(sec.vox2phys[:3, :3] @ [end + 0.5 * step, 0.0, 0.0] + sec.vox2phys[:3, 3], step * axis)
+              for end, step, is_open in ((found.run[0], -1, found.open_ends[0]), (found.run[1], 1, found.open_ends[1]))
+              if is_open]
     return trimesh.Trimesh(verts, faces, process=True), [
         f"{name}: an organ-wall model, not a lumen: its sections along the long axis are rings over "
         f"{found.ring_run_mm:.0f} mm (a {found.wall_mm:.1f} mm tissue wall around a {found.cavity_diameter_mm:.0f} mm "
-        f"cavity, {ends}); the airway is {what}, meshed at {h:.2f} mm ({len(faces)} faces)"]
+        f"cavity, {ends}); the airway is {what}, meshed at {h:.2f} mm ({len(faces)} faces)"], mouths
+
+
+def mouth_caps(mesh: trimesh.Trimesh, mouths: list) -> list[dict]:
+    """The caps of a derived airway surface ``mesh`` (mm): for each mouth (point (3,), outward
+    unit normal (3,)), its faces on that plane (within 0.25 mm, facing out within 30 deg, the
+    largest edge-connected patch), as :func:`planner.world.caps.flat_caps` dicts; largest first.
+    These are the surface's only cuts: the ends of its solid tubes were rounded by the smoothing,
+    and a facet of a blocky end taken for a cut would anchor a skeleton end and fork the branch."""
+    centre_f = np.asarray(mesh.triangles_center)
+    normal_f = np.asarray(mesh.face_normals)
+    area_f = np.asarray(mesh.area_faces)
+    caps = []
+    for point, normal in mouths:
+        n = np.asarray(normal, float) / np.linalg.norm(normal)
+        on = (np.abs((centre_f - point) @ n) < 0.25) & (normal_f @ n > np.cos(np.radians(30.0)))
+        idx = np.nonzero(on)[0]
+        if len(idx) < 3:
+            continue
+        sub = mesh.submesh([idx], append=True, only_watertight=False)
+        parts = trimesh.graph.connected_components(sub.face_adjacency, nodes=np.arange(len(idx)))
+        faces = idx[max(parts, key=lambda p: area_f[idx[p]].sum())]
+        w = area_f[faces]
+        caps.append({"faces": np.sort(faces), "centre_mm": (centre_f[faces] * w[:, None]).sum(0) / w.sum(),
+                     "normal": n, "radius_mm": float(np.sqrt(w.sum() / np.pi))})
+    return sorted(caps, key=lambda c: -c["radius_mm"])

@@ -42,13 +42,13 @@ from planner.world.airway import AirwayTree, airway_tree
 from planner.world.caps import flat_caps
 from planner.world.entry import Entry, detect_entry, entry_from_options
 from planner.world.mesh_io import FORMATS, mesh_format, read_mesh
-from planner.world.organ_wall import organ_lumen
+from planner.world.organ_wall import mouth_caps, organ_lumen
 from planner.world.repair import repair_mesh
 from planner.world.sidecar import read_sidecar, sidecar_targets
 from planner.world.units import detect_units
 from planner.world.wall import Wall
 
-LOADER_VERSION = 6
+LOADER_VERSION = 7
 """Bump when the repair or entry detection changes: it is part of the cache key."""
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -82,7 +82,8 @@ class Phantom:
     cap_faces: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     """Indices into ``mesh.faces`` of the entry cap."""
     caps: list | None = None
-    """Every flat cap found (``flat_caps`` dicts), or None when loaded from the cache."""
+    """Every cut end found (``flat_caps`` dicts: the flat caps and the fans of open ends; an
+    organ-wall model's mouths), also when loaded from the cache; None only when not known."""
     frame: str = "LPS"
     """Patient frame of the coordinates: 'LPS' (+x left, +y posterior, +z superior) or 'RAS'."""
     frame_source: str = "default"
@@ -143,9 +144,35 @@ def _check_file(path: Path) -> None:
 def _load_fresh(path: Path, sha: str, side: dict | None, override=None) -> Phantom:
     """Read, scale to mm, repair and check the mesh, find its caps and entry."""
     name = path.name
+    mesh, warns, units, open_ends, frame = read_surface(path, side)
+    mouths = []
+    with np.errstate(all="ignore"):  # a flat sheet has zero volume: trimesh divides by it
+        if mesh.is_watertight and mesh.volume > 0:
+            lumen, more, mouths = organ_lumen(mesh, name)
+            if lumen is not None:  # an organ wall: its airway, a surface of our making, replaces it
+                mesh, _, _ = repair_mesh(lumen, name)
+                warns += more
+        volume = float(mesh.volume)
+    min_volume = np.pi * 1.0 ** 2 * 10.0  # a 2 mm x 10 mm tube: anything smaller is no airway
+    if not volume >= min_volume:
+        raise MeshError(f"{name} encloses no lumen ({volume:.3g} mm^3 after repair); it must be a closed airway surface")
+    # a derived airway's only cuts are its mouths; a lumen's are found on it
+    caps = mouth_caps(mesh, mouths) if mouths else _with_open_ends(flat_caps(mesh), open_ends)
+    entry, cap_faces = _find_entry(mesh, side, caps, name, warns, override)
+    frame, frame_source = _frame(side, frame)
+    ph = _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps, frame, frame_source)
+    return ph
+
+
+def read_surface(path: Path, side: dict | None = None):
+    """The closed surface of a mesh file or label map as the loader first sees it: read, scaled
+    to mm, repaired (before any organ-wall reading). Returns (trimesh.Trimesh, warnings, units
+    'mm'|'m', open-end caps, the header's frame or None). MeshError, saying what to do, when it
+    cannot be used."""
+    name = Path(path).name
     with _warnings.catch_warnings():
         _warnings.simplefilter("ignore")
-        read = read_mesh(path, label=(side or {}).get("label"))
+        read = read_mesh(Path(path), label=(side or {}).get("label"))
     mesh, warns = read.mesh, list(read.notes)
     if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
         raise MeshError(f"{name} is empty (no faces); export the airway surface again")
@@ -158,22 +185,7 @@ def _load_fresh(path: Path, sha: str, side: dict | None, override=None) -> Phant
         mesh.apply_scale(scale)
     with np.errstate(all="ignore"):  # a flat sheet has zero volume: trimesh divides by it
         mesh, more, open_ends = repair_mesh(mesh, name)
-        warns += more
-        if mesh.is_watertight and mesh.volume > 0:
-            lumen, more = organ_lumen(mesh, name)
-            if lumen is not None:  # an organ wall: its airway, a surface of our making, replaces it
-                mesh, _, open_ends = repair_mesh(lumen, name)
-                warns += more
-        volume = float(mesh.volume)
-    min_volume = np.pi * 1.0 ** 2 * 10.0  # a 2 mm x 10 mm tube: anything smaller is no airway
-    if not volume >= min_volume:
-        raise MeshError(f"{name} encloses no lumen ({volume:.3g} mm^3 after repair); it must be a closed airway surface")
-    caps = flat_caps(mesh)
-    caps = _with_open_ends(caps, open_ends)
-    entry, cap_faces = _find_entry(mesh, side, caps, name, warns, override)
-    frame, frame_source = _frame(side, read.frame)
-    ph = _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps, frame, frame_source)
-    return ph
+    return mesh, warns + more, units, open_ends, read.frame
 
 
 def _with_open_ends(caps: list[dict], open_ends: list[dict]) -> list[dict]:
@@ -222,14 +234,24 @@ def _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps=None, 
 
 def _to_cache(cached: Path, ph: Phantom) -> None:
     meta = {"units": ph.units, "warnings": ph.warnings, "entry_source": ph.entry.source,
-            "entry_radius_mm": ph.entry.radius_mm, "frame": ph.frame, "frame_source": ph.frame_source}
+            "entry_radius_mm": ph.entry.radius_mm, "frame": ph.frame, "frame_source": ph.frame_source,
+            "caps": [{"centre_mm": np.asarray(c["centre_mm"], float).tolist(),
+                      "normal": np.asarray(c["normal"], float).tolist(), "radius_mm": float(c["radius_mm"]),
+                      **({"open_end": True} if c.get("open_end") else {})} for c in ph.caps or []]}
+    faces = [np.asarray(c["faces"], np.int64) for c in ph.caps or []]
     store_npz(cached, vertices=ph.mesh.vertices, faces=ph.mesh.faces, cap_faces=ph.cap_faces,
-              origin=ph.entry.origin_mm, axis=ph.entry.axis, meta=np.array(json.dumps(meta)))
+              origin=ph.entry.origin_mm, axis=ph.entry.axis, meta=np.array(json.dumps(meta)),
+              caps_faces=np.concatenate(faces) if faces else np.zeros(0, np.int64),
+              caps_sizes=np.array([len(f) for f in faces], np.int64))
 
 
 def _from_cache(z: dict, path: Path, sha: str, side: dict | None) -> Phantom:
     meta = json.loads(str(z["meta"]))
     mesh = trimesh.Trimesh(z["vertices"], z["faces"], process=False)
     entry = Entry(origin_mm=z["origin"], axis=z["axis"], radius_mm=meta["entry_radius_mm"], source=meta["entry_source"])
-    return _assemble(path, sha, meta["units"], mesh, entry, z["cap_faces"], side, meta["warnings"],
+    # the caps travel with the mesh: the tree anchors the same cut ends whether or not it is cached
+    faces = np.split(z["caps_faces"], np.cumsum(z["caps_sizes"])[:-1]) if len(z["caps_sizes"]) else []
+    caps = [{**c, "faces": f, "centre_mm": np.asarray(c["centre_mm"]), "normal": np.asarray(c["normal"])}
+            for c, f in zip(meta["caps"], faces)]
+    return _assemble(path, sha, meta["units"], mesh, entry, z["cap_faces"], side, meta["warnings"], caps=caps,
                      frame=meta["frame"], frame_source=meta["frame_source"])
