@@ -331,7 +331,10 @@ def organ_sections(mesh: trimesh.Trimesh) -> OrganSections | None:
     vox2phys = np.eye(4)
     vox2phys[:3, :3] = h * rows.T
     vox2phys[:3, 3] = rows.T @ lo + centre
-    return OrganSections(tissue, cav, derive_airway(tissue, cav, found), found, vox2phys)
+    airway = derive_airway(tissue, cav, found)
+    if airway.sum() < 27:  # rings of slivers only: nothing to follow, leave the surface as it is
+        return None
+    return OrganSections(tissue, cav, airway, found, vox2phys)
 
 
 def organ_lumen(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh | None, list[str], list]:
