@@ -16,7 +16,8 @@ from conftest import rng
 from organs import cup_model, organ_wall_of
 from scipy.spatial.transform import Rotation
 
-from planner.figures.phantom import anatomical_views
+from planner.core.errors import MeshError
+from planner.figures.phantom import anatomical_views, render_organ_sections
 from planner.world.organ_wall import MIN_CAVITY_MM, MIN_RUN_MM, detect_organ_wall
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
@@ -154,3 +155,10 @@ def test_figure_views_follow_the_frame_and_the_trachea():
     yup = anatomical_views("LPS", np.array([0.05, 0.9, 0.4]))  # a y-up organ model: z is not superior
     assert (yup[0].i, yup[0].j) == (0, 1) and "up the trachea" in yup[0].ylabel
     assert not any("patient" in v.xlabel for v in yup)
+
+
+def test_sections_figure_of_an_organ_model_and_none_of_a_lumen(cup, cache):
+    out = render_organ_sections(cache / "cup.stl", cache / "cup_sections.png")
+    assert out.stat().st_size > 10_000
+    with pytest.raises(MeshError, match="lumen, not an organ-wall model"):
+        render_organ_sections(DEFAULT_PHANTOM, cache / "lumen_sections.png")
