@@ -50,6 +50,22 @@ def ftdi_latency_ms(port: str, sysfs: Path | None = None) -> int | None:
         return None
 
 
+def open_error(port: str, e: Exception) -> PortError:
+    """The one-line PortError for pyserial's failure ``e`` to open ``port`` (it carries the OS
+    errno: EBUSY/a lock = busy, EACCES = permission, ENOENT = missing)."""
+    eno = getattr(e, "errno", None)
+    text = str(e)
+    if eno == errno.EBUSY or "lock" in text.lower() or "busy" in text.lower():
+        return PortError(f"serial port {port} is busy (another program has it open: close the Arduino "
+                         "serial monitor, Dynamixel Wizard or another espin)", port=port)
+    if eno == errno.EACCES or "permission" in text.lower():
+        return PortError(f"no permission to open {port}; add yourself to the 'dialout' group "
+                         "(sudo usermod -aG dialout $USER, then log in again)", port=port)
+    if eno == errno.ENOENT:
+        return PortError(f"serial port {port} does not exist; check the cable", port=port)
+    return PortError(f"cannot open serial port {port}: {text}", port=port)
+
+
 def _open_serial(port: str, baud: int):
     p = Path(port)
     if not p.exists():
@@ -62,16 +78,7 @@ def _open_serial(port: str, baud: int):
         # exclusive=True takes an flock so two espin processes never share one bus
         ser = serial.Serial(port, baudrate=baud, timeout=0, write_timeout=0.5, exclusive=True)
     except serial.SerialException as e:
-        eno = getattr(e, "errno", None)
-        text = str(e)
-        if eno == errno.EBUSY or "lock" in text.lower() or "busy" in text.lower():
-            raise PortError(f"serial port {port} is busy (another program has it open: close the Arduino "
-                            "serial monitor, Dynamixel Wizard or another espin)", port=port) from None
-        if eno == errno.EACCES or "permission" in text.lower():
-            raise PortError(f"no permission to open {port}; add yourself to the 'dialout' group", port=port) from None
-        if eno == errno.ENOENT:
-            raise PortError(f"serial port {port} does not exist; check the cable", port=port) from None
-        raise PortError(f"cannot open serial port {port}: {text}", port=port) from None
+        raise open_error(port, e) from None
     except (ValueError, OSError) as e:
         raise PortError(f"cannot open serial port {port} at {baud} baud: {e}", port=port) from None
     return ser
@@ -145,9 +152,10 @@ class Bus:
         return PortVanished(f"serial port {self.port} vanished ({e}); check the USB cable and the 12 V supply",
                             port=self.port)
 
-    def send(self, servo_id: int, instruction: int, params: bytes = b"") -> int:
-        """Write one instruction packet; return its length in bytes."""
-        pkt = dx.encode_instruction(self.protocol, servo_id, instruction, params)
+    def send(self, servo_id: int, instruction: int, params: bytes = b"", prefix: bytes = b"") -> int:
+        """Write one instruction packet, after the whole packets ``prefix`` (sent in the same
+        write: one USB transfer to the OpenCM instead of two); return the bytes written."""
+        pkt = prefix + dx.encode_instruction(self.protocol, servo_id, instruction, params)
         try:
             if self._flush_next:
                 # drop late answers to an earlier, timed-out request before asking again
@@ -161,7 +169,7 @@ class Bus:
             raise self._vanished(e) from None
         self.parser.reset()
         self.stats.tx_bytes += len(pkt)
-        self.stats.packets_sent += 1
+        self.stats.packets_sent += 1 + bool(prefix)
         return len(pkt)
 
     def receive(self, count: int, timeout_s: float | None = None, expect_id: int | None = None) -> list[dx.Packet]:
@@ -213,12 +221,13 @@ class Bus:
                          f"(got {len(got)} of {count} status packets)", port=self.port, received=len(got))
 
     def transact(self, servo_id: int, instruction: int, params: bytes = b"", replies: int = 1,
-                 timeout_s: float | None = None, retries: int | None = None) -> list[dx.Packet]:
-        """Send and collect ``replies`` status packets, retrying on timeout/checksum up to
-        ``retries`` (default ``self.retries``) times. Raises the last error."""
+                 timeout_s: float | None = None, retries: int | None = None, prefix: bytes = b"") -> list[dx.Packet]:
+        """Send (after the packets ``prefix``, in the same write) and collect ``replies`` status
+        packets, retrying on timeout/checksum up to ``retries`` (default ``self.retries``) times.
+        Raises the last error."""
         tries = self.retries if retries is None else retries
         for attempt in range(tries + 1):
-            self.send(servo_id, instruction, params)
+            self.send(servo_id, instruction, params, prefix)
             if replies == 0:
                 return []
             try:
@@ -279,6 +288,32 @@ class Bus:
         if missing:
             raise BusTimeout(f"{self.port}: servo(s) {missing} did not answer the read", port=self.port)
         return [by_id[i] for i in ids]
+
+    def read_items(self, items: list[tuple[int, int, int]], timeout_s: float | None = None,
+                   retries: int | None = None, prefix: bytes = b"") -> list[dx.Packet]:
+        """One read of several servos, each its own ``(id, address, length)``: BULK_READ (P1, any
+        address per servo) or SYNC_READ (P2, which needs the same address and length for all),
+        sent after the packets ``prefix`` (e.g. the cycle's SYNC_WRITE) in one write.
+        One status packet per item, in ``items`` order (BusTimeout if any is missing)."""
+        if self.protocol == 1:
+            params, inst = dx.bulk_read_params_p1(items), dx.BULK_READ
+        else:
+            if len({(a, n) for _, a, n in items}) != 1:
+                raise ValueError("Protocol 2.0 SYNC_READ reads the same address and length of every servo")
+            params, inst = dx.sync_read_params_p2(items[0][1], items[0][2], [i for i, _, _ in items]), dx.SYNC_READ
+        ids = [i for i, _, _ in items]
+        got = self.transact(dx.BROADCAST_ID, inst, params, replies=len(ids), timeout_s=timeout_s, retries=retries,
+                            prefix=prefix)
+        by_id = {p.id: p for p in got}
+        missing = [i for i in ids if i not in by_id]
+        if missing:
+            raise BusTimeout(f"{self.port}: servo(s) {missing} did not answer the read", port=self.port)
+        return [by_id[i] for i in ids]
+
+    def sync_write_packet(self, address: int, size: int, values: dict[int, int]) -> bytes:
+        """The bytes of a SYNC_WRITE (to send as another request's ``prefix``)."""
+        return dx.encode_instruction(self.protocol, dx.BROADCAST_ID, dx.SYNC_WRITE,
+                                     dx.sync_write_params(self.protocol, address, size, values))
 
     def reboot(self, servo_id: int) -> None:
         if self.protocol != 2:

@@ -5,13 +5,12 @@ log's own monotonic time stamps) with the right message and an intact log."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
-import threading
 
 import numpy as np
 import pytest
+from hw_runs import InjectWhenStreaming, abs_t, clean_run, note_retry, stall_explains_timeout
 from test_hw_plans import make_plan
 
 from hw.bus import Bus
@@ -20,6 +19,7 @@ from hw.errors import ExecutionAborted
 from hw.executor import Executor, execute
 from hw.rig import load_rig
 from hw.runlog import read_log
+from planner.core.errors import ConfigError
 from planner.model.actuation import default_tick_maps
 
 SAFE_STOP_S = 0.100
@@ -30,18 +30,11 @@ def _rig(**kw):
     return load_rig().with_changes(**kw)
 
 
-def _clean_run(*args, reset=None, **kw):
-    """``execute`` for a run that should complete. If it stopped on read-back timeouts (the OS
-    paused the in-process emulator for > 45 ms on this shared machine), run it once more (after
-    ``reset()``): the second run must complete. Any other stop fails at once."""
-    try:
-        return execute(*args, **kw)
-    except ExecutionAborted as e:
-        if e.details["summary"].get("fault") != "timeout":
-            raise
-    if reset is not None:
-        reset()
-    return execute(*args, **kw)
+def _clean_run(plan, rig, robot, port, *, log_path, reset=None, **kw):
+    """``execute`` for a run that should complete; re-run once only after a proven emulator
+    stall (tests/hw_runs.py), any other stop fails."""
+    return clean_run(lambda: execute(plan, rig, robot, port, log_path=log_path, **kw), log_path, rig.timeout_s,
+                     "a clean executor run", reset)
 
 
 def _check_log_intact(path):
@@ -57,11 +50,17 @@ def test_complete_run_tracks_the_plan_and_logs_every_cycle(robot, tmp_path, prot
     plan = make_plan(robot, duration_s=0.5)
     seen = {}
     log = tmp_path / "run.jsonl"
-    s = _clean_run(plan, rig, robot, "sim", yes=True, log_path=log, emulator_hook=lambda e: seen.setdefault("emu", e))
+    s = _clean_run(plan, rig, robot, "sim", yes=True, log_path=log, emulator_hook=lambda e: seen.update(emu=e))
     assert s["ok"] and s["reason"] == "completed"
     recs = _check_log_intact(log)
     cyc = [r for r in recs if r["event"] == "cycle" and r["phase"] == "sweep"]
-    assert len(cyc) + s["skipped_setpoints"] == int(round(0.5 * rig.stream_rate_hz)) + 1
+    # every deadline of the 0.5 s had a cycle or is counted as missed (the next cycle then sent the
+    # goal of its own time: nothing is skipped), and the last cycle sent the plan's last setpoint
+    assert s["skipped_setpoints"] == 0 and len(cyc) == s["stream_cycles"]
+    assert 0.5 * rig.stream_rate_hz + 1 <= len(cyc) + s["missed_deadlines"] <= 0.5 * rig.stream_rate_hz + 2
+    assert cyc[-1]["plan_t_s"] == pytest.approx(0.5) and cyc[-1]["sent"] == [
+        int(v) for v in default_tick_maps(robot)[0].to_ticks(plan.segments[0].knots["theta1_rad"][-1:])] + \
+        [int(default_tick_maps(robot)[1].to_ticks(plan.segments[0].knots["theta2_rad"][-1]))]
     assert s["max_tracking_error_ticks"] <= rig.tracking_tolerance_ticks
     # every missing read-back is accounted for as a timeout or a checksum error (a busy machine has some)
     assert sum(r["present"] is None for r in cyc) <= s["timeouts"] + s["checksum_errors"]
@@ -81,28 +80,6 @@ def test_complete_run_tracks_the_plan_and_logs_every_cycle(robot, tmp_path, prot
     assert all(b >= a for a, b in zip(ts, ts[1:], strict=False))
 
 
-def _inject_later(kind, sid=None, at_s=0.25, **kw):
-    """An emulator hook that starts a timer injecting ``kind`` after ``at_s`` (kept in
-    ``hook.timers``: cancel them after the run
-    — a stray SIGINT from a run that ended early must never reach the next one)."""
-    def later(emu):
-        if kind == "interrupt":
-            os.kill(os.getpid(), signal.SIGINT)
-        elif kind == "push":  # somebody pulls the tendon: the section is displaced by 60 ticks
-            with emu.lock:
-                emu.servos[sid].position += 60
-        else:
-            emu.inject(kind, sid, **kw)
-
-    def hook(emu):
-        timer = threading.Timer(at_s, later, args=(emu,))
-        timer.start()
-        hook.timers.append(timer)
-
-    hook.timers = []
-    return hook
-
-
 FAULTS = [
     ("mute", 2, {}, "read-backs without an answer in time", "timeout"),
     ("corrupt", 1, {}, "corrupted read-backs in a row", "checksum"),
@@ -116,70 +93,76 @@ FAULTS = [
 
 
 def _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt):
+    """One run with ``kind`` injected once the stream is 40 goals in; (error, log records, abort
+    record, emulator, injector)."""
     log = tmp_path / f"{kind}-{attempt}.jsonl"
-    seen = {}
-    inject = _inject_later(kind, sid, **kw)
-
-    def hook(emu):
-        seen["emu"] = emu
-        inject(emu)
-
+    inject = InjectWhenStreaming(kind, sid, after_goals=40, **kw)
     try:
         with pytest.raises(ExecutionAborted) as ei:
-            execute(make_plan(robot, duration_s=0.8), rig, robot, "sim", yes=True, log_path=log, emulator_hook=hook)
+            execute(make_plan(robot, duration_s=0.8), rig, robot, "sim", yes=True, log_path=log, emulator_hook=inject)
     finally:
-        for timer in inject.timers:
-            timer.cancel()
+        inject.finish()
     recs = _check_log_intact(log)  # whole JSON lines, start ... summary, after every kind of stop
     (abort,) = [r for r in recs if r["event"] == "abort"]
-    return ei.value, recs, abort, seen["emu"]
+    return ei.value, recs, abort, inject.emu, inject
+
+
+def _servo_side_stop_s(recs, abort, rig, emu, kind) -> float:
+    """When the stop reached the servos, on the emulator's clock: the time stamp of the hold goal
+    in each servo's own goal log (the last goal it took, equal to the held ticks). A vanished
+    device hears nothing: then the executor's detection time, on the same clock."""
+    if kind == "vanish":
+        return abs_t(recs, abort["detected_t_s"])
+    held = abort["held_ticks"]
+    assert held is not None
+    times = []
+    for servo, h in zip(rig.servos, held, strict=True):  # every servo hears the broadcast, muted or not
+        t_goal, goal = emu.servos[servo.id].goal_log[-1]
+        assert goal == int(np.clip(h, servo.min_ticks, servo.max_ticks))
+        times.append(t_goal)
+    return max(times)
 
 
 @pytest.mark.parametrize("protocol", [1, 2])
 @pytest.mark.parametrize("kind,sid,kw,message,fault", FAULTS, ids=[f[0] for f in FAULTS])
-def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol, kind, sid, kw, message, fault):
+def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol, kind, sid, kw, message, fault,
+                                                      request):
+    """The stop is timed from the servos' side: injection (emulator clock) to the hold goal in the
+    emulator's goal log. A run is repeated only if it stopped *before* the injection on timeouts
+    that an emulator stall explains; a wrong class, message or a slow stop fails at once."""
+    if kind == "interrupt":  # Ctrl-C as Python sees it, even where SIGINT is ignored (a background job)
+        old = signal.signal(signal.SIGINT, signal.default_int_handler)
+        request.addfinalizer(lambda: signal.signal(signal.SIGINT, old))
     rig = _rig(protocol=protocol)
     for attempt in (1, 2):
-        err, recs, abort, emu = _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt)
-        latency = abort["stopped_t_s"] - (abort["last_ok_t_s"] if abort["last_ok_t_s"] is not None else 0.0)
-        print(f"safe stop after {kind} (P{protocol}, attempt {attempt}): {latency * 1e3:.1f} ms, {abort['fault']}")
-        # This machine is shared: if the OS paused the emulator or us for tens of ms (seen as a
-        # stop on timeouts before the injected fault, or a slow stop), run once more; the
-        # second run must meet every assertion.
-        if attempt == 1 and (abort["last_ok_t_s"] is None or latency > SAFE_STOP_S or abort["fault"] != fault
-                             or not re.search(message, str(err))):
-            continue
-        break
+        err, recs, abort, emu, inject = _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt)
+        early = inject.t_inject is None or abs_t(recs, abort["detected_t_s"]) < inject.t_inject
+        if not early:
+            break
+        why = stall_explains_timeout(recs, rig.timeout_s, emu)
+        assert attempt == 1 and why is not None, f"stopped before the fault was injected: {abort['reason']}"
+        note_retry(f"fault run {kind} P{protocol}", why)
     assert re.search(message, str(err)), str(err)
     assert err.exit_code == (130 if kind == "interrupt" else 7)
     assert abort["fault"] == fault and recs[-1]["ok"] is False and recs[-1]["fault"] == fault
-    # the bound: from the last cycle that was fine (the fault came after it) to the stop command
-    assert abort["last_ok_t_s"] is not None and latency <= SAFE_STOP_S
+    latency = _servo_side_stop_s(recs, abort, rig, emu, kind) - inject.t_inject
+    print(f"safe stop after {kind} (P{protocol}): {latency * 1e3:.1f} ms from injection to the servos' hold goal")
+    assert 0.0 <= latency <= SAFE_STOP_S
     # nothing was streamed after the stop
     assert not [r for r in recs if r["event"] == "cycle" and r["t_s"] > abort["stopped_t_s"]]
-    if kind != "vanish":
-        held = abort["held_ticks"]
-        assert held is not None
-        for servo, h in zip(rig.servos, held, strict=False):  # the hold command reached every servo still listening
-            es = emu.servos[servo.id]
-            if not es.faults.mute:
-                assert es.get("goal_position") == int(np.clip(h, servo.min_ticks, servo.max_ticks))
 
 
 def test_torque_off_on_abort_when_configured(robot, tmp_path):
     rig = _rig(torque_off_on_abort=True)
-    seen = {}
-
-    inject = _inject_later("mute", 2, at_s=0.15)
-
-    def hook(emu):
-        seen["emu"] = emu
-        inject(emu)
-
-    with pytest.raises(ExecutionAborted, match="torque off"):
-        execute(make_plan(robot, duration_s=0.5), rig, robot, "sim", yes=True, log_path=tmp_path / "l.jsonl",
-                emulator_hook=hook)
-    assert seen["emu"].servos[1].get("torque_enable") == 0
+    inject = InjectWhenStreaming("mute", 2, after_goals=20)
+    try:
+        with pytest.raises(ExecutionAborted, match="torque off"):
+            execute(make_plan(robot, duration_s=0.5), rig, robot, "sim", yes=True, log_path=tmp_path / "l.jsonl",
+                    emulator_hook=inject)
+    finally:
+        inject.finish()
+    assert inject.t_inject is not None
+    assert inject.emu.servos[1].get("torque_enable") == inject.emu.servos[2].get("torque_enable") == 0
 
 
 def test_refuses_a_servo_that_is_already_shut_down(robot, tmp_path):
@@ -210,32 +193,44 @@ def test_slow_move_to_an_offset_start_pose(robot, tmp_path):
     assert np.all(np.diff(p) >= 0) and p[-1] >= approach[-1]["sent"][1] - 1
 
 
-def test_insertion_prompts_at_each_depth_step(robot, tmp_path):
-    plan = make_plan(robot, kinds=("insertion", "sweep"), duration_s=0.3, depth_mm=(0.0, 20.0))
+def test_manual_insertion_prompts_in_the_benchs_words(robot, tmp_path):
+    """--manual-insertion: the operator pushes the tube at every depth step, told what the mark on
+    the tube must read (from 0 at home, never the plan's negative depth); the bends are set for a
+    depth once it is confirmed."""
+    plan = make_plan(robot, kinds=("insertion", "sweep"), duration_s=0.3, depth_mm=(-73.3, -53.3))
     asked = []
     s = _clean_run(plan, _rig(), robot, "sim", log_path=tmp_path / "l.jsonl", prompt=lambda q: asked.append(q) or "",
-                   reset=asked.clear)
+                   reset=asked.clear, manual_insertion=True, stay=True)
     assert s["ok"]
-    # 0 -> 20 mm in 5 mm steps: 0, 5, 10, 15, 20
-    assert len(asked) == 5 and "20.0 mm" in asked[-1]
+    tube = [q for q in asked if "mark reads" in q]
+    # -73.3 -> -53.3 mm in 5 mm steps: the mark reads 0, 5, 10, 15, 20
+    assert tube[2] == "push the tube in until the mark reads 10 mm (step 3 of 5), then press Enter (q + Enter stops): "
+    assert len(tube) == 5 and "mark reads 20 mm (step 5 of 5)" in tube[-1]
+    assert not any("-" in q.split("reads")[1].split("mm")[0] for q in tube)
+    # the sweep's jet phase: the high voltage asked for by name, on before it and off after
+    hv = [q for q in asked if "high voltage" in q]
+    assert hv[0].startswith("switch the high voltage ON") and hv[-1].startswith("switch the high voltage OFF")
     recs = read_log(tmp_path / "l.jsonl")
-    assert [r["depth_mm"] for r in recs if r["event"] == "prompt"] == pytest.approx([0, 5, 10, 15, 20], abs=0.6)
+    assert [r["pushed_mm"] for r in recs if r["event"] == "prompt" and "pushed_mm" in r] == pytest.approx(
+        [0, 5, 10, 15, 20], abs=0.6)
 
 
 def test_operator_can_stop_at_a_prompt(robot, tmp_path):
     plan = make_plan(robot, kinds=("insertion",), duration_s=0.3)
     answers = iter(["", "q"])
-    with pytest.raises(ExecutionAborted, match="stopped by the operator at insertion step 2"):
-        execute(plan, _rig(), robot, "sim", log_path=tmp_path / "l.jsonl", prompt=lambda q: next(answers))
+    with pytest.raises(ExecutionAborted, match="stopped by the operator at insertion step 2") as e:
+        execute(plan, _rig(), robot, "sim", log_path=tmp_path / "l.jsonl", prompt=lambda q: next(answers),
+                manual_insertion=True)
     _check_log_intact(tmp_path / "l.jsonl")
+    assert "to take the tube out: espin execute PLAN --retract --manual-insertion" in str(e.value)
 
 
 def test_segments_option_selects_sweep_only(robot, tmp_path):
     plan = make_plan(robot, kinds=("insertion", "sweep"), duration_s=0.2)
-    s = _clean_run(plan, _rig(), robot, "sim", segments=("sweep",), log_path=tmp_path / "l.jsonl")
+    s = _clean_run(plan, _rig(), robot, "sim", segments=("sweep",), log_path=tmp_path / "l.jsonl", stay=True, yes=True)
     recs = read_log(tmp_path / "l.jsonl")
     assert s["ok"] and not [r for r in recs if r["event"] == "prompt"]
-    assert recs[0]["segments"] == ["sweep"]
+    assert recs[0]["segments"] == ["sweep"] and recs[0]["phases"] == [["sweep", True]]
 
 
 def test_dry_run_opens_no_port(robot):
@@ -246,24 +241,24 @@ def test_dry_run_opens_no_port(robot):
 
 def test_emulator_with_a_separate_process_port(robot, tmp_path):
     """The executor on a /dev/pts/N that another Emulator owns (the 'espin emulator' workflow)."""
+    rig = _rig(protocol=2)
+    emus = []
+
     def once():
-        with Emulator(2, ids=(1, 2)) as emu, Bus(emu.port, 1_000_000, 2) as bus:
-            return Executor(make_plan(robot, duration_s=0.2), _rig(protocol=2), robot, yes=True,
-                            log_path=tmp_path / "l.jsonl").run(bus)
+        with Emulator(2, ids=(1, 2)) as emu, Bus(emu.port, 1_000_000, 2, timeout_s=rig.timeout_s) as bus:
+            emus.append(emu)
+            ex = Executor(make_plan(robot, duration_s=0.2), rig, robot, yes=True, log_path=tmp_path / "l.jsonl")
+            ex.emulator = emu  # its stalls go into the summary: the proof a re-run needs
+            return ex.run(bus)
 
-    try:
-        s = once()
-    except ExecutionAborted as e:  # see _clean_run
-        if e.details["summary"].get("fault") != "timeout":
-            raise
-        s = once()
-    assert s["ok"] and s["stream_cycles"] + s["skipped_setpoints"] == 41
+    s = clean_run(once, tmp_path / "l.jsonl", rig.timeout_s, "an executor run on another emulator's pty")
+    assert s["ok"] and 41 <= s["stream_cycles"] + s["missed_deadlines"] <= 42
 
 
-def test_unattended_insertion_streams_and_logs_the_depth(robot, tmp_path):
-    plan = make_plan(robot, kinds=("insertion",), duration_s=0.3, depth_mm=(0.0, 12.0))
-    s = _clean_run(plan, _rig(), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")
-    recs = read_log(tmp_path / "l.jsonl")
-    assert s["ok"] and not [r for r in recs if r["event"] == "prompt"]
-    depth = [r["depth_mm"] for r in recs if r["event"] == "cycle" and r["phase"] == "insertion"]
-    assert depth[0] == pytest.approx(0.0) and depth[-1] == pytest.approx(12.0) and np.all(np.diff(depth) >= 0)
+def test_without_a_stage_yes_cannot_push_the_tube(robot, tmp_path):
+    """Regression (issue 15): --yes used to stream an insertion at its time stamps and assume the
+    tube arrived; with nobody to push it and no stage it is refused before anything moves."""
+    plan = make_plan(robot, kinds=("insertion",), duration_s=0.3)
+    with pytest.raises(ConfigError, match="moved by hand .* which --yes cannot do"):
+        execute(plan, _rig(stage=None), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")
+    assert not (tmp_path / "l.jsonl").exists()

@@ -7,25 +7,30 @@ also warm-starts the bends. With the depths fixed, which body samples are ahead 
 is known, and enters as a 0/1 mask.
 
 Variables: one tube roll ``v_roll`` (rad) and the bends ``v_theta (2, K)`` (rad). Parameters:
-entry2phantom, the target point and direction, the margin, the knot depths and the inside mask, so
-the problem is built once per robot and clearance model (:func:`planner.core.casadi_tools.bake`)
-and re-solved for every target. Body samples every ``body_spacing_mm`` of arclength
-(:func:`body_samples`) are placed in the phantom by
+entry2phantom, the target point and direction, the margin, the knot depths, the inside mask and
+the largest bend change between knots, so the problem is built once per robot and settings
+(:func:`insertion_problem_for`) and re-solved for every target of every phantom. Body samples
+every ``body_spacing_mm`` of arclength (:func:`body_samples`) are placed in the phantom by
 :func:`planner.model.body.centreline_in_phantom_fn`; the clearance model is the scene's
-``clearance_fn`` (a smooth SDF, positive inside the lumen).
+``clearance_fn`` (a smooth SDF, positive inside the lumen), seen through its second-order Taylor
+model at every iterate (:mod:`planner.problems.taylor_nlp`: IPOPT's exact Hessian in SX).
 
-Start here: ``InsertionProblem(robot, clearance_fn, settings).solve(scene, target) -> InsertionSolution``.
+When IPOPT fails from the final pose's warm start, the robot may bend in air before its needle
+enters (no rate limit on those intervals) and the final-pose library's gentler poses are tried.
+
+Start here: ``InsertionProblem(robot, settings).solve(scene, target) -> InsertionSolution``.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
-from planner.core.casadi_tools import bake, expandable
+from planner.core.casadi_buffer import Buffered
 from planner.core.errors import InfeasibleError
 from planner.model.body import body_radius_mm, centreline_in_phantom_fn
 from planner.model.kinematics import base2phantom, frame_at_arclength, kinematics_for
@@ -33,6 +38,13 @@ from planner.model.robot import Robot
 from planner.problems.insertion import InsertionSettings, InsertionTarget, Scene
 from planner.problems.insertion_final_pose import FinalPose, FinalPoseProblem
 from planner.problems.insertion_solution import InsertionSolution
+from planner.problems.taylor_nlp import LocalSDF, LocalSDFs, SDFModel, TaylorNLP
+
+
+def wrap_angle(a: float) -> float:
+    """``a`` rad as the same angle in (-pi, pi]; an angle already there is returned as it is (the
+    wrap's rounding, 1e-16, once moved a sweep's figures: the sweep is that sensitive)."""
+    return a if -math.pi < a <= math.pi else math.pi - (math.pi - a) % (2 * math.pi)
 
 
 def knot_fractions(K: int, late_weight: float = 0.6) -> np.ndarray:
@@ -68,25 +80,28 @@ class InsertionProblem:
     needle tip in the phantom frame (``tip_fn`` also gives the plan's ``tip_mm`` column).
     """
 
-    def __init__(self, robot: Robot, clearance_fn: ca.Function, settings: InsertionSettings = InsertionSettings()):
+    def __init__(self, robot: Robot, settings: InsertionSettings = InsertionSettings()):
         self.robot = robot
         self.settings = settings
         self.kin = kinematics_for(robot)
         self._s_body, r_body = body_samples(robot, settings.body_spacing_mm)
+        self._r_body = r_body
         self.body_fn = centreline_in_phantom_fn(robot, self._s_body)
         self.tip_fn = tip_in_phantom_fn(robot)
-        self.expand = expandable(clearance_fn)
-        # Exact Hessian: a quasi-Newton (limited-memory) one was tried and fails on the phantoms
-        # (declared infeasible), though the exact one costs most of an iteration with the MX
-        # B-spline (measured 2.5 of 4.4 s).
-        self._hessian = {}
-        self._fn = self._transcribe(clearance_fn, r_body)
-        self._final_problem = FinalPoseProblem(robot, clearance_fn, self.body_fn, self.tip_fn, r_body, settings)
+        # The SDF enters through its Taylor model at every iterate (planner.problems.taylor_nlp):
+        # IPOPT gets the exact Hessian, generated in SX, without differentiating the B-spline in MX
+        # (that cost 13 of 20 ms an iteration), and the built problem holds nothing of a phantom.
+        # A quasi-Newton Hessian was tried before and fails on the phantoms (declared infeasible).
+        self._local_sdf = LocalSDFs()
+        self._body_map = self.body_fn.map(settings.knots)
+        self._body_numbers = Buffered(self._body_map)  # the same, on numpy arrays
+        self._nlp = self._transcribe(r_body)
+        self._final_problem = FinalPoseProblem(robot, self.body_fn, self.tip_fn, r_body, settings)
 
     # ---- the transcription -------------------------------------------------------------------
-    def _transcribe(self, clearance_fn: ca.Function, r_body: np.ndarray) -> ca.Function:
-        """The NLP as a Function (entry2phantom (4, 4), target (3,), direction (3,), margin,
-        depth (1, K), inside (1, N*K), roll0, theta0 (2, K)) -> (roll, theta (2, K), clearance (1, N*K))."""
+    def _transcribe(self, r_body: np.ndarray) -> TaylorNLP:
+        """The NLP: parameters (entry2phantom (4, 4), target (3,), direction (3,), margin, depth
+        (1, K), inside (1, N*K)), variables (roll, theta (2, K))."""
         st = self.settings
         K = st.knots
         n_body = len(self._s_body)
@@ -102,25 +117,24 @@ class InsertionProblem:
         p_margin = opti.parameter()  # clearance bound, mm
         p_depth = opti.parameter(1, K)  # base depth of each knot, mm
         p_inside = opti.parameter(1, n_body * K)  # 1 where a body sample is ahead of the entry plane
+        p_step = opti.parameter(1, K - 1)  # largest bend change between knots, rad (see _steps)
+        model = SDFModel(opti, n_body * K)  # the SDF's Taylor model at the body samples (last parameters)
         # -- decision variables --
         v_roll = opti.variable()  # tube roll for the whole insertion, rad
         v_theta = opti.variable(2, K)  # bends at each knot, rad
         Q = ca.vertcat(p_depth, ca.repmat(v_roll, 1, K), v_theta)  # (4, K) configurations
-        pts, _ = self.body_fn.map(K)(Q, ca.repmat(p_E, 1, K))  # (3, N*K) body samples, phantom frame
+        pts, _ = self._body_map(Q, ca.repmat(p_E, 1, K))  # (3, N*K) body samples, phantom frame
         radius = ca.DM(np.tile(r_body, K)).T
-        clearance = clearance_fn(pts) - radius  # (1, N*K), body surface to wall, mm
+        clearance = model.value(pts) - radius  # (1, N*K), body surface to wall, mm
         dth = v_theta[:, 1:] - v_theta[:, :-1]  # bend change between knots (2, K-1), rad
         d2th = v_theta[:, 2:] - 2 * v_theta[:, 1:-1] + v_theta[:, :-2]  # second differences (2, K-2)
         tip, tip_dir = self.tip_fn(Q[:, -1], p_E)  # needle tip and direction at the last knot
         opti.minimize(self._objective(clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir))
-        self._constrain(opti, v_theta, v_roll, dth, p_depth, clearance, p_inside, p_margin, tip, p_target)
-        return bake(
-            opti, "insertion",
-            [p_E, p_target, p_dir, p_margin, p_depth, p_inside, v_roll, v_theta],
-            [v_roll, v_theta, clearance],
-            {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, **self._hessian},
-            self.expand,
-        )
+        self._constrain(opti, v_theta, v_roll, dth, p_step, clearance, p_inside, p_margin, tip, p_target)
+        # Adaptive barrier updates: half the iterations of the monotone default on the shipped
+        # phantoms (636 -> 324 over 14 targets), the same certified clearances to 1e-3 mm.
+        ipopt = {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, "mu_strategy": "adaptive"}
+        return TaylorNLP(opti, model, pts, ipopt, "insertion")
 
     def _objective(self, clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir):
         """Squared hinge below the comfortable clearance (inside samples only), smooth bends, a
@@ -136,14 +150,13 @@ class InsertionProblem:
             + st.w_direction * (1 - ca.dot(tip_dir, p_dir))
         )
 
-    def _constrain(self, opti, v_theta, v_roll, dth, p_depth, clearance, p_inside, p_margin, tip, p_target):
+    def _constrain(self, opti, v_theta, v_roll, dth, p_step, clearance, p_inside, p_margin, tip, p_target):
         """Every constraint of the insertion, one line each."""
         st = self.settings
         lim1, lim2 = self.robot.bend_limits_rad
-        dd = p_depth[1:] - p_depth[:-1]  # depth step between knots (1, K-1), mm
         opti.subject_to(opti.bounded(-lim1, v_theta[0, :], lim1))  # section-1 bend limit
         opti.subject_to(opti.bounded(-lim2, v_theta[1, :], lim2))  # section-2 bend limit
-        step = ca.repmat(math.radians(st.max_bend_change_deg_per_mm) * dd, 2, 1)
+        step = ca.repmat(p_step, 2, 1)
         opti.subject_to(opti.bounded(-step, dth, step))  # bend change per mm pushed
         # Every body sample inside clears the wall. Samples outside get a constant slack of 10 mm, so
         # their rows are strictly inactive (a 0 >= 0 row would be degenerate and stall IPOPT).
@@ -172,12 +185,23 @@ class InsertionProblem:
         ramp = ramp * ramp * (3 - 2 * ramp)  # smoothstep
         return np.vstack([final.theta1_rad * ramp, final.theta2_rad * ramp])
 
-    def _admissible(self, th: np.ndarray, depth: np.ndarray, clearance: np.ndarray, tip: np.ndarray,
+    def _steps(self, depth: np.ndarray, free_in_air: bool) -> np.ndarray:
+        """(K-1,) largest bend change between knots, rad: ``max_bend_change_deg_per_mm`` times the
+        depth step; with ``free_in_air``, the whole bend range where the needle tip is still behind
+        the entry plane at the interval's end (the robot bends in air before it enters)."""
+        step = math.radians(self.settings.max_bend_change_deg_per_mm) * np.diff(depth)
+        if free_in_air:
+            outside = depth[1:] + self.robot.total_length_mm <= 0.0
+            step = np.where(outside, 2.0 * max(self.robot.bend_limits_rad), step)
+        return step
+
+    def _admissible(self, th: np.ndarray, steps: np.ndarray, clearance: np.ndarray, tip: np.ndarray,
                     target: InsertionTarget, margin: float) -> bool:
-        """Whether bends (2, K) at ``depth`` (K,) satisfy every constraint of the problem."""
+        """Whether bends (2, K) satisfy every constraint of the problem (``steps`` (K-1,) the
+        largest bend change between knots)."""
         st = self.settings
         lim = np.asarray(self.robot.bend_limits_rad)[:, None]
-        rate = math.radians(st.max_bend_change_deg_per_mm) * np.diff(depth)
+        rate = steps
         return bool(
             np.all(np.abs(th) <= lim + 1e-9)
             and np.all(np.abs(np.diff(th, axis=1)) <= rate + 1e-7)
@@ -193,27 +217,65 @@ class InsertionProblem:
         d0 = -self.robot.total_length_mm - st.start_clearance_mm
         dmax = min(scene.tube_free_depth_mm, 1e4)
         t0 = time.perf_counter()
-        final = self._final_problem.solve(scene, target, margin, d0, dmax)
+        sdf = self._local_sdf(scene.clearance_fn)
+        final = self._final_problem.solve(scene, target, margin, d0, dmax, sdf)
+        t_final = time.perf_counter() - t0
         depth = d0 + (final.depth_mm - d0) * knot_fractions(st.knots)
-        inside = self._inside_mask(depth)
-        out = self._fn(scene.entry2phantom, target.point_mm, target.direction, margin, depth, inside,
-                       final.roll_rad, self._warm_bends(final, depth))
-        stats = self._fn.stats()
-        elapsed = time.perf_counter() - t0
-        return self._solution(out, stats, elapsed, depth, inside, scene, target, margin, final)
+        try:
+            return self._solve_from(final, depth, scene, target, margin, sdf, t0, t_final, free_in_air=False)
+        except InfeasibleError as e:
+            if e.reason != "solver_failed":
+                raise
+            failure = e
+        # A target just past the entry may need more bend than the push allows at the rate limit
+        # (RRT-Connect, which has no such limit, reached one on a real airway, HuBMAP VH male B2):
+        # let the robot bend in air before its needle enters, then try gentler final poses of the
+        # library, whose short push needs less bend.
+        # At most two more solves: each failing one costs up to max_iter iterations (0.7-2.5 s).
+        for alt in [final] + self._final_problem.alternatives(scene, target, margin, d0, dmax, sdf, count=1):
+            depth = d0 + (alt.depth_mm - d0) * knot_fractions(st.knots)
+            try:
+                return self._solve_from(alt, depth, scene, target, margin, sdf, t0, t_final, free_in_air=True)
+            except InfeasibleError as e:
+                failure = e
+        raise failure
 
-    def _solution(self, out, stats: dict, elapsed: float, depth, inside, scene: Scene, target: InsertionTarget,
-                  margin: float, final: FinalPose) -> InsertionSolution:
+    def _solve_from(self, final: FinalPose, depth: np.ndarray, scene: Scene, target: InsertionTarget, margin: float,
+                    sdf: LocalSDF, t0: float, t_final: float, free_in_air: bool) -> InsertionSolution:
+        """The insertion NLP from the final pose's warm start, knots at ``depth`` (K,)."""
+        inside = self._inside_mask(depth)
+        steps = self._steps(depth, free_in_air)
+        p = np.concatenate([np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm,
+                            target.direction, [margin], depth, inside.ravel(), steps])
+        x0 = np.concatenate([[final.roll_rad], self._warm_bends(final, depth).ravel(order="F")])
+        x, stats = self._nlp.solve(p, x0, sdf)
+        out = self._outputs(x, scene, depth, sdf)
+        elapsed = time.perf_counter() - t0
+        return self._solution(out, stats, elapsed, depth, steps, inside, scene, target, margin, final, t_final)
+
+    def _outputs(self, x: np.ndarray, scene: Scene, depth: np.ndarray, sdf: LocalSDF):
+        """(roll, theta (2, K), clearance (1, N*K) mm) at the solver's answer ``x``."""
+        K = self.settings.knots
+        roll, th = float(x[0]), x[1:].reshape(2, K, order="F")
+        Q = np.vstack([depth, np.full(K, roll), th])
+        pts = self._body_numbers(Q, scene.entry2phantom)[0]
+        v, _, _ = sdf.evaluate(pts.T)
+        return roll, th, (v - np.tile(self._r_body, K))[None, :]
+
+    def _solution(self, out, stats: dict, elapsed: float, depth, steps, inside, scene: Scene, target: InsertionTarget,
+                  margin: float, final: FinalPose, t_final: float) -> InsertionSolution:
         """The InsertionSolution of the solver's output, or InfeasibleError if it failed and its
         last iterate breaks a constraint."""
         status = stats.get("return_status", "unknown")
-        roll = float(out[0])
+        # The roll enters only through its sine and cosine; where nothing fixes it (a straight
+        # tube) IPOPT lets it drift by turns (68 rad seen): report it within (-pi, pi].
+        roll = wrap_angle(float(out[0]))
         th = np.asarray(out[1]).reshape(2, self.settings.knots)
         clearance = np.asarray(out[2]).ravel()[inside.ravel() > 0]
         q_end = np.array([depth[-1], roll, th[0, -1], th[1, -1]])
         tip = np.asarray(self.tip_fn(q_end, scene.entry2phantom)[0]).ravel()
         converged = stats.get("success", False) or status == "Solved_To_Acceptable_Level"
-        if not converged and not self._admissible(th, depth, clearance, tip, target, margin):
+        if not converged and not self._admissible(th, steps, clearance, tip, target, margin):
             raise InfeasibleError(
                 f"solver failed ({status}) for target {target.name}; try a smaller --margin-mm or another target",
                 reason="solver_failed", status=status,
@@ -230,5 +292,12 @@ class InsertionProblem:
             solve_time_s=elapsed,
             min_sdf_clearance_mm=float(clearance.min()),
             tip_error_mm=float(np.linalg.norm(tip - target.point_mm)),
-            stats={"final_pose_iterations": final.iterations},
+            stats={"final_pose_iterations": final.iterations, "final_pose_s": t_final},
         )
+
+
+@lru_cache(maxsize=4)
+def insertion_problem_for(robot: Robot, settings: InsertionSettings) -> InsertionProblem:
+    """The (cached) InsertionProblem of a robot and settings: nothing of a phantom is in it, so one
+    build (about 0.5 s) serves every phantom of a process (a batch worker's, a benchmark's)."""
+    return InsertionProblem(robot, settings)
