@@ -76,8 +76,11 @@ def test_espin_solves_the_targets_near_the_cap_rrt_connect_solves(robot, kin):
     """The regression this test was written for: on the HuBMAP mesh, targets a few mm past the
     entry that RRT-Connect reached were refused by the centreline-width pre-check (now gone) and,
     with the entry the loader found before real airways were supported, failed certification at
-    the rim. Trachea.3 is such a target with today's loader."""
-    got = _rrt_and_espin(REAL, ["Trachea.3", "RMB"], robot, kin)
+    the rim. The mesh is an organ wall (the loader now plans in its cavity, entered at the top of
+    the trachea, whose tree is Trachea, RMB, LMB): a point 12 mm past that entry and 4 mm off its
+    axis, and one 8 mm into the right main bronchus (its far end is beyond the bend limits for
+    both planners)."""
+    got = _rrt_and_espin(REAL, ["-2.10,631.98,39.19", "-11.98,537.70,-7.48"], robot, kin)
     assert all(r for r, _, _ in got.values()), got
     missed = {n: why for n, (r, e, why) in got.items() if r and not e}
     assert not missed, f"RRT-Connect solves {missed} and espin does not"
