@@ -28,7 +28,12 @@ import numpy as np
 from planner.core.errors import PlanFileError
 from planner.model.actuation import TickMap, default_tick_maps
 from planner.model.robot import Robot
-from planner.model.tube_tilt import MAX_TUBE_TILT_DEG, plan_tilt_limit_rad, segment_tilt, tilt_angle_rad
+from planner.model.tube_tilt import (
+    MAX_TUBE_TILT_DEG,
+    plan_tilt_limit_rad,
+    segment_tilt,
+    tilt_angle_rad,
+)
 from planner.plan import INT_COLUMNS, TILT_COLUMNS, Plan
 
 SERVO_TICK_RANGE = (0, 4095)

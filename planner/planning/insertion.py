@@ -223,10 +223,7 @@ class InsertionPlanner:
         rate = bend_rate_limit_rad_s(robot)
         dt = np.maximum(np.diff(d) / st.insertion_speed_mm_s, np.maximum(np.abs(np.diff(t1)), np.abs(np.diff(t2))) / rate)
         t = np.concatenate([[0.0], np.cumsum(dt)])
-<<<<<<< HEAD
         tilt = (0.0, 0.0) if tilt_rad is None else tuple(float(a) for a in tilt_rad)
-=======
->>>>>>> main
         # All knots in mapped calls (a Python loop of CasADi calls cost ~0.25 s a plan).
         B = base2phantom_batch(self.entry2phantom, d, roll, *tilt)
         tips = self._tips(np.vstack([d, roll, t1, t2]), tube2phantom(self.entry2phantom, *tilt))[0].T

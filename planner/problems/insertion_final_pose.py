@@ -23,8 +23,20 @@ from planner.core.errors import InfeasibleError
 from planner.model.kinematics import kinematics_for, tube2phantom
 from planner.model.robot import Robot
 from planner.problems.final_pose_library import FinalPoseLibrary, distinct
-from planner.problems.insertion import ENTRY_SKIP_MM, InsertionSettings, InsertionTarget, Scene, check_route_width
-from planner.problems.insertion_tube import TUBE_POINTS, library_tilts, tilted_frame, tube_axis_points, tube_depths
+from planner.problems.insertion import (
+    ENTRY_SKIP_MM,
+    InsertionSettings,
+    InsertionTarget,
+    Scene,
+    check_route_width,
+)
+from planner.problems.insertion_tube import (
+    TUBE_POINTS,
+    library_tilts,
+    tilted_frame,
+    tube_axis_points,
+    tube_depths,
+)
 from planner.problems.taylor_nlp import LocalSDF, SDFModel, TaylorNLP
 
 
