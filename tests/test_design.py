@@ -145,3 +145,45 @@ def test_cli_json_and_one_line_errors(folder, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no numeric field" in err[0]
     assert not (tmp_path / "x").exists()
+
+
+def test_every_design_has_the_same_items(grid_run):
+    """The batch offers a robot only the branches at least as wide as it: the items a thicker
+    design was not offered are its rows too (unreachable, lumen_narrow), so reach fractions of all
+    designs share one denominator."""
+    res, _ = grid_run
+    items = {d.id: sorted((r["phantom"], r["target"]) for r in res.rows if r["design"] == d.id and r.get("phantom"))
+             for d in res.designs if d.buildable}
+    assert len({tuple(v) for v in items.values()}) == 1
+
+
+def test_items_not_offered_to_a_design_become_its_narrow_rows():
+    from planner.batch.design_run import unoffered_rows
+
+    thin, thick = designs(parse_vary(["outer_diameter_mm=4,5"]))
+    rows = [{"design": thin.id, "phantom": "p.stl", "target": t, "reachable": t == "RMB", "branch": t, "generation": g}
+            for t, g in (("RMB", 1), ("RB1", 3))]
+    rows.append({"design": thick.id, "phantom": "p.stl", "target": "RMB", "reachable": True, "branch": "RMB", "generation": 1})
+    (extra,) = unoffered_rows([thin, thick], rows)
+    assert (extra["design"], extra["target"], extra["reachable"], extra["reason"]) == (thick.id, "RB1", False, "lumen_narrow")
+    assert extra["generation"] == 3 and extra["outer_diameter_mm"] == 5.0 and "5 mm body" in extra["message"]
+
+
+def test_tube_tilt_is_a_design_field_that_only_adds_reach(tmp_path):
+    """--vary tube_tilt_deg: each design plans with its own tilt; on bronchus_s004 the untilted tube
+    meets the wall at 90 mm before RMB and BI, tilted 5° it reaches them."""
+    d = tmp_path / "in"
+    d.mkdir()
+    for suffix in (".stl", ".json"):
+        shutil.copy(REPO / "phantoms" / f"bronchus_s004{suffix}", d)
+    st = BatchSettings(targets=("RMB", "BI"), sweep_mode="none")
+    res = run_design(d, tmp_path / "out", parse_vary(["tube_tilt_deg=0,5"]), st, workers=1, progress=False, report=False)
+    flat, tilted = res.designs
+    assert dominates(tilted, flat) and not dominates(flat, tilted)
+    reached = {g.id: {r["target"] for r in res.rows if r["design"] == g.id and r["reachable"]} for g in res.designs}
+    assert reached[tilted.id] >= reached[flat.id] and len(reached[tilted.id]) > len(reached[flat.id])
+    plans = [tmp_path / "out" / "designs" / tilted.id / r["plan_file"] for r in res.rows
+             if r["design"] == tilted.id and r["reachable"] and not r.get("via_design")]
+    assert plans and all("tilt_x_rad" in json.loads(p.read_text())["segments"][0]["knots"] for p in plans)
+    with pytest.raises(ConfigError, match="tube_tilt_deg"):
+        BatchSettings(tube_tilt_deg=45.0)

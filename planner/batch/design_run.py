@@ -26,6 +26,7 @@ import numpy as np
 from planner.batch.design_report import write_design_outputs
 from planner.batch.design_space import Design, designs, robot_toml_text
 from planner.batch.jobs import BatchSettings
+from planner.batch.rows import empty_row
 from planner.batch.run import run_batch
 from planner.core.atomic import atomic_write_text
 from planner.core.errors import ConfigError, EspinError
@@ -109,6 +110,9 @@ def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, li
                         scheduler=scheduler, resume=resume, progress=progress, report=False)
         executor, items_run = res.executor, items_run + res.items_run
         rows += _design_rows(d, res.rows)
+    rows += unoffered_rows(grid, rows)
+    order = {d.id: i for i, d in enumerate(grid)}
+    rows.sort(key=lambda r: order[r["design"]])  # stable: each design's rows together, the added ones last
     varied = any(field == "tube_tilt_deg" for field, _ in vary)
     via = fill_by_dominance(grid, rows, out_dir, settings.margin_mm, None if varied else settings.tube_tilt_deg)
     meta = {"folder": str(folder), "executor": executor, "wall_time_s": time.perf_counter() - t0,
@@ -117,6 +121,32 @@ def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, li
                                                       for d in grid]}
     paths = write_design_outputs(out_dir, grid, rows, vary, meta, report)
     return DesignResult(out_dir, grid, rows, time.perf_counter() - t0, via, executor, items_run, paths)
+
+
+def unoffered_rows(grid: list[Design], rows: list[dict]) -> list[dict]:
+    """Rows for the (phantom, target) items some design was offered and another was not, so every
+    buildable design's reach has the same denominator. The batch offers only branches whose lumen
+    is at least the robot's diameter (world.tree.suggested_targets), so a thicker design is simply
+    not offered the narrow ones: each such item is unreachable for it, reason ``lumen_narrow``."""
+    items: dict[tuple[str, str], dict] = {}
+    offered: dict[str, set] = {}
+    for r in rows:
+        if r.get("phantom") and r.get("target"):
+            items.setdefault((r["phantom"], r["target"]), r)
+            offered.setdefault(r["design"], set()).add((r["phantom"], r["target"]))
+    extra = []
+    for d in grid:
+        if not d.buildable:
+            continue
+        for (phantom, target), like in items.items():
+            if (phantom, target) in offered.get(d.id, set()):
+                continue
+            row = {**empty_row(phantom, target), "design": d.id, **{f: v for f, v in d.values}, "via_design": "",
+                   "branch": like.get("branch"), "generation": like.get("generation"), "reason": "lumen_narrow",
+                   "message": f"{target}'s lumen is narrower than this design's {d.robot.outer_diameter_mm:g} mm body "
+                              "somewhere on the way: not offered to it"}
+            extra.append(row)
+    return extra
 
 
 def _settings_for(settings: BatchSettings, design: Design, vary: list[tuple[str, list[float]]]) -> BatchSettings:

@@ -39,6 +39,8 @@ def add_arguments(p) -> None:
                    help="sweep after each reachable insertion, on the wall patch the needle faces (default trace)")
     p.add_argument("--patch-mm", metavar="A_MM,B_MM", default="1,0.75",
                    help="semi-axes of the swept wall patch, mm (default 1,0.75: a 2 x 1.5 mm ellipse)")
+    p.add_argument("--tube-tilt-deg", metavar="DEG", type=float, default=0.0,
+                   help="let the rigid tube pivot about the entry point by up to DEG degrees (default 0: on the entry axis)")
     p.add_argument("--no-report", action="store_true", help="write summary.csv and the plans only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true",
@@ -59,7 +61,7 @@ def settings_from_args(args):
     except ValueError:
         raise ConfigError(f"--patch-mm {args.patch_mm!r}: give two semi-axes A_MM,B_MM, e.g. 1,0.75") from None
     return BatchSettings(targets=targets, max_generation=args.max_generation, margin_mm=args.margin_mm,
-                         sweep_mode=args.sweep, patch_a_mm=a, patch_b_mm=b)
+                         sweep_mode=args.sweep, patch_a_mm=a, patch_b_mm=b, tube_tilt_deg=args.tube_tilt_deg)
 
 
 def run(args) -> int:

@@ -30,6 +30,8 @@ def add_arguments(p) -> None:
     p.add_argument("--margin-mm", type=float, default=0.3, help="least clearance of every body part, mm (default 0.3)")
     p.add_argument("--sweep", choices=SWEEP_MODES, default="none",
                    help="sweep after each reachable insertion (default none: the design question is reach)")
+    p.add_argument("--tube-tilt-deg", metavar="DEG", type=float, default=0.0,
+                   help="tube tilt about the entry point every design may use, deg (default 0; or --vary tube_tilt_deg=...)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", metavar="URL", default=None, help="a Dask distributed scheduler, tcp://HOST:8786")
     p.add_argument("--out", metavar="DIR", default=None, help=f"where the results go (default {DEFAULT_OUT}/)")
@@ -48,11 +50,13 @@ def settings_from_args(args) -> BatchSettings:
     if spec.lower() != "all" and not targets:
         raise ConfigError(f"--targets {args.targets!r}: give 'all' or branch names separated by commas")
     return BatchSettings(targets=targets, max_generation=args.max_generation, margin_mm=args.margin_mm,
-                         sweep_mode=args.sweep)
+                         sweep_mode=args.sweep, tube_tilt_deg=args.tube_tilt_deg)
 
 
 def run(args) -> int:
     vary = parse_vary(args.vary)
+    if args.tube_tilt_deg and any(field == "tube_tilt_deg" for field, _ in vary):
+        raise ConfigError("--tube-tilt-deg and --vary tube_tilt_deg=... both set the tube's tilt: give one of them")
     out = Path(args.out) if args.out else DEFAULT_OUT
     quiet = args.no_progress or args.json
     res = run_design(args.dir, out, vary, settings_from_args(args), robot_toml=args.robot, workers=args.workers,
