@@ -20,7 +20,13 @@ from hw.rig import load_rig
 from hw.runlog import read_log
 from planner.cli import main
 from planner.core.errors import ConfigError
-from planner.model.kinematics import base2phantom, base2phantom_batch, entry_frame, tilt_rotation, tube2phantom
+from planner.model.kinematics import (
+    base2phantom,
+    base2phantom_batch,
+    entry_frame,
+    tilt_rotation,
+    tube2phantom,
+)
 from planner.model.robot import load_robot
 from planner.model.tube_tilt import tilt_angle_rad, tilt_from_axis, tilt_instruction
 from planner.planning.insertion import _tube_free_depth_mm
