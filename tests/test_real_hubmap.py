@@ -149,7 +149,9 @@ def test_insertion_to_rmb_true_limit_and_a_point_inside_it_planned(merged, robot
     assert planner.tube_free_depth_mm > trachea.length_mm - 2 * trachea.mean_radius_mm
     with pytest.raises(InfeasibleError) as e:
         planner.plan(target)
-    assert e.value.reason == "no_clear_pose" and "41°" in str(e.value)
+    assert e.value.reason == "no_clear_pose" and "at most 41.4°" in str(e.value)
+    best = e.value.details  # the closest miss says which way it failed: touching, or clear but short
+    assert best["best_clearance_mm"] < settings.margin_mm - 1e-3 or best["best_tip_error_mm"] > settings.tip_tolerance_mm
     kin = kinematics_for(robot)
     check = FCLChecker(planner.collision, kin, planner.entry2phantom, settings.margin_mm)
     ball = target.point_mm + settings.tip_tolerance_mm * np.vstack([np.zeros(3), np.eye(3), -np.eye(3)])

@@ -176,7 +176,7 @@ class FinalPoseProblem:
         limits = np.array(self.robot.bend_limits_rad)
         q, err, cl, iters = self._best(scene, target, margin, d0, dmax, limits, sdf, walls=True)
         if err > self.tol or cl < margin - 1e-3:
-            self._diagnose(scene, target, margin, d0, dmax, limits, sdf)
+            self._diagnose(scene, target, margin, d0, dmax, limits, sdf, (q, err, cl))
         return _pose(q, iters)
 
     def alternatives(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float,
@@ -274,8 +274,9 @@ class FinalPoseProblem:
             return np.full(6 if self.tilted else 4, np.nan), math.inf, -math.inf, iters
         return best[1], best[2], best[3], iters
 
-    def _diagnose(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF):
-        """Raise the InfeasibleError that says why the final pose cannot be reached."""
+    def _diagnose(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF, best=None):
+        """Raise the InfeasibleError that says why the final pose cannot be reached (``best``: the
+        multi-start's best pose with the walls, (q, tip error mm, least clearance mm))."""
         # 1. A centreline narrower than the robot says it first (it is no refusal before trying:
         # the body need not follow the centreline, so a target is always tried).
         check_route_width(scene, self.robot, margin)
@@ -294,11 +295,30 @@ class FinalPoseProblem:
         # A tilted tube turns the needle that much further (the tilt and the bends add up at most).
         also = f" (and the tube's tilt {tilt:.0f}° more)" if self.tilted else ""
         raise InfeasibleError(
-            f"target {target.name}: every final pose that reaches it comes closer than {margin:.2f} mm to the wall; "
-            f"the airway there turns {turn:.0f}° from the tube's axis and the two sections turn the needle at most "
-            f"{reach:.0f}°{also}; try a point nearer the branch's start, a smaller --margin-mm, or larger bend limits",
+            f"target {target.name}: every final pose that reaches it comes closer than {margin:.2f} mm to the wall"
+            f"{self._best_words(best, margin, limits)}; the airway there turns {turn:.1f}° from the tube's axis and "
+            f"the two sections turn the needle at most {reach:.1f}°{also}; try a point nearer the branch's start, "
+            "a smaller --margin-mm, or larger bend limits",
             reason="no_clear_pose", turn_deg=turn, max_turn_deg=reach + (tilt if self.tilted else 0.0),
+            **self._best_numbers(best),
         )
+
+    def _best_words(self, best, margin: float, limits) -> str:
+        """' (the best: 0.12 mm from the wall, bent 27.4° and 18.1° of ±30°)': what the closest
+        miss of the multi-start looked like, or '' when no start reached anywhere near."""
+        if best is None or not np.all(np.isfinite(best[0])) or not math.isfinite(best[2]):
+            return ""
+        q, err, cl = best
+        b1, b2 = (math.degrees(abs(float(v))) for v in q[2:4])
+        near = f"{cl:.2f} mm from the wall" if cl < margin - 1e-3 else f"clear, but the needle {err:.1f} mm from the goal"
+        return f" (the best: {near}, bent {b1:.1f}° and {b2:.1f}° of ±{math.degrees(float(np.max(limits))):.0f}°)"
+
+    @staticmethod
+    def _best_numbers(best) -> dict:
+        """The best miss as error fields: best_clearance_mm, best_tip_error_mm (nothing without one)."""
+        if best is None or not math.isfinite(best[2]) or not math.isfinite(best[1]):
+            return {}
+        return {"best_clearance_mm": float(best[2]), "best_tip_error_mm": float(best[1])}
 
     def _raise_out_of_reach(self, scene, target, margin, d0, dmax, limits, q_free, err_free, sdf: LocalSDF):
         """The target is missed even without walls: say whether the rigid tube, the bend limits or
@@ -325,7 +345,7 @@ class FinalPoseProblem:
                 reason="bend_limit", needed_bend_deg=need,
             )
         raise InfeasibleError(
-            f"target {target.name} is out of the robot's reach even with {math.degrees(wide[0]):.0f}° bends "
-            f"(closest tip approach {err_wide:.1f} mm)",
+            f"target {target.name} is out of the robot's reach even with its bend limits relaxed to "
+            f"±{math.degrees(wide[0]):.0f}° (the joints' geometric range; closest tip approach {err_wide:.1f} mm)",
             reason="out_of_reach", distance_mm=err_wide,
         )
