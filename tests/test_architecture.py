@@ -39,11 +39,13 @@ LAYERS = {
 }
 """Layer -> the layers its modules may import."""
 
-LAZY_ALLOWED = ("matplotlib", "planner.figures", "distributed", "dask", "ompl", "hw.emulator", "serial")
+LAZY_ALLOWED = ("matplotlib", "planner.figures", "distributed", "dask", "ompl", "hw.emulator", "serial",
+                "planner.world.vtk_io", "planner.world.label_map")
 """What may be imported inside a function, because it is heavy or optional and used on one path
 only: plotting (only when figures are drawn), Dask (only with --scheduler), OMPL (benchmarks), the
 emulator's threads and pty (only with --port sim), pyserial (only where a real port is opened,
-STYLE.md: hardware code imports pyserial where it is used)."""
+STYLE.md: hardware code imports pyserial where it is used), the VTK and label-map readers (VTK,
+nibabel, pynrrd, scikit-image: only for those files)."""
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,6 @@ from skimage.measure import marching_cubes
 
 from planner.core.errors import MeshError
 
-LABEL_FORMATS = (".nii", ".nii.gz", ".nrrd", ".seg.nrrd")
 MAX_GRID_VOXELS = 16_000_000
 """The resampled grid stays under this many voxels (memory and time stay bounded)."""
 _AIRWAY_NAME = re.compile(r"airway|trachea|bronch", re.IGNORECASE)
@@ -38,7 +37,7 @@ _SPACES = {"left-posterior-superior": "LPS", "right-anterior-superior": "RAS", "
 
 def read_label_map(path: Path, fmt: str, label: int | None = None):
     """(vertices (N, 3) mm, faces (F, 3), frame 'LPS'|'RAS'|None, warnings) of the airway surface of
-    the label map at ``path`` (``fmt``: one of :data:`LABEL_FORMATS`). MeshError, saying what to
+    the label map at ``path`` (``fmt``: one of :data:`planner.world.mesh_io.LABEL_FORMATS`). MeshError, saying what to
     do, when it cannot be read or holds no airway."""
     if fmt in (".nii", ".nii.gz"):
         data, vox2phys, frame, names = _read_nifti(path)

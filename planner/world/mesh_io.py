@@ -19,10 +19,12 @@ import numpy as np
 import trimesh
 
 from planner.core.errors import MeshError
-from planner.world.label_map import LABEL_FORMATS, read_label_map
-from planner.world.vtk_io import VTK_FORMATS, read_vtk
 
 TRIMESH_FORMATS = {".stl", ".obj", ".ply", ".off", ".glb", ".gltf"}
+VTK_FORMATS = {".vtk", ".vtp", ".vtu"}
+"""Read by :mod:`planner.world.vtk_io`."""
+LABEL_FORMATS = (".nii", ".nii.gz", ".nrrd", ".seg.nrrd")
+"""Label maps, read by :mod:`planner.world.label_map`."""
 FORMATS = tuple(sorted(TRIMESH_FORMATS | VTK_FORMATS | set(LABEL_FORMATS)))
 """Every file extension espin reads (lower case, with the dot; two-part ones like .nii.gz too)."""
 
@@ -65,10 +67,16 @@ def read_mesh(path: Path, label: int | None = None) -> MeshRead:
     polygons split). ``label``: the airway's value in a multi-label map. MeshError, saying what to
     do, if it holds no triangle surface."""
     fmt = mesh_format(path)
+    # VTK (0.3 s) and nibabel/pynrrd/scikit-image (0.06 s) are imported only for their files: most
+    # runs read STL, and every espin command would otherwise pay them at start.
     if fmt in VTK_FORMATS:
+        from planner.world.vtk_io import read_vtk
+
         v, f = read_vtk(path)
         return MeshRead(trimesh.Trimesh(v, f, process=False))
     if fmt in LABEL_FORMATS:
+        from planner.world.label_map import read_label_map
+
         v, f, frame, notes = read_label_map(path, fmt, label)
         return MeshRead(trimesh.Trimesh(v, f, process=False), frame, notes)
     return MeshRead(_read_trimesh(path, fmt))

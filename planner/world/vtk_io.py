@@ -22,8 +22,6 @@ from vtkmodules.vtkIOXML import vtkXMLPolyDataReader, vtkXMLUnstructuredGridRead
 
 from planner.core.errors import MeshError
 
-VTK_FORMATS = {".vtk", ".vtp", ".vtu"}
-
 _SURFACE_CELLS = {1: "vertex", 2: "poly_vertex", 3: "line", 4: "polyline", 5: "triangle", 6: "triangle_strip",
                   7: "polygon", 8: "pixel", 9: "quad"}
 _VOLUME_CELLS = {10: "tetra", 11: "voxel", 12: "hexahedron", 13: "wedge", 14: "pyramid", 24: "quadratic_tetra"}
