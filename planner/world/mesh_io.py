@@ -67,14 +67,14 @@ def read_mesh(path: Path, label: int | None = None) -> MeshRead:
     polygons split). ``label``: the airway's value in a multi-label map. MeshError, saying what to
     do, if it holds no triangle surface."""
     fmt = mesh_format(path)
-    # VTK (0.3 s) and nibabel/pynrrd/scikit-image (0.06 s) are imported only for their files: most
-    # runs read STL, and every espin command would otherwise pay them at start.
     if fmt in VTK_FORMATS:
+        # lazy: VTK costs 0.3 s at import, every espin command would pay it; most runs read STL
         from planner.world.vtk_io import read_vtk
 
         v, f = read_vtk(path)
         return MeshRead(trimesh.Trimesh(v, f, process=False))
     if fmt in LABEL_FORMATS:
+        # lazy: nibabel, pynrrd and scikit-image only for label maps
         from planner.world.label_map import read_label_map
 
         v, f, frame, notes = read_label_map(path, fmt, label)
