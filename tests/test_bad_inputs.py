@@ -172,7 +172,10 @@ CASES = [
 def test_bad_input_is_one_line_with_the_right_exit_code(files, name, argv, code, words, capsys, tmp_path):
     out = tmp_path / "out"
     out.mkdir()
-    (out / "keep.txt").write_text("the user's")
+    # espin plan replaces its --out whole and refuses a folder holding what it did not write (a
+    # test of its own): here the folder holds an earlier run's plan.json, which must survive
+    keep = "plan.json" if argv[0] == "plan" else "keep.txt"
+    (out / keep).write_text("the user's")
     subs = {"DEFAULT": DEFAULT, **{k: v for k, v in files.items()}}
     args = [a.format(**subs) if "{" in a else a for a in argv]
     if args[0] in ("plan", "batch", "design") and "--out" not in args:
@@ -183,7 +186,8 @@ def test_bad_input_is_one_line_with_the_right_exit_code(files, name, argv, code,
     assert got == code, (name, err)
     _one_line(err)
     assert words in err[-1], (words, err[-1])
-    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"] and (out / "keep.txt").read_text() == "the user's"
+    assert sorted(p.name for p in out.iterdir()) == [keep] and (out / keep).read_text() == "the user's"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no staging folder left beside it
 
 
 def test_a_unicode_path_with_spaces_just_works(files, tmp_path, capsys):

@@ -14,6 +14,7 @@ from planner.cli.common import add_robot_option, print_json, robot_from_args
 from planner.cli.sweep_options import add_sweep_arguments, problem_from_args, settings_from_args
 from planner.core.atomic import atomic_write_json
 from planner.core.errors import ConfigError, SweepLeftOut
+from planner.core.out_folder import OutputFolder
 from planner.model.tube_tilt import tilt_instruction
 from planner.plan import save_plan
 from planner.planning.bench import plan_bench
@@ -57,15 +58,18 @@ def add_arguments(p) -> None:
     add_sweep_arguments(p)
 
 
+PLAN_OUTPUTS = ("plan.json", "summary.json", "insertion.png", "insertion_bends.png", "sweep_deposition.png",
+                "sweep_timeseries.png")
+"""Every file ``espin plan`` writes into --out (each run writes the folder whole: only its own files)."""
+
+
 def run(args) -> int:
-    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
-        raise ConfigError(f"--out {args.out} is a file; give a folder (plan.json, the figures and summary.json go "
-                          "into it)")
+    folder = OutputFolder(Path(args.out) if args.out else DEFAULT_OUT, PLAN_OUTPUTS)  # refused before any work
     if args.bench:
         if args.phantom or args.target:
             raise ConfigError("--bench plans the sweep on the bench fixture: drop --phantom/--target, or drop --bench")
-        return run_bench(args)
-    return run_phantom(args)
+        return run_bench(args, folder)
+    return run_phantom(args, folder)
 
 
 def plan_settings_from_args(args) -> PlanSettings:
@@ -92,7 +96,7 @@ def _note(args, text: str) -> None:
         print(f"espin plan: note: {text}", file=sys.stderr, flush=True)
 
 
-def run_phantom(args) -> int:
+def run_phantom(args, folder: OutputFolder | None = None) -> int:
     t_start = time.perf_counter()
     robot = robot_from_args(args)
     settings = plan_settings_from_args(args)
@@ -109,20 +113,23 @@ def run_phantom(args) -> int:
     prepared = PhantomPlanner(phantom, robot, settings, [target])
     _progress(args, f"planning the insertion to {target.name} ...")
     done = prepared.plan(target)
-    out = Path(args.out) if args.out else DEFAULT_OUT
+    folder = folder or OutputFolder(Path(args.out) if args.out else DEFAULT_OUT, PLAN_OUTPUTS)
+    out = folder.path
     t_planned = time.perf_counter()
-    plan_path = save_plan(done.plan, out / "plan.json")
-    t_saved = time.perf_counter()
-    figures = {} if args.no_figures else _phantom_figures(phantom, prepared, done, out)
-    timings = _timings(t_start, t_loaded, t_planned, t_saved, prepared, done)
-    summary = {"plan_path": str(plan_path), "certificate": done.plan.certificate, "metrics": done.plan.metrics,
-               "solver": done.plan.solver, "target": done.plan.target, "phantom": done.plan.phantom,
-               "figures": figures, "prepare_time_s": prepared.prepare_time_s,
-               "wall_time_s": time.perf_counter() - t_start, "timings": timings}
-    left_out = _sweep_left_out(done, target)
-    if left_out is not None:
-        summary["sweep_error"] = {"reason": done.sweep_error.reason, "message": str(left_out)}
-    atomic_write_json(out / "summary.json", summary)
+    with folder as staging:  # out is replaced whole when everything is written
+        save_plan(done.plan, staging / "plan.json")
+        plan_path = out / "plan.json"
+        t_saved = time.perf_counter()
+        figures = {} if args.no_figures else _phantom_figures(phantom, prepared, done, staging, out)
+        timings = _timings(t_start, t_loaded, t_planned, t_saved, prepared, done)
+        summary = {"plan_path": str(plan_path), "certificate": done.plan.certificate, "metrics": done.plan.metrics,
+                   "solver": done.plan.solver, "target": done.plan.target, "phantom": done.plan.phantom,
+                   "figures": figures, "prepare_time_s": prepared.prepare_time_s,
+                   "wall_time_s": time.perf_counter() - t_start, "timings": timings}
+        left_out = _sweep_left_out(done, target)
+        if left_out is not None:
+            summary["sweep_error"] = {"reason": done.sweep_error.reason, "message": str(left_out)}
+        atomic_write_json(staging / "summary.json", summary)
     if args.json:
         print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver", "sweep_error", "timings")
                     if k in summary})
@@ -187,7 +194,8 @@ def _timings(t_start, t_loaded, t_planned, t_saved, prepared, done) -> dict:
     return t
 
 
-def _phantom_figures(phantom, prepared, done, out: Path) -> dict:
+def _phantom_figures(phantom, prepared, done, staging: Path, out: Path) -> dict:
+    """Draw the figures into ``staging``; {name: path where they will be (in ``out``)}."""
     # matplotlib is imported only when figures are drawn (--no-figures scripts never pay for it)
     from planner.figures import insertion as insertion_figures
     from planner.figures import sweep as sweep_figures
@@ -195,18 +203,17 @@ def _phantom_figures(phantom, prepared, done, out: Path) -> dict:
     seg = done.insertion.segment
     plan_name = str(out / "plan.json")
     what = f"{Path(str(phantom.path)).name} to {done.target.name}; plan {plan_name}"
-    figures = {
-        "insertion": str(insertion_figures.insertion_figure(phantom, prepared.insertion_planner.kin, seg, done.target,
-                                                            out / "insertion.png", certificate=done.plan.certificate,
-                                                            plan_name=plan_name)),
-        "bends": str(insertion_figures.bends_figure(seg, out / "insertion_bends.png", heading=f"Insertion bends: {what}")),
-    }
+    insertion_figures.insertion_figure(phantom, prepared.insertion_planner.kin, seg, done.target,
+                                       staging / "insertion.png", certificate=done.plan.certificate, plan_name=plan_name)
+    insertion_figures.bends_figure(seg, staging / "insertion_bends.png", heading=f"Insertion bends: {what}")
+    names = {"insertion": "insertion.png", "bends": "insertion_bends.png"}
     if done.sweep is not None:
-        figures["deposition"] = str(sweep_figures.deposition_figure(done.sweep.result, out / "sweep_deposition.png",
-                                                                    heading=f"Sweep on the wall: {what}"))
-        figures["sweep_timeseries"] = str(sweep_figures.timeseries_figure(done.sweep.result, out / "sweep_timeseries.png",
-                                                                          heading=f"Sweep bends: {what}"))
-    return figures
+        sweep_figures.deposition_figure(done.sweep.result, staging / "sweep_deposition.png",
+                                        heading=f"Sweep on the wall: {what}")
+        sweep_figures.timeseries_figure(done.sweep.result, staging / "sweep_timeseries.png",
+                                        heading=f"Sweep bends: {what}")
+        names |= {"deposition": "sweep_deposition.png", "sweep_timeseries": "sweep_timeseries.png"}
+    return {k: str(out / v) for k, v in names.items()}
 
 
 def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_time_s: float, figures: dict,
@@ -234,28 +241,32 @@ def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_ti
         print(f"  time {timings['total_s']:.1f} s: {', '.join(parts)}")
 
 
-def run_bench(args) -> int:
+def run_bench(args, folder: OutputFolder | None = None) -> int:
     """``espin plan --bench``: solve the sweep, certify the whole-tick knots against every limit,
-    write ``plan.json``, the figures and ``summary.json`` into ``args.out`` (default results/plan/)
-    and print the result (one JSON object with ``--json``)."""
+    write ``plan.json``, the figures and ``summary.json`` into ``args.out`` (default results/plan/,
+    replaced whole) and print the result (one JSON object with ``--json``)."""
+    folder = folder or OutputFolder(Path(getattr(args, "out", None) or DEFAULT_OUT), PLAN_OUTPUTS)
     robot = robot_from_args(args)
     settings = settings_from_args(args)
     plan, result = plan_bench(robot, settings, problem_from_args(args, robot))  # raises before writing
-    out = Path(getattr(args, "out", None) or DEFAULT_OUT)
+    out = folder.path
     figs = {}
-    if not getattr(args, "no_figures", False):
-        # matplotlib is imported only when figures are drawn
-        from planner.figures import sweep as sweep_figures
+    with folder as staging:
+        if not getattr(args, "no_figures", False):
+            # matplotlib is imported only when figures are drawn
+            from planner.figures import sweep as sweep_figures
 
-        e = settings.ellipse
-        what = (f"bench sweep ({settings.mode}, {2 * e.a_mm:g} x {2 * e.b_mm:g} mm ellipse, {settings.standoff_mm:g} mm "
-                f"ahead); plan {out / 'plan.json'}")
-        figs = {"deposition": str(sweep_figures.deposition_figure(result, out / "sweep_deposition.png", heading=what)),
-                "timeseries": str(sweep_figures.timeseries_figure(result, out / "sweep_timeseries.png", heading=what))}
-    plan_path = save_plan(plan, out / "plan.json")
-    summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
-               "solver": plan.solver, "target": plan.target, "bench": plan.bench, "figures": figs}
-    atomic_write_json(out / "summary.json", summary)
+            e = settings.ellipse
+            what = (f"bench sweep ({settings.mode}, {2 * e.a_mm:g} x {2 * e.b_mm:g} mm ellipse, "
+                    f"{settings.standoff_mm:g} mm ahead); plan {out / 'plan.json'}")
+            sweep_figures.deposition_figure(result, staging / "sweep_deposition.png", heading=what)
+            sweep_figures.timeseries_figure(result, staging / "sweep_timeseries.png", heading=what)
+            figs = {"deposition": str(out / "sweep_deposition.png"), "timeseries": str(out / "sweep_timeseries.png")}
+        save_plan(plan, staging / "plan.json")
+        plan_path = out / "plan.json"
+        summary = {"plan_path": str(plan_path), "certificate": plan.certificate, "metrics": plan.metrics,
+                   "solver": plan.solver, "target": plan.target, "bench": plan.bench, "figures": figs}
+        atomic_write_json(staging / "summary.json", summary)
     if getattr(args, "json", False):
         print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver")})
     else:
