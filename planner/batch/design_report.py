@@ -108,9 +108,11 @@ def write_design_outputs(out_dir: Path, grid: list[Design], rows: list[dict], va
 
 def _write_report(out_dir: Path, fields, summaries, fronts, front_joints, gens, meta) -> dict:
     fig_dir = out_dir / "figures"
-    figs = {"reach": reach_by_field_figure(summaries, fields, gens, fig_dir / "reach_by_field.png")}
-    if len(fields) >= 2:
-        figs["heatmap"] = heatmap_figure(summaries, fields[0], fields[1], "reach_gen2" if "reach_gen2" in gens
+    # A field given one value (--vary section_length_mm=35) is a setting of the grid, not an axis
+    plotted = [f for f in fields if len({s.get(f) for s in summaries}) > 1] or fields
+    figs = {"reach": reach_by_field_figure(summaries, plotted, gens, fig_dir / "reach_by_field.png")}
+    if len(plotted) >= 2:
+        figs["heatmap"] = heatmap_figure(summaries, plotted[0], plotted[1], "reach_gen2" if "reach_gen2" in gens
                                          else "reach", fig_dir / "heatmap.png")
     for f, fr in fronts.items():
         figs[f"front_{f}"] = front_figure(summaries, fr, f, fig_dir / f"front_{f.replace('.', '_')}.png")
