@@ -206,3 +206,15 @@ def test_an_untilted_plan_asks_nothing_about_tilt():
     plan = make_plan(robot, kinds=("insertion", "sweep"), duration_s=1.0, depth_mm=(-73.3, -67.3))
     ex = Executor(plan, load_rig(), robot)
     assert ex.tilt_deg == 0.0 and "tube_tilt" not in ex.describe()
+
+
+def test_the_patients_words_only_when_the_frame_is_known():
+    """An STL says nothing of its frame (LIDC-IDRI 0066's, assumed LPS, is RAS by its provenance):
+    then the operator gets the phantom-frame direction only, never a side that may be the wrong one."""
+    plan = _tilted_rig_plan(load_robot(), tilt=(0.0, 0.05))  # the inner end leans towards +x
+    assert "the patient's left" in tilt_instruction(plan)
+    plan.phantom = {**plan.phantom, "frame": "RAS"}
+    assert "the patient's right" in tilt_instruction(plan)
+    del plan.phantom["frame"]
+    text = tilt_instruction(plan)
+    assert "patient" not in text and text.endswith("its inner end towards the phantom direction (+1.00, +0.00, +0.00)")

@@ -97,5 +97,5 @@ def tilt_instruction(plan) -> str:
         parts = [words[i][0 if towards[i] > 0 else 1] for i in np.argsort(-np.abs(towards)) if abs(towards[i]) > 0.38]
         named = " towards " + " and ".join(parts)
     vec = ", ".join(f"{c:+.2f}" for c in towards)
-    return (f"tilt the tube {math.degrees(angle):.1f}° about the entry point, its inner end{named} "
-            f"(phantom direction {vec})")
+    where = f"{named} (phantom direction {vec})" if named else f" towards the phantom direction ({vec})"
+    return f"tilt the tube {math.degrees(angle):.1f}° about the entry point, its inner end{where}"

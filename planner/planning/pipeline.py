@@ -109,15 +109,16 @@ def aim_at_patch(phantom, target: ResolvedTarget, name: str) -> ResolvedTarget:
     return replace(target, direction=d / np.linalg.norm(d), patch=phantom.targets[name])
 
 
-def record_tilt(plan: Plan, tilt_rad, limit_rad: float, frame: str) -> None:
+def record_tilt(plan: Plan, tilt_rad, limit_rad: float, frame: str | None) -> None:
     """Write the tube's tilt into ``plan`` (in place): the constant ``tilt_x_rad``/``tilt_y_rad``
     columns on every segment that lacks them (the insertion has them already), the limit it was
-    planned with and the patient frame (LPS/RAS) in the phantom block."""
+    planned with and the patient frame (LPS/RAS; none when the mesh does not say) in the phantom
+    block."""
     for seg in plan.segments:
         n = len(seg)
         for name, value in zip(TILT_COLUMNS, tilt_rad, strict=True):
             seg.knots.setdefault(name, np.full(n, float(value)))
-    plan.phantom = {**plan.phantom, "tube_tilt_limit_rad": float(limit_rad), "frame": str(frame)}
+    plan.phantom = {**plan.phantom, "tube_tilt_limit_rad": float(limit_rad), **({"frame": str(frame)} if frame else {})}
 
 
 class PhantomPlanner:
@@ -160,7 +161,10 @@ class PhantomPlanner:
         plan = assemble_plan(self.robot, self.phantom, self.insertion_planner, target, result, sweep, patch,
                              self.display_path)
         if result.solution.tilt_rad is not None:
-            record_tilt(plan, result.solution.tilt_rad, self.settings.insertion.max_tilt_rad, self.phantom.frame)
+            # the patient's words for the tilt only when the frame is known (a header or sidecar):
+            # an STL says nothing, and LIDC-IDRI 0066's, assumed LPS, is RAS by its provenance
+            known = self.phantom.frame if self.phantom.frame_source != "default" else None
+            record_tilt(plan, result.solution.tilt_rad, self.settings.insertion.max_tilt_rad, known)
         timings["assemble_s"] = time.perf_counter() - t0
         return PhantomPlan(target, result, sweep, patch, error, plan, sweep_time, timings)
 
