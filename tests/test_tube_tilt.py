@@ -18,8 +18,9 @@ from hw.errors import ExecutionAborted
 from hw.executor import Executor, execute
 from hw.rig import load_rig
 from hw.runlog import read_log
+from planner.batch.design_space import designs, parse_vary
 from planner.cli import main
-from planner.core.errors import ConfigError
+from planner.core.errors import ConfigError, InfeasibleError
 from planner.model.kinematics import (
     base2phantom,
     base2phantom_batch,
@@ -29,10 +30,16 @@ from planner.model.kinematics import (
 )
 from planner.model.robot import load_robot
 from planner.model.tube_tilt import tilt_angle_rad, tilt_from_axis, tilt_instruction
-from planner.planning.insertion import _tube_free_depth_mm
+from planner.plan import load_plan
+from planner.planning.insertion import InsertionPlanner, _tube_free_depth_mm, routes_for
+from planner.planning.pipeline import insertion_settings
+from planner.problems.insertion_final_pose import FinalPose
+from planner.problems.insertion_nlp import _final_words
 from planner.problems.insertion_tube import deepest_tilt
 from planner.world.collision import CollisionModel
+from planner.world.phantom import load_phantom
 from planner.world.sdf import build_sdf
+from planner.world.targets import resolve_target
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -156,8 +163,6 @@ def test_tampered_tilts_are_refused_by_check(tilted_plan, tmp_path, capsys):
 
 
 def test_the_plan_says_how_to_set_the_tilt(tilted_plan):
-    from planner.plan import load_plan
-
     plan = load_plan(tilted_plan / "plan.json")
     text = tilt_instruction(plan)
     angle = math.degrees(float(tilt_angle_rad(*(plan.segments[0].knots[c][0] for c in ("tilt_x_rad", "tilt_y_rad")))))
@@ -218,3 +223,22 @@ def test_the_patients_words_only_when_the_frame_is_known():
     del plan.phantom["frame"]
     text = tilt_instruction(plan)
     assert "patient" not in text and text.endswith("its inner end towards the phantom direction (+1.00, +0.00, +0.00)")
+
+
+def test_a_failed_push_says_which_final_pose_it_tried():
+    """The tilt sweep's best design (±60°, 35 mm, 4 mm, tilt <= 10°) on bronchus_s002's LUL: the
+    final pose clears the wall, the push to it is not found. Whatever IPOPT does there, the
+    outcome is a certified plan or a refusal that names the clear final pose it could not reach."""
+    assert _final_words(FinalPose(66.94, 0.1, math.radians(-39.3), math.radians(36.0), 3, 0.0, 0.0)) == \
+        "the final pose (base at 66.9 mm, bent 39.3° and 36.0°)"
+    (design,) = designs(parse_vary(["bend_limit_deg=60", "outer_diameter_mm=4", "section_length_mm=35"]))
+    phantom = load_phantom(REPO / "phantoms" / "bronchus_s002.stl")
+    target = resolve_target(phantom, "LUL")
+    planner = InsertionPlanner(phantom, design.robot, insertion_settings(0.3, 10.0), routes=routes_for([target]))
+    try:
+        result = planner.plan(target)
+    except InfeasibleError as e:
+        assert e.reason == "solver_failed"
+        assert "the final pose (base at" in str(e) and "the tube tilted" in str(e) and "clears the wall" in str(e)
+    else:
+        assert result.certificate["ok"] and result.certificate["min_clearance_mm"] >= 0.3

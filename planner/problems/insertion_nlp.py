@@ -334,7 +334,10 @@ class InsertionProblem:
             clearance = np.append(clearance, tube if tube is not None else np.inf) if within else np.append(clearance, -np.inf)
         if not converged and not self._admissible(th, steps, clearance, tip, target, margin):
             raise InfeasibleError(
-                f"solver failed ({status}) for target {target.name}; try a smaller --margin-mm or another target",
+                f"solver failed ({status}) for target {target.name}: {_final_words(final)} clears the wall by "
+                f"{margin:.2f} mm, but no push to it was found that keeps the body clear on the way (typically the "
+                "bent sections sweep sideways into the wall as the tube pushes them); try a point nearer the branch's start, a smaller "
+                "--margin-mm or another target",
                 reason="solver_failed", status=status,
             )
         # An iterate that stopped short of optimal but satisfies every constraint is a usable plan:
@@ -359,3 +362,11 @@ def insertion_problem_for(robot: Robot, settings: InsertionSettings) -> Insertio
     """The (cached) InsertionProblem of a robot and settings: nothing of a phantom is in it, so one
     build (about 0.5 s) serves every phantom of a process (a batch worker's, a benchmark's)."""
     return InsertionProblem(robot, settings)
+
+
+def _final_words(final: FinalPose) -> str:
+    """'the final pose (base at 66.9 mm, bent 39.3° and 36.0°, the tube tilted 5.3°)'."""
+    tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(final.tilt_x_rad) * math.cos(final.tilt_y_rad)))))
+    tilted = f", the tube tilted {tilt:.1f}°" if tilt > 0.05 else ""
+    return (f"the final pose (base at {final.depth_mm:.1f} mm, bent {math.degrees(abs(final.theta1_rad)):.1f}° and "
+            f"{math.degrees(abs(final.theta2_rad)):.1f}°{tilted})")
