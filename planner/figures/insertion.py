@@ -105,6 +105,12 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
         ax.set_ylabel("mm below the entry, along the tube")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.2)
+    _legend_and_title(fig, f"Insertion into {Path(str(phantom.path)).name} to {target.name}", certificate, plan_name)
+    return save_png(fig, Path(path))
+
+
+def _legend_and_title(fig, heading: str, certificate: dict | None, plan_name: str | None) -> None:
+    """One legend for both views (the rigid tube first) and the title: what, certified how, which plan."""
     handles, labels = fig.axes[0].get_legend_handles_labels()
     handles.insert(0, Line2D([], [], color="#b08d57", lw=3.2, alpha=0.5))
     labels.insert(0, "rigid tube")
@@ -116,8 +122,7 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
                      f"{certificate['samples']} configurations (exact FCL)")
     if plan_name:
         line2.append(f"plan {plan_name}")
-    fig.suptitle(f"Insertion into {Path(str(phantom.path)).name} to {target.name}\n" + "; ".join(line2), fontsize=10)
-    return save_png(fig, Path(path))
+    fig.suptitle(heading + "\n" + "; ".join(line2), fontsize=10)
 
 
 def bends_figure(segment, path: Path, heading: str | None = None) -> Path:
