@@ -19,13 +19,22 @@ from planner.world.repair import boundary_loops
 REPO = Path(__file__).resolve().parent.parent
 
 
+REAL_DIRS = (REPO.parent / "shared" / "data" / "real-airways", Path("/work/shared/data/real-airways"))
+"""Where the real-airways folder may be: beside the repository (a clone in the workplace), else
+the shared workplace copy (a clone elsewhere, as CI makes)."""
+
+
+def find_real_dir() -> Path | None:
+    """The first of :data:`REAL_DIRS` that exists, or None."""
+    return next((p for p in REAL_DIRS if p.is_dir()), None)
+
+
 def real_dir() -> Path:
-    """The real-airways folder: beside the repository, else the shared workplace copy; the test
-    is skipped, saying why, when neither exists."""
-    for p in (REPO.parent / "shared" / "data" / "real-airways", Path("/work/shared/data/real-airways")):
-        if p.is_dir():
-            return p
-    pytest.skip("no real airway data: neither ../shared/data/real-airways nor /work/shared/data/real-airways exists")
+    """The real-airways folder; the test is skipped, saying why, when there is none."""
+    found = find_real_dir()
+    if found is None:
+        pytest.skip("no real airway data: neither ../shared/data/real-airways nor /work/shared/data/real-airways exists")
+    return found
 
 
 def polydata(mesh: trimesh.Trimesh) -> vtkPolyData:

@@ -17,6 +17,8 @@ import pytest
 
 pytest.importorskip("ompl.base", reason="ompl is not installed (pip install -e '.[bench]')")
 
+from realdata import find_real_dir  # noqa: E402
+
 from benchmarks.bench_insertion import RRTConnectBaseline, RRTSettings  # noqa: E402
 from planner.core.errors import EspinError  # noqa: E402
 from planner.planning.insertion import InsertionPlanner, routes_for  # noqa: E402
@@ -24,8 +26,9 @@ from planner.world.phantom import load_phantom  # noqa: E402
 from planner.world.targets import resolve_target  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-REAL = REPO.parent / "shared" / "data" / "real-airways" / "hubmap-vh-male" / "trachea_mainbronchi.stl"
-LIDC = REPO.parent / "shared" / "data" / "real-airways" / "lidc-idri-0066" / "airway.stl"
+_REAL_DIR = find_real_dir() or REPO.parent / "shared" / "data" / "real-airways"  # a missing one skips below
+REAL = _REAL_DIR / "hubmap-vh-male" / "trachea_mainbronchi.stl"
+LIDC = _REAL_DIR / "lidc-idri-0066" / "airway.stl"
 RRT = RRTSettings(time_limit_s=3.0, simplify_time_s=0.2, seed=4)
 
 
