@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.output import bench_out_dir
+from planner.core.cache import using_cache_dir
 
 OUT = bench_out_dir()  # the harness's --out (imported after it is set)
 GOALS = {"sdf_cold_s": 5.0, "sdf_cached_s": 0.2, "certify_150_s": 0.2}
@@ -70,82 +71,74 @@ def run(quick: bool = False) -> dict:
     from planner.world.phantom import load_phantom
     from planner.world.sdf import build_sdf
 
-    old = os.environ.get("ESPIN_CACHE_DIR")
-    with tempfile.TemporaryDirectory(prefix="espin-bench-collision-") as tmp:
-        os.environ["ESPIN_CACHE_DIR"] = str(Path(tmp) / "cache")
-        try:
-            if quick:
-                ph = load_phantom("phantoms/default.stl")
-                target_name = "RMB"
-            else:
-                from planner.world.generator import slicer_export_mesh, write_phantom
+    with tempfile.TemporaryDirectory(prefix="espin-bench-collision-") as tmp, using_cache_dir(Path(tmp) / "cache"):
+        if quick:
+            ph = load_phantom("phantoms/default.stl")
+            target_name = "RMB"
+        else:
+            from planner.world.generator import slicer_export_mesh, write_phantom
 
-                mesh, side = slicer_export_mesh(101)
-                path = Path(tmp) / "slicer_airway.stl"
-                write_phantom(path, mesh, side)
-                ph = load_phantom(path)
-                target_name = "RMB"
-            robot = load_robot()
-            kin = kinematics_for(robot)
-            E = entry_frame(ph.entry.origin_mm, ph.entry.axis)
-            Q_plan, route, radius = _plan_motion(ph, robot, target_name)
+            mesh, side = slicer_export_mesh(101)
+            path = Path(tmp) / "slicer_airway.stl"
+            write_phantom(path, mesh, side)
+            ph = load_phantom(path)
+            target_name = "RMB"
+        robot = load_robot()
+        kin = kinematics_for(robot)
+        E = entry_frame(ph.entry.origin_mm, ph.entry.axis)
+        Q_plan, route, radius = _plan_motion(ph, robot, target_name)
 
-            # ---- SDF: preparation cold and cached (same band as the insertion planner uses) ----
-            cm, t_model = _timed(lambda: CollisionModel.from_phantom(ph), key="model")
-            band_r = np.maximum(radius, 2.0) * 1.2 + 1.0
-            sdf, t_cold = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r), key="cold")
-            sdf2, t_cached = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r), 3, key="cached")
-            assert sdf2.from_cache and not sdf.from_cache
+        # ---- SDF: preparation cold and cached (same band as the insertion planner uses) ----
+        cm, t_model = _timed(lambda: CollisionModel.from_phantom(ph), key="model")
+        band_r = np.maximum(radius, 2.0) * 1.2 + 1.0
+        sdf, t_cold = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r), key="cold")
+        sdf2, t_cached = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r), 3, key="cached")
+        assert sdf2.from_cache and not sdf.from_cache
 
-            # ---- agreement with FCL in the band ----
-            g = np.random.default_rng(7)
-            n_pts = 1500 if quick else 4000
-            P = route[g.integers(0, len(route), n_pts)] + g.normal(size=(n_pts, 3)) * (np.maximum(radius.mean(), 3.0) / 2)
-            exact = cm.point_signed_distance(P)
-            spline = sdf(P)
-            ze = (P - E[:3, 3]) @ E[:3, 2]
-            band = sdf.in_band(P) & (ze > 3.0)
-            near = band & (exact > -1.5) & (exact < 3.5)
-            err = np.abs(spline - exact)
-            pts1000 = P[:1000]
-            _, t_eval = _timed(lambda: sdf.gradient(pts1000), 3)
+        # ---- agreement with FCL in the band ----
+        g = np.random.default_rng(7)
+        n_pts = 1500 if quick else 4000
+        P = route[g.integers(0, len(route), n_pts)] + g.normal(size=(n_pts, 3)) * (np.maximum(radius.mean(), 3.0) / 2)
+        exact = cm.point_signed_distance(P)
+        spline = sdf(P)
+        ze = (P - E[:3, 3]) @ E[:3, 2]
+        band = sdf.in_band(P) & (ze > 3.0)
+        near = band & (exact > -1.5) & (exact < 3.5)
+        err = np.abs(spline - exact)
+        pts1000 = P[:1000]
+        _, t_eval = _timed(lambda: sdf.gradient(pts1000), 3)
 
-            # ---- whole-body clearance throughput: FCL capsules vs trimesh.proximity ----
-            bm = body_model_for(kin)
-            Q150 = _resample(Q_plan, 150)
-            caps = bm.capsules(Q150, E)
-            _, t_fcl = _timed(lambda: cm.clearance(caps))
-            fcl_cfg_s = len(Q150) / t_fcl
-            import trimesh
+        # ---- whole-body clearance throughput: FCL capsules vs trimesh.proximity ----
+        bm = body_model_for(kin)
+        Q150 = _resample(Q_plan, 150)
+        caps = bm.capsules(Q150, E)
+        _, t_fcl = _timed(lambda: cm.clearance(caps))
+        fcl_cfg_s = len(Q150) / t_fcl
+        import trimesh
 
-            n_tm = 3 if quick else 5
-            sub = Q150[:: max(len(Q150) // n_tm, 1)][:n_tm]
+        n_tm = 3 if quick else 5
+        sub = Q150[:: max(len(Q150) // n_tm, 1)][:n_tm]
 
-            def trimesh_body():
-                out = []
-                for q in sub:
-                    pts = bm.body_points(q, E)
-                    tube = E[:3, 3] + np.outer(np.arange(0.0, max(q[0], 0.0) + 1e-9, 1.0), E[:3, 2])
-                    sd = trimesh.proximity.signed_distance(ph.mesh, np.vstack([pts, tube]))
-                    out.append(sd.min())
-                return out
+        def trimesh_body():
+            out = []
+            for q in sub:
+                pts = bm.body_points(q, E)
+                tube = E[:3, 3] + np.outer(np.arange(0.0, max(q[0], 0.0) + 1e-9, 1.0), E[:3, 2])
+                sd = trimesh.proximity.signed_distance(ph.mesh, np.vstack([pts, tube]))
+                out.append(sd.min())
+            return out
 
-            _, t_tm = _timed(trimesh_body)
-            tm_cfg_s = len(sub) / t_tm
+        _, t_tm = _timed(trimesh_body)
+        tm_cfg_s = len(sub) / t_tm
 
-            # ---- certification of the 150-knot plan ----
-            certify_motion(cm, kin, Q150, E, margin_mm=0.3)  # warm the CasADi maps
-            cert, t_cert = _timed(lambda: certify_motion(cm, kin, Q150, E, margin_mm=0.3), 3, key="certify")
-            if quick:
-                t_brute, brute_min = None, None
-            else:
-                (C, _S), t_brute = _timed(lambda: certify_brute_force(cm, kin, Q150, E))
-                brute_min = float(C.min())
-        finally:
-            if old is None:
-                os.environ.pop("ESPIN_CACHE_DIR", None)
-            else:
-                os.environ["ESPIN_CACHE_DIR"] = old
+        # ---- certification of the 150-knot plan ----
+        certify_motion(cm, kin, Q150, E, margin_mm=0.3)  # warm the CasADi maps
+        cert, t_cert = _timed(lambda: certify_motion(cm, kin, Q150, E, margin_mm=0.3), 3, key="certify")
+        if quick:
+            t_brute, brute_min = None, None
+        else:
+            (C, _S), t_brute = _timed(lambda: certify_brute_force(cm, kin, Q150, E))
+            brute_min = float(C.min())
     fig = {
         "mesh_faces": int(len(ph.mesh.faces)),
         "wall_faces": int(len(ph.wall.faces)),

@@ -51,6 +51,7 @@ import numpy as np
 
 from benchmarks.insertion_goals import goals, goals_table, whole_command
 from benchmarks.output import bench_out_dir
+from planner.core.cache import using_cache_dir
 from planner.core.errors import ConfigError, EspinError
 from planner.core.tolerances import tol
 from planner.model.body import body_model_for
@@ -455,16 +456,9 @@ def _prepare_espin(phantom, robot, settings, targets, cache: Path):
     from planner.problems.insertion_nlp import insertion_problem_for
 
     first_problem = insertion_problem_for.cache_info().currsize == 0
-    old = os.environ.get("ESPIN_CACHE_DIR")
-    os.environ["ESPIN_CACHE_DIR"] = str(cache / Path(phantom.path).stem)
-    try:
+    with using_cache_dir(cache / Path(phantom.path).stem):
         cold = InsertionPlanner(phantom, robot, settings, routes=routes_for(targets))
         cached = InsertionPlanner(phantom, robot, settings, routes=routes_for(targets))
-    finally:
-        if old is None:
-            os.environ.pop("ESPIN_CACHE_DIR", None)
-        else:
-            os.environ["ESPIN_CACHE_DIR"] = old
     return cached, {"espin_prepare_s": cold.prepare_time_s, "espin_prepare_cached_s": cached.prepare_time_s,
                     "espin_prepare_timings": cold.timings, "espin_prepare_cached_timings": cached.timings,
                     "problem_built_here": first_problem}

@@ -9,12 +9,12 @@ The SDF part of preparation belongs to the collision benchmark.
 
 from __future__ import annotations
 
-import os
 import tempfile
 import time
 from pathlib import Path
 
 from benchmarks.output import bench_out_dir
+from planner.core.cache import using_cache_dir
 
 
 def _timed(fn):
@@ -29,32 +29,24 @@ def run(quick: bool = False) -> dict:
     from planner.world.phantom import load_phantom
     from planner.world.voxels import voxelize_interior
 
-    old = os.environ.get("ESPIN_CACHE_DIR")
-    with tempfile.TemporaryDirectory(prefix="espin-bench-prepare-") as tmp:
-        os.environ["ESPIN_CACHE_DIR"] = str(Path(tmp) / "cache")
-        try:
-            (mesh, side), t_gen = _timed(lambda: slicer_export_mesh(101))
-            path = Path(tmp) / "slicer_airway.stl"
-            side = {k: v for k, v in side.items() if k not in ("entry",)}  # derive the entry, like a real export
-            write_phantom(path, mesh, side)
-            ph, t_load_cold = _timed(lambda: load_phantom(path))
-            tree, t_tree_cold = _timed(lambda: airway_tree(ph))
-            ph2, t_load_cached = _timed(lambda: load_phantom(path))
-            tree2, t_tree_cached = _timed(lambda: airway_tree(ph2))
-            assert tree2.names() == tree.names()
-            pitch = tree.settings.pitch_mm
-            (_inside, _lo), t_vox = _timed(lambda: voxelize_interior(ph.mesh, pitch))
-            alt_pitch = pitch if not quick else 2 * pitch
-            if quick:
-                (_inside, _lo), t_vox_q = _timed(lambda: voxelize_interior(ph.mesh, alt_pitch))
-            else:
-                t_vox_q = t_vox
-            _, t_trimesh_vox = _timed(lambda: ph.mesh.voxelized(alt_pitch).fill())
-        finally:
-            if old is None:
-                os.environ.pop("ESPIN_CACHE_DIR", None)
-            else:
-                os.environ["ESPIN_CACHE_DIR"] = old
+    with tempfile.TemporaryDirectory(prefix="espin-bench-prepare-") as tmp, using_cache_dir(Path(tmp) / "cache"):
+        (mesh, side), t_gen = _timed(lambda: slicer_export_mesh(101))
+        path = Path(tmp) / "slicer_airway.stl"
+        side = {k: v for k, v in side.items() if k not in ("entry",)}  # derive the entry, like a real export
+        write_phantom(path, mesh, side)
+        ph, t_load_cold = _timed(lambda: load_phantom(path))
+        tree, t_tree_cold = _timed(lambda: airway_tree(ph))
+        ph2, t_load_cached = _timed(lambda: load_phantom(path))
+        tree2, t_tree_cached = _timed(lambda: airway_tree(ph2))
+        assert tree2.names() == tree.names()
+        pitch = tree.settings.pitch_mm
+        (_inside, _lo), t_vox = _timed(lambda: voxelize_interior(ph.mesh, pitch))
+        alt_pitch = pitch if not quick else 2 * pitch
+        if quick:
+            (_inside, _lo), t_vox_q = _timed(lambda: voxelize_interior(ph.mesh, alt_pitch))
+        else:
+            t_vox_q = t_vox
+        _, t_trimesh_vox = _timed(lambda: ph.mesh.voxelized(alt_pitch).fill())
     cold = t_load_cold + t_tree_cold
     cached = t_load_cached + t_tree_cached
     out = {

@@ -7,8 +7,6 @@ the organ wall of a generated phantom's lumen. The real HuBMAP organs are in tes
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 import trimesh
@@ -16,6 +14,7 @@ from conftest import rng
 from organs import cup_model, organ_wall_of
 from scipy.spatial.transform import Rotation
 
+from planner.core.cache import using_cache_dir
 from planner.core.errors import MeshError
 from planner.figures.phantom import anatomical_views, render_organ_sections
 from planner.world.organ_wall import MIN_CAVITY_MM, MIN_RUN_MM, detect_organ_wall
@@ -61,13 +60,8 @@ def test_lumens_and_near_misses_are_not_organ_walls(what, vox):
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     """One private disk cache for the module."""
-    old = os.environ.get("ESPIN_CACHE_DIR")
-    os.environ["ESPIN_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    yield tmp_path_factory.mktemp("organs")
-    if old is None:
-        os.environ.pop("ESPIN_CACHE_DIR")
-    else:
-        os.environ["ESPIN_CACHE_DIR"] = old
+    with using_cache_dir(tmp_path_factory.mktemp("cache")):
+        yield tmp_path_factory.mktemp("organs")
 
 
 @pytest.fixture(scope="module")

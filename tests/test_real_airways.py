@@ -4,8 +4,6 @@ must give the clean original's entry (within 2 mm and 10 deg) and its names."""
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 import trimesh
@@ -22,6 +20,7 @@ from realdata import (
     tilted_cut,
 )
 
+from planner.core.cache import using_cache_dir
 from planner.figures.phantom import figure_frame
 from planner.world.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM
 from planner.world.phantom import load_phantom
@@ -33,13 +32,8 @@ NAMED = {"Trachea", "RMB", "LMB", "RUL", "BI", "LUL", "LLL"}
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     """One private disk cache for the module (the degraded copies are loaded once each)."""
-    old = os.environ.get("ESPIN_CACHE_DIR")
-    os.environ["ESPIN_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    yield
-    if old is None:
-        os.environ.pop("ESPIN_CACHE_DIR")
-    else:
-        os.environ["ESPIN_CACHE_DIR"] = old
+    with using_cache_dir(tmp_path_factory.mktemp("cache")):
+        yield
 
 
 @pytest.fixture(scope="module")

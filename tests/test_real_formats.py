@@ -5,8 +5,6 @@ any format is a one-line MeshError."""
 
 from __future__ import annotations
 
-import os
-
 import meshio
 import nibabel
 import nrrd
@@ -17,6 +15,7 @@ from realdata import RAS2LPS, decimate, polydata, real_dir
 from vtkmodules.vtkIOLegacy import vtkPolyDataWriter
 from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
 
+from planner.core.cache import using_cache_dir
 from planner.core.errors import MeshError
 from planner.world.mesh_io import is_mesh_file, mesh_format, read_mesh
 from planner.world.phantom import load_phantom
@@ -25,38 +24,33 @@ from planner.world.phantom import load_phantom
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory):
     """{format name: path} of one airway written in every format, and the STL's Phantom."""
-    old = os.environ.get("ESPIN_CACHE_DIR")
     folder = tmp_path_factory.mktemp("formats")
-    os.environ["ESPIN_CACHE_DIR"] = str(folder / "cache")
-    mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
-    mesh.apply_transform(RAS2LPS)  # Slicer's export frame
-    paths = {"stl": folder / "a.stl", "stl_ascii": folder / "a_ascii.stl", "obj": folder / "a.obj",
-             "ply": folder / "a.ply", "off": folder / "a.off", "glb_m": folder / "a.glb",
-             "vtu": folder / "a.vtu", "vtk_ascii_ugrid": folder / "a_ugrid.vtk"}
-    mesh.export(paths["stl"])
-    paths["stl_ascii"].write_text(trimesh.exchange.stl.export_stl_ascii(mesh))
-    for k in ("obj", "ply", "off"):
-        mesh.export(paths[k])
-    mesh.copy().apply_scale(0.001).export(paths["glb_m"])  # glTF is in metres
-    meshio.write(str(paths["vtu"]), meshio.Mesh(mesh.vertices, [("triangle", mesh.faces)]))
-    meshio.write(str(paths["vtk_ascii_ugrid"]), meshio.Mesh(mesh.vertices, [("triangle", mesh.faces)]), binary=False)
-    for name, binary in (("vtk_binary", True), ("vtk_ascii", False)):  # what Slicer's Save writes
-        w = vtkPolyDataWriter()
+    with using_cache_dir(folder / "cache"):
+        mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
+        mesh.apply_transform(RAS2LPS)  # Slicer's export frame
+        paths = {"stl": folder / "a.stl", "stl_ascii": folder / "a_ascii.stl", "obj": folder / "a.obj",
+                 "ply": folder / "a.ply", "off": folder / "a.off", "glb_m": folder / "a.glb",
+                 "vtu": folder / "a.vtu", "vtk_ascii_ugrid": folder / "a_ugrid.vtk"}
+        mesh.export(paths["stl"])
+        paths["stl_ascii"].write_text(trimesh.exchange.stl.export_stl_ascii(mesh))
+        for k in ("obj", "ply", "off"):
+            mesh.export(paths[k])
+        mesh.copy().apply_scale(0.001).export(paths["glb_m"])  # glTF is in metres
+        meshio.write(str(paths["vtu"]), meshio.Mesh(mesh.vertices, [("triangle", mesh.faces)]))
+        meshio.write(str(paths["vtk_ascii_ugrid"]), meshio.Mesh(mesh.vertices, [("triangle", mesh.faces)]), binary=False)
+        for name, binary in (("vtk_binary", True), ("vtk_ascii", False)):  # what Slicer's Save writes
+            w = vtkPolyDataWriter()
+            w.SetInputData(polydata(mesh))
+            paths[name] = folder / f"{name}.vtk"
+            w.SetFileName(str(paths[name]))
+            w.SetFileTypeToBinary() if binary else w.SetFileTypeToASCII()
+            w.Write()
+        w = vtkXMLPolyDataWriter()
         w.SetInputData(polydata(mesh))
-        paths[name] = folder / f"{name}.vtk"
-        w.SetFileName(str(paths[name]))
-        w.SetFileTypeToBinary() if binary else w.SetFileTypeToASCII()
+        paths["vtp"] = folder / "a.vtp"
+        w.SetFileName(str(paths["vtp"]))
         w.Write()
-    w = vtkXMLPolyDataWriter()
-    w.SetInputData(polydata(mesh))
-    paths["vtp"] = folder / "a.vtp"
-    w.SetFileName(str(paths["vtp"]))
-    w.Write()
-    yield paths, load_phantom(paths["stl"])
-    if old is None:
-        os.environ.pop("ESPIN_CACHE_DIR")
-    else:
-        os.environ["ESPIN_CACHE_DIR"] = old
+        yield paths, load_phantom(paths["stl"])
 
 
 @pytest.mark.parametrize("fmt", ["stl_ascii", "obj", "ply", "off", "glb_m", "vtu", "vtk_ascii_ugrid", "vtk_binary",

@@ -7,8 +7,6 @@ robot's reach for a reason an independent check confirms, a point inside it is p
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 import trimesh
@@ -16,6 +14,7 @@ from conftest import rng
 from realdata import RAS2LPS, decimate, noisy, real_dir
 
 from benchmarks.bench_insertion import FCLChecker, TipIK
+from planner.core.cache import using_cache_dir
 from planner.core.errors import InfeasibleError
 from planner.model.kinematics import kinematics_for
 from planner.planning.insertion import InsertionPlanner, routes_for
@@ -36,13 +35,8 @@ def _hubmap():
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
     """A private disk cache and a folder for the degraded copies."""
-    old = os.environ.get("ESPIN_CACHE_DIR")
-    os.environ["ESPIN_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    yield tmp_path_factory.mktemp("hubmap")
-    if old is None:
-        os.environ.pop("ESPIN_CACHE_DIR")
-    else:
-        os.environ["ESPIN_CACHE_DIR"] = old
+    with using_cache_dir(tmp_path_factory.mktemp("cache")):
+        yield tmp_path_factory.mktemp("hubmap")
 
 
 @pytest.fixture(scope="module")

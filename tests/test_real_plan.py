@@ -6,7 +6,6 @@ target and its insertion-only outcome (exit code 8)."""
 from __future__ import annotations
 
 import csv
-import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -18,6 +17,7 @@ from realdata import decimate, real_dir, rough_cap
 from planner.batch.jobs import BatchSettings
 from planner.batch.run import run_batch
 from planner.cli.plan import _sweep_left_out
+from planner.core.cache import using_cache_dir
 from planner.core.errors import InfeasibleError, SweepLeftOut
 from planner.plan import load_plan
 from planner.world.phantom import load_phantom
@@ -25,21 +25,16 @@ from planner.world.phantom import load_phantom
 
 @pytest.fixture(scope="module")
 def folder(tmp_path_factory):
-    old = os.environ.get("ESPIN_CACHE_DIR")
     root = tmp_path_factory.mktemp("realbatch")
-    os.environ["ESPIN_CACHE_DIR"] = str(root / "cache")
-    d = root / "in"
-    d.mkdir()
-    mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
-    rough_cap(mesh, rng(5), 1.5).export(d / "lidc_rough.stl")  # the cut is no longer flat
-    (d / "corrupt.stl").write_text("solid x\nfacet normal 0 0 1\nendsolid\n")
-    (d / "label.nii.gz").write_bytes(b"\x1f\x8b not a label map")
-    (d / "notes.txt").write_text("not a mesh\n")
-    yield d, root
-    if old is None:
-        os.environ.pop("ESPIN_CACHE_DIR")
-    else:
-        os.environ["ESPIN_CACHE_DIR"] = old
+    with using_cache_dir(root / "cache"):
+        d = root / "in"
+        d.mkdir()
+        mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
+        rough_cap(mesh, rng(5), 1.5).export(d / "lidc_rough.stl")  # the cut is no longer flat
+        (d / "corrupt.stl").write_text("solid x\nfacet normal 0 0 1\nendsolid\n")
+        (d / "label.nii.gz").write_bytes(b"\x1f\x8b not a label map")
+        (d / "notes.txt").write_text("not a mesh\n")
+        yield d, root
 
 
 def test_batch_over_real_and_broken_files(folder):

@@ -63,8 +63,13 @@ PLAN_OUTPUTS = ("plan.json", "summary.json", "insertion.png", "insertion_bends.p
 """Every file ``espin plan`` writes into --out (each run writes the folder whole: only its own files)."""
 
 
+def output_folder(args) -> OutputFolder:
+    """--out (default results/plan/) as the folder one run writes whole (ConfigError now if it cannot be)."""
+    return OutputFolder(Path(getattr(args, "out", None) or DEFAULT_OUT), PLAN_OUTPUTS)
+
+
 def run(args) -> int:
-    folder = OutputFolder(Path(args.out) if args.out else DEFAULT_OUT, PLAN_OUTPUTS)  # refused before any work
+    folder = output_folder(args)  # a bad --out is refused before any work
     if args.bench:
         if args.phantom or args.target:
             raise ConfigError("--bench plans the sweep on the bench fixture: drop --phantom/--target, or drop --bench")
@@ -113,7 +118,7 @@ def run_phantom(args, folder: OutputFolder | None = None) -> int:
     prepared = PhantomPlanner(phantom, robot, settings, [target])
     _progress(args, f"planning the insertion to {target.name} ...")
     done = prepared.plan(target)
-    folder = folder or OutputFolder(Path(args.out) if args.out else DEFAULT_OUT, PLAN_OUTPUTS)
+    folder = folder or output_folder(args)
     out = folder.path
     t_planned = time.perf_counter()
     with folder as staging:  # out is replaced whole when everything is written
@@ -245,7 +250,7 @@ def run_bench(args, folder: OutputFolder | None = None) -> int:
     """``espin plan --bench``: solve the sweep, certify the whole-tick knots against every limit,
     write ``plan.json``, the figures and ``summary.json`` into ``args.out`` (default results/plan/,
     replaced whole) and print the result (one JSON object with ``--json``)."""
-    folder = folder or OutputFolder(Path(getattr(args, "out", None) or DEFAULT_OUT), PLAN_OUTPUTS)
+    folder = folder or output_folder(args)
     robot = robot_from_args(args)
     settings = settings_from_args(args)
     plan, result = plan_bench(robot, settings, problem_from_args(args, robot))  # raises before writing

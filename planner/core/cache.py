@@ -11,6 +11,8 @@ from __future__ import annotations
 import io
 import json
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +26,21 @@ def cache_dir() -> Path:
     base = Path(env) if env else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "espin"
     base.mkdir(parents=True, exist_ok=True)
     return base
+
+
+@contextmanager
+def using_cache_dir(folder: str | Path) -> Iterator[Path]:
+    """Within the block, the cache is ``folder`` (``$ESPIN_CACHE_DIR`` set, then restored or
+    removed as it was): for tests and benchmarks that must measure or isolate cold caches."""
+    old = os.environ.get("ESPIN_CACHE_DIR")
+    os.environ["ESPIN_CACHE_DIR"] = str(folder)
+    try:
+        yield Path(folder)
+    finally:
+        if old is None:
+            os.environ.pop("ESPIN_CACHE_DIR", None)
+        else:
+            os.environ["ESPIN_CACHE_DIR"] = old
 
 
 def cache_path(kind: str, key: str, suffix: str) -> Path:

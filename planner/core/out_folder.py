@@ -15,6 +15,7 @@ import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
+from planner.core.atomic import current_umask
 from planner.core.errors import ConfigError
 
 
@@ -46,7 +47,7 @@ class OutputFolder:
         parent = self.path.absolute().parent
         parent.mkdir(parents=True, exist_ok=True)
         self._staging = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.new-", dir=parent))
-        os.chmod(self._staging, 0o777 & ~_umask())  # mkdtemp makes it 0700; a folder as mkdir would
+        os.chmod(self._staging, 0o777 & ~current_umask())  # mkdtemp makes it 0700; a folder as mkdir would
         return self._staging
 
     def __exit__(self, exc_type, exc, tb) -> bool:
@@ -64,8 +65,3 @@ class OutputFolder:
             os.rename(staging, target)
         return False
 
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

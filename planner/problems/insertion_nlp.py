@@ -41,6 +41,7 @@ from planner.core.errors import InfeasibleError
 from planner.model.body import body_radius_mm, centreline_in_phantom_fn
 from planner.model.kinematics import base2phantom, frame_at_arclength, kinematics_for, tube2phantom
 from planner.model.robot import Robot
+from planner.model.tube_tilt import tilt_angle_rad
 from planner.problems.insertion import ENTRY_SKIP_MM, InsertionSettings, InsertionTarget, Scene
 from planner.problems.insertion_final_pose import FinalPose, FinalPoseProblem
 from planner.problems.insertion_solution import InsertionSolution
@@ -366,7 +367,7 @@ def insertion_problem_for(robot: Robot, settings: InsertionSettings) -> Insertio
 
 def _final_words(final: FinalPose) -> str:
     """'the final pose (base at 66.9 mm, bent 39.3° and 36.0°, the tube tilted 5.3°)'."""
-    tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(final.tilt_x_rad) * math.cos(final.tilt_y_rad)))))
+    tilt = math.degrees(float(tilt_angle_rad(final.tilt_x_rad, final.tilt_y_rad)))
     tilted = f", the tube tilted {tilt:.1f}°" if tilt > 0.05 else ""
     return (f"the final pose (base at {final.depth_mm:.1f} mm, bent {math.degrees(abs(final.theta1_rad)):.1f}° and "
             f"{math.degrees(abs(final.theta2_rad)):.1f}°{tilted})")
