@@ -91,7 +91,10 @@ def run(quick: bool = False) -> dict:
         # ---- SDF: preparation cold and cached (same band as the insertion planner uses) ----
         cm, t_model = _timed(lambda: CollisionModel.from_phantom(ph), key="model")
         band_r = np.maximum(radius, 2.0) * 1.2 + 1.0
-        sdf, t_cold = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r), key="cold")
+        # cold: built from the mesh (the planned motion above already stored this very SDF, so the
+        # cache is bypassed); cached: read back from that entry
+        sdf, t_cold = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r, use_cache=False),
+                             key="cold")
         sdf2, t_cached = _timed(lambda: build_sdf(cm, ph.sha256, route_mm=route, route_radius_mm=band_r), 3, key="cached")
         assert sdf2.from_cache and not sdf.from_cache
 
