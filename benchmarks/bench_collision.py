@@ -2,7 +2,7 @@
 clearance throughput (FCL capsules vs trimesh.proximity on body points), certification of a
 150-knot insertion (branch and bound vs every capsule at every sample).
 
-Mesh: ``planner.world.generator.slicer_export_mesh`` (~75k faces, a 6-generation tree like a 3D Slicer
+Mesh: ``planner.world.generator.generator.slicer_export_mesh`` (~75k faces, a 6-generation tree like a 3D Slicer
 export); ``--quick`` uses the shipped default phantom (~40k faces). The motion is a real insertion
 planned by ``planner.planning.insertion`` to the right main bronchus, resampled to 150 knots.
 Figure: ``results/bench/collision_sdf_vs_fcl.png``.
@@ -66,17 +66,17 @@ def run(quick: bool = False) -> dict:
     from planner.model.body import body_model_for
     from planner.model.kinematics import entry_frame, kinematics_for
     from planner.model.robot import load_robot
-    from planner.world.certify import certify_brute_force, certify_motion
-    from planner.world.collision import CollisionModel
+    from planner.world.clearance.certify import certify_brute_force, certify_motion
+    from planner.world.clearance.collision import CollisionModel
     from planner.world.phantom import load_phantom
-    from planner.world.sdf import build_sdf
+    from planner.world.clearance.sdf import build_sdf
 
     with tempfile.TemporaryDirectory(prefix="espin-bench-collision-") as tmp, using_cache_dir(Path(tmp) / "cache"):
         if quick:
             ph = load_phantom("phantoms/default.stl")
             target_name = "RMB"
         else:
-            from planner.world.generator import slicer_export_mesh, write_phantom
+            from planner.world.generator.generator import slicer_export_mesh, write_phantom
 
             mesh, side = slicer_export_mesh(101)
             path = Path(tmp) / "slicer_airway.stl"

@@ -20,7 +20,7 @@ robot can enter by diameter, ``AirwayTree.suggested_targets``):
   its favour and the path metrics show what it does with them.
   Validity: a state is valid when ``CollisionModel.clearance(body.capsules(q))`` is at least the
   margin (the same capsules and FCL queries as the certificate); a motion is valid when every
-  sample of ``planner.world.certify.interpolate`` (no body point moves more than 0.25 mm between samples)
+  sample of ``planner.world.clearance.certify.interpolate`` (no body point moves more than 0.25 mm between samples)
   is, decided with the certificate's own Lipschitz bounds (:class:`FCLChecker`). The simplified
   path is then certified with ``certify_motion``; a path that fails it counts as a failure.
   RRT's time includes goal sampling, the search, simplification and certification; its
@@ -56,8 +56,8 @@ from planner.core.errors import ConfigError, EspinError
 from planner.core.tolerances import tol
 from planner.model.body import body_model_for
 from planner.model.kinematics import Kinematics, entry_frame, kinematics_for
-from planner.world.certify import certify_motion, interpolate, motion_clears
-from planner.world.collision import CollisionModel
+from planner.world.clearance.certify import certify_motion, interpolate, motion_clears
+from planner.world.clearance.collision import CollisionModel
 
 FIG_DIR = bench_out_dir()  # the harness's --out (imported after it is set)
 TARGET_NAMES = ("RMB", "LMB", "BI", "RUL", "RML", "RLL", "LUL", "LLL")
@@ -139,7 +139,7 @@ class FCLChecker:
 
     def motion_ok(self, qa, qb) -> bool:
         """The straight motion qa -> qb clears the wall by the margin at every sample: the same
-        samples and Lipschitz bounds as espin's certificate (planner.world.certify.motion_clears)."""
+        samples and Lipschitz bounds as espin's certificate (planner.world.clearance.certify.motion_clears)."""
         self.motion_checks += 1
         if min(self.capsule_clearance(qa).min(), self.capsule_clearance(qb).min()) < self.margin_mm:
             return False

@@ -24,10 +24,10 @@ def _timed(fn):
 
 
 def run(quick: bool = False) -> dict:
-    from planner.world.airway import airway_tree
-    from planner.world.generator import slicer_export_mesh, write_phantom
+    from planner.world.airway.airway import airway_tree
+    from planner.world.generator.generator import slicer_export_mesh, write_phantom
     from planner.world.phantom import load_phantom
-    from planner.world.voxels import voxelize_interior
+    from planner.world.geometry.voxels import voxelize_interior
 
     with tempfile.TemporaryDirectory(prefix="espin-bench-prepare-") as tmp, using_cache_dir(Path(tmp) / "cache"):
         (mesh, side), t_gen = _timed(lambda: slicer_export_mesh(101))

@@ -11,7 +11,7 @@ import trimesh
 from scipy import ndimage
 from skimage.measure import marching_cubes
 
-from planner.world.voxels import voxelize_interior
+from planner.world.geometry.voxels import voxelize_interior
 
 
 def _mesh(inside: np.ndarray, lo: np.ndarray, h: float) -> trimesh.Trimesh:

@@ -13,8 +13,8 @@ from vtkmodules.vtkCommonCore import vtkPoints
 from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
 from vtkmodules.vtkFiltersCore import vtkQuadricDecimation
 
-from planner.world.caps import flat_caps
-from planner.world.repair import boundary_loops
+from planner.world.geometry.caps import flat_caps
+from planner.world.mesh.repair import boundary_loops
 
 REPO = Path(__file__).resolve().parent.parent
 

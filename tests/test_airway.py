@@ -9,13 +9,13 @@ import trimesh
 from conftest import rng
 
 from planner.core.errors import ConfigError, MeshError
-from planner.world.airway import airway_tree, build_tree
-from planner.world.generator import generate_phantom, write_phantom
-from planner.world.naming import compare_with_ground_truth
+from planner.world.airway.airway import airway_tree, build_tree
+from planner.world.generator.generator import generate_phantom, write_phantom
+from planner.world.airway.naming import compare_with_ground_truth
 from planner.world.phantom import DEFAULT_PHANTOM, PHANTOM_DIR, load_phantom
-from planner.world.polyline import polyline_distance
-from planner.world.tree import TreeSettings
-from planner.world.voxels import voxelize_interior
+from planner.world.geometry.polyline import polyline_distance
+from planner.world.airway.tree import TreeSettings
+from planner.world.geometry.voxels import voxelize_interior
 
 
 @pytest.fixture(autouse=True)
@@ -133,7 +133,7 @@ def test_suggested_targets_respect_the_robot_diameter(default_tree):
 
 
 def test_tree_is_cached_on_disk(default_tree, monkeypatch):
-    import planner.world.airway as airway_module
+    import planner.world.airway.airway as airway_module
 
     ph, tree = default_tree
     a = airway_tree(ph)  # builds and writes the cache (or finds it from the fixture's build)

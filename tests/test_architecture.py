@@ -40,7 +40,7 @@ LAYERS = {
 """Layer -> the layers its modules may import."""
 
 LAZY_ALLOWED = ("matplotlib", "planner.figures", "distributed", "dask", "ompl", "hw.emulator", "serial",
-                "planner.world.vtk_io", "planner.world.label_map")
+                "planner.world.mesh.vtk_io", "planner.world.mesh.label_map")
 """What may be imported inside a function, because it is heavy or optional and used on one path
 only: plotting (only when figures are drawn), Dask (only with --scheduler), OMPL (benchmarks), the
 emulator's threads and pty (only with --port sim), pyserial (only where a real port is opened,

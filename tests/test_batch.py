@@ -38,7 +38,7 @@ DETERMINISTIC = ("phantom", "target", "reachable", "reason", "min_clearance_mm",
 def _make_cohort(folder: Path) -> None:
     """g1.stl (+ sidecar): a generated one-generation phantom; broken.stl: an STL with no faces;
     notes.txt: not a mesh (ignored)."""
-    from planner.world.generator import generate_phantom, write_phantom
+    from planner.world.generator.generator import generate_phantom, write_phantom
 
     folder.mkdir(parents=True, exist_ok=True)
     mesh, side = generate_phantom(1, 1)
@@ -58,7 +58,7 @@ def cohort(tmp_path_factory):
     for f in small.iterdir():
         shutil.copy(f, mixed / f.name)
     # A real-looking segmentation: closed, capped trachea, LPS scanner coordinates, ~75k faces, no sidecar.
-    from planner.world.generator import slicer_export_mesh
+    from planner.world.generator.generator import slicer_export_mesh
 
     mesh, _side = slicer_export_mesh(101)
     mesh.export(mixed / "slicer_airway.stl")

@@ -22,8 +22,8 @@ from benchmarks.bench_insertion import (  # noqa: E402
     path_metrics,
     tip_in_phantom,
 )
-from planner.world.certify import certify_motion  # noqa: E402
-from planner.world.collision import CollisionModel  # noqa: E402
+from planner.world.clearance.certify import certify_motion  # noqa: E402
+from planner.world.clearance.collision import CollisionModel  # noqa: E402
 
 MARGIN_MM = 0.3
 

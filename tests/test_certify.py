@@ -1,4 +1,4 @@
-"""Certification of motions (planner.world.certify): exact minimum over a fine interpolation."""
+"""Certification of motions (planner.world.clearance.certify): exact minimum over a fine interpolation."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from lumens import bent_lumen, straight_lumen
 from planner.core.errors import ConfigError
 from planner.core.tolerances import tol
 from planner.model.body import body_model_for
-from planner.world.certify import certify_brute_force, certify_motion, interpolate, motion_clears
-from planner.world.collision import CollisionModel
+from planner.world.clearance.certify import certify_brute_force, certify_motion, interpolate, motion_clears
+from planner.world.clearance.collision import CollisionModel
 
 
 @pytest.fixture(scope="module")

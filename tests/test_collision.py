@@ -1,4 +1,4 @@
-"""FCL signed clearance of capsules to lumen walls (planner.world.collision), against closed forms."""
+"""FCL signed clearance of capsules to lumen walls (planner.world.clearance.collision), against closed forms."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from lumens import bent_lumen, straight_lumen
 
 from planner.core.errors import MeshError
 from planner.model.body import RIGID_TUBE, Capsules, body_model_for
-from planner.world.closest import closest_point_on_triangles, closest_segment_triangle
-from planner.world.collision import CollisionModel
+from planner.world.geometry.closest import closest_point_on_triangles, closest_segment_triangle
+from planner.world.clearance.collision import CollisionModel
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from planner.core.cache import using_cache_dir
 from planner.core.errors import MeshError
 from planner.figures.phantom import anatomical_views, render_organ_sections
-from planner.world.organ_wall import MIN_CAVITY_MM, MIN_RUN_MM, detect_organ_wall
+from planner.world.mesh.organ_wall import MIN_CAVITY_MM, MIN_RUN_MM, detect_organ_wall
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
 H = 0.5

@@ -10,9 +10,9 @@ import trimesh
 
 from planner.core.cache import cache_dir
 from planner.core.errors import MeshError
-from planner.world.caps import flat_caps
-from planner.world.collision import CollisionModel
-from planner.world.generator import generate_phantom, write_phantom
+from planner.world.geometry.caps import flat_caps
+from planner.world.clearance.collision import CollisionModel
+from planner.world.generator.generator import generate_phantom, write_phantom
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from planner.core.errors import ConfigError
-from planner.world.anatomy import draw_tree
-from planner.world.generator import (
+from planner.world.generator.anatomy import draw_tree
+from planner.world.generator.generator import (
     GeneratorSettings,
     generate_phantom,
     slicer_export_mesh,

@@ -22,7 +22,7 @@ from realdata import (
 
 from planner.core.cache import using_cache_dir
 from planner.figures.phantom import figure_frame
-from planner.world.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM
+from planner.world.airway.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM
 from planner.world.phantom import load_phantom
 
 NAMED = {"Trachea", "RMB", "LMB", "RUL", "BI", "LUL", "LLL"}

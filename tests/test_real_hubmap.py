@@ -19,8 +19,8 @@ from planner.core.errors import InfeasibleError
 from planner.model.kinematics import kinematics_for
 from planner.planning.insertion import InsertionPlanner, routes_for
 from planner.problems.insertion import InsertionSettings
-from planner.world.airway import airway_tree
-from planner.world.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM
+from planner.world.airway.airway import airway_tree
+from planner.world.airway.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM
 from planner.world.phantom import load_phantom
 from planner.world.targets import resolve_target
 

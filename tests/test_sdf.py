@@ -1,4 +1,4 @@
-"""The smooth B-spline SDF (planner.world.sdf) against exact FCL distances; CasADi use; the cache."""
+"""The smooth B-spline SDF (planner.world.clearance.sdf) against exact FCL distances; CasADi use; the cache."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from lumens import bent_lumen
 
 from planner.core.errors import ConfigError
 from planner.core.tolerances import tol
-from planner.world.collision import CollisionModel
-from planner.world.sdf import SDFSettings, build_sdf, exact_signed_distance
+from planner.world.clearance.collision import CollisionModel
+from planner.world.clearance.sdf import SDFSettings, build_sdf, exact_signed_distance
 
 
 @pytest.fixture(scope="module")
@@ -180,7 +180,7 @@ def test_tricubic_reproduces_a_cubic_polynomial_exactly():
     exact gradient and Hessian."""
     import scipy.ndimage as ndi
 
-    from planner.world.sdf_spline import Tricubic
+    from planner.world.clearance.sdf_spline import Tricubic
 
     h, n = 0.5, 40
     axes = [np.arange(n) * h + o for o in (-3.0, 1.0, 2.0)]

@@ -36,9 +36,9 @@ from planner.planning.pipeline import insertion_settings
 from planner.problems.insertion_final_pose import FinalPose
 from planner.problems.insertion_nlp import _final_words
 from planner.problems.insertion_tube import deepest_tilt
-from planner.world.collision import CollisionModel
+from planner.world.clearance.collision import CollisionModel
 from planner.world.phantom import load_phantom
-from planner.world.sdf import build_sdf
+from planner.world.clearance.sdf import build_sdf
 from planner.world.targets import resolve_target
 
 REPO = Path(__file__).resolve().parent.parent

@@ -33,8 +33,8 @@ from planner.core.errors import ConfigError, EspinError
 from planner.model.kinematics import kinematics_for
 from planner.model.tube_tilt import plan_tilt, segment_tilt, tilt_angle_rad
 from planner.plan import load_plan
-from planner.world.certify import certify_motion
-from planner.world.collision import CollisionModel
+from planner.world.clearance.certify import certify_motion
+from planner.world.clearance.collision import CollisionModel
 from planner.world.phantom import load_phantom
 
 MORE_IS_BETTER = {"bend_limit_deg": 1, "sections.bend_limit_deg": 1, "outer_diameter_mm": -1,

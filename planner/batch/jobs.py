@@ -17,9 +17,9 @@ from planner.core.hashing import sha256_file, sha256_json, sha256_text
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
 from planner.planning.pipeline import PlanSettings, insertion_settings
 from planner.problems.sweep import SweepSettings
-from planner.world.mesh_io import is_mesh_file
+from planner.world.mesh.mesh_io import is_mesh_file
 from planner.world.phantom import FORMATS
-from planner.world.sidecar import sidecar_path
+from planner.world.mesh.sidecar import sidecar_path
 
 BATCH_VERSION = 1
 """Part of every input key: bump when the rows a batch computes would change for the same inputs."""

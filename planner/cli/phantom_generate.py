@@ -8,7 +8,7 @@ from pathlib import Path
 
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
-from planner.world.generator import generate_phantom, slicer_export_mesh, write_phantom
+from planner.world.generator.generator import generate_phantom, slicer_export_mesh, write_phantom
 
 EXAMPLE = "espin phantom generate --seed 1..6 --out cohort/"
 

@@ -8,8 +8,8 @@ import numpy as np
 
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
-from planner.world.entry import parse_entry
-from planner.world.naming import compare_with_ground_truth
+from planner.world.mesh.entry import parse_entry
+from planner.world.airway.naming import compare_with_ground_truth
 from planner.world.phantom import load_phantom
 
 EXAMPLE = "espin phantom info phantoms/default.stl --json"

@@ -21,10 +21,10 @@ from matplotlib.lines import Line2D
 
 from planner.core.errors import MeshError
 from planner.figures.canvas import figure, save_png
-from planner.world.lobar_names import superior_axis
-from planner.world.organ_wall import organ_sections
+from planner.world.airway.lobar_names import superior_axis
+from planner.world.mesh.organ_wall import organ_sections
 from planner.world.phantom import read_surface
-from planner.world.polyline import unit
+from planner.world.geometry.polyline import unit
 
 GEN_COLOURS = ["#1b1b1b", "#c0392b", "#2874a6", "#229954", "#b9770e", "#7d3c98", "#5d6d7e", "#a04000"]
 FRAME_WORDS = {"LPS": ("patient left", "posterior", "superior"), "RAS": ("patient right", "anterior", "superior")}
@@ -150,7 +150,7 @@ def _draw_view(ax, v: View, phantom, tree, tri: np.ndarray, targets: list, bronc
 
 
 def render_organ_sections(mesh_path: str | Path, out_path: str | Path) -> Path:
-    """Write a PNG of how an organ-wall model's airway is read (``planner.world.organ_wall``):
+    """Write a PNG of how an organ-wall model's airway is read (``planner.world.mesh.organ_wall``):
     the model's inside (tissue, grey) and the airway derived from it (blue: the cavity light, the
     solid tubes dark) in a section along the long axis through the cavity, across the ring run's
     middle, and across the solid tubes beyond its floor. MeshError when the model is a lumen."""

@@ -16,7 +16,7 @@ a plan that ``espin check`` fails, and for the same reason. What is checked, per
   made with (its phantom block's ``tube_tilt_limit_rad``; none: no tilt) and within what the robot
   allows (:data:`~planner.model.tube_tilt.MAX_TUBE_TILT_DEG`).
 
-Geometry (collision) is not checked here: that is :mod:`planner.world.certify`'s job.
+Geometry (collision) is not checked here: that is :mod:`planner.world.clearance.certify`'s job.
 """
 
 from __future__ import annotations

@@ -41,9 +41,9 @@ from planner.problems.insertion import (
 from planner.problems.insertion_nlp import insertion_problem_for
 from planner.problems.insertion_solution import InsertionSolution
 from planner.problems.insertion_tube import deepest_tilt
-from planner.world.certify import certify_motion
-from planner.world.collision import CollisionModel
-from planner.world.sdf import build_sdf
+from planner.world.clearance.certify import certify_motion
+from planner.world.clearance.collision import CollisionModel
+from planner.world.clearance.sdf import build_sdf
 from planner.world.targets import ResolvedTarget
 
 

@@ -4,7 +4,7 @@ The sweep problem itself (:mod:`planner.problems.sweep_problem`) knows only plan
 the tangent plane of a :class:`WallPatch`, with the base held where the insertion left it. Then the
 jet is ray-cast onto the wall mesh (the wall curves away from its tangent plane, so the aim is
 corrected by where the hits land and the tracking re-solved), and the body is certified
-collision-free over the whole motion with FCL (:func:`planner.world.certify.certify_motion`):
+collision-free over the whole motion with FCL (:func:`planner.world.clearance.certify.certify_motion`):
 
     aim check -> solve on the tangent plane -> ray-cast -> aim correction (trace, points) -> certify -> metrics
 
@@ -27,8 +27,8 @@ from planner.problems.sweep import Ellipse, SweepSettings
 from planner.problems.sweep_paths import Reference
 from planner.problems.sweep_problem import SweepProblem
 from planner.problems.sweep_result import SweepResult
-from planner.world.certify import certify_motion
-from planner.world.collision import CollisionModel
+from planner.world.clearance.certify import certify_motion
+from planner.world.clearance.collision import CollisionModel
 
 DEFAULT_PATCH_MM = (1.0, 0.75)
 """Semi-axes of the wall patch the jet sweeps after the insertion: small, because the airway wall
@@ -97,7 +97,7 @@ class PhantomSweep:
     ``q (K, 4)`` = (depth_mm, roll_rad, theta1_rad, theta2_rad) held bends from whole ticks;
     ``hits_mm (K, 3)`` where each knot's jet meets the wall (phantom frame);
     ``footprint_mm (K, 2)`` those hits in patch-plane coordinates; ``certificate`` as in the plan
-    contract (from :func:`planner.world.certify.certify_motion`); ``metrics`` = the tangent-plane
+    contract (from :func:`planner.world.clearance.certify.certify_motion`); ``metrics`` = the tangent-plane
     deposit metrics, tracking recomputed from the ray-cast hits (trace and points: the aim on the
     plane is corrected by the hits and re-solved), ``raycast_gap_max_mm`` (largest distance
     between a wall hit and its tangent-plane footprint) and ``min_clearance_mm``.
@@ -240,7 +240,7 @@ def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: 
     - ``patch``: the target; ``settings``: mode, speed, loops, ... (its ellipse, start pose, plane and
       standoff are replaced from the patch and the pose; default SweepSettings());
     - ``margin_mm``: clearance the certificate requires; ``collision_model``: a prebuilt
-      :class:`planner.world.collision.CollisionModel` (default: built from the phantom);
+      :class:`planner.world.clearance.collision.CollisionModel` (default: built from the phantom);
     - ``max_gap_mm``: how far a knot's wall hit may lie from its tangent-plane footprint before the
       jet counts as landing elsewhere (default: max(2 mm, the smaller semi-axis));
     - ``tilt_rad``: the rigid tube's tilt about the entry point (tilt_x_rad, tilt_y_rad), held as

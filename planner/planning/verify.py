@@ -13,8 +13,8 @@ from planner.core.errors import PlanFileError
 from planner.model.kinematics import base2phantom_batch, kinematics_for
 from planner.model.limits import SERVO_TICK_RANGE, motion_findings
 from planner.model.tube_tilt import segment_tilt
-from planner.world.certify import certify_motion
-from planner.world.collision import CollisionModel
+from planner.world.clearance.certify import certify_motion
+from planner.world.clearance.collision import CollisionModel
 from planner.world.phantom import load_phantom
 
 

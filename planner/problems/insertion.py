@@ -19,7 +19,7 @@ What is asked (solved with CasADi Opti + IPOPT):
   differences), a little tendon effort, and the needle pointing along the target direction.
 
 The optimiser sees a subsampled body; the verdict is always FCL's, on the dense 1 mm plan
-(``planner.world.certify``). If certification fails the margin is raised and the problem solved again.
+(``planner.world.clearance.certify``). If certification fails the margin is raised and the problem solved again.
 
 Where the parts live (statement, method, result kept apart):
 
@@ -112,7 +112,7 @@ class Scene:
     ``clearance_fn`` is the signed distance to the lumen wall, positive inside: an object with
     ``evaluate(points (M, 3)) -> (value (M,), gradient (M, 3), Hessian (M, 3, 3))`` (a
     :class:`~planner.problems.taylor_nlp.LocalSDF`, e.g. the B-spline SDF of
-    :mod:`planner.world.sdf`), or a CasADi Function p (3, 1) -> (1, 1) with an SX form (a
+    :mod:`planner.world.clearance.sdf`), or a CasADi Function p (3, 1) -> (1, 1) with an SX form (a
     closed-form lumen). ``route_points_mm`` (P, 3) and ``route_radius_mm`` (P,) are the airway
     centreline from the entry to the target (warm start and diagnosis).
     """

@@ -10,7 +10,7 @@ clearance there is the tube's clearance over the whole insertion. The problems s
 :data:`TUBE_POINTS` samples of its axis from :data:`ENTRY_SKIP_MM` (the cap's rim at the very
 entry is no wall contact, as for the untilted tube's depth limit) to the base, kept
 ``margin + tube radius`` inside the lumen by the same smooth SDF as the body. FCL certifies the
-whole tube afterwards (planner.world.certify), as for the untilted tube.
+whole tube afterwards (planner.world.clearance.certify), as for the untilted tube.
 
 The depth limit along a tilted axis (:func:`tube_depths`) and the deepest tilt within the limit
 (:func:`deepest_tilt`) are measured on the smooth SDF, all directions in one numpy pass: they only

@@ -1,7 +1,7 @@
 """An Opti problem whose clearance comes from a numeric signed-distance model, solved by IPOPT with
 exact derivatives that CasADi generates in SX.
 
-Why. The smooth SDF is a B-spline over a grid (:mod:`planner.world.sdf`); ``casadi.bspline`` has
+Why. The smooth SDF is a B-spline over a grid (:mod:`planner.world.clearance.sdf`); ``casadi.bspline`` has
 no SX form, so an NLP that calls it cannot be expanded, and the exact Hessian of the Lagrangian went
 through the MX B-spline node, point by point: 13 ms of every 20 ms iteration of the default
 insertion. Here the problem sees the SDF only through its *second-order Taylor model at the

@@ -1,22 +1,22 @@
 """Phantom meshes in: read an airway lumen surface, repair what can be repaired, refuse what cannot,
 and find where the robot enters.
 
-Formats (:mod:`planner.world.mesh_io`): STL, OBJ, PLY, OFF, GLB/GLTF, VTK, VTP, VTU, and label maps
+Formats (:mod:`planner.world.mesh.mesh_io`): STL, OBJ, PLY, OFF, GLB/GLTF, VTK, VTP, VTU, and label maps
 (NIfTI, NRRD, Slicer .seg.nrrd) meshed by marching cubes. A sidecar ``NAME.json`` beside
-``NAME.stl`` (:mod:`planner.world.sidecar`) may give the units, the patient frame, the entry, named
+``NAME.stl`` (:mod:`planner.world.mesh.sidecar`) may give the units, the patient frame, the entry, named
 targets and provenance. Without a sidecar everything is derived:
 
 - units: an adult airway tree spans 100-300 mm, so a mesh 0.05-0.6 units across is in metres
-  (scaled by 1000, with a warning; :mod:`planner.world.units`);
-- components and defects (:mod:`planner.world.repair`): the largest component is the airway (the
+  (scaled by 1000, with a warning; :mod:`planner.world.mesh.units`);
+- components and defects (:mod:`planner.world.mesh.repair`): the largest component is the airway (the
   inner one of a hollow phantom), the others are dropped with a warning; vertices merged,
   degenerate and duplicate faces removed, open boundary loops closed by fans, normals made
   consistent and outward;
-- entry (:mod:`planner.world.entry`): the trachea is the widest, longest, straightest end of the
+- entry (:mod:`planner.world.mesh.entry`): the trachea is the widest, longest, straightest end of the
   tree; its end (flat cap, rough cut, rounded end or open boundary) is ``entry.origin_mm`` and
   ``entry.axis`` runs down the trachea. ``entry=`` (``--entry``) or the sidecar's entry override it;
 - frame: 'LPS' (3D Slicer's default and the generator's), unless the sidecar's ``frame`` or an
-  image header says 'RAS'. The names (:mod:`planner.world.naming`) check it against the anatomy.
+  image header says 'RAS'. The names (:mod:`planner.world.airway.naming`) check it against the anatomy.
 
 However the entry was found, its cap (the faces of the trachea's end in the entry disk) is
 removed from ``wall``: the robot enters through it. Everything returned is in millimetres in the
@@ -38,15 +38,15 @@ import trimesh
 from planner.core.cache import cache_path, load_npz, store_npz
 from planner.core.errors import MeshError
 from planner.core.hashing import sha256_file, sha256_json
-from planner.world.airway import AirwayTree, airway_tree
-from planner.world.caps import flat_caps
-from planner.world.entry import Entry, detect_entry, entry_from_options
-from planner.world.mesh_io import FORMATS, mesh_format, read_mesh
-from planner.world.organ_wall import mouth_caps, organ_lumen
-from planner.world.repair import repair_mesh
-from planner.world.sidecar import read_sidecar, sidecar_targets
-from planner.world.units import detect_units
-from planner.world.wall import Wall
+from planner.world.airway.airway import AirwayTree, airway_tree
+from planner.world.geometry.caps import flat_caps
+from planner.world.mesh.entry import Entry, detect_entry, entry_from_options
+from planner.world.mesh.mesh_io import FORMATS, mesh_format, read_mesh
+from planner.world.mesh.organ_wall import mouth_caps, organ_lumen
+from planner.world.mesh.repair import repair_mesh
+from planner.world.mesh.sidecar import read_sidecar, sidecar_targets
+from planner.world.mesh.units import detect_units
+from planner.world.geometry.wall import Wall
 
 LOADER_VERSION = 7
 """Bump when the repair or entry detection changes: it is part of the cache key."""
@@ -96,7 +96,7 @@ class Phantom:
 
     @functools.cached_property
     def wall_geometry(self) -> Wall:
-        """The one cleaned, outward-oriented :class:`planner.world.wall.Wall` of ``wall``
+        """The one cleaned, outward-oriented :class:`planner.world.geometry.wall.Wall` of ``wall``
         (triangles, pseudo-normals, KD-trees; built on first use): every collision model and SDF
         of this phantom queries it."""
         return Wall.from_surface(self.wall, self.mesh)

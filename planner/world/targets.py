@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.core.errors import ConfigError, InfeasibleError
-from planner.world.polyline import arclength, unit
+from planner.world.geometry.polyline import arclength, unit
 
 DEFAULT_FRACTION = 0.6
 

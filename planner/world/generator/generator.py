@@ -2,8 +2,8 @@
 smooth, watertight lumen surface with flat caps where a segmentation would have been cut, and the
 sidecar that records its ground truth.
 
-The tree is drawn by :mod:`planner.world.anatomy` (Weibel 1963, Horsfield 1994; every number
-varies with the seed) and meshed by :mod:`planner.world.lumen_mesh` (smooth union of tapered
+The tree is drawn by :mod:`planner.world.generator.anatomy` (Weibel 1963, Horsfield 1994; every number
+varies with the seed) and meshed by :mod:`planner.world.generator.lumen_mesh` (smooth union of tapered
 tubes, plane cuts, marching cubes).
 
 Frame: LPS millimetres (x to the patient's left, y posterior, z superior); the trachea runs
@@ -26,10 +26,10 @@ import trimesh
 from planner.core.atomic import atomic_write_bytes, atomic_write_json
 from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_bytes
-from planner.world.anatomy import DrawnBranch, draw_tree
-from planner.world.lumen_mesh import mesh_from_sdf, sdf_grid
-from planner.world.polyline import arclength, unit
-from planner.world.sidecar import sidecar_path
+from planner.world.generator.anatomy import DrawnBranch, draw_tree
+from planner.world.generator.lumen_mesh import mesh_from_sdf, sdf_grid
+from planner.world.geometry.polyline import arclength, unit
+from planner.world.mesh.sidecar import sidecar_path
 
 SIDECAR_FORMAT = "espin.phantom/1"
 GENERATOR_VERSION = 1
@@ -106,7 +106,7 @@ def generate_phantom(seed: int, generations: int = 3, settings: GeneratorSetting
         "targets": _targets(mesh, branches),
         "ground_truth": {"branches": [_branch_json(b) for b in branches]},
         "provenance": {
-            "generator": "planner.world.generator",
+            "generator": "planner.world.generator.generator",
             "generator_version": GENERATOR_VERSION,
             "seed": int(seed),
             "settings": {f: (list(getattr(s, f)) if isinstance(getattr(s, f), tuple) else getattr(s, f))

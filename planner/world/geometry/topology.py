@@ -3,7 +3,7 @@ kept, loops broken by a shortest-path tree from the root, and chains through deg
 
 A leaf whose tip sticks out less than ``spur_mm`` beyond the lumen radius at its junction is a
 bump of the wall, not an airway. The graphs are the networkx MultiGraph of
-:func:`planner.world.skeleton.segments` (key ids, edge attribute ``path``: voxel tuples).
+:func:`planner.world.geometry.skeleton.segments` (key ids, edge attribute ``path``: voxel tuples).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import networkx as nx
 import numpy as np
 
 from planner.core.errors import MeshError
-from planner.world.skeleton import edge_length
+from planner.world.geometry.skeleton import edge_length
 
 
 def tree_edges(S, node_vox, node_pos, dist_fn, root, spur_mm: float, h: float, warns: list,

@@ -17,11 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.world.polyline import path_length, unit
-from planner.world.skeleton import anchored_skeleton, segments, skeleton_graph
-from planner.world.topology import prune_spurs
-from planner.world.voxels import voxelize_interior
-from planner.world.wall import Wall
+from planner.world.geometry.polyline import path_length, unit
+from planner.world.geometry.skeleton import anchored_skeleton, segments, skeleton_graph
+from planner.world.geometry.topology import prune_spurs
+from planner.world.geometry.voxels import voxelize_interior
+from planner.world.geometry.wall import Wall
 
 COARSE_VOXELS = 2_000_000
 """Voxel budget of the coarse skeleton that finds the ends."""

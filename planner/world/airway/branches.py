@@ -2,7 +2,7 @@
 ends (the entry, a cut cap, or the blind wall ahead), re-centred and measured by cross-sections,
 and summarised over its core (the tube away from both junctions).
 
-A branch here is a dict (the fields of :class:`planner.world.tree.Branch` plus ``key``, the
+A branch here is a dict (the fields of :class:`planner.world.airway.tree.Branch` plus ``key``, the
 skeleton key node, and ``axis_core``, the range used for the junction fit); names come later.
 All points in mm, phantom frame.
 """
@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.world.polyline import arclength, path_length, resample, unit
-from planner.world.sections import cross_sections
-from planner.world.wall import Wall
+from planner.world.geometry.polyline import arclength, path_length, resample, unit
+from planner.world.airway.sections import cross_sections
+from planner.world.geometry.wall import Wall
 
 
 def core(pts, rad_start, rad_end, extra=0.5):

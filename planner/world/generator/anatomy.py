@@ -1,6 +1,6 @@
 """The seeded airway tree of a procedural phantom, drawn from published morphometry.
 
-Anatomy (see /work/shared/reference/airway-morphometry.md): Weibel (1963) and Horsfield (1994)
+Anatomy from the airway morphometry of Weibel (1963) and Horsfield (1994):
 diameters and lengths per generation, carinal angle 60 +- 8 deg with the right main bronchus
 steeper, shorter and wider than the left, branching angles 28-39 deg, successive bifurcation
 planes rotated by about 90 deg. Every number varies with the seed.
@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner.world.polyline import arclength, path_length, unit
+from planner.world.airway.name_tables import CHILD_NAMES
+from planner.world.geometry.polyline import arclength, path_length, unit
 
 # (diameter_mm, length_mm, branching_angle_deg) per generation: means of Weibel and Horsfield
 # (Tu, Inthavong & Ahmadi, Tables 3.2-3.3). Generation 0 (trachea) and 1 (main bronchi) are
@@ -29,17 +30,6 @@ MORPHOMETRY = {
     5: (3.55, 9.4, 39.0),
     6: (2.85, 7.8, 34.0),
     7: (2.3, 6.6, 36.0),
-}
-
-# Anatomical names of the first generations: parent -> (upper/first child, lower/second child).
-# The "upper" child is the one whose direction points more superiorly (+z).
-CHILD_NAMES = {
-    "RMB": ("RUL", "BI"),
-    "LMB": ("LUL", "LLL"),
-    "RUL": ("RUL_apical", "RUL_anterior"),
-    "BI": ("RML", "RLL"),
-    "LUL": ("LUL_upper", "Lingula"),
-    "LLL": ("LLL_superior", "LLL_basal"),
 }
 
 

@@ -2,7 +2,7 @@
 differentiate, built from exact distances on a narrow-band grid and cached on disk.
 
 Signed distance ``sdf(p)`` (mm) is positive inside the lumen; a body point of radius r is clear by
-``sdf(p) - r``. FCL (planner.world.collision) stays the authority; this model is what IPOPT sees.
+``sdf(p) - r``. FCL (planner.world.clearance.collision) stays the authority; this model is what IPOPT sees.
 
 Build (``build_sdf``):
 
@@ -12,7 +12,7 @@ Build (``build_sdf``):
    route). Only band nodes get exact signed distances: the nearest wall triangle is found among
    the triangles of the k nearest centroids and of the entry rim (the Wall's KD-trees), refined by a
    descent over edge neighbours (see ``exact_signed_distance``). The sign comes from the wall's
-   angle-weighted pseudo-normals, as in planner.world.collision.
+   angle-weighted pseudo-normals, as in planner.world.clearance.collision.
    With a known entry frame (``CollisionModel.from_phantom``), nodes behind the entry plane take
    the value of their mirror image in front of it: the field stays smooth across the opening.
 3. Nodes outside the band are filled pessimistically: ``min(-band_mm, radius - distance to
@@ -41,9 +41,9 @@ import scipy.ndimage as ndi
 from planner.core.cache import cache_path, load_npz, store_npz
 from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_arrays, sha256_json
-from planner.world.closest import closest_point_on_triangles
-from planner.world.collision import CollisionModel
-from planner.world.sdf_spline import Tricubic
+from planner.world.geometry.closest import closest_point_on_triangles
+from planner.world.clearance.collision import CollisionModel
+from planner.world.clearance.sdf_spline import Tricubic
 
 FORMAT = "espin.sdf/1"
 
@@ -113,7 +113,7 @@ class SmoothSDF:
     def evaluate(self, points_mm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(sdf (N,) mm, gradient (N, 3), Hessian (N, 3, 3) 1/mm) of points (N, 3): the values and
         derivatives of ``sdf_fn`` (to rounding), all points in one numpy pass
-        (:mod:`planner.world.sdf_spline`); what the optimisers use."""
+        (:mod:`planner.world.clearance.sdf_spline`); what the optimisers use."""
         P = np.atleast_2d(np.asarray(points_mm, float))
         pc = np.clip(P, self.lo_mm, self.hi_mm)
         v, g, H = self._tricubic.evaluate(pc)

@@ -13,10 +13,10 @@ plausibility of its trachea.
 - Below, every bifurcation's pair is named by the children's directions: the one pointing more
   superiorly takes the first name (RUL before BI, RML before RLL, LUL before LLL, LUL_upper before
   Lingula, LLL_superior before LLL_basal, RUL_apical before RUL_anterior), the convention of the
-  phantom generator (:data:`planner.world.anatomy.CHILD_NAMES`). Deeper branches, and any third
+  phantom generator (:data:`planner.world.airway.name_tables.CHILD_NAMES`). Deeper branches, and any third
   child, keep systematic ids under their named parent: ``RLL.1``, ``RLL.2`` (more superior first).
 
-Branches are the dicts of :mod:`planner.world.branches` (``key``, ``parent``, ``children``,
+Branches are the dicts of :mod:`planner.world.airway.branches` (``key``, ``parent``, ``children``,
 ``points_mm``, ``direction``, ``mean_radius_mm``, ``length_mm``, ``core``); mm, phantom frame.
 """
 
@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.world.anatomy import CHILD_NAMES
-from planner.world.polyline import unit
+from planner.world.airway.name_tables import CHILD_NAMES
+from planner.world.geometry.polyline import unit
 
 TRACHEA_DIAMETER_MM = (13.0, 25.0)
 """Adult tracheal lumen on radiographs, men (Breatnach et al., AJR 1984); women 10-21 mm."""

@@ -33,7 +33,7 @@ import trimesh
 from scipy import ndimage
 from skimage.measure import marching_cubes
 
-from planner.world.voxels import voxelize_interior
+from planner.world.geometry.voxels import voxelize_interior
 
 MIN_CAVITY_MM = 2.0
 """A hole in a section is a cavity when it is at least this wide (equivalent diameter): the
@@ -365,7 +365,7 @@ def organ_lumen(mesh: trimesh.Trimesh, name: str) -> tuple[trimesh.Trimesh | Non
 def mouth_caps(mesh: trimesh.Trimesh, mouths: list) -> list[dict]:
     """The caps of a derived airway surface ``mesh`` (mm): for each mouth (point (3,), outward
     unit normal (3,)), its faces on that plane (within 0.25 mm, facing out within 30 deg, the
-    largest edge-connected patch), as :func:`planner.world.caps.flat_caps` dicts; largest first.
+    largest edge-connected patch), as :func:`planner.world.geometry.caps.flat_caps` dicts; largest first.
     These are the surface's only cuts: the ends of its solid tubes were rounded by the smoothing,
     and a facet of a blocky end taken for a cut would anchor a skeleton end and fork the branch."""
     centre_f = np.asarray(mesh.triangles_center)

@@ -1,6 +1,6 @@
 """Where the robot enters the phantom: the trachea's end and the inward axis along the trachea.
 
-The trachea is found by anatomy (:mod:`planner.world.ends`: the widest, longest, straightest end
+The trachea is found by anatomy (:mod:`planner.world.mesh.ends`: the widest, longest, straightest end
 of the tree), then its end is located whatever shape it has:
 
 - a flat cap (a CT cut, Slicer's Plane Cut + Fill Holes, an open end closed by a fan) near that
@@ -26,9 +26,9 @@ import trimesh
 from trimesh.intersections import mesh_plane
 
 from planner.core.errors import ConfigError, MeshError
-from planner.world.ends import AirwayEnd, airway_ends
-from planner.world.polyline import unit
-from planner.world.wall import Wall
+from planner.world.mesh.ends import AirwayEnd, airway_ends
+from planner.world.geometry.polyline import unit
+from planner.world.geometry.wall import Wall
 
 PLANE_TOL_MM = 0.5
 """Faces up to this far inside the entry plane still belong to the entry cap (a rough cut)."""

@@ -1,7 +1,7 @@
 """Branch names and the ground truth: every found branch takes the name of the ground-truth
 centreline it runs along (the sidecar's ``ground_truth`` of a generated phantom, Hungarian
 assignment), else a systematic id; without a ground truth, the anatomical names of
-:mod:`planner.world.lobar_names` (any tree); and the score of a tree against that ground truth.
+:mod:`planner.world.airway.lobar_names` (any tree); and the score of a tree against that ground truth.
 """
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from planner.world.lobar_names import anatomical_names
-from planner.world.polyline import polyline_distance
-from planner.world.tree import AirwayTree
+from planner.world.airway.lobar_names import anatomical_names
+from planner.world.geometry.polyline import polyline_distance
+from planner.world.airway.tree import AirwayTree
 
 
 def match_ground_truth(branches: list, ground_truth: dict) -> dict:

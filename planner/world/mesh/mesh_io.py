@@ -3,9 +3,9 @@
 - STL (ASCII, binary), OBJ, PLY, OFF, GLB/GLTF: trimesh (a GLB/GLTF scene is flattened with its
   node transforms);
 - legacy VTK (POLYDATA or UNSTRUCTURED_GRID, ASCII or binary), XML VTP and VTU: VTK's own readers
-  (:mod:`planner.world.vtk_io`);
+  (:mod:`planner.world.mesh.vtk_io`);
 - label maps NIfTI (``.nii``, ``.nii.gz``) and NRRD (``.nrrd``, ``.seg.nrrd``): the airway label meshed
-  by marching cubes in the image's physical frame (:mod:`planner.world.label_map`).
+  by marching cubes in the image's physical frame (:mod:`planner.world.mesh.label_map`).
 
 Every reader error is a one-line MeshError saying what to do.
 """
@@ -22,9 +22,9 @@ from planner.core.errors import MeshError
 
 TRIMESH_FORMATS = {".stl", ".obj", ".ply", ".off", ".glb", ".gltf"}
 VTK_FORMATS = {".vtk", ".vtp", ".vtu"}
-"""Read by :mod:`planner.world.vtk_io`."""
+"""Read by :mod:`planner.world.mesh.vtk_io`."""
 LABEL_FORMATS = (".nii", ".nii.gz", ".nrrd", ".seg.nrrd")
-"""Label maps, read by :mod:`planner.world.label_map`."""
+"""Label maps, read by :mod:`planner.world.mesh.label_map`."""
 FORMATS = tuple(sorted(TRIMESH_FORMATS | VTK_FORMATS | set(LABEL_FORMATS)))
 """Every file extension espin reads (lower case, with the dot; two-part ones like .nii.gz too)."""
 
@@ -69,13 +69,13 @@ def read_mesh(path: Path, label: int | None = None) -> MeshRead:
     fmt = mesh_format(path)
     if fmt in VTK_FORMATS:
         # lazy: VTK costs 0.3 s at import, every espin command would pay it; most runs read STL
-        from planner.world.vtk_io import read_vtk
+        from planner.world.mesh.vtk_io import read_vtk
 
         v, f = read_vtk(path)
         return MeshRead(trimesh.Trimesh(v, f, process=False))
     if fmt in LABEL_FORMATS:
         # lazy: nibabel, pynrrd and scikit-image only for label maps
-        from planner.world.label_map import read_label_map
+        from planner.world.mesh.label_map import read_label_map
 
         v, f, frame, notes = read_label_map(path, fmt, label)
         return MeshRead(trimesh.Trimesh(v, f, process=False), frame, notes)

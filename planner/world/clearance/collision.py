@@ -17,7 +17,7 @@ How it is computed, and why this way (python-fcl pitfalls, DESIGN.md):
   we never rely on the order: the wall witness is the nearest point on the reported triangle,
   recomputed exactly here, and the axis witness is the nearest point of the segment to it.
 - The sign comes from the angle-weighted pseudo-normal (Baerentzen & Aanaes 2005) of the wall
-  feature (face, edge or vertex) nearest to the axis witness (:class:`planner.world.wall.Wall`):
+  feature (face, edge or vertex) nearest to the axis witness (:class:`planner.world.geometry.wall.Wall`):
   for a closed, outward-oriented surface, ``dot(x - w, n) < 0`` exactly when x is inside. FCL
   cannot tell inside from outside of a triangle soup by itself.
 
@@ -35,8 +35,8 @@ import trimesh
 
 from planner.model.body import Capsules
 from planner.model.kinematics import entry_frame
-from planner.world.closest import closest_segment_triangle
-from planner.world.wall import Wall
+from planner.world.geometry.closest import closest_segment_triangle
+from planner.world.geometry.wall import Wall
 
 CHECKER = f"python-fcl {getattr(fcl, '__version__', '?')} capsule-axis vs BVH, pseudo-normal sign"
 
@@ -85,7 +85,7 @@ class Clearance:
 class CollisionModel:
     """FCL model of one lumen wall. Queries take and return phantom-frame millimetres.
 
-    ``wall``: a :class:`planner.world.wall.Wall`, used as it is, or the lumen surface without the
+    ``wall``: a :class:`planner.world.geometry.wall.Wall`, used as it is, or the lumen surface without the
     entry cap (trimesh, mm), cleaned by :meth:`Wall.from_surface`: ``lumen``, the closed lumen
     (optional), is then used only to orient the wall's normals outwards; without it the wall's
     normals are taken as they are (oriented outwards when the wall is watertight and of negative
@@ -94,7 +94,7 @@ class CollisionModel:
 
     def __init__(self, wall: Wall | trimesh.Trimesh, lumen: trimesh.Trimesh | None = None):
         self.wall = wall if isinstance(wall, Wall) else Wall.from_surface(wall, lumen)
-        """The wall's triangles and pseudo-normals (:class:`planner.world.wall.Wall`)."""
+        """The wall's triangles and pseudo-normals (:class:`planner.world.geometry.wall.Wall`)."""
         self._bvh = fcl.BVHModel()
         self._bvh.beginModel(len(self.wall.vertices_mm), len(self.wall.faces))
         self._bvh.addSubModel(self.wall.vertices_mm, self.wall.faces)

@@ -12,8 +12,8 @@ import numpy as np
 import trimesh
 from skimage.measure import marching_cubes
 
-from planner.world.anatomy import DrawnBranch
-from planner.world.polyline import unit
+from planner.world.generator.anatomy import DrawnBranch
+from planner.world.geometry.polyline import unit
 
 
 def _tube_sdf(p: np.ndarray, pts: np.ndarray, rad: np.ndarray) -> np.ndarray:

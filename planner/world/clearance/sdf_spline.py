@@ -12,7 +12,7 @@ The spline: coefficients ``c (nx, ny, nz)`` on nodes ``origin + h * (i, j, k)`` 
 prefiltered by ``scipy.ndimage.spline_filter``), uniform cubic B-splines centred on the nodes, so
 ``s(p) = sum_ijk c_ijk B((px - ox) / h - i) B(..) B(..)``, the spline ``casadi.bspline`` builds
 from the same coefficients and knots ``origin + h * (i - 2)``. Points must lie in the valid domain
-(nodes 1 .. n-2; :class:`planner.world.sdf.SmoothSDF` clamps them).
+(nodes 1 .. n-2; :class:`planner.world.clearance.sdf.SmoothSDF` clamps them).
 """
 
 from __future__ import annotations

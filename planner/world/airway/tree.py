@@ -1,6 +1,6 @@
 """The airway tree as data: extraction settings, named branches (centreline, radii, statistics)
 and the tree that holds them, with its JSON form for the disk cache. Built by
-:func:`planner.world.airway.build_tree`; all geometry in mm, phantom frame.
+:func:`planner.world.airway.airway.build_tree`; all geometry in mm, phantom frame.
 
 Branch statistics (``min_radius_mm``, ``mean_radius_mm``, ``direction``) are taken over the branch's
 *core*: its points more than the junction radius away from either junction, where the lumen is a

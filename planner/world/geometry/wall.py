@@ -22,7 +22,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from planner.core.errors import MeshError
-from planner.world.closest import (
+from planner.world.geometry.closest import (
     EDGE_AB,
     EDGE_BC,
     EDGE_CA,
@@ -31,7 +31,7 @@ from planner.world.closest import (
     VERT_C,
     closest_point_on_triangles,
 )
-from planner.world.polyline import unit
+from planner.world.geometry.polyline import unit
 
 
 class Wall:

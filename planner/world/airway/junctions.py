@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.world.polyline import path_length, resample, unit
-from planner.world.sections import cross_sections
-from planner.world.wall import Wall
+from planner.world.geometry.polyline import path_length, resample, unit
+from planner.world.airway.sections import cross_sections
+from planner.world.geometry.wall import Wall
 
 
 def refine_junctions(branches: list, wall: Wall, h: float, fit_mm: float = 6.0) -> None:
-    """Move each junction of the branch dicts (:mod:`planner.world.branches`) to the meeting
+    """Move each junction of the branch dicts (:mod:`planner.world.airway.branches`) to the meeting
     point of the tube axes, in place; ``h`` is the point spacing, mm."""
     by = {b["key"]: b for b in branches}
     kids: dict = {}

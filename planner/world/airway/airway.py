@@ -3,23 +3,23 @@
 Method (one pass, a few seconds for a whole segmentation, cached on disk by mesh sha256):
 
 1. voxelise the interior of the closed lumen surface by ray parity along z
-   (:mod:`planner.world.voxels`);
+   (:mod:`planner.world.geometry.voxels`);
 2. thin the voxel set to a one-voxel skeleton, every cut end anchored, and turn it into a graph
-   of key nodes joined by voxel paths (:mod:`planner.world.skeleton`);
+   of key nodes joined by voxel paths (:mod:`planner.world.geometry.skeleton`);
 3. prune spurs (a leaf whose tip sticks out less than ``spur_mm`` beyond the lumen radius at its
    junction is a bump of the wall, not an airway), break loops by a shortest-path tree from the
-   entry (:mod:`planner.world.topology`);
+   entry (:mod:`planner.world.geometry.topology`);
 4. smooth each branch's voxel path, extend the trachea back to the entry and each leaf forward to
    the wall it ends at (skeletons stop about one radius short of an end), re-centre it and measure
-   its radius by cross-sections (:mod:`planner.world.branches`), and move each junction to where
-   the tube axes meet (:mod:`planner.world.junctions`);
+   its radius by cross-sections (:mod:`planner.world.airway.branches`), and move each junction to where
+   the tube axes meet (:mod:`planner.world.airway.junctions`);
 5. name the branches: from the sidecar's ground truth when there is one (each found branch takes
    the name of the ground-truth centreline it runs along), else by anatomy and the patient frame:
-   Trachea, RMB, LMB, RUL, BI, RML, RLL, LUL, LLL, ... (:mod:`planner.world.naming`,
-   :mod:`planner.world.lobar_names`); and check the trachea is an adult's (13-25 mm across,
+   Trachea, RMB, LMB, RUL, BI, RML, RLL, LUL, LLL, ... (:mod:`planner.world.airway.naming`,
+   :mod:`planner.world.airway.lobar_names`); and check the trachea is an adult's (13-25 mm across,
    90-150 mm long), with a warning naming the numbers when it is not.
 
-The result is an :class:`planner.world.tree.AirwayTree`; all geometry in mm, phantom frame.
+The result is an :class:`planner.world.airway.tree.AirwayTree`; all geometry in mm, phantom frame.
 """
 
 from __future__ import annotations
@@ -31,17 +31,17 @@ import numpy as np
 from planner.core.cache import cache_path, load_json, store_json
 from planner.core.errors import MeshError
 from planner.core.hashing import sha256_json
-from planner.world.branches import make_branches
-from planner.world.caps import flat_caps
-from planner.world.junctions import refine_junctions
-from planner.world.lobar_names import trachea_warnings
-from planner.world.naming import name_branches
-from planner.world.polyline import resample, smooth, unit
-from planner.world.skeleton import anchored_skeleton, segments, skeleton_graph
-from planner.world.topology import tree_edges
-from planner.world.tree import AIRWAY_VERSION, AirwayTree, Branch, TreeSettings
-from planner.world.voxels import voxelize_interior
-from planner.world.wall import Wall
+from planner.world.airway.branches import make_branches
+from planner.world.geometry.caps import flat_caps
+from planner.world.airway.junctions import refine_junctions
+from planner.world.airway.lobar_names import trachea_warnings
+from planner.world.airway.naming import name_branches
+from planner.world.geometry.polyline import resample, smooth, unit
+from planner.world.geometry.skeleton import anchored_skeleton, segments, skeleton_graph
+from planner.world.geometry.topology import tree_edges
+from planner.world.airway.tree import AIRWAY_VERSION, AirwayTree, Branch, TreeSettings
+from planner.world.geometry.voxels import voxelize_interior
+from planner.world.geometry.wall import Wall
 
 
 def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict | None = None,

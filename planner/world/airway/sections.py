@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from planner.world.polyline import arclength
-from planner.world.wall import Wall
+from planner.world.geometry.polyline import arclength
+from planner.world.geometry.wall import Wall
 
 
 def cross_sections(wall: Wall, pts: np.ndarray, step_mm: float = 1.0, pairs: int = 3):

@@ -4,7 +4,7 @@ A motion is a sequence of configurations ``Q`` (K, 4) = (depth_mm, roll_rad, the
 theta2_rad), interpolated linearly between knots. The interpolation is refined until no body
 point moves more than ``step_mm`` (``tol.certify_step_mm`` = 0.25 mm) between two consecutive
 samples; the certificate is the exact minimum clearance over all those samples and all capsules
-(planner.model.body, planner.world.collision), with where it happens.
+(planner.model.body, planner.world.clearance.collision), with where it happens.
 
 Exact, but not brute force. Clearance of a capsule is 1-Lipschitz in the motion of its axis end
 points (plus the change of its radius), so between two evaluated samples i < j of one capsule the
@@ -28,7 +28,7 @@ from planner.core.errors import ConfigError
 from planner.core.tolerances import tol
 from planner.model.body import RIGID_TUBE, body_model_for, check_configurations
 from planner.model.kinematics import Kinematics
-from planner.world.collision import CHECKER, Capsules, CollisionModel
+from planner.world.clearance.collision import CHECKER, Capsules, CollisionModel
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,7 @@
+"""Skeleton to rooted, named airway tree (imports geometry only).
+
+``airway`` (``build_tree``, ``airway_tree``) runs the geometry room's voxels -> skeleton ->
+topology, then ``branches`` (ends, radii by ``sections``) -> ``junctions`` -> ``naming``
+(``lobar_names`` from the tables of ``name_tables``; ground-truth score) into the data types of
+``tree``.
+"""

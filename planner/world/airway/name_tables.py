@@ -1,0 +1,15 @@
+"""The branch-name table shared by real-mesh naming (``lobar_names``) and the phantom generator.
+
+``CHILD_NAMES``: parent -> (upper/first child, lower/second child) for the first generations
+below the main bronchi. The "upper" child is the one whose direction points more superiorly (+z).
+"""
+
+CHILD_NAMES = {
+    "RMB": ("RUL", "BI"),
+    "LMB": ("LUL", "LLL"),
+    "RUL": ("RUL_apical", "RUL_anterior"),
+    "BI": ("RML", "RLL"),
+    "LUL": ("LUL_upper", "Lingula"),
+    "LLL": ("LLL_superior", "LLL_basal"),
+}
+"""Anatomical names of the first generations: parent -> (upper child, lower child)."""
