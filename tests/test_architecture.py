@@ -242,3 +242,64 @@ def test_the_checker_sees_an_upward_import_a_cycle_and_a_silent_lazy_import():
         "saying why",
         "planner.world.b:5 imports planner.world.c inside a function (not an optional heavy dependency) without a "
         "comment saying why"]
+
+
+# ---- the rooms of planner/world -----------------------------------------------------------------
+
+WORLD_ROOMS = {
+    "geometry": set(),
+    "mesh": {"geometry"},
+    "airway": {"geometry"},
+    "clearance": {"geometry"},
+    "generator": {"geometry", "mesh", "airway"},
+}
+"""Room of planner/world -> the other rooms it may import. The data flow of a phantom load is
+mesh (read, units, repair, entry) -> airway (skeleton to named tree) -> clearance (FCL, SDF,
+certification), composed by ``planner.world.phantom``; the three are siblings that meet only in
+``geometry`` (what both a mesh stage and the tree need: the ``Wall``, voxels, skeleton, caps), so
+each can be read, tested and replaced alone and none sees the others' types. The generator writes
+phantom files: it draws a tree named by the airway room's tables and writes the mesh room's
+sidecar, and never needs clearance. No room imports the composing top-level modules (``phantom``,
+``targets``)."""
+
+
+def world_room_of(module: str) -> str | None:
+    """'mesh' for planner.world.mesh.entry, '' for planner.world.phantom, None outside planner.world."""
+    parts = module.split(".")
+    if parts[:2] != ["planner", "world"]:
+        return None
+    return parts[2] if len(parts) > 3 and parts[2] in WORLD_ROOMS else ""
+
+
+def world_room_violations(imports: list[Import]) -> list[str]:
+    out = []
+    for imp in imports:
+        room, target = world_room_of(imp.module), world_room_of(imp.target)
+        if not room or target is None or target == room or imp.target == "planner.world":
+            continue
+        if target not in WORLD_ROOMS[room]:
+            out.append(f"{imp.module}:{imp.line} imports {imp.target} (world/{room} may import "
+                       f"{', '.join(sorted(WORLD_ROOMS[room])) or 'no other room'})")
+    return out
+
+
+def test_every_world_room_imports_only_the_rooms_below_it():
+    """mesh, airway and clearance meet only in geometry; the generator never needs clearance (see
+    WORLD_ROOMS for why)."""
+    assert world_room_violations(_all_imports()) == []
+
+
+def test_the_world_room_checker_sees_an_upward_import():
+    known = set(project_modules())
+    fake = {
+        "planner.world.mesh.fake": "from planner.world.airway.tree import AirwayTree\n",
+        "planner.world.clearance.fake": "from planner.world.phantom import load_phantom\n",
+        "planner.world.geometry.fake": "import planner.world.mesh.units\n",
+        "planner.world.generator.fake": "from planner.world.airway.name_tables import CHILD_NAMES\n",
+    }
+    imports = [imp for name, src in fake.items() for imp in imports_of(name, src, known | set(fake))]
+    assert world_room_violations(imports) == [
+        "planner.world.mesh.fake:1 imports planner.world.airway.tree (world/mesh may import geometry)",
+        "planner.world.clearance.fake:1 imports planner.world.phantom (world/clearance may import geometry)",
+        "planner.world.geometry.fake:1 imports planner.world.mesh.units (world/geometry may import no other room)",
+    ]
