@@ -44,7 +44,7 @@ def name_branches(branches: list, ground_truth: dict | None, frame: str = "LPS",
         return _rename(branches, key2name), warns
     warns = []
     key2name = {}
-    matched = match_ground_truth(branches, ground_truth) if ground_truth else {}
+    matched = match_ground_truth(branches, ground_truth)
     used = set()
     for b in branches:  # parent-first
         if b["key"] in matched and matched[b["key"]][0] not in used:
@@ -60,8 +60,7 @@ def name_branches(branches: list, ground_truth: dict | None, frame: str = "LPS",
             name = f"{base}{idx}"
             while name in used:
                 name += "'"
-            if ground_truth:
-                warns.append(f"branch {name} has no counterpart in the sidecar ground truth")
+            warns.append(f"branch {name} has no counterpart in the sidecar ground truth")
         key2name[b["key"]] = name
         used.add(name)
     return _rename(branches, key2name), warns

@@ -187,14 +187,3 @@ def _connected_part(member: np.ndarray, seed: np.ndarray, nbr: np.ndarray) -> np
                 seen.add(g)
                 todo.append(g)
     return np.fromiter(seen, int, len(seen))
-
-
-
-def cap_faces_at(origin: np.ndarray, caps: list[dict]) -> np.ndarray:
-    """Faces of the flat cap nearest a sidecar entry origin (within its radius), else none."""
-    best = None
-    for c in caps:
-        d = np.linalg.norm(c["centre_mm"] - origin)
-        if d <= max(2.0, c["radius_mm"]) and (best is None or d < best[0]):
-            best = (d, c)
-    return best[1]["faces"] if best else np.zeros(0, int)

@@ -60,16 +60,6 @@ def closest_point_on_triangles(p, a, b, c):
     return q, region
 
 
-def closest_point_on_segments(p, a, b):
-    """Closest points on segments a->b to points p, all (N, 3). Returns (q (N, 3), t (N,) in [0, 1])."""
-    ab = b - a
-    L2 = np.einsum("ij,ij->i", ab, ab)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(L2 > 0, np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1.0), 0.0)
-    t = np.clip(t, 0.0, 1.0)
-    return a + ab * t[:, None], t
-
-
 def closest_segments(p1, q1, p2, q2):
     """Closest points between segments p1->q1 and p2->q2, all (N, 3) (Ericson 5.1.9).
 
