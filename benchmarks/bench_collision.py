@@ -68,8 +68,8 @@ def run(quick: bool = False) -> dict:
     from planner.model.robot import load_robot
     from planner.world.clearance.certify import certify_brute_force, certify_motion
     from planner.world.clearance.collision import CollisionModel
-    from planner.world.phantom import load_phantom
     from planner.world.clearance.sdf import build_sdf
+    from planner.world.phantom import load_phantom
 
     with tempfile.TemporaryDirectory(prefix="espin-bench-collision-") as tmp, using_cache_dir(Path(tmp) / "cache"):
         if quick:
@@ -144,7 +144,7 @@ def run(quick: bool = False) -> dict:
             brute_min = float(C.min())
     fig = {
         "mesh_faces": int(len(ph.mesh.faces)),
-        "wall_faces": int(len(ph.wall.faces)),
+        "wall_faces": int(len(ph.wall_mesh.faces)),
         "target": target_name,
         "collision_model_s": round(t_model, 4),
         "sdf_cold_s": round(t_cold, 3),

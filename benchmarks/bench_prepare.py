@@ -26,8 +26,8 @@ def _timed(fn):
 def run(quick: bool = False) -> dict:
     from planner.world.airway.airway import airway_tree
     from planner.world.generator.generator import slicer_export_mesh, write_phantom
-    from planner.world.phantom import load_phantom
     from planner.world.geometry.voxels import voxelize_interior
+    from planner.world.phantom import load_phantom
 
     with tempfile.TemporaryDirectory(prefix="espin-bench-prepare-") as tmp, using_cache_dir(Path(tmp) / "cache"):
         (mesh, side), t_gen = _timed(lambda: slicer_export_mesh(101))

@@ -10,12 +10,12 @@ from conftest import rng
 
 from planner.core.errors import ConfigError, MeshError
 from planner.world.airway.airway import airway_tree, build_tree
-from planner.world.generator.generator import generate_phantom, write_phantom
 from planner.world.airway.naming import compare_with_ground_truth
-from planner.world.phantom import DEFAULT_PHANTOM, PHANTOM_DIR, load_phantom
-from planner.world.geometry.polyline import polyline_distance
 from planner.world.airway.tree import TreeSettings
+from planner.world.generator.generator import generate_phantom, write_phantom
+from planner.world.geometry.polyline import polyline_distance
 from planner.world.geometry.voxels import voxelize_interior
+from planner.world.phantom import DEFAULT_PHANTOM, PHANTOM_DIR, load_phantom
 
 
 @pytest.fixture(autouse=True)

@@ -10,7 +10,12 @@ from lumens import bent_lumen, straight_lumen
 from planner.core.errors import ConfigError
 from planner.core.tolerances import tol
 from planner.model.body import body_model_for
-from planner.world.clearance.certify import certify_brute_force, certify_motion, interpolate, motion_clears
+from planner.world.clearance.certify import (
+    certify_brute_force,
+    certify_motion,
+    interpolate,
+    motion_clears,
+)
 from planner.world.clearance.collision import CollisionModel
 
 

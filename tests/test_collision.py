@@ -11,8 +11,8 @@ from lumens import bent_lumen, straight_lumen
 
 from planner.core.errors import MeshError
 from planner.model.body import RIGID_TUBE, Capsules, body_model_for
-from planner.world.geometry.closest import closest_point_on_triangles, closest_segment_triangle
 from planner.world.clearance.collision import CollisionModel
+from planner.world.geometry.closest import closest_point_on_triangles, closest_segment_triangle
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,9 @@ import trimesh
 
 from planner.core.cache import cache_dir
 from planner.core.errors import MeshError
-from planner.world.geometry.caps import flat_caps
 from planner.world.clearance.collision import CollisionModel
 from planner.world.generator.generator import generate_phantom, write_phantom
+from planner.world.geometry.caps import flat_caps
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
 
@@ -34,8 +34,8 @@ def _angle_deg(a, b):
 def test_default_phantom_loads_with_its_sidecar():
     ph = load_phantom(DEFAULT_PHANTOM)
     assert ph.units == "mm" and ph.entry.source == "sidecar"
-    assert ph.mesh.is_watertight and not ph.wall.is_watertight
-    assert len(ph.wall.faces) == len(ph.mesh.faces) - len(ph.cap_faces) > 0
+    assert ph.mesh.is_watertight and not ph.wall_mesh.is_watertight
+    assert len(ph.wall_mesh.faces) == len(ph.mesh.faces) - len(ph.cap_faces) > 0
     assert {"RMB", "LMB", "RUL"} <= set(ph.targets)
     assert len(ph.sha256) == 64
 
@@ -194,13 +194,13 @@ def test_rounded_end_without_flat_cap_is_still_the_entry(tmp_path):
     assert abs(abs(ph.entry.axis[2]) - 1.0) < 0.05
     assert abs(abs(ph.entry.origin_mm[2]) - 43.6) < 1.0 and np.linalg.norm(ph.entry.origin_mm[:2]) < 0.5
     # the dome beyond the entry plane is opened: no wall face there, every other face kept
-    assert len(ph.cap_faces) > 0 and len(ph.wall.faces) == len(ph.mesh.faces) - len(ph.cap_faces)
-    beyond = (ph.wall.triangles_center - ph.entry.origin_mm) @ ph.entry.axis < -0.5
+    assert len(ph.cap_faces) > 0 and len(ph.wall_mesh.faces) == len(ph.mesh.faces) - len(ph.cap_faces)
+    beyond = (ph.wall_mesh.triangles_center - ph.entry.origin_mm) @ ph.entry.axis < -0.5
     assert not beyond.any()
 
 
 def test_repaired_mesh_is_cached_by_hash(gen1, tmp_path, monkeypatch):
-    import planner.world.phantom as phantom_module
+    import planner.world.mesh.load as load_module
 
     mesh, _ = gen1
     p = tmp_path / "c.stl"
@@ -212,7 +212,7 @@ def test_repaired_mesh_is_cached_by_hash(gen1, tmp_path, monkeypatch):
     def no_reading(*_a, **_k):
         raise AssertionError("the mesh was read and repaired again instead of taken from the cache")
 
-    monkeypatch.setattr(phantom_module, "read_mesh", no_reading)
+    monkeypatch.setattr(load_module, "read_mesh", no_reading)
     b = load_phantom(p)  # must come from the cache
     with pytest.raises(AssertionError, match="again"):
         load_phantom(p, use_cache=False)  # and the guard does bite when the cache is not used
@@ -239,6 +239,6 @@ def test_collision_models_of_a_phantom_share_its_one_wall():
     # one wall representation: every model of a phantom queries the phantom's cleaned Wall
     ph = load_phantom(DEFAULT_PHANTOM)
     a, b = CollisionModel.from_phantom(ph), CollisionModel.from_phantom(ph)
-    assert a.wall is b.wall is ph.wall_geometry
-    assert len(a.wall.faces) == len(ph.wall.faces)  # the repaired wall has no degenerate face
+    assert a.wall is b.wall is ph.wall
+    assert len(a.wall.faces) == len(ph.wall_mesh.faces)  # the repaired wall has no degenerate face
     assert a.queries == b.queries == 0

@@ -26,8 +26,8 @@ def phantom_scene(robot):
     B = base2phantom_batch(E, q0[0], q0[1])[0]
     p, d = jet_for(robot).kin.tip(q0[2], q0[3])
     tip, dd = B[:3, :3] @ p + B[:3, 3], B[:3, :3] @ d
-    loc, _, _ = ph.wall.ray.intersects_location([tip], [dd], multiple_hits=False)
-    near = ph.wall.vertices[np.linalg.norm(ph.wall.vertices - loc[0], axis=1) < 3.0]
+    loc, _, _ = ph.wall_mesh.ray.intersects_location([tip], [dd], multiple_hits=False)
+    near = ph.wall_mesh.vertices[np.linalg.norm(ph.wall_mesh.vertices - loc[0], axis=1) < 3.0]
     n = np.linalg.svd(near - near.mean(0))[2][2]
     n = n if n @ dd < 0 else -n
     return ph, E, q0, WallPatch(tuple(loc[0]), tuple(n), 2.0, 1.5)
@@ -44,7 +44,7 @@ def test_phantom_sweep_is_ray_cast_and_certified(robot, phantom_scene):
     assert np.array_equal(k["jet"], on) and not on[0] and on[-1]
     assert np.all(on[r.result.lead_in_knots:]) and not np.any(on[:r.result.lead_in_knots])
     # The hits of the jet-on knots are on the wall mesh, and near the patch's tangent plane.
-    _, dist, _ = ph.wall.nearest.on_surface(r.hits_mm[on])
+    _, dist, _ = ph.wall_mesh.nearest.on_surface(r.hits_mm[on])
     assert np.max(dist) < 1e-6
     assert r.metrics["raycast_gap_max_mm"] < 2.0
     assert r.certificate["ok"] and r.certificate["min_clearance_mm"] > 0

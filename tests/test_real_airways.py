@@ -125,7 +125,7 @@ def test_degraded_copy_same_entry_and_names(small, degraded, name):
         end = got[n].points_mm[-1] if back is None else back @ got[n].points_mm[-1]
         assert np.linalg.norm(end - want[n].points_mm[-1]) < 8.0, n
     # the entry cap is not part of the wall, whatever the end looked like
-    assert len(ph.cap_faces) > 0 and len(ph.wall.faces) == len(ph.mesh.faces) - len(ph.cap_faces)
+    assert len(ph.cap_faces) > 0 and len(ph.wall_mesh.faces) == len(ph.mesh.faces) - len(ph.cap_faces)
 
 
 def test_degraded_copies_say_what_was_done(degraded):

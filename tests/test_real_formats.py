@@ -17,7 +17,7 @@ from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
 
 from planner.core.cache import using_cache_dir
 from planner.core.errors import MeshError
-from planner.world.mesh.mesh_io import is_mesh_file, mesh_format, read_mesh
+from planner.world.mesh.readers import is_mesh_file, mesh_format, read_mesh
 from planner.world.phantom import load_phantom
 
 

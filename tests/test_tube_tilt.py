@@ -37,8 +37,8 @@ from planner.problems.insertion_final_pose import FinalPose
 from planner.problems.insertion_nlp import _final_words
 from planner.problems.insertion_tube import deepest_tilt
 from planner.world.clearance.collision import CollisionModel
-from planner.world.phantom import load_phantom
 from planner.world.clearance.sdf import build_sdf
+from planner.world.phantom import load_phantom
 from planner.world.targets import resolve_target
 
 REPO = Path(__file__).resolve().parent.parent

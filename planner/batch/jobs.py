@@ -17,8 +17,7 @@ from planner.core.hashing import sha256_file, sha256_json, sha256_text
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
 from planner.planning.pipeline import PlanSettings, insertion_settings
 from planner.problems.sweep import SweepSettings
-from planner.world.mesh.mesh_io import is_mesh_file
-from planner.world.phantom import FORMATS
+from planner.world.mesh.readers import is_mesh_file, supported_suffixes
 from planner.world.mesh.sidecar import sidecar_path
 
 BATCH_VERSION = 1
@@ -101,7 +100,7 @@ def find_meshes(folder: str | Path) -> list[Path]:
         raise ConfigError(f"{folder} is not a folder; give the folder that holds the phantom meshes")
     meshes = sorted(p for p in folder.iterdir() if p.is_file() and is_mesh_file(p))
     if not meshes:
-        raise ConfigError(f"no mesh files ({', '.join(FORMATS)}) in {folder}; put the phantoms there or "
+        raise ConfigError(f"no mesh files ({', '.join(supported_suffixes())}) in {folder}; put the phantoms there or "
                           f"make some with 'espin phantom generate --seed 1..5 --out {folder}'")
     return meshes
 

@@ -8,6 +8,7 @@ from planner.batch.jobs import BatchSettings
 from planner.batch.run import run_batch
 from planner.cli.common import add_robot_option, print_json
 from planner.core.errors import ConfigError
+from planner.world.mesh.readers import formats_help
 
 EXAMPLE = ("espin batch phantoms/ --out results/batch          # every shipped phantom, all cores\n"
            "  espin batch cohort/ --workers 8 --resume           # overnight; re-run to continue after a stop\n"
@@ -17,9 +18,8 @@ DEFAULT_OUT = Path("results/tmp/batch")
 
 
 def add_arguments(p) -> None:
-    p.add_argument("dir", metavar="DIR", help="folder of meshes (STL, OBJ, PLY, OFF, GLB/GLTF, VTK, VTP, VTU) and label "
-                                              "maps (NII, NII.GZ, NRRD, SEG.NRRD), each with an optional NAME.json "
-                                              "sidecar; a mesh's entry is given there as \"entry\": {\"origin_mm\": "
+    p.add_argument("dir", metavar="DIR", help=f"folder of meshes and label maps ({formats_help()}), each with an "
+                                              "optional NAME.json sidecar; a mesh's entry is given there as \"entry\": {\"origin_mm\": "
                                               "[X, Y, Z], \"axis\": [AX, AY, AZ]} (axis optional)")
     p.add_argument("--targets", metavar="all|NAME,...", default="all",
                    help="'all' (default): every branch the robot fits, generations 1..--max-generation; "

@@ -8,16 +8,16 @@ import numpy as np
 
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
-from planner.world.mesh.entry import parse_entry
 from planner.world.airway.naming import compare_with_ground_truth
+from planner.world.mesh.entry import parse_entry
+from planner.world.mesh.readers import formats_help
 from planner.world.phantom import load_phantom
 
 EXAMPLE = "espin phantom info phantoms/default.stl --json"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("mesh", metavar="MESH", help="airway surface (STL, OBJ, PLY, OFF, GLB/GLTF, VTK, VTP, VTU) or label "
-                                                "map (NII, NII.GZ, NRRD, SEG.NRRD); sidecar NAME.json optional")
+    p.add_argument("mesh", metavar="MESH", help=f"airway surface or label map ({formats_help()}); sidecar NAME.json optional")
     p.add_argument("--entry", metavar="X,Y,Z[:AX,AY,AZ]", default=None,
                    help="where the robot enters, mm (the centre of the trachea's end) and optionally the direction "
                         "into the trachea; overrides the detected entry and the sidecar's")

@@ -21,6 +21,7 @@ from planner.planning.bench import plan_bench
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
 from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch, insertion_settings
 from planner.world.mesh.entry import parse_entry
+from planner.world.mesh.readers import formats_help
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 from planner.world.targets import resolve_target
 
@@ -33,7 +34,8 @@ DEFAULT_TARGET = "RMB"
 
 def add_arguments(p) -> None:
     p.add_argument("--phantom", metavar="MESH", default=None,
-                   help="airway mesh (STL/OBJ/PLY/OFF/VTK/VTP, optional NAME.json sidecar); default phantoms/default.stl")
+                   help=f"airway mesh or label map ({formats_help()}), optional NAME.json sidecar; "
+                        "default phantoms/default.stl")
     p.add_argument("--target", metavar="T", default=None,
                    help="branch name (RMB), branch@fraction (RMB@0.8), sidecar target, or X,Y,Z in mm (default RMB; "
                         "where there is none, the first target phantom info suggests)")

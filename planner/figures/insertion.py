@@ -78,10 +78,10 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
     for i, (title, u, v, n) in enumerate((("side view: the plane of the final bend", x, z, y),
                                           ("front view", y, z, x))):
         ax = fig.add_subplot(1, 2, i + 1)
-        W = np.asarray(phantom.wall.vertices) - o
+        W = np.asarray(phantom.wall_mesh.vertices) - o
         near = (W @ z > -8.0) & (W @ z < z_bot)
         span = W[near] @ u if near.any() else np.zeros(1)
-        _draw_airway(ax, phantom.wall, o, u, v, n, (float(span.min()) - 3, float(span.max()) + 3, -8.0, z_bot))
+        _draw_airway(ax, phantom.wall_mesh, o, u, v, n, (float(span.min()) - 3, float(span.max()) + 3, -8.0, z_bot))
         r = target.route_points_mm - o
         ax.plot(r @ u, r @ v, "--", color="0.45", lw=0.9, label="airway centreline to the target")
         for j, (k, c) in enumerate(zip(ks, colours)):

@@ -22,9 +22,9 @@ from matplotlib.lines import Line2D
 from planner.core.errors import MeshError
 from planner.figures.canvas import figure, save_png
 from planner.world.airway.lobar_names import superior_axis
+from planner.world.geometry.polyline import unit
 from planner.world.mesh.organ_wall import organ_sections
 from planner.world.phantom import read_surface
-from planner.world.geometry.polyline import unit
 
 GEN_COLOURS = ["#1b1b1b", "#c0392b", "#2874a6", "#229954", "#b9770e", "#7d3c98", "#5d6d7e", "#a04000"]
 FRAME_WORDS = {"LPS": ("patient left", "posterior", "superior"), "RAS": ("patient right", "anterior", "superior")}

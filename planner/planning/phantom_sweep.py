@@ -257,7 +257,7 @@ def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: 
     settings = _patch_settings(jet, q0, np.linalg.inv(B) @ P_ph, patch, settings or SweepSettings())
     problem = SweepProblem(robot, tick_maps)
     limit = max_gap_mm if max_gap_mm is not None else max(2.0, min(patch.a_mm, patch.b_mm))
-    cast = _WallCast(phantom.wall, jet, B, P_ph, limit)
+    cast = _WallCast(phantom.wall_mesh, jet, B, P_ph, limit)
     problem.check_target(settings)
     lead, main_settings = problem.lead_in(settings)  # jet off: aimed on the plane, not on the wall
     main, _, _, _ = _correct_aim(problem, main_settings, problem.solve_main(main_settings), cast)
@@ -287,11 +287,11 @@ def auto_patch(phantom, kin, segment: Segment, a_mm: float, b_mm: float) -> Wall
     B = segment.knots["base2phantom"][-1]
     tip = segment.knots["tip_mm"][-1]
     aim = B[:3, :3] @ kin.tip(q[2], q[3])[1]
-    loc, _, tri = phantom.wall.ray.intersects_location([tip], [aim], multiple_hits=False)
+    loc, _, tri = phantom.wall_mesh.ray.intersects_location([tip], [aim], multiple_hits=False)
     if len(loc) == 0:
         raise InfeasibleError("the needle points out of the airway at the end of the insertion: no wall ahead to "
                               "spin onto; pick --patch NAME from the sidecar or another --target", reason="jet_misses")
-    n = -np.asarray(phantom.wall.face_normals[tri[0]], float)  # outward surface: inward is minus
+    n = -np.asarray(phantom.wall_mesh.face_normals[tri[0]], float)  # outward surface: inward is minus
     return WallPatch(tuple(loc[0]), tuple(n / np.linalg.norm(n)), a_mm, b_mm)
 
 

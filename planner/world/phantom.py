@@ -1,26 +1,29 @@
-"""Phantom meshes in: read an airway lumen surface, repair what can be repaired, refuse what cannot,
-and find where the robot enters.
+"""Phantom meshes in: the load pipeline of :mod:`planner.world.mesh.load` composed and cached.
 
-Formats (:mod:`planner.world.mesh.mesh_io`): STL, OBJ, PLY, OFF, GLB/GLTF, VTK, VTP, VTU, and label maps
-(NIfTI, NRRD, Slicer .seg.nrrd) meshed by marching cubes. A sidecar ``NAME.json`` beside
-``NAME.stl`` (:mod:`planner.world.mesh.sidecar`) may give the units, the patient frame, the entry, named
-targets and provenance. Without a sidecar everything is derived:
+    source -> read -> to_millimetres -> repair -> find_caps -> find_entry   (cached on disk)
+    -> Phantom: the wall mesh (without the entry cap), then lazily the airway tree
+       (:mod:`planner.world.airway`) and the clearance wall (:mod:`planner.world.clearance`)
+
+Formats: every reader of :data:`planner.world.mesh.readers.READERS`. A sidecar ``NAME.json`` beside
+``NAME.stl`` (:mod:`planner.world.mesh.sidecar`) may give the units, the patient frame, the entry,
+named targets and provenance. Without a sidecar everything is derived:
 
 - units: an adult airway tree spans 100-300 mm, so a mesh 0.05-0.6 units across is in metres
   (scaled by 1000, with a warning; :mod:`planner.world.mesh.units`);
-- components and defects (:mod:`planner.world.mesh.repair`): the largest component is the airway (the
-  inner one of a hollow phantom), the others are dropped with a warning; vertices merged,
+- components and defects (:mod:`planner.world.mesh.repair`): the largest component is the airway
+  (the inner one of a hollow phantom), the others are dropped with a warning; vertices merged,
   degenerate and duplicate faces removed, open boundary loops closed by fans, normals made
   consistent and outward;
-- entry (:mod:`planner.world.mesh.entry`): the trachea is the widest, longest, straightest end of the
-  tree; its end (flat cap, rough cut, rounded end or open boundary) is ``entry.origin_mm`` and
+- entry (:mod:`planner.world.mesh.entry`): the trachea is the widest, longest, straightest end of
+  the tree; its end (flat cap, rough cut, rounded end or open boundary) is ``entry.origin_mm`` and
   ``entry.axis`` runs down the trachea. ``entry=`` (``--entry``) or the sidecar's entry override it;
 - frame: 'LPS' (3D Slicer's default and the generator's), unless the sidecar's ``frame`` or an
-  image header says 'RAS'. The names (:mod:`planner.world.airway.naming`) check it against the anatomy.
+  image header says 'RAS'. The names (:mod:`planner.world.airway.naming`) check it against the
+  anatomy.
 
 However the entry was found, its cap (the faces of the trachea's end in the entry disk) is
-removed from ``wall``: the robot enters through it. Everything returned is in millimetres in the
-phantom frame (the mesh file's own frame). The repaired mesh is cached on disk by the file's
+removed from ``wall_mesh``: the robot enters through it. Everything returned is in millimetres in
+the phantom frame (the mesh file's own frame). The last stage is cached on disk by the file's
 sha256 (with its sidecar and the entry override).
 """
 
@@ -28,7 +31,6 @@ from __future__ import annotations
 
 import functools
 import json
-import warnings as _warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,17 +38,12 @@ import numpy as np
 import trimesh
 
 from planner.core.cache import cache_path, load_npz, store_npz
-from planner.core.errors import MeshError
 from planner.core.hashing import sha256_file, sha256_json
 from planner.world.airway.airway import AirwayTree, airway_tree
-from planner.world.geometry.caps import flat_caps
-from planner.world.mesh.entry import Entry, detect_entry, entry_from_options
-from planner.world.mesh.mesh_io import FORMATS, mesh_format, read_mesh
-from planner.world.mesh.organ_wall import mouth_caps, organ_lumen
-from planner.world.mesh.repair import repair_mesh
-from planner.world.mesh.sidecar import read_sidecar, sidecar_targets
-from planner.world.mesh.units import detect_units
 from planner.world.geometry.wall import Wall
+from planner.world.mesh import load
+from planner.world.mesh.entry import Entry
+from planner.world.mesh.sidecar import sidecar_targets
 
 LOADER_VERSION = 7
 """Bump when the repair or entry detection changes: it is part of the cache key."""
@@ -69,7 +66,7 @@ class Phantom:
     """'mm' or 'm': the unit the file was found (or declared) to be in."""
     mesh: trimesh.Trimesh
     """Closed, outward-oriented lumen surface, mm."""
-    wall: trimesh.Trimesh
+    wall_mesh: trimesh.Trimesh
     """The lumen surface without the entry cap (what the robot must not touch), mm."""
     entry: Entry
     """Entry point and inward axis."""
@@ -88,6 +85,9 @@ class Phantom:
     """Patient frame of the coordinates: 'LPS' (+x left, +y posterior, +z superior) or 'RAS'."""
     frame_source: str = "default"
     """Where ``frame`` came from: 'sidecar', 'header' (an image's) or 'default'."""
+    lumen_wall: Wall | None = field(default=None, repr=False, compare=False)
+    """The one :class:`Wall` of the closed ``mesh`` (entry detection and the tree query it); None
+    when made by hand, then the tree builds its own."""
 
     @functools.cached_property
     def tree(self) -> AirwayTree:
@@ -95,11 +95,11 @@ class Phantom:
         return airway_tree(self, frame=(self.frame, self.frame_source))
 
     @functools.cached_property
-    def wall_geometry(self) -> Wall:
-        """The one cleaned, outward-oriented :class:`planner.world.geometry.wall.Wall` of ``wall``
-        (triangles, pseudo-normals, KD-trees; built on first use): every collision model and SDF
-        of this phantom queries it."""
-        return Wall.from_surface(self.wall, self.mesh)
+    def wall(self) -> Wall:
+        """The one cleaned, outward-oriented :class:`Wall` of ``wall_mesh`` (triangles,
+        pseudo-normals, KD-trees; built on first use): every collision model and SDF of this
+        phantom queries it."""
+        return Wall.from_surface(self.wall_mesh, self.mesh)
 
 
 def load_phantom(path: str | Path, use_cache: bool = True, entry: tuple | None = None) -> Phantom:
@@ -110,58 +110,19 @@ def load_phantom(path: str | Path, use_cache: bool = True, entry: tuple | None =
     override (wins over the sidecar's and the detected one). Raises MeshError (one line, saying
     what to do) if it cannot be used.
     """
-    path = Path(path)
-    _check_file(path)
-    sha = sha256_file(path)
-    side = read_sidecar(path)
-    override = None if entry is None else (np.asarray(entry[0], float).round(6).tolist(),
-                                           None if entry[1] is None else np.asarray(entry[1], float).round(9).tolist())
-    cached = cache_path("mesh", sha256_json({"mesh": sha, "sidecar": side, "v": LOADER_VERSION,
-                                             "entry": override}), ".npz") if use_cache else None
+    src = load.source(path, entry)
+    cached = cache_path("mesh", sha256_json({"mesh": src.sha256, "sidecar": src.sidecar, "v": LOADER_VERSION,
+                                             "entry": src.entry_override}), ".npz") if use_cache else None
     z = load_npz(cached) if cached is not None else None
     if z is not None:
         try:
-            return _from_cache(z, path, sha, side)
+            return _phantom(_from_cache(z, src))
         except (KeyError, ValueError):
             pass  # an entry of another layout is rebuilt below
-    ph = _load_fresh(path, sha, side, override)
+    entered = load.find_entry(load.find_caps(load.repair(load.to_millimetres(load.read(src)))))
     if cached is not None:
-        _to_cache(cached, ph)
-    return ph
-
-
-def _check_file(path: Path) -> None:
-    """MeshError unless ``path`` is a non-empty file of a supported format."""
-    if not path.is_file():
-        raise MeshError(f"no such mesh file: {path}")
-    ext = mesh_format(path)
-    if ext not in FORMATS:
-        raise MeshError(f"{path.name}: unsupported mesh format {ext or '(none)'}; use one of {', '.join(FORMATS)}")
-    if path.stat().st_size == 0:
-        raise MeshError(f"{path.name} is empty (0 bytes); export the airway surface again")
-
-
-def _load_fresh(path: Path, sha: str, side: dict | None, override=None) -> Phantom:
-    """Read, scale to mm, repair and check the mesh, find its caps and entry."""
-    name = path.name
-    mesh, warns, units, open_ends, frame = read_surface(path, side)
-    mouths = []
-    with np.errstate(all="ignore"):  # a flat sheet has zero volume: trimesh divides by it
-        if mesh.is_watertight and mesh.volume > 0:
-            lumen, more, mouths = organ_lumen(mesh, name)
-            if lumen is not None:  # an organ wall: its airway, a surface of our making, replaces it
-                mesh, _, _ = repair_mesh(lumen, name)
-                warns += more
-        volume = float(mesh.volume)
-    min_volume = np.pi * 1.0 ** 2 * 10.0  # a 2 mm x 10 mm tube: anything smaller is no airway
-    if not volume >= min_volume:
-        raise MeshError(f"{name} encloses no lumen ({volume:.3g} mm^3 after repair); it must be a closed airway surface")
-    # a derived airway's only cuts are its mouths; a lumen's are found on it
-    caps = mouth_caps(mesh, mouths) if mouths else _with_open_ends(flat_caps(mesh), open_ends)
-    entry, cap_faces = _find_entry(mesh, side, caps, name, warns, override)
-    frame, frame_source = _frame(side, frame)
-    ph = _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps, frame, frame_source)
-    return ph
+        _to_cache(cached, entered)
+    return _phantom(entered)
 
 
 def read_surface(path: Path, side: dict | None = None):
@@ -169,83 +130,35 @@ def read_surface(path: Path, side: dict | None = None):
     to mm, repaired (before any organ-wall reading). Returns (trimesh.Trimesh, warnings, units
     'mm'|'m', open-end caps, the header's frame or None). MeshError, saying what to do, when it
     cannot be used."""
-    name = Path(path).name
-    with _warnings.catch_warnings():
-        _warnings.simplefilter("ignore")
-        read = read_mesh(Path(path), label=(side or {}).get("label"))
-    mesh, warns = read.mesh, list(read.notes)
-    if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
-        raise MeshError(f"{name} is empty (no faces); export the airway surface again")
-    if not np.all(np.isfinite(mesh.vertices)):
-        raise MeshError(f"{name} has non-finite vertex coordinates; export it again")
-    extent = float(np.ptp(mesh.vertices, axis=0).max())
-    units, scale, more = detect_units(extent, side.get("units") if side else None, name)
-    warns += more
-    if scale != 1.0:
-        mesh.apply_scale(scale)
-    with np.errstate(all="ignore"):  # a flat sheet has zero volume: trimesh divides by it
-        mesh, more, open_ends = repair_mesh(mesh, name)
-    return mesh, warns + more, units, open_ends, read.frame
+    r = load.repair(load.to_millimetres(load.read(load.Source(Path(path), sha256_file(path), side))))
+    return r.mesh, list(r.warnings), r.scaled.units, r.open_ends, r.scaled.read.header_frame
 
 
-def _with_open_ends(caps: list[dict], open_ends: list[dict]) -> list[dict]:
-    """The flat caps plus the fans of open ends that flat_caps did not find (an open end is where
-    a segmentation stopped, flat or not), largest first."""
-    extra = [o for o in open_ends if o["radius_mm"] >= 0.75
-             and not any(np.linalg.norm(c["centre_mm"] - o["centre_mm"]) < c["radius_mm"] for c in caps)]
-    return sorted(caps + extra, key=lambda c: -c["radius_mm"])
+def _phantom(e: load.Entered) -> Phantom:
+    """The Phantom of a load's last stage: its wall mesh is the lumen without the entry cap."""
+    mask = np.ones(len(e.mesh.faces), bool)
+    mask[e.cap_faces] = False
+    wall_mesh = trimesh.Trimesh(e.mesh.vertices.copy(), e.mesh.faces[mask], process=False)
+    return Phantom(path=e.source.path, sha256=e.source.sha256, units=e.units, mesh=e.mesh, wall_mesh=wall_mesh,
+                   entry=e.entry, targets=sidecar_targets(e.source.sidecar), warnings=list(e.warnings),
+                   sidecar=e.source.sidecar, cap_faces=np.asarray(e.cap_faces, int), caps=e.caps, frame=e.frame,
+                   frame_source=e.frame_source, lumen_wall=e.lumen_wall)
 
 
-def _frame(side: dict | None, header: str | None) -> tuple[str, str]:
-    """(frame, where from): the sidecar's, else the image header's, else LPS by default."""
-    if side and side.get("frame"):
-        return str(side["frame"]).upper(), "sidecar"
-    if header:
-        return header, "header"
-    return "LPS", "default"
-
-
-def _find_entry(mesh: trimesh.Trimesh, side: dict | None, caps: list[dict], name: str,
-                warns: list[str], override=None) -> tuple[Entry, np.ndarray]:
-    """(Entry, its cap's face indices): the --entry override, else the sidecar's entry, else the
-    trachea's end found by anatomy (with a warning when it is not a flat cap)."""
-    wall = Wall(mesh)
-    if override is not None:
-        return entry_from_options(mesh, wall, override[0], override[1], caps, "option")
-    if side and side.get("entry"):
-        e = side["entry"]
-        return entry_from_options(mesh, wall, e["origin_mm"], e.get("axis"), caps, "sidecar")
-    entry, faces, _end = detect_entry(mesh, caps, wall)
-    if entry.source == "end":
-        warns.append(f"{name}: the trachea's end is not a flat cap (a rough cut, a rounded or an open end): the entry "
-                     f"is where its lumen stops being a full tube, {len(faces)} faces opened there")
-    return entry, faces
-
-
-def _assemble(path, sha, units, mesh, entry, cap_faces, side, warns, caps=None, frame="LPS",
-              frame_source="default") -> Phantom:
-    mask = np.ones(len(mesh.faces), bool)
-    mask[cap_faces] = False
-    wall = trimesh.Trimesh(mesh.vertices.copy(), mesh.faces[mask], process=False)
-    return Phantom(path=path, sha256=sha, units=units, mesh=mesh, wall=wall, entry=entry,
-                   targets=sidecar_targets(side), warnings=list(warns), sidecar=side,
-                   cap_faces=np.asarray(cap_faces, int), caps=caps, frame=frame, frame_source=frame_source)
-
-
-def _to_cache(cached: Path, ph: Phantom) -> None:
-    meta = {"units": ph.units, "warnings": ph.warnings, "entry_source": ph.entry.source,
-            "entry_radius_mm": ph.entry.radius_mm, "frame": ph.frame, "frame_source": ph.frame_source,
+def _to_cache(cached: Path, e: load.Entered) -> None:
+    meta = {"units": e.units, "warnings": list(e.warnings), "entry_source": e.entry.source,
+            "entry_radius_mm": e.entry.radius_mm, "frame": e.frame, "frame_source": e.frame_source,
             "caps": [{"centre_mm": np.asarray(c["centre_mm"], float).tolist(),
                       "normal": np.asarray(c["normal"], float).tolist(), "radius_mm": float(c["radius_mm"]),
-                      **({"open_end": True} if c.get("open_end") else {})} for c in ph.caps or []]}
-    faces = [np.asarray(c["faces"], np.int64) for c in ph.caps or []]
-    store_npz(cached, vertices=ph.mesh.vertices, faces=ph.mesh.faces, cap_faces=ph.cap_faces,
-              origin=ph.entry.origin_mm, axis=ph.entry.axis, meta=np.array(json.dumps(meta)),
+                      **({"open_end": True} if c.get("open_end") else {})} for c in e.caps or []]}
+    faces = [np.asarray(c["faces"], np.int64) for c in e.caps or []]
+    store_npz(cached, vertices=e.mesh.vertices, faces=e.mesh.faces, cap_faces=np.asarray(e.cap_faces, int),
+              origin=e.entry.origin_mm, axis=e.entry.axis, meta=np.array(json.dumps(meta)),
               caps_faces=np.concatenate(faces) if faces else np.zeros(0, np.int64),
               caps_sizes=np.array([len(f) for f in faces], np.int64))
 
 
-def _from_cache(z: dict, path: Path, sha: str, side: dict | None) -> Phantom:
+def _from_cache(z: dict, src: load.Source) -> load.Entered:
     meta = json.loads(str(z["meta"]))
     mesh = trimesh.Trimesh(z["vertices"], z["faces"], process=False)
     entry = Entry(origin_mm=z["origin"], axis=z["axis"], radius_mm=meta["entry_radius_mm"], source=meta["entry_source"])
@@ -253,5 +166,5 @@ def _from_cache(z: dict, path: Path, sha: str, side: dict | None) -> Phantom:
     faces = np.split(z["caps_faces"], np.cumsum(z["caps_sizes"])[:-1]) if len(z["caps_sizes"]) else []
     caps = [{**c, "faces": f, "centre_mm": np.asarray(c["centre_mm"]), "normal": np.asarray(c["normal"])}
             for c, f in zip(meta["caps"], faces)]
-    return _assemble(path, sha, meta["units"], mesh, entry, z["cap_faces"], side, meta["warnings"], caps=caps,
-                     frame=meta["frame"], frame_source=meta["frame_source"])
+    return load.Entered(src, meta["units"], mesh, caps, entry, np.asarray(z["cap_faces"], int), Wall(mesh),
+                        tuple(meta["warnings"]), meta["frame"], meta["frame_source"])

@@ -32,26 +32,27 @@ from planner.core.cache import cache_path, load_json, store_json
 from planner.core.errors import MeshError
 from planner.core.hashing import sha256_json
 from planner.world.airway.branches import make_branches
-from planner.world.geometry.caps import flat_caps
 from planner.world.airway.junctions import refine_junctions
 from planner.world.airway.lobar_names import trachea_warnings
 from planner.world.airway.naming import name_branches
+from planner.world.airway.tree import AIRWAY_VERSION, AirwayTree, Branch, TreeSettings
+from planner.world.geometry.caps import flat_caps
 from planner.world.geometry.polyline import resample, smooth, unit
 from planner.world.geometry.skeleton import anchored_skeleton, segments, skeleton_graph
 from planner.world.geometry.topology import tree_edges
-from planner.world.airway.tree import AIRWAY_VERSION, AirwayTree, Branch, TreeSettings
 from planner.world.geometry.voxels import voxelize_interior
 from planner.world.geometry.wall import Wall
 
 
 def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict | None = None,
                settings: TreeSettings | None = None, caps: list | None = None,
-               frame: tuple = ("LPS", "default")) -> AirwayTree:
+               frame: tuple = ("LPS", "default"), wall: Wall | None = None) -> AirwayTree:
     """Extract the AirwayTree of a closed lumen surface ``mesh`` (trimesh, mm).
 
     ``entry_origin_mm`` (3,) picks the root (the skeleton end nearest it); without it the root is
     the end of the widest terminal branch. ``entry_axis`` (3,) is the trachea's direction if its
-    core is too short to fit one. ``caps``: the mesh's ``flat_caps`` if already known.
+    core is too short to fit one. ``caps``: the mesh's ``flat_caps`` and ``wall``: its
+    :class:`Wall`, if already known.
     ``ground_truth`` (the sidecar's ``ground_truth``) names the branches; without it they get
     anatomical names from the geometry and ``frame`` ((frame, where from): the patient frame).
     Raises MeshError if no tree can be found.
@@ -73,7 +74,7 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
         raise MeshError("the lumen has no centreline (its skeleton is a point); is it an airway?")
     S, node_vox = segments(g)
     node_pos = {k: lo + h * np.mean(np.asarray(v, float), axis=0) for k, v in node_vox.items()}
-    wall = Wall(mesh)
+    wall = wall if wall is not None else Wall(mesh)
     anchored = _cap_ends(S, node_pos, caps, h)
     root = _root(S, node_pos, entry_origin_mm, wall, lo, h)
     edges = tree_edges(S, node_vox, node_pos, wall.vertex_distance, root, s.spur_mm, h, warns, keep=anchored, lo=lo)
@@ -192,7 +193,8 @@ def airway_tree(phantom, settings: TreeSettings | None = None, use_cache: bool =
             return AirwayTree.from_json(cached, s)
         except (ValueError, KeyError, TypeError):
             pass  # an entry of another layout is rebuilt below
-    tree = build_tree(phantom.mesh, phantom.entry.origin_mm, phantom.entry.axis, gt, s, caps=phantom.caps, frame=frame)
+    tree = build_tree(phantom.mesh, phantom.entry.origin_mm, phantom.entry.axis, gt, s, caps=phantom.caps, frame=frame,
+                      wall=phantom.lumen_wall)
     if use_cache:
         store_json(cp, tree.to_json())
     return tree

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from planner.world.geometry.polyline import arclength, path_length, resample, unit
 from planner.world.airway.sections import cross_sections
+from planner.world.geometry.polyline import arclength, path_length, resample, unit
 from planner.world.geometry.wall import Wall
 
 

@@ -10,8 +10,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from planner.world.airway.lobar_names import anatomical_names
-from planner.world.geometry.polyline import polyline_distance
 from planner.world.airway.tree import AirwayTree
+from planner.world.geometry.polyline import polyline_distance
 
 
 def match_ground_truth(branches: list, ground_truth: dict) -> dict:

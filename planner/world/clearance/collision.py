@@ -109,9 +109,9 @@ class CollisionModel:
 
     @classmethod
     def from_phantom(cls, phantom) -> CollisionModel:
-        """From a ``planner.world.phantom.Phantom``: its one cleaned wall (``wall_geometry``,
+        """From a ``planner.world.phantom.Phantom``: its one cleaned wall (``Phantom.wall``,
         shared with every other model of that phantom) and its entry frame."""
-        model = cls(phantom.wall_geometry)
+        model = cls(phantom.wall)
         model.entry2phantom = entry_frame(phantom.entry.origin_mm, phantom.entry.axis)
         return model
 

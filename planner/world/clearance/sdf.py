@@ -41,9 +41,9 @@ import scipy.ndimage as ndi
 from planner.core.cache import cache_path, load_npz, store_npz
 from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_arrays, sha256_json
-from planner.world.geometry.closest import closest_point_on_triangles
 from planner.world.clearance.collision import CollisionModel
 from planner.world.clearance.sdf_spline import Tricubic
+from planner.world.geometry.closest import closest_point_on_triangles
 
 FORMAT = "espin.sdf/1"
 

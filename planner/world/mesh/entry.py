@@ -26,9 +26,9 @@ import trimesh
 from trimesh.intersections import mesh_plane
 
 from planner.core.errors import ConfigError, MeshError
-from planner.world.mesh.ends import AirwayEnd, airway_ends
 from planner.world.geometry.polyline import unit
 from planner.world.geometry.wall import Wall
+from planner.world.mesh.ends import AirwayEnd, airway_ends
 
 PLANE_TOL_MM = 0.5
 """Faces up to this far inside the entry plane still belong to the entry cap (a rough cut)."""

@@ -37,8 +37,8 @@ _SPACES = {"left-posterior-superior": "LPS", "right-anterior-superior": "RAS", "
 
 def read_label_map(path: Path, fmt: str, label: int | None = None):
     """(vertices (N, 3) mm, faces (F, 3), frame 'LPS'|'RAS'|None, warnings) of the airway surface of
-    the label map at ``path`` (``fmt``: one of :data:`planner.world.mesh.mesh_io.LABEL_FORMATS`). MeshError, saying what to
-    do, when it cannot be read or holds no airway."""
+    the label map at ``path`` (``fmt``: its suffix, '.nii', '.nii.gz', '.nrrd' or '.seg.nrrd').
+    MeshError, saying what to do, when it cannot be read or holds no airway."""
     if fmt in (".nii", ".nii.gz"):
         data, vox2phys, frame, names = _read_nifti(path)
     else:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.core.errors import MeshError
-from planner.world.mesh.mesh_io import mesh_stem
+from planner.world.mesh.readers import mesh_stem
 
 
 def sidecar_path(mesh_path: str | Path) -> Path:
