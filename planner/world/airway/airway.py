@@ -31,7 +31,7 @@ import numpy as np
 from planner.core.cache import cache_path, load_json, store_json
 from planner.core.errors import MeshError
 from planner.core.hashing import sha256_json
-from planner.world.airway.branches import make_branches
+from planner.world.airway.branches import Paths, make_branches
 from planner.world.airway.junctions import refine_junctions
 from planner.world.airway.lobar_names import trachea_warnings
 from planner.world.airway.naming import name_branches
@@ -39,7 +39,7 @@ from planner.world.airway.tree import AIRWAY_VERSION, AirwayTree, Branch, TreeSe
 from planner.world.geometry.caps import flat_caps
 from planner.world.geometry.polyline import resample, smooth, unit
 from planner.world.geometry.skeleton import anchored_skeleton, segments, skeleton_graph
-from planner.world.geometry.topology import tree_edges
+from planner.world.geometry.topology import SkeletonGrid, tree_edges
 from planner.world.geometry.voxels import voxelize_interior
 from planner.world.geometry.wall import Wall
 
@@ -77,14 +77,15 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
     wall = wall if wall is not None else Wall(mesh)
     anchored = _cap_ends(S, node_pos, caps, h)
     root = _root(S, node_pos, entry_origin_mm, wall, lo, h)
-    edges = tree_edges(S, node_vox, node_pos, wall.vertex_distance, root, s.spur_mm, h, warns, keep=anchored, lo=lo)
+    edges = tree_edges(SkeletonGrid(S, node_vox, node_pos, h, lo), wall.vertex_distance, root, s.spur_mm, warns,
+                       keep=anchored)
     if not edges:
         raise MeshError("the airway skeleton has a single end; the mesh is not a tube-like airway")
     raw, raw_by_key, kids = _smoothed_paths(edges, root, node_pos, lo, h, s.smooth_window)
     # The root's own edge is the trachea: the root leaf is its start.
     if len(kids.get(root, [])) != 1:
         warns.append("the entry end of the skeleton branches immediately; the first branch is taken as the trachea")
-    branches = make_branches(raw, raw_by_key, kids, root, wall, entry_origin_mm, entry_axis, h, anchored)
+    branches = make_branches(Paths(raw, raw_by_key, kids, root), wall, entry_origin_mm, entry_axis, h, anchored)
     refine_junctions(branches, wall, h)
     branches, warns2 = name_branches(branches, ground_truth, *frame)
     warns += warns2 + trachea_warnings(next(b for b in branches if b["parent"] is None))

@@ -9,6 +9,8 @@ All points in mm, phantom frame.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from planner.world.airway.sections import cross_sections
@@ -27,14 +29,27 @@ def core(pts, rad_start, rad_end, extra=0.5):
     return i0, max(i1, i0 + 1)
 
 
-def make_branches(raw, raw_by_key, kids, root, wall: Wall, entry_origin, entry_axis, h: float,
-                  cap_of=None) -> list[dict]:
-    """Branch dicts, parents first, from the smoothed voxel paths.
+@dataclass(frozen=True)
+class Paths:
+    """The smoothed centreline paths of a skeleton tree."""
 
-    ``raw``: child keys parents first; ``raw_by_key``: key -> (parent key, points (M, 3));
-    ``kids``: key -> child keys; ``root``: the root key; ``entry_origin`` (3,) or None;
-    ``entry_axis`` (3,) or None; ``h``: point spacing, mm; ``cap_of``: leaf key -> its flat cap.
+    order: list
+    """Child keys, parents first."""
+    by_key: dict
+    """Key -> (parent key, points (M, 3) mm)."""
+    kids: dict
+    """Key -> child keys."""
+    root: object
+    """The root key."""
+
+
+def make_branches(paths: Paths, wall: Wall, entry_origin, entry_axis, h: float, cap_of=None) -> list[dict]:
+    """Branch dicts, parents first, from the smoothed voxel ``paths``.
+
+    ``entry_origin`` (3,) or None; ``entry_axis`` (3,) or None; ``h``: point spacing, mm;
+    ``cap_of``: leaf key -> its flat cap.
     """
+    raw, raw_by_key, kids, root = paths.order, paths.by_key, paths.kids, paths.root
     cap_of = cap_of or {}
     junction_r = _junction_radii(raw, raw_by_key, kids, wall)
     out = []

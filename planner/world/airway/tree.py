@@ -15,9 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planner.core.errors import ConfigError, MeshError
-
-AIRWAY_VERSION = 6
-"""Bump when the method changes: it is part of the tree cache key."""
+from planner.world.airway.version import AIRWAY_VERSION
 
 
 @dataclass(frozen=True)

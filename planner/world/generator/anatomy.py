@@ -111,14 +111,34 @@ def draw_tree(seed: int, generations: int, variation: float = 1.0, trachea_extra
         ("LMB", carina * (1 - right_share), jitter(12.2 * 0.94, 0.8, 9.0, 14.0), jitter(47.0, 3.5, 39.0, 56.0)),
     ]
     _narrow_into_junction(trachea, 0.5 * max(m[2] for m in main))
+    drawing = _Drawing(branches, rs, v, generations, float(distal_length_scale))
     for name, ang, dia, length in main:
         d = _rotate(dir0, plane_n, ang)  # ang < 0 turns towards -x (patient right in LPS)
-        _add_child(branches, trachea, name, d, dia, length, rs, v, generations, float(distal_length_scale))
+        _add_child(drawing, trachea, name, d, dia, length)
     return branches
 
 
-def _add_child(branches, parent, name, direction, dia_mm, length_mm, rs, v, max_gen, distal_scale=1.0):
-    """Append the branch ``name`` and, recursively, its descendants."""
+@dataclass(frozen=True)
+class _Drawing:
+    """What every branch of one drawn tree shares."""
+
+    branches: list
+    """The DrawnBranches so far, parents first (appended to)."""
+    rs: np.random.Generator
+    """The tree's random stream."""
+    variation: float
+    """Scale of every random deviation (0: the mean tree)."""
+    max_generation: int
+    """The deepest generation drawn."""
+    distal_scale: float
+    """Length factor of generations 4 and deeper."""
+
+
+def _add_child(drawing: _Drawing, parent: DrawnBranch, name: str, direction, dia_mm: float, length_mm: float):
+    """Append the branch ``name`` (unit ``direction`` (3,), diameter and length in mm) and,
+    recursively, its descendants."""
+    branches, rs, v = drawing.branches, drawing.rs, drawing.variation
+    max_gen, distal_scale = drawing.max_generation, drawing.distal_scale
     gen = parent.generation + 1
     # Bifurcation plane of this branch's own children: rotated ~90 deg from the parent's plane.
     n_parent = np.cross(parent.direction, parent.plane_u)
@@ -155,7 +175,7 @@ def _add_child(branches, parent, name, direction, dia_mm, length_mm, rs, v, max_
     names = CHILD_NAMES.get(name, (f"{name}.1", f"{name}.2"))
     _narrow_into_junction(br, 0.5 * max(k[1] for k in kids))
     for (d, dia, length), child in zip(kids, names):
-        _add_child(branches, br, child, d, dia, length, rs, v, max_gen, distal_scale)
+        _add_child(drawing, br, child, d, dia, length)
 
 
 def _narrow_into_junction(br: DrawnBranch, r_child_mm: float) -> None:

@@ -8,6 +8,8 @@ bump of the wall, not an airway. The graphs are the networkx MultiGraph of
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import networkx as nx
 import numpy as np
 
@@ -15,17 +17,32 @@ from planner.core.errors import MeshError
 from planner.world.geometry.skeleton import edge_length
 
 
-def tree_edges(S, node_vox, node_pos, dist_fn, root, spur_mm: float, h: float, warns: list,
-               keep=frozenset(), lo=None) -> dict:
+@dataclass(frozen=True)
+class SkeletonGrid:
+    """A skeleton multigraph with where its nodes are."""
+
+    graph: object
+    """The skeleton multigraph of segments (networkx; pruned in place by :func:`tree_edges`)."""
+    node_vox: dict
+    """Node key -> its voxels (K, 3) int."""
+    node_pos: dict
+    """Node key -> (3,) position, mm."""
+    h: float
+    """Voxel pitch, mm."""
+    lo: np.ndarray | None = None
+    """(3,) the grid's corner, mm (voxel v is at ``lo + h * v``), to measure whiskers by (None: no
+    whisker test)."""
+
+
+def tree_edges(grid: SkeletonGrid, dist_fn, root, spur_mm: float, warns: list, keep=frozenset()) -> dict:
     """Prune spurs, break loops from ``root``, merge chains.
 
-    ``node_pos``: key id -> (3,) position, mm; ``dist_fn``: points (N, 3) -> (N,) wall distance,
-    mm; ``keep``: leaves never pruned (the cap anchors) unless they are whiskers; ``lo`` (3,): the
-    grid's corner, mm (voxel v is at ``lo + h * v``), to measure whiskers by (None: no whisker
-    test). ``S`` is pruned in place and sentences
-    are appended to ``warns``. Returns the directed edges {child key: (parent key, voxel path
-    from parent to child)}.
+    ``dist_fn``: points (N, 3) -> (N,) wall distance, mm; ``keep``: leaves never pruned (the cap
+    anchors) unless they are whiskers. ``grid.graph`` is pruned in place and sentences are
+    appended to ``warns``. Returns the directed edges {child key: (parent key, voxel path from
+    parent to child)}.
     """
+    S, node_vox, node_pos, h, lo = grid.graph, grid.node_vox, grid.node_pos, grid.h, grid.lo
     pruned = prune_spurs(S, node_pos, dist_fn, root, spur_mm, h, keep, lo)
     if S.number_of_edges() == 0:
         raise MeshError("the airway skeleton is empty: the lumen is thinner than two voxels; use a finer pitch")

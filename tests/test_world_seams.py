@@ -1,0 +1,73 @@
+"""The world's seams: the one reader registry (the docs table lists exactly its formats) and the
+airway-tree cache key derived from the source of the modules that build a tree."""
+
+from __future__ import annotations
+
+import ast
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from planner.world.airway.version import TREE_MODULES, module_files, source_hash
+from planner.world.mesh.readers import READERS, is_mesh_file, mesh_format, reader_for, supported_suffixes
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _docs_format_rows() -> dict[str, set[str]]:
+    """reader name -> suffixes, from the format table of docs/phantoms.md."""
+    rows = {}
+    for line in (ROOT / "docs" / "phantoms.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.strip().startswith("|") and len(cells) == 3 and cells[0].startswith("`."):
+            rows[cells[1]] = set(re.findall(r"`(\.[a-z.]+)`", cells[0]))
+    return rows
+
+
+def test_the_docs_format_table_lists_exactly_the_registry():
+    assert _docs_format_rows() == {r.name: set(r.suffixes) for r in READERS}
+
+
+def test_every_suffix_has_one_reader():
+    suffixes = [s for r in READERS for s in r.suffixes]
+    assert len(suffixes) == len(set(suffixes)) and sorted(suffixes) == list(supported_suffixes())
+    assert reader_for("a.SEG.NRRD").name == "label map" and mesh_format("a.nii.gz") == ".nii.gz"
+    assert reader_for("a.vtp").name == "VTK" and is_mesh_file("a.glb") and not is_mesh_file("a.json")
+
+
+def _world_imports(module: str) -> set[str]:
+    """The planner.world modules ``module`` imports at its top level (dotted)."""
+    tree = ast.parse(module_files([module])[0].read_text())
+    out = set()
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("planner.world."):
+            out.add(node.module)
+    return out
+
+
+def test_the_tree_key_covers_every_module_that_builds_a_tree():
+    seen, todo = set(), ["planner.world.airway.airway"]
+    while todo:
+        m = todo.pop()
+        if m not in seen:
+            seen.add(m)
+            todo += sorted(_world_imports(m))
+    assert seen - {"planner.world.airway.version"} == set(TREE_MODULES)
+
+
+def test_a_changed_rule_changes_the_tree_key(tmp_path):
+    a, b = tmp_path / "a.py", tmp_path / "b.py"
+    a.write_text("CHILD_NAMES = {'RMB': ('RUL', 'BI')}\n")
+    b.write_text("X = 1\n")
+    before = source_hash([a, b])
+    a.write_text("CHILD_NAMES = {'RMB': ('BI', 'RUL')}\n")
+    assert source_hash([a, b]) != before
+
+
+def test_the_vtk_and_label_map_readers_load_only_when_such_a_file_is_read():
+    code = ("import sys, planner.world.phantom, planner.cli.batch; "
+            "print(sorted(m for m in ('vtk', 'vtkmodules', 'nibabel', 'nrrd', "
+            "'planner.world.mesh.vtk_io', 'planner.world.mesh.label_map') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]"
