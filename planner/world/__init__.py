@@ -1,17 +1,22 @@
-"""The world: phantom meshes, their airway tree, collision and the smooth SDF, certification.
+"""The world: phantom meshes, their airway tree, the robot's clearance from the wall.
 
-Meshes in: ``mesh_io`` (formats) -> ``units`` -> ``repair`` -> ``caps`` (flat cut caps) ->
-``entry`` (trachea cap and axis) -> ``phantom`` (``load_phantom``, the cached ``Phantom``);
-``sidecar`` reads the ``NAME.json`` beside a mesh.
+Rooms (each imports only the rooms named; tests/test_architecture.py holds it):
 
-The airway tree: ``airway`` (``build_tree``, ``airway_tree``) runs ``voxels`` -> ``skeleton`` ->
-``topology`` (spurs, loops) -> ``branches`` (ends, radii by ``sections``) -> ``junctions`` ->
-``naming`` (names, ground-truth score) into the data types of ``tree``.
+- ``geometry``: shared by the rooms below: ``polyline``, ``closest`` (closest-point primitives),
+  ``wall`` (the one ``Wall``: triangles, pseudo-normals, KD-trees, rays), ``caps`` (flat cut
+  caps), ``voxels``, ``skeleton``, ``topology``. Imports no other room.
+- ``mesh``: a file to a clean lumen with its entry: ``readers`` (the one registry of formats),
+  ``load`` (the stages: source -> read -> to_millimetres -> repair -> find_caps -> find_entry),
+  ``units``, ``repair``, ``organ_wall``, ``ends``, ``entry``, ``sidecar``. Imports geometry.
+- ``airway``: skeleton to rooted, named tree: ``airway`` (``build_tree``, ``airway_tree``),
+  ``branches``, ``sections``, ``junctions``, ``naming``, ``lobar_names``, ``name_tables``
+  (``CHILD_NAMES``), ``tree`` (the data types), ``version`` (the tree cache key from the source).
+  Imports geometry.
+- ``clearance``: ``collision`` (FCL ``CollisionModel``), ``sdf`` (B-spline SDF; ``sdf_spline``
+  evaluates it in numpy with its derivatives), ``certify`` (certified motions). Imports geometry.
+- ``generator``: procedural phantoms: ``generator`` from ``anatomy`` (the seeded tree) and
+  ``lumen_mesh`` (its surface). Imports geometry, mesh (the sidecar's name) and airway (the names).
 
-Generated phantoms: ``generator`` (settings, sidecar, files) from ``anatomy`` (the seeded tree)
-and ``lumen_mesh`` (its surface).
-
-Geometry: ``wall`` (the one ``Wall``: triangles, pseudo-normals, KD-trees, rays), ``closest``
-(closest-point primitives), ``polyline``; ``collision`` (FCL ``CollisionModel``), ``sdf``
-(B-spline SDF; ``sdf_spline`` evaluates it in numpy with its derivatives), ``certify`` (certified motions), ``targets`` (``--target`` resolution).
+At the top, composing the rooms: ``phantom`` (``load_phantom``: the mesh stages, cached, then
+lazily the tree and the clearance wall of a ``Phantom``) and ``targets`` (``--target`` resolution).
 """

@@ -6,7 +6,7 @@ the lumen, negative when it lies outside, 0 when it crosses the wall. So clearan
 the capsule surface and the wall when positive, minus the penetration depth of a capsule whose axis
 is still inside, and at most ``-r`` once the axis reaches the wall.
 
-How it is computed, and why this way (python-fcl pitfalls, DESIGN.md):
+How it is computed, and why this way (python-fcl pitfalls):
 
 - The wall (lumen surface without the entry cap) is one FCL ``BVHModel`` (OBB-RSS tree).
 - Each capsule is queried as its *axis*: an ``fcl.Capsule`` of radius 0 (a segment) against the

@@ -57,21 +57,21 @@ class Wall:
         """
         if surface is None or len(surface.faces) == 0:
             raise MeshError("collision model: the wall mesh has no triangles; pass the lumen surface of a phantom")
-        wall = trimesh.Trimesh(np.asarray(surface.vertices, float), np.asarray(surface.faces), process=False)
+        clean = trimesh.Trimesh(np.asarray(surface.vertices, float), np.asarray(surface.faces), process=False)
         # Shared vertices are what make edge and vertex pseudo-normals (the sign) correct: a
         # duplicated vertex turns its edges into boundary edges with a one-sided normal.
-        wall.merge_vertices()
+        clean.merge_vertices()
         # Zero-area faces have no normal to give a sign; their edges belong to real faces too.
-        keep = wall.nondegenerate_faces()
+        keep = clean.nondegenerate_faces()
         if not keep.all():
-            wall.update_faces(keep)
-            wall.remove_unreferenced_vertices()
-        if len(wall.faces) == 0:
+            clean.update_faces(keep)
+            clean.remove_unreferenced_vertices()
+        if len(clean.faces) == 0:
             raise MeshError("collision model: every wall triangle is degenerate (zero area); check the mesh units and export")
-        ref = lumen if lumen is not None else (wall if wall.is_watertight else None)
+        ref = lumen if lumen is not None else (clean if clean.is_watertight else None)
         if ref is not None and signed_volume(ref) < 0:
-            wall.invert()
-        return cls(wall)
+            clean.invert()
+        return cls(clean)
 
     # ---- triangles and their centroids -------------------------------------------------
     @functools.cached_property

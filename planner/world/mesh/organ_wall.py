@@ -135,9 +135,9 @@ def detect_organ_wall(tissue: np.ndarray, pitch_mm: float) -> tuple[OrganWall | 
     length = (last - first + 1) * pitch_mm
     if length < max(MIN_RUN_MM, 2.0 * diameter):
         return None, cav
-    wall = _wall_thickness(tissue[first:last + 1], run, pitch_mm)
+    thickness_mm = _wall_thickness(tissue[first:last + 1], run, pitch_mm)
     opened = tuple(_opens(tissue, cav[end], end + step) for end, step in ((first, -2), (last, 2)))
-    return OrganWall(length, diameter, wall, opened, pitch_mm, (first, last)), cav
+    return OrganWall(length, diameter, thickness_mm, opened, pitch_mm, (first, last)), cav
 
 
 def _opens(tissue: np.ndarray, footprint: np.ndarray, beyond: int) -> bool:
