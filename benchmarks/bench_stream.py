@@ -5,7 +5,7 @@ Set-up: the emulator runs in its own process (``python -m hw.emulator``, as ``es
 would), on a pseudo-terminal, with realistic wire time (bytes x 10 / baud) and return delay 0 (what
 ``espin execute`` writes on connect). Measured in one run:
 
-1. **The executor** (the real ``hw.executor``: one SYNC_WRITE of three goals and one
+1. **The executor** (the real ``hw.run.executor``: one SYNC_WRITE of three goals and one
    BULK_READ/SYNC_READ of three servos per cycle, the goal of the current time, the bends
    following the stage's measured depth, the JSON-lines log) running a hands-free insertion:
    p50/p99/max lateness of the cycle starts, late cycles (more than half a period), missed
@@ -39,14 +39,14 @@ from pathlib import Path
 
 import numpy as np
 
-from hw import dynamixel as dx
-from hw.axes import read_items, rig_axes
-from hw.bus import Bus
+from hw.bus import dynamixel as dx
+from hw.rig.axes import read_items, rig_axes
+from hw.bus.bus import Bus
 from hw.errors import ExecutionAborted
-from hw.executor import Executor, execute
-from hw.mx28 import table
-from hw.rig import load_rig
-from hw.runlog import read_log
+from hw.run.executor import Executor, execute
+from hw.bus.servo_facts import table
+from hw.rig.rig import load_rig
+from hw.run.runlog import read_log
 from planner.model.actuation import default_tick_maps
 from planner.model.robot import load_robot
 from planner.plan import Plan, Segment, robot_block

@@ -2,7 +2,7 @@
 
 A run on this shared machine can stop on read-back timeouts because the OS did not run the
 emulator for tens of milliseconds; real servos never pause. Such a run may be repeated once, and
-only when the emulator's own record (:attr:`hw.emulator.Emulator.stalls`, also in the summary of
+only when the emulator's own record (:attr:`hw.emulator.emulator.Emulator.stalls`, also in the summary of
 a ``--port sim`` run) shows a pause that overlaps a timed-out read-back. Every re-run is counted
 and reported as a :class:`StallRetry` warning (pytest lists them in its warnings summary), so a
 timeout bug that comes and goes cannot hide behind re-runs.
@@ -17,7 +17,7 @@ import time
 import warnings
 
 from hw.errors import ExecutionAborted
-from hw.runlog import read_log
+from hw.run.runlog import read_log
 
 RETRIES: list[str] = []
 """Every re-run of this session, one line each (what stopped, and the stall that explains it)."""

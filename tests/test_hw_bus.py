@@ -16,11 +16,11 @@ import warnings
 import pytest
 import serial
 
-import hw.bus as busmod
-from hw import dynamixel as dx
-from hw import mx28
-from hw.bus import Bus, FtdiLatencyWarning, ftdi_latency_ms, open_error, probe
-from hw.emulator import Emulator
+import hw.bus.bus as busmod
+from hw.bus import dynamixel as dx
+from hw.bus import servo_facts
+from hw.bus.bus import Bus, FtdiLatencyWarning, ftdi_latency_ms, open_error, probe
+from hw.emulator.emulator import Emulator
 from hw.errors import BusChecksumError, BusTimeout, PortError, PortVanished
 from planner.core.errors import ConfigError, HardwareError
 
@@ -58,7 +58,7 @@ def _wait_for_output(emu, bytes_before: int, limit_s: float = 5.0) -> None:
 
 def test_ping_reports_the_mx28_model(emu):
     with _bus(emu) as bus:
-        assert bus.ping(1) == bus.ping(2) == mx28.MODEL_NUMBER[emu.protocol]
+        assert bus.ping(1) == bus.ping(2) == servo_facts.MODEL_NUMBER[emu.protocol]
         with pytest.raises(BusTimeout, match="no answer"):
             bus.ping(7, retries=0, timeout_s=0.05)  # silence: no pause can fake an answer
 
@@ -95,7 +95,7 @@ def test_motion_is_limited_by_the_moving_speed(protocol):
         bus.write_field(1, "goal_position", 2600)
         assert bus.read_field(1, "present_position") == 2048  # no time has passed for the servo
         clock.t += 0.05
-        speed = mx28.speed_ticks_per_s(protocol, 50)
+        speed = servo_facts.speed_ticks_per_s(protocol, 50)
         assert bus.read_field(1, "present_position") == round(2048 + speed * 0.05)
         assert bus.read_field(1, "moving") == 1
         clock.t += 10.0  # long enough for the 552 ticks at either speed
@@ -285,7 +285,7 @@ def test_the_emulated_stage_turns_many_times_reports_its_load_and_stalls(protoco
     stall (the axis stays put, the load rises to the torque cap)."""
     clock = ManualClock()
     with Emulator(protocol, ids=(3,), return_delay_us=0, clock=clock) as emu, _bus(emu) as bus:
-        signed = (lambda r: mx28.signed16(r)) if protocol == 1 else (lambda r: r)
+        signed = (lambda r: servo_facts.signed16(r)) if protocol == 1 else (lambda r: r)
         with pytest.raises(HardwareError, match="angle_limit|data_limit"):
             bus.write_field(3, "goal_position", 20000)  # joint / one-turn position mode: refused
         if protocol == 1:
@@ -293,7 +293,7 @@ def test_the_emulated_stage_turns_many_times_reports_its_load_and_stalls(protoco
             bus.write_field(3, "max_position", 4095)
             offset = "multi_turn_offset"
         else:
-            bus.write_field(3, "operating_mode", mx28.P2_EXTENDED_POSITION_MODE)
+            bus.write_field(3, "operating_mode", servo_facts.P2_EXTENDED_POSITION_MODE)
             offset = "homing_offset"
         bus.write_field(3, offset, -2048)  # homed: it reads 0 where it stands
         assert signed(bus.read_field(3, "present_position")) == 0
@@ -302,15 +302,15 @@ def test_the_emulated_stage_turns_many_times_reports_its_load_and_stalls(protoco
         bus.write_field(3, "torque_enable", 1)
         bus.write_field(3, "goal_position", -20000)  # five turns back: fine in multi-turn mode
         clock.t += 1.0
-        speed = mx28.speed_ticks_per_s(protocol, 100)
+        speed = servo_facts.speed_ticks_per_s(protocol, 100)
         p = bus.table["present_position"]
         assert signed(bus.read_field(3, "present_position")) == round(-speed * 1.0)
-        load = mx28.load_percent(protocol, dx.from_le(bus.read(3, bus.table["present_load"].address, 2)))
+        load = servo_facts.load_percent(protocol, dx.from_le(bus.read(3, bus.table["present_load"].address, 2)))
         assert load == pytest.approx(-8.0, abs=0.1)  # a free move, in the negative direction
         emu.inject("stall", 3)
         clock.t += 1.0
         assert signed(bus.read_field(3, "present_position")) == round(-speed * 1.0)  # blocked where it was
-        load = mx28.load_percent(protocol, dx.from_le(bus.read(3, bus.table["present_load"].address, 2)))
+        load = servo_facts.load_percent(protocol, dx.from_le(bus.read(3, bus.table["present_load"].address, 2)))
         assert load == pytest.approx(-60.0, abs=0.2)
         emu.clear(3)
         clock.t += 100.0

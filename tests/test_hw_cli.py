@@ -14,11 +14,11 @@ import pytest
 from hw_runs import note_retry, stall_explains_timeout
 from test_hw_plans import make_plan
 
-from hw.bus import Bus
-from hw.emulator import Emulator
-from hw.emulator import main as emulator_main
-from hw.rig import load_rig, save_rig
-from hw.runlog import read_log
+from hw.bus.bus import Bus
+from hw.emulator.emulator import Emulator
+from hw.emulator.emulator import main as emulator_main
+from hw.rig.rig import load_rig, save_rig
+from hw.run.runlog import read_log
 from planner.cli import main
 from planner.plan import save_plan
 
@@ -109,7 +109,7 @@ def test_bad_segments_option(plan_file, capsys):
 def test_emulator_bad_fault_option_is_one_line(capsys):
     assert main(["emulator", "--fault", "bogus:1@2"]) == 2
     assert "unknown fault 'bogus'" in _one_line(capsys)
-    assert emulator_main(["--fault", "mute:one@2"]) == 2  # python -m hw.emulator
+    assert emulator_main(["--fault", "mute:one@2"]) == 2  # python -m hw.emulator.emulator
     assert "expected KIND:ID@SECONDS" in _one_line(capsys)
 
 

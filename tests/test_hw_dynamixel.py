@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hw import dynamixel as dx
-from hw import mx28
+from hw.bus import dynamixel as dx
+from hw.bus import servo_facts
 
 
 def test_p1_manual_write_vector():
@@ -124,18 +124,18 @@ def test_sync_write_and_bulk_read_lengths_match_the_manual():
 
 
 def test_control_table_addresses_from_the_issue():
-    p1, p2 = mx28.table(1), mx28.table(2)
+    p1, p2 = servo_facts.table(1), servo_facts.table(2)
     assert [p1[n].address for n in ("torque_enable", "goal_position", "speed", "torque_limit", "present_position",
                                      "min_position", "max_position", "return_delay")] == [24, 30, 32, 34, 36, 6, 8, 5]
     assert [p2[n].address for n in ("torque_enable", "hardware_error", "speed", "goal_position", "present_position",
                                      "min_position", "max_position")] == [64, 70, 112, 116, 132, 52, 48]
-    assert mx28.MODEL_NUMBER == {1: 29, 2: 30}
+    assert servo_facts.MODEL_NUMBER == {1: 29, 2: 30}
     for t in (p1, p2):  # no two fields overlap
         spans = sorted((f.address, f.address + f.size) for f in t.values())
         assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:], strict=False))
 
 
 def test_speed_units_never_mean_unlimited():
-    assert mx28.speed_units(1, 0.0) == 1 and mx28.speed_units(2, 1e-9) == 1
-    assert mx28.speed_ticks_per_s(1, 0) == pytest.approx(55 / 60 * 4096)
-    assert mx28.speed_ticks_per_s(1, 100) == pytest.approx(11.4 / 60 * 4096)
+    assert servo_facts.speed_units(1, 0.0) == 1 and servo_facts.speed_units(2, 1e-9) == 1
+    assert servo_facts.speed_ticks_per_s(1, 0) == pytest.approx(55 / 60 * 4096)
+    assert servo_facts.speed_ticks_per_s(1, 100) == pytest.approx(11.4 / 60 * 4096)

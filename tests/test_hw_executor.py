@@ -13,12 +13,12 @@ import pytest
 from hw_runs import InjectWhenStreaming, abs_t, clean_run, note_retry, stall_explains_timeout
 from test_hw_plans import make_plan
 
-from hw.bus import Bus
-from hw.emulator import Emulator
+from hw.bus.bus import Bus
+from hw.emulator.emulator import Emulator
 from hw.errors import ExecutionAborted
-from hw.executor import Executor, execute
-from hw.rig import load_rig
-from hw.runlog import read_log
+from hw.run.executor import Executor, execute
+from hw.rig.rig import load_rig
+from hw.run.runlog import read_log
 from planner.core.errors import ConfigError
 from planner.model.actuation import default_tick_maps
 

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from hw import dynamixel as dx
-from hw import hv
-from hw.board_model import EmulatedBoard
-from hw.servo_model import answer
+from hw.bus import dynamixel as dx
+from hw.rig import hv
+from hw.emulator.emulated_board import EmulatedBoard
+from hw.emulator.emulated_servo import answer
 
 HERE = Path(__file__).parent / "firmware"
 pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="needs g++ to compile the sketch on the host")

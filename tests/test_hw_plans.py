@@ -11,10 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hw.errors import LimitError
-from hw.executor import Executor
-from hw.phases import build_setpoints
-from hw.rig import load_rig
-from hw.setpoints import (
+from hw.run.executor import Executor
+from hw.run.phases import build_setpoints
+from hw.rig.rig import load_rig
+from hw.run.setpoints import (
     check_plan_for_rig,
     check_setpoints,
     compensate_backlash,

@@ -11,18 +11,18 @@ import pytest
 import tomllib
 from conftest import rng
 
-from hw.bus import Bus
-from hw.calibrate import (
+from hw.bus.bus import Bus
+from hw.calibration.calibrate import (
     approach_signs,
     calibrated_rig,
     fit_section,
     parse_pair_line,
     read_pairs_csv,
 )
-from hw.calibrate_step import fit_stage, run_steps, section_steps, stage_steps
-from hw.emulator import Emulator
-from hw.rig import load_rig, rig_from_dict, rig_to_toml, save_rig
-from hw.setpoints import compensate_backlash
+from hw.calibration.calibrate_step import fit_stage, run_steps, section_steps, stage_steps
+from hw.emulator.emulator import Emulator
+from hw.rig.rig import load_rig, rig_from_dict, rig_to_toml, save_rig
+from hw.run.setpoints import compensate_backlash
 from planner.cli import main
 from planner.core.errors import ConfigError
 
@@ -80,7 +80,7 @@ def test_missing_rig_file_is_a_one_line_error(tmp_path):
 
 
 def _synthetic_pairs(zero, tpr, direction, backlash, n=12, noise_deg=0.0, seed=0):
-    """Ticks up then down over +-25 deg; the bend the model of hw.calibrate predicts, plus noise."""
+    """Ticks up then down over +-25 deg; the bend the model of hw.calibration.calibrate predicts, plus noise."""
     g = rng(seed)
     theta_cmd = np.radians(np.concatenate([np.linspace(-25, 25, n // 2), np.linspace(25, -25, n // 2)]))
     ticks = np.rint(zero + direction * tpr * theta_cmd).astype(float)

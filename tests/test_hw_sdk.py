@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from hw.emulator import Emulator
+from hw.emulator.emulator import Emulator
 
 sdk = pytest.importorskip("dynamixel_sdk")
 

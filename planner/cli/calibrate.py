@@ -9,9 +9,9 @@ from __future__ import annotations
 import math
 import sys
 
-from hw.bus import Bus
-from hw.calibrate import calibrated_rig, fit_section, parse_pair_line, read_pairs_csv
-from hw.calibrate_step import (
+from hw.bus.bus import Bus
+from hw.calibration.calibrate import calibrated_rig, fit_section, parse_pair_line, read_pairs_csv
+from hw.calibration.calibrate_step import (
     CameraCsv,
     calibrated_stage,
     fit_stage,
@@ -19,8 +19,8 @@ from hw.calibrate_step import (
     section_steps,
     stage_steps,
 )
-from hw.emulator import Emulator
-from hw.rig import load_rig, save_rig
+from hw.emulator.emulator import Emulator
+from hw.rig.rig import load_rig, save_rig
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
 from planner.model.robot import load_robot

@@ -5,7 +5,7 @@ no hardware."""
 
 from __future__ import annotations
 
-from hw.emulator import add_emulator_arguments, run_emulator_cli
+from hw.emulator.emulator import add_emulator_arguments, run_emulator_cli
 
 EXAMPLE = ("espin emulator --protocol 1        # then: espin execute plan.json --port /dev/pts/N\n"
            "  espin emulator --fault mute:2@5   # servo 2 falls silent after 5 s\n"

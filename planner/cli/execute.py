@@ -7,12 +7,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hw.bus import Bus, probe
+from hw.bus.bus import Bus, probe
 from hw.errors import BusChecksumError, BusTimeout, PortError
-from hw.executor import execute
-from hw.progress import Progress
-from hw.rig import load_rig
-from hw.runlog import default_log_path
+from hw.run.executor import execute
+from hw.run.progress import Progress
+from hw.rig.rig import load_rig
+from hw.run.runlog import default_log_path
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
 from planner.model.robot import load_robot

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from hw.rig import load_rig  # the rig file format lives with the hardware code
+from hw.rig.rig import load_rig  # the rig file format lives with the hardware code
 from planner.core.errors import ConfigError
 from planner.model.deposition import DepositionModel
 from planner.problems.sweep import MODES, Ellipse, SweepSettings

@@ -1,7 +1,7 @@
 """Emulated MX-28 servos, without any I/O: each one's control table, motion and injected faults,
 and the status packets a chain of them sends back for an instruction packet.
 
-- a control table per servo (``hw/mx28.py``) with factory defaults, EEPROM/RAM access rules,
+- a control table per servo (``hw/servo_facts.py``) with factory defaults, EEPROM/RAM access rules,
   angle limits enforced on goal positions (P1 'angle limit' bit / P2 'data limit' error);
 - motion: the present position moves towards the goal at the moving speed (P1 moving speed,
   P2 profile velocity; 0 = the 55 rpm no-load speed), only with torque on and a torque limit > 0;
@@ -18,7 +18,7 @@ and the status packets a chain of them sends back for an instruction packet.
   the axis stops where it is and its load rises to the torque limit), ``drag`` (it moves at a
   fraction of its speed, as against friction).
 
-The pty server that feeds packets in and writes answers out on time is :mod:`hw.emulator`.
+The pty server that feeds packets in and writes answers out on time is :mod:`hw.emulator.emulator`.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hw import dynamixel as dx
-from hw import mx28
+from hw.bus import dynamixel as dx
+from hw.bus import servo_facts
 
 SERVO_FAULTS = ("mute", "corrupt", "overload", "overheating", "slow", "stall", "drag")
 """Faults injected into one servo (or every servo)."""
@@ -67,8 +67,8 @@ class EmulatedServo:
     def __init__(self, servo_id: int, protocol: int, position_ticks: int = 2048, now: float | None = None):
         """``now``: the emulator clock's time at power-on, s (default ``time.monotonic()``)."""
         self.protocol = protocol
-        self.table = mx28.table(protocol)
-        self.mem = bytearray(mx28.TABLE_SIZE[protocol])
+        self.table = servo_facts.table(protocol)
+        self.mem = bytearray(servo_facts.TABLE_SIZE[protocol])
         for f in self.table.values():
             self._store(f, f.default)
         self._store(self.table["id"], servo_id)
@@ -91,7 +91,7 @@ class EmulatedServo:
     def id(self) -> int:
         return self.get("id")
 
-    def _store(self, f: mx28.Field, value: int) -> None:
+    def _store(self, f: servo_facts.Field, value: int) -> None:
         self.mem[f.address:f.address + f.size] = dx.le(value, f.size)
 
     def get(self, name: str) -> int:
@@ -103,14 +103,14 @@ class EmulatedServo:
 
     # ---- physics --------------------------------------------------------------------------
     def speed_ticks_s(self) -> float:
-        return mx28.speed_ticks_per_s(self.protocol, self.get("speed"))
+        return servo_facts.speed_ticks_per_s(self.protocol, self.get("speed"))
 
     @property
     def multi_turn(self) -> bool:
         """P1: both angle limits 4095; P2: extended position mode."""
         if self.protocol == 1:
-            return self.get("min_position") == self.get("max_position") == mx28.MAX_TICK
-        return self.get("operating_mode") == mx28.P2_EXTENDED_POSITION_MODE
+            return self.get("min_position") == self.get("max_position") == servo_facts.MAX_TICK
+        return self.get("operating_mode") == servo_facts.P2_EXTENDED_POSITION_MODE
 
     @property
     def offset(self) -> int:
@@ -122,13 +122,13 @@ class EmulatedServo:
     def goal(self) -> int:
         """The goal register in the reported frame (signed in multi-turn mode)."""
         g = self.get("goal_position")
-        return mx28.signed16(g) if self.protocol == 1 and self.multi_turn else g
+        return servo_facts.signed16(g) if self.protocol == 1 and self.multi_turn else g
 
     def goal_range(self) -> tuple[int, int]:
         """Goals this servo takes (others get the angle-limit / data-limit error)."""
         if not self.multi_turn:
             return self.get("min_position"), self.get("max_position")
-        lim = mx28.MULTI_TURN_LIMIT_TICKS if self.protocol == 1 else P2_EXTENDED_LIMIT_TICKS
+        lim = servo_facts.MULTI_TURN_LIMIT_TICKS if self.protocol == 1 else P2_EXTENDED_LIMIT_TICKS
         return -lim, lim
 
     def _torque_cap_percent(self) -> float:
@@ -155,13 +155,13 @@ class EmulatedServo:
                     load = float(np.sign(err)) * min(FREE_LOAD_PERCENT, self._torque_cap_percent())
         self.set("present_position", int(round(self.position)) + self.offset)
         self.set("moving", int(moving))
-        self.set("present_load", mx28.load_raw(self.protocol, load))
-        rpm = velocity * 60 / mx28.TICKS_PER_REV
+        self.set("present_load", servo_facts.load_raw(self.protocol, load))
+        rpm = velocity * 60 / servo_facts.TICKS_PER_REV
         if self.protocol == 1:
-            units = min(1023, int(round(abs(rpm) / mx28.P1_SPEED_RPM_PER_UNIT)))
+            units = min(1023, int(round(abs(rpm) / servo_facts.P1_SPEED_RPM_PER_UNIT)))
             self.set("present_speed", units | (0x400 if rpm < 0 else 0))
         else:
-            self.set("present_velocity", int(round(rpm / mx28.P2_VELOCITY_RPM_PER_UNIT)))
+            self.set("present_velocity", int(round(rpm / servo_facts.P2_VELOCITY_RPM_PER_UNIT)))
 
     def shutdown(self, bit: int) -> None:
         """A shutdown fault: torque off (P1 also drops the torque limit to 0)."""
@@ -190,7 +190,7 @@ class EmulatedServo:
             data = data[:-1] + bytes(((data[-1] ^ 0x5A),))
             if self.faults.corrupt > 0:
                 self.faults.corrupt -= 1
-        delay = self.get("return_delay") * mx28.RETURN_DELAY_S_PER_UNIT + self.faults.slow_s
+        delay = self.get("return_delay") * servo_facts.RETURN_DELAY_S_PER_UNIT + self.faults.slow_s
         return delay, data
 
     # ---- instructions -----------------------------------------------------------------------

@@ -2,12 +2,12 @@
 
 **Streaming does not skip.** Cycle deadlines lie on a grid of ``1 / stream.rate_hz``; each cycle
 sends the goal of the *current* time, interpolated between the checked setpoints around it
-(:meth:`hw.setpoints.Setpoints.at`), so a late cycle costs latency, never a setpoint. After a late
+(:meth:`hw.run.setpoints.Setpoints.at`), so a late cycle costs latency, never a setpoint. After a late
 cycle the next deadline is the next grid time still ahead (no burst of replays); deadlines that
 passed without a cycle are counted.
 
 **Bends follow the measured depth.** In an insertion or retraction with the stage, the stage is
-commanded by the clock and the bends by :class:`hw.follow.DepthFollower` from the stage's last
+commanded by the clock and the bends by :class:`hw.run.follow.DepthFollower` from the stage's last
 read-back, so the bends never lead the tube. The phase ends when the clock has reached its end and
 the bends have too (the tube arrived); a tube that does not arrive is a fault.
 """
@@ -19,12 +19,12 @@ import time
 
 import numpy as np
 
-from hw import mx28
-from hw.cycle import Cycler
+from hw.bus import servo_facts
+from hw.run.cycle import Cycler
 from hw.errors import StopRun
-from hw.follow import DepthFollower
-from hw.monitor import TrackingReference
-from hw.setpoints import Setpoints
+from hw.run.follow import DepthFollower
+from hw.run.monitor import TrackingReference
+from hw.run.setpoints import Setpoints
 
 SPIN_S = 0.0003
 """Busy-wait this long before each cycle's deadline instead of sleeping (wake-up latency)."""
@@ -45,12 +45,12 @@ def sleep_until(deadline: float) -> None:
 
 def motor_rad_s(bend_rate_rad_s: float, tick_map) -> float:
     """Motor shaft speed that bends a section at ``bend_rate_rad_s`` through ``tick_map``, rad/s."""
-    return bend_rate_rad_s * tick_map.ticks_per_rad * 2 * math.pi / mx28.TICKS_PER_REV
+    return bend_rate_rad_s * tick_map.ticks_per_rad * 2 * math.pi / servo_facts.TICKS_PER_REV
 
 
 class Mover:
     """The motions of one run: ``cycler`` for the bus, the rig's tick maps ``maps``, ``progress``
-    (a :class:`hw.progress.Progress`) for the operator's terminal."""
+    (a :class:`hw.run.progress.Progress`) for the operator's terminal."""
 
     def __init__(self, cycler: Cycler, maps, progress):
         self.c, self.maps, self.progress = cycler, maps, progress

@@ -14,7 +14,7 @@ from __future__ import annotations
 import sys
 
 from hw.errors import StopRun
-from hw.stage import mm_text
+from hw.rig.stage import mm_text
 
 STOP_WORDS = ("q", "quit", "stop", "n", "no")
 ENTER = ", then press Enter (q + Enter stops): "

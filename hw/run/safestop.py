@@ -14,8 +14,8 @@ message, and the times each step went out.
 
 from __future__ import annotations
 
-from hw.axes import Axis
-from hw.bus import Bus
+from hw.rig.axes import Axis
+from hw.bus.bus import Bus
 from hw.errors import PortVanished
 from planner.core.errors import HardwareError
 
@@ -28,7 +28,7 @@ def _hold(bus: Bus, goal_field, axes: list[Axis], ticks: list[int]) -> None:
 def command_stop(bus: Bus, axes: list[Axis], held: list[int] | None, goal_field, hv, torque_off: bool,
                  now) -> tuple[str, dict]:
     """Stop every axis at ``held`` (ticks per axis, stage last) and switch off what must be;
-    ``hv`` is the run's :class:`hw.jet_switch.HvSwitch` (or None). Returns (what was done, the
+    ``hv`` is the run's :class:`hw.rig.jet_switch.HvSwitch` (or None). Returns (what was done, the
     time of each step, s since the run's start)."""
     times: dict[str, float] = {}
     done: list[str] = []

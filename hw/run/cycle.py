@@ -1,9 +1,9 @@
 """One bus cycle of a run, and what the run keeps from cycle to cycle.
 
-A cycle: check the goals one last time (:func:`hw.setpoints.check_goal`), send them to every axis
-in one SYNC_WRITE and read every axis back in one BULK_READ/SYNC_READ (:mod:`hw.axes`), both
+A cycle: check the goals one last time (:func:`hw.run.setpoints.check_goal`), send them to every axis
+in one SYNC_WRITE and read every axis back in one BULK_READ/SYNC_READ (:mod:`hw.rig.axes`), both
 packets in one write (one USB transfer to the OpenCM, whose full-speed frames are 1 ms), let the
-:class:`hw.monitor.FaultMonitor` mark the faults, write one JSON line to the log, and stop the run
+:class:`hw.run.monitor.FaultMonitor` mark the faults, write one JSON line to the log, and stop the run
 (StopRun) if the faults say so.
 """
 
@@ -14,13 +14,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hw import mx28
-from hw.axes import Axis
-from hw.bus import Bus
-from hw.monitor import FaultMonitor, ReadBack
-from hw.rig import Rig
-from hw.runlog import RunLog
-from hw.setpoints import check_goal
+from hw.bus import servo_facts
+from hw.rig.axes import Axis
+from hw.bus.bus import Bus
+from hw.run.monitor import FaultMonitor, ReadBack
+from hw.rig.rig import Rig
+from hw.run.runlog import RunLog
+from hw.run.setpoints import check_goal
 
 
 @dataclass
@@ -96,14 +96,14 @@ class Cycler:
     def set_speeds(self, motor_rad_s) -> None:
         """Each axis's speed register for a motor speed (rad/s), in one broadcast."""
         f = self.bus.table["speed"]
-        self.bus.sync_write(f.address, f.size, {a.id: mx28.speed_units(self.bus.protocol, v)
+        self.bus.sync_write(f.address, f.size, {a.id: servo_facts.speed_units(self.bus.protocol, v)
                                                 for a, v in zip(self.axes, motor_rad_s, strict=True)})
 
     def caps_ticks_s(self, motor_rad_s) -> np.ndarray:
         """(axes,) ticks/s at the speed registers :meth:`set_speeds` writes (rounded to register
         units, as the servo sees them)."""
         p = self.bus.protocol
-        return np.array([mx28.speed_ticks_per_s(p, mx28.speed_units(p, v)) for v in motor_rad_s])
+        return np.array([servo_facts.speed_ticks_per_s(p, servo_facts.speed_units(p, v)) for v in motor_rad_s])
 
 
 def cycle_record(phase: str, k: int, now: float, plan_t, late_ms, goal, sent, rb: ReadBack, extra) -> dict:

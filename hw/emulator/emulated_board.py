@@ -1,6 +1,6 @@
 """The espin sketch's own Dynamixel device on the OpenCM 9.04, emulated: the high-voltage output.
 
-Same control table as the sketch (``hw/firmware/espin_passthrough``; addresses in :mod:`hw.hv`):
+Same control table as the sketch (``hw/firmware/espin_passthrough``; addresses in :mod:`hw.rig.hv`):
 PING, READ and WRITE at its ID, under either protocol; broadcasts and group instructions are the
 servos' business and it ignores them. The output follows ``hv_on`` only while a valid pin is set
 and the host keeps talking: after ``watchdog`` x 10 ms without any packet it switches off by
@@ -10,9 +10,9 @@ s, on), for the tests.
 
 from __future__ import annotations
 
-from hw import dynamixel as dx
-from hw import hv
-from hw.servo_model import Reply, ServoFaults
+from hw.bus import dynamixel as dx
+from hw.rig import hv
+from hw.emulator.emulated_servo import Reply, ServoFaults
 
 
 class EmulatedBoard:

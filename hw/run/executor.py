@@ -3,29 +3,29 @@
 What happens, in order (``Executor.run``); each step's module says more:
 
 1. **Refuse** a plan that is not certified, made for another robot than the one the rig was
-   calibrated for, or breaking a limit of the one plan checker (:mod:`hw.setpoints`,
+   calibrated for, or breaking a limit of the one plan checker (:mod:`hw.run.setpoints`,
    :mod:`planner.model.limits`), including the stage's travel: PlanFileError, exit 4, before any
    port is opened.
-2. **Phases** (:mod:`hw.phases`): the chosen segments cut at their jet changes, then (unless
+2. **Phases** (:mod:`hw.run.phases`): the chosen segments cut at their jet changes, then (unless
    ``stay``) the retraction; every setpoint checked before anything moves (LimitError, never
    clamped).
-3. **Connect** (:mod:`hw.connect`): the sections; the insertion stage (multi-turn) when it drives
-   the tube; the espin board when the high voltage is an output (:mod:`hw.jet_switch`). Home the
+3. **Connect** (:mod:`hw.run.connect`): the sections; the insertion stage (multi-turn) when it drives
+   the tube; the espin board when the high voltage is an output (:mod:`hw.rig.jet_switch`). Home the
    stage (the operator confirms the tube at its 0 mark) or trust its reading.
    A plan whose rigid tube is tilted about the entry point (the rig has no tilt actuator) first
-   asks the operator to set the tilt (:meth:`hw.operator.Operator.tilt_tube`), before homing or
+   asks the operator to set the tilt (:meth:`hw.run.operator.Operator.tilt_tube`), before homing or
    pushing; unattended (``--yes``) such a plan is refused, nobody could confirm it.
 4. Per phase: the high voltage to the phase's jet state (a prompt, an announcement, or the
-   output; logged), a slow move to the phase's start pose, then the stream (:mod:`hw.stream`:
+   output; logged), a slow move to the phase's start pose, then the stream (:mod:`hw.run.stream`:
    the goal of the current time every cycle; in an insertion or retraction with the stage the
    bends follow the measured depth). Without the stage (``manual_insertion`` or no [stage]) the
-   operator moves the tube at every ``depth_step_mm`` (:mod:`hw.operator`) and the bends are set
+   operator moves the tube at every ``depth_step_mm`` (:mod:`hw.run.operator`) and the bends are set
    for that depth once it is confirmed.
 5. **Abort** on any fault, a vanished port, an operator's "q" or Ctrl-C: the safe stop
-   (:mod:`hw.safestop`: the stage first, then the bends, the high voltage off), one-line reason
+   (:mod:`hw.run.safestop`: the stage first, then the bends, the high voltage off), one-line reason
    with the retraction command when the tube may be inside, non-zero exit (7; 130 for Ctrl-C).
 
-Every cycle is one JSON line in the log (:mod:`hw.runlog`), followed by an ``abort`` record if
+Every cycle is one JSON line in the log (:mod:`hw.run.runlog`), followed by an ``abort`` record if
 any and a ``summary`` record.
 """
 
@@ -39,20 +39,20 @@ from pathlib import Path
 
 import numpy as np
 
-from hw.axes import rig_axes
-from hw.bus import Bus
-from hw.connect import connect_servos, connect_stage, home_stage, torque_on
-from hw.cycle import Cycler, RunState
-from hw.emulator import Emulator
+from hw.rig.axes import rig_axes
+from hw.bus.bus import Bus
+from hw.run.connect import connect_servos, connect_stage, home_stage, torque_on
+from hw.run.cycle import Cycler, RunState
+from hw.emulator.emulator import Emulator
 from hw.errors import ExecutionAborted, LimitError, PortVanished, StopRun
-from hw.jet_switch import HvSwitch
-from hw.operator import Operator
-from hw.phases import build_phases
-from hw.progress import Progress
-from hw.rig import Rig
-from hw.runlog import RunLog
-from hw.safestop import command_stop
-from hw.setpoints import (
+from hw.rig.jet_switch import HvSwitch
+from hw.run.operator import Operator
+from hw.run.phases import build_phases
+from hw.run.progress import Progress
+from hw.rig.rig import Rig
+from hw.run.runlog import RunLog
+from hw.run.safestop import command_stop
+from hw.run.setpoints import (
     SEGMENT_KINDS,
     Setpoints,
     apply_backlash,
@@ -60,8 +60,8 @@ from hw.setpoints import (
     check_setpoints,
     depth_steps,
 )
-from hw.sim import prepare_inserted
-from hw.stream import Mover
+from hw.emulator.sim import prepare_inserted
+from hw.run.stream import Mover
 from planner.core.errors import ConfigError, HardwareError
 from planner.model.robot import Robot
 from planner.model.tube_tilt import tilt_direction, tilt_instruction
@@ -73,7 +73,7 @@ class Executor:
     ``yes`` skips the prompts; ``segments`` selects segment kinds; ``log_path`` None = no log;
     ``manual_insertion``: the tube is pushed by hand at prompts even if the rig has a stage;
     ``retract``: only retract (the tube is in, at the end of the insertion); ``stay``: leave the
-    tube in at the end; ``progress``: a :class:`hw.progress.Progress` (default: none);
+    tube in at the end; ``progress``: a :class:`hw.run.progress.Progress` (default: none);
     ``retract_hint``: options appended to the retraction command an abort offers."""
 
     def __init__(self, plan: Plan, rig: Rig, robot: Robot, *, segments=SEGMENT_KINDS, yes: bool = False,

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hw import dynamixel as dx
-from hw import mx28
-from hw.rig import Rig
+from hw.bus import dynamixel as dx
+from hw.bus import servo_facts
+from hw.rig.rig import Rig
 
 
 @dataclass(frozen=True)
@@ -66,10 +66,10 @@ def decode(axes: list[Axis], protocol: int, packets: list[dx.Packet]) -> tuple[l
         b = p.params
         if protocol == 1:
             raw = dx.from_le(b[0:2])
-            pos.append(mx28.signed16(raw) if a.is_stage else raw)
-            load.append(mx28.load_percent(1, dx.from_le(b[4:6])) if len(b) >= 6 else None)
+            pos.append(servo_facts.signed16(raw) if a.is_stage else raw)
+            load.append(servo_facts.load_percent(1, dx.from_le(b[4:6])) if len(b) >= 6 else None)
         elif len(b) == 10:
-            load.append(mx28.load_percent(2, dx.from_le(b[0:2])))
+            load.append(servo_facts.load_percent(2, dx.from_le(b[0:2])))
             pos.append(dx.from_le(b[6:10], signed=True))
         else:
             pos.append(dx.from_le(b[0:4], signed=True))

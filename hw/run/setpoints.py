@@ -6,7 +6,7 @@
    finite numbers, increasing times, bend limits, ticks in 0..4095 and equal to the bends under
    the plan's own calibration, the jet off during insertions, and (with an insertion stage) every
    depth within the stage's travel. A plan that breaks one is a PlanFileError (exit 4).
-2. **Phases** (:mod:`hw.phases`): each segment is cut where its ``jet`` column changes, and the
+2. **Phases** (:mod:`hw.run.phases`): each segment is cut where its ``jet`` column changes, and the
    retraction is the insertion reversed; each phase becomes a :class:`Setpoints` whose bends,
    interpolated linearly between knots on a grid of ``rig.stream_rate_hz``, are goal ticks
    through the *rig's* calibration (``rig.tick_map(k).to_ticks(theta_k)``), and whose depth is
@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hw.errors import LimitError
-from hw.rig import Rig
-from hw.stage import StageConfig
+from hw.rig.rig import Rig
+from hw.rig.stage import StageConfig
 from planner.core.errors import CertificationError, ConfigError, PlanFileError
 from planner.model.limits import check_plan_motion
 from planner.model.robot import Robot

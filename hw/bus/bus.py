@@ -22,8 +22,8 @@ from pathlib import Path
 
 import serial
 
-from hw import dynamixel as dx
-from hw import mx28
+from hw.bus import dynamixel as dx
+from hw.bus import servo_facts
 from hw.errors import BusChecksumError, BusTimeout, PortError, PortVanished
 from planner.core.errors import ConfigError, HardwareError
 
@@ -144,8 +144,8 @@ class Bus:
         self.close()
 
     @property
-    def table(self) -> dict[str, mx28.Field]:
-        return mx28.table(self.protocol)
+    def table(self) -> dict[str, servo_facts.Field]:
+        return servo_facts.table(self.protocol)
 
     # ---- raw I/O -----------------------------------------------------------------------------
     def _vanished(self, e: Exception) -> PortVanished:

@@ -2,7 +2,7 @@
 
 :class:`Emulator` opens a pty pair (``os.openpty``); programs open :attr:`Emulator.port` (a
 ``/dev/pts/N`` path) exactly like ``/dev/ttyACM0``. A background thread decodes instruction
-packets (Protocol 1.0 or 2.0) and hands them to the servo model (:mod:`hw.servo_model`: control
+packets (Protocol 1.0 or 2.0) and hands them to the servo model (:mod:`hw.emulator.emulated_servo`: control
 tables, motion, answers), then writes the answers back on time:
 
 - timing: an answer is complete after the instruction's wire time (bytes x 10 / baud), the
@@ -10,7 +10,7 @@ tables, motion, answers), then writes the answers back on time:
   together when the last is complete, as the OpenCM's USB frames would;
 - the baud rate the host set on the tty must match the emulated bus, otherwise the bytes are
   garbage to the servos (no answer), as on a real bus;
-- fault injection (:meth:`Emulator.inject`): the servo faults of :mod:`hw.servo_model`
+- fault injection (:meth:`Emulator.inject`): the servo faults of :mod:`hw.emulator.emulated_servo`
   (``mute``, ``corrupt``, ``overload``, ``overheating``, ``slow``) and the device's: ``vanish``
   (the device disappears: the pty is closed) and ``banner`` (the OpenCM legacy sketch's boot
   text before the next answer).
@@ -33,9 +33,9 @@ import threading
 import time
 import tty
 
-from hw import dynamixel as dx
-from hw.board_model import EmulatedBoard
-from hw.servo_model import SERVO_FAULTS, EmulatedServo, ServoFaults, answer, inject_servo_fault
+from hw.bus import dynamixel as dx
+from hw.emulator.emulated_board import EmulatedBoard
+from hw.emulator.emulated_servo import SERVO_FAULTS, EmulatedServo, ServoFaults, answer, inject_servo_fault
 from planner.core.errors import ConfigError
 
 DEVICE_FAULTS = ("vanish", "banner")

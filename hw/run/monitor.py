@@ -1,7 +1,7 @@
 """What the executor concludes from each read-back: the servos' answers, the faults they show, and
 whether the run must stop.
 
-Every cycle reads the present position of every axis (:mod:`hw.axes`: the sections, and the
+Every cycle reads the present position of every axis (:mod:`hw.rig.axes`: the sections, and the
 insertion stage with its load) with one BULK_READ (P1) / SYNC_READ (P2). :class:`FaultMonitor`
 keeps the counts across cycles and decides, in this order:
 
@@ -23,11 +23,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hw import dynamixel as dx
-from hw.axes import Axis, decode, read_items
-from hw.bus import Bus
+from hw.bus import dynamixel as dx
+from hw.rig.axes import Axis, decode, read_items
+from hw.bus.bus import Bus
 from hw.errors import BusChecksumError, BusTimeout, StopRun
-from hw.rig import Rig
+from hw.rig.rig import Rig
 
 
 class TrackingReference:

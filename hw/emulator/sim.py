@@ -4,10 +4,10 @@ and a sweep-only run of a phantom plan can be watched with no hardware)."""
 
 from __future__ import annotations
 
-from hw import mx28
-from hw.emulator import Emulator
-from hw.rig import Rig
-from hw.setpoints import Setpoints
+from hw.bus import servo_facts
+from hw.emulator.emulator import Emulator
+from hw.rig.rig import Rig
+from hw.run.setpoints import Setpoints
 
 
 def prepare_inserted(emu: Emulator, rig: Rig, first: Setpoints) -> None:
@@ -18,11 +18,11 @@ def prepare_inserted(emu: Emulator, rig: Rig, first: Setpoints) -> None:
     with emu.lock:
         s = emu.servos[st.id]
         if s.protocol == 1:
-            s.set("min_position", mx28.MAX_TICK)
-            s.set("max_position", mx28.MAX_TICK)
+            s.set("min_position", servo_facts.MAX_TICK)
+            s.set("max_position", servo_facts.MAX_TICK)
             s.set("multi_turn_offset", target - int(round(s.position)))
         else:
-            s.set("operating_mode", mx28.P2_EXTENDED_POSITION_MODE)
+            s.set("operating_mode", servo_facts.P2_EXTENDED_POSITION_MODE)
             s.set("homing_offset", target - int(round(s.position)))
         s.set("goal_position", target)
         s.set("torque_enable", 1)

@@ -17,12 +17,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from hw import dynamixel as dx
-from hw import mx28
-from hw.bus import Bus
+from hw.bus import dynamixel as dx
+from hw.bus import servo_facts
+from hw.bus.bus import Bus
 from hw.errors import BusTimeout, StopRun
-from hw.rig import Rig, ServoConfig
-from hw.runlog import RunLog
+from hw.rig.rig import Rig, ServoConfig
+from hw.run.runlog import RunLog
 
 P1_TORQUE_LIMIT_MAX = 1023
 """Protocol 1.0 torque limit register at 100 %."""
@@ -67,13 +67,13 @@ def _torque_cap(bus: Bus, rig: Rig, servo_id: int, kw: dict) -> None:
 def _stage_position(bus: Bus, sid: int, kw: dict) -> int:
     """The stage's present position, signed (multi-turn), ticks."""
     raw = bus.read_field(sid, "present_position", **kw)
-    return mx28.signed16(raw) if bus.protocol == 1 else raw
+    return servo_facts.signed16(raw) if bus.protocol == 1 else raw
 
 
 def _multi_turn(bus: Bus, sid: int, kw: dict) -> bool:
     if bus.protocol == 1:
-        return bus.read_field(sid, "min_position", **kw) == bus.read_field(sid, "max_position", **kw) == mx28.MAX_TICK
-    return bus.read_field(sid, "operating_mode", **kw) == mx28.P2_EXTENDED_POSITION_MODE
+        return bus.read_field(sid, "min_position", **kw) == bus.read_field(sid, "max_position", **kw) == servo_facts.MAX_TICK
+    return bus.read_field(sid, "operating_mode", **kw) == servo_facts.P2_EXTENDED_POSITION_MODE
 
 
 def connect_stage(bus: Bus, rig: Rig, log: RunLog, now: Callable[[], float]) -> tuple[int, bool]:
@@ -89,9 +89,9 @@ def connect_stage(bus: Bus, rig: Rig, log: RunLog, now: Callable[[], float]) -> 
         bus.write_field(st.id, "torque_enable", 0, **kw)
         if bus.protocol == 1:
             for name in ("min_position", "max_position"):
-                bus.write_field(st.id, name, mx28.MAX_TICK, **kw)
+                bus.write_field(st.id, name, servo_facts.MAX_TICK, **kw)
         else:
-            bus.write_field(st.id, "operating_mode", mx28.P2_EXTENDED_POSITION_MODE, **kw)
+            bus.write_field(st.id, "operating_mode", servo_facts.P2_EXTENDED_POSITION_MODE, **kw)
         bus.write_field(st.id, "return_delay", int(round(rig.return_delay_us / 2)), **kw)
     _torque_cap(bus, rig, st.id, kw)
     pos = _stage_position(bus, st.id, kw)
@@ -111,9 +111,9 @@ def home_stage(bus: Bus, rig: Rig) -> int:
     name = "multi_turn_offset" if bus.protocol == 1 else "homing_offset"
     old = bus.read_field(st.id, name, **kw)
     new = old + (st.home_ticks - _stage_position(bus, st.id, kw))
-    if bus.protocol == 1 and abs(new) > mx28.P1_MULTI_TURN_OFFSET_LIMIT:
+    if bus.protocol == 1 and abs(new) > servo_facts.P1_MULTI_TURN_OFFSET_LIMIT:
         raise StopRun(f"the insertion stage's offset {new} needed for home is beyond the MX-28's "
-                      f"+-{mx28.P1_MULTI_TURN_OFFSET_LIMIT}; power-cycle the stage servo and home again", "stage", st.id)
+                      f"+-{servo_facts.P1_MULTI_TURN_OFFSET_LIMIT}; power-cycle the stage servo and home again", "stage", st.id)
     bus.write_field(st.id, name, new, **kw)
     pos = _stage_position(bus, st.id, kw)
     bus.write_field(st.id, "goal_position", pos, **kw)
@@ -128,7 +128,7 @@ def _identify(bus: Bus, servo: ServoConfig, kw: dict) -> tuple[int, int]:
 def _identify_id(bus: Bus, sid: int, name: str, kw: dict) -> tuple[int, int]:
     """(model number, firmware version) of servo ``sid`` (``name`` in messages); StopRun unless
     it answers as an MX-28."""
-    expect = mx28.MODEL_NUMBER[bus.protocol]
+    expect = servo_facts.MODEL_NUMBER[bus.protocol]
     try:
         model = bus.ping(sid, **kw)
     except BusTimeout:

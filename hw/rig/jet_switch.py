@@ -1,4 +1,4 @@
-"""Switching the high voltage at the plan's jet phases during a run (rig.toml ``[hv]``, :mod:`hw.hv`).
+"""Switching the high voltage at the plan's jet phases during a run (rig.toml ``[hv]``, :mod:`hw.rig.hv`).
 
 - manual: the operator is asked "switch the high voltage ON/OFF" and the run waits; with
   ``--yes`` nobody can answer, so the change is only announced on the terminal and logged
@@ -12,16 +12,16 @@ In a safe stop :meth:`HvSwitch.stop` switches the output off (or tells the opera
 
 from __future__ import annotations
 
-from hw import dynamixel as dx
-from hw import hv
-from hw.bus import Bus
+from hw.bus import dynamixel as dx
+from hw.rig import hv
+from hw.bus.bus import Bus
 from hw.errors import BusChecksumError, BusTimeout, StopRun
-from hw.hv import HvConfig
+from hw.rig.hv import HvConfig
 from planner.core.errors import HardwareError
 
 
 class HvSwitch:
-    """The high voltage of one run: ``cfg`` from the rig, ``operator`` (:class:`hw.operator.Operator`)
+    """The high voltage of one run: ``cfg`` from the rig, ``operator`` (:class:`hw.run.operator.Operator`)
     for the manual mode, ``yes`` = unattended, ``log`` and ``now()`` for the records."""
 
     def __init__(self, cfg: HvConfig, operator, yes: bool, log, now):

@@ -3,7 +3,7 @@ the measurement (the operator's protractor or scale reading, or a camera's CSV r
 
 Sections: from the straight pose up to ``+range`` in ``step`` increments, down to ``-range``, back
 to straight, so that both approach directions occur and the backlash is measured
-(:func:`hw.calibrate.fit_section`). The stage: from home out to ``travel`` and back, the tube's
+(:func:`hw.calibration.calibrate.fit_section`). The stage: from home out to ``travel`` and back, the tube's
 mark read at each step; the fit is the same line, ``pushed_mm = a * ticks + c + d * s``, which gives
 ``mm_per_rev = 4096 |a|``, the direction and the backlash (:func:`fit_stage`).
 
@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from hw import mx28
-from hw.calibrate import approach_signs
-from hw.connect import connect_kw, connect_servos, connect_stage, home_stage, torque_on
+from hw.bus import servo_facts
+from hw.calibration.calibrate import approach_signs
+from hw.run.connect import connect_kw, connect_servos, connect_stage, home_stage, torque_on
 from hw.errors import StopRun
-from hw.rig import Rig
-from hw.runlog import RunLog
+from hw.rig.rig import Rig
+from hw.run.runlog import RunLog
 from planner.core.errors import ConfigError
 from planner.model.robot import Robot
 
@@ -79,7 +79,7 @@ def fit_stage(ticks, pushed_mm, nominal_mm_per_rev: float) -> StageFit:
     A = np.column_stack([np.ones_like(t), t] + ([s] if both else []))
     coef, *_ = np.linalg.lstsq(A, y, rcond=None)
     a = coef[1]
-    mm_per_rev = abs(a) * mx28.TICKS_PER_REV
+    mm_per_rev = abs(a) * servo_facts.TICKS_PER_REV
     if not 0.2 * nominal_mm_per_rev <= mm_per_rev <= 5 * nominal_mm_per_rev:
         raise ConfigError(f"stage: the fit gives {mm_per_rev:.2f} mm per revolution, far from rig.toml's "
                           f"{nominal_mm_per_rev:g}; check the readings (mm) and their order")
@@ -124,7 +124,7 @@ def _stepping_rig(rig: Rig, robot: Robot, plans: dict) -> Rig:
     for s in rig.servos:
         ticks = plans.get(s.section)
         if ticks:
-            lo, hi = max(0, min(ticks) - 8), min(mx28.MAX_TICK, max(ticks) + 8)
+            lo, hi = max(0, min(ticks) - 8), min(servo_facts.MAX_TICK, max(ticks) + 8)
             s = replace(s, min_ticks=min(lo, s.zero_ticks - 1), max_ticks=max(hi, s.zero_ticks + 1))
         servos.append(s)
     return rig.with_changes(servos=tuple(servos))
@@ -139,7 +139,7 @@ def _go(bus, sid: int, goal: int, lo: int, hi: int, signed: bool) -> int:
     t_end = time.monotonic() + SETTLE_TIMEOUT_S
     while True:
         raw = bus.read_field(sid, "present_position", **kw)
-        pos = mx28.signed16(raw) if signed and bus.protocol == 1 else raw
+        pos = servo_facts.signed16(raw) if signed and bus.protocol == 1 else raw
         if abs(pos - goal) <= 1:
             return pos
         if time.monotonic() > t_end:
@@ -173,7 +173,7 @@ def run_steps(bus, rig: Rig, robot: Robot, plans: dict, measure, log: RunLog | N
         # sections at ~10 rpm of the wheel (a step of a few degrees of bend takes a few 10 ms), the
         # stage at its own top speed
         motor = rig.stage.motor_rad_s(rig.stage.max_speed_mm_s) if axis == "stage" else 1.0
-        bus.write_field(sid, "speed", mx28.speed_units(bus.protocol, motor), **connect_kw(rig))
+        bus.write_field(sid, "speed", servo_facts.speed_units(bus.protocol, motor), **connect_kw(rig))
         values = []
         for n, goal in enumerate(ticks):
             _go(bus, sid, goal, lo, hi, signed)

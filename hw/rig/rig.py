@@ -15,8 +15,8 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from hw.hv import HvConfig, hv_from_dict, hv_to_toml
-from hw.stage import StageConfig, stage_from_dict, stage_to_toml
+from hw.rig.hv import HvConfig, hv_from_dict, hv_to_toml
+from hw.rig.stage import StageConfig, stage_from_dict, stage_to_toml
 from planner.core.atomic import atomic_write_text
 from planner.core.errors import ConfigError
 from planner.core.settings_file import read_toml, tomllib

@@ -1,5 +1,5 @@
 """The phases of a run: the plan's segments cut at every change of their jet state, and the
-retraction, each as the checked :class:`hw.setpoints.Setpoints` the executor streams.
+retraction, each as the checked :class:`hw.run.setpoints.Setpoints` the executor streams.
 
 A segment whose ``jet`` column goes off -> on -> off (the sweep's jet-off lead-in, then the
 trace) becomes phases that each keep one state; a phase ends on the knot where the state changes
@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from hw.rig import Rig
-from hw.setpoints import Setpoints, home_depth_mm, resample
+from hw.rig.rig import Rig
+from hw.run.setpoints import Setpoints, home_depth_mm, resample
 from planner.core.errors import PlanFileError
 from planner.model.robot import Robot
 from planner.plan import Plan, Segment
@@ -86,7 +86,7 @@ def build_phases(plan: Plan, rig: Rig, robot: Robot, kinds, *, with_stage: bool,
                  only_retract: bool = False) -> tuple[list[Setpoints], list[str]]:
     """The run's phases in order and the warnings: the segments of ``kinds`` (none with
     ``only_retract``), then the retraction when ``retract``. The plan is one
-    :func:`hw.setpoints.check_plan_for_rig` accepted."""
+    :func:`hw.run.setpoints.check_plan_for_rig` accepted."""
     d0 = home_depth_mm(plan)
     home = (0.0 if d0 is None else d0, with_stage and d0 is not None)
     chosen = [] if only_retract else [(i, s) for i, s in enumerate(plan.segments) if s.kind in kinds]

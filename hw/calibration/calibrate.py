@@ -9,7 +9,7 @@ and ``b`` the backlash (dead band) in ticks. It is linear in (1, ticks, s): ordi
 on ``theta = a * ticks + c + d * s`` gives ``ticks_per_rad = 1/|a|``, ``direction = sign(a)``,
 ``zero = -c/a`` and ``b = -2 d/a``. The backlash is identifiable only when both approach
 directions occur; otherwise it is reported as not measured and set to 0. The executor adds
-``s * b / 2`` to every goal (``hw.setpoints.compensate_backlash``), the inverse of this model.
+``s * b / 2`` to every goal (``hw.run.setpoints.compensate_backlash``), the inverse of this model.
 
 ``gain`` in rig.toml is ``ticks_per_rad`` over the nominal ``(r_t / r_w) * 4096 / (2 pi)``.
 """
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hw.rig import SECTIONS, Rig, ServoConfig
+from hw.rig.rig import SECTIONS, Rig, ServoConfig
 from planner.core.errors import ConfigError
 from planner.model.robot import Robot
 

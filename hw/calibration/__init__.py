@@ -1,0 +1,1 @@
+"""Calibration: fit zero, gain and backlash from measured pairs, and step the axes to measure them."""
