@@ -128,7 +128,6 @@ def _figures(recs: list[dict], summary: dict, rig) -> dict:
             "late_ms_max": round(float(late.max()), 4),
             "late_cycles_fraction": round(float(np.mean(late > 1e3 / rig.stream_rate_hz / 2)), 4),
             "missed_deadlines_fraction": round(summary["missed_deadlines"] / max(1, deadlines), 4),
-            "skipped_setpoints": summary["skipped_setpoints"],
             "tracking_ticks_p50": int(np.percentile(err, 50)), "tracking_ticks_p99": int(np.percentile(err, 99)),
             "tracking_ticks_max": int(err.max()), "tube_lag_mm_p99": round(float(np.percentile(lag, 99)), 3),
             "bends_lead_mm_max": round(float(lead.max()), 4), "timeouts": summary["timeouts"],

@@ -39,7 +39,7 @@ LAYERS = {
 }
 """Layer -> the layers its modules may import."""
 
-LAZY_ALLOWED = ("matplotlib", "planner.figures", "distributed", "dask", "ompl", "hw.emulator.emulator", "serial",
+LAZY_ALLOWED = ("matplotlib", "planner.figures", "distributed", "dask", "ompl", "hw.emulator", "serial",
                 "planner.world.vtk_io", "planner.world.label_map")
 """What may be imported inside a function, because it is heavy or optional and used on one path
 only: plotting (only when figures are drawn), Dask (only with --scheduler), OMPL (benchmarks), the
@@ -72,7 +72,7 @@ def project_modules() -> dict[str, str]:
 
 
 def layer_of(module: str) -> str:
-    """'planner.world' for planner.world.phantom, 'hw' for hw.bus.bus, the package for anything else."""
+    """'planner.world' for planner.world.phantom, 'hw' for hw.bus, the package for anything else."""
     parts = module.split(".")
     if parts[0] != "planner" or len(parts) == 1:
         return parts[0]

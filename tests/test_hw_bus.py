@@ -58,7 +58,7 @@ def _wait_for_output(emu, bytes_before: int, limit_s: float = 5.0) -> None:
 
 def test_ping_reports_the_mx28_model(emu):
     with _bus(emu) as bus:
-        assert bus.ping(1) == bus.ping(2) == servo_facts.MODEL_NUMBER[emu.protocol]
+        assert bus.ping(1) == bus.ping(2) == servo_facts.SERVO.facts(emu.protocol).model_number
         with pytest.raises(BusTimeout, match="no answer"):
             bus.ping(7, retries=0, timeout_s=0.05)  # silence: no pause can fake an answer
 
@@ -293,7 +293,7 @@ def test_the_emulated_stage_turns_many_times_reports_its_load_and_stalls(protoco
             bus.write_field(3, "max_position", 4095)
             offset = "multi_turn_offset"
         else:
-            bus.write_field(3, "operating_mode", servo_facts.P2_EXTENDED_POSITION_MODE)
+            bus.write_field(3, "operating_mode", servo_facts.extended_position_mode())
             offset = "homing_offset"
         bus.write_field(3, offset, -2048)  # homed: it reads 0 where it stands
         assert signed(bus.read_field(3, "present_position")) == 0

@@ -123,13 +123,13 @@ def test_sync_write_and_bulk_read_lengths_match_the_manual():
     assert br[3] == 3 * 2 + 3
 
 
-def test_control_table_addresses_from_the_issue():
+def test_the_mx28_control_table_addresses_are_the_e_manuals():
     p1, p2 = servo_facts.table(1), servo_facts.table(2)
     assert [p1[n].address for n in ("torque_enable", "goal_position", "speed", "torque_limit", "present_position",
                                      "min_position", "max_position", "return_delay")] == [24, 30, 32, 34, 36, 6, 8, 5]
     assert [p2[n].address for n in ("torque_enable", "hardware_error", "speed", "goal_position", "present_position",
                                      "min_position", "max_position")] == [64, 70, 112, 116, 132, 52, 48]
-    assert servo_facts.MODEL_NUMBER == {1: 29, 2: 30}
+    assert servo_facts.SERVO.model_numbers() == {1: 29, 2: 30}
     for t in (p1, p2):  # no two fields overlap
         spans = sorted((f.address, f.address + f.size) for f in t.values())
         assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:], strict=False))

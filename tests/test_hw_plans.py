@@ -4,6 +4,7 @@ how plan knots become goal ticks: resampling, the rig's calibration, limits, bac
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -26,11 +27,36 @@ from planner.model.limits import motion_findings
 from planner.plan import Plan, Segment, robot_block
 
 
-def make_plan(robot, kinds=("sweep",), duration_s=0.4, amp_deg=None, knots=21, certified=True,
-              sha=None, depth_mm=(0.0, 20.0), tick_maps=None) -> Plan:
-    """A small plan: each segment bends both sections along sin/cos of amplitude ``amp_deg`` over
-    ``duration_s`` (default: a peak bend rate of 60 deg/s, below the shipped rig's 90); ticks
-    filled with ``tick_maps`` (default: the nominal maps)."""
+@dataclass(frozen=True)
+class PlanShape:
+    """The shape of a small test plan (see :func:`make_plan`)."""
+
+    kinds: tuple[str, ...] = ("sweep",)
+    """Its segments' kinds, in order."""
+    duration_s: float = 0.4
+    """Each segment's duration, s."""
+    amp_deg: tuple[float, float] | None = None
+    """Bend amplitude per section, deg (None: a peak bend rate of 60 deg/s)."""
+    knots: int = 21
+    """Knots per segment."""
+    certified: bool = True
+    """The certificate's verdict."""
+    sha: str | None = None
+    """A robot sha256 to claim (None: the robot's own)."""
+    depth_mm: tuple[float, float] = (0.0, 20.0)
+    """Insertion depth from .. to, mm (a sweep stays at the second)."""
+    tick_maps: tuple | None = None
+    """The section tick maps that fill the ticks (None: the nominal maps)."""
+
+
+def make_plan(robot, shape: PlanShape | None = None, **fields) -> Plan:
+    """A small plan of ``shape`` (``**fields``: PlanShape's fields as keywords): each segment bends
+    both sections along sin/cos of amplitude ``amp_deg`` over ``duration_s`` (default: a peak bend
+    rate of 60 deg/s, below the shipped rig's 90); ticks filled with ``tick_maps`` (default: the
+    nominal maps)."""
+    p = replace(shape or PlanShape(), **fields)
+    kinds, duration_s, amp_deg, knots, depth_mm, tick_maps = p.kinds, p.duration_s, p.amp_deg, p.knots, p.depth_mm, p.tick_maps
+    certified, sha = p.certified, p.sha
     if amp_deg is None:
         a = 60.0 * duration_s / (2 * np.pi)
         amp_deg = (a, 2 * a)

@@ -37,12 +37,6 @@ SYNC_WRITE = 0x83
 BULK_READ = 0x92
 BULK_WRITE = 0x93  # P2
 
-INSTRUCTION_NAMES = {
-    PING: "PING", READ: "READ", WRITE: "WRITE", REG_WRITE: "REG_WRITE", ACTION: "ACTION",
-    FACTORY_RESET: "FACTORY_RESET", REBOOT: "REBOOT", CLEAR: "CLEAR", STATUS: "STATUS",
-    SYNC_READ: "SYNC_READ", SYNC_WRITE: "SYNC_WRITE", BULK_READ: "BULK_READ", BULK_WRITE: "BULK_WRITE",
-}
-
 P1_HEADER = b"\xff\xff"
 P2_HEADER = b"\xff\xff\xfd\x00"
 
@@ -348,7 +342,3 @@ def as_status(pkt: Packet) -> Packet:
         return pkt
     return Packet(1, pkt.id, STATUS, pkt.params, pkt.instruction)
 
-
-def wire_bits(n_bytes: int) -> int:
-    """Bits on an 8N1 UART for ``n_bytes``: 1 start + 8 data + 1 stop each."""
-    return 10 * n_bytes

@@ -79,7 +79,7 @@ def fit_stage(ticks, pushed_mm, nominal_mm_per_rev: float) -> StageFit:
     A = np.column_stack([np.ones_like(t), t] + ([s] if both else []))
     coef, *_ = np.linalg.lstsq(A, y, rcond=None)
     a = coef[1]
-    mm_per_rev = abs(a) * servo_facts.TICKS_PER_REV
+    mm_per_rev = abs(a) * servo_facts.SERVO.ticks_per_rev
     if not 0.2 * nominal_mm_per_rev <= mm_per_rev <= 5 * nominal_mm_per_rev:
         raise ConfigError(f"stage: the fit gives {mm_per_rev:.2f} mm per revolution, far from rig.toml's "
                           f"{nominal_mm_per_rev:g}; check the readings (mm) and their order")
@@ -124,7 +124,7 @@ def _stepping_rig(rig: Rig, robot: Robot, plans: dict) -> Rig:
     for s in rig.servos:
         ticks = plans.get(s.section)
         if ticks:
-            lo, hi = max(0, min(ticks) - 8), min(servo_facts.MAX_TICK, max(ticks) + 8)
+            lo, hi = max(0, min(ticks) - 8), min(servo_facts.max_tick(), max(ticks) + 8)
             s = replace(s, min_ticks=min(lo, s.zero_ticks - 1), max_ticks=max(hi, s.zero_ticks + 1))
         servos.append(s)
     return rig.with_changes(servos=tuple(servos))

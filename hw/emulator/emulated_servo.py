@@ -1,18 +1,18 @@
-"""Emulated MX-28 servos, without any I/O: each one's control table, motion and injected faults,
-and the status packets a chain of them sends back for an instruction packet.
+"""Emulated servos (MX-28 by default), without any I/O: each one's control table, motion and
+injected faults, and the status packets a chain of them sends back for an instruction packet.
 
-- a control table per servo (``hw/servo_facts.py``) with factory defaults, EEPROM/RAM access rules,
+- a control table per servo (the model's, :mod:`planner.model.servos`) with factory defaults, EEPROM/RAM access rules,
   angle limits enforced on goal positions (P1 'angle limit' bit / P2 'data limit' error);
 - motion: the present position moves towards the goal at the moving speed (P1 moving speed,
-  P2 profile velocity; 0 = the 55 rpm no-load speed), only with torque on and a torque limit > 0;
+  P2 profile velocity; 0 = the model's no-load speed), only with torque on and a torque limit > 0;
   present speed and present load follow (a free move costs FREE_LOAD_PERCENT of the torque);
-- multi-turn mode (P1: both angle limits 4095; P2: operating mode 4, extended position) for the
-  insertion stage: signed goals within +-28672 ticks (P1), the multi-turn / homing offset added
+- multi-turn mode (P1: both angle limits at the top tick; P2: extended position mode) for the
+  insertion stage: signed goals within the model's multi-turn limit, the multi-turn / homing offset added
   to every position the servo reports and takes;
 - answers: status return level 0/1/2; broadcast instructions get no answer (PING always
   does); chained replies of BULK_READ/SYNC_READ come in request order and a silent servo breaks
-  the chain, as on a real bus; each answer comes after the servo's return delay (2 us per unit,
-  factory 250 = 0.5 ms) and any injected delay;
+  the chain, as on a real bus; each answer comes after the servo's return delay (MX-28: 2 us per
+  unit, factory 250 = 0.5 ms) and any injected delay;
 - servo faults (:func:`inject_servo_fault`): ``mute``, ``corrupt`` its answers, ``slow``
   answers, ``overload`` or ``overheating`` (shutdown: torque off), ``stall`` (an obstruction:
   the axis stops where it is and its load rises to the torque limit), ``drag`` (it moves at a
@@ -38,8 +38,6 @@ P1_OVERLOAD, P1_OVERHEATING = 0x20, 0x04
 """P1 status error bits (also the P2 hardware error bits) of the two shutdown faults."""
 FREE_LOAD_PERCENT = 8.0
 """Load of a free move (friction), % of the maximum torque."""
-P2_EXTENDED_LIMIT_TICKS = 1_048_575
-"""P2 extended position mode goal range, +- ticks."""
 
 Reply = tuple[float, bytes]
 """One status packet on the wire: (delay after the previous byte on the bus, s; its bytes)."""
@@ -62,13 +60,19 @@ class ServoFaults:
 
 
 class EmulatedServo:
-    """One MX-28: its control table and its motion. Not thread-safe; the Emulator holds a lock."""
+    """One servo of ``model``: its control table and its motion, answering with the model number
+    of that model's ``protocol`` firmware. Not thread-safe; the Emulator holds a lock."""
 
-    def __init__(self, servo_id: int, protocol: int, position_ticks: int = 2048, now: float | None = None):
-        """``now``: the emulator clock's time at power-on, s (default ``time.monotonic()``)."""
+    def __init__(self, servo_id: int, protocol: int, position_ticks: int | None = None, now: float | None = None,
+                 model: servo_facts.ServoModel = servo_facts.SERVO):
+        """``position_ticks``: where it stands at power-on (default the model's zero); ``now``: the
+        emulator clock's time at power-on, s (default ``time.monotonic()``)."""
         self.protocol = protocol
-        self.table = servo_facts.table(protocol)
-        self.mem = bytearray(servo_facts.TABLE_SIZE[protocol])
+        self.model = model
+        self.table = model.table(protocol)
+        self.mem = bytearray(model.facts(protocol).table_size)
+        if position_ticks is None:
+            position_ticks = model.zero_ticks
         for f in self.table.values():
             self._store(f, f.default)
         self._store(self.table["id"], servo_id)
@@ -103,14 +107,14 @@ class EmulatedServo:
 
     # ---- physics --------------------------------------------------------------------------
     def speed_ticks_s(self) -> float:
-        return servo_facts.speed_ticks_per_s(self.protocol, self.get("speed"))
+        return servo_facts.speed_ticks_per_s(self.protocol, self.get("speed"), self.model)
 
     @property
     def multi_turn(self) -> bool:
-        """P1: both angle limits 4095; P2: extended position mode."""
+        """P1: both angle limits at the top tick; P2: extended position mode."""
         if self.protocol == 1:
-            return self.get("min_position") == self.get("max_position") == servo_facts.MAX_TICK
-        return self.get("operating_mode") == servo_facts.P2_EXTENDED_POSITION_MODE
+            return self.get("min_position") == self.get("max_position") == servo_facts.max_tick(self.model)
+        return self.get("operating_mode") == servo_facts.extended_position_mode(self.model)
 
     @property
     def offset(self) -> int:
@@ -128,7 +132,7 @@ class EmulatedServo:
         """Goals this servo takes (others get the angle-limit / data-limit error)."""
         if not self.multi_turn:
             return self.get("min_position"), self.get("max_position")
-        lim = servo_facts.MULTI_TURN_LIMIT_TICKS if self.protocol == 1 else P2_EXTENDED_LIMIT_TICKS
+        lim = servo_facts.multi_turn_limit_ticks(self.protocol, self.model)
         return -lim, lim
 
     def _torque_cap_percent(self) -> float:
@@ -156,12 +160,13 @@ class EmulatedServo:
         self.set("present_position", int(round(self.position)) + self.offset)
         self.set("moving", int(moving))
         self.set("present_load", servo_facts.load_raw(self.protocol, load))
-        rpm = velocity * 60 / servo_facts.TICKS_PER_REV
+        rpm = velocity * 60 / self.model.ticks_per_rev
+        unit = self.model.facts(self.protocol).speed_rpm_per_unit
         if self.protocol == 1:
-            units = min(1023, int(round(abs(rpm) / servo_facts.P1_SPEED_RPM_PER_UNIT)))
+            units = min(1023, int(round(abs(rpm) / unit)))
             self.set("present_speed", units | (0x400 if rpm < 0 else 0))
         else:
-            self.set("present_velocity", int(round(rpm / servo_facts.P2_VELOCITY_RPM_PER_UNIT)))
+            self.set("present_velocity", int(round(rpm / unit)))
 
     def shutdown(self, bit: int) -> None:
         """A shutdown fault: torque off (P1 also drops the torque limit to 0)."""
@@ -190,7 +195,7 @@ class EmulatedServo:
             data = data[:-1] + bytes(((data[-1] ^ 0x5A),))
             if self.faults.corrupt > 0:
                 self.faults.corrupt -= 1
-        delay = self.get("return_delay") * servo_facts.RETURN_DELAY_S_PER_UNIT + self.faults.slow_s
+        delay = self.get("return_delay") * self.model.return_delay_s_per_unit + self.faults.slow_s
         return delay, data
 
     # ---- instructions -----------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""MX-28 servos on a pseudo-terminal: the bus the executor talks to when there is no rig.
+"""Dynamixel servos (MX-28 by default) on a pseudo-terminal: the bus the executor talks to when
+there is no rig.
 
 :class:`Emulator` opens a pty pair (``os.openpty``); programs open :attr:`Emulator.port` (a
 ``/dev/pts/N`` path) exactly like ``/dev/ttyACM0``. A background thread decodes instruction
@@ -37,6 +38,7 @@ from hw.bus import dynamixel as dx
 from hw.emulator.emulated_board import EmulatedBoard
 from hw.emulator.emulated_servo import SERVO_FAULTS, EmulatedServo, ServoFaults, answer, inject_servo_fault
 from planner.core.errors import ConfigError
+from planner.model.servos import DEFAULT_SERVO, servo_model
 
 DEVICE_FAULTS = ("vanish", "banner")
 """Faults of the whole device (the OpenCM and its USB link), not of one servo."""
@@ -63,7 +65,9 @@ def _open_pty(baud: int) -> tuple[int, int, str]:
 
 
 class Emulator:
-    """MX-28 servos ``ids`` speaking ``protocol`` on a new pseudo-terminal at ``baud``.
+    """Servos ``ids`` of model ``servo`` (``planner/data/servos/<servo>.toml``: its tables and
+    model number) speaking ``protocol`` on a new pseudo-terminal at ``baud``, standing at the
+    model's zero.
 
     Use as a context manager or call :meth:`start` / :meth:`stop`. ``return_delay_us`` sets every
     servo's return delay (None keeps the factory 500 us). Thread-safe :meth:`inject`/:meth:`clear`.
@@ -79,14 +83,15 @@ class Emulator:
     bus's; tests use it as the proof that allows a re-run."""
 
     def __init__(self, protocol: int = 1, ids=(1, 2), baud: int = 1_000_000, return_delay_us: float | None = None,
-                 position_ticks: int = 2048, realtime: bool = True, clock=time.monotonic, board_id: int | None = None):
+                 servo: str = DEFAULT_SERVO, realtime: bool = True, clock=time.monotonic, board_id: int | None = None):
         if protocol not in (1, 2):
             raise ConfigError(f"protocol must be 1 or 2, got {protocol!r}")
         self.protocol = protocol
         self.baud = int(baud)
         self.realtime = realtime
         self.clock = clock
-        self.servos = {i: EmulatedServo(i, protocol, position_ticks, clock()) for i in ids}
+        model = servo_model(servo)
+        self.servos = {i: EmulatedServo(i, protocol, now=clock(), model=model) for i in ids}
         self.board = EmulatedBoard(board_id, protocol, clock()) if board_id is not None else None
         """The espin sketch's own device (the high-voltage output), or None."""
         if return_delay_us is not None:

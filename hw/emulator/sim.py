@@ -6,30 +6,26 @@ from __future__ import annotations
 
 from hw.bus import servo_facts
 from hw.emulator.emulator import Emulator
-from hw.rig.rig import Rig
-from hw.run.setpoints import Setpoints
 
 
-def prepare_inserted(emu: Emulator, rig: Rig, first: Setpoints) -> None:
-    """The emulated stage homed, in multi-turn mode, torque on, holding the tube where ``first``
-    (the run's first phase) starts; the sections holding that phase's start pose."""
-    st = rig.stage
-    target = int(st.ticks(first.pushed_mm()[0]))
+def prepare_inserted(emu: Emulator, stage_id: int, stage_ticks: int, section_ticks: dict[int, int]) -> None:
+    """The emulated stage ``stage_id`` homed, in multi-turn mode, torque on, holding the tube at
+    ``stage_ticks``; each section servo {id: ticks} holding that pose (the first phase's start)."""
     with emu.lock:
-        s = emu.servos[st.id]
+        s = emu.servos[stage_id]
         if s.protocol == 1:
-            s.set("min_position", servo_facts.MAX_TICK)
-            s.set("max_position", servo_facts.MAX_TICK)
-            s.set("multi_turn_offset", target - int(round(s.position)))
+            s.set("min_position", servo_facts.max_tick(s.model))
+            s.set("max_position", servo_facts.max_tick(s.model))
+            s.set("multi_turn_offset", stage_ticks - int(round(s.position)))
         else:
-            s.set("operating_mode", servo_facts.P2_EXTENDED_POSITION_MODE)
-            s.set("homing_offset", target - int(round(s.position)))
-        s.set("goal_position", target)
+            s.set("operating_mode", servo_facts.extended_position_mode(s.model))
+            s.set("homing_offset", stage_ticks - int(round(s.position)))
+        s.set("goal_position", stage_ticks)
         s.set("torque_enable", 1)
         s.update(emu.clock())
-        for k, servo in enumerate(rig.servos):
-            b = emu.servos[servo.id]
-            b.position = float(first.sent_ticks[0][k])
-            b.set("goal_position", int(first.sent_ticks[0][k]))
+        for sid, ticks in section_ticks.items():
+            b = emu.servos[sid]
+            b.position = float(ticks)
+            b.set("goal_position", int(ticks))
             b.set("torque_enable", 1)
             b.update(emu.clock())

@@ -76,15 +76,15 @@ class StageConfig:
         if not (math.isfinite(self.min_mm) and math.isfinite(self.max_mm) and self.min_mm <= 0 < self.max_mm):
             raise ConfigError(f"{w}min_mm' and 'max_mm' need min_mm <= 0 < max_mm (home is 0), got {self.min_mm}, {self.max_mm}")
         lo, hi = self.ticks_range
-        if lo < -servo_facts.MULTI_TURN_LIMIT_TICKS or hi > servo_facts.MULTI_TURN_LIMIT_TICKS:
+        if lo < -servo_facts.multi_turn_limit_ticks(1) or hi > servo_facts.multi_turn_limit_ticks(1):
             raise ConfigError(f"rig.toml: [stage] the travel {self.min_mm:g}..{self.max_mm:g} mm at {self.mm_per_rev:g} mm/rev needs "
-                              f"ticks {lo}..{hi}, beyond the MX-28's multi-turn range +-{servo_facts.MULTI_TURN_LIMIT_TICKS}; "
+                              f"ticks {lo}..{hi}, beyond the MX-28's multi-turn range +-{servo_facts.multi_turn_limit_ticks(1)}; "
                               "shorten the travel, move home_ticks, or use a coarser lead")
 
     # ---- conversions --------------------------------------------------------------------------
     @property
     def mm_per_tick(self) -> float:
-        return self.mm_per_rev / servo_facts.TICKS_PER_REV
+        return self.mm_per_rev / servo_facts.SERVO.ticks_per_rev
 
     def ticks(self, pushed_mm) -> np.ndarray:
         """Integer servo ticks (int64, same shape) for ``pushed_mm`` ahead of home."""

@@ -72,8 +72,8 @@ def _stage_position(bus: Bus, sid: int, kw: dict) -> int:
 
 def _multi_turn(bus: Bus, sid: int, kw: dict) -> bool:
     if bus.protocol == 1:
-        return bus.read_field(sid, "min_position", **kw) == bus.read_field(sid, "max_position", **kw) == servo_facts.MAX_TICK
-    return bus.read_field(sid, "operating_mode", **kw) == servo_facts.P2_EXTENDED_POSITION_MODE
+        return bus.read_field(sid, "min_position", **kw) == bus.read_field(sid, "max_position", **kw) == servo_facts.max_tick()
+    return bus.read_field(sid, "operating_mode", **kw) == servo_facts.extended_position_mode()
 
 
 def connect_stage(bus: Bus, rig: Rig, log: RunLog, now: Callable[[], float]) -> tuple[int, bool]:
@@ -89,9 +89,9 @@ def connect_stage(bus: Bus, rig: Rig, log: RunLog, now: Callable[[], float]) -> 
         bus.write_field(st.id, "torque_enable", 0, **kw)
         if bus.protocol == 1:
             for name in ("min_position", "max_position"):
-                bus.write_field(st.id, name, servo_facts.MAX_TICK, **kw)
+                bus.write_field(st.id, name, servo_facts.max_tick(), **kw)
         else:
-            bus.write_field(st.id, "operating_mode", servo_facts.P2_EXTENDED_POSITION_MODE, **kw)
+            bus.write_field(st.id, "operating_mode", servo_facts.extended_position_mode(), **kw)
         bus.write_field(st.id, "return_delay", int(round(rig.return_delay_us / 2)), **kw)
     _torque_cap(bus, rig, st.id, kw)
     pos = _stage_position(bus, st.id, kw)
@@ -111,9 +111,9 @@ def home_stage(bus: Bus, rig: Rig) -> int:
     name = "multi_turn_offset" if bus.protocol == 1 else "homing_offset"
     old = bus.read_field(st.id, name, **kw)
     new = old + (st.home_ticks - _stage_position(bus, st.id, kw))
-    if bus.protocol == 1 and abs(new) > servo_facts.P1_MULTI_TURN_OFFSET_LIMIT:
+    if bus.protocol == 1 and abs(new) > servo_facts.multi_turn_offset_limit_ticks():
         raise StopRun(f"the insertion stage's offset {new} needed for home is beyond the MX-28's "
-                      f"+-{servo_facts.P1_MULTI_TURN_OFFSET_LIMIT}; power-cycle the stage servo and home again", "stage", st.id)
+                      f"+-{servo_facts.multi_turn_offset_limit_ticks()}; power-cycle the stage servo and home again", "stage", st.id)
     bus.write_field(st.id, name, new, **kw)
     pos = _stage_position(bus, st.id, kw)
     bus.write_field(st.id, "goal_position", pos, **kw)
@@ -128,7 +128,7 @@ def _identify(bus: Bus, servo: ServoConfig, kw: dict) -> tuple[int, int]:
 def _identify_id(bus: Bus, sid: int, name: str, kw: dict) -> tuple[int, int]:
     """(model number, firmware version) of servo ``sid`` (``name`` in messages); StopRun unless
     it answers as an MX-28."""
-    expect = servo_facts.MODEL_NUMBER[bus.protocol]
+    expect = servo_facts.SERVO.facts(bus.protocol).model_number
     try:
         model = bus.ping(sid, **kw)
     except BusTimeout:

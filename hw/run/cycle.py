@@ -23,6 +23,24 @@ from hw.run.runlog import RunLog
 from hw.run.setpoints import check_goal
 
 
+@dataclass(frozen=True)
+class CycleGoals:
+    """What one cycle sends and logs."""
+
+    phase: str
+    """What is running (the log line's ``phase``)."""
+    k: int
+    """The cycle's number within its phase."""
+    goal: list
+    """The goal per axis at this time, ticks."""
+    sent: list
+    """What is sent per axis (the goal with backlash compensation), ticks."""
+    plan_t_s: float | None = None
+    """Plan time of the goal, s into the phase (None: not streaming)."""
+    late_ms: float | None = None
+    """How late the cycle started after its deadline, ms (None: not streaming)."""
+
+
 @dataclass
 class RunState:
     """Timing and positions of one run (the fault counts are the FaultMonitor's)."""
@@ -70,19 +88,18 @@ class Cycler:
         return self.bus.sync_write_packet(self.goal_field.address, self.goal_field.size,
                                           {a.id: int(v) for a, v in zip(self.axes, sent, strict=True)})
 
-    def cycle(self, phase: str, k: int, plan_t, goal, sent, late_ms, tracking_ref=None, write: bool = True,
-              extra: dict | None = None) -> ReadBack:
-        """Send ``sent`` (if ``write``), read back, classify (tracking against ``tracking_ref`` =
+    def cycle(self, g: CycleGoals, tracking_ref=None, write: bool = True, extra: dict | None = None) -> ReadBack:
+        """Send ``g.sent`` (if ``write``), read back, classify (tracking against ``tracking_ref`` =
         (ticks, allowance) per axis when given), log one line (with ``extra`` fields), then stop
         the run if the faults say so. Returns the read-back."""
         st = self.st
         # the goals and the read-back in one write: one USB transfer to the OpenCM per cycle
-        rb = self.monitor.read_back(self.bus, self.goals_packet(sent) if write else b"")
+        rb = self.monitor.read_back(self.bus, self.goals_packet(g.sent) if write else b"")
         now = self.now()
         if rb.fresh:
             st.present = rb.present
         self.monitor.classify(rb, tracking_ref)
-        self.log.write(cycle_record(phase, k, now, plan_t, late_ms, goal, sent, rb, extra))
+        self.log.write(cycle_record(g, now, rb, extra))
         st.cycles += 1
         if rb.faults and st.first_fault_t is None:
             st.first_fault_t = now
@@ -106,12 +123,12 @@ class Cycler:
         return np.array([servo_facts.speed_ticks_per_s(p, servo_facts.speed_units(p, v)) for v in motor_rad_s])
 
 
-def cycle_record(phase: str, k: int, now: float, plan_t, late_ms, goal, sent, rb: ReadBack, extra) -> dict:
-    """The log line of one cycle."""
-    rec = {"event": "cycle", "phase": phase, "k": k, "t_s": round(now, 6),
-           "plan_t_s": None if plan_t is None else round(float(plan_t), 6),
-           "late_ms": None if late_ms is None else round(late_ms, 3),
-           "goal": [int(v) for v in goal], "sent": [int(v) for v in sent], "present": rb.present,
+def cycle_record(g: CycleGoals, now: float, rb: ReadBack, extra: dict | None) -> dict:
+    """The log line of one cycle at ``now`` (s since the run's start)."""
+    rec = {"event": "cycle", "phase": g.phase, "k": g.k, "t_s": round(now, 6),
+           "plan_t_s": None if g.plan_t_s is None else round(float(g.plan_t_s), 6),
+           "late_ms": None if g.late_ms is None else round(g.late_ms, 3),
+           "goal": [int(v) for v in g.goal], "sent": [int(v) for v in g.sent], "present": rb.present,
            "err_ticks": rb.err_ticks, "faults": rb.faults, **({"stale_suspect": True} if rb.stale else {})}
     if rb.loads is not None and any(x is not None for x in rb.loads):
         rec["load_pct"] = [None if x is None else round(x, 1) for x in rb.loads]

@@ -35,6 +35,8 @@ import datetime as _dt
 import math
 import sys
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +45,6 @@ from hw.rig.axes import rig_axes
 from hw.bus.bus import Bus
 from hw.run.connect import connect_servos, connect_stage, home_stage, torque_on
 from hw.run.cycle import Cycler, RunState
-from hw.emulator.emulator import Emulator
 from hw.errors import ExecutionAborted, LimitError, PortVanished, StopRun
 from hw.rig.jet_switch import HvSwitch
 from hw.run.operator import Operator
@@ -60,7 +61,6 @@ from hw.run.setpoints import (
     check_setpoints,
     depth_steps,
 )
-from hw.emulator.sim import prepare_inserted
 from hw.run.stream import Mover
 from planner.core.errors import ConfigError, HardwareError
 from planner.model.robot import Robot
@@ -68,34 +68,59 @@ from planner.model.tube_tilt import tilt_direction, tilt_instruction
 from planner.plan import Plan
 
 
-class Executor:
-    """Runs one plan on one rig. ``prompt(text) -> str`` asks the operator (default ``input``);
-    ``yes`` skips the prompts; ``segments`` selects segment kinds; ``log_path`` None = no log;
-    ``manual_insertion``: the tube is pushed by hand at prompts even if the rig has a stage;
-    ``retract``: only retract (the tube is in, at the end of the insertion); ``stay``: leave the
-    tube in at the end; ``progress``: a :class:`hw.run.progress.Progress` (default: none);
-    ``retract_hint``: options appended to the retraction command an abort offers."""
+@dataclass(frozen=True)
+class RunOptions:
+    """How one run goes (``espin execute``'s options)."""
 
-    def __init__(self, plan: Plan, rig: Rig, robot: Robot, *, segments=SEGMENT_KINDS, yes: bool = False,
-                 log_path: str | Path | None = None, prompt=None, plan_path: str | None = None,
-                 manual_insertion: bool = False, retract: bool = False, stay: bool = False, progress=None,
-                 retract_hint: str = ""):
-        bad = [s for s in segments if s not in SEGMENT_KINDS]
-        if bad or not segments:
-            raise ConfigError(f"--segments {','.join(segments)}: choose from insertion,sweep")
-        if retract and stay:
+    segments: tuple[str, ...] = SEGMENT_KINDS
+    """The segment kinds to run (insertion, sweep)."""
+    yes: bool = False
+    """Skip the operator's prompts (unattended)."""
+    log_path: str | Path | None = None
+    """The JSON-lines run log (None: no log)."""
+    prompt: Callable[[str], str] | None = None
+    """Asks the operator: ``prompt(text) -> answer`` (None: ``input``)."""
+    plan_path: str | None = None
+    """The plan file, for the log and the retraction command an abort offers."""
+    manual_insertion: bool = False
+    """The tube is pushed by hand at prompts even if the rig has a stage."""
+    retract: bool = False
+    """Only retract (the tube is in, at the end of the insertion)."""
+    stay: bool = False
+    """Leave the tube in at the end."""
+    progress: Progress | None = None
+    """The live line on a terminal (None: none)."""
+    retract_hint: str = ""
+    """Options appended to the retraction command an abort offers (the CLI's port and rig)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "segments", tuple(self.segments))
+        bad = [s for s in self.segments if s not in SEGMENT_KINDS]
+        if bad or not self.segments:
+            raise ConfigError(f"--segments {','.join(self.segments)}: choose from insertion,sweep")
+        if self.retract and self.stay:
             raise ConfigError("--retract and --stay contradict each other: --retract only takes the tube out")
+
+
+class Executor:
+    """Runs one plan on one rig with ``options`` (a :class:`RunOptions`; ``**fields`` are its
+    fields as keywords, a shorthand for ``RunOptions(...)``)."""
+
+    def __init__(self, plan: Plan, rig: Rig, robot: Robot, options: RunOptions | None = None, **fields):
+        o = replace(options or RunOptions(), **fields)
+        segments, retract, stay = o.segments, o.retract, o.stay
         self.plan, self.rig, self.robot = plan, rig, robot
-        self.segments = tuple(segments)
-        self.yes, self.log_path, self.prompt, self.plan_path = yes, log_path, prompt, plan_path
+        self.options = o
+        self.segments = segments
+        self.yes, self.log_path, self.prompt, self.plan_path = o.yes, o.log_path, o.prompt, o.plan_path
         self.only_retract = retract
         has_insertion = plan.segment("insertion") is not None
-        self.with_stage = rig.stage is not None and not manual_insertion and has_insertion
+        self.with_stage = rig.stage is not None and not o.manual_insertion and has_insertion
         self.retract_after = has_insertion and not stay and not retract
-        self.progress = progress or Progress(enabled=False)
-        self.emulator: Emulator | None = None
-        """The in-process emulator of a ``--port sim`` run (its stalls go into the summary)."""
-        self.retract_hint = retract_hint
+        self.progress = o.progress or Progress(enabled=False)
+        self.emulator = None
+        """The in-process emulator of a ``--port sim`` run (its stalls go into the summary), else None."""
+        self.retract_hint = o.retract_hint
         """Extra options for the retraction command the abort message offers (the CLI's port and rig)."""
         check_plan_for_rig(plan, rig, robot, self.segments + (("insertion",) if retract else ()), self.with_stage)
         self.setpoints, self.warnings = build_phases(plan, rig, robot, self.segments, with_stage=self.with_stage,
@@ -343,7 +368,7 @@ class Executor:
         late = np.asarray(st.late_ms) if st.late_ms else np.zeros(1)
         return {"event": "summary", "ok": ok, "reason": reason, "cycles": st.cycles,
                 "stream_cycles": st.stream_cycles, "late_cycles": st.late, "missed_deadlines": st.missed_deadlines,
-                "deadline_misses": st.late + st.missed_deadlines, "skipped_setpoints": 0,
+                "deadline_misses": st.late + st.missed_deadlines,
                 "late_ms_p50": round(float(np.percentile(late, 50)), 4), "late_ms_p99": round(float(np.percentile(late, 99)), 4),
                 "late_ms_max": round(float(late.max()), 4), "max_tracking_error_ticks": mon.max_err,
                 "max_bend_lead_mm": round(st.max_lead_mm, 3) if self.with_stage else None,
@@ -365,7 +390,7 @@ def execute(plan: Plan, rig: Rig, robot: Robot, port: str, *, dry_run: bool = Fa
             **options) -> dict:
     """The whole ``espin execute``: check, then (unless ``dry_run``) open ``port`` (``'sim'`` = an
     in-process emulator of the rig: its servos, stage and espin board) and run. ``options`` are
-    :class:`Executor`'s. ``emulator_hook(emu)`` is called with the in-process emulator before the
+    :class:`RunOptions` fields. ``emulator_hook(emu)`` is called with the in-process emulator before the
     run (tests inject faults through it)."""
     ex = Executor(plan, rig, robot, **options)
     if dry_run:
@@ -373,11 +398,7 @@ def execute(plan: Plan, rig: Rig, robot: Robot, port: str, *, dry_run: bool = Fa
     ex.check_operator()  # before an emulator or the port is opened
     emu = None
     if port == "sim":
-        ids = rig.ids + ([rig.stage.id] if rig.stage else [])
-        emu = Emulator(rig.protocol, ids, rig.baud, board_id=rig.hv.board_id if rig.hv.output else None).start()
-        if ex.with_stage and ex.setpoints[0].kind != "insertion":
-            prepare_inserted(emu, rig, ex.setpoints[0])  # a sim run that starts with the tube in
-        ex.emulator = emu
+        emu = _start_emulator(ex, rig)
         port = emu.port
         if emulator_hook is not None:
             emulator_hook(emu)
@@ -387,3 +408,20 @@ def execute(plan: Plan, rig: Rig, robot: Robot, port: str, *, dry_run: bool = Fa
     finally:
         if emu is not None:
             emu.stop()
+
+
+def _start_emulator(ex: Executor, rig: Rig):
+    """An in-process emulator of ``rig`` (its servos, stage and espin board), started and set up
+    where ``ex``'s first phase begins; kept as ``ex.emulator``."""
+    # lazy: the emulator (its thread and pty) only for --port sim runs
+    from hw.emulator.emulator import Emulator
+    from hw.emulator.sim import prepare_inserted
+
+    ids = rig.ids + ([rig.stage.id] if rig.stage else [])
+    emu = Emulator(rig.protocol, ids, rig.baud, board_id=rig.hv.board_id if rig.hv.output else None).start()
+    first = ex.setpoints[0]
+    if ex.with_stage and first.kind != "insertion":  # a sim run that starts with the tube in
+        sections = {servo.id: int(first.sent_ticks[0][k]) for k, servo in enumerate(rig.servos)}
+        prepare_inserted(emu, rig.stage.id, int(rig.stage.ticks(first.pushed_mm()[0])), sections)
+    ex.emulator = emu
+    return emu

@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from hw.bus import servo_facts
-from hw.run.cycle import Cycler
+from hw.run.cycle import CycleGoals, Cycler
 from hw.errors import StopRun
 from hw.run.follow import DepthFollower
 from hw.run.monitor import TrackingReference
@@ -45,7 +45,7 @@ def sleep_until(deadline: float) -> None:
 
 def motor_rad_s(bend_rate_rad_s: float, tick_map) -> float:
     """Motor shaft speed that bends a section at ``bend_rate_rad_s`` through ``tick_map``, rad/s."""
-    return bend_rate_rad_s * tick_map.ticks_per_rad * 2 * math.pi / servo_facts.TICKS_PER_REV
+    return bend_rate_rad_s * tick_map.ticks_per_rad * 2 * math.pi / servo_facts.SERVO.ticks_per_rev
 
 
 class Mover:
@@ -78,7 +78,7 @@ class Mover:
         k, write = 0, True
         while True:
             # during the approach the servo lags by design: watch faults and the time budget, not tracking
-            rb = self.c.cycle(f"approach_{what}", k, None, target, target, None, write=write)
+            rb = self.c.cycle(CycleGoals(f"approach_{what}", k, target, target), write=write)
             write, k = False, k + 1
             if rb.present is not None and all(abs(p - t) <= 1 for p, t in zip(rb.present, target, strict=False)):
                 break
@@ -117,7 +117,7 @@ class Mover:
             bend_goal = clock_goal if follower is None else sp.at(s_bend)
             goal, sent = self._goal(bend_goal, clock_goal), self._sent(bend_goal, clock_goal)
             extra = self._extra(sp, bend_goal, clock_goal, measured, follower)
-            rb = c.cycle(sp.kind, n, s_clock, goal, sent, late * 1e3,
+            rb = c.cycle(CycleGoals(sp.kind, n, goal, sent, plan_t_s=s_clock, late_ms=late * 1e3),
                          tracking_ref=(ref.step(time.monotonic(), np.asarray(sent)), allowance), extra=extra)
             self._count(late, period)
             if self.stage and rb.fresh:
