@@ -40,12 +40,12 @@ from pathlib import Path
 import numpy as np
 
 from hw.bus import dynamixel as dx
-from hw.rig.axes import read_items, rig_axes
 from hw.bus.bus import Bus
-from hw.errors import ExecutionAborted
-from hw.run.executor import Executor, execute
 from hw.bus.servo_facts import table
+from hw.errors import ExecutionAborted
+from hw.rig.axes import read_items, rig_axes
 from hw.rig.rig import load_rig
+from hw.run.executor import Executor, execute
 from hw.run.runlog import read_log
 from planner.model.actuation import default_tick_maps
 from planner.model.robot import load_robot

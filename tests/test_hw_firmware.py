@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from hw.bus import dynamixel as dx
-from hw.rig import hv
 from hw.emulator.emulated_board import EmulatedBoard
 from hw.emulator.emulated_servo import answer
+from hw.rig import hv
 
 HERE = Path(__file__).parent / "firmware"
 pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="needs g++ to compile the sketch on the host")

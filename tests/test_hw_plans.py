@@ -12,9 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hw.errors import LimitError
+from hw.rig.rig import load_rig
 from hw.run.executor import Executor
 from hw.run.phases import build_setpoints
-from hw.rig.rig import load_rig
 from hw.run.setpoints import (
     check_plan_for_rig,
     check_setpoints,

@@ -17,10 +17,10 @@ from test_hw_plans import make_plan
 from hw.bus.bus import Bus
 from hw.emulator.emulator import Emulator
 from hw.errors import ExecutionAborted
+from hw.rig.rig import load_rig
 from hw.run.executor import Executor, execute
 from hw.run.follow import DepthFollower
 from hw.run.phases import jet_runs
-from hw.rig.rig import load_rig
 from hw.run.runlog import read_log
 from planner.core.errors import ConfigError, PlanFileError
 

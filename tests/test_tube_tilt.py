@@ -15,8 +15,8 @@ from conftest import rng as seeded
 from test_hw_plans import make_plan
 
 from hw.errors import ExecutionAborted
-from hw.run.executor import Executor, execute
 from hw.rig.rig import load_rig
+from hw.run.executor import Executor, execute
 from hw.run.runlog import read_log
 from planner.batch.design_space import designs, parse_vary
 from planner.cli import main

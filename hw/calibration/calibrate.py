@@ -11,7 +11,7 @@ on ``theta = a * ticks + c + d * s`` gives ``ticks_per_rad = 1/|a|``, ``directio
 directions occur; otherwise it is reported as not measured and set to 0. The executor adds
 ``s * b / 2`` to every goal (``hw.run.setpoints.compensate_backlash``), the inverse of this model.
 
-``gain`` in rig.toml is ``ticks_per_rad`` over the nominal ``(r_t / r_w) * 4096 / (2 pi)``.
+``gain`` in rig.toml is ``ticks_per_rad`` over the nominal ``(r_t / r_w) * ticks_per_rev / (2 pi)``.
 """
 
 from __future__ import annotations
@@ -149,14 +149,15 @@ def calibrated_rig(rig: Rig, robot: Robot, fits: dict[str, SectionFit]) -> Rig:
     """``rig`` with the fitted sections replaced, tick limits set to the robot's bend limits plus
     half the backlash (so compensated goals fit), and the robot hash of ``robot``."""
     servos = []
+    tick_lo, tick_hi = robot.servo_model.tick_range
     for k, servo in enumerate(rig.servos):
         f = fits.get(servo.section)
         if f is None:
             servos.append(servo)
             continue
         span = robot.sections[k].bend_limit_rad * f.ticks_per_rad + f.backlash_ticks / 2
-        lo = max(0, int(math.floor(f.zero_ticks - span)) - 1)
-        hi = min(4095, int(math.ceil(f.zero_ticks + span)) + 1)
+        lo = max(tick_lo, int(math.floor(f.zero_ticks - span)) - 1)
+        hi = min(tick_hi, int(math.ceil(f.zero_ticks + span)) + 1)
         servos.append(ServoConfig(servo.section, servo.id, f.zero_ticks, f.direction, round(f.gain, 6),
                                   round(f.backlash_ticks, 3), lo, hi))
     return rig.with_changes(servos=tuple(servos), robot_sha256=robot.sha256)

@@ -5,7 +5,7 @@ Sections: from the straight pose up to ``+range`` in ``step`` increments, down t
 to straight, so that both approach directions occur and the backlash is measured
 (:func:`hw.calibration.calibrate.fit_section`). The stage: from home out to ``travel`` and back, the tube's
 mark read at each step; the fit is the same line, ``pushed_mm = a * ticks + c + d * s``, which gives
-``mm_per_rev = 4096 |a|``, the direction and the backlash (:func:`fit_stage`).
+``mm_per_rev = ticks_per_rev |a|``, the direction and the backlash (:func:`fit_stage`).
 
 Every goal is checked against the axis's stepping range before it is sent, and each step waits
 until the servo reads the goal (within a tick) or gives up with a fault.
@@ -23,9 +23,9 @@ import numpy as np
 
 from hw.bus import servo_facts
 from hw.calibration.calibrate import approach_signs
-from hw.run.connect import connect_kw, connect_servos, connect_stage, home_stage, torque_on
 from hw.errors import StopRun
 from hw.rig.rig import Rig
+from hw.run.connect import connect_kw, connect_servos, connect_stage, home_stage, torque_on
 from hw.run.runlog import RunLog
 from planner.core.errors import ConfigError
 from planner.model.robot import Robot

@@ -11,8 +11,8 @@ s, on), for the tests.
 from __future__ import annotations
 
 from hw.bus import dynamixel as dx
-from hw.rig import hv
 from hw.emulator.emulated_servo import Reply, ServoFaults
+from hw.rig import hv
 
 
 class EmulatedBoard:

@@ -36,7 +36,13 @@ import tty
 
 from hw.bus import dynamixel as dx
 from hw.emulator.emulated_board import EmulatedBoard
-from hw.emulator.emulated_servo import SERVO_FAULTS, EmulatedServo, ServoFaults, answer, inject_servo_fault
+from hw.emulator.emulated_servo import (
+    SERVO_FAULTS,
+    EmulatedServo,
+    ServoFaults,
+    answer,
+    inject_servo_fault,
+)
 from planner.core.errors import ConfigError
 from planner.model.servos import DEFAULT_SERVO, servo_model
 

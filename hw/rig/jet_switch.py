@@ -13,9 +13,9 @@ In a safe stop :meth:`HvSwitch.stop` switches the output off (or tells the opera
 from __future__ import annotations
 
 from hw.bus import dynamixel as dx
-from hw.rig import hv
 from hw.bus.bus import Bus
 from hw.errors import BusChecksumError, BusTimeout, StopRun
+from hw.rig import hv
 from hw.rig.hv import HvConfig
 from planner.core.errors import HardwareError
 

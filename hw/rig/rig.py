@@ -6,7 +6,7 @@ records the sha256 of the robot model it was calibrated for; the executor refuse
 robot (or the plan's robot) differs.
 
 Bend angle <-> ticks for section k is a :class:`planner.model.actuation.TickMap` with
-``ticks_per_rad = gain * (tendon_radius_mm / wheel_radius_mm) * 4096 / (2 pi)``.
+``ticks_per_rad = gain * (tendon_radius_mm / wheel_radius_mm) * ticks_per_rev / (2 pi)``.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from hw.bus import servo_facts
 from hw.rig.hv import HvConfig, hv_from_dict, hv_to_toml
 from hw.rig.stage import StageConfig, stage_from_dict, stage_to_toml
 from planner.core.atomic import atomic_write_text
@@ -59,8 +60,9 @@ class ServoConfig:
             raise ConfigError(f"{where} gain = {self.gain!r} is outside [0.2, 5]; recalibrate with 'espin calibrate'")
         if not (0 <= self.backlash_ticks <= 200):
             raise ConfigError(f"{where} backlash_ticks = {self.backlash_ticks!r} is outside [0, 200]")
-        if not (0 <= self.min_ticks < self.zero_ticks < self.max_ticks <= 4095):
-            raise ConfigError(f"{where} needs 0 <= min_ticks < zero_ticks < max_ticks <= 4095, got "
+        lo, hi = servo_facts.SERVO.tick_range
+        if not (lo <= self.min_ticks < self.zero_ticks < self.max_ticks <= hi):
+            raise ConfigError(f"{where} needs {lo} <= min_ticks < zero_ticks < max_ticks <= {hi}, got "
                               f"{self.min_ticks}, {self.zero_ticks}, {self.max_ticks}")
 
 
@@ -155,8 +157,8 @@ class Rig:
     def tick_map(self, robot: Robot, k: int) -> TickMap:
         """TickMap of section ``k`` (0 or 1) for ``robot``."""
         s = self.servos[k]
-        tpr = s.gain * (robot.tendon_radius_mm / self.wheel_radius_mm) * robot.ticks_per_rev / (2 * math.pi)
-        return TickMap(ticks_per_rad=tpr, zero_ticks=s.zero_ticks, direction=s.direction, backlash_ticks=s.backlash_ticks)
+        return TickMap.for_robot(robot, s.zero_ticks, s.direction, s.gain, s.backlash_ticks,
+                                 wheel_radius_mm=self.wheel_radius_mm)
 
     def tick_maps(self, robot: Robot) -> tuple[TickMap, TickMap]:
         return self.tick_map(robot, 0), self.tick_map(robot, 1)

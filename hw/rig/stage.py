@@ -6,7 +6,7 @@ stage knows only how far it has pushed the tube since *home*, the position in wh
 mark reads 0 (the needle at the entry, where an insertion starts: the plan's first insertion
 depth). So ``pushed_mm = depth_mm - home_depth_mm`` and::
 
-    ticks = home_ticks + direction * round(pushed_mm * 4096 / mm_per_rev)
+    ticks = home_ticks + direction * round(pushed_mm * ticks_per_rev / mm_per_rev)
 
 Homing (``homing = "mark"``): the operator sets the tube at its home mark and espin writes the
 servo's multi-turn offset (P1, address 20) / homing offset (P2, address 20) so that the servo
@@ -76,9 +76,10 @@ class StageConfig:
         if not (math.isfinite(self.min_mm) and math.isfinite(self.max_mm) and self.min_mm <= 0 < self.max_mm):
             raise ConfigError(f"{w}min_mm' and 'max_mm' need min_mm <= 0 < max_mm (home is 0), got {self.min_mm}, {self.max_mm}")
         lo, hi = self.ticks_range
-        if lo < -servo_facts.multi_turn_limit_ticks(1) or hi > servo_facts.multi_turn_limit_ticks(1):
+        lim = servo_facts.multi_turn_limit_ticks(1)  # the narrower of the two protocols' ranges
+        if lo < -lim or hi > lim:
             raise ConfigError(f"rig.toml: [stage] the travel {self.min_mm:g}..{self.max_mm:g} mm at {self.mm_per_rev:g} mm/rev needs "
-                              f"ticks {lo}..{hi}, beyond the MX-28's multi-turn range +-{servo_facts.multi_turn_limit_ticks(1)}; "
+                              f"ticks {lo}..{hi}, beyond the {servo_facts.SERVO.name}'s multi-turn range +-{lim}; "
                               "shorten the travel, move home_ticks, or use a coarser lead")
 
     # ---- conversions --------------------------------------------------------------------------

@@ -8,8 +8,8 @@ only then) the angle limits = the rig's calibrated ``[min_ticks, max_ticks]``, t
 the torque cap, and the goal = the present position. Torque comes on for all servos last.
 
 The insertion stage (:func:`connect_stage`): the same checks, then multi-turn mode (P1: both
-angle limits 4095; P2: extended position mode). A stage whose torque is still on from an earlier
-espin run keeps its position reading (it is *trusted*: espin homed it and it kept power); any
+angle limits at the top tick; P2: extended position mode). A stage whose torque is still on from an
+earlier espin run keeps its position reading (it is *trusted*: espin homed it and it kept power); any
 other must be homed (:func:`home_stage`) before it may move the tube.
 """
 

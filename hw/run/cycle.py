@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hw.bus import servo_facts
-from hw.rig.axes import Axis
 from hw.bus.bus import Bus
-from hw.run.monitor import FaultMonitor, ReadBack
+from hw.rig.axes import Axis
 from hw.rig.rig import Rig
+from hw.run.monitor import FaultMonitor, ReadBack
 from hw.run.runlog import RunLog
 from hw.run.setpoints import check_goal
 

@@ -41,16 +41,16 @@ from pathlib import Path
 
 import numpy as np
 
-from hw.rig.axes import rig_axes
 from hw.bus.bus import Bus
+from hw.errors import ExecutionAborted, LimitError, PortVanished, StopRun
+from hw.rig.axes import rig_axes
+from hw.rig.jet_switch import HvSwitch
+from hw.rig.rig import Rig
 from hw.run.connect import connect_servos, connect_stage, home_stage, torque_on
 from hw.run.cycle import Cycler, RunState
-from hw.errors import ExecutionAborted, LimitError, PortVanished, StopRun
-from hw.rig.jet_switch import HvSwitch
 from hw.run.operator import Operator
 from hw.run.phases import build_phases
 from hw.run.progress import Progress
-from hw.rig.rig import Rig
 from hw.run.runlog import RunLog
 from hw.run.safestop import command_stop
 from hw.run.setpoints import (

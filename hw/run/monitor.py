@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hw.bus import dynamixel as dx
-from hw.rig.axes import Axis, decode, read_items
 from hw.bus.bus import Bus
 from hw.errors import BusChecksumError, BusTimeout, StopRun
+from hw.rig.axes import Axis, decode, read_items
 from hw.rig.rig import Rig
 
 

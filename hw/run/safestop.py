@@ -14,9 +14,9 @@ message, and the times each step went out.
 
 from __future__ import annotations
 
-from hw.rig.axes import Axis
 from hw.bus.bus import Bus
 from hw.errors import PortVanished
+from hw.rig.axes import Axis
 from planner.core.errors import HardwareError
 
 

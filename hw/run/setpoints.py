@@ -3,7 +3,7 @@
 1. **Accept** (:func:`check_plan_for_rig`, before any port is opened): the plan is certified, made
    for the robot the rig was calibrated for, and its motion keeps every limit of the one plan
    checker, :func:`planner.model.limits.check_plan_motion` (the check ``espin check`` makes):
-   finite numbers, increasing times, bend limits, ticks in 0..4095 and equal to the bends under
+   finite numbers, increasing times, bend limits, ticks in the servo's range and equal to the bends under
    the plan's own calibration, the jet off during insertions, and (with an insertion stage) every
    depth within the stage's travel. A plan that breaks one is a PlanFileError (exit 4).
 2. **Phases** (:mod:`hw.run.phases`): each segment is cut where its ``jet`` column changes, and the
@@ -153,7 +153,7 @@ def check_plan_for_rig(plan: Plan, rig: Rig, robot: Robot, kinds=SEGMENT_KINDS, 
     home = home_depth_mm(plan)
     if with_stage and home is not None:
         travel = (home + rig.stage.min_mm, home + rig.stage.max_mm)
-    # the plan's own ticks are checked against 0..4095 only: they may come from another
+    # the plan's own ticks are checked against the servo's range only: they may come from another
     # calibration; the rig's range is checked on the rig's setpoints (check_setpoints)
     check_plan_motion(plan, robot, kinds=tuple(kinds), depth_range_mm=travel)
 

@@ -20,8 +20,8 @@ import time
 import numpy as np
 
 from hw.bus import servo_facts
-from hw.run.cycle import CycleGoals, Cycler
 from hw.errors import StopRun
+from hw.run.cycle import CycleGoals, Cycler
 from hw.run.follow import DepthFollower
 from hw.run.monitor import TrackingReference
 from hw.run.setpoints import Setpoints

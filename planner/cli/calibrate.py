@@ -169,7 +169,7 @@ def run(args) -> int:
         print(f"{f.section}: zero {f.zero_ticks} ticks, direction {f.direction:+d}, {f.ticks_per_rad:.1f} ticks/rad "
               f"(gain {f.gain:.3f}), backlash {bl}, rms {f.rms_deg:.2f} deg over {f.n} pairs")
     if stage_fit is not None:
-        print(f"stage: {stage_fit.mm_per_rev:.3f} mm per revolution ({stage_fit.mm_per_rev / 4096 * 1000:.2f} um per tick), "
+        print(f"stage: {stage_fit.mm_per_rev:.3f} mm per revolution ({stage_fit.mm_per_rev / robot.ticks_per_rev * 1000:.2f} um per tick), "
               f"direction {stage_fit.direction:+d}, backlash {stage_fit.backlash_mm:.3f} mm, rms {stage_fit.rms_mm:.3f} mm "
               f"over {stage_fit.n} readings")
     print(f"wrote {out}")

@@ -9,9 +9,9 @@ from pathlib import Path
 
 from hw.bus.bus import Bus, probe
 from hw.errors import BusChecksumError, BusTimeout, PortError
+from hw.rig.rig import load_rig
 from hw.run.executor import execute
 from hw.run.progress import Progress
-from hw.rig.rig import load_rig
 from hw.run.runlog import default_log_path
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError

@@ -2,9 +2,12 @@
 
 Bending a constant-length section by theta pulls the tendon at radius r_t by r_t * theta and
 releases its antagonist by the same amount, so a single wheel of radius r_w turned by
-phi = (r_t / r_w) * theta drives both. The MX-28 reports phi in ticks (4096 per turn):
+phi = (r_t / r_w) * theta drives both. The servo reports phi in ticks (``ticks_per_rev`` per turn,
+a fact of its model, :mod:`planner.model.servos`):
 
     ticks = zero_ticks + direction * round(gain * (r_t / r_w) * theta * ticks_per_rev / (2 pi))
+
+:meth:`TickMap.for_robot` is the one place that formula is written.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import numpy as np
 
 from planner.core.errors import ConfigError
 from planner.model.robot import Robot
+from planner.model.servos import servo_model
 
 
 def tendon_displacement_mm(robot: Robot, theta_rad):
@@ -44,8 +48,8 @@ class TickMap:
 
     ticks_per_rad: float
     """Ticks per radian of section bend, before the direction sign (> 0)."""
-    zero_ticks: int = 2048
-    """Servo reading with the section straight."""
+    zero_ticks: int = servo_model().zero_ticks
+    """Servo reading with the section straight (default: the middle of the shipped servo's range)."""
     direction: int = 1
     """+1 if increasing ticks bends the section towards +theta, else -1."""
     backlash_ticks: float = 0.0
@@ -58,11 +62,15 @@ class TickMap:
             raise ConfigError(f"direction must be +1 or -1, got {self.direction!r}")
 
     @classmethod
-    def for_robot(cls, robot: Robot, zero_ticks: int = 2048, direction: int = 1, gain: float = 1.0,
-                  backlash_ticks: float = 0.0) -> TickMap:
-        """The nominal map from the robot's tendon and wheel radii, scaled by a calibrated ``gain``."""
-        tpr = gain * (robot.tendon_radius_mm / robot.wheel_radius_mm) * robot.ticks_per_rev / (2 * math.pi)
-        return cls(ticks_per_rad=tpr, zero_ticks=int(zero_ticks), direction=int(direction), backlash_ticks=backlash_ticks)
+    def for_robot(cls, robot: Robot, zero_ticks: int | None = None, direction: int = 1, gain: float = 1.0,
+                  backlash_ticks: float = 0.0, wheel_radius_mm: float | None = None) -> TickMap:
+        """The nominal map from the robot's tendon and wheel radii (``wheel_radius_mm``: a rig's
+        measured one instead), scaled by a calibrated ``gain``; ``zero_ticks`` defaults to the
+        middle of the robot's servo range."""
+        r_w = robot.wheel_radius_mm if wheel_radius_mm is None else wheel_radius_mm
+        zero = robot.servo_model.zero_ticks if zero_ticks is None else zero_ticks
+        tpr = gain * (robot.tendon_radius_mm / r_w) * robot.ticks_per_rev / (2 * math.pi)
+        return cls(ticks_per_rad=tpr, zero_ticks=int(zero), direction=int(direction), backlash_ticks=backlash_ticks)
 
     @property
     def bend_per_tick_rad(self) -> float:
@@ -88,6 +96,6 @@ class TickMap:
 
 
 def default_tick_maps(robot: Robot) -> tuple[TickMap, TickMap]:
-    """Nominal tick maps for both sections (zero 2048, positive direction), used by the planner
+    """Nominal tick maps for both sections (the servo's zero, positive direction), used by the planner
     when no rig calibration is given."""
     return TickMap.for_robot(robot), TickMap.for_robot(robot)

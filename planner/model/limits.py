@@ -7,7 +7,7 @@ a plan that ``espin check`` fails, and for the same reason. What is checked, per
 - every number in the knot table is finite (``theta1_rad[17] is not a number``);
 - time stamps strictly increase;
 - |theta| within each section's bend limit;
-- ticks within the MX-28's 0..4095 and within the rig's calibrated range when one is given;
+- ticks within the servo's range (:mod:`planner.model.servos`) and within the rig's calibrated range when one is given;
 - ticks equal the bends under the plan's own calibration block (a hand-edited plan is refused);
 - the jet (the high voltage) is never on during an insertion (the ``jet`` column);
 - the depth within an insertion stage's travel, when the executor names one;
@@ -28,6 +28,7 @@ import numpy as np
 from planner.core.errors import PlanFileError
 from planner.model.actuation import TickMap, default_tick_maps
 from planner.model.robot import Robot
+from planner.model.servos import servo_model
 from planner.model.tube_tilt import (
     MAX_TUBE_TILT_DEG,
     plan_tilt_limit_rad,
@@ -36,8 +37,8 @@ from planner.model.tube_tilt import (
 )
 from planner.plan import INT_COLUMNS, TILT_COLUMNS, Plan
 
-SERVO_TICK_RANGE = (0, 4095)
-"""Goal positions an MX-28 accepts in joint mode, ticks."""
+SERVO_TICK_RANGE = servo_model().tick_range
+"""Goal positions the shipped servo model accepts in joint mode, (min, max) ticks."""
 
 TICK_SLACK = 1
 """Ticks a plan's integer columns may differ from its bends under its own calibration (rounding)."""
@@ -72,7 +73,7 @@ def _first_bad(values: np.ndarray) -> int | None:
 def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, TickMap],
                      tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE), depth_range_mm=None) -> list[str]:
     """Every way one segment's knot table breaks a limit (empty: none). ``tick_ranges``: per
-    section (min_ticks, max_ticks) the servo may be sent, within 0..4095; ``depth_range_mm``:
+    section (min_ticks, max_ticks) the servo may be sent, within SERVO_TICK_RANGE; ``depth_range_mm``:
     (lowest, highest) depth_mm an insertion stage can reach, or None (no stage)."""
     out: list[str] = []
     for name, col in knots.items():

@@ -18,6 +18,7 @@ from pathlib import Path
 from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_json
 from planner.core.settings_file import read_toml
+from planner.model.servos import DEFAULT_SERVO, ServoModel, servo_model
 
 DEFAULT_ROBOT_TOML = "robot.toml"
 
@@ -86,10 +87,13 @@ class Robot:
     wheel_radius_mm: float
     """Radius at which the tendons are fixed on the motor wheel plate."""
     ticks_per_rev: int
+    """Encoder ticks per wheel turn: must be its servo model's (``actuation.ticks_per_rev``)."""
     motor_max_speed_rad_s: float
     motor_max_accel_rad_s2: float
     source: str = field(default="<defaults>", compare=False)
     """Where the parameters came from (path), for messages only."""
+    servo: str = DEFAULT_SERVO
+    """The section servos' model (``actuation.servo``, a file of ``planner/data/servos/``)."""
 
     def __post_init__(self):
         if self.segments != 1 + sum(s.joints for s in self.sections):
@@ -107,6 +111,15 @@ class Robot:
             raise ConfigError("robot.toml: 'lumen_diameter_mm' must be smaller than 'outer_diameter_mm'")
         if self.tendon_radius_mm >= self.outer_diameter_mm / 2:
             raise ConfigError("robot.toml: 'tendon_radius_mm' must lie inside the body (< outer_diameter_mm / 2)")
+        model = self.servo_model
+        if self.ticks_per_rev != model.ticks_per_rev:
+            raise ConfigError(f"robot.toml: actuation.ticks_per_rev = {self.ticks_per_rev} disagrees with the {model.name}'s "
+                              f"{model.ticks_per_rev} ticks per turn (planner/data/servos/{model.key}.toml)")
+
+    @property
+    def servo_model(self) -> ServoModel:
+        """The facts of the section servos' model (tick range, zero, ticks per turn, tables)."""
+        return servo_model(self.servo)
 
     # ---- derived geometry -------------------------------------------------------------
     @property
@@ -145,6 +158,8 @@ class Robot:
     def to_dict(self) -> dict:
         d = asdict(self)
         d.pop("source")
+        if d["servo"] == DEFAULT_SERVO:  # the shipped model leaves every robot's hash as it is
+            d.pop("servo")
         d["sections"] = [asdict(s) for s in self.sections]
         return d
 
@@ -209,6 +224,7 @@ def robot_from_dict(cfg: dict, source: str = "<dict>") -> Robot:
         motor_max_speed_rad_s=rng("actuation.motor_max_speed_rpm", _get(act, "motor_max_speed_rpm", "actuation."), 0.0, 1000.0, lo_open=True) * 2 * math.pi / 60,
         motor_max_accel_rad_s2=rng("actuation.motor_max_accel_rad_s2", _get(act, "motor_max_accel_rad_s2", "actuation."), 0.0, 1e5, lo_open=True),
         source=source,
+        servo=str(act.get("servo", DEFAULT_SERVO)),
     )
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from importlib.resources import files
 
 from planner.core.errors import ConfigError
@@ -109,7 +109,7 @@ def _protocol(d: dict) -> ProtocolFacts:
     return ProtocolFacts(**{k: d.pop(k) for k in known}, table=fields, extra=d)
 
 
-@lru_cache(maxsize=None)
+@cache
 def servo_model(key: str = DEFAULT_SERVO) -> ServoModel:
     """The facts of servo model ``key`` (``planner/data/servos/<key>.toml``)."""
     path = files("planner") / "data" / "servos" / f"{key}.toml"

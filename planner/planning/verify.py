@@ -68,7 +68,7 @@ def check_plan(plan, robot, phantom_path: str | None = None, margin_mm: float | 
     ones that make the file itself unusable: limits, numbers, ticks, robot), certificate (the worst
     segment's), segments: [{kind, samples, min_clearance_mm, ok}]}. Raises nothing for a failing
     plan (the findings say why); raises PlanFileError for an unusable one. ``tick_ranges``: per
-    section (min, max) ticks a rig allows (default the MX-28's 0..4095)."""
+    section (min, max) ticks a rig allows (default the servo's whole range)."""
     file_findings = _robot_findings(plan, robot, tick_ranges)
     findings = list(file_findings)
     cert, segments = None, []
