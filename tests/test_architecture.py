@@ -242,3 +242,85 @@ def test_the_checker_sees_an_upward_import_a_cycle_and_a_silent_lazy_import():
         "saying why",
         "planner.world.b:5 imports planner.world.c inside a function (not an optional heavy dependency) without a "
         "comment saying why"]
+
+
+# ---- hw in rooms ------------------------------------------------------------------------------
+# The rooms of hw/ follow the data: the wire (bus: packets, transport, servo facts) carries what
+# the rig's parts (rig) say; a run (run) drives the rig's parts over the bus; calibration drives
+# the same parts with the same bring-up as a run to fit the rig. The emulator stands in for the
+# hardware below the bus: it speaks the wire and knows what it emulates (the servo facts, the espin
+# board's table in rig.hv) but never a rig file, a plan or a run. A run starts it only for
+# --port sim (imported lazily there), so nothing of a run depends on it. errors is shared by all.
+
+HW_ROOMS = {
+    "hw": set(),
+    "hw.errors": set(),
+    "hw.firmware": set(),
+    "hw.bus": {"hw.errors"},
+    "hw.rig": {"hw.errors", "hw.bus"},
+    "hw.emulator": {"hw.errors", "hw.bus", "hw.rig.hv"},
+    "hw.run": {"hw.errors", "hw.bus", "hw.rig", "hw.emulator"},
+    "hw.calibration": {"hw.errors", "hw.bus", "hw.rig", "hw.run"},
+}
+"""hw room -> the hw rooms (or single modules) its modules may import."""
+
+HW_LAZY_ONLY = {"hw.run": {"hw.emulator"}}
+"""Rooms a room may import only inside a function (the --port sim path)."""
+
+
+def hw_room_of(module: str) -> str:
+    """'hw.run' for hw.run.executor, 'hw.errors' for hw.errors, 'hw' for the package itself."""
+    parts = module.split(".")
+    return ".".join(parts[:2])
+
+
+def hw_room_violations(imports: list[Import]) -> list[str]:
+    out = []
+    for imp in imports:
+        if not (imp.module.startswith("hw.") and imp.target.startswith("hw.")):
+            continue
+        src, dst = hw_room_of(imp.module), hw_room_of(imp.target)
+        if src == dst:
+            continue
+        allowed = HW_ROOMS[src]
+        if dst not in allowed and not any(imp.target == a or imp.target.startswith(a + ".") for a in allowed):
+            out.append(f"{imp.module}:{imp.line} imports {imp.target} ({src} may import {', '.join(sorted(allowed))})")
+        elif dst in HW_LAZY_ONLY.get(src, ()) and not imp.in_function:
+            out.append(f"{imp.module}:{imp.line} imports {imp.target} at module level ({src} starts it only lazily)")
+    return out
+
+
+def test_hw_rooms_import_only_down_the_data_flow():
+    assert hw_room_violations(_all_imports()) == []
+
+
+def test_every_hw_module_is_in_a_room():
+    rooms = {hw_room_of(m) for m in project_modules() if m == "hw" or m.startswith("hw.")}
+    assert rooms <= set(HW_ROOMS), rooms - set(HW_ROOMS)
+
+
+@pytest.mark.parametrize("room, forbidden", [
+    ("hw.bus", ("hw.rig", "hw.run", "hw.emulator", "hw.calibration")),
+    ("hw.rig", ("hw.run", "hw.emulator", "hw.calibration")),
+    ("hw.emulator", ("hw.run", "hw.calibration", "hw.rig.rig", "hw.rig.stage", "hw.rig.axes", "hw.rig.jet_switch")),
+    ("hw.run", ("hw.calibration",)),
+])
+def test_the_never_arrows_of_hw(room, forbidden):
+    bad = [f"{i.module}:{i.line} -> {i.target}" for i in _all_imports()
+           if hw_room_of(i.module) == room and i.target.startswith(forbidden)]
+    assert bad == []
+
+
+def test_the_hw_room_checker_sees_an_upward_import_and_an_eager_emulator():
+    known = set(project_modules())
+    fake = {
+        "hw.bus.fake": "from hw.run.executor import Executor\n",
+        "hw.emulator.fake": "from hw.run.setpoints import Setpoints\nfrom hw.rig.hv import HvConfig\n",
+        "hw.run.fake": "from hw.emulator.emulator import Emulator\n\ndef f():\n    from hw.emulator import sim\n",
+    }
+    known |= set(fake)
+    imports = [imp for name, src in fake.items() for imp in imports_of(name, src, known)]
+    assert hw_room_violations(imports) == [
+        "hw.bus.fake:1 imports hw.run.executor (hw.bus may import hw.errors)",
+        "hw.emulator.fake:1 imports hw.run.setpoints (hw.emulator may import hw.bus, hw.errors, hw.rig.hv)",
+        "hw.run.fake:1 imports hw.emulator.emulator at module level (hw.run starts it only lazily)"]
