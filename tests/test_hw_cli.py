@@ -89,7 +89,7 @@ def test_uncertified_plan_is_refused(robot, tmp_path, capsys):
 
 
 def test_plan_beyond_the_bend_limit_exits_4_not_7(robot, tmp_path, capsys):
-    """Regression (issue 10): a plan breaking a limit is a plan error (exit 4), not a hardware fault."""
+    """A plan breaking a limit is a plan error (exit 4), not a hardware fault."""
     plan = make_plan(robot, amp_deg=(5.0, 35.0), duration_s=2.0, tick_maps=load_rig().tick_maps(robot))
     p = save_plan(plan, tmp_path / "p.json")
     assert main(["execute", str(p), "--port", "sim", "--yes"]) == 4

@@ -257,8 +257,8 @@ def test_emulator_with_a_separate_process_port(robot, tmp_path):
 
 
 def test_without_a_stage_yes_cannot_push_the_tube(robot, tmp_path):
-    """Regression (issue 15): --yes used to stream an insertion at its time stamps and assume the
-    tube arrived; with nobody to push it and no stage it is refused before anything moves."""
+    """With nobody to push the tube and no stage, --yes cannot run an insertion: it is refused
+    before anything moves (it must not stream the insertion and assume the tube arrived)."""
     plan = make_plan(robot, kinds=("insertion",), duration_s=0.3)
     with pytest.raises(ConfigError, match="moved by hand .* which --yes cannot do"):
         execute(plan, _rig(stage=None), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")

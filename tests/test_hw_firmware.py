@@ -1,7 +1,7 @@
 """The OpenCM sketch (hw/firmware/espin_passthrough) compiled on the host with a shim of the few
 Arduino calls it makes (tests/firmware/): its packet handling against the packets of
-hw/dynamixel.py and the answers of the emulated board (hw/board_model.py). This checks the
-sketch's logic (pass-through, the board's table, the watchdog); the board's UARTs, USB and
+hw/bus/dynamixel.py and the answers of the emulated board (hw/emulator/emulated_board.py). This
+checks the sketch's logic (pass-through, the board's table, the watchdog); the board's UARTs, USB and
 direction pin can only be checked on an OpenCM."""
 
 from __future__ import annotations

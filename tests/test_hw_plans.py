@@ -151,10 +151,9 @@ def test_out_of_limit_bend_is_a_fault_not_clamped(robot):
 
 
 def test_plan_beyond_the_bend_limit_is_a_plan_error_not_a_hardware_fault(robot):
-    """Regression (issue 10): the executor checked plans with its own code, so theta2 = 35 deg
-    (beyond the 30 deg limit) with ticks that match the plan's calibration was a LimitError, a
-    hardware fault (exit 7), while 'espin check' failed the same plan. Both now use
-    planner.model.limits: a plan error (exit 4), before anything is connected."""
+    """theta2 = 35 deg (beyond the 30 deg limit) with ticks that match the plan's calibration is a
+    plan error (exit 4) before anything is connected, not a hardware fault (LimitError, exit 7):
+    the executor checks plans with planner.model.limits, as 'espin check' does."""
     rig = load_rig()
     plan = make_plan(robot, amp_deg=(5.0, 35.0), duration_s=2.0, tick_maps=rig.tick_maps(robot))
     assert max(plan.segments[0].knots["theta2_rad"]) == pytest.approx(math.radians(35.0))

@@ -1,4 +1,4 @@
-"""The motorised insertion stage and the jet phases (issue 15), against the emulator on a real pty:
+"""The motorised insertion stage and the jet phases, against the emulator on a real pty:
 a hands-free insertion whose bends follow the measured depth, retraction to the start pose, a
 stalled or dragging stage ending in a safe stop (the stage first, timed from the servos' side),
 homing and its refusals, and the high voltage switched at the plan's jet phases (prompts, or the

@@ -1,6 +1,6 @@
 """Dynamixel Protocol 1.0 and 2.0 packets: encode, decode, checksum/CRC, byte stuffing, faults.
 
-Pure bytes in, bytes out; no serial I/O here (that is ``hw/bus.py``). Packet layouts (ROBOTIS
+Pure bytes in, bytes out; no serial I/O here (that is ``hw/bus/bus.py``). Packet layouts (ROBOTIS
 e-manual, "Protocol 1.0" and "Protocol 2.0")::
 
     P1 instruction  FF FF ID LEN INST P1..PN CK        LEN = N + 2, CK = ~(ID+LEN+INST+sum P) & 0xFF

@@ -3,8 +3,9 @@ there is no rig.
 
 :class:`Emulator` opens a pty pair (``os.openpty``); programs open :attr:`Emulator.port` (a
 ``/dev/pts/N`` path) exactly like ``/dev/ttyACM0``. A background thread decodes instruction
-packets (Protocol 1.0 or 2.0) and hands them to the servo model (:mod:`hw.emulator.emulated_servo`: control
-tables, motion, answers), then writes the answers back on time:
+packets (Protocol 1.0 or 2.0) and hands them to the emulated servos
+(:mod:`hw.emulator.emulated_servo`: control tables, motion, answers), then writes the answers
+back on time:
 
 - timing: an answer is complete after the instruction's wire time (bytes x 10 / baud), the
   servos' delays and its own wire time; the chained replies of BULK_READ/SYNC_READ are delivered

@@ -13,7 +13,7 @@ rig.toml ``[hv]``:
   ``watchdog_ms`` (a crashed or unplugged computer cannot leave the jet on).
 
 The board's control table (the same in the sketch, hw/firmware/, and the emulator,
-hw/board_model.py), one byte each unless said:
+hw/emulator/emulated_board.py), one byte each unless said:
 
     0  model number (2, R) = BOARD_MODEL      2  firmware (R)      3  ID (R)
     10 hv_pin (RW, 255 = none)                11 hv_on (RW, 0/1)

@@ -1,13 +1,13 @@
 // espin pass-through for the OpenCM 9.04 (+ OpenCM 485 EXP): Dynamixel packets from USB go to the
 // servo bus (the two section MX-28s, IDs 1 and 2, and the insertion stage's MX-28, ID 3, all on one
 // daisy chain) and the servos' answers go back to USB, unchanged, at 1 Mbps. No banner: the host
-// (espin, hw/bus.py) speaks Dynamixel Protocol 1.0 or 2.0 itself.
+// (espin, hw/bus/bus.py) speaks Dynamixel Protocol 1.0 or 2.0 itself.
 //
 // One addition: the board answers as a small Dynamixel device of its own, ID ESPIN_BOARD_ID (200),
 // under either protocol, with a control table that drives one digital output: the high-voltage
 // supply's enable input (through an opto-coupler or a relay; never the 10 kV itself). espin writes
 // the pin and switches it at the plan's jet phases (rig.toml [hv] mode = "output"). The same table
-// is emulated by hw/board_model.py and documented in hw/hv.py:
+// is emulated by hw/emulator/emulated_board.py and documented in hw/rig/hv.py:
 //
 //   0 model number (2 bytes, R) = 9040   2 firmware (R)   3 ID (R)
 //   10 hv_pin (RW, 255 = none, else D2..D13)   11 hv_on (RW, 0/1)
