@@ -152,7 +152,7 @@ def run_steps(bus, rig: Rig, robot: Robot, plans: dict, measure, log: RunLog | N
     ``measure(axis, step, of, ticks) -> value`` at each; returns {axis: (ticks, values)}. The
     stage is homed first where it stands (``before_home()`` is called before: the operator puts
     the tube at its 0 mark), so its steps count from its mark's 0."""
-    log = log or RunLog(None)
+    log = log or RunLog(path=None)
     t0 = time.monotonic()
     rig = _stepping_rig(rig, robot, plans)
     connect_servos(bus, rig, log, lambda: time.monotonic() - t0)

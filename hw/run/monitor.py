@@ -104,12 +104,12 @@ class FaultMonitor:
             self.timeouts += 1
             self.timeouts_in_row += 1
             self.probation = False
-            return ReadBack(None, [{"fault": "timeout", "message": str(e)}])
+            return ReadBack(present=None, faults=[{"fault": "timeout", "message": str(e)}])
         except BusChecksumError as e:
             self.checksum_errors += 1
             self.checksum_in_row += 1
             self.probation = False
-            return ReadBack(None, [{"fault": "checksum", "message": str(e)}])
+            return ReadBack(present=None, faults=[{"fault": "checksum", "message": str(e)}])
         present, loads = decode(self.axes, bus.protocol, pkts)
         faults = [{"id": p.id, "faults": fl} for p in pkts if (fl := p.faults())]
         return ReadBack(present, faults, stale=self._after_miss(), loads=loads)
