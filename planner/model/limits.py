@@ -73,8 +73,9 @@ def _first_bad(values: np.ndarray) -> int | None:
 def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, TickMap],
                      tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE), depth_range_mm=None) -> list[str]:
     """Every way one segment's knot table breaks a limit (empty: none). ``tick_ranges``: per
-    section (min_ticks, max_ticks) the servo may be sent, within SERVO_TICK_RANGE; ``depth_range_mm``:
-    (lowest, highest) depth_mm an insertion stage can reach, or None (no stage)."""
+    section (min_ticks, max_ticks) the servo may be sent, within the robot's servo range;
+    ``depth_range_mm``: (lowest, highest) depth_mm an insertion stage can reach, or None (no
+    stage)."""
     out: list[str] = []
     for name, col in knots.items():
         if name in INT_COLUMNS:
@@ -110,7 +111,8 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
             out.append(f"{kind} theta{k + 1}_rad[{i}] is {math.degrees(theta[i]):.2f}°, beyond the "
                        f"±{math.degrees(sec.bend_limit_rad):.1f}° bend limit of {sec.name}")
         ticks = np.asarray(knots[f"ticks{k + 1}"], np.int64)
-        lo, hi = max(tick_ranges[k][0], SERVO_TICK_RANGE[0]), min(tick_ranges[k][1], SERVO_TICK_RANGE[1])
+        servo_lo, servo_hi = robot.servo_model.tick_range
+        lo, hi = max(tick_ranges[k][0], servo_lo), min(tick_ranges[k][1], servo_hi)
         outside = np.nonzero((ticks < lo) | (ticks > hi))[0]
         if len(outside):
             i = int(outside[0])
