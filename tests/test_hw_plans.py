@@ -4,6 +4,7 @@ how plan knots become goal ticks: resampling, the rig's calibration, limits, bac
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -11,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hw.errors import LimitError
-from hw.executor import Executor
-from hw.phases import build_setpoints
-from hw.rig import load_rig
-from hw.setpoints import (
+from hw.rig.rig import load_rig
+from hw.run.executor import Executor
+from hw.run.phases import build_setpoints
+from hw.run.setpoints import (
     check_plan_for_rig,
     check_setpoints,
     compensate_backlash,
@@ -26,11 +27,36 @@ from planner.model.limits import motion_findings
 from planner.plan import Plan, Segment, robot_block
 
 
-def make_plan(robot, kinds=("sweep",), duration_s=0.4, amp_deg=None, knots=21, certified=True,
-              sha=None, depth_mm=(0.0, 20.0), tick_maps=None) -> Plan:
-    """A small plan: each segment bends both sections along sin/cos of amplitude ``amp_deg`` over
-    ``duration_s`` (default: a peak bend rate of 60 deg/s, below the shipped rig's 90); ticks
-    filled with ``tick_maps`` (default: the nominal maps)."""
+@dataclass(frozen=True)
+class PlanShape:
+    """The shape of a small test plan (see :func:`make_plan`)."""
+
+    kinds: tuple[str, ...] = ("sweep",)
+    """Its segments' kinds, in order."""
+    duration_s: float = 0.4
+    """Each segment's duration, s."""
+    amp_deg: tuple[float, float] | None = None
+    """Bend amplitude per section, deg (None: a peak bend rate of 60 deg/s)."""
+    knots: int = 21
+    """Knots per segment."""
+    certified: bool = True
+    """The certificate's verdict."""
+    sha: str | None = None
+    """A robot sha256 to claim (None: the robot's own)."""
+    depth_mm: tuple[float, float] = (0.0, 20.0)
+    """Insertion depth from .. to, mm (a sweep stays at the second)."""
+    tick_maps: tuple | None = None
+    """The section tick maps that fill the ticks (None: the nominal maps)."""
+
+
+def make_plan(robot, shape: PlanShape | None = None, **fields) -> Plan:
+    """A small plan of ``shape`` (``**fields``: PlanShape's fields as keywords): each segment bends
+    both sections along sin/cos of amplitude ``amp_deg`` over ``duration_s`` (default: a peak bend
+    rate of 60 deg/s, below the shipped rig's 90); ticks filled with ``tick_maps`` (default: the
+    nominal maps)."""
+    p = replace(shape or PlanShape(), **fields)
+    kinds, duration_s, amp_deg, knots, depth_mm, tick_maps = p.kinds, p.duration_s, p.amp_deg, p.knots, p.depth_mm, p.tick_maps
+    certified, sha = p.certified, p.sha
     if amp_deg is None:
         a = 60.0 * duration_s / (2 * np.pi)
         amp_deg = (a, 2 * a)
@@ -125,10 +151,9 @@ def test_out_of_limit_bend_is_a_fault_not_clamped(robot):
 
 
 def test_plan_beyond_the_bend_limit_is_a_plan_error_not_a_hardware_fault(robot):
-    """Regression (issue 10): the executor checked plans with its own code, so theta2 = 35 deg
-    (beyond the 30 deg limit) with ticks that match the plan's calibration was a LimitError, a
-    hardware fault (exit 7), while 'espin check' failed the same plan. Both now use
-    planner.model.limits: a plan error (exit 4), before anything is connected."""
+    """theta2 = 35 deg (beyond the 30 deg limit) with ticks that match the plan's calibration is a
+    plan error (exit 4) before anything is connected, not a hardware fault (LimitError, exit 7):
+    the executor checks plans with planner.model.limits, as 'espin check' does."""
     rig = load_rig()
     plan = make_plan(robot, amp_deg=(5.0, 35.0), duration_s=2.0, tick_maps=rig.tick_maps(robot))
     assert max(plan.segments[0].knots["theta2_rad"]) == pytest.approx(math.radians(35.0))

@@ -1,4 +1,4 @@
-"""The motorised insertion stage and the jet phases (issue 15), against the emulator on a real pty:
+"""The motorised insertion stage and the jet phases, against the emulator on a real pty:
 a hands-free insertion whose bends follow the measured depth, retraction to the start pose, a
 stalled or dragging stage ending in a safe stop (the stage first, timed from the servos' side),
 homing and its refusals, and the high voltage switched at the plan's jet phases (prompts, or the
@@ -14,14 +14,14 @@ import pytest
 from hw_runs import InjectWhenStreaming, abs_t, clean_run, note_retry, stall_explains_timeout
 from test_hw_plans import make_plan
 
-from hw.bus import Bus
-from hw.emulator import Emulator
+from hw.bus.bus import Bus
+from hw.emulator.emulator import Emulator
 from hw.errors import ExecutionAborted
-from hw.executor import Executor, execute
-from hw.follow import DepthFollower
-from hw.phases import jet_runs
-from hw.rig import load_rig
-from hw.runlog import read_log
+from hw.rig.rig import load_rig
+from hw.run.executor import Executor, execute
+from hw.run.follow import DepthFollower
+from hw.run.phases import jet_runs
+from hw.run.runlog import read_log
 from planner.core.errors import ConfigError, PlanFileError
 
 SAFE_STOP_S = 0.100

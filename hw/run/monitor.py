@@ -1,7 +1,7 @@
 """What the executor concludes from each read-back: the servos' answers, the faults they show, and
 whether the run must stop.
 
-Every cycle reads the present position of every axis (:mod:`hw.axes`: the sections, and the
+Every cycle reads the present position of every axis (:mod:`hw.rig.axes`: the sections, and the
 insertion stage with its load) with one BULK_READ (P1) / SYNC_READ (P2). :class:`FaultMonitor`
 keeps the counts across cycles and decides, in this order:
 
@@ -23,11 +23,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hw import dynamixel as dx
-from hw.axes import Axis, decode, read_items
-from hw.bus import Bus
+from hw.bus import dynamixel as dx
+from hw.bus.bus import Bus
 from hw.errors import BusChecksumError, BusTimeout, StopRun
-from hw.rig import Rig
+from hw.rig.axes import Axis, decode, read_items
+from hw.rig.rig import Rig
 
 
 class TrackingReference:
@@ -104,12 +104,12 @@ class FaultMonitor:
             self.timeouts += 1
             self.timeouts_in_row += 1
             self.probation = False
-            return ReadBack(None, [{"fault": "timeout", "message": str(e)}])
+            return ReadBack(present=None, faults=[{"fault": "timeout", "message": str(e)}])
         except BusChecksumError as e:
             self.checksum_errors += 1
             self.checksum_in_row += 1
             self.probation = False
-            return ReadBack(None, [{"fault": "checksum", "message": str(e)}])
+            return ReadBack(present=None, faults=[{"fault": "checksum", "message": str(e)}])
         present, loads = decode(self.axes, bus.protocol, pkts)
         faults = [{"id": p.id, "faults": fl} for p in pkts if (fl := p.faults())]
         return ReadBack(present, faults, stale=self._after_miss(), loads=loads)
