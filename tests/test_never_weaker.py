@@ -117,7 +117,6 @@ def test_the_fallback_lets_the_robot_bend_in_air_and_offers_gentler_final_poses(
     bends = [max(abs(a.theta1_rad), abs(a.theta2_rad)) for a in alts]
     assert bends == sorted(bends)
     for a in alts:
-        sol = problem._solve_from(a, d0 + (a.depth_mm - d0) * knot_fractions(problem.settings.knots), scene, goal,
-                                  0.3, sdf, 0.0, 0.0, free_in_air=True)
+        sol = problem.solve_from_pose(scene, goal, a, 0.3, free_in_air=True)
         assert sol.tip_error_mm <= problem.settings.tip_tolerance_mm + 1e-6
         assert sol.min_sdf_clearance_mm >= 0.3 - 1e-6

@@ -12,6 +12,7 @@ from conftest import rng
 from scenes import straight_scene
 
 from planner.problems.insertion import InsertionTarget
+from planner.problems.solver import SolverSettings
 from planner.problems.taylor_nlp import FunctionSDF, SDFModel, TaylorNLP
 
 
@@ -31,7 +32,7 @@ def test_a_point_pulled_out_of_a_ball_stops_at_the_margin():
     pts = ca.vertcat(x, 0)
     opti.minimize(ca.sumsqr(x - p_goal))
     opti.subject_to(model.value(pts) >= 1.0)
-    nlp = TaylorNLP(opti, model, pts, {"tol": 1e-10}, "ball")
+    nlp = TaylorNLP(opti, model, pts, SolverSettings(tol=1e-10), "ball")
     goal = np.array([10.0, 3.0])
     sol, stats = nlp.solve(goal, np.zeros(2), FunctionSDF(_ball_sdf(5.0)))
     assert stats["success"]

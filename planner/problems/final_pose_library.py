@@ -12,7 +12,7 @@ problem's own objective (needle direction, bends, clearance below the comfortabl
 those clear by the margin.
 
 Why: the final-pose problem started from a handful of guesses (four rolls, straight or bent
-hard). From a guess with the body in the wall IPOPT crawled (55-200 iterations of a 4-variable
+hard). From a guess with the body in the wall the solver crawled (55-200 iterations of a 4-variable
 problem, 0.4 s for one target of bronchus_s006), and where every guess ended against the wall the
 target was declared unreachable although a clear pose existed (the bug RRT-Connect's exact goal
 sampling once showed). From the best candidate it converges in a few iterations, and a target

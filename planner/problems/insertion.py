@@ -152,6 +152,12 @@ class InsertionTarget:
     """(3,) unit vector the needle should point along at the end (the branch direction)."""
 
 
+def wrap_angle(a: float) -> float:
+    """``a`` rad as the same angle in (-pi, pi]; an angle already there is returned as it is (the
+    wrap's rounding, 1e-16, would move a sweep's figures: the sweep is that sensitive)."""
+    return a if -math.pi < a <= math.pi else math.pi - (math.pi - a) % (2 * math.pi)
+
+
 ENTRY_SKIP_MM = 5.0
 """Route points this close to the entry lie on the cap's rim, not in the lumen: not checked for width."""
 

@@ -13,7 +13,7 @@ too narrow" or "no clear pose" it is (:class:`planner.core.errors.InfeasibleErro
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -29,6 +29,7 @@ from planner.problems.insertion import (
     InsertionTarget,
     Scene,
     check_route_width,
+    wrap_angle,
 )
 from planner.problems.insertion_tube import (
     TUBE_POINTS,
@@ -37,12 +38,14 @@ from planner.problems.insertion_tube import (
     tube_axis_points,
     tube_depths,
 )
+from planner.problems import solver as solvers
+from planner.problems.solver import SolverSettings
 from planner.problems.taylor_nlp import LocalSDF, SDFModel, TaylorNLP
 
 
 @dataclass(frozen=True)
 class FinalPose:
-    """The final configuration of the push (mm, rad) and the IPOPT iterations spent finding it."""
+    """The final configuration of the push (mm, rad) and the solver iterations spent finding it."""
 
     depth_mm: float
     roll_rad: float
@@ -54,9 +57,24 @@ class FinalPose:
     tilt_y_rad: float = 0.0
 
 
+@dataclass(frozen=True)
+class PoseQuery:
+    """One final-pose question: reach ``target`` in ``scene`` with every body point ``margin_mm``
+    clear of the wall of ``sdf``, the base between ``d0_mm`` and ``dmax_mm`` deep, the bends within
+    ``limits_rad`` (2,) (relaxed to diagnose how much bend a target needs)."""
+
+    scene: Scene
+    target: InsertionTarget
+    margin_mm: float
+    d0_mm: float
+    dmax_mm: float
+    sdf: LocalSDF
+    limits_rad: np.ndarray
+
+
 def _pose(q: np.ndarray, iterations: int) -> FinalPose:
     """A FinalPose of q (4,) or (6,), its roll within (-pi, pi]."""
-    roll = q[1] if -math.pi < q[1] <= math.pi else math.pi - (math.pi - q[1]) % (2 * math.pi)
+    roll = wrap_angle(q[1])
     tilt = (float(q[4]), float(q[5])) if len(q) == 6 else (0.0, 0.0)
     return FinalPose(q[0], roll, q[2], q[3], iterations, *tilt)
 
@@ -72,8 +90,9 @@ class FinalPoseProblem:
     """
 
     def __init__(self, robot: Robot, body_fn: ca.Function, tip_fn: ca.Function, r_body: np.ndarray,
-                 st: InsertionSettings):
+                 st: InsertionSettings, solver: SolverSettings = solvers.FINAL_POSE):
         self.robot = robot
+        self.solver = solver
         self.tip_fn = tip_fn
         self.tol = st.tip_tolerance_mm
         self.body_fn = body_fn
@@ -130,7 +149,7 @@ class FinalPoseProblem:
         opti.subject_to(q[0] <= p_dmax)  # no deeper than the straight rigid tube allows
         if st.fixed_roll_rad is not None:
             opti.subject_to(q[1] == st.fixed_roll_rad)  # the user fixed the tube's roll
-        return TaylorNLP(opti, model, points, {"max_iter": 300, "tol": 1e-8}, "final_pose")
+        return TaylorNLP(opti, model, points, self.solver, "final_pose")
 
     def _clearance(self, sdf, axial, exp=ca.exp):
         """(1, N) clearance of the body points from their SDF values (1, N) and axial coordinates
@@ -160,24 +179,30 @@ class FinalPoseProblem:
             least = min(least, float(np.min(vt)) - self.r_tube)
         return least
 
-    def _run(self, scene: Scene, target: InsertionTarget, margin, d0, dmax, limits, walls: bool, q0, sdf: LocalSDF):
-        """One solve from ``q0`` (4,) (or (6,)) in the signed distance ``sdf``: (q, smallest
-        clearance mm, iterations)."""
-        p = np.concatenate([np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm, target.direction,
-                            [margin, d0, dmax], limits, [1.0 if walls else 0.0]])
-        q, stats = self._nlp.solve(p, q0, sdf)
-        return q, self._least_clearance(scene, q, sdf), int(stats.get("iter_count", 0))
+    def _run(self, ask: PoseQuery, walls: bool, q0):
+        """One solve from ``q0`` (4,) (or (6,)): (q, smallest clearance mm, iterations)."""
+        p = np.concatenate([np.asarray(ask.scene.entry2phantom, float).ravel(order="F"), ask.target.point_mm,
+                            ask.target.direction, [ask.margin_mm, ask.d0_mm, ask.dmax_mm], ask.limits_rad,
+                            [1.0 if walls else 0.0]])
+        q, stats = self._nlp.solve(p, q0, ask.sdf)
+        return q, self._least_clearance(ask.scene, q, ask.sdf), int(stats.get("iter_count", 0))
 
     def solve(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float,
               sdf: LocalSDF) -> FinalPose:
         """The final pose reaching ``target`` with every body point ``margin`` mm from the wall of
         ``sdf``, the base between ``d0`` and ``dmax`` mm deep; InfeasibleError saying why when there
         is none."""
-        limits = np.array(self.robot.bend_limits_rad)
-        q, err, cl, iters = self._best(scene, target, margin, d0, dmax, limits, sdf, walls=True)
+        ask = self.query(scene, target, margin, (d0, dmax), sdf)
+        q, err, cl, iters = self._best(ask, walls=True)
         if err > self.tol or cl < margin - 1e-3:
-            self._diagnose(scene, target, margin, d0, dmax, limits, sdf, (q, err, cl))
+            self._diagnose(ask, (q, err, cl))
         return _pose(q, iters)
+
+    def query(self, scene: Scene, target: InsertionTarget, margin: float, depth_range_mm: tuple[float, float],
+              sdf: LocalSDF) -> PoseQuery:
+        """The :class:`PoseQuery` of these arguments, within the robot's bend limits."""
+        d0, dmax = depth_range_mm
+        return PoseQuery(scene, target, margin, d0, dmax, sdf, np.array(self.robot.bend_limits_rad))
 
     def alternatives(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float,
                      sdf: LocalSDF, count: int = 3) -> list[FinalPose]:
@@ -187,28 +212,29 @@ class FinalPoseProblem:
         tolerance) and every body point ``margin`` mm clear by ``sdf``."""
         if self.settings.fixed_roll_rad is not None:
             return []
-        Q = self._candidates(scene, target, target.point_mm, d0 + 1.0, dmax, margin, sdf)
+        ask = self.query(scene, target, margin, (d0, dmax), sdf)
+        Q = self._candidates(ask, target.point_mm, d0 + 1.0, dmax)
         Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         Q = Q[least >= margin]
         Q = Q[np.argsort(np.max(np.abs(Q[:, 2:4]), axis=1), kind="stable")]
         return [_pose(q, 0) for q in distinct(Q, count)]
 
-    def _candidates(self, scene: Scene, target: InsertionTarget, point_mm, lo: float, hi: float, margin: float,
-                    sdf: LocalSDF) -> np.ndarray:
+    def _candidates(self, ask: PoseQuery, point_mm, lo: float, hi: float) -> np.ndarray:
         """The library's candidates with the tip on ``point_mm``: (C, 4), or (C, 6) over the tilts of
         :func:`~planner.problems.insertion_tube.library_tilts`, each no deeper than its tube allows."""
         if not self.tilted:
-            return self.library.candidates(scene, point_mm, lo, hi)
-        tilts = library_tilts(scene, target, self.settings.max_tilt_rad)
-        deepest, _ = tube_depths(sdf, scene.entry2phantom, tilts, self.r_tube, margin, self.robot.rigid_tube_length_mm)
-        return self.library.candidates_tilted(scene, point_mm, lo, np.minimum(hi, deepest), tilts)
+            return self.library.candidates(ask.scene, point_mm, lo, hi)
+        tilts = library_tilts(ask.scene, ask.target, self.settings.max_tilt_rad)
+        deepest, _ = tube_depths(ask.sdf, ask.scene.entry2phantom, tilts, self.r_tube, ask.margin_mm,
+                                 self.robot.rigid_tube_length_mm)
+        return self.library.candidates_tilted(ask.scene, point_mm, lo, np.minimum(hi, deepest), tilts)
 
-    def _starts(self, scene: Scene, target: InsertionTarget, margin: float, d0: float, dmax: float, limits,
-                sdf: LocalSDF, walls: bool) -> list[np.ndarray]:
+    def _starts(self, ask: PoseQuery, walls: bool) -> list[np.ndarray]:
         """Initial configurations (4,) (or (6,)) of the multi-start, in the order they are tried:
         the best distinct clear poses of the library (:mod:`planner.problems.final_pose_library`)
         when the walls count, then the fixed guesses (only the library's when it has no clear pose)."""
-        starts, clear = self._library_starts(scene, target, margin, d0, dmax, sdf) if walls else ([], False)
+        scene, target, d0, dmax = ask.scene, ask.target, ask.d0_mm, ask.dmax_mm
+        starts, clear = self._library_starts(ask) if walls else ([], False)
         if walls and self.settings.fixed_roll_rad is None and not clear:
             # No clear pose in the whole library: its least bad poses only (the NLP may still clear
             # one within the tolerance), or, with no pose at all, straight to the diagnosis. The
@@ -223,22 +249,23 @@ class FinalPoseProblem:
         # Four rolls with nearly straight bends, then the same rolls with both sections bent hard
         # (a pose at the bend limits is a different basin: found by RRT-Connect on a phantom where
         # the gentle starts all ended against the wall), and deeper.
-        big = 0.8 * float(np.min(limits))
+        big = 0.8 * float(np.min(ask.limits_rad))
         guesses = [(0.0, 0.05, 0.0), (math.pi / 2, 0.05, 0.0), (-math.pi / 2, 0.05, 0.0), (math.pi, 0.05, 0.0),
                    (0.0, big, 10.0), (math.pi / 2, big, 10.0), (-math.pi / 2, big, 10.0), (math.pi, big, 10.0)]
         tilt = list(scene.tube_tilt_rad) if self.tilted else []  # the tube that goes deepest
         return starts + [np.array([min(d_init + deeper, dmax), roll_guess + droll, bend, bend] + tilt)
                          for droll, bend, deeper in guesses]
 
-    def _library_starts(self, scene, target, margin, d0, dmax, sdf: LocalSDF, count: int = 3):
+    def _library_starts(self, ask: PoseQuery, count: int = 3):
         """(the ``count`` best distinct library poses (4,) (or (6,)), whether the best is clear): the
         tip on the target; if none is clear, the tip anywhere on a shell at 0.9 x the tolerance
         around it (a pose there is still admissible). Empty with a fixed roll (the library chooses
         the roll)."""
         if self.settings.fixed_roll_rad is not None:
             return [], False
-        lo, hi = d0 + 1.0, dmax
-        Q = self._candidates(scene, target, target.point_mm, lo, hi, margin, sdf)
+        scene, target, margin, sdf = ask.scene, ask.target, ask.margin_mm, ask.sdf
+        lo, hi = ask.d0_mm + 1.0, ask.dmax_mm
+        Q = self._candidates(ask, target.point_mm, lo, hi)
         Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         if not len(Q) or least[0] < margin:
             # Nothing clear with the tip exactly on the target: points of the tolerance ball too.
@@ -249,22 +276,22 @@ class FinalPoseProblem:
             # of the reach is reached 0.9 tolerance nearer the axis).
             dirs = np.vstack([np.eye(3), -np.eye(3), radial, -radial])
             shell = [target.point_mm + 0.9 * self.tol * (R @ e) for e in dirs]
-            Q = np.vstack([Q] + [self._candidates(scene, target, p, lo, hi, margin, sdf) for p in shell])
+            Q = np.vstack([Q] + [self._candidates(ask, p, lo, hi) for p in shell])
             Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         return distinct(Q, count), bool(len(Q)) and bool(least[0] >= margin)
 
-    def _best(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF, walls: bool):
+    def _best(self, ask: PoseQuery, walls: bool):
         """Best of the multi-start: ``(q (4,) or (6,), tip error mm, smallest clearance mm,
         iterations)``, preferring poses clear of the wall (when ``walls``), then the smallest tip
         error; stops at the first start that meets both."""
         best = None
         iters = 0
-        for q0 in self._starts(scene, target, margin, d0, dmax, limits, sdf, walls):
-            q, cl, n = self._run(scene, target, margin, d0, dmax, limits, walls, q0, sdf)
+        for q0 in self._starts(ask, walls):
+            q, cl, n = self._run(ask, walls, q0)
             iters += n
-            tip, _ = self.tip_fn(q[:4], self.frame(scene, q))
-            err = float(np.linalg.norm(np.asarray(tip).ravel() - target.point_mm))
-            ok_walls = (not walls) or cl >= margin - 1e-3
+            tip, _ = self.tip_fn(q[:4], self.frame(ask.scene, q))
+            err = float(np.linalg.norm(np.asarray(tip).ravel() - ask.target.point_mm))
+            ok_walls = (not walls) or cl >= ask.margin_mm - 1e-3
             key = (not ok_walls, err)
             if best is None or key < best[0]:
                 best = (key, q, err, cl)
@@ -274,16 +301,17 @@ class FinalPoseProblem:
             return np.full(6 if self.tilted else 4, np.nan), math.inf, -math.inf, iters
         return best[1], best[2], best[3], iters
 
-    def _diagnose(self, scene, target, margin, d0, dmax, limits, sdf: LocalSDF, best=None):
+    def _diagnose(self, ask: PoseQuery, best=None):
         """Raise the InfeasibleError that says why the final pose cannot be reached (``best``: the
         multi-start's best pose with the walls, (q, tip error mm, least clearance mm))."""
         # 1. A centreline narrower than the robot says it first (it is no refusal before trying:
         # the body need not follow the centreline, so a target is always tried).
+        scene, target, margin, limits = ask.scene, ask.target, ask.margin_mm, ask.limits_rad
         check_route_width(scene, self.robot, margin)
         # 2. Ignoring the walls, is the target within the bend limits at all?
-        q_free, err_free, _, _ = self._best(scene, target, margin, d0, dmax, limits, sdf, walls=False)
+        q_free, err_free, _, _ = self._best(ask, walls=False)
         if err_free > self.tol:
-            self._raise_out_of_reach(scene, target, margin, d0, dmax, limits, q_free, err_free, sdf)
+            self._raise_out_of_reach(ask, q_free, err_free)
         # 3. Reachable without walls but not with them: no clear pose.
         # The needle can turn at most acos(cos(l1) cos(l2)) away from the tube's axis (both
         # sections at their limits in perpendicular planes); a branch that turns more is entered
@@ -320,12 +348,13 @@ class FinalPoseProblem:
             return {}
         return {"best_clearance_mm": float(best[2]), "best_tip_error_mm": float(best[1])}
 
-    def _raise_out_of_reach(self, scene, target, margin, d0, dmax, limits, q_free, err_free, sdf: LocalSDF):
+    def _raise_out_of_reach(self, ask: PoseQuery, q_free, err_free):
         """The target is missed even without walls: say whether the rigid tube, the bend limits or
         the robot's length is what stops it."""
         # How much bend would it need? Relax the limits to the joints' geometric range.
+        target, dmax, limits = ask.target, ask.dmax_mm, ask.limits_rad
         wide = np.full(2, math.radians(89.0))
-        q_wide, err_wide, _, _ = self._best(scene, target, margin, d0, dmax, wide, sdf, walls=False)
+        q_wide, err_wide, _, _ = self._best(replace(ask, limits_rad=wide), walls=False)
         need = math.degrees(max(abs(q_wide[2]), abs(q_wide[3])))
         if math.isfinite(dmax) and dmax < 1e3 and q_free[0] >= dmax - 0.5:
             # The base is pushed as deep as the straight tube allows: the tube is what stops us.

@@ -13,15 +13,20 @@ the largest bend change between knots, so the problem is built once per robot an
 every ``body_spacing_mm`` of arclength (:func:`body_samples`) are placed in the phantom by
 :func:`planner.model.body.centreline_in_phantom_fn`; the clearance model is the scene's
 ``clearance_fn`` (a smooth SDF, positive inside the lumen), seen through its second-order Taylor
-model at every iterate (:mod:`planner.problems.taylor_nlp`: IPOPT's exact Hessian in SX).
+model at every iterate (:mod:`planner.problems.taylor_nlp`: the solver's exact Hessian in SX).
 
 With a tilt allowed (``InsertionSettings.max_tilt_rad > 0``) two more variables ``v_tilt`` (rad),
 held over the push like the roll, pivot the tube about the entry point: the body is placed in the
 tilted tube's frame, the straight tube from the entry to the base at the final depth (the longest
 it is over the push) is kept ``margin`` clear too, and cos(tilt_x) cos(tilt_y) >= cos(max_tilt)
-(:mod:`planner.problems.insertion_tube`). Without it the problem is built as it always was.
+(:mod:`planner.problems.insertion_tube`). Without it the problem has no tilt variables.
 
-When IPOPT fails from the final pose's warm start, the robot may bend in air before its needle
+The solver and its options come from :mod:`planner.problems.solver` (``solver=``, default
+:data:`planner.problems.solver.INSERTION`, its iteration limit ``InsertionSettings.max_iter``).
+``solve(..., initial_guess=)`` starts from a given :class:`~planner.problems.insertion_solution.InitialGuess`
+(its depths the knot schedule) instead of the final pose's warm start.
+
+When the solver fails from the final pose's warm start, the robot may bend in air before its needle
 enters (no rate limit on those intervals) and the final-pose library's gentler poses are tried.
 
 Start here: ``InsertionProblem(robot, settings).solve(scene, target) -> InsertionSolution``.
@@ -31,7 +36,9 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -42,17 +49,13 @@ from planner.model.body import body_radius_mm, centreline_in_phantom_fn
 from planner.model.kinematics import base2phantom, frame_at_arclength, kinematics_for, tube2phantom
 from planner.model.robot import Robot
 from planner.model.tube_tilt import tilt_angle_rad
-from planner.problems.insertion import ENTRY_SKIP_MM, InsertionSettings, InsertionTarget, Scene
+from planner.problems import solver as solvers
+from planner.problems.insertion import ENTRY_SKIP_MM, InsertionSettings, InsertionTarget, Scene, wrap_angle
 from planner.problems.insertion_final_pose import FinalPose, FinalPoseProblem
-from planner.problems.insertion_solution import InsertionSolution
+from planner.problems.insertion_solution import InitialGuess, InsertionSolution
+from planner.problems.solver import SolverSettings
 from planner.problems.insertion_tube import TUBE_POINTS, tilted_frame, tube_axis_points
 from planner.problems.taylor_nlp import LocalSDF, LocalSDFs, SDFModel, TaylorNLP
-
-
-def wrap_angle(a: float) -> float:
-    """``a`` rad as the same angle in (-pi, pi]; an angle already there is returned as it is (the
-    wrap's rounding, 1e-16, once moved a sweep's figures: the sweep is that sensitive)."""
-    return a if -math.pi < a <= math.pi else math.pi - (math.pi - a) % (2 * math.pi)
 
 
 def knot_fractions(K: int, late_weight: float = 0.6) -> np.ndarray:
@@ -88,9 +91,11 @@ class InsertionProblem:
     needle tip in the phantom frame (``tip_fn`` also gives the plan's ``tip_mm`` column).
     """
 
-    def __init__(self, robot: Robot, settings: InsertionSettings = InsertionSettings()):
+    def __init__(self, robot: Robot, settings: InsertionSettings = InsertionSettings(),
+                 solver: SolverSettings = solvers.INSERTION):
         self.robot = robot
         self.settings = settings
+        self.solver = solver.with_max_iter(settings.max_iter)
         self.kin = kinematics_for(robot)
         self._s_body, r_body = body_samples(robot, settings.body_spacing_mm)
         self._r_body = r_body
@@ -99,9 +104,9 @@ class InsertionProblem:
         self.body_fn = centreline_in_phantom_fn(robot, self._s_body)
         self.tip_fn = tip_in_phantom_fn(robot)
         # The SDF enters through its Taylor model at every iterate (planner.problems.taylor_nlp):
-        # IPOPT gets the exact Hessian, generated in SX, without differentiating the B-spline in MX
-        # (that cost 13 of 20 ms an iteration), and the built problem holds nothing of a phantom.
-        # A quasi-Newton Hessian was tried before and fails on the phantoms (declared infeasible).
+        # the solver gets the exact Hessian, generated in SX, without differentiating the B-spline in
+        # MX (that cost 13 of 20 ms an iteration), and the built problem holds nothing of a phantom.
+        # A quasi-Newton Hessian fails on the phantoms (declared infeasible).
         self._local_sdf = LocalSDFs()
         self._body_map = self.body_fn.map(settings.knots)
         self._body_numbers = Buffered(self._body_map)  # the same, on numpy arrays
@@ -153,15 +158,13 @@ class InsertionProblem:
         dth = v_theta[:, 1:] - v_theta[:, :-1]  # bend change between knots (2, K-1), rad
         d2th = v_theta[:, 2:] - 2 * v_theta[:, 1:-1] + v_theta[:, :-2]  # second differences (2, K-2)
         tip, tip_dir = self.tip_fn(Q[:, -1], frame)  # needle tip and direction at the last knot
-        objective = self._objective(clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir)
-        self._constrain(opti, v_theta, v_roll, dth, p_step, clearance, p_inside, p_margin, tip, p_target)
+        sym = _Symbols(v_theta, v_roll, dth, d2th, clearance, p_inside, p_margin, p_step, tip, tip_dir, p_target, p_dir)
+        objective = self._objective(sym)
+        self._constrain(opti, sym)
         if self.tilted:
             objective = objective + self._tilt_terms(opti, v_tilt, tube, p_margin)
         opti.minimize(objective)
-        # Adaptive barrier updates: half the iterations of the monotone default on the shipped
-        # phantoms (636 -> 324 over 14 targets), the same certified clearances to 1e-3 mm.
-        ipopt = {"max_iter": st.max_iter, "tol": 1e-6, "acceptable_tol": 1e-4, "mu_strategy": "adaptive"}
-        return TaylorNLP(opti, model, points, ipopt, "insertion")
+        return TaylorNLP(opti, model, points, self.solver, "insertion")
 
     def _tilt_terms(self, opti, v_tilt, tube, p_margin):
         """The tilt's constraints (within ``max_tilt_rad`` of the entry axis; the straight tube
@@ -174,35 +177,35 @@ class InsertionProblem:
         hinge = on * ca.fmax(0, st.comfort_mm - tube_clearance)
         return st.w_tilt * ca.sumsqr(v_tilt) + st.w_clearance / st.knots * ca.sumsqr(hinge)
 
-    def _objective(self, clearance, p_inside, dth, d2th, v_theta, tip_dir, p_dir):
+    def _objective(self, sym: _Symbols):
         """Squared hinge below the comfortable clearance (inside samples only), smooth bends, a
         little effort, and the needle along the target direction at the end."""
         st = self.settings
-        hinge = p_inside * ca.fmax(0, st.comfort_mm - clearance)
+        hinge = sym.inside * ca.fmax(0, st.comfort_mm - sym.clearance)
         scale = 1.0 / st.knots
         return (
             st.w_clearance * scale * ca.sumsqr(hinge)
-            + st.w_smooth1 * ca.sumsqr(dth)
-            + st.w_smooth2 * ca.sumsqr(d2th)
-            + st.w_effort * scale * ca.sumsqr(v_theta)
-            + st.w_direction * (1 - ca.dot(tip_dir, p_dir))
+            + st.w_smooth1 * ca.sumsqr(sym.dtheta)
+            + st.w_smooth2 * ca.sumsqr(sym.d2theta)
+            + st.w_effort * scale * ca.sumsqr(sym.theta)
+            + st.w_direction * (1 - ca.dot(sym.tip_dir, sym.goal_dir))
         )
 
-    def _constrain(self, opti, v_theta, v_roll, dth, p_step, clearance, p_inside, p_margin, tip, p_target):
+    def _constrain(self, opti, sym: _Symbols):
         """Every constraint of the insertion, one line each."""
         st = self.settings
         lim1, lim2 = self.robot.bend_limits_rad
-        opti.subject_to(opti.bounded(-lim1, v_theta[0, :], lim1))  # section-1 bend limit
-        opti.subject_to(opti.bounded(-lim2, v_theta[1, :], lim2))  # section-2 bend limit
-        step = ca.repmat(p_step, 2, 1)
-        opti.subject_to(opti.bounded(-step, dth, step))  # bend change per mm pushed
+        opti.subject_to(opti.bounded(-lim1, sym.theta[0, :], lim1))  # section-1 bend limit
+        opti.subject_to(opti.bounded(-lim2, sym.theta[1, :], lim2))  # section-2 bend limit
+        step = ca.repmat(sym.step, 2, 1)
+        opti.subject_to(opti.bounded(-step, sym.dtheta, step))  # bend change per mm pushed
         # Every body sample inside clears the wall. Samples outside get a constant slack of 10 mm, so
-        # their rows are strictly inactive (a 0 >= 0 row would be degenerate and stall IPOPT).
-        opti.subject_to(p_inside * (clearance - p_margin) + (1 - p_inside) * 10.0 >= 0)
-        opti.subject_to(ca.sumsqr(tip - p_target) <= st.tip_tolerance_mm**2)  # reach the target
-        opti.subject_to(v_theta[:, 0] == 0)  # start straight, outside the anatomy
+        # their rows are strictly inactive (a 0 >= 0 row would be degenerate and stall the solver).
+        opti.subject_to(sym.inside * (sym.clearance - sym.margin) + (1 - sym.inside) * 10.0 >= 0)
+        opti.subject_to(ca.sumsqr(sym.tip - sym.goal) <= st.tip_tolerance_mm**2)  # reach the target
+        opti.subject_to(sym.theta[:, 0] == 0)  # start straight, outside the anatomy
         if st.fixed_roll_rad is not None:
-            opti.subject_to(v_roll == st.fixed_roll_rad)  # the user fixed the tube's roll
+            opti.subject_to(sym.roll == st.fixed_roll_rad)  # the user fixed the tube's roll
 
     # ---- solving -------------------------------------------------------------------------------
     def _inside_mask(self, depth_mm: np.ndarray) -> np.ndarray:
@@ -252,19 +255,34 @@ class InsertionProblem:
             and np.linalg.norm(tip - target.point_mm) <= st.tip_tolerance_mm + 1e-6
         )
 
-    def solve(self, scene: Scene, target: InsertionTarget, margin_mm: float | None = None) -> InsertionSolution:
-        """Solve for ``target`` in ``scene``. Raises InfeasibleError when no admissible motion exists."""
+    def solve(self, scene: Scene, target: InsertionTarget, margin_mm: float | None = None,
+              initial_guess: InitialGuess | None = None) -> InsertionSolution:
+        """Solve for ``target`` in ``scene``. Raises InfeasibleError when no admissible motion exists.
+
+        ``initial_guess``: start from it (its depths become the knot schedule; ValueError when it
+        does not fit this problem) and, should the solver fail from there, from the final pose as
+        without one."""
         st = self.settings
+        if initial_guess is not None:
+            initial_guess.check(st.knots, self.tilted)
         margin = st.margin_mm if margin_mm is None else margin_mm
         d0 = -self.robot.total_length_mm - st.start_clearance_mm
         dmax = min(scene.tube_free_depth_mm, 1e4)
         t0 = time.perf_counter()
         sdf = self._local_sdf(scene.clearance_fn)
+        ask = _Request(scene, target, margin, sdf, t0)
+        if initial_guess is not None:
+            try:
+                return self._solve_from(ask, _guess_pose(initial_guess), np.asarray(initial_guess.depth_mm, float),
+                                        _Start(guess=initial_guess))
+            except InfeasibleError as e:
+                if e.reason != "solver_failed":
+                    raise
         final = self._final_problem.solve(scene, target, margin, d0, dmax, sdf)
-        t_final = time.perf_counter() - t0
+        ask = _Request(scene, target, margin, sdf, t0, time.perf_counter() - t0)
         depth = d0 + (final.depth_mm - d0) * knot_fractions(st.knots)
         try:
-            return self._solve_from(final, depth, scene, target, margin, sdf, t0, t_final, free_in_air=False)
+            return self._solve_from(ask, final, depth)
         except InfeasibleError as e:
             if e.reason != "solver_failed":
                 raise
@@ -277,26 +295,37 @@ class InsertionProblem:
         for alt in [final] + self._final_problem.alternatives(scene, target, margin, d0, dmax, sdf, count=1):
             depth = d0 + (alt.depth_mm - d0) * knot_fractions(st.knots)
             try:
-                return self._solve_from(alt, depth, scene, target, margin, sdf, t0, t_final, free_in_air=True)
+                return self._solve_from(ask, alt, depth, _Start(free_in_air=True))
             except InfeasibleError as e:
                 failure = e
         raise failure
 
-    def _solve_from(self, final: FinalPose, depth: np.ndarray, scene: Scene, target: InsertionTarget, margin: float,
-                    sdf: LocalSDF, t0: float, t_final: float, free_in_air: bool) -> InsertionSolution:
-        """The insertion NLP from the final pose's warm start, knots at ``depth`` (K,)."""
+    def solve_from_pose(self, scene: Scene, target: InsertionTarget, final: FinalPose, margin_mm: float,
+                        free_in_air: bool = False) -> InsertionSolution:
+        """The insertion NLP warm-started from the final pose ``final`` alone (no multi-start, no
+        fallback), knots from the start depth to ``final.depth_mm``."""
+        d0 = -self.robot.total_length_mm - self.settings.start_clearance_mm
+        depth = d0 + (final.depth_mm - d0) * knot_fractions(self.settings.knots)
+        ask = _Request(scene, target, margin_mm, self._local_sdf(scene.clearance_fn), time.perf_counter())
+        return self._solve_from(ask, final, depth, _Start(free_in_air=free_in_air))
+
+    def _solve_from(self, ask: _Request, final: FinalPose, depth: np.ndarray,
+                    start: _Start | None = None) -> InsertionSolution:
+        """The insertion NLP from the final pose's warm start (or ``start.guess``), knots at ``depth`` (K,)."""
+        start = start or _Start()
         inside = self._inside_mask(depth)
-        steps = self._steps(depth, free_in_air)
-        p = [np.asarray(scene.entry2phantom, float).ravel(order="F"), target.point_mm,
-             target.direction, [margin], depth, inside.ravel(), steps]
-        x0 = [[final.roll_rad], self._warm_bends(final, depth).ravel(order="F")]
+        steps = self._steps(depth, start.free_in_air)
+        p = [np.asarray(ask.scene.entry2phantom, float).ravel(order="F"), ask.target.point_mm,
+             ask.target.direction, [ask.margin_mm], depth, inside.ravel(), steps]
+        g = start.guess
+        bends = self._warm_bends(final, depth) if g is None else np.vstack([g.theta1_rad, g.theta2_rad])
+        x0 = [[final.roll_rad], np.asarray(bends, float).ravel(order="F")]
         if self.tilted:
             p.append([1.0 if depth[-1] > ENTRY_SKIP_MM + 1.0 else 0.0])  # the tube reaches past the cap's rim
             x0.insert(1, [final.tilt_x_rad, final.tilt_y_rad])
-        x, stats = self._nlp.solve(np.concatenate(p), np.concatenate(x0), sdf)
-        out = self._outputs(x, scene, depth, sdf)
-        elapsed = time.perf_counter() - t0
-        return self._solution(out, stats, elapsed, depth, steps, inside, scene, target, margin, final, t_final)
+        x, stats = self._nlp.solve(np.concatenate(p), np.concatenate(x0), ask.sdf)
+        out = self._outputs(x, ask.scene, depth, ask.sdf)
+        return self._solution(ask, _Knots(depth, steps, inside), final, out, stats)
 
     def _outputs(self, x: np.ndarray, scene: Scene, depth: np.ndarray, sdf: LocalSDF):
         """(roll, theta (2, K), clearance (1, N*K) mm, tilt (2,) or None, the tube's least
@@ -315,13 +344,16 @@ class InsertionProblem:
             tube = float(sdf.evaluate(tube_pts.T)[0].min()) - self._r_tube
         return roll, th, (v - np.tile(self._r_body, K))[None, :], tilt, tube
 
-    def _solution(self, out, stats: dict, elapsed: float, depth, steps, inside, scene: Scene, target: InsertionTarget,
-                  margin: float, final: FinalPose, t_final: float) -> InsertionSolution:
+    def _solution(self, ask: _Request, knots: _Knots, final: FinalPose, out, stats: dict) -> InsertionSolution:
         """The InsertionSolution of the solver's output, or InfeasibleError if it failed and its
         last iterate breaks a constraint."""
-        status = stats.get("return_status", "unknown")
+        elapsed = time.perf_counter() - ask.t0
+        depth, steps, inside = knots
+        scene, target, margin = ask.scene, ask.target, ask.margin_mm
+        end = solvers.outcome(stats, self.solver)
+        status = end.status
         # The roll enters only through its sine and cosine; where nothing fixes it (a straight
-        # tube) IPOPT lets it drift by turns (68 rad seen): report it within (-pi, pi].
+        # tube) the solver lets it drift by turns (68 rad seen): report it within (-pi, pi].
         roll = wrap_angle(float(out[0]))
         th = np.asarray(out[1]).reshape(2, self.settings.knots)
         clearance = np.asarray(out[2]).ravel()[inside.ravel() > 0]
@@ -329,11 +361,10 @@ class InsertionProblem:
         q_end = np.array([depth[-1], roll, th[0, -1], th[1, -1]])
         frame = scene.entry2phantom if tilt is None else tube2phantom(scene.entry2phantom, *map(float, tilt))
         tip = np.asarray(self.tip_fn(q_end, frame)[0]).ravel()
-        converged = stats.get("success", False) or status == "Solved_To_Acceptable_Level"
         if tilt is not None:  # the tube's rows and the tilt's bound are constraints too
             within = math.cos(tilt[0]) * math.cos(tilt[1]) >= math.cos(self.settings.max_tilt_rad) - 1e-9
             clearance = np.append(clearance, tube if tube is not None else np.inf) if within else np.append(clearance, -np.inf)
-        if not converged and not self._admissible(th, steps, clearance, tip, target, margin):
+        if not end.converged and not self._admissible(th, steps, clearance, tip, target, margin):
             raise InfeasibleError(
                 f"solver failed ({status}) for target {target.name}: {_final_words(final)} clears the wall by "
                 f"{margin:.2f} mm, but no push to it was found that keeps the body clear on the way (typically the "
@@ -349,13 +380,79 @@ class InsertionProblem:
             theta1_rad=th[0],
             theta2_rad=th[1],
             status=status,
-            iterations=int(stats.get("iter_count", -1)),
+            iterations=end.iterations,
             solve_time_s=elapsed,
             min_sdf_clearance_mm=float(clearance.min()),
             tip_error_mm=float(np.linalg.norm(tip - target.point_mm)),
-            stats={"final_pose_iterations": final.iterations, "final_pose_s": t_final},
+            stats={"final_pose_iterations": final.iterations, "final_pose_s": ask.t_final_s},
             tilt_rad=None if tilt is None else (float(tilt[0]), float(tilt[1])),
         )
+
+
+class _Symbols(NamedTuple):
+    """The insertion NLP's symbols that its objective and constraints read."""
+
+    theta: ca.MX
+    """(2, K) bends, rad (variables)."""
+    roll: ca.MX
+    """The tube's roll, rad (variable)."""
+    dtheta: ca.MX
+    """(2, K-1) bend changes between knots, rad."""
+    d2theta: ca.MX
+    """(2, K-2) second differences of the bends, rad."""
+    clearance: ca.MX
+    """(1, N*K) body surface to wall, mm."""
+    inside: ca.MX
+    """(1, N*K) 1 where a body sample is ahead of the entry plane (parameter)."""
+    margin: ca.MX
+    """The clearance bound, mm (parameter)."""
+    step: ca.MX
+    """(1, K-1) largest bend change between knots, rad (parameter)."""
+    tip: ca.MX
+    """(3,) the needle tip at the last knot, phantom frame, mm."""
+    tip_dir: ca.MX
+    """(3,) the needle direction at the last knot."""
+    goal: ca.MX
+    """(3,) the target point, phantom frame, mm (parameter)."""
+    goal_dir: ca.MX
+    """(3,) the target direction (parameter)."""
+
+
+@dataclass(frozen=True)
+class _Request:
+    """One solve's question: reach ``target`` in ``scene`` ``margin_mm`` clear of ``sdf``; the clock
+    started at ``t0`` (perf_counter, s), ``t_final_s`` spent in the final-pose problem."""
+
+    scene: Scene
+    target: InsertionTarget
+    margin_mm: float
+    sdf: LocalSDF
+    t0: float
+    t_final_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class _Start:
+    """How a solve starts: ``guess`` (the given initial guess, or None for the final pose's warm
+    start) and ``free_in_air`` (no rate limit while the needle is behind the entry plane)."""
+
+    guess: InitialGuess | None = None
+    free_in_air: bool = False
+
+
+class _Knots(NamedTuple):
+    """The knot schedule of one solve: depth (K,) mm, largest bend steps (K-1,) rad, inside mask (1, N*K)."""
+
+    depth: np.ndarray
+    steps: np.ndarray
+    inside: np.ndarray
+
+
+def _guess_pose(guess: InitialGuess) -> FinalPose:
+    """The final pose of an initial guess (its last knot; no iterations spent on it)."""
+    tilt = guess.tilt_rad or (0.0, 0.0)
+    return FinalPose(float(guess.depth_mm[-1]), float(guess.roll_rad), float(guess.theta1_rad[-1]),
+                     float(guess.theta2_rad[-1]), 0, float(tilt[0]), float(tilt[1]))
 
 
 @lru_cache(maxsize=4)

@@ -48,3 +48,41 @@ class InsertionSolution:
             out["tilt_x_rad"] = np.full(n, float(self.tilt_rad[0]))
             out["tilt_y_rad"] = np.full(n, float(self.tilt_rad[1]))
         return out
+
+    def as_guess(self) -> InitialGuess:
+        """This solution's knots as a start of the same insertion problem."""
+        return InitialGuess(self.depth_mm, self.theta1_rad, self.theta2_rad, self.roll_rad, self.tilt_rad)
+
+
+@dataclass(frozen=True)
+class InitialGuess:
+    """A start of the insertion NLP in its own variables: K knots at base depths ``depth_mm`` (K,)
+    (increasing, mm; they become the problem's depth schedule), the bends ``theta1_rad``,
+    ``theta2_rad`` (K,) at each, one ``roll_rad`` and, for a problem that may tilt the tube,
+    ``tilt_rad`` (tilt_x_rad, tilt_y_rad). A sampling or search planner's path becomes one through
+    :func:`planner.planning.seeds.guess_from_path`."""
+
+    depth_mm: np.ndarray
+    theta1_rad: np.ndarray
+    theta2_rad: np.ndarray
+    roll_rad: float
+    tilt_rad: tuple[float, float] | None = None
+
+    def check(self, knots: int, tilted: bool) -> None:
+        """ValueError unless the guess fits a problem of ``knots`` knots (with tilt variables when
+        ``tilted``)."""
+        for name in ("depth_mm", "theta1_rad", "theta2_rad"):
+            a = np.asarray(getattr(self, name), float)
+            if a.shape != (knots,):
+                raise ValueError(f"initial guess {name} has shape {a.shape}, the problem has ({knots},) knots")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"initial guess {name} is not finite")
+        if not np.all(np.diff(np.asarray(self.depth_mm, float)) > 0):
+            raise ValueError("initial guess depth_mm must increase from knot to knot")
+        if not math.isfinite(float(self.roll_rad)):
+            raise ValueError(f"initial guess roll_rad = {self.roll_rad!r} is not finite")
+        if tilted != (self.tilt_rad is not None):
+            need = "a tilt (tilt_x_rad, tilt_y_rad)" if tilted else "no tilt"
+            raise ValueError(f"initial guess: this problem needs {need}")
+        if self.tilt_rad is not None and np.shape(self.tilt_rad) != (2,):
+            raise ValueError(f"initial guess tilt_rad has shape {np.shape(self.tilt_rad)}, expected (2,)")

@@ -2,7 +2,7 @@
 
 Each problem is a ``casadi.Opti`` with ``opti.parameter`` for the data, baked into a Function
 (:func:`planner.core.casadi_tools.bake`: built once per mode and knot count, reused,
-warm-startable through the initial guess). The variables are the bend knots ``X = theta (2, K)`` rad
+warm-startable through the initial guess; the solver from :mod:`planner.problems.solver`). The variables are the bend knots ``X = theta (2, K)`` rad
 at a fixed spacing ``dt``. Constraints shared by every mode (:func:`_limit_constraints`): the start
 pose, bend limits, and the MX-28's speed and acceleration through the motor mapping
 (:func:`planner.model.actuation.bend_rate_limit_rad_s`,
@@ -29,6 +29,8 @@ import numpy as np
 from planner.core.casadi_tools import bake
 from planner.core.errors import ConfigError
 from planner.model.deposition import spot_kernel
+from planner.problems import solver as solvers
+from planner.problems.solver import SolverSettings
 from planner.problems.sweep import Limits
 
 
@@ -36,7 +38,7 @@ def tightened_bounds(limits: Limits, dt: float) -> tuple[np.ndarray, np.ndarray,
     """Per-section bounds (2,) each for knots ``dt`` s apart that keep the rounded knots inside
     ``limits``: ``(bend rad, bend step rad, second difference rad)``. ConfigError when the knots
     are so close that rounding would take more than half of a limit."""
-    # 1 % above the exact rounding bounds, so IPOPT's own constraint tolerance cannot tip a
+    # 1 % above the exact rounding bounds, so the solver's own constraint tolerance cannot tip a
     # rounded knot over a limit.
     q = 1.01 * np.asarray(limits.bend_per_tick_rad)
     bend = np.asarray(limits.bend_rad) - 0.5 * q
@@ -71,7 +73,7 @@ def _limit_constraints(opti: ca.Opti, X, K: int):
     return plane, start, bend, rate, acc, d2
 
 
-def tracking_nlp(footprint_fn: ca.Function, K: int) -> ca.Function:
+def tracking_nlp(footprint_fn: ca.Function, K: int, solver: SolverSettings = solvers.TRACKING) -> ca.Function:
     """Tracking over K knots: Function (reference (2, K) mm, smoothing weight, plane2base (4, 4),
     start (2,), bend (2,), rate (2,), acc (2,), X0 (2, K)) -> X (2, K) rad.
 
@@ -84,7 +86,7 @@ def tracking_nlp(footprint_fn: ca.Function, K: int) -> ca.Function:
     F, _, _ = footprint_fn.map(K)(X, plane)
     # Squared footprint error (mm^2) plus a small penalty on bend jerkiness.
     opti.minimize(ca.sumsqr(F - R) + wsmooth * ca.sumsqr(d2))
-    return bake(opti, "track", [R, wsmooth, plane, start, bend, rate, acc, X], [X])
+    return bake(opti, "track", [R, wsmooth, plane, start, bend, rate, acc, X], [X], solver.opti_args())
 
 
 def _fill_density_fn(K: int, C: int) -> ca.Function:
@@ -102,7 +104,7 @@ def _fill_density_fn(K: int, C: int) -> ca.Function:
     return one.map("fill_density", "serial", K, [4, 5], [0])
 
 
-def fill_nlp(footprint_fn: ca.Function, K: int, C: int) -> ca.Function:
+def fill_nlp(footprint_fn: ca.Function, K: int, C: int, solver: SolverSettings = solvers.FILL) -> ca.Function:
     """Fill over K knots and C target samples: Function (cells (2, C) mm, mass shares (1, K),
     cell share, tan_half, overspray weight, smoothing weight, largest footprint step mm,
     plane2base (4, 4), start (2,), bend (2,), rate (2,), acc (2,), X0 (2, K)) -> X (2, K) rad.
@@ -130,6 +132,4 @@ def fill_nlp(footprint_fn: ca.Function, K: int, C: int) -> ca.Function:
     opti.minimize(cv2 + w_over * overspray + wsmooth * ca.sumsqr(d2))
     return bake(
         opti, "fill", [cells_p, wts, cell_area, tan_half, w_over, wsmooth, step_max,
-                       plane, start, bend, rate, acc, X], [X],
-        {"max_iter": 300, "tol": 1e-6, "acceptable_tol": 1e-4, "acceptable_iter": 5,
-         "hessian_approximation": "limited-memory"})
+                       plane, start, bend, rate, acc, X], [X], solver.opti_args())

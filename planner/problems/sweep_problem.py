@@ -23,6 +23,7 @@ from planner.model.actuation import TickMap, default_tick_maps
 from planner.model.deposition import Grid, deposit_map, deposition_metrics
 from planner.model.jet import Jet, jet_for, tick_footprint_mm
 from planner.model.robot import Robot
+from planner.problems import solver as solvers
 from planner.problems.sweep import Ellipse, Limits, SweepSettings, limit_violations
 from planner.problems.sweep_lead_in import LeadIn, join_lead_in, plan_lead_in
 from planner.problems.sweep_nlp import fill_nlp, tightened_bounds, tracking_nlp
@@ -360,18 +361,14 @@ class SweepProblem:
     def _finish(self, settings, t_s, theta_cont, ref_uv, stats, t_solve) -> SweepResult:
         """Round the solver's bends ``theta_cont (K, 2)`` to ticks and measure them; InfeasibleError
         when the solver failed outright."""
-        solver = {
-            "status": stats.get("return_status", "unknown"),
-            "success": bool(stats.get("success", False)),
-            "iterations": int(stats.get("iter_count", -1)),
-            "time_s": float(t_solve),
-        }
+        end = solvers.outcome(stats, solvers.TRACKING if ref_uv is not None else solvers.FILL)
+        solver = {"status": end.status, "success": end.success, "iterations": end.iterations, "time_s": float(t_solve)}
         ticks, held = self.quantise(theta_cont)
         uv, _, _ = self.jet.footprint(held, self.plane(settings))
         viol = limit_violations(t_s, held, self.limits, settings.start_theta_rad)
         grid, rho, dep = self.deposit(settings, t_s, held)
         metrics = self._metrics(settings, t_s, held, uv, ref_uv, dep)
-        if not solver["success"] and solver["status"] not in ("Solved_To_Acceptable_Level", "Maximum_Iterations_Exceeded"):
+        if not end.converged and end.verdict != solvers.ITERATION_LIMIT:
             raise InfeasibleError(f"the sweep solver failed ({solver['status']}); try a lower --speed-mm-s or a smaller ellipse",
                                   reason="solver")
         return SweepResult(settings, np.asarray(t_s, float), held, ticks, uv, ref_uv, np.asarray(theta_cont),

@@ -1,5 +1,5 @@
-"""An Opti problem whose clearance comes from a numeric signed-distance model, solved by IPOPT with
-exact derivatives that CasADi generates in SX.
+"""An Opti problem whose clearance comes from a numeric signed-distance model, solved by the NLP
+solver of :mod:`planner.problems.solver` with exact derivatives that CasADi generates in SX.
 
 Why. The smooth SDF is a B-spline over a grid (:mod:`planner.world.sdf`); ``casadi.bspline`` has
 no SX form, so an NLP that calls it cannot be expanded, and the exact Hessian of the Lagrangian went
@@ -11,10 +11,10 @@ iterate itself*: at every point ``p_i`` of a body sample,
 
 with ``(v_i, g_i, H_i)`` the SDF's value, gradient and Hessian at ``p0_i``, evaluated in numpy for
 all points at once (:class:`LocalSDF`). At ``p = p0`` the model and its first two derivatives equal
-the SDF's, so f, g, their gradients and the Hessian of the Lagrangian that IPOPT receives are the
+the SDF's, so f, g, their gradients and the Hessian of the Lagrangian that the solver receives are the
 exact ones of the original problem; only where they come from changes. The problem is stated with
 the model's numbers as parameters (``model_parameters``), expanded to SX, differentiated once; at
-solve time those parameters are recomputed from every iterate IPOPT evaluates (``nlpsol`` options
+solve time those parameters are recomputed from every iterate the solver evaluates (``nlpsol`` options
 ``grad_f``, ``jac_g``, ``hess_lag`` supply the derivatives, so CasADi never differentiates through
 the numeric model).
 """
@@ -26,7 +26,7 @@ from typing import Protocol
 import casadi as ca
 import numpy as np
 
-from planner.core.casadi_tools import QUIET_IPOPT
+from planner.problems.solver import SolverSettings
 
 
 class LocalSDF(Protocol):
@@ -113,7 +113,7 @@ class SDFModel:
 class _ModelAt(ca.Callback):
     """CasADi Function points (3, M) -> the model's parameter block (13 M, 1) of the SDF ``sdf`` (set
     before each solve); no derivatives (the derivative functions hold the block fixed). Keeps its
-    last answer: IPOPT evaluates f, g and their derivatives at the same iterate."""
+    last answer: the solver evaluates f, g and their derivatives at the same iterate."""
 
     def __init__(self, m: int):
         ca.Callback.__init__(self)
@@ -156,7 +156,7 @@ class _ModelAt(ca.Callback):
 
 class TaylorNLP:
     """``opti`` (stated with an :class:`SDFModel` ``model`` whose expansion points are ``points``, an
-    MX expression of the variables and the other parameters) as a solver of IPOPT.
+    MX expression of the variables and the other parameters) as an NLP solver of ``solver``.
 
     ``solve(p, x0, sdf) -> (x, stats)``: ``p`` the other parameters (``opti.p`` without the
     model's block, in declaration order), ``x0`` the initial ``opti.x``, ``sdf`` the signed
@@ -164,7 +164,7 @@ class TaylorNLP:
     every phantom.
     """
 
-    def __init__(self, opti: ca.Opti, model: SDFModel, points, ipopt: dict, name: str):
+    def __init__(self, opti: ca.Opti, model: SDFModel, points, solver: SolverSettings, name: str):
         nx, n_all = opti.nx, opti.np
         n_user = n_all - model.size
         self.n_user = n_user
@@ -195,15 +195,15 @@ class TaylorNLP:
                                     ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]),
             # Never differentiate f and g through the numeric model: no multiplier post-processing.
             "no_nlp_grad": True, "calc_lam_p": False, "calc_lam_x": False, "calc_f": False, "calc_g": False,
-            "print_time": False, "error_on_fail": False,
-            "ipopt": {**QUIET_IPOPT, **ipopt},
         }
-        self.solver = ca.nlpsol(name, "ipopt", {"x": x, "p": p, "f": f_mx, "g": g_mx}, opts)
+        plugin, opts = solver.nlpsol_args(opts)
+        self.settings = solver
+        self.solver = ca.nlpsol(name, plugin, {"x": x, "p": p, "f": f_mx, "g": g_mx}, opts)
         self._bounds = ca.Function("bounds", [opti.p], [opti.lbg, opti.ubg])
         self._model_size = model.size
 
     def solve(self, p: np.ndarray, x0: np.ndarray, sdf: LocalSDF):
-        """IPOPT from ``x0`` (nx,) with the parameters ``p`` (n_user,) in the signed distance
+        """The solver from ``x0`` (nx,) with the parameters ``p`` (n_user,) in the signed distance
         ``sdf``: (x (nx,), stats dict)."""
         self._model.sdf = sdf
         p = np.asarray(p, float).ravel()
