@@ -42,7 +42,8 @@ LAYERS = {
 LAZY_ALLOWED = ("matplotlib", "planner.figures", "distributed", "dask", "ompl", "hw.emulator", "serial",
                 "planner.world.vtk_io", "planner.world.label_map")
 """What may be imported inside a function, because it is heavy or optional and used on one path
-only: plotting (only when figures are drawn), Dask (only with --scheduler), OMPL (benchmarks), the
+only: plotting (only when figures are drawn), Dask (only with --scheduler), OMPL (the RRT-Connect
+seed provider's queries, planner.planning.seeds.rrt_connect), the
 emulator's threads and pty (only with --port sim), pyserial (only where a real port is opened,
 STYLE.md: hardware code imports pyserial where it is used), the VTK and label-map readers (VTK,
 nibabel, pynrrd, scikit-image: only for those files)."""
@@ -194,6 +195,16 @@ def test_the_never_arrows_of_the_issue(layer, forbidden):
     bad = [f"{i.module}:{i.line} -> {i.target}" for i in _all_imports()
            if layer_of(i.module) == layer and i.target.startswith(forbidden)]
     assert bad == []
+
+
+def test_seed_providers_sit_in_planning_and_only_planning_and_above_use_them():
+    """planner.planning.seeds is planning's: it may use problems, world, model and core (OMPL only
+    lazily); the problems it seeds never import it."""
+    imports = _all_imports()
+    seeds = [i for i in imports if i.module.startswith("planner.planning.seeds")]
+    assert seeds and all(layer_of(i.module) == "planner.planning" for i in seeds)
+    users = {layer_of(i.module) for i in imports if i.target.startswith("planner.planning.seeds")}
+    assert users <= {"planner.planning", "planner.figures", "planner.batch", "planner.cli"}, users
 
 
 def test_nothing_imports_the_cli_and_plan_py_imports_only_core():

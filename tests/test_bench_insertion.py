@@ -1,4 +1,5 @@
-"""Smoke test of the insertion benchmark's OMPL RRT-Connect baseline (benchmarks/bench_insertion.py):
+"""Smoke test of the OMPL RRT-Connect seed provider (planner/planning/seeds/rrt_connect.py) and the
+insertion benchmark's path metrics (benchmarks/bench_insertion.py):
 it finds a certified path in an easy bent tube, and its validity checker gives the verdict of
 ``certify_motion`` on every motion. Skipped when ``ompl`` (the ``bench`` extra) is not installed."""
 
@@ -14,12 +15,12 @@ ob = pytest.importorskip("ompl.base", reason="ompl is not installed (pip install
 from conftest import rng  # noqa: E402
 from lumens import bent_lumen  # noqa: E402
 
-from benchmarks.bench_insertion import (  # noqa: E402
+from benchmarks.bench_insertion import path_metrics  # noqa: E402
+from planner.planning.seeds.rrt_connect import (  # noqa: E402
     FCLChecker,
-    RRTConnectBaseline,
+    RRTConnect,
     RRTSettings,
     TipIK,
-    path_metrics,
     tip_in_phantom,
 )
 from planner.world.certify import certify_motion  # noqa: E402
@@ -36,14 +37,11 @@ def bent():
 
 
 def test_rrt_connect_finds_a_certified_path_into_the_bend(bent, kin, robot):
-    from ompl import util as ou
-
-    ou.setLogLevel(ou.LOG_ERROR)
     lumen, model = bent
     d0 = -robot.total_length_mm - 1.0
     target = lumen.centreline_mm[-25]  # in the arc, 8 mm off the entry axis: needs a bend
-    st = RRTSettings(time_limit_s=10.0, simplify_time_s=1.0, margin_mm=MARGIN_MM, seed=3)
-    baseline = RRTConnectBaseline(model, kin, lumen.entry2phantom, (d0, 100.0), [d0, 0.0, 0.0, 0.0], st)
+    st = RRTSettings(max_iterations=2000, simplify_iterations=2, margin_mm=MARGIN_MM, seed=3)
+    baseline = RRTConnect(model, kin, lumen.entry2phantom, (d0, 100.0), [d0, 0.0, 0.0, 0.0], st)
     res = baseline.plan("arc", target)
     assert res.found and res.ok, res.status
     Q = res.Q

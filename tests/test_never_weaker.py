@@ -1,7 +1,7 @@
 """espin solves every target OMPL RRT-Connect solves (issue 12: never weaker than sampling).
 
 A small seeded set: targets of the shipped default phantom that RRT-Connect (the benchmark's
-baseline, benchmarks/bench_insertion.py, exact FCL validity, seeded) reaches or not, of a real
+seed provider, planner/planning/seeds/rrt_connect.py, exact FCL validity, seeded) reaches or not, of a real
 patient airway (LIDC-IDRI 0066, ../shared/data/real-airways/), and of the HuBMAP VH male trachea
 and main bronchi, where it once reached targets espin refused. Wherever RRT-Connect finds a certified path, espin must plan a
 certified insertion. Skipped without ``ompl`` (the ``bench`` extra); the real mesh is skipped when
@@ -19,9 +19,9 @@ pytest.importorskip("ompl.base", reason="ompl is not installed (pip install -e '
 
 from realdata import find_real_dir  # noqa: E402
 
-from benchmarks.bench_insertion import RRTConnectBaseline, RRTSettings  # noqa: E402
 from planner.core.errors import EspinError  # noqa: E402
 from planner.planning.insertion import InsertionPlanner, routes_for  # noqa: E402
+from planner.planning.seeds.rrt_connect import RRTConnect, RRTSettings  # noqa: E402
 from planner.world.phantom import load_phantom  # noqa: E402
 from planner.world.targets import resolve_target  # noqa: E402
 
@@ -29,20 +29,16 @@ REPO = Path(__file__).resolve().parent.parent
 _REAL_DIR = find_real_dir() or REPO.parent / "shared" / "data" / "real-airways"  # a missing one skips below
 REAL = _REAL_DIR / "hubmap-vh-male" / "trachea_mainbronchi.stl"
 LIDC = _REAL_DIR / "lidc-idri-0066" / "airway.stl"
-RRT = RRTSettings(time_limit_s=3.0, simplify_time_s=0.2, seed=4)
+RRT = RRTSettings(max_iterations=600, simplify_iterations=0, seed=4)  # a budget in iterations: no verdict on wall-clock
 
 
 def _rrt_and_espin(path: Path, names: list[str], robot, kin):
     """{name: (RRT-Connect certified?, espin certified?, espin's reason or '')} for the targets."""
-    from ompl import util as ou
-
-    ou.setLogLevel(ou.LOG_ERROR)
-    ou.RNG.setSeed(RRT.seed)
     phantom = load_phantom(path)
     targets = [resolve_target(phantom, n) for n in names]
     espin = InsertionPlanner(phantom, robot, routes=routes_for(targets))
     d0 = -robot.total_length_mm - espin.settings.start_clearance_mm
-    rrt = RRTConnectBaseline.for_phantom(phantom, kin, (d0, espin.tube_free_depth_mm), [d0, 0.0, 0.0, 0.0], RRT)
+    rrt = RRTConnect.for_phantom(phantom, kin, (d0, espin.tube_free_depth_mm), [d0, 0.0, 0.0, 0.0], RRT)
     out = {}
     for t in targets:
         r = rrt.plan(t.name, t.point_mm)

@@ -13,11 +13,11 @@ import trimesh
 from conftest import rng
 from realdata import RAS2LPS, decimate, noisy, real_dir
 
-from benchmarks.bench_insertion import FCLChecker, TipIK
 from planner.core.cache import using_cache_dir
 from planner.core.errors import InfeasibleError
 from planner.model.kinematics import kinematics_for
 from planner.planning.insertion import InsertionPlanner, routes_for
+from planner.planning.seeds.rrt_connect import FCLChecker, TipIK
 from planner.problems.insertion import InsertionSettings
 from planner.world.airway import airway_tree
 from planner.world.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM

@@ -22,6 +22,7 @@ from planner.core.casadi_buffer import Buffered
 from planner.core.errors import InfeasibleError
 from planner.model.kinematics import kinematics_for, tube2phantom
 from planner.model.robot import Robot
+from planner.problems import solver as solvers
 from planner.problems.final_pose_library import FinalPoseLibrary, distinct
 from planner.problems.insertion import (
     ENTRY_SKIP_MM,
@@ -38,7 +39,6 @@ from planner.problems.insertion_tube import (
     tube_axis_points,
     tube_depths,
 )
-from planner.problems import solver as solvers
 from planner.problems.solver import SolverSettings
 from planner.problems.taylor_nlp import LocalSDF, SDFModel, TaylorNLP
 

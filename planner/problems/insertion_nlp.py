@@ -50,11 +50,17 @@ from planner.model.kinematics import base2phantom, frame_at_arclength, kinematic
 from planner.model.robot import Robot
 from planner.model.tube_tilt import tilt_angle_rad
 from planner.problems import solver as solvers
-from planner.problems.insertion import ENTRY_SKIP_MM, InsertionSettings, InsertionTarget, Scene, wrap_angle
+from planner.problems.insertion import (
+    ENTRY_SKIP_MM,
+    InsertionSettings,
+    InsertionTarget,
+    Scene,
+    wrap_angle,
+)
 from planner.problems.insertion_final_pose import FinalPose, FinalPoseProblem
 from planner.problems.insertion_solution import InitialGuess, InsertionSolution
-from planner.problems.solver import SolverSettings
 from planner.problems.insertion_tube import TUBE_POINTS, tilted_frame, tube_axis_points
+from planner.problems.solver import SolverSettings
 from planner.problems.taylor_nlp import LocalSDF, LocalSDFs, SDFModel, TaylorNLP
 
 
