@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -104,3 +105,42 @@ def test_lumen_narrower_than_the_robot_is_refused(robot):
         check_route_width(scene, robot, margin_mm=0.3)
     assert e.value.reason == "lumen_narrow"
     assert "2.60 mm" in str(e.value)
+
+
+def test_a_solution_seeds_its_own_problem_and_a_misfit_guess_is_refused(robot, bent):
+    """Started from its own answer, the NLP converges at once to the same plan; a guess of another
+    knot count, with a tilt the problem has not, or with depths that go back is a ValueError."""
+    scene, pts, problem = bent
+    goal = _goal(pts, 0.6)
+    sol = problem.solve(scene, goal)
+    again = problem.solve(scene, goal, initial_guess=sol.as_guess())
+    assert again.iterations <= sol.iterations
+    np.testing.assert_allclose(again.depth_mm, sol.depth_mm)
+    np.testing.assert_allclose(np.r_[again.theta1_rad, again.theta2_rad], np.r_[sol.theta1_rad, sol.theta2_rad],
+                               atol=1e-4)
+    assert again.min_sdf_clearance_mm >= problem.settings.margin_mm - 1e-6
+    guess = sol.as_guess()
+    with pytest.raises(ValueError, match="shape"):
+        problem.solve(scene, goal, initial_guess=replace(guess, theta1_rad=guess.theta1_rad[:-1]))
+    with pytest.raises(ValueError, match="tilt"):
+        problem.solve(scene, goal, initial_guess=replace(guess, tilt_rad=(0.0, 0.0)))
+    with pytest.raises(ValueError, match="increase"):
+        problem.solve(scene, goal, initial_guess=replace(guess, depth_mm=guess.depth_mm[::-1].copy()))
+
+
+def test_a_path_becomes_a_guess_on_the_problems_knots(robot):
+    """guess_from_path: the NLP's knot fractions between the path's ends, the bends read along the
+    deepest depth so far, the last roll wrapped; a path that does not go deeper is refused."""
+    from planner.planning.seeds import guess_from_path
+    from planner.problems.insertion_nlp import knot_fractions
+
+    Q = np.array([[-80.0, 0.0, 0.0, 0.0], [0.0, 7.0, 0.1, -0.1], [-10.0, 7.0, 0.3, 0.3], [40.0, 7.0, 0.2, -0.2]])
+    g = guess_from_path(Q, 24)
+    np.testing.assert_allclose(g.depth_mm, -80.0 + 120.0 * knot_fractions(24))
+    assert g.roll_rad == pytest.approx(7.0 - 2 * math.pi) and g.tilt_rad is None
+    assert g.theta1_rad[0] == 0.0 and g.theta1_rad[-1] == pytest.approx(0.2)
+    first = g.depth_mm <= 0.0  # reached on the first leg; the way back over them is not read
+    np.testing.assert_allclose(g.theta1_rad[first], 0.1 * (g.depth_mm[first] + 80.0) / 80.0, atol=1e-3)
+    g.check(24, tilted=False)
+    with pytest.raises(ValueError, match="deeper"):
+        guess_from_path(Q[::-1], 24)
