@@ -143,9 +143,9 @@ def _prepare_espin(phantom, robot, settings, targets, cache: Path):
     built from the mesh; the NLP itself is built once per process, see ``problem_build_s``) and
     cached (the same again, the SDF read from that cache)."""
     from planner.planning.insertion import InsertionPlanner, routes_for
-    from planner.problems.insertion_nlp import insertion_problem_for
+    from planner.problems.insertion_nlp import insertion_nlp_for
 
-    first_problem = insertion_problem_for.cache_info().currsize == 0
+    first_problem = insertion_nlp_for.cache_info().currsize == 0
     with using_cache_dir(cache / Path(phantom.path).stem):
         cold = InsertionPlanner(phantom, robot, settings, routes=routes_for(targets))
         cached = InsertionPlanner(phantom, robot, settings, routes=routes_for(targets))

@@ -1,4 +1,4 @@
-"""The goals of issue 12 (insertion planning at the speed of a sampling planner's raw search, and
+"""The insertion planner's goals (planning at the speed of a sampling planner's raw search, and
 never weaker than it), evaluated on one run of ``bench_insertion`` and printed as a table.
 
 Every goal is a row: what is asked, the figure measured, met or missed. The figures come from the
@@ -20,10 +20,9 @@ from pathlib import Path
 
 from benchmarks.output import bench_out_dir
 
-DEFAULT_PLAN_CLEARANCE_BEFORE_MM = 1.2955806110017845
-"""The default ``espin plan``'s certified minimum clearance without issue 12's changes: main at
-32dac6a (its jet-off lead-in moved the sweep after the insertion; 1.2970702847 at e7c161d, where
-issue 12's branch gave 1.2970852689)."""
+REFERENCE_PLAN_CLEARANCE_MM = 1.2955806110017845
+"""The reference certified minimum clearance of the default ``espin plan`` (commit 32dac6a): the
+plan must keep at least this much."""
 
 
 def whole_command(runs: int = 2) -> dict:
@@ -84,8 +83,8 @@ def _whole(out: dict) -> list[dict]:
     if fig:
         c = fig["certificate_min_clearance_mm"]
         rows.append(_row("default plan's certificate unchanged or better",
-                         f"{c:.6f} mm (before: {DEFAULT_PLAN_CLEARANCE_BEFORE_MM:.6f} mm)",
-                         c >= DEFAULT_PLAN_CLEARANCE_BEFORE_MM - 1e-9))
+                         f"{c:.6f} mm (reference: {REFERENCE_PLAN_CLEARANCE_MM:.6f} mm)",
+                         c >= REFERENCE_PLAN_CLEARANCE_MM - 1e-9))
     return rows
 
 
@@ -140,14 +139,14 @@ def _batch() -> list[dict]:
 
 
 def goals(out: dict, rows: list[dict], prep: list[dict]) -> list[dict]:
-    """Every goal of issue 12: rows of {goal, figure, met} (met None: not measured in this run)."""
+    """Every goal of the insertion planner: rows of {goal, figure, met} (met None: not measured in this run)."""
     return _speed(out, rows) + _whole(out) + _never_weaker(rows) + _quality(out) + _cold(prep) + _batch()
 
 
 def goals_table(rows: list[dict], out: dict) -> str:
     """The goals as a markdown table, with the machine's load."""
     mark = {True: "met", False: "**missed**", None: "not measured"}
-    lines = [f"Issue 12 goals ({os.cpu_count()} cores, load {out.get('loadavg_1min_before')} -> "
+    lines = [f"Insertion goals ({os.cpu_count()} cores, load {out.get('loadavg_1min_before')} -> "
              f"{out.get('loadavg_1min_after')}):", "", "| goal | figure | |", "|---|---|---|"]
     lines += [f"| {r['goal']} | {r['figure']} | {mark[r['met']]} |" for r in rows]
     return "\n".join(lines)

@@ -16,19 +16,19 @@ from planner.problems.insertion import (
     Scene,
     check_route_width,
 )
-from planner.problems.insertion_nlp import InsertionProblem
+from planner.problems.insertion_nlp import InsertionNLP
 
 
 @pytest.fixture(scope="module")
 def straight(robot):
     scene = straight_scene(radius_mm=9.0)
-    return scene, InsertionProblem(robot)
+    return scene, InsertionNLP(robot)
 
 
 @pytest.fixture(scope="module")
 def bent(robot):
     scene, pts = bent_scene(bend_deg=20.0, r_branch=6.5)
-    return scene, pts, InsertionProblem(robot)
+    return scene, pts, InsertionNLP(robot)
 
 
 def _goal(pts, frac, name="branch"):
@@ -80,7 +80,7 @@ def test_the_built_problem_is_reused_and_deterministic(bent):
 
 def test_branch_beyond_the_bend_limits_is_a_clear_error(robot):
     scene, pts = bent_scene(bend_deg=75.0, r_branch=7.0, branch_mm=50.0)
-    problem = InsertionProblem(robot, InsertionSettings(knots=12))
+    problem = InsertionNLP(robot, InsertionSettings(knots=12))
     with pytest.raises(InfeasibleError) as e:
         problem.solve(scene, _goal(pts, 0.9))
     assert e.value.reason in ("bend_limit", "out_of_reach")

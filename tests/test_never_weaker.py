@@ -93,9 +93,9 @@ def test_the_fallback_lets_the_robot_bend_in_air_and_offers_gentler_final_poses(
     from scenes import straight_scene
 
     from planner.problems.insertion import InsertionTarget
-    from planner.problems.insertion_nlp import InsertionProblem, knot_fractions
+    from planner.problems.insertion_nlp import InsertionNLP, knot_fractions
 
-    problem = InsertionProblem(robot)
+    problem = InsertionNLP(robot)
     d0 = -robot.total_length_mm - problem.settings.start_clearance_mm
     depth = d0 + 6.0 * knot_fractions(problem.settings.knots)
     rate = np.radians(problem.settings.max_bend_change_deg_per_mm) * np.diff(depth)
@@ -106,7 +106,7 @@ def test_the_fallback_lets_the_robot_bend_in_air_and_offers_gentler_final_poses(
     assert np.all(free[outside] >= 2 * max(robot.bend_limits_rad)) and np.allclose(free[~outside], rate[~outside])
     scene = straight_scene(radius_mm=12.0)
     goal = InsertionTarget("near", np.array([0.0, 6.0, 4.0]), np.array([0.0, 0.6, 0.8]))
-    fp = problem._final_problem
+    fp = problem._final_nlp
     sdf = problem._local_sdf(scene.clearance_fn)
     alts = fp.alternatives(scene, goal, 0.3, d0, 1e4, sdf)
     assert len(alts) >= 2

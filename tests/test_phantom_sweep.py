@@ -11,7 +11,7 @@ from planner.model.actuation import default_tick_maps
 from planner.model.jet import jet_for
 from planner.model.kinematics import base2phantom_batch, entry_frame
 from planner.planning.assemble import sweep_segment
-from planner.planning.phantom_sweep import WallPatch, plan_sweep_in_phantom
+from planner.planning.phantom_sweep import SweepChecks, SweepStart, WallPatch, plan_sweep_in_phantom
 from planner.problems.sweep import SweepSettings
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
@@ -35,7 +35,7 @@ def phantom_scene(robot):
 
 def test_phantom_sweep_is_ray_cast_and_certified(robot, phantom_scene):
     ph, E, q0, patch = phantom_scene
-    r = plan_sweep_in_phantom(robot, ph, E, q0, patch, SweepSettings(mode="trace", speed_mm_s=5.0))
+    r = plan_sweep_in_phantom(robot, ph, SweepStart(E, q0), patch, SweepSettings(mode="trace", speed_mm_s=5.0))
     k = sweep_segment(r.result, r.footprint_mm, r.q[0, 0], r.q[0, 1]).knots
     assert np.all(k["depth_mm"] == q0[0]) and np.all(k["roll_rad"] == q0[1])
     assert k["theta1_rad"][0] == pytest.approx(q0[2], abs=default_tick_maps(robot)[0].bend_per_tick_rad)
@@ -59,7 +59,8 @@ def test_phantom_sweep_errors(robot, phantom_scene):
     ph, E, q0, patch = phantom_scene
     turned = WallPatch(patch.centre_mm, tuple(-np.asarray(patch.normal)), 2.0, 1.5)
     with pytest.raises(InfeasibleError, match="does not point at the patch") as e:
-        plan_sweep_in_phantom(robot, ph, E, q0, turned)
+        plan_sweep_in_phantom(robot, ph, SweepStart(E, q0), turned)
     assert e.value.reason == "jet_misses"
     with pytest.raises(CertificationError, match="within .* mm of the wall"):
-        plan_sweep_in_phantom(robot, ph, E, q0, patch, SweepSettings(speed_mm_s=5.0), margin_mm=5.0)
+        plan_sweep_in_phantom(robot, ph, SweepStart(E, q0), patch, SweepSettings(speed_mm_s=5.0),
+                              SweepChecks(margin_mm=5.0))

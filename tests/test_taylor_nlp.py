@@ -54,10 +54,10 @@ def test_library_candidates_put_the_tip_on_the_target(robot, kin):
     """Every candidate is an exact IK solution (the tip on the target to the grid's interpolation
     error), rolls the tube by at most 90 deg, and keeps the depth within its bounds; ranking puts
     clear poses first."""
-    from planner.problems.insertion_nlp import InsertionProblem
+    from planner.problems.insertion_nlp import InsertionNLP
 
-    problem = InsertionProblem(robot)
-    fp = problem._final_problem
+    problem = InsertionNLP(robot)
+    fp = problem._final_nlp
     scene = straight_scene(radius_mm=12.0)
     target = InsertionTarget("t", np.array([5.0, -7.0, 60.0]), np.array([0.0, 0.0, 1.0]))
     Q = fp.library.candidates(scene, target.point_mm, -50.0, 100.0)
@@ -74,11 +74,11 @@ def test_library_candidates_put_the_tip_on_the_target(robot, kin):
 
 def test_the_insertion_problem_is_shared_and_needs_no_phantom(robot):
     from planner.problems.insertion import InsertionSettings
-    from planner.problems.insertion_nlp import insertion_problem_for
+    from planner.problems.insertion_nlp import insertion_nlp_for
 
-    a = insertion_problem_for(robot, InsertionSettings())
-    assert insertion_problem_for(robot, InsertionSettings()) is a
-    assert insertion_problem_for(robot, InsertionSettings(margin_mm=0.5, comfort_mm=1.5)) is not a
+    a = insertion_nlp_for(robot, InsertionSettings())
+    assert insertion_nlp_for(robot, InsertionSettings()) is a
+    assert insertion_nlp_for(robot, InsertionSettings(margin_mm=0.5, comfort_mm=1.5)) is not a
     # Two lumens, one built problem: the scene carries the distance.
     for radius in (9.0, 7.0):
         scene = straight_scene(radius_mm=radius)

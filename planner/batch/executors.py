@@ -46,7 +46,7 @@ def run_serial(jobs, on_done):
 
 def _ignore_interrupts() -> None:
     """Worker initializer: Ctrl-C reaches the whole process group; only the parent acts on it (it
-    stops the workers), so no worker prints a traceback or interrupts IPOPT mid-solve."""
+    stops the workers), so no worker prints a traceback or interrupts the NLP solver mid-solve."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 

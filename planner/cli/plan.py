@@ -231,7 +231,7 @@ def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_ti
     print(f"  tube end at depth {m['depth_mm']:.1f} mm, roll {m['roll_deg']:.1f}°, largest bend {m['max_bend_deg']:.1f}°, "
           f"needle {m['tip_error_mm']:.2f} mm from the goal, {m['tip_angle_to_branch_deg']:.0f}° off the branch axis")
     print(f"  {m['knots']} knots, {m['duration_s']:.0f} s of pushing; solved in {result.solver['time_s']:.2f} s "
-          f"({result.solver['iterations']} IPOPT iterations), preparation {prepare_time_s:.1f} s")
+          f"({result.solver['iterations']} solver iterations), preparation {prepare_time_s:.1f} s")
     if "tube_tilt_deg" in m:
         print(f"  tube tilt (limit {m['tube_tilt_limit_deg']:g}°): {tilt_instruction(done.plan)}")
     if done.sweep is not None:

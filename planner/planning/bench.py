@@ -33,7 +33,7 @@ def bench_certificate(problem: SweepProblem, result: SweepResult) -> dict:
 def bench_target(settings: SweepSettings) -> dict:
     """The plan's ``target`` block of a bench sweep: the ellipse, the mode and the deposit model."""
     e = settings.ellipse
-    target = {
+    block = {
         "kind": "bench_ellipse", "mode": settings.mode, "a_mm": e.a_mm, "b_mm": e.b_mm,
         "centre_mm": [e.centre_u_mm, e.centre_v_mm], "rotation_rad": e.rotation_rad,
         "loops": settings.loops, "speed_mm_s": settings.speed_mm_s,
@@ -41,8 +41,8 @@ def bench_target(settings: SweepSettings) -> dict:
         "mass_rate_g_s": settings.deposition.mass_rate_g_s,
     }
     if settings.mode == "points":
-        target.update(points_mm=[list(p) for p in settings.points_mm], dwell_s=settings.dwell_s)
-    return target
+        block.update(points_mm=[list(p) for p in settings.points_mm], dwell_s=settings.dwell_s)
+    return block
 
 
 def bench_plan(robot: Robot, problem: SweepProblem, result: SweepResult) -> Plan:

@@ -3,7 +3,7 @@
 ``InsertionPlanner`` prepares one phantom once (FCL model, smooth SDF around the routes, the
 insertion NLP, how deep the straight rigid tube may go) and then plans any number of targets:
 
-    solve (CasADi/IPOPT, smooth SDF)  ->  resample every 1 mm of depth  ->  certify (exact FCL)
+    solve (CasADi NLP, smooth SDF)    ->  resample every 1 mm of depth  ->  certify (exact FCL)
         ^                                                                     |
         +------------- margin raised by the shortfall, at most N times  <-----+
 
@@ -38,7 +38,7 @@ from planner.problems.insertion import (
     InsertionTarget,
     Scene,
 )
-from planner.problems.insertion_nlp import insertion_problem_for
+from planner.problems.insertion_nlp import insertion_nlp_for
 from planner.problems.insertion_solution import InsertionSolution
 from planner.problems.insertion_tube import deepest_tilt
 from planner.world.certify import certify_motion
@@ -91,8 +91,9 @@ def _tube_free_depth_mm(collision, entry2phantom: np.ndarray, robot: Robot, marg
 class InsertionPlanner:
     """Plans insertions into one phantom. Build once per phantom; call :meth:`plan` per target.
 
-    ``routes``: list of (points_mm (P, 3), radius_mm (P,)) the smooth SDF must cover (every route
-    any later target will use; by default the routes of the targets given to :meth:`prepare_for`).
+    ``routes``: list of (points_mm (P, 3), radius_mm (P,)) the smooth SDF must cover: every route
+    any later target will use (:func:`routes_for` of those targets); without routes the SDF covers
+    only a 10 mm ball at the entry. ``nlp`` is the shared insertion NLP of the robot and settings.
     """
 
     def __init__(self, phantom, robot: Robot, settings: InsertionSettings = InsertionSettings(),
@@ -119,8 +120,8 @@ class InsertionPlanner:
         if settings.max_tilt_rad > 0:
             self.tube_free_depth_mm, self.tube_tilt_rad = self._deepest_tube(settings)
         clock.lap("tube_free_s")
-        self.problem = insertion_problem_for(robot, settings)
-        self._tips = Chunked(self.problem.tip_fn, 64)  # the plan's tip_mm column, any knot count
+        self.nlp = insertion_nlp_for(robot, settings)
+        self._tips = Chunked(self.nlp.tip_fn, 64)  # the plan's tip_mm column, any knot count
         body_model_for(self.kin)  # the certificate's capsules, built here rather than in the first plan
         clock.lap("problem_s")
         self.timings = clock.laps
@@ -168,13 +169,13 @@ class InsertionPlanner:
             "plan_time_s": elapsed,
             "tube_free_depth_mm": self.tube_free_depth_mm,
         }
-        if sol.tilt_rad is not None:  # only a plan that was allowed to tilt says so (untilted plans stay as they were)
+        if sol.tilt_rad is not None:  # only a plan that was allowed to tilt says so (an untilted plan has no tilt fields)
             metrics["tube_tilt_deg"] = math.degrees(float(tilt_angle_rad(*sol.tilt_rad)))
             metrics["tube_tilt_limit_deg"] = math.degrees(st.max_tilt_rad)
         solver = {"status": sol.status, "iterations": sol.iterations, "time_s": elapsed,
                   "solve_time_s": sol.solve_time_s, "attempts": attempts, "optimiser_knots": st.knots,
                   "timings": dict(clock.laps),
-                  "method": "casadi-opti-ipopt, B-spline SDF, FCL certification"}
+                  "method": f"{self.nlp.solver.label}, B-spline SDF, FCL certification"}
         certificate = {**cert.to_dict(), "margin_mm": st.margin_mm}
         return InsertionResult(segment, certificate, metrics, solver, sol, target)
 
@@ -192,7 +193,7 @@ class InsertionPlanner:
         margin = st.margin_mm
         attempts = []
         for _attempt in range(st.certify_retries + 1):
-            sol = self.problem.solve(scene, goal, margin_mm=margin)
+            sol = self.nlp.solve(scene, goal, margin_mm=margin)
             clock.laps["final_pose_s"] = clock.laps.get("final_pose_s", 0.0) + sol.stats["final_pose_s"]
             clock.lap("nlp_s")
             clock.laps["nlp_s"] -= sol.stats["final_pose_s"]

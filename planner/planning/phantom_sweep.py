@@ -8,7 +8,7 @@ collision-free over the whole motion with FCL (:func:`planner.world.certify.cert
 
     aim check -> solve on the tangent plane -> ray-cast -> aim correction (trace, points) -> certify -> metrics
 
-Start here: ``plan_sweep_in_phantom(robot, phantom, entry2phantom, start_q, patch) -> PhantomSweep``.
+Start here: ``plan_sweep_in_phantom(robot, phantom, SweepStart(entry2phantom, q), patch) -> PhantomSweep``.
 """
 
 from __future__ import annotations
@@ -227,36 +227,55 @@ def _wall_metrics(result: SweepResult, footprint_mm: np.ndarray, gap_mm: np.ndar
     return metrics
 
 
-def plan_sweep_in_phantom(robot: Robot, phantom, entry2phantom, start_q, patch: WallPatch,
-                          settings: SweepSettings | None = None, *, tick_maps=None, margin_mm: float = 0.0,
-                          collision_model: CollisionModel | None = None, max_gap_mm: float | None = None,
-                          tilt_rad=(0.0, 0.0)) -> PhantomSweep:
-    """Plan a sweep over a wall patch from the insertion's final pose and certify it.
+@dataclass(frozen=True)
+class SweepStart:
+    """Where the insertion left the robot, which the sweep holds."""
 
-    - ``phantom``: a :class:`planner.world.phantom.Phantom` (its ``wall`` is ray-cast and certified against);
-    - ``entry2phantom (4, 4)``: the entry frame of the insertion;
-    - ``start_q (4,)``: the insertion's final (depth_mm, roll_rad, theta1_rad, theta2_rad); depth and
-      roll are held through the sweep, the bends start there at rest;
-    - ``patch``: the target; ``settings``: mode, speed, loops, ... (its ellipse, start pose, plane and
-      standoff are replaced from the patch and the pose; default SweepSettings());
-    - ``margin_mm``: clearance the certificate requires; ``collision_model``: a prebuilt
-      :class:`planner.world.collision.CollisionModel` (default: built from the phantom);
-    - ``max_gap_mm``: how far a knot's wall hit may lie from its tangent-plane footprint before the
-      jet counts as landing elsewhere (default: max(2 mm, the smaller semi-axis));
-    - ``tilt_rad``: the rigid tube's tilt about the entry point (tilt_x_rad, tilt_y_rad), held as
-      the insertion left it.
+    entry2phantom: np.ndarray
+    """(4, 4) the entry frame of the insertion."""
+    q: tuple
+    """(4,) the insertion's final (depth_mm, roll_rad, theta1_rad, theta2_rad); depth and roll are
+    held through the sweep, the bends start there at rest."""
+    tilt_rad: tuple = (0.0, 0.0)
+    """The rigid tube's tilt about the entry point (tilt_x_rad, tilt_y_rad), held as the insertion left it."""
+
+
+@dataclass(frozen=True)
+class SweepChecks:
+    """How a sweep in a phantom is rounded and certified."""
+
+    tick_maps: tuple | None = None
+    """The calibration the knots are rounded to (default: nominal)."""
+    margin_mm: float = 0.0
+    """Clearance the certificate requires, mm."""
+    collision_model: CollisionModel | None = None
+    """A prebuilt :class:`planner.world.collision.CollisionModel` (default: built from the phantom)."""
+    max_gap_mm: float | None = None
+    """How far a knot's wall hit may lie from its tangent-plane footprint before the jet counts as
+    landing elsewhere (default: max(2 mm, the smaller semi-axis))."""
+
+
+def plan_sweep_in_phantom(robot: Robot, phantom, start: SweepStart, patch: WallPatch,
+                          settings: SweepSettings | None = None, checks: SweepChecks = SweepChecks()) -> PhantomSweep:
+    """Plan a sweep over a wall patch from the insertion's final pose ``start`` and certify it.
+
+    ``phantom``: a :class:`planner.world.phantom.Phantom` (its ``wall`` is ray-cast and certified
+    against); ``patch``: the goal; ``settings``: mode, speed, loops, ... (its ellipse, start pose,
+    plane and standoff are replaced from the patch and the pose; default SweepSettings());
+    ``checks``: rounding and certification.
 
     Raises InfeasibleError (reason 'jet_misses', 'unreachable', 'jet_blocked', 'limits') or
     CertificationError (the body would touch the wall), each with one line saying why.
     """
-    q0 = _start_pose(start_q)
-    E = np.asarray(entry2phantom, float)
+    tilt_rad, margin_mm, collision_model = start.tilt_rad, checks.margin_mm, checks.collision_model
+    q0 = _start_pose(start.q)
+    E = np.asarray(start.entry2phantom, float)
     B = base2phantom_batch(E, q0[0], q0[1], *map(float, tilt_rad))[0]
     P_ph = patch.plane2phantom()
     jet = jet_for(robot)
     settings = _patch_settings(jet, q0, np.linalg.inv(B) @ P_ph, patch, settings or SweepSettings())
-    problem = SweepProblem(robot, tick_maps)
-    limit = max_gap_mm if max_gap_mm is not None else max(2.0, min(patch.a_mm, patch.b_mm))
+    problem = SweepProblem(robot, checks.tick_maps)
+    limit = checks.max_gap_mm if checks.max_gap_mm is not None else max(2.0, min(patch.a_mm, patch.b_mm))
     cast = _WallCast(phantom.wall, jet, B, P_ph, limit)
     problem.check_target(settings)
     lead, main_settings = problem.lead_in(settings)  # jet off: aimed on the plane, not on the wall
@@ -298,7 +317,7 @@ def auto_patch(phantom, kin, segment: Segment, a_mm: float, b_mm: float) -> Wall
 def sweep_after(robot, phantom, insertion_planner, result, patch: WallPatch, settings: SweepSettings) -> PhantomSweep:
     """The certified sweep over ``patch`` from the final pose of ``result`` (an InsertionResult),
     with the insertion's margin and collision model."""
-    return plan_sweep_in_phantom(robot, phantom, insertion_planner.entry2phantom, final_pose(result.segment), patch,
-                                 settings, margin_mm=insertion_planner.settings.margin_mm,
-                                 collision_model=insertion_planner.collision,
-                                 tilt_rad=result.solution.tilt_rad or (0.0, 0.0))
+    start = SweepStart(insertion_planner.entry2phantom, tuple(final_pose(result.segment)),
+                       result.solution.tilt_rad or (0.0, 0.0))
+    checks = SweepChecks(margin_mm=insertion_planner.settings.margin_mm, collision_model=insertion_planner.collision)
+    return plan_sweep_in_phantom(robot, phantom, start, patch, settings, checks)

@@ -17,8 +17,7 @@ The rigid tube's tilt (``PlanSettings.tube_tilt_deg``, i.e. ``InsertionSettings.
 with a tilt allowed, every segment of the plan carries the tube's tilt as the constant knot
 columns ``tilt_x_rad``/``tilt_y_rad``, and the phantom block says how far it was allowed to tilt
 (``tube_tilt_limit_rad``) and in which patient frame the phantom is (``frame``), so that the
-executor can tell the operator how to set it. A plan not allowed to tilt has none of these: it is
-the plan this pipeline wrote before the tilt existed.
+executor can tell the operator how to set it. A plan not allowed to tilt has none of these.
 """
 
 from __future__ import annotations

@@ -5,18 +5,18 @@ In the entry frame the needle tip of configuration q = (depth, roll, theta1, the
 ``Rz(roll) tip_base(theta) + (0, 0, depth)``. So a target at distance rho from the entry axis is
 reached exactly by any bend pair whose tip (in the base frame) is at distance rho from the base's
 z axis, with a closed-form roll and depth: the level set of rho over a table of ``tip_base`` on a
-grid of the bend limits (the goal sampler of the RRT-Connect baseline, benchmarks/bench_insertion,
+grid of the bend limits (the goal sampler of RRT-Connect, planner.planning.seeds.rrt_connect,
 uses the same inverse kinematics). For one target that is a few hundred candidate final poses; the
 SDF at their body samples, for all of them in one numpy pass, ranks them by the final-pose
 problem's own objective (needle direction, bends, clearance below the comfortable band) among
 those clear by the margin.
 
-Why: the final-pose problem started from a handful of guesses (four rolls, straight or bent
-hard). From a guess with the body in the wall the solver crawled (55-200 iterations of a 4-variable
-problem, 0.4 s for one target of bronchus_s006), and where every guess ended against the wall the
-target was declared unreachable although a clear pose existed (the bug RRT-Connect's exact goal
-sampling once showed). From the best candidate it converges in a few iterations, and a target
-is refused only when no candidate on the whole grid is clear.
+Why: from a handful of fixed guesses (four rolls, straight or bent hard) with the body in the wall
+the solver crawls (55-200 iterations of a 4-variable problem, 0.4 s for one target of
+bronchus_s006), and where every guess ends against the wall a target is declared unreachable
+although a clear pose exists (RRT-Connect's exact goal sampling finds such poses). From the best
+candidate it converges in a few iterations, and a target is refused only when no candidate on the
+whole grid is clear.
 
 A tilted tube (``InsertionSettings.max_tilt_rad > 0``) is the same inverse kinematics in the
 tilted tube's frame at the pivot (``planner.model.kinematics.tube2phantom``) instead of the entry

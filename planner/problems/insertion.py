@@ -1,6 +1,6 @@
 """The insertion problem, stated: the bend sequence that carries the robot through the airway to a target.
 
-What is asked (solved with CasADi Opti + IPOPT):
+What is asked (stated in CasADi; the NLP solver is chosen in :mod:`planner.problems.solver`):
 
 - The rigid tube is pushed along its axis (the paper pushes it by hand), so the plan is
   indexed by depth: K knots at depths d_k from a start depth (robot outside) to a final depth
@@ -25,7 +25,7 @@ Where the parts live (statement, method, result kept apart):
 
 - here: :class:`InsertionSettings`, :class:`Scene` (what the problem needs of a phantom: a distance
   function, no mesh), :class:`InsertionTarget`, and :func:`check_route_width`;
-- :mod:`planner.problems.insertion_nlp`: the transcription, :class:`~planner.problems.insertion_nlp.InsertionProblem`
+- :mod:`planner.problems.insertion_nlp`: the transcription, :class:`~planner.problems.insertion_nlp.InsertionNLP`
   (knots, variables, constraints, objective; built once, solved many times);
 - :mod:`planner.problems.insertion_final_pose`: the small last-knot problem that warm-starts it and
   says why a target cannot be reached;
@@ -79,7 +79,7 @@ class InsertionSettings:
     w_direction: float = 2.0
     """Weight of 1 - cos(angle between the final needle direction and the target direction)."""
     max_iter: int = 400
-    """IPOPT iteration limit of the full insertion problem."""
+    """The NLP solver's iteration limit of the full insertion problem."""
     certify_retries: int = 3
     """How often the margin is raised and the problem re-solved after a failed certificate."""
     max_tilt_rad: float = 0.0

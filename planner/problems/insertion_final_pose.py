@@ -79,7 +79,7 @@ def _pose(q: np.ndarray, iterations: int) -> FinalPose:
     return FinalPose(q[0], roll, q[2], q[3], iterations, *tilt)
 
 
-class FinalPoseProblem:
+class FinalPoseNLP:
     """The final-pose NLP for one robot and clearance model, built once.
 
     ``sdf`` the signed distance of the lumen (:class:`~planner.problems.taylor_nlp.LocalSDF`);

@@ -9,7 +9,7 @@ is known, and enters as a 0/1 mask.
 Variables: one tube roll ``v_roll`` (rad) and the bends ``v_theta (2, K)`` (rad). Parameters:
 entry2phantom, the target point and direction, the margin, the knot depths, the inside mask and
 the largest bend change between knots, so the problem is built once per robot and settings
-(:func:`insertion_problem_for`) and re-solved for every target of every phantom. Body samples
+(:func:`insertion_nlp_for`) and re-solved for every target of every phantom. Body samples
 every ``body_spacing_mm`` of arclength (:func:`body_samples`) are placed in the phantom by
 :func:`planner.model.body.centreline_in_phantom_fn`; the clearance model is the scene's
 ``clearance_fn`` (a smooth SDF, positive inside the lumen), seen through its second-order Taylor
@@ -29,7 +29,7 @@ The solver and its options come from :mod:`planner.problems.solver` (``solver=``
 When the solver fails from the final pose's warm start, the robot may bend in air before its needle
 enters (no rate limit on those intervals) and the final-pose library's gentler poses are tried.
 
-Start here: ``InsertionProblem(robot, settings).solve(scene, target) -> InsertionSolution``.
+Start here: ``InsertionNLP(robot, settings).solve(scene, target) -> InsertionSolution``.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ from planner.problems.insertion import (
     Scene,
     wrap_angle,
 )
-from planner.problems.insertion_final_pose import FinalPose, FinalPoseProblem
+from planner.problems.insertion_final_pose import FinalPose, FinalPoseNLP
 from planner.problems.insertion_solution import InitialGuess, InsertionSolution
 from planner.problems.insertion_tube import TUBE_POINTS, tilted_frame, tube_axis_points
 from planner.problems.solver import SolverSettings
@@ -88,7 +88,7 @@ def tip_in_phantom_fn(robot: Robot) -> ca.Function:
     return ca.Function("tip_in_phantom", [q, E], [T[:3, 3], T[:3, 2]], ["q", "entry2phantom"], ["tip_mm", "tip_dir"])
 
 
-class InsertionProblem:
+class InsertionNLP:
     """The insertion NLP for one robot, built once and re-solved for many scenes and targets.
 
     Parameters of the built problem: entry2phantom, target point and direction, margin, knot
@@ -117,7 +117,7 @@ class InsertionProblem:
         self._body_map = self.body_fn.map(settings.knots)
         self._body_numbers = Buffered(self._body_map)  # the same, on numpy arrays
         self._nlp = self._transcribe(r_body)
-        self._final_problem = FinalPoseProblem(robot, self.body_fn, self.tip_fn, r_body, settings)
+        self._final_nlp = FinalPoseNLP(robot, self.body_fn, self.tip_fn, r_body, settings)
 
     # ---- the transcription -------------------------------------------------------------------
     def _transcribe(self, r_body: np.ndarray) -> TaylorNLP:
@@ -284,7 +284,7 @@ class InsertionProblem:
             except InfeasibleError as e:
                 if e.reason != "solver_failed":
                     raise
-        final = self._final_problem.solve(scene, target, margin, d0, dmax, sdf)
+        final = self._final_nlp.solve(scene, target, margin, d0, dmax, sdf)
         ask = _Request(scene, target, margin, sdf, t0, time.perf_counter() - t0)
         depth = d0 + (final.depth_mm - d0) * knot_fractions(st.knots)
         try:
@@ -298,7 +298,7 @@ class InsertionProblem:
         # let the robot bend in air before its needle enters, then try gentler final poses of the
         # library, whose short push needs less bend.
         # At most two more solves: each failing one costs up to max_iter iterations (0.7-2.5 s).
-        for alt in [final] + self._final_problem.alternatives(scene, target, margin, d0, dmax, sdf, count=1):
+        for alt in [final] + self._final_nlp.alternatives(scene, target, margin, d0, dmax, sdf, count=1):
             depth = d0 + (alt.depth_mm - d0) * knot_fractions(st.knots)
             try:
                 return self._solve_from(ask, alt, depth, _Start(free_in_air=True))
@@ -462,10 +462,10 @@ def _guess_pose(guess: InitialGuess) -> FinalPose:
 
 
 @lru_cache(maxsize=4)
-def insertion_problem_for(robot: Robot, settings: InsertionSettings) -> InsertionProblem:
-    """The (cached) InsertionProblem of a robot and settings: nothing of a phantom is in it, so one
+def insertion_nlp_for(robot: Robot, settings: InsertionSettings) -> InsertionNLP:
+    """The (cached) InsertionNLP of a robot and settings: nothing of a phantom is in it, so one
     build (about 0.5 s) serves every phantom of a process (a batch worker's, a benchmark's)."""
-    return InsertionProblem(robot, settings)
+    return InsertionNLP(robot, settings)
 
 
 def _final_words(final: FinalPose) -> str:

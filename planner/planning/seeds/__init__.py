@@ -1,6 +1,6 @@
 """Seed providers: planners whose path, turned into an
 :class:`~planner.problems.insertion_solution.InitialGuess`, starts the insertion NLP
-(``InsertionProblem.solve(..., initial_guess=)``) where its own warm start does not reach.
+(``InsertionNLP.solve(..., initial_guess=)``) where its own warm start does not reach.
 
 - :mod:`planner.planning.seeds.rrt_connect`: OMPL RRT-Connect with exact FCL validity (optional:
   needs ``ompl``), probabilistically complete; its budget is counted in iterations for a
