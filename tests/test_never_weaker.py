@@ -1,7 +1,7 @@
 """espin solves every target OMPL RRT-Connect solves (issue 12: never weaker than sampling).
 
 A small seeded set: targets of the shipped default phantom that RRT-Connect (the benchmark's
-baseline, benchmarks/bench_insertion.py, exact FCL validity, seeded) reaches or not, of a real
+seed provider, planner/planning/seeds/rrt_connect.py, exact FCL validity, seeded) reaches or not, of a real
 patient airway (LIDC-IDRI 0066, ../shared/data/real-airways/), and of the HuBMAP VH male trachea
 and main bronchi, where it once reached targets espin refused. Wherever RRT-Connect finds a certified path, espin must plan a
 certified insertion. Skipped without ``ompl`` (the ``bench`` extra); the real mesh is skipped when
@@ -19,9 +19,9 @@ pytest.importorskip("ompl.base", reason="ompl is not installed (pip install -e '
 
 from realdata import find_real_dir  # noqa: E402
 
-from benchmarks.bench_insertion import RRTConnectBaseline, RRTSettings  # noqa: E402
 from planner.core.errors import EspinError  # noqa: E402
 from planner.planning.insertion import InsertionPlanner, routes_for  # noqa: E402
+from planner.planning.seeds.rrt_connect import RRTConnect, RRTSettings  # noqa: E402
 from planner.world.phantom import load_phantom  # noqa: E402
 from planner.world.targets import resolve_target  # noqa: E402
 
@@ -29,20 +29,16 @@ REPO = Path(__file__).resolve().parent.parent
 _REAL_DIR = find_real_dir() or REPO.parent / "shared" / "data" / "real-airways"  # a missing one skips below
 REAL = _REAL_DIR / "hubmap-vh-male" / "trachea_mainbronchi.stl"
 LIDC = _REAL_DIR / "lidc-idri-0066" / "airway.stl"
-RRT = RRTSettings(time_limit_s=3.0, simplify_time_s=0.2, seed=4)
+RRT = RRTSettings(max_iterations=600, simplify_iterations=0, seed=4)  # a budget in iterations: no verdict on wall-clock
 
 
 def _rrt_and_espin(path: Path, names: list[str], robot, kin):
     """{name: (RRT-Connect certified?, espin certified?, espin's reason or '')} for the targets."""
-    from ompl import util as ou
-
-    ou.setLogLevel(ou.LOG_ERROR)
-    ou.RNG.setSeed(RRT.seed)
     phantom = load_phantom(path)
     targets = [resolve_target(phantom, n) for n in names]
     espin = InsertionPlanner(phantom, robot, routes=routes_for(targets))
     d0 = -robot.total_length_mm - espin.settings.start_clearance_mm
-    rrt = RRTConnectBaseline.for_phantom(phantom, kin, (d0, espin.tube_free_depth_mm), [d0, 0.0, 0.0, 0.0], RRT)
+    rrt = RRTConnect.for_phantom(phantom, kin, (d0, espin.tube_free_depth_mm), [d0, 0.0, 0.0, 0.0], RRT)
     out = {}
     for t in targets:
         r = rrt.plan(t.name, t.point_mm)
@@ -97,9 +93,9 @@ def test_the_fallback_lets_the_robot_bend_in_air_and_offers_gentler_final_poses(
     from scenes import straight_scene
 
     from planner.problems.insertion import InsertionTarget
-    from planner.problems.insertion_nlp import InsertionProblem, knot_fractions
+    from planner.problems.insertion_nlp import InsertionNLP, knot_fractions
 
-    problem = InsertionProblem(robot)
+    problem = InsertionNLP(robot)
     d0 = -robot.total_length_mm - problem.settings.start_clearance_mm
     depth = d0 + 6.0 * knot_fractions(problem.settings.knots)
     rate = np.radians(problem.settings.max_bend_change_deg_per_mm) * np.diff(depth)
@@ -110,14 +106,13 @@ def test_the_fallback_lets_the_robot_bend_in_air_and_offers_gentler_final_poses(
     assert np.all(free[outside] >= 2 * max(robot.bend_limits_rad)) and np.allclose(free[~outside], rate[~outside])
     scene = straight_scene(radius_mm=12.0)
     goal = InsertionTarget("near", np.array([0.0, 6.0, 4.0]), np.array([0.0, 0.6, 0.8]))
-    fp = problem._final_problem
+    fp = problem._final_nlp
     sdf = problem._local_sdf(scene.clearance_fn)
     alts = fp.alternatives(scene, goal, 0.3, d0, 1e4, sdf)
     assert len(alts) >= 2
     bends = [max(abs(a.theta1_rad), abs(a.theta2_rad)) for a in alts]
     assert bends == sorted(bends)
     for a in alts:
-        sol = problem._solve_from(a, d0 + (a.depth_mm - d0) * knot_fractions(problem.settings.knots), scene, goal,
-                                  0.3, sdf, 0.0, 0.0, free_in_air=True)
+        sol = problem.solve_from_pose(scene, goal, a, 0.3, free_in_air=True)
         assert sol.tip_error_mm <= problem.settings.tip_tolerance_mm + 1e-6
         assert sol.min_sdf_clearance_mm >= 0.3 - 1e-6
