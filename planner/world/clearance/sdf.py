@@ -2,7 +2,7 @@
 differentiate, built from exact distances on a narrow-band grid and cached on disk.
 
 Signed distance ``sdf(p)`` (mm) is positive inside the lumen; a body point of radius r is clear by
-``sdf(p) - r``. FCL (planner.world.clearance.collision) stays the authority; this model is what IPOPT sees.
+``sdf(p) - r``. FCL (planner.world.clearance.collision) stays the authority; this model is what the NLP solver sees.
 
 Build (``build_sdf``):
 

@@ -1,8 +1,8 @@
 """The SDF's tricubic B-spline evaluated in numpy: value, gradient and Hessian of many points in
 one vectorised pass.
 
-Why: ``casadi.bspline`` has no SX form, so an NLP that calls it cannot be expanded, and IPOPT's
-exact Hessian then went through the MX B-spline node point by point (measured on the default
+Why: ``casadi.bspline`` has no SX form, so an NLP that calls it cannot be expanded, and the
+solver's exact Hessian would go through the MX B-spline node point by point (measured on the default
 phantom's insertion: 13 ms of a 20 ms iteration for 456 body samples). Evaluated here, the value,
 gradient and Hessian of all 456 points take about 0.4 ms, and agree with ``casadi.bspline`` to
 rounding (tests/test_sdf.py); the optimisers use them through a Taylor model
