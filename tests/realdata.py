@@ -1,8 +1,16 @@
-"""The shared real airway data (../shared/data/real-airways, never copied into the repository) and
-the degraded copies of a mesh that real exports look like, in one place for the test_real_* modules."""
+"""Real airway data for the test_real_* modules, and the degraded copies of a mesh that real
+exports look like, in one place.
+
+Real files are found by a path relative to a real-airways folder (``"lidc-idri-0066/airway.stl"``):
+first among the small, openly licensed files bundled in ``tests/data/`` (each with its README and
+LICENSE), else in the folder named by the ``ESPIN_REAL_DATA`` environment variable (laid out the
+same way: ``lidc-idri-0066/``, ``hubmap-vh-male/``, ``med-mpd-lidc/``). A test whose file is in
+neither is skipped, saying so."""
 
 from __future__ import annotations
 
+import functools
+import os
 from pathlib import Path
 
 import numpy as np
@@ -14,27 +22,65 @@ from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
 from vtkmodules.vtkFiltersCore import vtkQuadricDecimation
 
 from planner.world.caps import flat_caps
+from planner.world.mesh_io import read_mesh
 from planner.world.repair import boundary_loops
 
 REPO = Path(__file__).resolve().parent.parent
 
+BUNDLED = REPO / "tests" / "data"
+"""The real data shipped with the repository (small files under open licences)."""
 
-REAL_DIRS = (REPO.parent / "shared" / "data" / "real-airways", Path("/work/shared/data/real-airways"))
-"""Where the real-airways folder may be: beside the repository (a clone in the workplace), else
-the shared workplace copy (a clone elsewhere, as CI makes)."""
-
-
-def find_real_dir() -> Path | None:
-    """The first of :data:`REAL_DIRS` that exists, or None."""
-    return next((p for p in REAL_DIRS if p.is_dir()), None)
+ENV = "ESPIN_REAL_DATA"
+"""The environment variable naming a real-airways folder for the files not bundled."""
 
 
-def real_dir() -> Path:
-    """The real-airways folder; the test is skipped, saying why, when there is none."""
-    found = find_real_dir()
+def find_real_file(relative: str) -> Path | None:
+    """The real file at ``relative`` (e.g. ``"hubmap-vh-male/trachea_mainbronchi.stl"``): the
+    bundled one, else the one under ``$ESPIN_REAL_DATA``, else None."""
+    bundled = BUNDLED / relative
+    if bundled.is_file():
+        return bundled
+    folder = os.environ.get(ENV)
+    if folder and (Path(folder) / relative).is_file():
+        return Path(folder) / relative
+    return None
+
+
+def skip_reason(relative: str) -> str:
+    """Why a test needing ``relative`` is skipped when :func:`find_real_file` finds nothing."""
+    where = f"${ENV} ({os.environ[ENV]})" if os.environ.get(ENV) else f"${ENV} (unset)"
+    return (f"real airway data {relative} is not bundled in tests/data and not in {where}: "
+            f"set {ENV} to a real-airways folder that has it")
+
+
+def real_file(relative: str) -> Path:
+    """The real file at ``relative``; the test is skipped, saying why, when there is none."""
+    found = find_real_file(relative)
     if found is None:
-        pytest.skip("no real airway data: neither ../shared/data/real-airways nor /work/shared/data/real-airways exists")
+        pytest.skip(skip_reason(relative))
     return found
+
+
+LIDC_STL = "lidc-idri-0066/airway.stl"
+"""The LIDC-IDRI 0066 label map meshed by marching cubes (160k faces, 8 MB: not bundled)."""
+
+LIDC_LABEL = "lidc-idri-0066/airway_label.nii.gz"
+"""The LIDC-IDRI 0066 airway label map (bundled)."""
+
+HUBMAP = "hubmap-vh-male"
+"""The HuBMAP VH male trachea and main bronchi (bundled)."""
+
+
+@functools.cache
+def _lidc_surface() -> trimesh.Trimesh:
+    return read_mesh(real_file(LIDC_LABEL)).mesh
+
+
+def lidc_mesh() -> trimesh.Trimesh:
+    """A copy of the LIDC-IDRI 0066 airway surface meshed from the bundled label map as espin
+    meshes label maps (about 160k faces, NIfTI world frame RAS, mm): the surface of ``airway.stl``,
+    read once per process."""
+    return _lidc_surface().copy()
 
 
 def polydata(mesh: trimesh.Trimesh) -> vtkPolyData:

@@ -1,11 +1,11 @@
-"""espin solves every target OMPL RRT-Connect solves (issue 12: never weaker than sampling).
+"""espin solves every target OMPL RRT-Connect solves: never weaker than sampling.
 
 A small seeded set: targets of the shipped default phantom that RRT-Connect (the benchmark's
 baseline, benchmarks/bench_insertion.py, exact FCL validity, seeded) reaches or not, of a real
-patient airway (LIDC-IDRI 0066, ../shared/data/real-airways/), and of the HuBMAP VH male trachea
-and main bronchi, where it once reached targets espin refused. Wherever RRT-Connect finds a certified path, espin must plan a
-certified insertion. Skipped without ``ompl`` (the ``bench`` extra); the real mesh is skipped when
-the shared data is not there.
+patient airway (LIDC-IDRI 0066, its ``airway.stl`` under ``$ESPIN_REAL_DATA``), and of the HuBMAP
+VH male trachea and main bronchi (bundled in tests/data), close to the entry. Wherever RRT-Connect
+finds a certified path, espin must plan a certified insertion. Skipped without ``ompl`` (the
+``bench`` extra); a real mesh found neither in tests/data nor under ``$ESPIN_REAL_DATA`` is skipped.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import pytest
 
 pytest.importorskip("ompl.base", reason="ompl is not installed (pip install -e '.[bench]')")
 
-from realdata import find_real_dir  # noqa: E402
+from realdata import HUBMAP, LIDC_STL, find_real_file, skip_reason  # noqa: E402
 
 from benchmarks.bench_insertion import RRTConnectBaseline, RRTSettings  # noqa: E402
 from planner.core.errors import EspinError  # noqa: E402
@@ -26,9 +26,8 @@ from planner.world.phantom import load_phantom  # noqa: E402
 from planner.world.targets import resolve_target  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-_REAL_DIR = find_real_dir() or REPO.parent / "shared" / "data" / "real-airways"  # a missing one skips below
-REAL = _REAL_DIR / "hubmap-vh-male" / "trachea_mainbronchi.stl"
-LIDC = _REAL_DIR / "lidc-idri-0066" / "airway.stl"
+REAL = find_real_file(f"{HUBMAP}/trachea_mainbronchi.stl")  # None: the test is skipped
+LIDC = find_real_file(LIDC_STL)
 RRT = RRTSettings(time_limit_s=3.0, simplify_time_s=0.2, seed=4)
 
 
@@ -64,7 +63,7 @@ def test_espin_solves_every_shipped_target_rrt_connect_solves(robot, kin):
     assert not missed, f"RRT-Connect solves {missed} and espin does not"
 
 
-@pytest.mark.skipif(not LIDC.is_file(), reason=f"real airway data not found at {LIDC}")
+@pytest.mark.skipif(LIDC is None, reason=skip_reason(LIDC_STL))
 def test_espin_solves_every_real_airway_target_rrt_connect_solves(robot, kin):
     # LIDC-IDRI 0066 (patient CT): both main bronchi are reached by both planners; RUL is beyond
     # the bend limits for both.
@@ -74,15 +73,13 @@ def test_espin_solves_every_real_airway_target_rrt_connect_solves(robot, kin):
     assert not missed, f"RRT-Connect solves {missed} and espin does not"
 
 
-@pytest.mark.skipif(not REAL.is_file(), reason=f"real airway data not found at {REAL}")
+@pytest.mark.skipif(REAL is None, reason=skip_reason(f"{HUBMAP}/trachea_mainbronchi.stl"))
 def test_espin_solves_the_targets_near_the_cap_rrt_connect_solves(robot, kin):
-    """The regression this test was written for: on the HuBMAP mesh, targets a few mm past the
-    entry that RRT-Connect reached were refused by the centreline-width pre-check (now gone) and,
-    with the entry the loader found before real airways were supported, failed certification at
-    the rim. The mesh is an organ wall (the loader now plans in its cavity, entered at the top of
-    the trachea, whose tree is Trachea, RMB, LMB): a point 12 mm past that entry and 4 mm off its
-    axis, and one 8 mm into the right main bronchus (its far end is beyond the bend limits for
-    both planners)."""
+    """Targets a few mm past the entry of the HuBMAP mesh, which RRT-Connect reaches: no width
+    pre-check may refuse them and certification must not fail at the entry's rim. The mesh is an
+    organ wall (the loader plans in its cavity, entered at the top of the trachea, whose tree is
+    Trachea, RMB, LMB): a point 12 mm past that entry and 4 mm off its axis, and one 8 mm into the
+    right main bronchus (its far end is beyond the bend limits for both planners)."""
     got = _rrt_and_espin(REAL, ["-2.10,631.98,39.19", "-11.98,537.70,-7.48"], robot, kin)
     assert all(r for r, _, _ in got.values()), got
     missed = {n: why for n, (r, e, why) in got.items() if r and not e}

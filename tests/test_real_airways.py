@@ -9,13 +9,14 @@ import pytest
 import trimesh
 from conftest import rng
 from realdata import (
+    LIDC_STL,
     RAS2LPS,
     decimate,
     fan_cap,
     hollow,
     noisy,
     open_end,
-    real_dir,
+    real_file,
     rough_cap,
     tilted_cut,
 )
@@ -38,14 +39,14 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def lidc_full(cache):
-    return load_phantom(real_dir() / "lidc-idri-0066" / "airway.stl")
+    return load_phantom(real_file(LIDC_STL))
 
 
 @pytest.fixture(scope="module")
 def small(cache, tmp_path_factory):
     """(folder, the LIDC tree decimated to 20k faces, its Phantom): the clean original of the copies."""
     folder = tmp_path_factory.mktemp("real")
-    mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
+    mesh = decimate(trimesh.load(real_file(LIDC_STL)), 20_000)
     mesh.export(folder / "clean.stl")
     return folder, mesh, load_phantom(folder / "clean.stl")
 

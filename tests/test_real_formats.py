@@ -11,7 +11,7 @@ import nrrd
 import numpy as np
 import pytest
 import trimesh
-from realdata import RAS2LPS, decimate, polydata, real_dir
+from realdata import LIDC_LABEL, RAS2LPS, decimate, lidc_mesh, polydata, real_file
 from vtkmodules.vtkIOLegacy import vtkPolyDataWriter
 from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
 
@@ -26,7 +26,7 @@ def exports(tmp_path_factory):
     """{format name: path} of one airway written in every format, and the STL's Phantom."""
     folder = tmp_path_factory.mktemp("formats")
     with using_cache_dir(folder / "cache"):
-        mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
+        mesh = decimate(lidc_mesh(), 20_000)
         mesh.apply_transform(RAS2LPS)  # Slicer's export frame
         paths = {"stl": folder / "a.stl", "stl_ascii": folder / "a_ascii.stl", "obj": folder / "a.obj",
                  "ply": folder / "a.ply", "off": folder / "a.off", "glb_m": folder / "a.glb",
@@ -82,7 +82,7 @@ def test_format_names():
 def test_nrrd_label_map_is_meshed_in_its_lps_frame(tmp_path):
     # the same label as a Slicer .seg.nrrd (LPS space, a named segment among two labels): its
     # surface is the NIfTI's (RAS world) turned into LPS
-    src = real_dir() / "lidc-idri-0066" / "airway_label.nii.gz"
+    src = real_file(LIDC_LABEL)
     img = nibabel.load(str(src))
     data = np.asarray(img.dataobj).astype(np.uint8)
     crop = data[:, :, -30:]  # the top 90 mm: the trachea (keeps the test fast)

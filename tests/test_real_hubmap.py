@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import rng
-from realdata import RAS2LPS, decimate, noisy, real_dir
+from realdata import HUBMAP, RAS2LPS, decimate, noisy, real_file
 
 from benchmarks.bench_insertion import FCLChecker, TipIK
 from planner.core.cache import using_cache_dir
@@ -28,8 +28,9 @@ NAMES = {"Trachea", "RMB", "LMB"}
 """All the merged model has: no lobar bronchi."""
 
 
-def _hubmap():
-    return real_dir() / "hubmap-vh-male"
+def _hubmap(name: str):
+    """The bundled HuBMAP file ``name``."""
+    return real_file(f"{HUBMAP}/{name}")
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def folder(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def merged(folder):
-    return load_phantom(_hubmap() / "trachea_mainbronchi.stl")
+    return load_phantom(_hubmap("trachea_mainbronchi.stl"))
 
 
 def _angle_deg(a, b) -> float:
@@ -75,7 +76,7 @@ def test_merged_organ_wall_gives_the_top_of_the_trachea_and_both_main_bronchi(me
 def test_from_the_cache_the_same_caps_and_tree(merged):
     """Regression: a phantom read back from the disk cache had no caps, and a tree built on it
     then anchored every facet of the bronchi's blocky ends (forking them into 'lobar' stubs)."""
-    again = load_phantom(_hubmap() / "trachea_mainbronchi.stl")
+    again = load_phantom(_hubmap("trachea_mainbronchi.stl"))
     assert again.caps is not None and len(again.caps) == len(merged.caps) == 1
     np.testing.assert_array_equal(again.caps[0]["faces"], merged.caps[0]["faces"])
     assert set(airway_tree(again, use_cache=False, frame=("LPS", "default")).names()) == NAMES
@@ -85,7 +86,7 @@ def test_from_the_cache_the_same_caps_and_tree(merged):
 def degraded(folder):
     """Two copies, each degraded two ways: 0.1 mm vertex noise read in the other frame (a
     rotation by 180 deg about z, as RAS vs LPS), and decimated to 20k faces written in metres."""
-    m = trimesh.load(_hubmap() / "trachea_mainbronchi.stl")
+    m = trimesh.load(_hubmap("trachea_mainbronchi.stl"))
     a = noisy(m, rng(21)).apply_transform(RAS2LPS)
     a.export(folder / "noisy_lps.ply")
     b = decimate(m, 20_000).apply_scale(0.001)
@@ -110,7 +111,7 @@ def test_degraded_copies_give_the_same_entry_and_names(merged, degraded, name):
 def test_trachea_glb_alone_gives_a_trachea_and_its_entry(merged, folder):
     """One organ of the CCF release: the trachea's wall in metres, open at the top and at the two
     bronchus openings. Its cavity is the trachea; the entry is its top, where the merged one is."""
-    ph = load_phantom(_hubmap() / "3d-vh-m-trachea.glb")
+    ph = load_phantom(_hubmap("3d-vh-m-trachea.glb"))
     assert ph.units == "m"
     assert any("organ-wall model" in w for w in ph.warnings)
     assert np.linalg.norm(ph.entry.origin_mm - merged.entry.origin_mm) < 5.0 and ph.entry.source == "cap"
@@ -124,7 +125,7 @@ def test_bronchus_glb_alone_is_one_bronchus_and_says_it_is_no_trachea(folder):
     """The main-bronchus organ holds two separate tubes (left and right, joined only through the
     trachea) and their cartilage: the larger tube is kept, and the 'trachea' it makes is said to
     be implausible, with the numbers and how to give the entry."""
-    ph = load_phantom(_hubmap() / "3d-vh-m-main-bronchus.glb")
+    ph = load_phantom(_hubmap("3d-vh-m-main-bronchus.glb"))
     assert ph.units == "m" and any("separate components" in w for w in ph.warnings)
     assert not any("organ-wall model" in w for w in ph.warnings)  # single-sheet tubes: lumens
     assert any("trachea found is" in w and "--entry" in w for w in ph.tree.warnings)

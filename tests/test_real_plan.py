@@ -10,9 +10,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import trimesh
 from conftest import rng
-from realdata import decimate, real_dir, rough_cap
+from realdata import decimate, lidc_mesh, rough_cap
 
 from planner.batch.jobs import BatchSettings
 from planner.batch.run import run_batch
@@ -29,7 +28,7 @@ def folder(tmp_path_factory):
     with using_cache_dir(root / "cache"):
         d = root / "in"
         d.mkdir()
-        mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
+        mesh = decimate(lidc_mesh(), 20_000)
         rough_cap(mesh, rng(5), 1.5).export(d / "lidc_rough.stl")  # the cut is no longer flat
         (d / "corrupt.stl").write_text("solid x\nfacet normal 0 0 1\nendsolid\n")
         (d / "label.nii.gz").write_bytes(b"\x1f\x8b not a label map")
