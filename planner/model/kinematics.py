@@ -1,6 +1,6 @@
 """Forward kinematics of the two-section robot, written once in CasADi.
 
-Frames (contract, DESIGN.md): the base frame sits at the distal end of the rigid tube with z along
+Frames (a contract: plans and the rig rely on them): the base frame sits at the distal end of the rigid tube with z along
 the tube towards the tip. Section 1 bends in the y-z plane (theta1 > 0 towards +y), section 2 in
 its own x-z plane (theta2 > 0 towards +x). The straight robot's needle tip is at
 (0, 0, total_length_mm).
