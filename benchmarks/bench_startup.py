@@ -4,7 +4,7 @@ A user's first contact with espin is ``espin --help``, ``espin robot info`` and 
 they should cost little more than starting Python with CasADi and NumPy, the libraries the robot
 model is written in. Each command and ``python -c "import casadi, numpy"`` run as fresh
 processes, interleaved round by round (so load on the machine hits them alike), and the median
-wall time of each is compared as a ratio. Goal (issue 10): every ratio <= 1.5.
+wall time of each is compared as a ratio. Goal: every ratio <= 1.5.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Bench sweep (issue 5): solve time per mode, tracking against the whole-tick limit, and fill
+"""Bench sweep: solve time per mode, tracking against the whole-tick limit, and fill
 against a plain raster and a plain spiral of the same duration, all in one run.
 
 Goals: trace (one loop, >= 200 knots) <= 0.2 s, fill <= 3 s, tracking RMS <= 1.2 x the whole-tick
@@ -48,7 +48,7 @@ def run(quick: bool = False) -> dict:
         ipopt_times.append(problem.solve(trace_s).solver["time_s"])
     m = res.metrics
     # The user's alternative: inverse kinematics of every reference point, rounded to ticks
-    # (of the jet-on trace, after the jet-off lead-in, as ours is measured: issue 15).
+    # (of the jet-on trace, after the jet-off lead-in, as ours is measured).
     _, main_s = problem.lead_in(trace_s)
     ref = problem.reference(main_s)
 

@@ -1,9 +1,13 @@
-"""espin planner: the layers, each importing only those above it in this list.
+"""espin planner, in layers; each imports only the layers its line names (tests/test_architecture.py
+holds this):
 
-core (errors, files, settings, cache, hashing, CasADi helpers) -> model (robot, kinematics,
-actuation, body, jet, deposition, limits) -> world (meshes, airway tree, collision, SDF,
-certification) -> problems (the CasADi problems) -> planning (target to certified plan) ->
-batch / figures -> cli. ``plan.py`` (the plan-file contract) imports only core.
+- core (errors, files, settings, cache, hashing, CasADi helpers): nothing else.
+- plan (``plan.py``, the plan-file contract): core.
+- model (robot, kinematics, actuation, body, jet, deposition, limits): core, plan.
+- world (meshes, airway tree, collision, SDF, certification): core, model.
+- problems (the CasADi problems): core, model; not world, whose results planning hands them.
+- planning (target to certified plan): core, plan, model, world, problems.
+- figures: those and planning; batch: those and figures; cli: every layer and ``hw``.
 """
 
 from planner.core.version import __version__

@@ -8,9 +8,9 @@ certificate that exact FCL collision checking gave it. JSON only, never pickle.
 Jet phases: an optional boolean column ``jet`` says, per knot, whether the high voltage (the
 electrospinning jet) is on from that knot to the next; the executor switches it at the changes.
 A segment without the column has its kind's default (:data:`JET_DEFAULT`: off during an
-insertion, on during a sweep), which is what every plan written before the column existed
-meant, so old plans read as they always did; readers that do not know the column ignore it
-(the schema allows extra columns), which is why the format stays ``espin.plan/1``. The sweep
+insertion, on during a sweep), so a plan without the column reads the same; readers that do
+not know the column ignore it (the schema allows extra columns), which is why the format stays
+``espin.plan/1``. The sweep
 planner writes it for every sweep: its lead-in from the start pose to the target is jet-off.
 
 Tube tilt: optional constant columns ``tilt_x_rad``/``tilt_y_rad`` on every segment of a plan
@@ -18,7 +18,7 @@ whose rigid tube pivots about the entry point (``base2phantom = entry2phantom @
 base2entry(depth_mm, roll_rad, tilt_x_rad, tilt_y_rad)``, planner.model.kinematics), and the
 phantom block's ``tube_tilt_limit_rad`` (how far the planner was allowed to tilt it) and
 ``frame`` (LPS/RAS, for the operator's words). Absent, the tilt is 0: the tube on the entry axis,
-as in every plan written before the columns existed, so the format stays ``espin.plan/1``. A
+so an untilted plan needs no new columns and the format stays ``espin.plan/1``. A
 reader that does not know the columns but recomputes ``base2phantom`` from depth and roll finds
 a tilted plan inconsistent and refuses it, rather than certifying a tube the plan does not hold
 (see docs/planning.md).

@@ -1,4 +1,4 @@
-"""Output folders written whole (issue 13): a run replaces the folder with exactly its own files,
+"""Output folders written whole: a run replaces the folder with exactly its own files,
 a failed or interrupted run leaves the previous one byte for byte, and a folder holding anything a
 run did not write (``--out .``) is refused before any work."""
 

@@ -1,5 +1,5 @@
-"""The plan's jet column (issue 15): optional, boolean, its kind's default when absent (old plans
-read as before), checked by the one motion checker, written by the sweep planner."""
+"""The plan's jet column: optional, boolean, its kind's default when absent (plans without it
+read unchanged), checked by the one motion checker, written by the sweep planner."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`espin plan` says where its time went (issue 12): one printed line, and `timings` in
+"""`espin plan` says where its time went: one printed line, and `timings` in
 summary.json and in the --json output, with every stage and a total that covers them."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
-"""Real airway exports, end to end (issue 11): the shared patient CT tree (LIDC-IDRI 0066, its
-marching-cubes STL and its label map) and the degraded copies real exports look like. Each copy
+"""Real airway exports, end to end: a patient CT tree (LIDC-IDRI 0066, its marching-cubes STL
+under ``$ESPIN_REAL_DATA``) and the degraded copies real exports look like. Each copy
 must give the clean original's entry (within 2 mm and 10 deg) and its names."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Planning on real anatomy (issue 11): a batch over a folder of a real mesh whose trachea end is
+"""Planning on real anatomy: a batch over a folder of a real mesh whose trachea end is
 not a flat cap, a corrupt mesh, a damaged label map and a non-mesh file finishes with a row for
 each mesh; the real mesh's right main bronchus gets a certified insertion; espin plan's default
 target and its insertion-only outcome (exit code 8)."""
@@ -29,7 +29,7 @@ def folder(tmp_path_factory):
         d = root / "in"
         d.mkdir()
         mesh = decimate(lidc_mesh(), 20_000)
-        rough_cap(mesh, rng(5), 1.5).export(d / "lidc_rough.stl")  # the cut is no longer flat
+        rough_cap(mesh, rng(5), 1.5).export(d / "lidc_rough.stl")  # the cut is not flat
         (d / "corrupt.stl").write_text("solid x\nfacet normal 0 0 1\nendsolid\n")
         (d / "label.nii.gz").write_bytes(b"\x1f\x8b not a label map")
         (d / "notes.txt").write_text("not a mesh\n")
@@ -49,7 +49,7 @@ def test_batch_over_real_and_broken_files(folder):
     assert rmb["reachable"] == "true" and float(rmb["min_clearance_mm"]) >= 0.3
     plan = load_plan(next((root / "out" / "plans").rglob("*.json")))
     assert plan.certificate["ok"]
-    # the rigid tube passed through the entry plane: its base starts at the entry, inside the old cap
+    # the rigid tube passed through the entry plane: its base starts at the entry, inside the cap
     E = np.asarray(plan.phantom["entry2phantom"]).reshape(4, 4)
     np.testing.assert_allclose(E[:3, 3], ph.entry.origin_mm, atol=1e-9)
 

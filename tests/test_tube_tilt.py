@@ -1,4 +1,4 @@
-"""The rigid tube's tilt about the entry point (issue 14): its kinematics, how deep a tilted
+"""The rigid tube's tilt about the entry point: its kinematics, how deep a tilted
 straight tube goes in an oblique cylinder (closed form), a tilted plan that certifies and whose
 tampered copies do not, and the rig that asks the operator to set the tilt (and refuses --yes)."""
 

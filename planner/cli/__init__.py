@@ -6,7 +6,7 @@ their one-line help, so ``espin --help`` imports none of them and ``espin robot 
 what the robot model needs: the start-up cost of a command is the cost of what it uses.
 
 User errors (planner.core.errors.EspinError) become one line on stderr and the error's exit code.
-Nothing imports this package: it sits on top of every layer.
+No layer imports this package: it sits on top of every layer.
 """
 
 from __future__ import annotations

@@ -31,7 +31,7 @@ def deposition_figure(result: SweepResult, path: str | Path, title: str | None =
     ax.plot(outline[:, 0], outline[:, 1], color="cyan", lw=3.0, alpha=0.7, label="target ellipse")
     if result.reference_mm is not None:
         ax.plot(result.reference_mm[:, 0], result.reference_mm[:, 1], color="white", lw=0.8, ls="--", label="reference")
-    n = result.lead_in_knots  # the jet-off lead-in comes first (issue 15): drawn apart, it spins nothing
+    n = result.lead_in_knots  # the jet-off lead-in comes first: drawn apart, it spins nothing
     if n:
         ax.plot(result.footprint_mm[:n + 1, 0], result.footprint_mm[:n + 1, 1], color="0.8", lw=0.8, ls=":",
                 label="lead-in, jet off")

@@ -177,7 +177,7 @@ class BodyModel:
         knots_entry = (B2E @ hom)[:3, :]
         self._knots_fn = ca.Function("knots_entry", [q], [knots_entry, B2E[:3, 2], B2E[:3, 3]])
         # The same with the tube tilted (tilt (2,) rad): a second Function, so that an untilted
-        # motion is evaluated exactly as before the tilt existed.
+        # motion is evaluated by the untilted expressions exactly (no zero tilt folded in).
         tilt = ca.SX.sym("tilt", 2)
         B2E_t = base2entry(q[0], q[1], tilt[0], tilt[1])
         self._knots_tilt_fn = ca.Function("knots_entry_tilted", [q, tilt], [(B2E_t @ hom)[:3, :], B2E_t[:3, 2],

@@ -1,6 +1,6 @@
 """The electrospinning jet at the bench: a straight jet along the needle axis, and where it lands.
 
-Model (issue 5): the cone at the tip restrains the jet, so it leaves the needle tip along the needle
+Model: the cone at the tip restrains the jet, so it leaves the needle tip along the needle
 axis and flies straight. The bench target plane (*contract*) is perpendicular to the *straight* robot's
 axis, ``standoff_mm`` beyond the straight needle tip, i.e. the plane ``z = total_length_mm +
 standoff_mm`` of the base frame. Plane coordinates (*contract*): ``u`` along base x, ``v`` along

@@ -4,7 +4,7 @@ The tube may pivot about the entry origin (``planner.model.kinematics.tilt_rotat
 ``rot_x(tilt_x_rad) @ rot_y(tilt_y_rad)``, then pushed along its own z and rolled about it). The
 tilt is constant over a plan: the rig has no tilt actuator, the operator sets it by hand before
 pushing. In a plan file it is the pair of knot columns ``tilt_x_rad``/``tilt_y_rad`` of every
-segment (absent: 0, the tube on the entry axis, as every plan written before the tilt existed),
+segment (absent: 0, the tube on the entry axis, as in plans written without a tilt),
 and the phantom block's ``tube_tilt_limit_rad`` records how far the planner was allowed to tilt.
 
 - :data:`MAX_TUBE_TILT_DEG`: the most any plan may tilt the tube (what the robot allows);
