@@ -38,10 +38,10 @@ def _cpu_s() -> float:
 def _timed_batch(folder: Path, out: Path, settings, workers: int):
     """(BatchResult, wall s, CPU s) of one batch; worker processes are reaped when the pool shuts
     down, so their CPU time is counted."""
-    from planner.batch.run import run_batch
+    from planner.batch.run import RunOptions, run_batch
 
     c0, t0 = _cpu_s(), time.perf_counter()
-    res = run_batch(folder, out, settings, workers=workers, progress=False, report=False)
+    res = run_batch(folder, out, settings, RunOptions(workers=workers, progress=False, report=False))
     return res, time.perf_counter() - t0, _cpu_s() - c0
 
 

@@ -19,7 +19,7 @@ from planner.batch.rows import (
     read_summary,
     summary_csv_text,
 )
-from planner.batch.run import run_batch
+from planner.batch.run import RunOptions, run_batch
 from planner.batch.store import finished_rows
 from planner.core.errors import ConfigError
 from planner.plan import load_plan
@@ -63,7 +63,7 @@ def cohort(tmp_path_factory):
     mesh, _side = slicer_export_mesh(101)
     mesh.export(mixed / "slicer_airway.stl")
     out = root / "out"
-    res = run_batch(mixed, out, SETTINGS, workers=2, progress=False)
+    res = run_batch(mixed, out, SETTINGS, RunOptions(workers=2, progress=False))
     return {"small": small, "mixed": mixed, "out": out, "result": res}
 
 
@@ -167,7 +167,7 @@ def test_report_embeds_every_figure(cohort):
 def test_resume_skips_finished_items(cohort):
     out = cohort["out"]
     before = (out / "summary.csv").read_text()
-    res = run_batch(cohort["mixed"], out, SETTINGS, workers=2, resume=True, progress=False, report=False)
+    res = run_batch(cohort["mixed"], out, SETTINGS, RunOptions(workers=2, resume=True, progress=False, report=False))
     assert res.phantoms_run == 0 and res.items_run == 0 and res.items_resumed == len(res.rows)
     assert (out / "summary.csv").read_text() == before
 
@@ -196,8 +196,8 @@ def test_dask_local_cluster_gives_the_same_summary(cohort, tmp_path):
     distributed = pytest.importorskip("distributed")
     # Two worker processes, as on a real cluster (threads would share one interpreter's state).
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0") as cluster:
-        res = run_batch(cohort["small"], tmp_path / "dask", SETTINGS, scheduler=cluster.scheduler_address,
-                        progress=False, report=False)
+        res = run_batch(cohort["small"], tmp_path / "dask", SETTINGS,
+                        RunOptions(scheduler=cluster.scheduler_address, progress=False, report=False))
     assert res.executor.startswith("dask:")
     local = [r for r in read_summary(cohort["out"] / "summary.csv") if r["phantom"] in ("g1.stl", "broken.stl")]
     dask = read_summary(tmp_path / "dask" / "summary.csv")
@@ -215,7 +215,7 @@ def test_dask_unreachable_scheduler_is_one_line(tmp_path):
     (tmp_path / "in").mkdir()
     (tmp_path / "in" / "x.stl").write_text("solid x\nendsolid x\n")
     with pytest.raises(ConfigError, match="cannot reach the Dask scheduler"):
-        run_batch(tmp_path / "in", tmp_path / "out", scheduler="tcp://127.0.0.1:9", progress=False)
+        run_batch(tmp_path / "in", tmp_path / "out", options=RunOptions(scheduler="tcp://127.0.0.1:9", progress=False))
 
 
 def test_cli_json_and_errors(cohort, capsys):
@@ -304,7 +304,7 @@ def test_replanning_a_shipped_phantom_reproduces_its_reference_rows(tmp_path):
     for suffix in (".stl", ".json"):
         shutil.copy(REPO / "phantoms" / name.replace(".stl", suffix), folder)
     settings = BatchSettings(**{**meta["settings"], "targets": tuple(meta["settings"]["targets"])})
-    res = run_batch(folder, tmp_path / "out", settings, workers=1, progress=False, report=False)
+    res = run_batch(folder, tmp_path / "out", settings, RunOptions(workers=1, progress=False, report=False))
     golden = json.loads((REFERENCE / GOLDEN_FILE).read_text())["phantoms"][name]
     now = key_figures(res.rows)["phantoms"][name]
     assert now["targets"] == golden["targets"]

@@ -13,7 +13,7 @@ import pytest
 from planner.batch.design_run import dominates, run_design
 from planner.batch.design_space import buildability, designs, parse_vary, robot_toml_text
 from planner.batch.jobs import BatchSettings
-from planner.batch.run import run_batch
+from planner.batch.run import RunOptions, run_batch
 from planner.core.errors import ConfigError
 from planner.model.joint_profile import critical_N
 from planner.model.robot import load_robot
@@ -37,7 +37,7 @@ def grid_run(folder, tmp_path_factory):
     """A 2 x 2 grid (bend limit x diameter) and one refused design, planned serially."""
     out = tmp_path_factory.mktemp("design-out")
     vary = parse_vary(["bend_limit_deg=30,45", "outer_diameter_mm=4,5", "joint.N=0.6,1.8"])
-    return run_design(folder, out, vary, SETTINGS, workers=1, progress=False), out
+    return run_design(folder, out, vary, SETTINGS, RunOptions(workers=1, progress=False)), out
 
 
 def test_vary_needs_field_and_numbers():
@@ -119,7 +119,7 @@ def test_refused_designs_are_rows_that_say_why(grid_run):
 def test_the_paper_design_reproduces_espin_batch(folder, grid_run, tmp_path):
     res, _ = grid_run
     paper = next(d for d in res.designs if d.label() == "bend_limit_deg=30 outer_diameter_mm=5 joint.N=0.6")
-    batch = run_batch(folder, tmp_path / "batch", SETTINGS, workers=1, progress=False, report=False)
+    batch = run_batch(folder, tmp_path / "batch", SETTINGS, RunOptions(workers=1, progress=False, report=False))
     mine = [r for r in res.rows if r["design"] == paper.id]
     assert [tuple(r[c] for c in COMPARED) for r in mine] == [tuple(r[c] for c in COMPARED) for r in batch.rows]
 
@@ -127,7 +127,7 @@ def test_the_paper_design_reproduces_espin_batch(folder, grid_run, tmp_path):
 def test_resume_plans_nothing_again(folder, grid_run):
     res, out = grid_run
     again = run_design(folder, out, parse_vary(["bend_limit_deg=30,45", "outer_diameter_mm=4,5", "joint.N=0.6,1.8"]),
-                       SETTINGS, workers=1, progress=False, resume=True, report=False)
+                       SETTINGS, RunOptions(workers=1, progress=False, resume=True, report=False))
     assert again.items_run == 0
     key = ("design", "target", "reachable", "reason")
     assert [tuple(r.get(k) for k in key) for r in again.rows] == [tuple(r.get(k) for k in key) for r in res.rows]
@@ -177,7 +177,8 @@ def test_tube_tilt_is_a_design_field_that_only_adds_reach(tmp_path):
     for suffix in (".stl", ".json"):
         shutil.copy(REPO / "phantoms" / f"bronchus_s004{suffix}", d)
     st = BatchSettings(targets=("RMB", "BI"), sweep_mode="none")
-    res = run_design(d, tmp_path / "out", parse_vary(["tube_tilt_deg=0,5"]), st, workers=1, progress=False, report=False)
+    res = run_design(d, tmp_path / "out", parse_vary(["tube_tilt_deg=0,5"]), st,
+                     RunOptions(workers=1, progress=False, report=False))
     flat, tilted = res.designs
     assert dominates(tilted, flat) and not dominates(flat, tilted)
     reached = {g.id: {r["target"] for r in res.rows if r["design"] == g.id and r["reachable"]} for g in res.designs}

@@ -14,7 +14,7 @@ from conftest import rng
 from realdata import decimate, lidc_mesh, rough_cap
 
 from planner.batch.jobs import BatchSettings
-from planner.batch.run import run_batch
+from planner.batch.run import RunOptions, run_batch
 from planner.cli.plan import _sweep_left_out
 from planner.core.cache import using_cache_dir
 from planner.core.errors import InfeasibleError, SweepLeftOut
@@ -40,8 +40,8 @@ def test_batch_over_real_and_broken_files(folder):
     d, root = folder
     ph = load_phantom(d / "lidc_rough.stl")
     assert ph.entry.source == "end"  # not detected as a flat cap: opened by the entry disk
-    res = run_batch(d, root / "out", BatchSettings(targets=("RMB",), sweep_mode="none"), workers=1,
-                    progress=False, report=False)
+    res = run_batch(d, root / "out", BatchSettings(targets=("RMB",), sweep_mode="none"),
+                    RunOptions(workers=1, progress=False, report=False))
     rows = {r["phantom"]: r for r in csv.DictReader(open(res.summary_csv))}
     assert set(rows) == {"lidc_rough.stl", "corrupt.stl", "label.nii.gz"}  # a row per mesh, notes.txt ignored
     assert rows["corrupt.stl"]["reason"] == "mesh" and rows["label.nii.gz"]["reason"] == "mesh"
@@ -65,4 +65,4 @@ def test_default_target_and_insertion_only_outcome(folder):
     e = _sweep_left_out(done, SimpleNamespace(name="RMB"))
     assert isinstance(e, SweepLeftOut) and e.exit_code == 8 and "\n" not in str(e)
     assert "without a sweep" in str(e) and "jet_misses" in str(e)
-    assert _sweep_left_out(SimpleNamespace(sweep_error=None), None) is None
+    assert _sweep_left_out(SimpleNamespace(sweep_error=None), goal=None) is None

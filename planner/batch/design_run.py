@@ -27,7 +27,7 @@ from planner.batch.design_report import write_design_outputs
 from planner.batch.design_space import Design, designs, robot_toml_text
 from planner.batch.jobs import BatchSettings
 from planner.batch.rows import empty_row
-from planner.batch.run import run_batch
+from planner.batch.run import RunOptions, run_batch
 from planner.core.atomic import atomic_write_text
 from planner.core.errors import ConfigError, EspinError
 from planner.model.kinematics import kinematics_for
@@ -86,14 +86,14 @@ def _refused_row(design: Design) -> dict:
 
 
 def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, list[float]]],
-               settings: BatchSettings = BatchSettings(sweep_mode="none"), *, robot_toml: str | None = None,
-               workers: int | None = None, scheduler: str | None = None, resume: bool = False,
-               progress: bool = True, report: bool = True) -> DesignResult:
+               settings: BatchSettings = BatchSettings(sweep_mode="none"),
+               options: RunOptions = RunOptions()) -> DesignResult:
     """Plan every buildable design of the grid ``vary`` over the meshes of ``folder``; write
     ``out_dir``/designs.csv, summary.csv, designs/<id>/ (robot.toml and its batch), figures/ and
-    report.html. Returns a DesignResult."""
+    (``options.report``) report.html. ``options.robot_toml`` is the robot the grid varies; each
+    design's batch runs with the other options and no report of its own. Returns a DesignResult."""
     t0 = time.perf_counter()
-    grid = designs(vary, robot_toml)
+    grid = designs(vary, options.robot_toml)
     if not any(d.buildable for d in grid):
         raise ConfigError(f"no design of the grid can be built ({grid[0].refusal}); change the --vary values")
     out_dir = Path(out_dir)
@@ -104,10 +104,10 @@ def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, li
             continue
         ddir = out_dir / "designs" / d.id
         toml = atomic_write_text(ddir / "robot.toml", robot_toml_text(d))
-        if progress:
+        if options.progress:
             print(f"espin design: {n}/{len(grid)} {d.id} {d.label()}", flush=True, file=sys.stderr)
-        res = run_batch(folder, ddir, _settings_for(settings, d, vary), robot_toml=str(toml), workers=workers,
-                        scheduler=scheduler, resume=resume, progress=progress, report=False)
+        res = run_batch(folder, ddir, _settings_for(settings, d, vary),
+                        replace(options, robot_toml=str(toml), report=False))
         executor, items_run = res.executor, items_run + res.items_run
         rows += _design_rows(d, res.rows)
     rows += unoffered_rows(grid, rows)
@@ -119,7 +119,7 @@ def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, li
             "via_dominance": via, "phantoms": len({r["phantom"] for r in rows if r.get("phantom")}),
             "settings": asdict(settings), "designs": [{"id": d.id, "values": dict(d.values), "refusal": d.refusal}
                                                       for d in grid]}
-    paths = write_design_outputs(out_dir, grid, rows, vary, meta, report)
+    paths = write_design_outputs(out_dir, grid, rows, vary, meta, options.report)
     return DesignResult(out_dir, grid, rows, time.perf_counter() - t0, via, executor, items_run, paths)
 
 

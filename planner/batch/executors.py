@@ -39,9 +39,9 @@ def _restore_env(old: dict) -> None:
 def run_serial(jobs, on_done):
     for job in jobs:
         try:
-            on_done(job, plan_phantom(job), None)
+            on_done(job, plan_phantom(job), err=None)
         except Exception as e:  # pragma: no cover - plan_phantom catches what it can
-            on_done(job, None, e)
+            on_done(job, outcome=None, err=e)
 
 
 def _ignore_interrupts() -> None:

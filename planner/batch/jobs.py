@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 from planner.core.errors import ConfigError
-from planner.core.hashing import sha256_file, sha256_json, sha256_text
+from planner.core.hashing import settings_fields, sha256_file, sha256_json, sha256_text
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
 from planner.planning.pipeline import PlanSettings, insertion_settings
 from planner.problems.sweep import SweepSettings
@@ -115,11 +115,9 @@ def safe_name(text: str) -> str:
 def input_key(mesh_path: Path, robot_sha256: str, settings: BatchSettings) -> str:
     """sha256 of everything a phantom's rows depend on: the mesh bytes, its sidecar (if any), the
     robot, the batch settings and :data:`BATCH_VERSION`. An untilted batch's settings are hashed
-    without ``tube_tilt_deg``, as before the field existed: its finished phantoms stay resumable."""
+    without ``tube_tilt_deg`` (its default), so the keys of untilted batches do not depend on it."""
     side = sidecar_path(mesh_path)
-    asked = asdict(settings)
-    if not asked["tube_tilt_deg"]:
-        del asked["tube_tilt_deg"]
+    asked = settings_fields(settings, omit_if_default=("tube_tilt_deg",))
     return sha256_json({
         "mesh": sha256_file(mesh_path),
         "sidecar": sha256_file(side) if side.is_file() else None,
@@ -129,6 +127,6 @@ def input_key(mesh_path: Path, robot_sha256: str, settings: BatchSettings) -> st
     })
 
 
-def item_key(phantom_key: str, target: str) -> str:
+def item_key(phantom_key: str, target_spec: str) -> str:
     """The key of one phantom x target item."""
-    return sha256_text(f"{phantom_key}:{target}")
+    return sha256_text(f"{phantom_key}:{target_spec}")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import html
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +64,34 @@ def _fmt(v, col: str = "") -> str:
 # --------------------------------------------------------------------------- documents
 
 
+@dataclass(frozen=True)
+class _Report:
+    """What both documents (HTML and Markdown) are written from."""
+
+    rows: list
+    """Summary rows in summary order."""
+    by_phantom: dict
+    """{phantom name: its rows}, in summary order."""
+    phantoms: dict
+    """{phantom name: its manifest dict} (outline, warnings, ...)."""
+    meta: dict
+    """Batch facts (folder, executor, settings, wall_time_s, robot_sha256)."""
+    stats: dict
+    """The headline figures (:func:`_stats`)."""
+    maps: dict
+    """{phantom name: the PNG of its reachability map}."""
+    distributions: Path
+    """The PNG of the distributions figure."""
+    reasons: Path
+    """The PNG of the outcomes (reasons) figure."""
+    out_dir: Path
+    """The batch's output folder (figure links are relative to it)."""
+
+    def rel(self, path: Path) -> str:
+        """``path`` relative to the output folder, with forward slashes (a link in the documents)."""
+        return str(Path(path).relative_to(self.out_dir)).replace("\\", "/")
+
+
 def _stats(rows: list[dict]) -> dict:
     def vals(col, rs):
         return np.array([r[col] for r in rs if r.get(col) is not None], float)
@@ -101,9 +130,10 @@ def write_report(out_dir: str | Path, rows: list[dict], phantoms: dict, meta: di
                                          fig_dir / f"map_{safe_name(name)}.png", crange)
     dist = distributions_figure(rows, fig_dir / "distributions.png")
     reasons = reasons_figure(rows, fig_dir / "reasons.png")
-    st = _stats(rows)
-    html_path = atomic_write_text(out_dir / "report.html", _html(rows, by_ph, phantoms, meta, st, figures, dist, reasons, out_dir))
-    md_path = atomic_write_text(out_dir / "report.md", _markdown(rows, by_ph, phantoms, meta, st, figures, dist, reasons, out_dir))
+    rep = _Report(rows=rows, by_phantom=by_ph, phantoms=phantoms, meta=meta, stats=_stats(rows), maps=figures,
+                  distributions=dist, reasons=reasons, out_dir=out_dir)
+    html_path = atomic_write_text(out_dir / "report.html", _html(rep))
+    md_path = atomic_write_text(out_dir / "report.md", _markdown(rep))
     return {"html": html_path, "md": md_path, "figures": [*figures.values(), dist, reasons]}
 
 
@@ -130,17 +160,14 @@ def _headline(st: dict, meta: dict) -> list[str]:
     ]
 
 
-def _rel(p: Path, out_dir: Path) -> str:
-    return str(Path(p).relative_to(out_dir)).replace("\\", "/")
-
-
-def _markdown(rows, by_ph, phantoms, meta, st, figures, dist, reasons, out_dir: Path) -> str:
+def _markdown(rep: _Report) -> str:
+    meta, rows = rep.meta, rep.rows
     L = ["# espin batch report", ""]
-    L += [f"- {h}" for h in _headline(st, meta)]
+    L += [f"- {h}" for h in _headline(rep.stats, meta)]
     L += [f"- {_settings_line(meta)}", f"- meshes from `{meta.get('folder')}`; robot sha256 `{str(meta.get('robot_sha256'))[:12]}`",
           "- sweep figures are on the wall patch the final needle faces (in-phantom sweep, tangent-plane deposit, "
           "ray-cast tracking); clearances are exact FCL minima over the whole motion", ""]
-    L += ["## Distributions", "", f"![distributions]({_rel(dist, out_dir)})", "", f"![outcomes]({_rel(reasons, out_dir)})", ""]
+    L += ["## Distributions", "", f"![distributions]({rep.rel(rep.distributions)})", "", f"![outcomes]({rep.rel(rep.reasons)})", ""]
     fails = [r for r in rows if not r["reachable"]]
     if fails:
         L += ["## Why targets failed", "", "| phantom | target | reason | message |", "|---|---|---|---|"]
@@ -148,9 +175,9 @@ def _markdown(rows, by_ph, phantoms, meta, st, figures, dist, reasons, out_dir: 
             L.append(f"| {r['phantom']} | {r['target'] or '(mesh)'} | {r['reason']} | {_md_cell(r.get('message') or '')} |")
         L.append("")
     L += ["## Phantoms", ""]
-    for name, rs in by_ph.items():
-        man = phantoms.get(name) or {}
-        L += [f"### {name}", "", f"![reachability map of {name}]({_rel(figures[name], out_dir)})", ""]
+    for name, rs in rep.by_phantom.items():
+        man = rep.phantoms.get(name) or {}
+        L += [f"### {name}", "", f"![reachability map of {name}]({rep.rel(rep.maps[name])})", ""]
         for w in man.get("warnings") or []:
             L.append(f"> note: {_md_cell(w)}")
         if man.get("warnings"):
@@ -168,7 +195,8 @@ def _md_cell(s: str) -> str:
     return str(s).replace("|", "\\|").replace("\n", " ")
 
 
-def _html(rows, by_ph, phantoms, meta, st, figures, dist, reasons, out_dir: Path) -> str:
+def _html(rep: _Report) -> str:
+    meta, rows = rep.meta, rep.rows
     e = html.escape
     H = ["<!doctype html>", "<html lang='en'><head><meta charset='utf-8'><title>espin batch report</title>",
          "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}"
@@ -176,13 +204,13 @@ def _html(rows, by_ph, phantoms, meta, st, figures, dist, reasons, out_dir: Path
          "td,th{border:1px solid #ccc;padding:3px 6px;text-align:right}td.t,th.t{text-align:left}"
          "tr.no td{background:#fdecea}img{max-width:100%}.note{color:#7d6608}</style></head><body>",
          "<h1>espin batch report</h1><ul>"]
-    H += [f"<li>{e(h)}</li>" for h in _headline(st, meta)]
+    H += [f"<li>{e(h)}</li>" for h in _headline(rep.stats, meta)]
     H += [f"<li>{e(_settings_line(meta))}</li>",
           f"<li>meshes from <code>{e(str(meta.get('folder')))}</code>; robot sha256 <code>{e(str(meta.get('robot_sha256'))[:12])}</code></li>",
           "<li>sweep figures are on the wall patch the final needle faces (in-phantom sweep, tangent-plane deposit, "
           "ray-cast tracking); clearances are exact FCL minima over the whole motion</li></ul>"]
-    H += ["<h2>Distributions</h2>", f"<img src='{e(_rel(dist, out_dir))}' alt='distributions'>",
-          f"<img src='{e(_rel(reasons, out_dir))}' alt='outcomes'>"]
+    H += ["<h2>Distributions</h2>", f"<img src='{e(rep.rel(rep.distributions))}' alt='distributions'>",
+          f"<img src='{e(rep.rel(rep.reasons))}' alt='outcomes'>"]
     fails = [r for r in rows if not r["reachable"]]
     if fails:
         H += ["<h2>Why targets failed</h2><table><tr><th class='t'>phantom</th><th class='t'>target</th>"
@@ -192,9 +220,9 @@ def _html(rows, by_ph, phantoms, meta, st, figures, dist, reasons, out_dir: Path
                      f"<td class='t'>{e(r['reason'] or '')}</td><td class='t'>{e(r.get('message') or '')}</td></tr>")
         H.append("</table>")
     H.append("<h2>Phantoms</h2>")
-    for name, rs in by_ph.items():
-        man = phantoms.get(name) or {}
-        H += [f"<h3 id='{e(safe_name(name))}'>{e(name)}</h3>", f"<img src='{e(_rel(figures[name], out_dir))}' alt='map of {e(name)}'>"]
+    for name, rs in rep.by_phantom.items():
+        man = rep.phantoms.get(name) or {}
+        H += [f"<h3 id='{e(safe_name(name))}'>{e(name)}</h3>", f"<img src='{e(rep.rel(rep.maps[name]))}' alt='map of {e(name)}'>"]
         for w in man.get("warnings") or []:
             H.append(f"<p class='note'>note: {e(w)}</p>")
         H.append("<table><tr>" + "".join(f"<th class='t'>{e(h)}</th>" if c in ("target", "reason", "sweep_reason")

@@ -27,9 +27,9 @@ EXTRA_COLUMNS = (
 ALL_COLUMNS = SUMMARY_COLUMNS + EXTRA_COLUMNS
 
 
-def empty_row(phantom: str, target: str) -> dict:
-    """A row with every column, not reachable, nothing measured yet."""
-    return {c: None for c in ALL_COLUMNS} | {"phantom": phantom, "target": target, "reachable": False}
+def empty_row(phantom: str, target_spec: str) -> dict:
+    """A row with every column, not reachable, nothing measured yet (``target`` is the spec)."""
+    return {c: None for c in ALL_COLUMNS} | {"phantom": phantom, "target": target_spec, "reachable": False}
 
 
 def format_cell(v) -> str:

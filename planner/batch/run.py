@@ -30,6 +30,29 @@ from planner.core.errors import ConfigError, Interrupted
 from planner.model.robot import load_robot
 
 
+@dataclass(frozen=True)
+class RunOptions:
+    """How a batch (or a design sweep) is run, as opposed to what it plans (:class:`BatchSettings`):
+    none of these enter a phantom's input key, so changing them never invalidates a resume."""
+
+    robot_toml: str | None = None
+    """The robot.toml to plan with (None: the shipped robot)."""
+    workers: int | None = None
+    """Local worker processes (None: the CPU count; 1: plan in this process)."""
+    scheduler: str | None = None
+    """A Dask scheduler address (tcp://HOST:PORT) to run on instead of local workers."""
+    resume: bool = False
+    """Keep the phantoms already finished with the same inputs."""
+    progress: bool = True
+    """Show a progress bar on stderr."""
+    report: bool = True
+    """Write report.html, report.md and figures/."""
+
+    def __post_init__(self):
+        if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
+            raise ConfigError(f"--workers must be a positive integer, got {self.workers!r}")
+
+
 @dataclass
 class BatchResult:
     """What :func:`run_batch` did. ``rows`` in summary order (phantom file name, then target order)."""
@@ -89,35 +112,31 @@ def _dispatch(jobs, on_done, workers: int | None, scheduler: str | None) -> str:
     return f"processes:{n}"
 
 
-def _check_args(workers, out_dir: Path) -> None:
-    if workers is not None and (not isinstance(workers, int) or workers < 1):
-        raise ConfigError(f"--workers must be a positive integer, got {workers!r}")
+def _make_out_dir(out_dir: Path) -> None:
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ConfigError(f"cannot create the output folder {out_dir} ({e.strerror}); choose another --out") from None
 
 
-def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings = BatchSettings(), *,
-              robot_toml: str | None = None, workers: int | None = None, scheduler: str | None = None,
-              resume: bool = False, progress: bool = True, report: bool = True) -> BatchResult:
-    """Plan every mesh in ``folder`` x its targets; write ``out_dir``/summary.csv, items/, plans/,
-    report.html, report.md and figures/. ``workers``: local processes (default: the CPU count;
-    1 = in this process); ``scheduler``: a Dask scheduler address (tcp://HOST:PORT) instead.
-    ``resume``: keep phantoms already finished with the same inputs. Returns a BatchResult.
+def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings = BatchSettings(),
+              options: RunOptions = RunOptions()) -> BatchResult:
+    """Plan every mesh in ``folder`` x its targets; write ``out_dir``/summary.csv, items/, plans/
+    and (``options.report``) report.html, report.md and figures/. Returns a BatchResult.
 
     Local workers are *spawned* (fresh interpreters, no CasADi or thread state inherited), so a
-    script that calls this with ``workers > 1`` needs the usual ``if __name__ == "__main__":`` guard."""
+    script that calls this with ``options.workers > 1`` needs the usual ``if __name__ == "__main__":``
+    guard."""
     t_start = time.perf_counter()
     meshes = find_meshes(folder)
     out_dir = Path(out_dir)
-    _check_args(workers, out_dir)
-    robot = load_robot(robot_toml)
-    jobs, results, items_resumed = _jobs(meshes, out_dir, robot, robot_toml, settings, resume)
+    _make_out_dir(out_dir)
+    robot = load_robot(options.robot_toml)
+    jobs, results, items_resumed = _jobs(meshes, out_dir, robot, options.robot_toml, settings, options.resume)
     n_resumed = len(results)
     items_run = 0
     bar = tqdm(total=len(meshes), initial=n_resumed, desc="espin batch", unit="phantom", file=sys.stderr,
-               dynamic_ncols=True) if progress else None
+               dynamic_ncols=True) if options.progress else None
 
     def on_done(job: PhantomJob, outcome: dict | None, err: BaseException | None):
         nonlocal items_run
@@ -135,7 +154,7 @@ def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings =
             bar.update(1)
 
     try:
-        executor = _dispatch(jobs, on_done, workers, scheduler)
+        executor = _dispatch(jobs, on_done, options.workers, options.scheduler)
     except KeyboardInterrupt:
         done = len(results) - n_resumed
         raise Interrupted(f"interrupted after {done + n_resumed} of {len(meshes)} phantoms ({done} planned in this run, "
@@ -150,7 +169,7 @@ def run_batch(folder: str | Path, out_dir: str | Path, settings: BatchSettings =
             "settings": asdict(settings), "executor": executor, "wall_time_s": time.perf_counter() - t_start,
             "phantoms": len(meshes), "phantoms_run": len(jobs), "phantoms_resumed": n_resumed,
             "batch_version": BATCH_VERSION}
-    rep = _report(out_dir, rows, meta) if report else {}
+    rep = _report(out_dir, rows, meta) if options.report else {}
     atomic_write_json(out_dir / "batch.json", plain({**meta, "wall_time_s": time.perf_counter() - t_start,
                                                      "items_run": items_run, "items_resumed": items_resumed}))
     return BatchResult(out_dir, rows, summary, rep, len(jobs), n_resumed, items_run, items_resumed,

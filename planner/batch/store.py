@@ -28,12 +28,12 @@ def manifest_path(out_dir: Path, name: str) -> Path:
     return phantom_dir(out_dir, name) / "_phantom.json"
 
 
-def item_path(out_dir: Path, phantom: str, target: str) -> Path:
-    return phantom_dir(out_dir, phantom) / f"{safe_name(target)}.json"
+def item_path(out_dir: Path, phantom: str, target_spec: str) -> Path:
+    return phantom_dir(out_dir, phantom) / f"{safe_name(target_spec)}.json"
 
 
-def plan_path(out_dir: Path, phantom: str, target: str) -> Path:
-    return out_dir / "plans" / safe_name(phantom) / f"{safe_name(target)}.json"
+def plan_path(out_dir: Path, phantom: str, target_spec: str) -> Path:
+    return out_dir / "plans" / safe_name(phantom) / f"{safe_name(target_spec)}.json"
 
 
 def finished_rows(out_dir: Path, name: str, key: str) -> tuple[list | None, set]:

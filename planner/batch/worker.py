@@ -60,7 +60,8 @@ def tree_outline(tree, step_mm: float = 2.0) -> dict:
 
 
 def target_specs(phantom, settings: BatchSettings, robot) -> list[tuple[str, int | None]]:
-    """(spec, generation or None) for every target of this phantom."""
+    """(target spec, generation or None) for every target of this phantom: the batch's specs, else
+    the branches the tree suggests for this robot."""
     if settings.targets:
         return [(t, None) for t in settings.targets]
     sug = phantom.tree.suggested_targets(robot_diameter_mm=robot.outer_diameter_mm, max_generation=settings.max_generation)
@@ -99,15 +100,16 @@ def _plan_phantom(job: PhantomJob, out: dict) -> dict:
                                                  f"{robot.outer_diameter_mm:g} mm robot along its whole path")
     out["targets"] = [s for s, _g in specs]
     rows = _resolve(job, phantom, specs)
-    resolved = [t for _row, t in rows if t is not None]
-    if resolved:
-        _plan_targets(job, phantom, robot, rows, resolved, out)
-    out["rows"] = [r for r, _t in rows]
+    goals = [goal for _row, goal in rows if goal is not None]
+    if goals:
+        _plan_goals(job, phantom, robot, rows, goals, out)
+    out["rows"] = [r for r, _goal in rows]
     return out
 
 
 def _resolve(job: PhantomJob, phantom, specs) -> list[tuple[dict, object]]:
-    """(row, ResolvedTarget or None) per spec: None for a resumed target or one that is not there."""
+    """(row, goal or None) per target spec, the goal its ResolvedTarget: None for a resumed target
+    or one that is not there."""
     gens = {b.name: b.generation for b in phantom.tree.branches}
     rows = []
     for spec, gen in specs:
@@ -118,34 +120,35 @@ def _resolve(job: PhantomJob, phantom, specs) -> list[tuple[dict, object]]:
             rows.append((row, None))
             continue
         try:
-            t = resolve_target(phantom, spec)
+            goal = resolve_target(phantom, spec)
         except EspinError as e:
             row.update(reason="no_target" if e.reason in ("mesh", "config") else e.reason, message=str(e))
             rows.append((row, None))
             continue
-        row.update(branch=t.branch, generation=gen if gen is not None else gens.get(t.branch),
-                   _point_mm=np.round(t.point_mm, 3).tolist())
-        rows.append((row, t))
+        row.update(branch=goal.branch, generation=gen if gen is not None else gens.get(goal.branch),
+                   _point_mm=np.round(goal.point_mm, 3).tolist())
+        rows.append((row, goal))
     return rows
 
 
-def _plan_targets(job: PhantomJob, phantom, robot, rows, resolved, out: dict) -> None:
-    """Prepare the phantom once, then plan each resolved target into its row (and out['plans'])."""
+def _plan_goals(job: PhantomJob, phantom, robot, rows, goals, out: dict) -> None:
+    """Prepare the phantom once for all ``goals``, then plan each row's goal into the row (and
+    out['plans'])."""
     try:
-        prepared = PhantomPlanner(phantom, robot, job.settings.plan_settings(), resolved, job.display_path)
+        prepared = PhantomPlanner(phantom, robot, job.settings.plan_settings(), goals, job.display_path)
     except EspinError as e:
-        for row, t in rows:
-            if t is not None:
+        for row, goal in rows:
+            if goal is not None:
                 row.update(reason=e.reason, message=str(e))
         return
     out["prepare_time_s"] = prepared.prepare_time_s
-    for row, t in rows:
-        if t is None:
+    for row, goal in rows:
+        if goal is None:
             continue
         row["prepare_time_s"] = prepared.prepare_time_s
         t0 = time.perf_counter()
         try:
-            done = prepared.plan(t)
+            done = prepared.plan(goal)
         except EspinError as e:
             row.update(reason=e.reason, message=str(e), plan_time_s=time.perf_counter() - t0)
             continue

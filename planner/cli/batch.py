@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from planner.batch.jobs import BatchSettings
-from planner.batch.run import run_batch
+from planner.batch.run import RunOptions, run_batch
 from planner.cli.common import add_robot_option, print_json
 from planner.core.errors import ConfigError
 
@@ -67,8 +67,9 @@ def settings_from_args(args):
 def run(args) -> int:
     settings = settings_from_args(args)
     out = Path(args.out) if args.out else DEFAULT_OUT
-    res = run_batch(args.dir, out, settings, robot_toml=args.robot, workers=args.workers, scheduler=args.scheduler,
-                    resume=args.resume, progress=not (args.no_progress or args.json), report=not args.no_report)
+    options = RunOptions(robot_toml=args.robot, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                         progress=not (args.no_progress or args.json), report=not args.no_report)
+    res = run_batch(args.dir, out, settings, options)
     c = res.counts()
     if args.json:
         print_json({"summary_csv": str(res.summary_csv), "report_html": str(res.report.get("html", "")) or None,

@@ -8,6 +8,7 @@ from pathlib import Path
 from planner.batch.design_run import run_design
 from planner.batch.design_space import parse_vary
 from planner.batch.jobs import SWEEP_MODES, BatchSettings
+from planner.batch.run import RunOptions
 from planner.cli.common import add_robot_option, print_json
 from planner.core.errors import ConfigError
 
@@ -59,8 +60,9 @@ def run(args) -> int:
         raise ConfigError("--tube-tilt-deg and --vary tube_tilt_deg=... both set the tube's tilt: give one of them")
     out = Path(args.out) if args.out else DEFAULT_OUT
     quiet = args.no_progress or args.json
-    res = run_design(args.dir, out, vary, settings_from_args(args), robot_toml=args.robot, workers=args.workers,
-                     scheduler=args.scheduler, resume=args.resume, progress=not quiet, report=not args.no_report)
+    options = RunOptions(robot_toml=args.robot, workers=args.workers, scheduler=args.scheduler, resume=args.resume,
+                         progress=not quiet, report=not args.no_report)
+    res = run_design(args.dir, out, vary, settings_from_args(args), options)
     items = [r for r in res.rows if r.get("phantom")]
     summary = {"designs_csv": str(res.paths["designs_csv"]), "summary_csv": str(res.paths["summary_csv"]),
                "report_html": str(res.paths["report_html"]) if "report_html" in res.paths else None,

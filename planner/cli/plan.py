@@ -110,14 +110,14 @@ def run_phantom(args, folder: OutputFolder | None = None) -> int:
     phantom = load_phantom(phantom_path, entry=parse_entry(args.entry) if args.entry else None)
     for w in phantom.warnings + phantom.tree.warnings:
         _note(args, w)
-    target = resolve_target(phantom, args.target or default_target(phantom, robot, args))
+    goal = resolve_target(phantom, args.target or default_target(phantom, robot, args))
     if settings.sweep is not None and settings.patch != "auto":
-        target = aim_at_patch(phantom, target, settings.patch)
+        goal = aim_at_patch(phantom, goal, settings.patch)
     t_loaded = time.perf_counter()
     _progress(args, f"preparing the collision model and the optimiser for {phantom_path.name} ...")
-    prepared = PhantomPlanner(phantom, robot, settings, [target])
-    _progress(args, f"planning the insertion to {target.name} ...")
-    done = prepared.plan(target)
+    prepared = PhantomPlanner(phantom, robot, settings, [goal])
+    _progress(args, f"planning the insertion to {goal.name} ...")
+    done = prepared.plan(goal)
     folder = folder or output_folder(args)
     out = folder.path
     t_planned = time.perf_counter()
@@ -131,7 +131,7 @@ def run_phantom(args, folder: OutputFolder | None = None) -> int:
                    "solver": done.plan.solver, "target": done.plan.target, "phantom": done.plan.phantom,
                    "figures": figures, "prepare_time_s": prepared.prepare_time_s,
                    "wall_time_s": time.perf_counter() - t_start, "timings": timings}
-        left_out = _sweep_left_out(done, target)
+        left_out = _sweep_left_out(done, goal)
         if left_out is not None:
             summary["sweep_error"] = {"reason": done.sweep_error.reason, "message": str(left_out)}
         atomic_write_json(staging / "summary.json", summary)
@@ -162,11 +162,12 @@ def default_target(phantom, robot, args) -> str:
     return suggested[0]["name"]
 
 
-def _sweep_left_out(done, target) -> SweepLeftOut | None:
-    """The one-line note (exit code 8) when the insertion is certified but its sweep was refused."""
+def _sweep_left_out(done, goal) -> SweepLeftOut | None:
+    """The one-line note (exit code 8) when the insertion to ``goal`` (the resolved target) is
+    certified but its sweep was refused."""
     if done.sweep_error is None:
         return None
-    return SweepLeftOut(f"the certified insertion to {target.name} was written without a sweep: "
+    return SweepLeftOut(f"the certified insertion to {goal.name} was written without a sweep: "
                         f"{str(done.sweep_error).rstrip('.')} ({done.sweep_error.reason}); "
                         "try --patch NAME or a smaller --ellipse, or --no-sweep")
 

@@ -1,11 +1,12 @@
 """sha256 of the things espin identifies by content: files, text, JSON-able settings, arrays.
 
-Every cache key, input key and the robot's identity go through these, so two callers never hash
-the same thing two ways.
+Every cache key, input key and the robot's identity go through these; a settings dataclass enters
+a key as :func:`settings_fields`, so two callers never hash the same settings two ways.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -31,6 +32,18 @@ def canonical_json(obj) -> str:
 def sha256_json(obj) -> str:
     """Hex sha256 of :func:`canonical_json` of ``obj`` (settings, parameters, key parts)."""
     return sha256_text(canonical_json(obj))
+
+
+def settings_fields(settings, omit_if_default: tuple[str, ...] = ()) -> dict:
+    """The one form in which a settings dataclass enters a key: ``dataclasses.asdict`` (nested
+    settings as dicts), with the fields named in ``omit_if_default`` left out while they hold their
+    default, so that a field added with a neutral default keeps the keys of settings that leave it
+    alone (finished work stays resumable, cached data stays found)."""
+    fields = dataclasses.asdict(settings)
+    for f in dataclasses.fields(settings):
+        if f.name in omit_if_default and fields[f.name] == f.default:
+            del fields[f.name]
+    return fields
 
 
 def sha256_file(path: str | Path) -> str:

@@ -103,7 +103,8 @@ def _pieces(robot: Robot) -> list[_Piece]:
         idx = int(np.searchsorted(seg_s, mid, side="right") - 1)
         pieces.append(_Piece(lo, hi, f"S{idx}", robot.radius_mm, section, length))
     if robot.needle_length_mm > 0:
-        pieces.append(_Piece(a, a + robot.needle_length_mm, NEEDLE, robot.needle_diameter_mm / 2, None, robot.needle_length_mm))
+        pieces.append(_Piece(a, a + robot.needle_length_mm, NEEDLE, robot.needle_diameter_mm / 2, section=None,
+                             arc_length_mm=robot.needle_length_mm))
     return pieces
 
 
