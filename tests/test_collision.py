@@ -191,7 +191,7 @@ def test_capsules_type_roundtrip():
 
 
 def test_duplicate_vertices_and_degenerate_faces_do_not_flip_the_sign(straight):
-    """Regression: an STL-like soup (every face with its own vertices) plus zero-area faces must
+    """An STL-like soup (every face with its own vertices) plus zero-area faces must
     give the same signed distances: edges and vertices need their shared pseudo-normals."""
     L, cm = straight
     soup_v = L.wall.vertices[L.wall.faces].reshape(-1, 3)

@@ -71,7 +71,7 @@ def test_check_passes_an_honest_plan(straight_plan, capsys):
 
 
 def test_check_catches_a_corrupted_plan(straight_plan, tmp_path):
-    """Regression guard: a plan edited after certification (a bend that drives the tip into the
+    """A plan edited after certification (a bend that drives the tip into the
     wall, with its ticks and tips made consistent) must fail the independent check."""
     from planner.model.actuation import TickMap
     from planner.model.kinematics import kinematics_for

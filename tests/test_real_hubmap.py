@@ -74,8 +74,8 @@ def test_merged_organ_wall_gives_the_top_of_the_trachea_and_both_main_bronchi(me
 
 
 def test_from_the_cache_the_same_caps_and_tree(merged):
-    """Regression: a phantom read back from the disk cache had no caps, and a tree built on it
-    then anchored every facet of the bronchi's blocky ends (forking them into 'lobar' stubs)."""
+    """A phantom read back from the disk cache keeps its caps and gives the same tree (without
+    them a tree anchors every facet of the bronchi's blocky ends, forking them into 'lobar' stubs)."""
     again = load_phantom(_hubmap("trachea_mainbronchi.stl"))
     assert again.caps is not None and len(again.caps) == len(merged.caps) == 1
     np.testing.assert_array_equal(again.caps[0]["faces"], merged.caps[0]["faces"])
