@@ -108,7 +108,7 @@ def decimate(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
 
 
 def trachea_cap(mesh: trimesh.Trimesh) -> dict:
-    """The largest flat cap (the trachea's on the shared meshes cut flat at the top)."""
+    """The largest flat cap (the trachea's, on the real meshes cut flat at the top)."""
     return flat_caps(mesh)[0]
 
 
