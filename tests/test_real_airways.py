@@ -1,5 +1,5 @@
-"""Real airway exports, end to end (issue 11): the shared patient CT tree (LIDC-IDRI 0066, its
-marching-cubes STL and its label map) and the degraded copies real exports look like. Each copy
+"""Real airway exports, end to end: a patient CT tree (LIDC-IDRI 0066, its marching-cubes STL
+under ``$ESPIN_REAL_DATA``) and the degraded copies real exports look like. Each copy
 must give the clean original's entry (within 2 mm and 10 deg) and its names."""
 
 from __future__ import annotations
@@ -9,13 +9,14 @@ import pytest
 import trimesh
 from conftest import rng
 from realdata import (
+    LIDC_STL,
     RAS2LPS,
     decimate,
     fan_cap,
     hollow,
     noisy,
     open_end,
-    real_dir,
+    real_file,
     rough_cap,
     tilted_cut,
 )
@@ -38,14 +39,14 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def lidc_full(cache):
-    return load_phantom(real_dir() / "lidc-idri-0066" / "airway.stl")
+    return load_phantom(real_file(LIDC_STL))
 
 
 @pytest.fixture(scope="module")
 def small(cache, tmp_path_factory):
     """(folder, the LIDC tree decimated to 20k faces, its Phantom): the clean original of the copies."""
     folder = tmp_path_factory.mktemp("real")
-    mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
+    mesh = decimate(trimesh.load(real_file(LIDC_STL)), 20_000)
     mesh.export(folder / "clean.stl")
     return folder, mesh, load_phantom(folder / "clean.stl")
 

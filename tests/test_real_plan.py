@@ -1,4 +1,4 @@
-"""Planning on real anatomy (issue 11): a batch over a folder of a real mesh whose trachea end is
+"""Planning on real anatomy: a batch over a folder of a real mesh whose trachea end is
 not a flat cap, a corrupt mesh, a damaged label map and a non-mesh file finishes with a row for
 each mesh; the real mesh's right main bronchus gets a certified insertion; espin plan's default
 target and its insertion-only outcome (exit code 8)."""
@@ -10,12 +10,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-import trimesh
 from conftest import rng
-from realdata import decimate, real_dir, rough_cap
+from realdata import decimate, lidc_mesh, rough_cap
 
 from planner.batch.jobs import BatchSettings
-from planner.batch.run import run_batch
+from planner.batch.run import RunOptions, run_batch
 from planner.cli.plan import _sweep_left_out
 from planner.core.cache import using_cache_dir
 from planner.core.errors import InfeasibleError, SweepLeftOut
@@ -29,8 +28,8 @@ def folder(tmp_path_factory):
     with using_cache_dir(root / "cache"):
         d = root / "in"
         d.mkdir()
-        mesh = decimate(trimesh.load(real_dir() / "lidc-idri-0066" / "airway.stl"), 20_000)
-        rough_cap(mesh, rng(5), 1.5).export(d / "lidc_rough.stl")  # the cut is no longer flat
+        mesh = decimate(lidc_mesh(), 20_000)
+        rough_cap(mesh, rng(5), 1.5).export(d / "lidc_rough.stl")  # the cut is not flat
         (d / "corrupt.stl").write_text("solid x\nfacet normal 0 0 1\nendsolid\n")
         (d / "label.nii.gz").write_bytes(b"\x1f\x8b not a label map")
         (d / "notes.txt").write_text("not a mesh\n")
@@ -41,8 +40,8 @@ def test_batch_over_real_and_broken_files(folder):
     d, root = folder
     ph = load_phantom(d / "lidc_rough.stl")
     assert ph.entry.source == "end"  # not detected as a flat cap: opened by the entry disk
-    res = run_batch(d, root / "out", BatchSettings(targets=("RMB",), sweep_mode="none"), workers=1,
-                    progress=False, report=False)
+    res = run_batch(d, root / "out", BatchSettings(targets=("RMB",), sweep_mode="none"),
+                    RunOptions(workers=1, progress=False, report=False))
     rows = {r["phantom"]: r for r in csv.DictReader(open(res.summary_csv))}
     assert set(rows) == {"lidc_rough.stl", "corrupt.stl", "label.nii.gz"}  # a row per mesh, notes.txt ignored
     assert rows["corrupt.stl"]["reason"] == "mesh" and rows["label.nii.gz"]["reason"] == "mesh"
@@ -50,7 +49,7 @@ def test_batch_over_real_and_broken_files(folder):
     assert rmb["reachable"] == "true" and float(rmb["min_clearance_mm"]) >= 0.3
     plan = load_plan(next((root / "out" / "plans").rglob("*.json")))
     assert plan.certificate["ok"]
-    # the rigid tube passed through the entry plane: its base starts at the entry, inside the old cap
+    # the rigid tube passed through the entry plane: its base starts at the entry, inside the cap
     E = np.asarray(plan.phantom["entry2phantom"]).reshape(4, 4)
     np.testing.assert_allclose(E[:3, 3], ph.entry.origin_mm, atol=1e-9)
 
@@ -66,4 +65,4 @@ def test_default_target_and_insertion_only_outcome(folder):
     e = _sweep_left_out(done, SimpleNamespace(name="RMB"))
     assert isinstance(e, SweepLeftOut) and e.exit_code == 8 and "\n" not in str(e)
     assert "without a sweep" in str(e) and "jet_misses" in str(e)
-    assert _sweep_left_out(SimpleNamespace(sweep_error=None), None) is None
+    assert _sweep_left_out(SimpleNamespace(sweep_error=None), goal=None) is None

@@ -103,7 +103,8 @@ def _pieces(robot: Robot) -> list[_Piece]:
         idx = int(np.searchsorted(seg_s, mid, side="right") - 1)
         pieces.append(_Piece(lo, hi, f"S{idx}", robot.radius_mm, section, length))
     if robot.needle_length_mm > 0:
-        pieces.append(_Piece(a, a + robot.needle_length_mm, NEEDLE, robot.needle_diameter_mm / 2, None, robot.needle_length_mm))
+        pieces.append(_Piece(a, a + robot.needle_length_mm, NEEDLE, robot.needle_diameter_mm / 2, section=None,
+                             arc_length_mm=robot.needle_length_mm))
     return pieces
 
 
@@ -177,7 +178,7 @@ class BodyModel:
         knots_entry = (B2E @ hom)[:3, :]
         self._knots_fn = ca.Function("knots_entry", [q], [knots_entry, B2E[:3, 2], B2E[:3, 3]])
         # The same with the tube tilted (tilt (2,) rad): a second Function, so that an untilted
-        # motion is evaluated exactly as before the tilt existed.
+        # motion is evaluated by the untilted expressions exactly (no zero tilt folded in).
         tilt = ca.SX.sym("tilt", 2)
         B2E_t = base2entry(q[0], q[1], tilt[0], tilt[1])
         self._knots_tilt_fn = ca.Function("knots_entry_tilted", [q, tilt], [(B2E_t @ hom)[:3, :], B2E_t[:3, 2],
