@@ -1,4 +1,4 @@
-"""The house: every import of every module, read with ast, against the layering of DESIGN.md.
+"""The house: every import of every module, read with ast, against the layering of docs/architecture.md.
 
     core -> model -> world -> problems -> planning -> figures -> batch -> cli       (plan.py: core only)
     hw: core, model, plan only
@@ -45,7 +45,7 @@ LAZY_ALLOWED = ("matplotlib", "planner.figures", "distributed", "dask", "ompl", 
 only: plotting (only when figures are drawn), Dask (only with --scheduler), OMPL (the RRT-Connect
 seed provider's queries, planner.planning.seeds.rrt_connect), the
 emulator's threads and pty (only with --port sim), pyserial (only where a real port is opened,
-STYLE.md: hardware code imports pyserial where it is used), the VTK and label-map readers (VTK,
+hardware code imports pyserial where it is used), the VTK and label-map readers (VTK,
 nibabel, pynrrd, scikit-image: only for those files)."""
 
 

@@ -32,7 +32,7 @@ frame and the route, holds the control points and grid; loading it skips steps 1
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -40,7 +40,7 @@ import scipy.ndimage as ndi
 
 from planner.core.cache import cache_path, load_npz, store_npz
 from planner.core.errors import ConfigError
-from planner.core.hashing import sha256_arrays, sha256_json
+from planner.core.hashing import settings_fields, sha256_arrays, sha256_json
 from planner.world.clearance.collision import CollisionModel
 from planner.world.clearance.sdf_spline import Tricubic
 from planner.world.geometry.closest import closest_point_on_triangles
@@ -184,7 +184,7 @@ def build_sdf(model: CollisionModel, mesh_sha256: str | None = None, route_mm=No
     sha = mesh_sha256 or mesh_hash(model.wall.surface)
     E = getattr(model, "entry2phantom", None)
     entry = None if E is None else np.round(np.asarray(E, float), 9).tolist()
-    path = cache_path("sdf", sha256_json({"format": FORMAT, "mesh": sha, "settings": asdict(settings),
+    path = cache_path("sdf", sha256_json({"format": FORMAT, "mesh": sha, "settings": settings_fields(settings),
                                           "entry2phantom": entry,
                                           "route": sha256_arrays(route, radius, box, decimals=6)}), ".npz")
     z = load_npz(path) if use_cache else None
@@ -197,7 +197,7 @@ def build_sdf(model: CollisionModel, mesh_sha256: str | None = None, route_mm=No
             pass  # an entry of another layout is rebuilt and overwritten below
     values, origin, band, meta = _grid_values(model, route, radius, box, settings)
     coeffs = ndi.spline_filter(values, order=3, mode="mirror", output=np.float64)
-    meta = {**meta, "mesh_sha256": sha, "settings": asdict(settings), "cache_path": str(path)}
+    meta = {**meta, "mesh_sha256": sha, "settings": settings_fields(settings), "cache_path": str(path)}
     if use_cache:
         store_npz(path, format=FORMAT, mesh_sha256=sha, coeffs=coeffs, origin_mm=origin,
                   spacing_mm=settings.spacing_mm, band=band, meta=json.dumps(meta))
