@@ -48,6 +48,8 @@ from hw.rig.rig import load_rig
 from hw.run.executor import Executor, execute
 from hw.run.runlog import read_log
 from planner.model.actuation import default_tick_maps
+from planner.model.kinematics import kinematics_for
+from planner.model.limits import insertion_poses
 from planner.model.robot import load_robot
 from planner.plan import Plan, Segment, robot_block
 
@@ -93,8 +95,8 @@ def _segment(kind: str, t, th1, th2, depth) -> Segment:
     n = len(t)
     kn = {"t_s": t, "depth_mm": depth, "roll_rad": np.zeros(n), "theta1_rad": th1, "theta2_rad": th2,
           "ticks1": m[0].to_ticks(th1), "ticks2": m[1].to_ticks(th2)}
-    if kind == "insertion":
-        kn.update(tip_mm=np.zeros((n, 3)), base2phantom=np.tile(np.eye(4), (n, 1, 1)))
+    if kind == "insertion":  # the poses of its bends (the executor checks them against the kinematics)
+        kn["base2phantom"], kn["tip_mm"] = insertion_poses(kn, np.eye(4), kinematics_for(load_robot()))
     else:
         kn["footprint_mm"] = np.zeros((n, 2))
     return Segment(kind, kn)

@@ -22,12 +22,20 @@ so an untilted plan needs no new columns and the format stays ``espin.plan/1``. 
 reader that does not know the columns but recomputes ``base2phantom`` from depth and roll finds
 a tilted plan inconsistent and refuses it, rather than certifying a tube the plan does not hold
 (see docs/planning.md).
+
+The certificate's digest (``certificate.digest``, :func:`plan_digest`): sha256 over a canonical
+JSON of what the certificate vouches for, every knot of every segment, the robot (sha256 and
+parameters), the phantom (mesh sha256, units, entry frame, tilt limit, frame) or the bench, the
+tick calibration and the certificate's own fields. Edit any of these after certification and the
+digest no longer matches: ``espin check`` says so and ``espin execute`` refuses the file. The mesh
+paths (``path``, ``path_abs``, ``path_rel``) are outside it: a mesh may move, its sha256 may not.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
 import json
+import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
@@ -38,6 +46,7 @@ import numpy as np
 
 from planner.core.atomic import atomic_write_json, plain
 from planner.core.errors import PlanFileError
+from planner.core.hashing import sha256_json
 from planner.core.version import __version__
 
 FORMAT = "espin.plan/1"
@@ -50,6 +59,9 @@ JET_DEFAULT = {"insertion": False, "sweep": True}
 """Whether the jet is on at a knot of a segment that has no ``jet`` column, by kind."""
 REQUIRED_COLUMNS = SCALAR_COLUMNS + INT_COLUMNS
 KIND_COLUMNS = {"insertion": ("tip_mm", "base2phantom"), "sweep": ("footprint_mm",)}
+MESH_PATH_KEYS = ("path", "path_abs", "path_rel")
+"""The phantom block's paths of the mesh: as given, absolute, relative to the plan file's folder.
+Not in the digest (the mesh is identified by its sha256)."""
 
 
 @lru_cache(maxsize=1)
@@ -178,9 +190,79 @@ def validate_plan_dict(d: dict) -> None:
             raise PlanFileError(f"plan segment {i} ({s['kind']}): knot columns differ in length {lengths}")
 
 
+def _digest_body(d: dict) -> dict:
+    """What the digest covers, from a plan's ``to_dict()``."""
+    phantom = d.get("phantom")
+    return {
+        "format": FORMAT,
+        "robot": {k: d["robot"].get(k) for k in ("sha256", "parameters")},
+        "segments": d["segments"],
+        "phantom": None if phantom is None else {k: v for k, v in phantom.items() if k not in MESH_PATH_KEYS},
+        "bench": d.get("bench"),
+        "calibration": d.get("calibration"),
+        "certificate": {k: v for k, v in d["certificate"].items() if k != "digest"},
+    }
+
+
+def plan_digest(plan: Plan) -> str:
+    """Hex sha256 of the canonical JSON of what ``plan``'s certificate certifies (the module's
+    docstring says what that is); the same before saving and after loading."""
+    return sha256_json(_digest_body(plan.to_dict()))
+
+
+def seal(plan: Plan) -> Plan:
+    """Store :func:`plan_digest` in ``plan``'s certificate (in place; returns ``plan``): call it
+    last, when the plan holds everything its certificate was made for."""
+    plan.certificate = {**plan.certificate, "digest": plan_digest(plan)}
+    return plan
+
+
+def digest_state(plan: Plan) -> str:
+    """'ok' (the digest matches the content), 'missing' (a plan made before certificates carried
+    one) or 'mismatch' (the plan was changed after certification)."""
+    recorded = (plan.certificate or {}).get("digest")
+    if recorded is None:
+        return "missing"
+    return "ok" if recorded == plan_digest(plan) else "mismatch"
+
+
+DIGEST_MISMATCH = "the certificate's digest does not match the plan's content: it was changed after certification"
+"""The finding (and the refusal) for a plan whose digest does not match."""
+
+
+def check_digest(plan: Plan, name: str = "PLAN") -> None:
+    """PlanFileError (exit 4, one line naming ``espin check``) unless ``plan``'s digest matches its
+    content; ``name`` is the plan file as the user gave it."""
+    state = digest_state(plan)
+    if state == "mismatch":
+        raise PlanFileError(f"{name}: {DIGEST_MISMATCH}; run 'espin check {name}' to see what is wrong, or plan again")
+    if state == "missing":
+        raise PlanFileError(f"{name}: the certificate carries no digest (an older espin made it), so nothing binds it "
+                            f"to these knots; run 'espin check {name} --seal' to re-certify it and record one, "
+                            "or plan again")
+
+
+def with_mesh_paths(d: dict, plan_path: str | Path) -> dict:
+    """Plan dict ``d`` with its phantom block's ``path_rel``: the mesh (``path_abs``) relative to
+    the folder of ``plan_path``, where the plan file goes (unchanged without a phantom or
+    ``path_abs``, or when no relative path exists, another drive)."""
+    ph = d.get("phantom")
+    if not ph or not ph.get("path_abs"):
+        return d
+    try:
+        rel = os.path.relpath(ph["path_abs"], Path(plan_path).absolute().parent)
+    except ValueError:
+        return d
+    return {**d, "phantom": {**ph, "path_rel": Path(rel).as_posix()}}
+
+
 def save_plan(plan: Plan, path: str | Path) -> Path:
-    """Validate and write atomically (temporary file + rename)."""
-    d = plan.to_dict()
+    """Validate and write atomically (temporary file + rename), with the mesh's path relative to
+    the plan file (:func:`with_mesh_paths`). PlanFileError for a sealed plan whose digest no
+    longer matches: espin never writes a certificate for other knots than it certified."""
+    if digest_state(plan) == "mismatch":
+        raise PlanFileError(f"not writing {path}: {DIGEST_MISMATCH}")
+    d = with_mesh_paths(plan.to_dict(), path)
     validate_plan_dict(d)
     return atomic_write_json(path, d)
 

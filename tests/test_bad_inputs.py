@@ -223,3 +223,113 @@ def test_a_mutated_plan_file_is_refused_in_one_line_or_passes(files, seg, field,
     else:
         dry, err2 = _run(["execute", path, "--port", "sim", "--dry-run"], capsys)
         assert dry == 0, err2
+
+
+# ---- plans changed after certification, and meshes found from anywhere -------------------------
+# The certificate's digest binds it to the knots, the robot and the mesh; espin execute refuses a
+# plan file whose digest does not match or is missing (exit 4, one line naming espin check) and
+# re-runs every check that needs no mesh; espin check finds the mesh relative to the plan file.
+
+
+def _run_out(argv, capsys):
+    """main(argv) in this process: (exit code, stdout, stderr lines)."""
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err.strip().splitlines()
+
+
+def _edited(files, name: str, edit) -> Path:
+    plan = json.loads(files["plan"].read_text())
+    edit(plan)
+    path = files["dir"] / name
+    path.write_text(json.dumps(plan))
+    return path
+
+
+def _bend_last_insertion_knots(p, deg: float = 25.0, count: int = 40, tips: bool = False):
+    """θ1 set to ``deg`` on the last ``count`` insertion knots with the ticks kept consistent
+    (through the plan's calibration) and certificate.ok left true; ``tips``: the tips too."""
+    from planner.model.kinematics import kinematics_for  # the oracle of the tips (test-only)
+    from planner.model.robot import load_robot
+
+    k = p["segments"][0]["knots"]
+    cal = p["calibration"]["section1"]
+    for i in range(len(k["t_s"]) - count, len(k["t_s"])):
+        k["theta1_rad"][i] = math.radians(deg)
+        k["ticks1"][i] = cal["zero_ticks"] + cal["direction"] * round(math.radians(deg) * cal["ticks_per_rad"])
+        if tips:
+            B = [k["base2phantom"][i][r * 4:r * 4 + 4] for r in range(4)]
+            tip = kinematics_for(load_robot()).tip(k["theta1_rad"][i], k["theta2_rad"][i])[0]
+            k["tip_mm"][i] = [sum(B[r][c] * v for c, v in enumerate([*tip, 1.0])) for r in range(3)]
+
+
+TAMPERED = [  # (name, edit, words of the one line)
+    ("the issue's edit: 25° on the last 40 insertion knots", _bend_last_insertion_knots, "tip_mm disagrees"),
+    ("the same with its tips made consistent", lambda p: _bend_last_insertion_knots(p, tips=True),
+     "digest does not match"),
+    ("a margin loosened in the certificate", lambda p: p["certificate"].__setitem__("margin_mm", 0.01),
+     "digest does not match"),
+    ("the digest changed", lambda p: p["certificate"].__setitem__("digest", "0" * 64), "digest does not match"),
+    ("the digest removed", lambda p: p["certificate"].pop("digest"), "carries no digest"),
+]
+
+
+@pytest.mark.parametrize("name, edit, words", TAMPERED, ids=[t[0] for t in TAMPERED])
+def test_execute_refuses_a_plan_changed_after_certification(files, name, edit, words, capsys):
+    """Regression: execute --dry-run said "plan fits" for a plan that check rejects."""
+    path = _edited(files, "tampered.json", edit)
+    code, err = _run(["execute", path, "--port", "sim", "--dry-run"], capsys)
+    assert code == 4, (name, err)
+    _one_line(err)
+    assert words in err[0] and "espin check" in err[0], err
+    code, err = _run(["execute", path, "--port", "/dev/nonexistent-espin", "--yes"], capsys)
+    assert code == 4 and "nonexistent" not in err[0]  # refused before the port is opened
+
+
+def test_check_names_a_changed_plan_and_its_digest(files, capsys):
+    path = _edited(files, "bent.json", lambda p: _bend_last_insertion_knots(p, tips=True))
+    code, out, err = _run_out(["check", path], capsys)
+    assert code in (4, 6) and "digest does not match" in out  # a bend into the wall is named first
+    path = _edited(files, "margin.json", lambda p: p["certificate"].__setitem__("margin_mm", 0.01))
+    code, out, err = _run_out(["check", path], capsys)
+    assert code == 4 and "digest does not match the plan's content" in err[0]
+
+
+def test_a_plan_without_a_digest_is_rechecked_and_sealed(files, capsys):
+    path = _edited(files, "old.json", lambda p: p["certificate"].pop("digest"))
+    code, out, err = _run_out(["check", path], capsys)
+    assert code == 0 and not err
+    assert "carries no digest" in out and "--seal" in out
+    assert _run(["execute", path, "--port", "sim", "--dry-run"], capsys)[0] == 4
+    assert _run_out(["check", path, "--seal"], capsys)[0] == 0
+    assert json.loads(path.read_text())["certificate"]["sealed_by"].startswith("espin check")
+    assert _run(["execute", path, "--port", "sim", "--dry-run"], capsys)[0] == 0
+
+
+def test_check_finds_the_mesh_relative_to_the_plan_from_any_folder(files, tmp_path, capsys, monkeypatch):
+    """Regression: a plan stored its mesh relative to the folder it was made in. The plan and its
+    mesh moved together to another folder, checked from a third: found relative to the plan file."""
+    plan = json.loads(files["plan"].read_text())
+    ph = plan["phantom"]
+    assert Path(ph["path_abs"]).is_absolute() and Path(ph["path_abs"]).is_file()
+    assert (files["plan"].parent / ph["path_rel"]).resolve() == Path(ph["path_abs"]).resolve()
+    (tmp_path / "case" / "plans").mkdir(parents=True)
+    (tmp_path / "case" / "meshes").mkdir()
+    shutil.copy(ph["path_abs"], tmp_path / "case" / "meshes" / "scan.stl")
+    side = Path(ph["path_abs"]).with_suffix(".json")
+    if side.is_file():
+        shutil.copy(side, tmp_path / "case" / "meshes" / "scan.json")
+    plan["phantom"].update(path="meshes/scan.stl", path_abs=str(tmp_path / "gone" / "scan.stl"),
+                           path_rel="../meshes/scan.stl")
+    moved = tmp_path / "case" / "plans" / "plan.json"
+    moved.write_text(json.dumps(plan))
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    code, out, err = _run_out(["check", moved], capsys)
+    assert code == 0, err
+    assert f"mesh {tmp_path / 'case' / 'plans' / '..' / 'meshes' / 'scan.stl'} (relative to the plan file)" in out
+    # not found anywhere: one line naming where it looked
+    plan["phantom"].update(path_rel="../nowhere.stl")
+    moved.write_text(json.dumps(plan))
+    code, err = _run(["check", moved], capsys)
+    assert code == 4 and "nowhere.stl" in err[0] and "--phantom" in err[0]

@@ -20,12 +20,17 @@ from hw.emulator.emulator import main as emulator_main
 from hw.rig.rig import load_rig, save_rig
 from hw.run.runlog import read_log
 from planner.cli import main
-from planner.plan import save_plan
+from planner.plan import save_plan, seal
+
+
+def _save(plan, path):
+    """The plan file as espin writes one: sealed (espin execute refuses a plan file without a digest)."""
+    return save_plan(seal(plan), path)
 
 
 @pytest.fixture
 def plan_file(robot, tmp_path):
-    return str(save_plan(make_plan(robot, duration_s=0.3), tmp_path / "plan.json"))
+    return str(_save(make_plan(robot, duration_s=0.3), tmp_path / "plan.json"))
 
 
 def _main_clean(argv, capsys):
@@ -83,7 +88,7 @@ def test_dry_run_sends_nothing(plan_file, capsys):
 
 
 def test_uncertified_plan_is_refused(robot, tmp_path, capsys):
-    p = save_plan(make_plan(robot, certified=False), tmp_path / "p.json")
+    p = _save(make_plan(robot, certified=False), tmp_path / "p.json")
     assert main(["execute", str(p), "--port", "sim", "--yes"]) == 6
     assert "not certified" in _one_line(capsys)
 
@@ -91,7 +96,7 @@ def test_uncertified_plan_is_refused(robot, tmp_path, capsys):
 def test_plan_beyond_the_bend_limit_exits_4_not_7(robot, tmp_path, capsys):
     """A plan breaking a limit is a plan error (exit 4), not a hardware fault."""
     plan = make_plan(robot, amp_deg=(5.0, 35.0), duration_s=2.0, tick_maps=load_rig().tick_maps(robot))
-    p = save_plan(plan, tmp_path / "p.json")
+    p = _save(plan, tmp_path / "p.json")
     assert main(["execute", str(p), "--port", "sim", "--yes"]) == 4
     assert "beyond the ±30.0° bend limit" in _one_line(capsys)
 
@@ -193,7 +198,7 @@ def _execute_on_a_terminal(plan_file, tmp_path, *extra) -> tuple[int, str]:
 
 def test_execute_shows_live_progress_on_a_terminal(robot, tmp_path):
     plan = make_plan(robot, duration_s=1.5)
-    p = str(save_plan(plan, tmp_path / "plan.json"))
+    p = str(_save(plan, tmp_path / "plan.json"))
     rc, out = _execute_on_a_terminal(p, tmp_path)
     assert rc == 0, out
     lines = [x.strip() for x in out.split("\r") if "left" in x]
@@ -205,7 +210,7 @@ def test_execute_shows_live_progress_on_a_terminal(robot, tmp_path):
 
 
 def test_no_progress_and_non_terminal_output_stay_quiet(robot, tmp_path, capsys):
-    p = str(save_plan(make_plan(robot, duration_s=0.5), tmp_path / "plan.json"))
+    p = str(_save(make_plan(robot, duration_s=0.5), tmp_path / "plan.json"))
     rc, out = _execute_on_a_terminal(p, tmp_path, "--no-progress")
     assert rc == 0 and "\r" not in out.replace("\r\n", "\n") and "left" not in out
     rc, _, err = _main_clean(["execute", p, "--port", "sim", "--yes", "--log", str(tmp_path / "q.jsonl")], capsys)

@@ -15,9 +15,11 @@ from test_hw_plans import make_plan
 
 from hw.bus.bus import Bus
 from hw.emulator.emulator import Emulator
-from hw.errors import ExecutionAborted
+from hw.errors import ExecutionAborted, StopRun
+from hw.rig.axes import rig_axes
 from hw.rig.rig import load_rig
 from hw.run.executor import Executor, execute
+from hw.run.monitor import FaultMonitor
 from hw.run.runlog import read_log
 from planner.core.errors import ConfigError
 from planner.model.actuation import default_tick_maps
@@ -263,3 +265,32 @@ def test_without_a_stage_yes_cannot_push_the_tube(robot, tmp_path):
     with pytest.raises(ConfigError, match="moved by hand .* which --yes cannot do"):
         execute(plan, _rig(stage=None), robot, "sim", yes=True, log_path=tmp_path / "l.jsonl")
     assert not (tmp_path / "l.jsonl").exists()
+
+
+@pytest.mark.parametrize("fault", ["overheating", "overload"])
+def test_a_protocol_2_alert_is_named_from_the_hardware_error_status(fault):
+    """Regression: under load a P2 stop said "reports hardware_alert" (the status was read before
+    the safe stop, within the 10 ms read-back timeout). The emulator sets the alert bit and the
+    Hardware Error Status; the servo then answers 50 ms late (a busy machine): the stop is at once
+    a hardware alert and, read after the safe stop, named by the status."""
+    rig = _rig(protocol=2)
+    mon = FaultMonitor(rig, rig_axes(rig, False))
+    with Emulator(2, ids=rig.ids) as emu, Bus(emu.port, rig.baud, 2, timeout_s=rig.timeout_s) as bus:
+        emu.inject(fault, 2)
+        rb = next(rb for rb in (mon.read_back(bus) for _ in range(200)) if rb.present is not None)
+        assert {"id": 2, "faults": ["hardware_alert"]} in rb.faults
+        emu.inject("slow", 2, delay_s=0.05)  # longer than every try at the rig's own timeout
+        with pytest.raises(StopRun) as e:
+            mon.decide(rb, [2048, 2048])
+        assert e.value.fault == "hardware_alert" and e.value.servo == 2
+        named = mon.name_alert(bus, e.value)
+    assert named.fault == fault and str(named) == f"servo 2 (section2) reports {fault}"
+
+
+def test_an_alert_whose_status_cannot_be_read_says_so():
+    rig = _rig(protocol=2)
+    mon = FaultMonitor(rig, rig_axes(rig, False))
+    with Emulator(2, ids=rig.ids) as emu, Bus(emu.port, rig.baud, 2, timeout_s=rig.timeout_s) as bus:
+        emu.inject("mute", 2)
+        named = mon.name_alert(bus, mon.servo_fault(2, ["hardware_alert"]))
+    assert named.fault == "hardware_alert" and "could not be read" in str(named)

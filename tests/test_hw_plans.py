@@ -23,7 +23,8 @@ from hw.run.setpoints import (
 )
 from planner.core.errors import CertificationError, ConfigError, PlanFileError
 from planner.model.actuation import default_tick_maps
-from planner.model.limits import motion_findings
+from planner.model.kinematics import kinematics_for
+from planner.model.limits import insertion_poses, motion_findings
 from planner.plan import Plan, Segment, robot_block
 
 
@@ -70,9 +71,8 @@ def make_plan(robot, shape: PlanShape | None = None, **fields) -> Plan:
         kn = {"t_s": t, "depth_mm": np.linspace(*depth_mm, knots) if kind == "insertion" else np.full(knots, depth_mm[1]),
               "roll_rad": np.zeros(knots), "theta1_rad": th1, "theta2_rad": th2,
               "ticks1": maps[0].to_ticks(th1), "ticks2": maps[1].to_ticks(th2)}
-        if kind == "insertion":
-            kn["tip_mm"] = np.zeros((knots, 3))
-            kn["base2phantom"] = np.tile(np.eye(4), (knots, 1, 1))
+        if kind == "insertion":  # the poses the kinematics give, as a planned insertion records them
+            kn["base2phantom"], kn["tip_mm"] = insertion_poses(kn, np.eye(4), kinematics_for(robot))
         else:
             kn["footprint_mm"] = np.zeros((knots, 2))
         segs.append(Segment(kind, kn))

@@ -25,9 +25,11 @@ from planner.model.kinematics import (
     base2phantom,
     base2phantom_batch,
     entry_frame,
+    kinematics_for,
     tilt_rotation,
     tube2phantom,
 )
+from planner.model.limits import insertion_poses
 from planner.model.robot import load_robot
 from planner.model.tube_tilt import tilt_angle_rad, tilt_from_axis, tilt_instruction
 from planner.plan import load_plan
@@ -180,7 +182,7 @@ def _tilted_rig_plan(robot, tilt=(0.03, -0.04)):
         n = len(seg.knots["t_s"])
         seg.knots["tilt_x_rad"], seg.knots["tilt_y_rad"] = np.full(n, tilt[0]), np.full(n, tilt[1])
     ins = plan.segments[0].knots
-    ins["base2phantom"] = base2phantom_batch(E, ins["depth_mm"], ins["roll_rad"], *tilt)
+    ins["base2phantom"], ins["tip_mm"] = insertion_poses(ins, E, kinematics_for(robot))
     plan.phantom = {"entry2phantom": E.ravel().tolist(), "frame": "LPS", "tube_tilt_limit_rad": math.radians(5.0)}
     return plan
 

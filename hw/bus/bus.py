@@ -152,6 +152,11 @@ class Bus:
         return PortVanished(f"serial port {self.port} vanished ({e}); check the USB cable and the 12 V supply",
                             port=self.port)
 
+    def discard_input(self) -> None:
+        """Drop whatever has arrived and not been read (late answers to earlier requests) before
+        the next request goes out."""
+        self._flush_next = True
+
     def send(self, servo_id: int, instruction: int, params: bytes = b"", prefix: bytes = b"") -> int:
         """Write one instruction packet, after the whole packets ``prefix`` (sent in the same
         write: one USB transfer to the OpenCM instead of two); return the bytes written."""

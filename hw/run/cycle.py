@@ -103,7 +103,7 @@ class Cycler:
         st.cycles += 1
         if rb.faults and st.first_fault_t is None:
             st.first_fault_t = now
-        self.monitor.decide(self.bus, rb, st.last_sent)
+        self.monitor.decide(rb, st.last_sent)
         if not rb.faults and not rb.stale:
             st.last_ok_t = now
             st.first_fault_t = None  # a fault streak ended; the next one starts afresh

@@ -3,9 +3,11 @@
 What happens, in order (``Executor.run``); each step's module says more:
 
 1. **Refuse** a plan that is not certified, made for another robot than the one the rig was
-   calibrated for, or breaking a limit of the one plan checker (:mod:`hw.run.setpoints`,
-   :mod:`planner.model.limits`), including the stage's travel: PlanFileError, exit 4, before any
-   port is opened.
+   calibrated for, failing a check of the one plan checker that needs no mesh (limits, including
+   the stage's travel; ticks against the bends; the insertion's poses against the kinematics:
+   :mod:`hw.run.setpoints`, :mod:`planner.model.limits`), or changed since it was certified (its
+   certificate's digest; a plan file must carry one): PlanFileError, exit 4, before any port is
+   opened.
 2. **Phases** (:mod:`hw.run.phases`): the chosen segments cut at their jet changes, then (unless
    ``stay``) the retraction; every setpoint checked before anything moves (LimitError, never
    clamped).
@@ -92,6 +94,9 @@ class RunOptions:
     """The live line on a terminal (None: none)."""
     retract_hint: str = ""
     """Options appended to the retraction command an abort offers (the CLI's port and rig)."""
+    require_digest: bool = False
+    """Refuse a plan without a certificate digest (``espin execute``: a plan file, which anyone may
+    have edited); a digest that does not match is refused whatever this says."""
 
     def __post_init__(self):
         object.__setattr__(self, "segments", tuple(self.segments))
@@ -122,7 +127,8 @@ class Executor:
         """The in-process emulator of a ``--port sim`` run (its stalls go into the summary), else None."""
         self.retract_hint = o.retract_hint
         """Extra options for the retraction command the abort message offers (the CLI's port and rig)."""
-        check_plan_for_rig(plan, rig, robot, self.segments + (("insertion",) if retract else ()), self.with_stage)
+        check_plan_for_rig(plan, rig, robot, self.segments + (("insertion",) if retract else ()), self.with_stage,
+                           o.require_digest, o.plan_path or "PLAN")
         self.setpoints, self.warnings = build_phases(plan, rig, robot, self.segments, with_stage=self.with_stage,
                                                      retract=retract or self.retract_after, only_retract=retract)
         apply_backlash(self.setpoints, rig)
@@ -203,9 +209,9 @@ class Executor:
         self.progress.start(sum(sp.duration_s for sp in self.setpoints))
         try:
             self._run_or_stop()
-        except StopRun as stop:
+        except StopRun as fault:
             self.progress.clear()
-            summary = self._abort(stop)
+            stop, summary = self._abort(fault)
             log.close()
             raise ExecutionAborted(self._abort_message(stop, summary), exit_code=stop.exit_code, summary=summary) from None
         self.progress.clear()
@@ -328,8 +334,9 @@ class Executor:
             self._mover.move_slowly(sp.kind, sp.sent_ticks[i])
 
     # ---- stop ------------------------------------------------------------------------------------------
-    def _abort(self, stop: StopRun) -> dict:
-        """The safe stop after ``stop``: stage, bends, high voltage; log the abort and the summary."""
+    def _abort(self, stop: StopRun) -> tuple[StopRun, dict]:
+        """The safe stop after ``stop``: stage, bends, high voltage, then (a P2 alert) the fault's
+        name from the servo; log the abort and the summary. Returns (the stop, named; the summary)."""
         st = self._st
         t_detect = self._c.now()
         action, times, held = "port gone: the servos hold their last goal (torque stays as it was)", {}, None
@@ -340,6 +347,7 @@ class Executor:
             action, times = command_stop(self._bus, self._axes, held, self._c.goal_field, self._hv,
                                          self.rig.torque_off_on_abort, self._c.now)
         t_stop = self._c.now()
+        stop = self._c.monitor.name_alert(self._bus, stop)  # stopped first: the name may take its time
         rec = {"event": "abort", "t_s": round(t_stop, 6), "reason": str(stop), "fault": stop.fault, "servo": stop.servo,
                "phase": st.phase, "last_ok_t_s": st.last_ok_t, "first_fault_t_s": st.first_fault_t,
                "detected_t_s": round(t_detect, 6), "stopped_t_s": round(t_stop, 6), "held_ticks": held,
@@ -348,7 +356,7 @@ class Executor:
         summary = self._summary(ok=False, reason=str(stop), fault=stop.fault, stop_action=action,
                                 retract=self._retract_command())
         self._log.write(summary)
-        return summary
+        return stop, summary
 
     def _retract_command(self) -> str | None:
         """The command that takes the tube out, when it may be inside."""
@@ -387,15 +395,18 @@ class Executor:
 
 
 def execute(plan: Plan, rig: Rig, robot: Robot, port: str, *, dry_run: bool = False, emulator_hook=None,
-            **options) -> dict:
+            before_connect=None, **options) -> dict:
     """The whole ``espin execute``: check, then (unless ``dry_run``) open ``port`` (``'sim'`` = an
     in-process emulator of the rig: its servos, stage and espin board) and run. ``options`` are
     :class:`RunOptions` fields. ``emulator_hook(emu)`` is called with the in-process emulator before the
-    run (tests inject faults through it)."""
+    run (tests inject faults through it); ``before_connect()`` once the plan and the operator are
+    checked, before the port is opened (the CLI's quick ping)."""
     ex = Executor(plan, rig, robot, **options)
     if dry_run:
         return ex.describe()
     ex.check_operator()  # before an emulator or the port is opened
+    if before_connect is not None:
+        before_connect()
     emu = None
     if port == "sim":
         emu = _start_emulator(ex, rig)

@@ -5,7 +5,10 @@ Every cycle reads the present position of every axis (:mod:`hw.rig.axes`: the se
 insertion stage with its load) with one BULK_READ (P1) / SYNC_READ (P2). :class:`FaultMonitor`
 keeps the counts across cycles and decides, in this order:
 
-- a servo reporting an error bit (overload, overheating, a P2 hardware alert) stops the run;
+- a servo reporting an error bit (overload, overheating, a P2 hardware alert) stops the run; a
+  Protocol 2.0 alert bit says only that something is wrong, so once the safe stop is out the
+  servo's Hardware Error Status is read (:meth:`FaultMonitor.name_alert`, with a deadline that a
+  busy computer cannot miss) and the stop names the fault (overheating, overload, ...);
 - ``max_consecutive_timeouts`` read-backs in a row without an answer stop it, and so do
   ``max_consecutive_checksum_errors`` corrupted ones; a single miss does not;
 - the tracking error (|present - reference| beyond what the servo could cover at its speed cap)
@@ -25,9 +28,17 @@ import numpy as np
 
 from hw.bus import dynamixel as dx
 from hw.bus.bus import Bus
-from hw.errors import BusChecksumError, BusTimeout, StopRun
+from hw.errors import BusChecksumError, BusTimeout, PortVanished, StopRun
 from hw.rig.axes import Axis, decode, read_items
 from hw.rig.rig import Rig
+
+
+HARDWARE_STATUS_TIMEOUT_S = 0.1
+"""Deadline of each read of a Protocol 2.0 servo's Hardware Error Status after its alert, s. It is
+read after the safe stop, when nothing waits on it: ten times the rig's read-back timeout, so a
+busy computer or a slow answer still gets the fault its name."""
+HARDWARE_STATUS_TRIES = 4
+"""Reads of the Hardware Error Status before the stop says only "hardware alert"."""
 
 
 class TrackingReference:
@@ -150,9 +161,9 @@ class FaultMonitor:
             rb.faults.append({"fault": "tracking", "err_ticks": max(rb.err_ticks)})
 
     # ---- decide ----------------------------------------------------------------------------------
-    def decide(self, bus: Bus, rb: ReadBack, last_sent) -> None:
+    def decide(self, rb: ReadBack, last_sent) -> None:
         """StopRun when this read-back ends the run; ``last_sent`` = the ticks sent last."""
-        self._stop_on_servo_error(bus, rb.faults)
+        self._stop_on_servo_error(rb.faults)
         self._stop_on_bus_errors(rb.faults)
         if rb.fresh:
             self._stop_on_load(rb)
@@ -169,19 +180,35 @@ class FaultMonitor:
             raise StopRun(f"the insertion stage (id {ax.id}) pushes with {f['load_percent']:.0f} % of its torque, above "
                           f"its {ax.load_limit_percent:.0f} % limit: the tube is stalled or obstructed", "stage_load", ax.id)
 
-    def _stop_on_servo_error(self, bus: Bus, faults: list[dict]) -> None:
+    def servo_fault(self, servo_id: int, names: list[str], note: str = "") -> StopRun:
+        """The stop for servo ``servo_id`` reporting the faults ``names`` (the first is the log's fault)."""
+        sec = next(a.name for a in self.axes if a.id == servo_id)
+        return StopRun(f"servo {servo_id} ({sec}) reports {', '.join(names)}{note}", names[0], servo_id)
+
+    def _stop_on_servo_error(self, faults: list[dict]) -> None:
+        # a P2 alert stops at once; its name is read after the safe stop (name_alert)
         for f in faults:
-            if "faults" not in f:
+            if "faults" in f:
+                raise self.servo_fault(f["id"], f["faults"])
+
+    def name_alert(self, bus: Bus, stop: StopRun) -> StopRun:
+        """``stop`` named by the servo's Hardware Error Status when it is a Protocol 2.0 hardware
+        alert (read after the safe stop: the alert bit says only that something is wrong), else
+        ``stop`` itself. Late answers to earlier requests are dropped first, and an answer that is
+        not the one-byte status (a late read-back) is read again."""
+        if stop.fault != "hardware_alert" or bus.protocol != 2 or stop.servo is None:
+            return stop
+        for _ in range(HARDWARE_STATUS_TRIES):
+            bus.discard_input()
+            try:
+                value = bus.read_field(stop.servo, "hardware_error", timeout_s=HARDWARE_STATUS_TIMEOUT_S, retries=0)
+            except (BusTimeout, BusChecksumError):
                 continue
-            names = f["faults"]
-            if "hardware_alert" in names and bus.protocol == 2:
-                try:  # the alert bit says only that something is wrong; the status says what
-                    hw_error = bus.read_field(f["id"], "hardware_error", timeout_s=self.rig.timeout_s, retries=2)
-                    names = dx.hardware_error_faults(hw_error) or names
-                except (BusTimeout, BusChecksumError):
-                    pass
-            sec = next(a.name for a in self.axes if a.id == f["id"])
-            raise StopRun(f"servo {f['id']} ({sec}) reports {', '.join(names)}", names[0], f["id"])
+            except PortVanished:
+                break
+            names = dx.hardware_error_faults(value)
+            return self.servo_fault(stop.servo, names) if names else stop
+        return self.servo_fault(stop.servo, ["hardware_alert"], " (its Hardware Error Status could not be read)")
 
     def _stop_on_bus_errors(self, faults: list[dict]) -> None:
         rig = self.rig

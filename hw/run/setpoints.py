@@ -1,11 +1,14 @@
 """From a plan the rig accepts to the setpoints the executor sends, and the checks of each one.
 
-1. **Accept** (:func:`check_plan_for_rig`, before any port is opened): the plan is certified, made
-   for the robot the rig was calibrated for, and its motion keeps every limit of the one plan
-   checker, :func:`planner.model.limits.check_plan_motion` (the check ``espin check`` makes):
-   finite numbers, increasing times, bend limits, ticks in the servo's range and equal to the bends under
-   the plan's own calibration, the jet off during insertions, and (with an insertion stage) every
-   depth within the stage's travel. A plan that breaks one is a PlanFileError (exit 4).
+1. **Accept** (:func:`check_plan_for_rig`, before any port is opened): the plan is certified, its
+   certificate's digest (when it has one; ``espin execute`` requires it) matches its content, it
+   was made for the robot the rig was calibrated for, and it passes every check of the one plan
+   checker that needs no mesh, :func:`planner.model.limits.check_plan_without_mesh` (checks
+   ``espin check`` makes too): finite numbers, increasing times, bend limits, ticks in the servo's
+   range and equal to the bends under the plan's own calibration, the jet off during insertions,
+   (with an insertion stage) every depth within the stage's travel, and every insertion's
+   ``base2phantom`` and ``tip_mm`` equal to what its depth, roll, tilt and bends give. A plan that
+   fails one is a PlanFileError (exit 4).
 2. **Phases** (:mod:`hw.run.phases`): each segment is cut where its ``jet`` column changes, and the
    retraction is the insertion reversed; each phase becomes a :class:`Setpoints` whose bends,
    interpolated linearly between knots on a grid of ``rig.stream_rate_hz``, are goal ticks
@@ -32,9 +35,9 @@ from hw.errors import LimitError
 from hw.rig.rig import Rig
 from hw.rig.stage import StageConfig
 from planner.core.errors import CertificationError, ConfigError, PlanFileError
-from planner.model.limits import check_plan_motion
+from planner.model.limits import check_plan_without_mesh
 from planner.model.robot import Robot
-from planner.plan import Plan
+from planner.plan import Plan, check_digest, digest_state
 
 SEGMENT_KINDS = ("insertion", "sweep")
 """Segment kinds the executor runs, in plan order."""
@@ -134,10 +137,14 @@ def home_depth_mm(plan: Plan) -> float | None:
     return None if seg is None else float(seg.knots["depth_mm"][0])
 
 
-def check_plan_for_rig(plan: Plan, rig: Rig, robot: Robot, kinds=SEGMENT_KINDS, with_stage: bool = False) -> None:
-    """Refuse (before any connection) a plan that is uncertified, made for another robot, or
-    whose segments of ``kinds`` break a limit of the robot, the servos or (``with_stage``) the
-    stage's travel (PlanFileError)."""
+def check_plan_for_rig(plan: Plan, rig: Rig, robot: Robot, kinds=SEGMENT_KINDS, with_stage: bool = False,
+                       require_digest: bool = False, name: str = "PLAN") -> None:
+    """Refuse (before any connection) a plan that is uncertified, made for another robot, whose
+    segments of ``kinds`` break a limit of the robot, the servos or (``with_stage``) the stage's
+    travel, whose insertion's poses disagree with the kinematics, or that was changed after
+    certification (a digest that does not match; ``require_digest``: or none at all, as for a
+    plan file ``name``). PlanFileError (exit 4) or CertificationError (exit 6): the specific
+    finding first, the digest last."""
     cert = plan.certificate or {}
     if not cert.get("ok", False):
         raise CertificationError(
@@ -155,7 +162,9 @@ def check_plan_for_rig(plan: Plan, rig: Rig, robot: Robot, kinds=SEGMENT_KINDS, 
         travel = (home + rig.stage.min_mm, home + rig.stage.max_mm)
     # the plan's own ticks are checked against the servo's range only: they may come from another
     # calibration; the rig's range is checked on the rig's setpoints (check_setpoints)
-    check_plan_motion(plan, robot, kinds=tuple(kinds), depth_range_mm=travel)
+    check_plan_without_mesh(plan, robot, kinds=tuple(kinds), depth_range_mm=travel)
+    if require_digest or digest_state(plan) == "mismatch":
+        check_digest(plan, name)
 
 
 def resample(t_s: np.ndarray, values: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,11 @@
 """``espin execute PLAN --port DEV|sim``: run a certified plan on the rig (the insertion stage pushes
 the tube while the bends follow its measured depth, the sweep with the high voltage switched at the
 plan's jet phases, the retraction at the end) and stop safely on any fault, with a JSON-lines log
-of every cycle and a live progress line on a terminal."""
+of every cycle and a live progress line on a terminal.
+
+Before the rig is read or any port opened (``--dry-run`` too), the plan file's certificate must
+carry a digest that matches its content (exit 4 otherwise, one line naming ``espin check``), and
+the executor re-runs every check that needs no mesh (:mod:`hw.run.setpoints`)."""
 
 from __future__ import annotations
 
@@ -98,12 +102,14 @@ def run(args) -> int:
     rig = rig_from_args(args)
     robot = load_robot()
     log_path = None if args.dry_run else Path(args.log) if args.log else default_log_path(args.plan)
-    if not args.dry_run and args.port != "sim":
-        check_port(args.port, rig)
+    # the plan is checked (its digest required: a file changed since it was certified never
+    # reaches the rig) before the port is opened, even to ping it
+    ping = None if args.port == "sim" else (lambda: check_port(args.port, rig))
     progress = Progress(enabled=False if (args.no_progress or args.json) else None)
     summary = execute(plan, rig, robot, args.port, segments=kinds, yes=args.yes, dry_run=args.dry_run,
                       log_path=log_path, plan_path=args.plan, manual_insertion=args.manual_insertion,
-                      retract=args.retract, stay=args.stay, progress=progress, retract_hint=_retract_hint(args))
+                      retract=args.retract, stay=args.stay, progress=progress, retract_hint=_retract_hint(args),
+                      require_digest=True, before_connect=ping)
     if args.json:
         print_json(summary)
     elif args.dry_run:

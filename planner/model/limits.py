@@ -16,6 +16,12 @@ a plan that ``espin check`` fails, and for the same reason. What is checked, per
   made with (its phantom block's ``tube_tilt_limit_rad``; none: no tilt) and within what the robot
   allows (:data:`~planner.model.tube_tilt.MAX_TUBE_TILT_DEG`).
 
+The recorded poses need no mesh either (:func:`pose_findings`): an insertion's ``base2phantom``
+must be the plan's entry frame pushed, rolled and tilted by its ``depth_mm``/``roll_rad``/tilt,
+and its ``tip_mm`` the kinematics of its bends in that frame. A plan whose bends were edited with
+the ticks kept consistent passes the limits but not this. The executor refuses a plan that fails
+any of these (:func:`check_plan_without_mesh`); ``espin check`` reports them all.
+
 Geometry (collision) is not checked here: that is :mod:`planner.world.clearance.certify`'s job.
 """
 
@@ -27,6 +33,7 @@ import numpy as np
 
 from planner.core.errors import PlanFileError
 from planner.model.actuation import TickMap, default_tick_maps
+from planner.model.kinematics import Kinematics, base2phantom_batch, kinematics_for
 from planner.model.robot import Robot
 from planner.model.servos import servo_model
 from planner.model.tube_tilt import (
@@ -39,6 +46,12 @@ from planner.plan import INT_COLUMNS, TILT_COLUMNS, Plan
 
 SERVO_TICK_RANGE = servo_model().tick_range
 """Goal positions the shipped servo model accepts in joint mode, (min, max) ticks."""
+
+POSE_TOL_MM = 1e-4
+"""How far a recorded ``tip_mm`` may lie from the kinematics of its knot, mm (JSON round trips
+are exact; this is the kinematics' own rounding)."""
+FRAME_TOL = 1e-6
+"""How far a recorded ``base2phantom`` entry may differ from the one its depth, roll and tilt give."""
 
 TICK_SLACK = 1
 """Ticks a plan's integer columns may differ from its bends under its own calibration (rounding)."""
@@ -199,3 +212,65 @@ def check_plan_motion(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, S
     if found:
         more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
         raise PlanFileError(f"plan file: {found[0]}{more}; plan again with 'espin plan'")
+
+
+def plan_entry2phantom(plan: Plan) -> np.ndarray:
+    """(4, 4) the entry frame in the phantom's frame the plan was made with (identity without a
+    phantom block or its ``entry2phantom``)."""
+    ph = plan.phantom or {}
+    return np.asarray(ph.get("entry2phantom", np.eye(4).ravel()), float).reshape(4, 4)
+
+
+def _tips_mm(base2phantom: np.ndarray, theta1_rad, theta2_rad, kin: Kinematics) -> np.ndarray:
+    """(K, 3) the tip in the phantom's frame at each knot: the kinematics of its bends in its frame."""
+    return np.stack([(Bk @ np.append(kin.tip(a, b)[0], 1.0))[:3]
+                     for Bk, a, b in zip(base2phantom, theta1_rad, theta2_rad, strict=True)])
+
+
+def insertion_poses(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> tuple[np.ndarray, np.ndarray]:
+    """What an insertion's knot table must record: (base2phantom (K, 4, 4) from ``depth_mm``,
+    ``roll_rad`` and the tilt columns in ``entry2phantom``, tip_mm (K, 3) in the phantom's frame
+    from the bends)."""
+    B = base2phantom_batch(entry2phantom, knots["depth_mm"], knots["roll_rad"], *segment_tilt(knots))
+    return B, _tips_mm(B, knots["theta1_rad"], knots["theta2_rad"], kin)
+
+
+def pose_findings(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> list[str]:
+    """An insertion's ``base2phantom`` against its depth, roll and tilt in ``entry2phantom``, and
+    its ``tip_mm`` against the kinematics (empty: both agree)."""
+    findings = []
+    tilt = segment_tilt(knots)
+    # base2phantom must be the entry frame tilted, pushed and rolled: the body anyone recomputes
+    # from it is then the body certified
+    B = base2phantom_batch(entry2phantom, knots["depth_mm"], knots["roll_rad"], *tilt)
+    if np.max(np.abs(B - knots["base2phantom"])) > FRAME_TOL:
+        findings.append("insertion: base2phantom does not match depth_mm/roll_rad" +
+                        ("/tilt_x_rad/tilt_y_rad" if any(tilt) else ""))
+    # the tip from the recorded frames: a wrong frame is named above, not twice
+    tips = _tips_mm(knots["base2phantom"], knots["theta1_rad"], knots["theta2_rad"], kin)
+    err = np.linalg.norm(tips - knots["tip_mm"], axis=1)
+    if err.max(initial=0.0) > POSE_TOL_MM:
+        i = int(np.argmax(err))
+        findings.append(f"insertion: tip_mm disagrees with the kinematics by up to {err[i]:.4f} mm (knot {i})")
+    return findings
+
+
+def plan_pose_findings(plan: Plan, robot: Robot) -> list[str]:
+    """:func:`pose_findings` of every insertion segment of ``plan`` whose numbers are finite."""
+    out: list[str] = []
+    for seg in plan.segments:
+        if seg.kind == "insertion" and all(np.all(np.isfinite(np.asarray(v, float))) for v in seg.knots.values()):
+            out += pose_findings(seg.knots, plan_entry2phantom(plan), kinematics_for(robot))
+    return out
+
+
+def check_plan_without_mesh(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SERVO_TICK_RANGE),
+                            kinds: tuple[str, ...] | None = None, depth_range_mm=None) -> None:
+    """Every check of a plan that needs no mesh, as the executor makes them before any port is
+    opened: the limits of the segments of ``kinds`` (:func:`motion_findings`) and the poses of
+    every insertion (:func:`plan_pose_findings`). PlanFileError (exit 4) naming the first."""
+    found = motion_findings(plan, robot, tick_ranges, kinds, depth_range_mm)
+    found = found or plan_pose_findings(plan, robot)  # a file breaking a limit may not even be a motion
+    if found:
+        more = f" (and {len(found) - 1} more)" if len(found) > 1 else ""
+        raise PlanFileError(f"plan file: {found[0]}{more}; run 'espin check' on it, or plan again with 'espin plan'")

@@ -1,14 +1,19 @@
 """A whole in-phantom plan: the certified insertion, the sweep from its final pose, one plan file.
 
-Shared by ``espin plan`` and ``espin batch`` so that both write the same espin.plan/1 document.
+Shared by ``espin plan`` and ``espin batch`` so that both write the same espin.plan/1 document,
+sealed (:func:`planner.plan.seal`: the certificate's digest over the knots, the robot, the mesh and
+the calibration). The phantom block records the mesh as given (``path``) and its absolute path
+(``path_abs``); saving adds the path relative to the plan file (``path_rel``).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from planner.model.actuation import default_tick_maps
-from planner.plan import Plan, Segment, robot_block
+from planner.plan import Plan, Segment, robot_block, seal
 
 SWEEP_CONTRACT_METRICS = ("tracking_rms_mm", "tracking_max_mm", "coverage", "uniformity_cv", "overspray",
                           "max_bend_rate_deg_s", "tick_footprint_mm")
@@ -45,7 +50,8 @@ def assemble_plan(robot, phantom, insertion_planner, target, result, sweep=None,
     """The espin.plan/1 document: insertion (``result``), then the sweep if there is one.
 
     Top-level metrics are the insertion's, the sweep's under ``sweep_*`` and its contract names
-    (coverage, uniformity_cv, ...), and the whole plan's ``min_clearance_mm``.
+    (coverage, uniformity_cv, ...), and the whole plan's ``min_clearance_mm``. Sealed: whoever
+    changes what the certificate covers afterwards must :func:`~planner.plan.seal` it again.
     """
     segments = [result.segment]
     certificate = dict(result.certificate)
@@ -65,10 +71,11 @@ def assemble_plan(robot, phantom, insertion_planner, target, result, sweep=None,
     metrics["min_clearance_mm"] = certificate["min_clearance_mm"]
     metrics["by_segment"] = by_metrics
     a, b = default_tick_maps(robot)
-    return Plan(
+    return seal(Plan(
         robot=robot_block(robot), target=target_block, segments=segments, certificate=certificate,
         metrics=metrics, solver={**result.solver, "by_segment": by_solver},
-        phantom={"path": display_path or str(phantom.path), "sha256": phantom.sha256, "units": phantom.units,
+        phantom={"path": display_path or str(phantom.path), "path_abs": str(Path(phantom.path).absolute()),
+                 "sha256": phantom.sha256, "units": phantom.units,
                  "entry2phantom": insertion_planner.entry2phantom.ravel().tolist()},
         calibration={"section1": a.to_dict(), "section2": b.to_dict()},
-    )
+    ))

@@ -9,7 +9,7 @@ import numpy as np
 
 from planner.core.errors import InfeasibleError
 from planner.model.robot import Robot
-from planner.plan import Plan, robot_block
+from planner.plan import Plan, robot_block, seal
 from planner.planning.assemble import sweep_segment
 from planner.problems.sweep import SweepSettings, limit_violations
 from planner.problems.sweep_problem import SweepProblem
@@ -49,12 +49,12 @@ def bench_plan(robot: Robot, problem: SweepProblem, result: SweepResult) -> Plan
     """The espin.plan/1 Plan of a solved bench sweep (certified by :func:`bench_certificate`;
     raises before anything is written if a limit breaks)."""
     s = result.settings
-    return Plan(
+    return seal(Plan(
         robot=robot_block(robot), target=bench_target(s), segments=[sweep_segment(result)],
         certificate=bench_certificate(problem, result), metrics=dict(result.metrics),
         solver=dict(result.solver), bench={"standoff_mm": s.standoff_mm},
         calibration={"section1": problem.tick_maps[0].to_dict(), "section2": problem.tick_maps[1].to_dict()},
-    )
+    ))
 
 
 def plan_bench(robot: Robot, settings: SweepSettings, problem: SweepProblem | None = None) -> tuple[Plan, SweepResult]:

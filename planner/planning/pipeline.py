@@ -31,7 +31,7 @@ import numpy as np
 from planner.core.errors import ConfigError, EspinError
 from planner.model.robot import Robot
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG, TILT_COLUMNS
-from planner.plan import Plan
+from planner.plan import Plan, seal
 from planner.planning.assemble import assemble_plan
 from planner.planning.insertion import InsertionPlanner, InsertionResult, routes_for
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM, WallPatch, auto_patch, sweep_after
@@ -164,6 +164,7 @@ class PhantomPlanner:
             # an STL says nothing, and LIDC-IDRI 0066's, assumed LPS, is RAS by its provenance
             known = self.phantom.frame if self.phantom.frame_source != "default" else None
             record_tilt(plan, result.solution.tilt_rad, self.settings.insertion.max_tilt_rad, known)
+            seal(plan)  # the tilt columns and limit are part of what the certificate vouches for
         timings["assemble_s"] = time.perf_counter() - t0
         return PhantomPlan(target, result, sweep, patch, error, plan, sweep_time, timings)
 
