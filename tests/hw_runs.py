@@ -1,11 +1,20 @@
-"""Executor runs against the emulator for the hw tests, and the one excuse a re-run may have.
+"""Executor runs against the emulator for the hw tests, the rig they use, and the one excuse a
+re-run may have.
 
-A run on this shared machine can stop on read-back timeouts because the OS did not run the
-emulator for tens of milliseconds; real servos never pause. Such a run may be repeated once, and
-only when the emulator's own record (:attr:`hw.emulator.emulator.Emulator.stalls`, also in the summary of
-a ``--port sim`` run) shows a pause that overlaps a timed-out read-back. Every re-run is counted
-and reported as a :class:`StallRetry` warning (pytest lists them in its warnings summary), so a
-timeout bug that comes and goes cannot hide behind re-runs.
+No verdict here depends on how fast this machine is. The emulator shares the CPUs with the
+executor (and, in CI, with other work), so every run against it uses :func:`emulator_rig`: the
+shipped rig with the read-back timeout of a ``--port sim`` run (:data:`EMULATOR_TIMEOUT_S`),
+which a loaded OS does not exceed; a real rig keeps its own. Faults
+are injected on the run's progress (goals taken, the high voltage switched on), not after a time,
+and a safe stop is judged by how many cycles it took (:func:`cycles_to_stop`), which a late cycle
+does not change.
+
+A run can still stop on read-back timeouts because the OS did not run the emulator for longer
+than that. Such a run may be repeated once, and only when the emulator's own record
+(:attr:`hw.emulator.emulator.Emulator.stalls`, also in the summary of a ``--port sim`` run) shows
+a pause that overlaps a timed-out read-back. Every re-run is counted and reported as a
+:class:`StallRetry` warning (pytest lists them in its warnings summary), so a timeout bug that
+comes and goes cannot hide behind re-runs.
 """
 
 from __future__ import annotations
@@ -17,7 +26,27 @@ import time
 import warnings
 
 from hw.errors import ExecutionAborted
+from hw.rig.rig import load_rig
+from hw.run.executor import SIM_TIMEOUT_S
 from hw.run.runlog import read_log
+
+EMULATOR_TIMEOUT_S = SIM_TIMEOUT_S
+"""Read-back timeout of every test run against an emulator, s: what a ``port='sim'`` run gets
+(:data:`hw.run.executor.SIM_TIMEOUT_S`). The shipped rig's 10 ms is for servos that never pause;
+a busy OS pauses an emulator for tens of ms. Three misses in a row still stop a run."""
+
+
+def emulator_rig(**changes):
+    """The shipped rig for a run against an emulator (:data:`EMULATOR_TIMEOUT_S`), with ``changes``."""
+    return load_rig().with_changes(**{"timeout_s": EMULATOR_TIMEOUT_S, **changes})
+
+
+def cycles_to_stop(recs: list[dict], t_inject: float) -> int:
+    """Cycles whose read-back ended after the injection at ``t_inject`` (monotonic s), up to and
+    including the one that stopped the run: how many the executor needed to see the fault."""
+    abort = next(r for r in recs if r["event"] == "abort")
+    return sum(1 for r in recs if r["event"] == "cycle" and abs_t(recs, r["t_s"]) > t_inject
+               and r["t_s"] <= abort["detected_t_s"])
 
 RETRIES: list[str] = []
 """Every re-run of this session, one line each (what stopped, and the stall that explains it)."""
@@ -84,16 +113,49 @@ def clean_run(run, log_path, timeout_s: float, what: str, reset=None):
     return run()
 
 
+def hv_switched_on(emu) -> bool:
+    """The espin board's high-voltage output has been switched on (a jet-on phase began)."""
+    return any(on for _, on in emu.board.hv_log)
+
+
+def bend_reached(rig, robot, section: int, theta_rad: float):
+    """A ``when`` for :class:`InjectWhenStreaming`: the goal of ``section`` (1 or 2) has reached
+    the bend ``theta_rad`` (from straight, through the rig's calibration): a point of the plan,
+    however many cycles a loaded machine dropped on the way."""
+    m = rig.tick_maps(robot)[section - 1]
+    zero, target = int(m.to_ticks(0.0)), int(m.to_ticks(theta_rad))
+    goals = None
+
+    def reached(emu) -> bool:
+        nonlocal goals
+        goals = goals if goals is not None else emu.servos[rig.servos[section - 1].id].goal_log
+        return bool(goals) and (goals[-1][1] - zero) * (1 if target >= zero else -1) >= abs(target - zero)
+    return reached
+
+
+def stage_pushed(rig, mm: float):
+    """A ``when`` for :class:`InjectWhenStreaming`: the stage's goal has pushed the tube ``mm`` in."""
+    target = int(rig.stage.ticks(mm))
+    sign = 1 if target >= rig.stage.home_ticks else -1
+
+    def reached(emu) -> bool:
+        goals = emu.servos[rig.stage.id].goal_log
+        return bool(goals) and (goals[-1][1] - target) * sign >= 0
+    return reached
+
+
 class InjectWhenStreaming:
-    """An emulator hook that injects a fault once servo ``watch_id`` has taken ``after_goals``
-    goal positions (the stream is under way, whatever the machine's speed), and records the
-    injection time on the emulator's clock (``t_inject``, None if it never came).
+    """An emulator hook that injects a fault once the run has got far enough: ``when(emu)`` holds
+    (default: at once) and then servo ``watch_id`` has taken ``after_goals`` more goal positions
+    (the stream is under way, whatever the machine's speed); records the injection time on the
+    emulator's clock (``t_inject``, None if it never came).
 
-    ``kind`` is an emulator fault, or 'push' (the section is displaced by 60 ticks: somebody
-    pulls the tendon) or 'interrupt' (SIGINT to this process, as Ctrl-C)."""
+    ``kind`` is an emulator fault, or 'push' (the section is displaced by 60 ticks and held there:
+    somebody pulls the tendon) or 'interrupt' (SIGINT to this process, as Ctrl-C)."""
 
-    def __init__(self, kind: str, sid: int | None = None, after_goals: int = 40, watch_id: int = 1, **kw):
+    def __init__(self, kind: str, sid: int | None = None, after_goals: int = 40, watch_id: int = 1, when=None, **kw):
         self.kind, self.sid, self.after_goals, self.watch_id, self.kw = kind, sid, after_goals, watch_id, kw
+        self.when = when
         self.t_inject: float | None = None
         self.emu = None
         self._done = threading.Event()
@@ -104,18 +166,27 @@ class InjectWhenStreaming:
         self._thread = threading.Thread(target=self._wait_and_inject, daemon=True)
         self._thread.start()
 
+    def _wait_for(self, ready) -> bool:
+        """Poll ``ready()`` until it holds (True) or the run is over (False)."""
+        while not self._done.is_set():
+            if ready():  # reads of lists the emulator only appends to: no lock, the emulator is not held up
+                return True
+            time.sleep(0.0005)
+        return False
+
     def _wait_and_inject(self) -> None:
         emu = self.emu
-        while not self._done.is_set():
-            if len(emu.servos[self.watch_id].goal_log) >= self.after_goals:
-                break
-            time.sleep(0.0005)
-        else:
+        goals = emu.servos[self.watch_id].goal_log
+        if self.when is not None and not self._wait_for(lambda: self.when(emu)):
+            return
+        start = len(goals)
+        if not self._wait_for(lambda: len(goals) - start >= self.after_goals):
             return
         with emu.lock:
             self.t_inject = emu.clock()
-            if self.kind == "push":
+            if self.kind == "push":  # displaced and held there: a tracking error whatever the cycles' timing
                 emu.servos[self.sid].position += 60
+                emu.servos[self.sid].faults.stall = True
             elif self.kind != "interrupt":
                 emu.inject(self.kind, self.sid, **self.kw)
         if self.kind == "interrupt":

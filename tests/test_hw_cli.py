@@ -18,6 +18,7 @@ from hw.bus.bus import Bus
 from hw.emulator.emulator import Emulator
 from hw.emulator.emulator import main as emulator_main
 from hw.rig.rig import load_rig, save_rig
+from hw.run.executor import SIM_TIMEOUT_S
 from hw.run.runlog import read_log
 from planner.cli import main
 from planner.plan import save_plan, seal
@@ -49,8 +50,6 @@ def _main_clean(argv, capsys):
     return rc, out, err
 
 
-SIM_TIMEOUT_S = 0.05
-"""The read-back timeout of a ``--port sim`` run (planner/cli/execute.rig_from_args)."""
 
 
 @pytest.fixture
@@ -176,7 +175,18 @@ def test_emulator_process_and_execute_on_its_pty(plan_file, tmp_path, capsys, pa
 
 def _execute_on_a_terminal(plan_file, tmp_path, *extra) -> tuple[int, str]:
     """``espin execute --port sim --yes`` in a subprocess whose stderr is a terminal (a pty):
-    (exit code, everything it wrote there)."""
+    (exit code, everything it wrote there). Run again once only when its log proves the emulator
+    stalled during the timed-out read-backs (tests/hw_runs.py)."""
+    rc, out = _terminal_run(plan_file, tmp_path, *extra)
+    if rc == 7:
+        why = stall_explains_timeout(read_log(tmp_path / "t.jsonl"), SIM_TIMEOUT_S)
+        if why is not None:
+            note_retry("espin execute on a terminal", why)
+            rc, out = _terminal_run(plan_file, tmp_path, *extra)
+    return rc, out
+
+
+def _terminal_run(plan_file, tmp_path, *extra) -> tuple[int, str]:
     master, slave = os.openpty()
     proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "execute", plan_file, "--port", "sim", "--yes",
                              "--log", str(tmp_path / "t.jsonl"), *extra], stdout=subprocess.PIPE, stderr=slave,

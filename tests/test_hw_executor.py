@@ -1,6 +1,7 @@
 """The streaming executor against the emulator on a real pty: complete runs, connect-time checks,
-operator prompts, and every injected fault ending in a safe stop within 100 ms (measured on the
-log's own monotonic time stamps) with the right message and an intact log."""
+operator prompts, and every injected fault ending in a safe stop within the cycles that make
+100 ms on the shipped rig, with the right message and an intact log (no verdict on wall-clock
+time: tests/hw_runs.py)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,17 @@ import signal
 
 import numpy as np
 import pytest
-from hw_runs import InjectWhenStreaming, abs_t, clean_run, note_retry, stall_explains_timeout
+from hw_runs import (
+    EMULATOR_TIMEOUT_S,
+    InjectWhenStreaming,
+    abs_t,
+    bend_reached,
+    clean_run,
+    cycles_to_stop,
+    emulator_rig,
+    note_retry,
+    stall_explains_timeout,
+)
 from test_hw_plans import make_plan
 
 from hw.bus.bus import Bus
@@ -28,8 +39,9 @@ SAFE_STOP_S = 0.100
 
 
 def _rig(**kw):
-    """The shipped rig (10 ms read-back timeout, three misses in a row stop), with changes."""
-    return load_rig().with_changes(**kw)
+    """The shipped rig for the emulator (tests/hw_runs.py: its read-back timeout that of --port
+    sim; three misses in a row stop), with changes."""
+    return emulator_rig(**kw)
 
 
 def _clean_run(plan, rig, robot, port, *, log_path, reset=None, **kw):
@@ -87,21 +99,38 @@ FAULTS = [
     ("corrupt", 1, {}, "corrupted read-backs in a row", "checksum"),
     ("overload", 1, {}, "servo 1 \\(section1\\) reports overload", "overload"),
     ("overheating", 2, {}, "servo 2 \\(section2\\) reports overheating", "overheating"),
-    ("slow", 1, {"delay_s": 0.05}, "without an answer in time.*too slowly", "timeout"),
+    ("slow", 1, {"delay_s": 10 * EMULATOR_TIMEOUT_S}, "without an answer in time.*too slowly", "timeout"),
     ("vanish", None, {}, "vanished", "port_vanished"),
     ("push", 1, {}, "tracking error of section1", "tracking"),
     ("interrupt", None, {}, "interrupted by the operator", "interrupt"),
 ]
 
+CYCLES_TO_STOP = {"mute": 4, "corrupt": 4, "slow": 4, "overload": 2, "overheating": 2, "vanish": 2, "push": 3,
+                  "interrupt": 2}
+"""Most cycles from an injection to the stop, the decisive one included: the one in flight when
+it came, then what the monitor needs (three misses in a row; a servo's error bit at once; a
+tracking error on two cycles in a row; a vanished port or Ctrl-C at once)."""
+
+
+def test_the_cycles_to_a_stop_make_100ms_on_the_shipped_rig():
+    """Each cycle of the shipped rig lasts at most its period, or its read-back timeout when the
+    answer does not come: the cycles each fault needs are within 100 ms."""
+    rig = load_rig()
+    for kind, n in CYCLES_TO_STOP.items():
+        assert n * max(1.0 / rig.stream_rate_hz, rig.timeout_s) <= SAFE_STOP_S, kind
+
 
 def _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt):
-    """One run with ``kind`` injected once the stream is 40 goals in; (error, log records, abort
-    record, emulator, injector)."""
+    """One run with ``kind`` injected a quarter into the 0.8 s sweep (the plan's point where
+    section 2 has bent half its way, whatever cycles a loaded machine dropped); (error, log
+    records, abort record, emulator, injector)."""
     log = tmp_path / f"{kind}-{attempt}.jsonl"
-    inject = InjectWhenStreaming(kind, sid, after_goals=40, **kw)
+    plan = make_plan(robot, duration_s=0.8)
+    quarter = float(np.interp(0.2, plan.segments[0].knots["t_s"], plan.segments[0].knots["theta2_rad"]))
+    inject = InjectWhenStreaming(kind, sid, after_goals=0, when=bend_reached(rig, robot, 2, quarter), **kw)
     try:
         with pytest.raises(ExecutionAborted) as ei:
-            execute(make_plan(robot, duration_s=0.8), rig, robot, "sim", yes=True, log_path=log, emulator_hook=inject)
+            execute(plan, rig, robot, "sim", yes=True, log_path=log, emulator_hook=inject)
     finally:
         inject.finish()
     recs = _check_log_intact(log)  # whole JSON lines, start ... summary, after every kind of stop
@@ -128,10 +157,12 @@ def _servo_side_stop_s(recs, abort, rig, emu, kind) -> float:
 @pytest.mark.parametrize("protocol", [1, 2])
 @pytest.mark.parametrize("case", FAULTS, ids=[f[0] for f in FAULTS])
 def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol, case, request):
-    """The stop is timed from the servos' side: injection (emulator clock) to the hold goal in the
-    emulator's goal log. A run is repeated only if it stopped *before* the injection on timeouts
-    that an emulator stall explains; a wrong class, message or a slow stop fails at once. ``case``:
-    (fault kind, servo id, injection options, expected message, expected fault)."""
+    """The stop comes within the cycles of :data:`CYCLES_TO_STOP` (100 ms on the shipped rig:
+    the test above), and its hold goal is the last goal every servo took (the emulator's goal
+    log); the milliseconds from injection to the hold goal are printed, not judged (a loaded
+    machine runs late cycles). A run is repeated only if it stopped *before* the injection on
+    timeouts that an emulator stall explains; a wrong class, message or a slow stop fails at
+    once. ``case``: (fault kind, servo id, injection options, expected message, expected fault)."""
     kind, sid, kw, message, fault = case
     if kind == "interrupt":  # Ctrl-C as Python sees it, even where SIGINT is ignored (a background job)
         old = signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -149,8 +180,10 @@ def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol,
     assert err.exit_code == (130 if kind == "interrupt" else 7)
     assert abort["fault"] == fault and recs[-1]["ok"] is False and recs[-1]["fault"] == fault
     latency = _servo_side_stop_s(recs, abort, rig, emu, kind) - inject.t_inject
-    print(f"safe stop after {kind} (P{protocol}): {latency * 1e3:.1f} ms from injection to the servos' hold goal")
-    assert 0.0 <= latency <= SAFE_STOP_S
+    cycles = cycles_to_stop(recs, inject.t_inject)
+    print(f"safe stop after {kind} (P{protocol}): {cycles} cycles, {latency * 1e3:.1f} ms from injection to the "
+          "servos' hold goal")
+    assert latency >= 0.0 and cycles <= CYCLES_TO_STOP[kind]
     # nothing was streamed after the stop
     assert not [r for r in recs if r["event"] == "cycle" and r["t_s"] > abort["stopped_t_s"]]
 
@@ -273,7 +306,7 @@ def test_a_protocol_2_alert_is_named_from_the_hardware_error_status(fault):
     the safe stop, within the 10 ms read-back timeout). The emulator sets the alert bit and the
     Hardware Error Status; the servo then answers 50 ms late (a busy machine): the stop is at once
     a hardware alert and, read after the safe stop, named by the status."""
-    rig = _rig(protocol=2)
+    rig = load_rig().with_changes(protocol=2)  # the shipped 10 ms read-back timeout
     mon = FaultMonitor(rig, rig_axes(rig, False))
     with Emulator(2, ids=rig.ids) as emu, Bus(emu.port, rig.baud, 2, timeout_s=rig.timeout_s) as bus:
         emu.inject(fault, 2)

@@ -12,10 +12,21 @@ from hw.emulator.emulator import Emulator
 sdk = pytest.importorskip("dynamixel_sdk")
 
 
+EMULATOR_LATENCY_MS = 100
+"""The SDK's packet timeout is twice its USB latency timer plus 2 ms (34 ms at its default 16 ms):
+raised to ~200 ms for the emulator, which shares this machine's CPUs and can be paused for tens of
+ms (tests/hw_runs.py); a silent servo still times out."""
+
+
+@pytest.fixture(autouse=True)
+def _patient_sdk(monkeypatch):
+    monkeypatch.setattr(sdk.port_handler, "LATENCY_TIMER", EMULATOR_LATENCY_MS)
+
+
 def _retry(call, attempts=3):
     """``call()`` again when the SDK reports a receive timeout (COMM_RX_TIMEOUT): on this shared
-    machine the emulator thread can be paused longer than the SDK's ~34 ms packet timeout. Any
-    other result, right or wrong, is returned at once, so a wrong answer still fails the test."""
+    machine the emulator thread can be paused longer than the SDK's packet timeout. Any other
+    result, right or wrong, is returned at once, so a wrong answer still fails the test."""
     for _ in range(attempts):
         out = call()
         codes = out if isinstance(out, tuple) else (out,)

@@ -1,8 +1,9 @@
 """The motorised insertion stage and the jet phases, against the emulator on a real pty:
 a hands-free insertion whose bends follow the measured depth, retraction to the start pose, a
-stalled or dragging stage ending in a safe stop (the stage first, timed from the servos' side),
+stalled or dragging stage ending in a safe stop (the stage first, seen from the servos' side),
 homing and its refusals, and the high voltage switched at the plan's jet phases (prompts, or the
-espin board's output with its watchdog)."""
+espin board's output with its watchdog). Every run uses the emulator's rig and is judged by
+cycles and order, not by wall-clock time (tests/hw_runs.py)."""
 
 from __future__ import annotations
 
@@ -11,20 +12,32 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hw_runs import InjectWhenStreaming, abs_t, clean_run, note_retry, stall_explains_timeout
+from hw_runs import (
+    InjectWhenStreaming,
+    abs_t,
+    clean_run,
+    cycles_to_stop,
+    emulator_rig,
+    hv_switched_on,
+    note_retry,
+    stage_pushed,
+    stall_explains_timeout,
+)
 from test_hw_plans import make_plan
 
 from hw.bus.bus import Bus
 from hw.emulator.emulator import Emulator
 from hw.errors import ExecutionAborted
-from hw.rig.rig import load_rig
 from hw.run.executor import Executor, execute
 from hw.run.follow import DepthFollower
 from hw.run.phases import jet_runs
 from hw.run.runlog import read_log
 from planner.core.errors import ConfigError, PlanFileError
 
-SAFE_STOP_S = 0.100
+STAGE_LOAD_CYCLES = 3
+"""Most cycles from a stall to the stop: the one in flight, then two read-backs above the load limit."""
+FAULT_CYCLES = 2
+"""Most cycles from a servo's shutdown to the stop: the one in flight, then its error bit."""
 LOG_MM = 0.0005
 """The log keeps mm to 3 decimals."""
 HOME_MM = -73.3
@@ -46,7 +59,7 @@ def _cycles(recs, phase):
 
 def _run(robot, tmp_path, name, rig=None, hook=None, **kw):
     log = tmp_path / f"{name}.jsonl"
-    rig = rig or load_rig()
+    rig = rig or emulator_rig()
     seen = {}
 
     def grab(emu):
@@ -60,7 +73,7 @@ def _run(robot, tmp_path, name, rig=None, hook=None, **kw):
 
 
 def test_hands_free_insertion_bends_follow_the_measured_depth_and_retraction_returns(robot, tmp_path):
-    rig = load_rig()
+    rig = emulator_rig()
     plan = _plan(robot)
     s, recs, emu = _run(robot, tmp_path, "free", plan=plan)
     assert s["ok"] and not [r for r in recs if r["event"] == "prompt"]  # hands-free
@@ -91,7 +104,7 @@ def test_hands_free_insertion_bends_follow_the_measured_depth_and_retraction_ret
 
 
 def test_stay_leaves_the_tube_in_and_retract_takes_it_out(robot, tmp_path):
-    rig = load_rig()
+    rig = emulator_rig()
     plan = _plan(robot)
     with Emulator(rig.protocol, ids=(1, 2, 3)) as emu, Bus(emu.port, rig.baud, rig.protocol, timeout_s=rig.timeout_s) as bus:
         def run(name, **kw):
@@ -110,9 +123,12 @@ def test_stay_leaves_the_tube_in_and_retract_takes_it_out(robot, tmp_path):
 
 @pytest.mark.parametrize("protocol", [1, 2])
 def test_a_stalled_stage_stops_first_within_100ms_and_the_bends_hold(robot, tmp_path, protocol):
-    rig = load_rig().with_changes(protocol=protocol)
+    """The stop within :data:`STAGE_LOAD_CYCLES` cycles (100 ms on the shipped rig), the stage's
+    hold goal before the bends'."""
+    rig = emulator_rig(protocol=protocol)
     for attempt in (1, 2):
-        inject = InjectWhenStreaming("stall", 3, after_goals=60, watch_id=3)
+        # 2 mm into the 6 mm push: the plan's progress, not a count of goals a loaded machine spreads out
+        inject = InjectWhenStreaming("stall", 3, after_goals=0, watch_id=3, when=stage_pushed(rig, 2.0))
         log = tmp_path / f"stall-{attempt}.jsonl"
         try:
             with pytest.raises(ExecutionAborted) as ei:
@@ -130,12 +146,12 @@ def test_a_stalled_stage_stops_first_within_100ms_and_the_bends_hold(robot, tmp_
     assert abort["fault"] == "stage_load" and abort["phase"] == "insertion"
     assert re.search(r"stage \(id 3\) pushes with 60 % of its torque, above its 40 % limit", str(ei.value))
     assert "to take the tube out: espin execute PLAN --retract" in str(ei.value)
-    # servo side: the stage's hold goal came first, then the bends', all within 100 ms of the stall
+    # servo side: the stage's hold goal came first, then the bends', within the cycles of a stall
     t_stage, g_stage = emu.servos[3].goal_log[-1]
     t_bends = [emu.servos[i].goal_log[-1][0] for i in (1, 2)]
     assert g_stage == abort["held_ticks"][2] and t_stage <= min(t_bends)
     assert [emu.servos[i].goal_log[-1][1] for i in (1, 2)] == abort["held_ticks"][:2]
-    assert 0.0 <= max(t_bends) - inject.t_inject <= SAFE_STOP_S
+    assert max(t_bends) >= inject.t_inject and cycles_to_stop(recs, inject.t_inject) <= STAGE_LOAD_CYCLES
     # the bends never ran ahead of the stalled tube
     assert max(r["bends_at_mm"] - r["measured_mm"] for r in _cycles(recs, "insertion")) <= rig.stage.mm_per_tick + LOG_MM
 
@@ -143,14 +159,16 @@ def test_a_stalled_stage_stops_first_within_100ms_and_the_bends_hold(robot, tmp_
 def test_a_dragging_stage_holds_the_bends_back_then_stops_on_tracking(robot, tmp_path):
     """A stage that moves at a third of its speed (friction) falls behind the plan: the bends wait
     for the tube, and once it is more than the tolerance behind its goal the run stops."""
-    rig = load_rig()
-    inject = InjectWhenStreaming("drag", 3, after_goals=20, watch_id=3, fraction=0.3)
+    rig = emulator_rig()
+    inject = InjectWhenStreaming("drag", 3, after_goals=0, watch_id=3, when=stage_pushed(rig, 0.5), fraction=0.3)
     try:
-        with pytest.raises(ExecutionAborted, match="stage \\(id 3\\) does not follow its goal: the tube is 1.[0-9] mm off"):
+        with pytest.raises(ExecutionAborted, match="stage \\(id 3\\) does not follow its goal: the tube is") as e:
             execute(_plan(robot, push_mm=9.0), rig, robot, "sim", yes=True, log_path=tmp_path / "d.jsonl",
                     emulator_hook=inject)
     finally:
         inject.finish()
+    off_mm = float(re.search(r"the tube is ([0-9.]+) mm off", str(e.value)).group(1))
+    assert off_mm > rig.stage.tracking_tolerance_mm  # how far beyond depends on when the cycles ran
     ins = _cycles(read_log(tmp_path / "d.jsonl"), "insertion")
     lag = [r["goal_mm"] - r["measured_mm"] for r in ins]
     assert max(lag) > 0.9  # the tube fell behind the clock ...
@@ -158,7 +176,7 @@ def test_a_dragging_stage_holds_the_bends_back_then_stops_on_tracking(robot, tmp
 
 
 def test_homing_asks_for_the_mark_and_a_stage_away_from_home_is_refused_unattended(robot, tmp_path):
-    rig = load_rig()
+    rig = emulator_rig()
     plan = _plan(robot)
     asked = []
     s = clean_run(lambda: execute(plan, rig, robot, "sim", log_path=tmp_path / "h.jsonl", stay=True,
@@ -176,7 +194,7 @@ def test_homing_asks_for_the_mark_and_a_stage_away_from_home_is_refused_unattend
 
 
 def test_the_high_voltage_output_follows_the_jet_phases_and_goes_off_in_a_safe_stop(robot, tmp_path):
-    rig = load_rig().with_changes(hv=replace(load_rig().hv, mode="output", pin=9))
+    rig = emulator_rig(hv=replace(emulator_rig().hv, mode="output", pin=9))
     jet = np.r_[np.zeros(5, bool), np.ones(16, bool)]  # the sweep's first 5 knots jet-off (a lead-in)
     s, recs, emu = _run(robot, tmp_path, "hv", rig=rig, plan=_plan(robot, jet=jet), stay=True)
     assert s["ok"] and s["jet_changes"] == 2
@@ -189,8 +207,10 @@ def test_the_high_voltage_output_follows_the_jet_phases_and_goes_off_in_a_safe_s
     first_on = next(i for i, r in enumerate(sweep) if abs_t(recs, r["t_s"]) > t_on)
     assert sweep[first_on - 1]["plan_t_s"] == pytest.approx(0.25, abs=1e-6)  # the jet-off phase ended on knot 5
     assert emu.board.hv_log[0][0] >= abs_t(recs, sweep[first_on - 1]["t_s"]) and emu.board.hv_log[1][0] <= t_off + 0.01
-    # a stall during the jet-on phase: the output is off in the stop
-    inject = InjectWhenStreaming("overload", 1, after_goals=320)  # 1.6 s in: in the sweep's jet-on phase
+    # a servo's overload during the jet-on phase: the output is off in the stop. Injected on the
+    # plan's progress (the output switched on, then 20 goals into the phase), not on a count of
+    # goals from the start that a loaded machine reaches only in the retraction
+    inject = InjectWhenStreaming("overload", 1, after_goals=20, when=hv_switched_on)
     try:
         with pytest.raises(ExecutionAborted, match="servo 1 \\(section1\\) reports overload.*high voltage off"):
             execute(_plan(robot, jet=jet), rig, robot, "sim", yes=True, log_path=tmp_path / "x.jsonl", emulator_hook=inject)
@@ -199,7 +219,7 @@ def test_the_high_voltage_output_follows_the_jet_phases_and_goes_off_in_a_safe_s
     recs = read_log(tmp_path / "x.jsonl")
     (abort,) = [r for r in recs if r["event"] == "abort"]
     assert abort["phase"] == "sweep" and [on for _, on in inject.emu.board.hv_log] == [True, False]
-    assert 0 <= inject.emu.board.hv_log[-1][0] - inject.t_inject <= SAFE_STOP_S
+    assert inject.emu.board.hv_log[-1][0] >= inject.t_inject and cycles_to_stop(recs, inject.t_inject) <= FAULT_CYCLES
 
 
 def test_the_board_switches_the_high_voltage_off_when_the_host_goes_silent():
@@ -243,7 +263,7 @@ def test_jet_runs_cut_a_segment_where_the_jet_changes():
 
 def test_between_grid_points_the_goal_lies_between_the_checked_setpoints(robot):
     plan = _plan(robot)
-    sp = Executor(plan, load_rig(), robot, yes=True).setpoints[0]  # the insertion, with the stage
+    sp = Executor(plan, emulator_rig(), robot, yes=True).setpoints[0]  # the insertion, with the stage
     for s in np.linspace(0, sp.duration_s, 997):
         g = sp.at(float(s))
         k, a = sp.index_at(float(s))
@@ -260,7 +280,7 @@ def test_only_a_run_with_questions_needs_the_operator(robot, monkeypatch):
     """Without --yes and no terminal to ask on: refused when there is something to ask (the high
     voltage by hand, the home mark), fine when there is not (the HV output, a bench sweep)."""
     monkeypatch.setattr("sys.stdin.isatty", lambda: False, raising=False)
-    rig = load_rig()
+    rig = emulator_rig()
     sweep = make_plan(robot, kinds=("sweep",), duration_s=1.0)
     with pytest.raises(ConfigError, match=r"prompts \(the high voltage on and off\)"):
         Executor(sweep, rig, robot).check_operator()

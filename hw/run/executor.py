@@ -70,6 +70,12 @@ from planner.model.tube_tilt import tilt_direction, tilt_instruction
 from planner.plan import Plan
 
 
+SIM_TIMEOUT_S = 0.05
+"""Shortest read-back timeout of a run on the in-process emulator (``port='sim'``), s: it shares
+this computer's CPUs with the executor, and a busy OS can pause it for tens of ms, which real
+servos never do. A real rig keeps its own (``bus.timeout_ms``)."""
+
+
 @dataclass(frozen=True)
 class RunOptions:
     """How one run goes (``espin execute``'s options)."""
@@ -400,7 +406,10 @@ def execute(plan: Plan, rig: Rig, robot: Robot, port: str, *, dry_run: bool = Fa
     in-process emulator of the rig: its servos, stage and espin board) and run. ``options`` are
     :class:`RunOptions` fields. ``emulator_hook(emu)`` is called with the in-process emulator before the
     run (tests inject faults through it); ``before_connect()`` once the plan and the operator are
-    checked, before the port is opened (the CLI's quick ping)."""
+    checked, before the port is opened (the CLI's quick ping). On ``'sim'`` the read-back timeout
+    is at least :data:`SIM_TIMEOUT_S`."""
+    if port == "sim" and rig.timeout_s < SIM_TIMEOUT_S:
+        rig = rig.with_changes(timeout_s=SIM_TIMEOUT_S)
     ex = Executor(plan, rig, robot, **options)
     if dry_run:
         return ex.describe()

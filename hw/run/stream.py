@@ -3,8 +3,10 @@
 **Streaming does not skip.** Cycle deadlines lie on a grid of ``1 / stream.rate_hz``; each cycle
 sends the goal of the *current* time, interpolated between the checked setpoints around it
 (:meth:`hw.run.setpoints.Setpoints.at`), so a late cycle costs latency, never a setpoint. After a late
-cycle the next deadline is the next grid time still ahead (no burst of replays); deadlines that
-passed without a cycle are counted.
+cycle the next deadline is the next grid time still ahead (no burst of replays), but never one past
+the phase's last deadline (that one always gets its cycle, which sends the phase's end); deadlines
+that passed without a cycle are counted, so cycles + missed deadlines is the phase's number of
+deadlines however late the cycles ran.
 
 **Bends follow the measured depth.** In an insertion or retraction with the stage, the stage is
 commanded by the clock and the bends by :class:`hw.run.follow.DepthFollower` from the stage's last
@@ -105,6 +107,7 @@ class Mover:
         ref = TrackingReference(np.asarray(self._sent(sp.at(s0), sp.at(s0))), caps, time.monotonic())
         allowance = (1, 1) + ((2,) if self.stage else ())
         n = int(math.floor(s0 / period))
+        last = int(math.ceil(sp.duration_s / period - 1e-9))  # the deadline at (or just after) the phase's end
         arrive_by = None
         while True:
             deadline = t_start + n * period
@@ -126,6 +129,7 @@ class Mover:
                 st.max_lead_mm = max(st.max_lead_mm, follower.lead_mm(measured))
             self.progress.update(st, sp, s_bend, rb)
             if s_clock >= sp.duration_s and (follower is None or follower.done):
+                st.missed_deadlines += max(0, last - n)  # a late last cycle stood in for the deadlines to the end
                 return
             if s_clock >= sp.duration_s:
                 arrive_by = arrive_by or now + self._arrival_s(sp, measured)
@@ -134,6 +138,8 @@ class Mover:
                                   f"{sp.kind}) in time: it is at {measured - sp.home_depth_mm:.1f} mm; the stage is "
                                   "stalled, obstructed or slipping", "stage", self.stage.id)
             n_next = int(math.floor((time.monotonic() - t_start) / period)) + 1
+            if s_clock < sp.duration_s:  # the phase's last deadline is never skipped
+                n_next = min(n_next, max(n + 1, last))
             st.missed_deadlines += max(0, n_next - n - 1)
             n = max(n + 1, n_next)
 

@@ -59,17 +59,14 @@ def add_arguments(p) -> None:
 
 
 def rig_from_args(args):
-    """The rig of --rig with --protocol/--baud applied (and a slower read-back for --port sim)."""
+    """The rig of --rig with --protocol/--baud applied (--port sim gets a slower read-back from
+    the executor: hw.run.executor.SIM_TIMEOUT_S)."""
     rig = load_rig(args.rig)
     changes = {}
     if args.protocol is not None:
         changes["protocol"] = args.protocol
     if args.baud is not None:
         changes["baud"] = args.baud
-    if args.port == "sim" and rig.timeout_s < 0.05:
-        # the in-process emulator shares this computer's CPU with the executor, and a busy OS can
-        # pause it for tens of ms, which real servos never do: allow it 50 ms per read-back
-        changes["timeout_s"] = 0.05
     return rig.with_changes(**changes) if changes else rig
 
 
