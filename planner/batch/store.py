@@ -15,6 +15,7 @@ from pathlib import Path
 
 from planner.batch.jobs import PhantomJob, item_key, safe_name
 from planner.core.atomic import atomic_write_json, plain, read_json_or_none
+from planner.plan import with_mesh_paths
 
 ITEM_FORMAT = "espin.batch-item/1"
 MANIFEST_FORMAT = "espin.batch-phantom/1"
@@ -66,7 +67,7 @@ def write_outcome(out_dir: Path, job: PhantomJob, outcome: dict) -> list[dict]:
         plan = outcome["plans"].get(row["target"])
         if plan is not None:
             pp = plan_path(out_dir, name, row["target"])
-            atomic_write_json(pp, plan, indent=None)
+            atomic_write_json(pp, with_mesh_paths(plan, pp), indent=None)  # the mesh relative to the plan file too
             row["plan_file"] = str(pp.relative_to(out_dir))
         point = row.pop("_point_mm", None)
         if outcome["error"] is None:
