@@ -11,7 +11,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import pty
+import select
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -223,3 +226,80 @@ def test_a_mutated_plan_file_is_refused_in_one_line_or_passes(files, seg, field,
     else:
         dry, err2 = _run(["execute", path, "--port", "sim", "--dry-run"], capsys)
         assert dry == 0, err2
+
+
+# ---- robust: Ctrl-C and SIGTERM at any moment ------------------------------------------------
+
+def _espin(argv, **kw):
+    """``python -m planner.cli argv`` with stderr on a pseudo-terminal (so the progress lines are
+    printed): (process, pty master fd)."""
+    master, slave = pty.openpty()
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.Popen([sys.executable, "-m", "planner.cli", *map(str, argv)], stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=slave, cwd=REPO, env=env, **kw)
+    os.close(slave)
+    return p, master
+
+
+def _read(master, until: str | None = None) -> str:
+    """What the process wrote on its terminal, up to the first line holding ``until`` (None: to the end)."""
+    text = b""
+    while until is None or until.encode() not in text:
+        select.select([master], [], [], 600)
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # the process closed its terminal
+            break
+        if not chunk:
+            break
+        text += chunk
+    return text.decode("utf-8", "replace").replace("\r\n", "\n")
+
+
+def _catches_sigterm(pid: int) -> bool:
+    """Whether the process has its own SIGTERM handler yet (espin's is installed first thing)."""
+    try:
+        fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines())
+    except OSError:
+        return False
+    return bool(int(fields["SigCgt"].strip(), 16) & (1 << (signal.SIGTERM - 1)))
+
+
+def _tree(folder: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())} if folder.exists() else {}
+
+
+STOPS = [  # (when, signal): right after start, then after each progress line of espin plan
+    ("start", signal.SIGINT), ("start", signal.SIGTERM), ("loading", signal.SIGINT),
+    ("preparing", signal.SIGINT), ("planning the insertion", signal.SIGINT),
+    ("planning the insertion", signal.SIGTERM),
+]
+
+
+@pytest.mark.parametrize("when, sig", STOPS, ids=[f"{w}-{signal.Signals(s).name}" for w, s in STOPS])
+def test_plan_stops_at_any_moment_with_one_line_and_the_old_output_whole(files, tmp_path, when, sig):
+    out = tmp_path / "out"
+    shutil.copytree(files["plan"].parent, out)
+    before = _tree(out)
+    p, master = _espin(["plan", "--out", out, "--no-figures"])
+    try:
+        if when == "start":
+            while not _catches_sigterm(p.pid) and p.poll() is None:
+                os.sched_yield()
+            pass
+        else:
+            _read(master, until=when)
+        p.send_signal(sig)
+        after = _read(master)  # all it wrote after the signal
+        code = p.wait()
+    finally:
+        os.close(master)
+        if p.poll() is None:
+            p.kill()
+    lines = [line for line in after.splitlines() if line.strip() and not line.startswith(("loading", "preparing",
+                                                                                         "planning", "no --target"))]
+    word = "interrupted" if sig == signal.SIGINT else "terminated"
+    assert code == 128 + sig, (code, after)
+    assert lines == [f"espin plan: {word}"], after
+    assert _tree(out) == before
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["out"]  # no staging folder or lock left

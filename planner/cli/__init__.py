@@ -5,21 +5,27 @@ Each subcommand module (``planner/cli/<name>.py``) has ``EXAMPLE`` (text for its
 their one-line help, so ``espin --help`` imports none of them and ``espin robot fk`` imports only
 what the robot model needs: the start-up cost of a command is the cost of what it uses.
 
-User errors (planner.core.errors.EspinError) become one line on stderr and the error's exit code.
+User errors (planner.core.errors.EspinError) become one line on stderr and the error's exit code;
+Ctrl-C and SIGTERM, at any moment, one line and 130 or 143 (planner.core.interrupt).
 No layer imports this package: it sits on top of every layer.
 """
 
 from __future__ import annotations
 
-import argparse
-import importlib
-import json
-import os
-import sys
+from planner.core import interrupt
 
-from planner.core.atomic import plain
-from planner.core.errors import EspinError
-from planner.core.version import __version__
+interrupt.install(defer=True)  # first: a stop during the imports below is kept for main() to honour
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+
+from planner.core.atomic import plain  # noqa: E402
+from planner.core.errors import EspinError, Interrupted  # noqa: E402
+from planner.core.version import __version__  # noqa: E402
 
 SUBCOMMANDS: dict = {
     "plan": ("planner.cli.plan",
@@ -103,24 +109,48 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(argv)
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 0
+    command = " ".join(_chosen(argv)[:1]) or "espin"
+    try:
+        interrupt.install()
+        interrupt.check()
+        parser = build_parser(argv)  # imports the chosen subcommand: a stop may come here too
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 0
+        code = _run(args)
+        interrupt.check()  # a stop that a library swallowed: the command did not finish as asked
+        return code
+    except KeyboardInterrupt:
+        return _stopped(command, None)
+
+
+def _run(args) -> int:
+    """The chosen subcommand, its user errors as one line and their exit code."""
     try:
         return int(args.func(args) or 0)
     except BrokenPipeError:  # the reader went away (e.g. `espin phantom info ... | head`): stop quietly
         sys.stdout = open(os.devnull, "w")  # so the interpreter's own flush at exit has nowhere to fail
         return 0
+    except Interrupted as e:
+        return _stopped(args.command, e)
     except EspinError as e:
         if getattr(args, "json", False):
             print(json.dumps({"error": {"reason": e.reason, "message": str(e), **_jsonable(e.details)}}))
         print(f"espin {args.command}: error: {e}", file=sys.stderr)
         return e.exit_code
-    except KeyboardInterrupt:
-        print(f"espin {args.command}: interrupted", file=sys.stderr)
-        return 130
+
+
+def _stopped(command: str, e: Interrupted | None) -> int:
+    """One line for a Ctrl-C or SIGTERM (with what was kept, when the command said), its exit code."""
+    text = str(e) if e is not None else "interrupted"
+    if interrupt.requested() == signal.SIGTERM and text.startswith("interrupted"):
+        text = "terminated" + text[len("interrupted"):]
+    try:
+        print(f"espin {command}: {text}", file=sys.stderr, flush=True)
+    except (OSError, ValueError):  # stderr gone with the terminal
+        pass
+    return interrupt.exit_code()
 
 
 def _jsonable(d: dict) -> dict:

@@ -20,6 +20,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import casadi as ca
+
+from planner.core import interrupt
+
 OPTIMAL = "optimal"
 """Converged to the requested tolerance."""
 ACCEPTABLE = "acceptable"
@@ -97,12 +101,14 @@ class SolverSettings:
     def opti_args(self, expand: bool = False) -> tuple[str, dict, dict]:
         """``(name, plugin options, solver options)`` for ``casadi.Opti.solver``; failures do not
         raise (read :func:`outcome`)."""
-        return self.name, {"print_time": False, "error_on_fail": False, "expand": expand}, self.options()
+        return self.name, {"print_time": False, "error_on_fail": False, "expand": expand,
+                           "iteration_callback": stop_on_signal()}, self.options()
 
     def nlpsol_args(self, plugin_options: dict) -> tuple[str, dict]:
         """``(name, options)`` for ``casadi.nlpsol``: ``plugin_options`` with the solver's own under
         its name; failures do not raise."""
-        return self.name, {**plugin_options, "print_time": False, "error_on_fail": False, self.name: self.options()}
+        return self.name, {**plugin_options, "print_time": False, "error_on_fail": False,
+                           "iteration_callback": stop_on_signal(), self.name: self.options()}
 
     def with_max_iter(self, max_iter: int) -> SolverSettings:
         """The same settings with another iteration limit."""
@@ -129,10 +135,44 @@ class Outcome:
 
 
 def outcome(stats: dict, settings: SolverSettings) -> Outcome:
-    """The :class:`Outcome` of a solve from its CasADi ``stats()`` dict."""
+    """The :class:`Outcome` of a solve from its CasADi ``stats()`` dict; KeyboardInterrupt when the
+    solve was stopped by Ctrl-C or SIGTERM (its iterate is never used)."""
+    interrupt.check()
     status = stats.get("return_status", "unknown")
     return Outcome(status, _VERDICTS[settings.name].get(status, FAILED), int(stats.get("iter_count", -1)),
                    bool(stats.get("success", False)))
+
+
+class _StopOnSignal(ca.Callback):
+    """The solver's iteration callback: 1 (stop now) once SIGINT or SIGTERM was received, else 0.
+    It reads none of the iterate (its inputs are empty), so one serves every problem."""
+
+    def __init__(self):
+        ca.Callback.__init__(self)
+        self.construct("espin_stop_on_signal", {})
+
+    def get_n_in(self):
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):
+        return [0 if interrupt.requested() is None else 1]
+
+
+_STOP: list = []
+
+
+def stop_on_signal() -> ca.Callback:
+    """The one :class:`_StopOnSignal` of this process (CasADi keeps a reference, not a copy: it
+    must outlive every solver that uses it)."""
+    if not _STOP:
+        _STOP.append(_StopOnSignal())
+    return _STOP[0]
 
 
 DEFAULT = SolverSettings()
