@@ -303,3 +303,60 @@ def test_plan_stops_at_any_moment_with_one_line_and_the_old_output_whole(files, 
     assert lines == [f"espin plan: {word}"], after
     assert _tree(out) == before
     assert sorted(q.name for q in tmp_path.iterdir()) == ["out"]  # no staging folder or lock left
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every living process below ``pid`` (from /proc)."""
+    parents = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            fields = stat.rsplit(")", 1)[1].split()
+            if fields[0] != "Z":
+                parents[int(d.name)] = int(fields[1])
+    found, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        kids = {c for c, pp in parents.items() if pp == p}
+        todo += list(kids - found)
+        found |= kids
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_batch_workers_end_with_their_parent(tmp_path, sig):
+    folder = tmp_path / "cohort"
+    folder.mkdir()
+    for name in ("a", "b"):
+        shutil.copy(DEFAULT, folder / f"{name}.stl")
+        shutil.copy(DEFAULT.with_suffix(".json"), folder / f"{name}.json")
+    p, master = _espin(["batch", folder, "--out", tmp_path / "out", "--workers", "2", "--targets", "RMB",
+                        "--no-report", "--no-progress"])
+    try:
+        workers = set()
+        while len(workers) < 3 and p.poll() is None:  # two workers and the resource tracker
+            workers = _descendants(p.pid)
+            os.sched_yield()
+        p.send_signal(sig)
+        after = _read(master)
+        code = p.wait()
+        for w in workers:  # each ends once its parent has: a hang here is the failure
+            while _alive(w):
+                os.sched_yield()
+    finally:
+        os.close(master)
+        if p.poll() is None:
+            p.kill()
+    assert code == 128 + sig, (code, after)
+    lines = [line for line in after.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("espin batch: ") and "Traceback" not in after, after

@@ -6,6 +6,7 @@ completion order; the parent is the only writer of files.
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import os
 import re
@@ -44,10 +45,24 @@ def run_serial(jobs, on_done):
             on_done(job, outcome=None, err=e)
 
 
-def _ignore_interrupts() -> None:
+PR_SET_PDEATHSIG = 1
+"""Linux prctl option: the signal this process gets when its parent ends."""
+
+
+def _ignore_interrupts(parent_pid: int | None = None) -> None:
     """Worker initializer: Ctrl-C reaches the whole process group; only the parent acts on it (it
-    stops the workers), so no worker prints a traceback or interrupts the NLP solver mid-solve."""
+    stops the workers), so no worker prints a traceback or interrupts the NLP solver mid-solve.
+    A worker ends with its parent however the parent ends (SIGTERM, SIGKILL, a crash): Linux sends
+    it SIGTERM then (elsewhere the parent's own stop ends its workers)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: no prctl
+        return
+    if parent_pid is not None and os.getppid() != parent_pid:  # the parent ended before prctl took effect
+        os._exit(0)
 
 
 def _stop_workers(ex: ProcessPoolExecutor) -> None:
@@ -64,7 +79,7 @@ def run_processes(jobs, workers: int, on_done):
     try:
         # spawn: a clean interpreter per worker (no threads or CasADi state inherited from the parent)
         ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                 initializer=_ignore_interrupts)
+                                 initializer=_ignore_interrupts, initargs=(os.getpid(),))
         try:
             futs = {ex.submit(plan_phantom, j): j for j in jobs}
             for fut in as_completed(futs):

@@ -118,9 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help()
             return 0
-        code = _run(args)
-        interrupt.check()  # a stop that a library swallowed: the command did not finish as asked
-        return code
+        return _run(args)
     except KeyboardInterrupt:
         return _stopped(command, None)
 
@@ -128,7 +126,9 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     """The chosen subcommand, its user errors as one line and their exit code."""
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        interrupt.check()  # a stop that a library swallowed: the command did not finish as asked
+        return code
     except BrokenPipeError:  # the reader went away (e.g. `espin phantom info ... | head`): stop quietly
         sys.stdout = open(os.devnull, "w")  # so the interpreter's own flush at exit has nowhere to fail
         return 0
