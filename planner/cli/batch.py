@@ -6,7 +6,7 @@ from pathlib import Path
 
 from planner.batch.jobs import BatchSettings
 from planner.batch.run import RunOptions, run_batch
-from planner.cli.common import add_robot_option, print_json
+from planner.cli.common import add_robot_option, finite_float, print_json
 from planner.core.errors import ConfigError
 from planner.world.mesh.readers import formats_help
 
@@ -34,12 +34,12 @@ def add_arguments(p) -> None:
     p.add_argument("--out", metavar="DIR", default=None, help=f"where the results go (default {DEFAULT_OUT}/)")
     p.add_argument("--resume", action="store_true",
                    help="keep phantoms already finished in --out with the same mesh, robot and settings")
-    p.add_argument("--margin-mm", type=float, default=0.3, help="least clearance of every body part, mm (default 0.3)")
+    p.add_argument("--margin-mm", type=finite_float, default=0.3, help="least clearance of every body part, mm (default 0.3)")
     p.add_argument("--sweep", choices=("trace", "fill", "none"), default="trace",
                    help="sweep after each reachable insertion, on the wall patch the needle faces (default trace)")
     p.add_argument("--patch-mm", metavar="A_MM,B_MM", default="1,0.75",
                    help="semi-axes of the swept wall patch, mm (default 1,0.75: a 2 x 1.5 mm ellipse)")
-    p.add_argument("--tube-tilt-deg", metavar="DEG", type=float, default=0.0,
+    p.add_argument("--tube-tilt-deg", metavar="DEG", type=finite_float, default=0.0,
                    help="let the rigid tube pivot about the entry point by up to DEG degrees (default 0: on the entry axis)")
     p.add_argument("--no-report", action="store_true", help="write summary.csv and the plans only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")

@@ -21,7 +21,7 @@ from hw.calibration.calibrate_step import (
 )
 from hw.emulator.emulator import Emulator
 from hw.rig.rig import load_rig, save_rig
-from planner.cli.common import print_json
+from planner.cli.common import finite_float, print_json
 from planner.core.errors import ConfigError
 from planner.model.robot import load_robot
 
@@ -42,10 +42,10 @@ def add_arguments(p) -> None:
     g.add_argument("--port", metavar="DEV|sim", default=None, help="serial device of the OpenCM (needed with --step)")
     g.add_argument("--axes", default=None,
                    help="which axes to step, comma-separated (default: section1,section2 and stage if rig.toml has one)")
-    g.add_argument("--range-deg", type=float, default=25.0, help="largest bend stepped to, deg (default 25)")
-    g.add_argument("--step-deg", type=float, default=5.0, help="bend between steps, deg (default 5)")
-    g.add_argument("--travel-mm", type=float, default=40.0, help="how far the stage is stepped out, mm (default 40)")
-    g.add_argument("--step-mm", type=float, default=10.0, help="stage advance between steps, mm (default 10)")
+    g.add_argument("--range-deg", type=finite_float, default=25.0, help="largest bend stepped to, deg (default 25)")
+    g.add_argument("--step-deg", type=finite_float, default=5.0, help="bend between steps, deg (default 5)")
+    g.add_argument("--travel-mm", type=finite_float, default=40.0, help="how far the stage is stepped out, mm (default 40)")
+    g.add_argument("--step-mm", type=finite_float, default=10.0, help="stage advance between steps, mm (default 10)")
     g.add_argument("--camera-csv", metavar="FILE", default=None,
                    help="read each measurement from rows 'axis,step,value' a camera tool appends to FILE "
                         "(degrees for a section, mm for the stage) instead of typing it")

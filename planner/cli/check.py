@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from planner.cli.common import print_json
+from planner.cli.common import finite_float, print_json
 from planner.core.errors import CertificationError, PlanFileError
 from planner.model.robot import load_robot
 from planner.plan import load_plan
@@ -17,7 +17,7 @@ def add_arguments(p) -> None:
     p.add_argument("plan", metavar="PLAN", help="plan file (espin.plan/1 JSON)")
     p.add_argument("--phantom", metavar="MESH", default=None, help="the phantom mesh, if it moved since planning")
     p.add_argument("--robot", metavar="ROBOT_TOML", default=None, help="robot.toml to check against (default: shipped)")
-    p.add_argument("--margin-mm", type=float, default=None, help="clearance required, mm (default: the plan's own)")
+    p.add_argument("--margin-mm", type=finite_float, default=None, help="clearance required, mm (default: the plan's own)")
     p.add_argument("--json", action="store_true", help="print one JSON object with ok and the findings")
 
 

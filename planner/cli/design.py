@@ -9,7 +9,7 @@ from planner.batch.design_run import run_design
 from planner.batch.design_space import parse_vary
 from planner.batch.jobs import SWEEP_MODES, BatchSettings
 from planner.batch.run import RunOptions
-from planner.cli.common import add_robot_option, print_json
+from planner.cli.common import add_robot_option, finite_float, print_json
 from planner.core.errors import ConfigError
 
 EXAMPLE = ("espin design phantoms/ --vary bend_limit_deg=30,40,50,60 --vary section_length_mm=21,28,35\n"
@@ -28,10 +28,10 @@ def add_arguments(p) -> None:
     p.add_argument("--targets", metavar="all|NAME,...", default="all",
                    help="'all' (default): every branch the robot fits, generations 1..--max-generation; or names")
     p.add_argument("--max-generation", type=int, default=3, metavar="G", help="deepest generation offered (default 3)")
-    p.add_argument("--margin-mm", type=float, default=0.3, help="least clearance of every body part, mm (default 0.3)")
+    p.add_argument("--margin-mm", type=finite_float, default=0.3, help="least clearance of every body part, mm (default 0.3)")
     p.add_argument("--sweep", choices=SWEEP_MODES, default="none",
                    help="sweep after each reachable insertion (default none: the design question is reach)")
-    p.add_argument("--tube-tilt-deg", metavar="DEG", type=float, default=0.0,
+    p.add_argument("--tube-tilt-deg", metavar="DEG", type=finite_float, default=0.0,
                    help="tube tilt about the entry point every design may use, deg (default 0; or --vary tube_tilt_deg=...)")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", metavar="URL", default=None, help="a Dask distributed scheduler, tcp://HOST:8786")

@@ -15,6 +15,7 @@ from hw.run.progress import Progress
 from hw.run.runlog import default_log_path
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
+from planner.core.out_folder import check_writable
 from planner.model.robot import load_robot
 from planner.plan import load_plan
 
@@ -98,6 +99,8 @@ def run(args) -> int:
     rig = rig_from_args(args)
     robot = load_robot()
     log_path = None if args.dry_run else Path(args.log) if args.log else default_log_path(args.plan)
+    if log_path is not None:
+        check_writable(log_path, "--log")  # before the port is opened or anything moves
     if not args.dry_run and args.port != "sim":
         check_port(args.port, rig)
     progress = Progress(enabled=False if (args.no_progress or args.json) else None)

@@ -6,8 +6,9 @@ import re
 import sys
 from pathlib import Path
 
-from planner.cli.common import print_json
+from planner.cli.common import finite_float, print_json
 from planner.core.errors import ConfigError
+from planner.core.out_folder import check_writable
 from planner.world.generator.generator import generate_phantom, slicer_export_mesh, write_phantom
 
 EXAMPLE = "espin phantom generate --seed 1..6 --out cohort/"
@@ -16,13 +17,14 @@ EXAMPLE = "espin phantom generate --seed 1..6 --out cohort/"
 def add_arguments(p) -> None:
     p.add_argument("--seed", required=True, help="a seed N, or a range A..B (inclusive) writing one file each")
     p.add_argument("--generations", type=int, default=3, help="deepest generation meshed, 0-7 (default 3: segmental)")
-    p.add_argument("--pitch-mm", type=float, default=None, help="marching-cubes grid spacing, mm (default 0.9)")
-    p.add_argument("--variation", type=float, default=1.0, help="scale of the anatomical variation, 0-3 (default 1)")
+    p.add_argument("--pitch-mm", type=finite_float, default=None, help="marching-cubes grid spacing, mm (default 0.9)")
+    p.add_argument("--variation", type=finite_float, default=1.0, help="scale of the anatomical variation, 0-3 (default 1)")
     p.add_argument("--slicer-like", action="store_true",
                    help="a realistic 3D Slicer-style export instead: 6 generations, long trachea, LPS scanner "
                         "offset, ~75k faces (for benchmarks and batch tests; --generations/--pitch-mm ignored)")
     p.add_argument("--out", required=True, metavar="PATH",
                    help="PATH.stl (.obj/.ply/.off) for one seed, or a folder (files bronchus_sNNN.stl)")
+    p.add_argument("--force", action="store_true", help="replace meshes and sidecars that already exist")
     p.add_argument("--json", action="store_true", help="print one JSON object listing the files written")
 
 
@@ -49,9 +51,23 @@ def _targets_for(mesh_path: Path, seeds: list[int]) -> list[Path]:
     return [mesh_path / f"bronchus_s{s:03d}.stl" for s in seeds]
 
 
+def _check_outputs(outs: list[Path], force: bool) -> None:
+    """ConfigError before any work when a file cannot be written, or (without ``force``) when a
+    mesh or its sidecar NAME.json is there already."""
+    for out in outs[:1] + outs[-1:]:  # the same folder for every seed: its first and last names
+        check_writable(out, "--out")
+    if force:
+        return
+    there = [p for out in outs for p in (out, out.with_suffix(".json")) if p.exists()]
+    if there:
+        more = f" and {len(there) - 1} more" if len(there) > 1 else ""
+        raise ConfigError(f"--out: {there[0]}{more} exists already; give --force to replace it, or another --out")
+
+
 def run(args) -> int:
     seeds = parse_seeds(args.seed)
     outs = _targets_for(Path(args.out), seeds)
+    _check_outputs(outs, args.force)
     kw = {}
     if args.pitch_mm is not None:
         kw["pitch_mm"] = args.pitch_mm

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.cli.common import print_json
+from planner.cli.common import finite_float, print_json
 from planner.core.errors import ConfigError
 from planner.world.airway.naming import compare_with_ground_truth
 from planner.world.mesh.entry import parse_entry
@@ -21,7 +21,7 @@ def add_arguments(p) -> None:
     p.add_argument("--entry", metavar="X,Y,Z[:AX,AY,AZ]", default=None,
                    help="where the robot enters, mm (the centre of the trachea's end) and optionally the direction "
                         "into the trachea; overrides the detected entry and the sidecar's")
-    p.add_argument("--robot-diameter-mm", type=float, default=5.0, help="robot outer diameter for targets, mm (default 5)")
+    p.add_argument("--robot-diameter-mm", type=finite_float, default=5.0, help="robot outer diameter for targets, mm (default 5)")
     p.add_argument("--max-generation", type=int, default=3, help="deepest generation offered as a target (default 3)")
     p.add_argument("--out", metavar="DIR", default=None, help="also write a figure DIR/<name>_tree.png")
     p.add_argument("--json", action="store_true", help="print one JSON object (the contract)")

@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from planner.cli.common import add_robot_option, print_json, robot_from_args
+from planner.cli.common import add_robot_option, finite_float, print_json, robot_from_args
 from planner.cli.sweep_options import add_sweep_arguments, problem_from_args, settings_from_args
 from planner.core.atomic import atomic_write_json
 from planner.core.errors import ConfigError, SweepLeftOut
@@ -42,10 +42,10 @@ def add_arguments(p) -> None:
     p.add_argument("--entry", metavar="X,Y,Z[:AX,AY,AZ]", default=None,
                    help="where the robot enters, mm (the centre of the trachea's end) and optionally the direction "
                         "into the trachea; overrides the detected entry and the sidecar's")
-    p.add_argument("--margin-mm", metavar="MM", type=float, default=None, help="least clearance of every body part, mm (default 0.3)")
-    p.add_argument("--fixed-roll-deg", metavar="DEG", type=float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
+    p.add_argument("--margin-mm", metavar="MM", type=finite_float, default=None, help="least clearance of every body part, mm (default 0.3)")
+    p.add_argument("--fixed-roll-deg", metavar="DEG", type=finite_float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
     p.add_argument("--knots", metavar="N", type=int, default=None, help="optimiser knots along the insertion (default 24)")
-    p.add_argument("--tube-tilt-deg", metavar="DEG", type=float, default=0.0,
+    p.add_argument("--tube-tilt-deg", metavar="DEG", type=finite_float, default=0.0,
                    help="let the rigid tube pivot about the entry point by up to DEG degrees (default 0: on the entry "
                         "axis); the plan says how to set the tilt, by hand, before pushing")
     p.add_argument("--out", metavar="DIR", default=None, help=f"where plan.json, figures and summary.json go (default {DEFAULT_OUT}/)")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from planner.cli.common import add_robot_option, print_json, robot_from_args
+from planner.cli.common import add_robot_option, finite_float, print_json, robot_from_args
 from planner.model.kinematics import kinematics_for
 
 EXAMPLE = "espin robot fk --theta1-deg 20 --theta2-deg -10"
@@ -12,8 +12,8 @@ EXAMPLE = "espin robot fk --theta1-deg 20 --theta2-deg -10"
 
 def add_arguments(p) -> None:
     add_robot_option(p)
-    p.add_argument("--theta1-deg", type=float, default=0.0, help="section-1 bend, deg (+ towards +y, 'up')")
-    p.add_argument("--theta2-deg", type=float, default=0.0, help="section-2 bend, deg (+ towards +x, 'right')")
+    p.add_argument("--theta1-deg", type=finite_float, default=0.0, help="section-1 bend, deg (+ towards +y, 'up')")
+    p.add_argument("--theta2-deg", type=finite_float, default=0.0, help="section-2 bend, deg (+ towards +x, 'right')")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 

@@ -7,7 +7,7 @@ import math
 import os
 from pathlib import Path
 
-from planner.cli.common import add_robot_option, print_json, robot_from_args
+from planner.cli.common import add_robot_option, finite_float, print_json, robot_from_args
 from planner.core.atomic import atomic_write_json, atomic_write_text
 from planner.core.errors import ConfigError
 from planner.model.joint_profile import (
@@ -25,9 +25,9 @@ SUMMARY_JSON = "joint_profile.json"
 
 def add_arguments(p) -> None:
     add_robot_option(p)
-    p.add_argument("--N", type=float, default=None, metavar="N",
+    p.add_argument("--N", type=finite_float, default=None, metavar="N",
                    help="normalisation factor, S = N L (default: the robot's, 0.6 in the paper)")
-    p.add_argument("--L-mm", type=float, default=None, metavar="MM",
+    p.add_argument("--L-mm", type=finite_float, default=None, metavar="MM",
                    help="the paper's L, mm: origin to contact line (default: the robot's joint pitch, 3.5)")
     p.add_argument("--out", metavar="DIR", default=DEFAULT_OUT, help=f"where the figures go (default: {DEFAULT_OUT}/)")
     p.add_argument("--no-figures", action="store_true", help="compute and print only")

@@ -17,6 +17,7 @@ import argparse
 import math
 
 from hw.rig.rig import load_rig  # the rig file format lives with the hardware code
+from planner.cli.common import finite_float
 from planner.core.errors import ConfigError
 from planner.model.deposition import DepositionModel
 from planner.problems.sweep import MODES, Ellipse, SweepSettings
@@ -67,24 +68,24 @@ def add_sweep_arguments(parser: argparse.ArgumentParser) -> None:
                         "(an 80 x 50 mm ellipse on an A4 sheet, as in the paper)")
     g.add_argument("--ellipse-centre-mm", metavar="U,V", type=_centre_arg, default=None,
                    help="ellipse centre on the plane, mm (default 0,0: on the straight robot's axis)")
-    g.add_argument("--ellipse-rotation-deg", metavar="DEG", type=float, default=None,
+    g.add_argument("--ellipse-rotation-deg", metavar="DEG", type=finite_float, default=None,
                    help="rotation of the a axis from +u towards +v, deg (default 0)")
-    g.add_argument("--standoff-mm", metavar="MM", type=float, default=None,
+    g.add_argument("--standoff-mm", metavar="MM", type=finite_float, default=None,
                    help="distance from the straight needle tip to the target plane, mm (default 120, the paper's 12 cm)")
     g.add_argument("--mode", choices=MODES, default=None,
                    help="trace: follow the boundary; fill: optimise the deposit inside; points: visit --points (default trace)")
     g.add_argument("--loops", metavar="N", type=int, default=None,
                    help="trace: times round the ellipse; fill: passes over it (default 1)")
-    g.add_argument("--speed-mm-s", metavar="MM_S", type=float, default=None,
+    g.add_argument("--speed-mm-s", metavar="MM_S", type=finite_float, default=None,
                    help="footprint speed on the plane, mm/s (trace: along the boundary; points: between "
                         "targets; fill: the largest allowed) (default 10)")
     g.add_argument("--points", metavar="U,V;U,V...", type=_points_arg, default=None,
                    help="points mode: targets on the plane in mm, visited in order, e.g. '0,0;20,10;-15,-5'")
-    g.add_argument("--dwell-s", metavar="S", type=float, default=None,
+    g.add_argument("--dwell-s", metavar="S", type=finite_float, default=None,
                    help="points mode: time on each target, s (default 2)")
-    g.add_argument("--knot-dt-s", metavar="S", type=float, default=None,
+    g.add_argument("--knot-dt-s", metavar="S", type=finite_float, default=None,
                    help="largest time between plan knots for trace and points, s (default 0.05)")
-    g.add_argument("--cone-half-angle-deg", metavar="DEG", type=float, default=None,
+    g.add_argument("--cone-half-angle-deg", metavar="DEG", type=finite_float, default=None,
                    help="deposit spread: half-angle of the cone holding 86%% of the fibres, deg (default 8)")
     try:  # espin plan may already offer --rig; then that one is used
         g.add_argument("--rig", metavar="RIG_TOML", default=None,
