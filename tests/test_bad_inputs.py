@@ -104,7 +104,7 @@ CASES = [
     ("plan --target RMB@2", ["plan", "--target", "RMB@2"], 2, "[0, 1]"),
     ("plan --target 1,2", ["plan", "--target", "1,2"], 2, "three numbers"),
     # espin plan: options and files
-    ("plan --margin-mm nan", ["plan", "--margin-mm", "nan"], 2, "margin_mm"),
+    ("plan --margin-mm nan", ["plan", "--margin-mm", "nan"], 2, "--margin-mm"),
     ("plan --margin-mm -1", ["plan", "--margin-mm", "-1"], 2, "margin_mm"),
     ("plan --knots 1", ["plan", "--knots", "1"], 2, "knots"),
     ("plan --ellipse 0,1", ["plan", "--bench", "--ellipse", "0,1"], 2, "> 0"),
@@ -360,3 +360,89 @@ def test_batch_workers_end_with_their_parent(tmp_path, sig):
     assert code == 128 + sig, (code, after)
     lines = [line for line in after.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("espin batch: ") and "Traceback" not in after, after
+
+
+# ---- robust: path problems, non-finite numbers, settings-file keys, generate --force ----------
+
+ROBUST_CASES = [
+    # every path problem is one line and exit 2, before any work
+    ("plan --out under a file", ["plan", "--out", "{plan}/sub"], 2, "is a file, not a folder"),
+    ("plan --out under /proc", ["plan", "--out", "/proc/espin-out"], 2, "cannot write"),
+    ("plan --out under /sys", ["plan", "--out", "/sys/espin-out"], 2, "cannot write"),
+    ("plan --out 300-character name", ["plan", "--out", "{dir}/" + "n" * 300], 2, "shorter"),
+    ("plan --out 4443-character path", ["plan", "--out", "{dir}/" + "/".join(["p" * 200] * 22)], 2, "bytes long"),
+    ("execute --log under /proc", ["execute", "{plan}", "--port", "sim", "--yes", "--log", "/proc/run.jsonl"], 2,
+     "--log"),
+    ("execute --log under a file", ["execute", "{plan}", "--port", "sim", "--yes", "--log", "{plan}/run.jsonl"], 2,
+     "is a file"),
+    ("phantom generate --out under /proc", ["phantom", "generate", "--seed", "1", "--out", "/proc/g.stl"], 2,
+     "cannot write"),
+    ("phantom generate --out 300-character name", ["phantom", "generate", "--seed", "1", "--out",
+                                                   "{dir}/" + "g" * 300 + ".stl"], 2, "shorter"),
+    # generate never overwrites a mesh or its sidecar without --force
+    ("phantom generate over a mesh", ["phantom", "generate", "--seed", "1", "--out", "{unicode}"], 2, "--force"),
+    ("phantom generate over a sidecar", ["phantom", "generate", "--seed", "1", "--out", "{sidecar_only}"], 2,
+     "--force"),
+    # non-finite numbers in numeric options, refused by name
+    ("plan --fixed-roll-deg inf", ["plan", "--fixed-roll-deg", "inf"], 2, "--fixed-roll-deg"),
+    ("plan --fixed-roll-deg nan", ["plan", "--fixed-roll-deg", "nan"], 2, "--fixed-roll-deg"),
+    ("plan --tube-tilt-deg -inf", ["plan", "--tube-tilt-deg=-inf"], 2, "--tube-tilt-deg"),
+    ("plan --standoff-mm nan", ["plan", "--bench", "--standoff-mm", "nan"], 2, "--standoff-mm"),
+    ("plan --speed-mm-s inf", ["plan", "--bench", "--speed-mm-s", "inf"], 2, "--speed-mm-s"),
+    ("check --margin-mm nan", ["check", "{plan}", "--margin-mm", "nan"], 2, "--margin-mm"),
+    ("robot fk --theta1-deg inf", ["robot", "fk", "--theta1-deg", "inf"], 2, "--theta1-deg"),
+    ("robot profile --L-mm nan", ["robot", "profile", "--L-mm", "nan", "--no-figures"], 2, "--L-mm"),
+    ("phantom info --robot-diameter-mm inf", ["phantom", "info", "{DEFAULT}", "--robot-diameter-mm", "inf"], 2,
+     "--robot-diameter-mm"),
+    ("phantom generate --variation nan", ["phantom", "generate", "--seed", "1", "--variation", "nan",
+                                          "--out", "{dir}/v.stl"], 2, "--variation"),
+    ("batch --margin-mm inf", ["batch", "{dir}", "--margin-mm", "inf"], 2, "--margin-mm"),
+    ("batch --patch-mm inf,1", ["batch", "{dir}", "--patch-mm", "inf,1"], 2, "--patch-mm"),
+    ("design --tube-tilt-deg nan", ["design", "{dir}", "--vary", "bend_limit_deg=30", "--tube-tilt-deg", "nan"], 2,
+     "--tube-tilt-deg"),
+    ("calibrate --step-deg inf", ["calibrate", "--step-deg", "inf", "--out", "{dir}/r.toml"], 2, "--step-deg"),
+    # unknown keys in the settings files, with the nearest known key
+    ("robot info misspelt key", ["robot", "info", "--robot", "{misspelt_robot}"], 2,
+     "unknown key bend_limt_deg in [sections] of"),
+    ("plan misspelt robot key", ["plan", "--robot", "{misspelt_robot}"], 2, "did you mean bend_limit_deg?"),
+    ("execute unknown rig key", ["execute", "{plan}", "--port", "sim", "--dry-run", "--rig", "{unknown_rig}"], 2,
+     "unknown key rate_hx in [stream] of"),
+]
+
+
+@pytest.fixture(scope="module")
+def robust_files(files):
+    """The catalogue's inputs and a misspelt robot.toml, a rig.toml with an unknown key and a lone sidecar."""
+    d = files["dir"]
+    robot = (REPO / "planner" / "data" / "robot.toml").read_text()
+    (d / "misspelt_robot.toml").write_text(robot.replace("bend_limit_deg = 30.0", "bend_limit_deg = 30.0\n"
+                                                         "bend_limt_deg = 45", 1))
+    rig = (REPO / "hw" / "data" / "rig.toml").read_text()
+    (d / "unknown_rig.toml").write_text(rig.replace("[stream]\n", "[stream]\nrate_hx = 100\n", 1))
+    (d / "sidecar_only.json").write_text("{}")
+    return {**files, "misspelt_robot": d / "misspelt_robot.toml", "unknown_rig": d / "unknown_rig.toml",
+            "sidecar_only": d / "sidecar_only.stl"}
+
+
+@pytest.mark.parametrize("name, argv, code, words", ROBUST_CASES, ids=[c[0] for c in ROBUST_CASES])
+def test_robust_bad_input_is_one_line_with_the_right_exit_code(robust_files, name, argv, code, words, capsys,
+                                                               tmp_path):
+    before = {p.name: p.stat().st_mtime_ns for p in robust_files["dir"].iterdir()}
+    test_bad_input_is_one_line_with_the_right_exit_code(robust_files, name, argv, code, words, capsys, tmp_path)
+    assert {p.name: p.stat().st_mtime_ns for p in robust_files["dir"].iterdir()} == before  # nothing written
+
+
+# ---- robust: a batch row for every mesh-like entry -------------------------------------------
+
+def test_batch_gives_a_mesh_row_to_every_entry_it_cannot_read(tmp_path, capsys):
+    folder = tmp_path / "links"
+    folder.mkdir()
+    (folder / "dangling.stl").symlink_to(tmp_path / "nowhere" / "x.stl")
+    (folder / "loop.stl").symlink_to(folder / "loop.stl")
+    (folder / "a folder.obj").mkdir()
+    code, err = _run(["batch", folder, "--out", tmp_path / "out", "--no-report", "--no-progress", "--workers", "1"],
+                     capsys)
+    assert code == 0, err
+    rows = (tmp_path / "out" / "summary.csv").read_text().splitlines()[1:]
+    got = {r.split(",")[0]: r.split(",")[3] for r in rows}
+    assert got == {"a folder.obj": "mesh", "dangling.stl": "mesh", "loop.stl": "mesh"}, rows

@@ -98,11 +98,29 @@ def find_meshes(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise ConfigError(f"{folder} is not a folder; give the folder that holds the phantom meshes")
-    meshes = sorted(p for p in folder.iterdir() if p.is_file() and is_mesh_file(p))
+    # a mesh-like name that cannot be read (a dangling or looping link, a folder) is kept: its
+    # phantom gets a row with reason 'mesh' instead of vanishing from the table
+    meshes = sorted(p for p in folder.iterdir() if is_mesh_file(p))
     if not meshes:
         raise ConfigError(f"no mesh files ({', '.join(supported_suffixes())}) in {folder}; put the phantoms there or "
                           f"make some with 'espin phantom generate --seed 1..5 --out {folder}'")
     return meshes
+
+
+def absolute_mesh_path(path: Path) -> str:
+    """``path`` with its links resolved, or made absolute where they cannot be (a link loop)."""
+    try:
+        return str(path.resolve())
+    except (OSError, RuntimeError):
+        return str(path.absolute())
+
+
+def mesh_bytes(path: str | Path) -> int:
+    """The size of a mesh file, 0 when it cannot be read."""
+    try:
+        return Path(path).stat().st_size
+    except OSError:
+        return 0
 
 
 def safe_name(text: str) -> str:
@@ -118,12 +136,20 @@ def input_key(mesh_path: Path, robot_sha256: str, settings: BatchSettings) -> st
     side = sidecar_path(mesh_path)
     asked = settings_fields(settings, omit_if_default=("tube_tilt_deg",))
     return sha256_json({
-        "mesh": sha256_file(mesh_path),
+        "mesh": _sha256_or_error(mesh_path),
         "sidecar": sha256_file(side) if side.is_file() else None,
         "robot": robot_sha256,
         "settings": asked,
         "batch_version": BATCH_VERSION,
     })
+
+
+def _sha256_or_error(path: Path) -> str:
+    """sha256 of a file, or what stops it being read (its job then ends in a 'mesh' row)."""
+    try:
+        return sha256_file(path)
+    except OSError as e:
+        return f"unreadable: {e.strerror or e}"
 
 
 def item_key(phantom_key: str, target_spec: str) -> str:

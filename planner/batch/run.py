@@ -22,7 +22,15 @@ from tqdm import tqdm
 
 from planner.batch import store
 from planner.batch.executors import run_dask, run_processes, run_serial
-from planner.batch.jobs import BATCH_VERSION, BatchSettings, PhantomJob, find_meshes, input_key
+from planner.batch.jobs import (
+    BATCH_VERSION,
+    BatchSettings,
+    PhantomJob,
+    absolute_mesh_path,
+    find_meshes,
+    input_key,
+    mesh_bytes,
+)
 from planner.batch.report import write_report
 from planner.batch.rows import empty_row, read_summary, summary_csv_text
 from planner.core.atomic import atomic_write_json, atomic_write_text, plain, read_json_or_none
@@ -80,7 +88,7 @@ def _jobs(meshes: list[Path], out_dir: Path, robot, robot_toml, settings: BatchS
     """(jobs to run, rows resumed per phantom name, items resumed)."""
     jobs, resumed_rows, items_resumed = [], {}, 0
     for m in meshes:
-        job = PhantomJob(str(m.resolve()), m.name, input_key(m, robot.sha256, settings),
+        job = PhantomJob(absolute_mesh_path(m), m.name, input_key(m, robot.sha256, settings),
                          str(Path(robot_toml).resolve()) if robot_toml else None, settings, display_path=str(m))
         if resume:
             rows, done = store.finished_rows(out_dir, m.name, job.key)
@@ -94,7 +102,7 @@ def _jobs(meshes: list[Path], out_dir: Path, robot, robot_toml, settings: BatchS
         jobs.append(job)
     # Largest mesh first (longest-processing-time first): the last phantom to start is a short one,
     # so workers finish together. Rows are sorted by name afterwards anyway.
-    jobs.sort(key=lambda j: -Path(j.mesh_path).stat().st_size)
+    jobs.sort(key=lambda j: -mesh_bytes(j.mesh_path))
     return jobs, resumed_rows, items_resumed
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from planner.batch.jobs import BatchSettings
@@ -57,8 +58,8 @@ def settings_from_args(args):
     if spec.lower() != "all" and not targets:
         raise ConfigError(f"--targets {args.targets!r}: give 'all' or branch names separated by commas, e.g. RMB,LMB")
     try:
-        a, b = (float(v) for v in args.patch_mm.split(","))
-    except ValueError:
+        a, b = (finite_float(v) for v in args.patch_mm.split(","))
+    except (ValueError, argparse.ArgumentTypeError):
         raise ConfigError(f"--patch-mm {args.patch_mm!r}: give two semi-axes A_MM,B_MM, e.g. 1,0.75") from None
     return BatchSettings(targets=targets, max_generation=args.max_generation, margin_mm=args.margin_mm,
                          sweep_mode=args.sweep, patch_a_mm=a, patch_b_mm=b, tube_tilt_deg=args.tube_tilt_deg)
