@@ -446,3 +446,27 @@ def test_batch_gives_a_mesh_row_to_every_entry_it_cannot_read(tmp_path, capsys):
     rows = (tmp_path / "out" / "summary.csv").read_text().splitlines()[1:]
     got = {r.split(",")[0]: r.split(",")[3] for r in rows}
     assert got == {"a folder.obj": "mesh", "dangling.stl": "mesh", "loop.stl": "mesh"}, rows
+
+
+# ---- robust: two runs into one --out ---------------------------------------------------------
+
+def test_a_second_run_into_the_same_out_is_refused_while_the_first_runs(files, tmp_path, capsys):
+    out = tmp_path / "out"
+    shutil.copytree(files["plan"].parent, out)
+    before = _tree(out)
+    first, master = _espin(["plan", "--out", out, "--no-figures"])
+    try:
+        _read(master, until="loading")  # the first run holds the folder from before its first progress line
+        code, err = _run(["plan", "--out", out, "--no-figures"], capsys)
+        first.send_signal(signal.SIGINT)
+        _read(master)
+        assert first.wait() == 130
+    finally:
+        os.close(master)
+        if first.poll() is None:
+            first.kill()
+    assert code == 2, err
+    _one_line(err)
+    assert "another espin run is writing" in err[0], err
+    assert _tree(out) == before
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["out"]  # the lock went with the first run
