@@ -23,7 +23,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from planner.cli import main
+from planner.cli import build_parser, join_negative_values, main
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT = REPO / "phantoms" / "default.stl"
@@ -470,3 +470,19 @@ def test_a_second_run_into_the_same_out_is_refused_while_the_first_runs(files, t
     assert "another espin run is writing" in err[0], err
     assert _tree(out) == before
     assert sorted(q.name for q in tmp_path.iterdir()) == ["out"]  # the lock went with the first run
+
+
+# ---- robust: coordinates that begin with a minus sign ----------------------------------------
+
+def test_options_take_coordinates_that_begin_with_a_minus_sign():
+    argv = ["plan", "--entry", "-12.5,160,-480:0,0.1,-1", "--target", "-3,40,-120", "--ellipse-centre-mm", "-5,3",
+            "--points", "-1,2;3,-4", "--fixed-roll-deg", "-20", "--no-figures"]
+    args = build_parser(argv).parse_args(join_negative_values(build_parser(argv), argv))
+    assert args.entry == "-12.5,160,-480:0,0.1,-1" and args.target == "-3,40,-120"
+    assert args.ellipse_centre_mm == (-5.0, 3.0) and args.points == ((-1.0, 2.0), (3.0, -4.0))
+    assert args.fixed_roll_deg == -20.0 and args.no_figures
+
+
+def test_the_documented_entry_form_works(capsys):
+    code, err = _run(["phantom", "info", DEFAULT, "--entry", "-0.0,0,0:0.001,0.1025,-0.9947", "--json"], capsys)
+    assert code == 0, err

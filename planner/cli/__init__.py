@@ -20,6 +20,7 @@ import argparse  # noqa: E402
 import importlib  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
+import re  # noqa: E402
 import signal  # noqa: E402
 import sys  # noqa: E402
 
@@ -82,6 +83,37 @@ def _add_leaf(sub, name: str, module: str, help_text: str, load: bool) -> None:
     p.set_defaults(func=mod.run)
 
 
+NEGATIVE_VALUE = re.compile(r"-(\d|\.\d|inf\b|nan\b|infinity\b)", re.IGNORECASE)
+"""A value that begins with a minus sign but is a number or a list of numbers (``-12.5,160,-480``,
+``-0.5``, ``-inf``), which argparse would take for an option."""
+
+
+def _value_options(parser: argparse.ArgumentParser) -> set[str]:
+    """The option strings, in ``parser`` and its subcommands, that take exactly one value."""
+    found = set()
+    for action in parser._actions:  # argparse offers no public walk over its actions
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                found |= _value_options(sub)
+        elif action.option_strings and action.nargs is None:
+            found.update(o for o in action.option_strings if o.startswith("--"))
+    return found
+
+
+def join_negative_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``argv`` with each ``--option -12.5,160,-480`` written ``--option=-12.5,160,-480`` (the
+    form argparse reads), for the options of ``parser`` that take a value."""
+    options, out, i = _value_options(parser), [], 0
+    while i < len(argv):
+        if argv[i] in options and i + 1 < len(argv) and NEGATIVE_VALUE.match(argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     """The ``espin`` parser, with the options of the subcommand chosen in ``argv`` loaded."""
     parser = argparse.ArgumentParser(
@@ -114,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         interrupt.install()
         interrupt.check()
         parser = build_parser(argv)  # imports the chosen subcommand: a stop may come here too
-        args = parser.parse_args(argv)
+        args = parser.parse_args(join_negative_values(parser, argv))
         if not getattr(args, "func", None):
             parser.print_help()
             return 0
