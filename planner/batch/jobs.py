@@ -15,6 +15,7 @@ from pathlib import Path
 from planner.core.errors import ConfigError
 from planner.core.hashing import settings_fields, sha256_file, sha256_json, sha256_text
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
+from planner.planning.phantom_sweep import DEFAULT_PATCH_MM, SPOT_SIZED
 from planner.planning.pipeline import PlanSettings, insertion_settings
 from planner.problems.sweep import SweepSettings
 from planner.world.mesh.readers import is_mesh_file, supported_suffixes
@@ -40,10 +41,11 @@ class BatchSettings:
     sweep_mode: str = "trace"
     """Sweep after each reachable insertion: 'trace' (the patch boundary: coverage, uniformity,
     overspray and tracking), 'fill' (no tracking figure) or 'none' (insertion only)."""
-    patch_a_mm: float = 1.0
-    """Semi-axis of the wall patch the jet sweeps, along its u axis, mm."""
-    patch_b_mm: float = 0.75
-    """Semi-axis of the wall patch along v, mm."""
+    patch_a_mm: float = DEFAULT_PATCH_MM[0]
+    """Semi-axis of the wall patch the jet sweeps, along its u axis, mm (0: the jet's spot radius
+    where it lands, planner.planning.phantom_sweep.DEFAULT_PATCH_MM)."""
+    patch_b_mm: float = DEFAULT_PATCH_MM[1]
+    """Semi-axis of the wall patch along v, mm (0: the jet's spot radius)."""
     sweep_speed_mm_s: float = 5.0
     """Footprint speed of the sweep on the wall, mm/s."""
     tube_tilt_deg: float = 0.0
@@ -57,6 +59,8 @@ class BatchSettings:
         for k, lo, hi in (("margin_mm", 0.0, 5.0), ("patch_a_mm", 0.1, 50.0), ("patch_b_mm", 0.1, 50.0),
                           ("sweep_speed_mm_s", 0.1, 500.0)):
             v = getattr(self, k)
+            if k.startswith("patch_") and v == SPOT_SIZED:
+                continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
                 raise ConfigError(f"{k} must be in [{lo}, {hi}], got {v!r}")
         if not (isinstance(self.tube_tilt_deg, (int, float)) and 0.0 <= self.tube_tilt_deg <= MAX_TUBE_TILT_DEG):

@@ -140,8 +140,15 @@ def write_report(out_dir: str | Path, rows: list[dict], phantoms: dict, meta: di
 def _settings_line(meta: dict) -> str:
     s = meta.get("settings", {})
     tg = ", ".join(s.get("targets") or ()) or f"every branch the robot fits, generations 1-{s.get('max_generation')}"
-    return (f"targets: {tg}; margin {s.get('margin_mm')} mm; sweep {s.get('sweep_mode')} over a "
-            f"{s.get('patch_a_mm')} x {s.get('patch_b_mm')} mm wall patch (semi-axes) at {s.get('sweep_speed_mm_s')} mm/s")
+    return (f"targets: {tg}; margin {s.get('margin_mm')} mm; sweep {s.get('sweep_mode')} over "
+            f"{_patch_words(s.get('patch_a_mm'), s.get('patch_b_mm'))} at {s.get('sweep_speed_mm_s')} mm/s")
+
+
+def _patch_words(a_mm, b_mm) -> str:
+    """The wall patch of a batch's settings in words, full axes (0 semi-axes: the jet's spot)."""
+    if not a_mm or not b_mm:
+        return "a wall patch the size of the jet's spot"
+    return f"a {2 * float(a_mm):g} x {2 * float(b_mm):g} mm wall patch (full axes)"
 
 
 def _headline(st: dict, meta: dict) -> list[str]:

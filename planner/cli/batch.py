@@ -9,6 +9,7 @@ from planner.batch.jobs import BatchSettings
 from planner.batch.run import RunOptions, run_batch
 from planner.cli.common import add_robot_option, finite_float, print_json
 from planner.core.errors import ConfigError
+from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
 from planner.world.mesh.readers import formats_help
 
 EXAMPLE = ("espin batch phantoms/ --out results/batch          # every shipped phantom, all cores\n"
@@ -38,8 +39,9 @@ def add_arguments(p) -> None:
     p.add_argument("--margin-mm", type=finite_float, default=0.3, help="least clearance of every body part, mm (default 0.3)")
     p.add_argument("--sweep", choices=("trace", "fill", "none"), default="trace",
                    help="sweep after each reachable insertion, on the wall patch the needle faces (default trace)")
-    p.add_argument("--patch-mm", metavar="A_MM,B_MM", default="1,0.75",
-                   help="semi-axes of the swept wall patch, mm (default 1,0.75: a 2 x 1.5 mm ellipse)")
+    p.add_argument("--patch-mm", metavar="A_MM,B_MM", default="spot",
+                   help="semi-axes of the swept wall patch, mm (e.g. 1,0.75: a 2 x 1.5 mm ellipse); default 'spot': "
+                        "the jet's spot where it lands (its radius at the flight from the final pose)")
     p.add_argument("--tube-tilt-deg", metavar="DEG", type=finite_float, default=0.0,
                    help="let the rigid tube pivot about the entry point by up to DEG degrees (default 0: on the entry axis)")
     p.add_argument("--no-report", action="store_true", help="write summary.csv and the plans only")
@@ -58,9 +60,9 @@ def settings_from_args(args):
     if spec.lower() != "all" and not targets:
         raise ConfigError(f"--targets {args.targets!r}: give 'all' or branch names separated by commas, e.g. RMB,LMB")
     try:
-        a, b = (finite_float(v) for v in args.patch_mm.split(","))
+        a, b = DEFAULT_PATCH_MM if args.patch_mm.strip() == "spot" else (finite_float(v) for v in args.patch_mm.split(","))
     except (ValueError, argparse.ArgumentTypeError):
-        raise ConfigError(f"--patch-mm {args.patch_mm!r}: give two semi-axes A_MM,B_MM, e.g. 1,0.75") from None
+        raise ConfigError(f"--patch-mm {args.patch_mm!r}: give two semi-axes A_MM,B_MM, e.g. 1,0.75, or 'spot'") from None
     return BatchSettings(targets=targets, max_generation=args.max_generation, margin_mm=args.margin_mm,
                          sweep_mode=args.sweep, patch_a_mm=a, patch_b_mm=b, tube_tilt_deg=args.tube_tilt_deg)
 

@@ -51,8 +51,8 @@ def add_arguments(p) -> None:
     p.add_argument("--out", metavar="DIR", default=None, help=f"where plan.json, figures and summary.json go (default {DEFAULT_OUT}/)")
     p.add_argument("--patch", metavar="NAME|auto", default="auto",
                    help="wall patch the jet sweeps after the insertion: a sidecar target name, or 'auto' (default) = "
-                        "where the needle points at the end of the insertion; its size is --ellipse (default 2,1.5 "
-                        "in a phantom: 1,0.75)")
+                        "where the needle points at the end of the insertion; its semi-axes are --ellipse (default in a "
+                        "phantom: the jet's spot radius where it lands)")
     p.add_argument("--no-sweep", action="store_true", help="plan the insertion alone")
     p.add_argument("--no-figures", action="store_true", help="skip the figures (faster)")
     p.add_argument("--json", action="store_true", help="print one JSON object: plan_path, certificate, metrics, solver (or error)")
@@ -239,7 +239,7 @@ def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_ti
         print(f"  tube tilt (limit {m['tube_tilt_limit_deg']:g}°): {tilt_instruction(done.plan)}")
     if done.sweep is not None:
         sm, patch = done.sweep.metrics, done.patch
-        print(f"  sweep over a {patch.a_mm:g} x {patch.b_mm:g} mm wall patch: coverage {sm['coverage']:.2f}, "
+        print(f"  sweep over a {2 * patch.a_mm:.2g} x {2 * patch.b_mm:.2g} mm wall patch (full axes): coverage {sm['coverage']:.2f}, "
               f"uniformity CV {sm['uniformity_cv']:.2f}, overspray {sm['overspray']:.2f}, {sm['duration_s']:.1f} s, "
               f"body clearance {sm['min_clearance_mm']:.2f} mm")
     if figures:

@@ -30,10 +30,12 @@ from planner.problems.sweep_result import SweepResult
 from planner.world.clearance.certify import certify_motion
 from planner.world.clearance.collision import CollisionModel
 
-DEFAULT_PATCH_MM = (1.0, 0.75)
-"""Semi-axes of the wall patch the jet sweeps after the insertion: small, because the airway wall
-curves away from its tangent plane within a few millimetres (2 x 1.5 mm failed on most shipped
-phantoms in the batch; the jet spot, ~1 mm wide at these flight lengths, covers the rest)."""
+SPOT_SIZED = 0.0
+"""A wall-patch semi-axis of 0: as large as the jet's spot where it lands (see :func:`spot_sized`)."""
+DEFAULT_PATCH_MM = (SPOT_SIZED, SPOT_SIZED)
+"""Semi-axes of the default wall patch: the jet's spot radius at the final pose's flight to the wall
+(its 86 % radius, from the jet model and the deposition cone), so coverage, uniformity and overspray
+measure a sweep over at least one spot, not a patch smaller than what the jet sprays at once."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +64,8 @@ class WallPatch:
             raise ConfigError(f"wall patch centre and normal must be 3 finite numbers each, got {self.centre_mm!r}, {self.normal!r}")
         if np.linalg.norm(n) < 1e-9:
             raise ConfigError("wall patch normal must not be zero")
-        Ellipse(self.a_mm, self.b_mm)  # same checks as the bench ellipse
+        # same checks as the bench ellipse; 0 (SPOT_SIZED) is sized from the jet when the sweep is planned
+        Ellipse(self.a_mm if self.a_mm != SPOT_SIZED else 1.0, self.b_mm if self.b_mm != SPOT_SIZED else 1.0)
 
     @classmethod
     def from_target(cls, phantom, name: str, a_mm: float = 3.0, b_mm: float = 2.0) -> WallPatch:
@@ -110,6 +113,8 @@ class PhantomSweep:
     plane2phantom: np.ndarray
     certificate: dict
     metrics: dict
+    patch: WallPatch | None = None
+    """The patch swept, its SPOT_SIZED semi-axes replaced by the jet's spot radius."""
 
 
 @dataclass(frozen=True)
@@ -160,6 +165,18 @@ def _start_pose(start_q) -> np.ndarray:
     if q0.shape != (4,) or not np.all(np.isfinite(q0)):
         raise ConfigError(f"start_q must be (depth_mm, roll_rad, theta1_rad, theta2_rad), got {start_q!r}")
     return q0
+
+
+def spot_sized(patch: WallPatch, jet: Jet, q0: np.ndarray, plane2base: np.ndarray, deposition) -> WallPatch:
+    """``patch`` with each SPOT_SIZED semi-axis replaced by the jet's spot radius where it lands:
+    the flight from the start pose ``q0`` to the patch plane (``plane2base`` (4, 4)) times the tan
+    of the deposit's cone half-angle (the radius holding 86 % of the fibres), mm."""
+    if patch.a_mm != SPOT_SIZED and patch.b_mm != SPOT_SIZED:
+        return patch
+    _, _, flight = jet.footprint(q0[None, 2:], plane2base)
+    r = float(flight[0]) * math.tan(deposition.cone_half_angle_rad) if flight[0] > 0 else 1.0  # no flight: jet_misses next
+    return replace(patch, a_mm=patch.a_mm if patch.a_mm != SPOT_SIZED else r,
+                   b_mm=patch.b_mm if patch.b_mm != SPOT_SIZED else r)
 
 
 def _patch_settings(jet: Jet, q0: np.ndarray, plane2base: np.ndarray, patch: WallPatch,
@@ -273,7 +290,9 @@ def plan_sweep_in_phantom(robot: Robot, phantom, start: SweepStart, patch: WallP
     B = base2phantom_batch(E, q0[0], q0[1], *map(float, tilt_rad))[0]
     P_ph = patch.plane2phantom()
     jet = jet_for(robot)
-    settings = _patch_settings(jet, q0, np.linalg.inv(B) @ P_ph, patch, settings or SweepSettings())
+    settings = settings or SweepSettings()
+    patch = spot_sized(patch, jet, q0, np.linalg.inv(B) @ P_ph, settings.deposition)
+    settings = _patch_settings(jet, q0, np.linalg.inv(B) @ P_ph, patch, settings)
     problem = SweepProblem(robot, checks.tick_maps)
     limit = checks.max_gap_mm if checks.max_gap_mm is not None else max(2.0, min(patch.a_mm, patch.b_mm))
     cast = _WallCast(phantom.wall_mesh, jet, B, P_ph, limit)
@@ -289,7 +308,8 @@ def plan_sweep_in_phantom(robot: Robot, phantom, start: SweepStart, patch: WallP
     K = len(result.t_s)
     q = np.column_stack([np.full(K, q0[0]), np.full(K, q0[1]), result.theta_rad])
     cert = _certify(collision_model or CollisionModel.from_phantom(phantom), jet, q, E, margin_mm, tilt_rad)
-    return PhantomSweep(result, q, hits, fp, P_ph, cert.to_dict(), _wall_metrics(result, fp, gap, cert.min_clearance_mm))
+    return PhantomSweep(result, q, hits, fp, P_ph, cert.to_dict(), _wall_metrics(result, fp, gap, cert.min_clearance_mm),
+                        patch)
 
 
 def final_pose(segment: Segment) -> np.ndarray:

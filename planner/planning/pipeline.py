@@ -65,9 +65,9 @@ class PlanSettings:
     """The sweep after the insertion (mode, speed, loops, ...); None plans the insertion alone. Its
     ellipse, plane, start pose and standoff are replaced from the wall patch and the final pose."""
     patch_a_mm: float = DEFAULT_PATCH_MM[0]
-    """Semi-axis of the swept wall patch along its u axis, mm."""
+    """Semi-axis of the swept wall patch along its u axis, mm (0: the jet's spot radius there)."""
     patch_b_mm: float = DEFAULT_PATCH_MM[1]
-    """Semi-axis of the swept wall patch along v, mm."""
+    """Semi-axis of the swept wall patch along v, mm (0: the jet's spot radius there)."""
     patch: str = "auto"
     """'auto': the wall patch the needle faces at the end of the insertion; else a sidecar target name."""
 
@@ -175,4 +175,4 @@ class PhantomPlanner:
         else:
             patch = WallPatch.from_target(self.phantom, st.patch, a, b)
         sweep = sweep_after(self.robot, self.phantom, self.insertion_planner, result, patch, st.sweep)
-        return sweep, patch
+        return sweep, sweep.patch or patch  # the patch as swept (a spot-sized default has its size then)
