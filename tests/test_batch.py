@@ -14,6 +14,7 @@ from planner.batch.jobs import BatchSettings, input_key
 from planner.batch.rows import (
     ALL_COLUMNS,
     GOLDEN_FILE,
+    RENAMED_COLUMNS,
     SUMMARY_COLUMNS,
     key_figures,
     read_summary,
@@ -31,7 +32,7 @@ INSERTION_REASONS = {"bend_limit", "out_of_reach", "rigid_tube", "lumen_narrow",
                      "certification"}
 SWEEP_REASONS = {"jet_misses", "jet_blocked", "unreachable", "limits", "certification", "error"}
 SETTINGS = BatchSettings(max_generation=1)  # the main bronchi: two targets a phantom keeps the suite fast
-DETERMINISTIC = ("phantom", "target", "reachable", "reason", "min_clearance_mm", "depth_mm", "iterations",
+DETERMINISTIC = ("phantom", "target", "reachable", "reason", "insertion_clearance_mm", "depth_mm", "iterations",
                  "coverage", "uniformity_cv", "overspray", "tracking_rms_mm", "branch", "generation", "sweep_reason")
 
 
@@ -85,7 +86,7 @@ def test_summary_contract_and_rows(cohort):
     for r in rows:
         if r["reachable"]:
             assert r["reason"] == ""
-            assert r["min_clearance_mm"] >= SETTINGS.margin_mm - 1e-9
+            assert r["insertion_clearance_mm"] >= SETTINGS.margin_mm - 1e-9
             assert r["depth_mm"] > 0 and r["iterations"] > 0 and r["plan_time_s"] > 0
             assert r["sweep_reason"] in SWEEP_REASONS | {""}
             if r["sweep_reason"] == "":  # a certified sweep: its deposit figures are real fractions
@@ -96,7 +97,7 @@ def test_summary_contract_and_rows(cohort):
                 assert r["coverage"] is None and r["message"]
         else:
             assert r["reason"] and r["message"], r
-            assert r["min_clearance_mm"] is None and r["coverage"] is None and r["plan_file"] == ""
+            assert r["insertion_clearance_mm"] is None and r["coverage"] is None and r["plan_file"] == ""
 
 
 def test_corrupt_mesh_is_a_row_with_its_reason(cohort):
@@ -121,7 +122,8 @@ def test_plans_are_certified_plan_files_of_the_right_mesh(cohort):
         ins = plan.segment("insertion")
         assert ins.knots["depth_mm"][-1] == pytest.approx(r["depth_mm"], rel=1e-5)
         # The plan's certified clearance covers insertion and sweep: never above either one.
-        assert plan.certificate["min_clearance_mm"] <= r["min_clearance_mm"] + 1e-5  # the CSV keeps 6 digits
+        assert plan.certificate["min_clearance_mm"] <= r["insertion_clearance_mm"] + 1e-5  # the CSV keeps 6 digits
+        assert r["plan_clearance_mm"] == pytest.approx(plan.certificate["min_clearance_mm"], abs=1e-5)  # the plan's own
         sweep = plan.segment("sweep")
         assert (sweep is not None) == (r["sweep_reason"] == "")
         if sweep is not None:  # depth and roll are held at the insertion's end through the sweep
@@ -243,11 +245,11 @@ def test_settings_name_the_bad_value(kw, word):
 
 def test_csv_round_trip():
     row = {c: None for c in ALL_COLUMNS} | {"phantom": "a, b.stl", "target": "RMB", "reachable": True, "reason": "",
-                                            "min_clearance_mm": 1.23456789, "iterations": 12, "coverage": 1.0,
+                                            "insertion_clearance_mm": 1.23456789, "iterations": 12, "coverage": 1.0,
                                             "message": "said \"why\", twice"}
     (back,) = _read_text(summary_csv_text([row]))
     assert back["phantom"] == "a, b.stl" and back["reachable"] is True and back["iterations"] == 12
-    assert back["min_clearance_mm"] == pytest.approx(1.23456789, rel=1e-5) and back["depth_mm"] is None
+    assert back["insertion_clearance_mm"] == pytest.approx(1.23456789, rel=1e-5) and back["depth_mm"] is None
     assert back["message"] == row["message"]
 
 
@@ -267,12 +269,14 @@ def test_reference_batch_golden():
     figures the report links, and the key figures recorded in golden.json."""
     summary = REFERENCE / "summary.csv"
     assert summary.is_file(), "the reference batch is missing: espin batch phantoms/ --out results/batch"
-    header = summary.read_text().splitlines()[0].split(",")
-    assert tuple(header) == ALL_COLUMNS
+    header = tuple(RENAMED_COLUMNS.get(c, c) for c in summary.read_text().splitlines()[0].split(","))
+    # a reference batch run before plan_clearance_mm existed reads back under today's names without it
+    expected = ALL_COLUMNS if "plan_clearance_mm" in header else tuple(c for c in ALL_COLUMNS if c != "plan_clearance_mm")
+    assert header == expected
     rows = read_summary(summary)
     golden = json.loads((REFERENCE / GOLDEN_FILE).read_text())
     now = key_figures(rows)
-    assert now["columns"] == golden["columns"]
+    assert tuple(RENAMED_COLUMNS.get(c, c) for c in golden["columns"]) == header
     assert (now["items"], now["reachable"]) == (golden["items"], golden["reachable"])
     assert set(now["phantoms"]) == set(golden["phantoms"])
     shipped = {p.name for p in (REPO / "phantoms").glob("*.stl")}
@@ -285,7 +289,7 @@ def test_reference_batch_golden():
     for r in rows:
         assert r["reachable"] or r["reason"] in INSERTION_REASONS | {"mesh", "no_target", "no_targets"}
         if r["reachable"]:
-            assert r["min_clearance_mm"] >= 0.3 - 1e-9 and math.isfinite(r["depth_mm"])
+            assert r["insertion_clearance_mm"] >= 0.3 - 1e-9 and math.isfinite(r["depth_mm"])
     html = (REFERENCE / "report.html").read_text()
     md = (REFERENCE / "report.md").read_text()
     for name in now["phantoms"]:
@@ -315,7 +319,7 @@ def test_replanning_a_shipped_phantom_reproduces_its_reference_rows(tmp_path):
         ref = reference[r["target"]]
         assert (r["reachable"], r["reason"]) == (ref["reachable"], ref["reason"]), r["target"]
         if r["reachable"]:
-            assert r["min_clearance_mm"] == pytest.approx(ref["min_clearance_mm"], abs=0.05)
+            assert r["insertion_clearance_mm"] == pytest.approx(ref["insertion_clearance_mm"], abs=0.05)
             assert r["depth_mm"] == pytest.approx(ref["depth_mm"], abs=1.0)
 
 

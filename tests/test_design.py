@@ -20,7 +20,7 @@ from planner.model.robot import load_robot
 
 REPO = Path(__file__).resolve().parent.parent
 SETTINGS = BatchSettings(targets=("RMB", "BI", "RUL"), sweep_mode="none")
-COMPARED = ("target", "reachable", "reason", "min_clearance_mm", "depth_mm")
+COMPARED = ("target", "reachable", "reason", "plan_clearance_mm", "depth_mm")
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ def test_reach_never_falls_with_a_larger_bend_limit_or_a_thinner_robot(grid_run)
         assert reached[a.id] >= reached[b.id], (a.label(), b.label())
     for r in res.rows:
         if r.get("via_design"):  # reached with another design's motion: certified again, with this robot
-            assert r["reachable"] and r["min_clearance_mm"] >= SETTINGS.margin_mm
+            assert r["reachable"] and r["plan_clearance_mm"] >= SETTINGS.margin_mm
 
 
 def test_refused_designs_are_rows_that_say_why(grid_run):

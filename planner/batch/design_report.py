@@ -22,8 +22,8 @@ from planner.batch.rows import format_cell
 from planner.core.atomic import atomic_write_json, atomic_write_text
 from planner.figures.design import front_figure, heatmap_figure, reach_by_field_figure
 
-ROW_COLUMNS = ("phantom", "target", "branch", "generation", "reachable", "reason", "message", "min_clearance_mm",
-               "depth_mm", "plan_time_s", "via_design")
+ROW_COLUMNS = ("phantom", "target", "branch", "generation", "reachable", "reason", "message",
+               "insertion_clearance_mm", "plan_clearance_mm", "depth_mm", "plan_time_s", "via_design")
 NAMED_BRANCHES = ("RMB", "LMB", "BI", "RUL", "RML", "RLL", "LUL", "LLL", "Lingula")
 LOBAR = ("RUL", "RML", "RLL", "LUL", "LLL")
 """The lobar bronchi: ``reach_lobar`` is the share of (phantom, lobar bronchus) items reached."""
@@ -60,7 +60,7 @@ def design_summary(design: Design, rows: list[dict]) -> dict:
     lobar = [r for r in mine if r.get("branch") in LOBAR]
     if lobar:
         out["reach_lobar"] = sum(r["reachable"] for r in lobar) / len(lobar)
-    clr = [r["min_clearance_mm"] for r in reach if r.get("min_clearance_mm") is not None]
+    clr = [r["plan_clearance_mm"] for r in reach if r.get("plan_clearance_mm") is not None]
     out["median_clearance_mm"] = float(np.median(clr)) if clr else None
     out["via_design"] = sum(1 for r in mine if r.get("via_design"))
     return out

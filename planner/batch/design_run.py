@@ -179,7 +179,8 @@ def fill_by_dominance(grid: list[Design], rows: list[dict], out_dir: Path, margi
                               allowed)
             if cert is not None:
                 row.update(reachable=True, reason="", message=f"reached with the certified motion of design {other.id}",
-                           min_clearance_mm=cert.min_clearance_mm, depth_mm=src["depth_mm"], via_design=other.id)
+                           insertion_clearance_mm=None, plan_clearance_mm=cert.min_clearance_mm,
+                           depth_mm=src["depth_mm"], via_design=other.id)
                 filled += 1
                 break
     return filled

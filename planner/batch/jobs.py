@@ -21,7 +21,7 @@ from planner.problems.sweep import SweepSettings
 from planner.world.mesh.readers import is_mesh_file, supported_suffixes
 from planner.world.mesh.sidecar import sidecar_path
 
-BATCH_VERSION = 1
+BATCH_VERSION = 2
 """Part of every input key: bump when the rows a batch computes would change for the same inputs."""
 
 SWEEP_MODES = ("trace", "fill", "none")

@@ -43,7 +43,7 @@ REASON_TEXT = {
 """One phrase per reason, for legends and tables."""
 
 TABLE_COLUMNS = (("target", "target"), ("generation", "gen"), ("reachable", "reachable"), ("reason", "reason"),
-                 ("min_clearance_mm", "min clearance (mm)"), ("depth_mm", "depth (mm)"),
+                 ("insertion_clearance_mm", "insertion clearance (mm)"), ("plan_clearance_mm", "plan clearance (mm)"), ("depth_mm", "depth (mm)"),
                  ("plan_time_s", "plan time (s)"), ("iterations", "iterations"), ("coverage", "coverage"),
                  ("uniformity_cv", "uniformity CV"), ("overspray", "overspray"),
                  ("tracking_rms_mm", "tracking RMS (mm)"), ("sweep_reason", "sweep"))
@@ -97,7 +97,7 @@ def _stats(rows: list[dict]) -> dict:
         return np.array([r[col] for r in rs if r.get(col) is not None], float)
 
     reach = [r for r in rows if r["reachable"]]
-    clr, pt, cov = vals("min_clearance_mm", reach), vals("plan_time_s", rows), vals("coverage", rows)
+    clr, pt, cov = vals("insertion_clearance_mm", reach), vals("plan_time_s", rows), vals("coverage", rows)
     return {
         "items": len(rows), "reachable": len(reach),
         "phantoms": len({r["phantom"] for r in rows}),
@@ -122,7 +122,7 @@ def write_report(out_dir: str | Path, rows: list[dict], phantoms: dict, meta: di
     by_ph: dict[str, list] = {}
     for r in rows:
         by_ph.setdefault(r["phantom"], []).append(r)
-    clr = [r["min_clearance_mm"] for r in rows if r["reachable"] and r.get("min_clearance_mm") is not None]
+    clr = [r["insertion_clearance_mm"] for r in rows if r["reachable"] and r.get("insertion_clearance_mm") is not None]
     crange = (min(clr), max(clr)) if clr else (0.0, 1.0)
     figures = {}
     for name, rs in by_ph.items():

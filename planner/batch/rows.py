@@ -13,18 +13,22 @@ import numpy as np
 from planner.core.atomic import atomic_write_json
 
 SUMMARY_COLUMNS = (
-    "phantom", "target", "reachable", "reason", "min_clearance_mm", "depth_mm", "plan_time_s", "iterations",
+    "phantom", "target", "reachable", "reason", "insertion_clearance_mm", "depth_mm", "plan_time_s", "iterations",
     "coverage", "uniformity_cv", "overspray", "tracking_rms_mm",
 )
 """The *contract* columns of summary.csv, in this order (extra columns follow them)."""
 
 EXTRA_COLUMNS = (
     "message", "branch", "generation", "tip_error_mm", "max_bend_deg", "sweep_mode", "sweep_reason",
-    "sweep_min_clearance_mm", "sweep_time_s", "prepare_time_s", "plan_file",
+    "sweep_min_clearance_mm", "plan_clearance_mm", "sweep_time_s", "prepare_time_s", "plan_file",
 )
 """Columns after the contract ones: the reason in words, the sweep's own verdict, timings, the plan."""
 
 ALL_COLUMNS = SUMMARY_COLUMNS + EXTRA_COLUMNS
+
+RENAMED_COLUMNS = {"min_clearance_mm": "insertion_clearance_mm"}
+"""Older names of columns (a summary.csv written under them reads back under the new ones): the
+insertion's clearance was ``min_clearance_mm``, the name the plan file gives the whole plan's."""
 
 
 def empty_row(phantom: str, target_spec: str) -> dict:
@@ -65,6 +69,7 @@ def read_summary(path: str | Path) -> list[dict]:
         for r in csv.DictReader(f):
             d = {}
             for k, v in r.items():
+                k = RENAMED_COLUMNS.get(k, k)
                 if k == "reachable":
                     d[k] = v == "true"
                 elif k in text_cols:
@@ -92,7 +97,7 @@ def key_figures(rows: list[dict]) -> dict:
         p["targets"].append(r["target"])
         if r["reachable"]:
             p["reachable"].append(r["target"])
-            p["clearance_mm"].append(r["min_clearance_mm"])
+            p["clearance_mm"].append(r["insertion_clearance_mm"])
         else:
             p["reasons"][r["target"]] = r["reason"]
     for p in per.values():

@@ -168,7 +168,8 @@ def _plan_goals(job: PhantomJob, phantom, robot, rows, goals, out: dict) -> None
 def _fill_row(row: dict, done: PhantomPlan) -> None:
     """The row of a certified insertion, and of its sweep or why the sweep was refused."""
     m, solver = done.insertion.metrics, done.insertion.solver
-    row.update(reachable=True, reason="", message="", min_clearance_mm=m["min_clearance_mm"],
+    row.update(reachable=True, reason="", message="", insertion_clearance_mm=m["min_clearance_mm"],
+               plan_clearance_mm=done.plan.certificate["min_clearance_mm"],
                depth_mm=m["depth_mm"], plan_time_s=m["plan_time_s"], iterations=int(solver["iterations"]),
                tip_error_mm=m["tip_error_mm"], max_bend_deg=m["max_bend_deg"], sweep_time_s=done.sweep_time_s)
     if done.sweep_error is not None:
