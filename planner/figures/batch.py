@@ -41,7 +41,7 @@ def reachability_map(name: str, manifest: dict, rows: list[dict], points: dict, 
         ax.plot([e[0]], [e[2]], "s", color="k", ms=6, zorder=4)
     _frame_bronchi(ax, outline)
     fig.colorbar(cm.ScalarMappable(norm=norm, cmap=CLEARANCE_CMAP), ax=ax, shrink=0.6, pad=0.02,
-                 label="certified min clearance (mm)")
+                 label="certified insertion clearance (mm)")
     n_ok = sum(1 for r in rows if r["reachable"])
     ax.set_title(f"{name}: {n_ok} of {len(rows)} targets reachable (coronal view)", fontsize=10)
     ax.set_xlabel("x_mm (patient left)")
@@ -85,7 +85,7 @@ def _draw_branches(ax, outline: dict, rows: list[dict], norm) -> None:
         if r is None:
             continue
         if r["reachable"]:
-            ax.plot(p[:, 0], p[:, 2], "-", color=CLEARANCE_CMAP(norm(r["min_clearance_mm"])), lw=3.0, zorder=3,
+            ax.plot(p[:, 0], p[:, 2], "-", color=CLEARANCE_CMAP(norm(r["insertion_clearance_mm"])), lw=3.0, zorder=3,
                     solid_capstyle="round")
         else:
             ax.plot(p[:, 0], p[:, 2], "--", color="#c0392b", lw=2.0, zorder=2)
@@ -103,7 +103,7 @@ def _draw_goals(ax, name: str, rows: list[dict], points: dict) -> list[tuple[str
                         color="k" if ok else "#922b21")
         if ok:
             extra = "" if not r.get("sweep_reason") else f", sweep: {r['sweep_reason']}"
-            lines.append((f"{i:>2}  {r['target']}: {r['min_clearance_mm']:.2f} mm{extra}", "k"))
+            lines.append((f"{i:>2}  {r['target']}: {r['insertion_clearance_mm']:.2f} mm{extra}", "k"))
         else:
             lines.append((f"{i:>2}  {r['target']}: {r['reason']}", "#922b21"))
     return lines
@@ -139,7 +139,7 @@ def distributions_figure(rows: list[dict], path: Path) -> Path:
     fig = figure(figsize=(15, 3.6))
     axes = fig.subplots(1, 4)
     series = (
-        ("min_clearance_mm", "certified min clearance (mm)", [r for r in rows if r["reachable"]], "#2874a6"),
+        ("insertion_clearance_mm", "certified insertion clearance (mm)", [r for r in rows if r["reachable"]], "#2874a6"),
         ("plan_time_s", "insertion plan time (s)", rows, "#7d3c98"),
         ("coverage", "sweep coverage (fraction of the patch)", rows, "#229954"),
         ("overspray", "sweep overspray (fraction off the patch)", rows, "#b9770e"),
