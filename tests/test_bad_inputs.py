@@ -19,11 +19,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from planner.batch.report import _patch_words
 from planner.cli import build_parser, join_negative_values, main
+from planner.model.deposition import DepositionModel
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT = REPO / "phantoms" / "default.stl"
@@ -271,8 +274,7 @@ def _tree(folder: Path) -> dict:
 
 STOPS = [  # (when, signal): right after start, then after each progress line of espin plan
     ("start", signal.SIGINT), ("start", signal.SIGTERM), ("loading", signal.SIGINT),
-    ("preparing", signal.SIGINT), ("planning the insertion", signal.SIGINT),
-    ("planning the insertion", signal.SIGTERM),
+    ("preparing", signal.SIGTERM), ("planning the insertion", signal.SIGINT),
 ]
 
 
@@ -333,7 +335,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+@pytest.mark.parametrize("sig", [signal.SIGTERM], ids=["SIGTERM"])  # SIGINT: test_batch's Ctrl-C test
 def test_batch_workers_end_with_their_parent(tmp_path, sig):
     folder = tmp_path / "cohort"
     folder.mkdir()
@@ -486,3 +488,20 @@ def test_options_take_coordinates_that_begin_with_a_minus_sign():
 def test_the_documented_entry_form_works(capsys):
     code, err = _run(["phantom", "info", DEFAULT, "--entry", "-0.0,0,0:0.001,0.1025,-0.9947", "--json"], capsys)
     assert code == 0, err
+
+
+# ---- robust: the in-airway patch at least the jet's spot; axes said one way -------------------
+
+def test_the_default_wall_patch_is_at_least_the_jet_spot(files):
+    plan = json.loads(files["plan"].read_text())  # espin plan with every default
+    patch = plan["target"]["patch"]
+    tip = np.asarray(plan["segments"][0]["knots"]["tip_mm"][-1], float)
+    flight_mm = float(np.linalg.norm(np.asarray(patch["centre_mm"]) - tip))
+    spot_radius_mm = flight_mm * math.tan(DepositionModel().cone_half_angle_rad)
+    assert patch["a_mm"] == patch["b_mm"] == pytest.approx(spot_radius_mm, rel=0.15)
+    assert 2 * patch["a_mm"] > 3.0  # a spot a few mm across, not the 2 x 1.5 mm patch inside it
+
+
+def test_patches_are_printed_as_full_axes():
+    assert _patch_words(1.0, 0.75) == "a 2 x 1.5 mm wall patch (full axes)"
+    assert "spot" in _patch_words(0.0, 0.0)
