@@ -11,16 +11,22 @@ from __future__ import annotations
 import json
 import math
 import os
+import pty
+import select
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from planner.cli import main
+from planner.batch.report import _patch_words
+from planner.cli import build_parser, join_negative_values, main
+from planner.model.deposition import DepositionModel
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT = REPO / "phantoms" / "default.stl"
@@ -101,7 +107,7 @@ CASES = [
     ("plan --target RMB@2", ["plan", "--target", "RMB@2"], 2, "[0, 1]"),
     ("plan --target 1,2", ["plan", "--target", "1,2"], 2, "three numbers"),
     # espin plan: options and files
-    ("plan --margin-mm nan", ["plan", "--margin-mm", "nan"], 2, "margin_mm"),
+    ("plan --margin-mm nan", ["plan", "--margin-mm", "nan"], 2, "--margin-mm"),
     ("plan --margin-mm -1", ["plan", "--margin-mm", "-1"], 2, "margin_mm"),
     ("plan --knots 1", ["plan", "--knots", "1"], 2, "knots"),
     ("plan --ellipse 0,1", ["plan", "--bench", "--ellipse", "0,1"], 2, "> 0"),
@@ -333,3 +339,279 @@ def test_check_finds_the_mesh_relative_to_the_plan_from_any_folder(files, tmp_pa
     moved.write_text(json.dumps(plan))
     code, err = _run(["check", moved], capsys)
     assert code == 4 and "nowhere.stl" in err[0] and "--phantom" in err[0]
+
+
+# ---- robust: Ctrl-C and SIGTERM at any moment ------------------------------------------------
+
+def _espin(argv, **kw):
+    """``python -m planner.cli argv`` with stderr on a pseudo-terminal (so the progress lines are
+    printed): (process, pty master fd)."""
+    master, slave = pty.openpty()
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.Popen([sys.executable, "-m", "planner.cli", *map(str, argv)], stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=slave, cwd=REPO, env=env, **kw)
+    os.close(slave)
+    return p, master
+
+
+def _read(master, until: str | None = None) -> str:
+    """What the process wrote on its terminal, up to the first line holding ``until`` (None: to the end)."""
+    text = b""
+    while until is None or until.encode() not in text:
+        select.select([master], [], [], 600)
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # the process closed its terminal
+            break
+        if not chunk:
+            break
+        text += chunk
+    return text.decode("utf-8", "replace").replace("\r\n", "\n")
+
+
+def _catches_sigterm(pid: int) -> bool:
+    """Whether the process has its own SIGTERM handler yet (espin's is installed first thing)."""
+    try:
+        fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text().splitlines())
+    except OSError:
+        return False
+    return bool(int(fields["SigCgt"].strip(), 16) & (1 << (signal.SIGTERM - 1)))
+
+
+def _tree(folder: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())} if folder.exists() else {}
+
+
+STOPS = [  # (when, signal): right after start, then after each progress line of espin plan
+    ("start", signal.SIGINT), ("start", signal.SIGTERM), ("loading", signal.SIGINT),
+    ("preparing", signal.SIGTERM), ("planning the insertion", signal.SIGINT),
+]
+
+
+@pytest.mark.parametrize("when, sig", STOPS, ids=[f"{w}-{signal.Signals(s).name}" for w, s in STOPS])
+def test_plan_stops_at_any_moment_with_one_line_and_the_old_output_whole(files, tmp_path, when, sig):
+    out = tmp_path / "out"
+    shutil.copytree(files["plan"].parent, out)
+    before = _tree(out)
+    p, master = _espin(["plan", "--out", out, "--no-figures"])
+    try:
+        if when == "start":
+            while not _catches_sigterm(p.pid) and p.poll() is None:
+                os.sched_yield()
+            pass
+        else:
+            _read(master, until=when)
+        p.send_signal(sig)
+        after = _read(master)  # all it wrote after the signal
+        code = p.wait()
+    finally:
+        os.close(master)
+        if p.poll() is None:
+            p.kill()
+    lines = [line for line in after.splitlines() if line.strip() and not line.startswith(("loading", "preparing",
+                                                                                         "planning", "no --target"))]
+    word = "interrupted" if sig == signal.SIGINT else "terminated"
+    assert code == 128 + sig, (code, after)
+    assert lines == [f"espin plan: {word}"], after
+    assert _tree(out) == before
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["out"]  # no staging folder or lock left
+
+
+def _descendants(pid: int) -> set[int]:
+    """Every living process below ``pid`` (from /proc)."""
+    parents = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            fields = stat.rsplit(")", 1)[1].split()
+            if fields[0] != "Z":
+                parents[int(d.name)] = int(fields[1])
+    found, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        kids = {c for c, pp in parents.items() if pp == p}
+        todo += list(kids - found)
+        found |= kids
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM], ids=["SIGTERM"])  # SIGINT: test_batch's Ctrl-C test
+def test_batch_workers_end_with_their_parent(tmp_path, sig):
+    folder = tmp_path / "cohort"
+    folder.mkdir()
+    for name in ("a", "b"):
+        shutil.copy(DEFAULT, folder / f"{name}.stl")
+        shutil.copy(DEFAULT.with_suffix(".json"), folder / f"{name}.json")
+    p, master = _espin(["batch", folder, "--out", tmp_path / "out", "--workers", "2", "--targets", "RMB",
+                        "--no-report", "--no-progress"])
+    try:
+        workers = set()
+        while len(workers) < 3 and p.poll() is None:  # two workers and the resource tracker
+            workers = _descendants(p.pid)
+            os.sched_yield()
+        p.send_signal(sig)
+        after = _read(master)
+        code = p.wait()
+        for w in workers:  # each ends once its parent has: a hang here is the failure
+            while _alive(w):
+                os.sched_yield()
+    finally:
+        os.close(master)
+        if p.poll() is None:
+            p.kill()
+    assert code == 128 + sig, (code, after)
+    lines = [line for line in after.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("espin batch: ") and "Traceback" not in after, after
+
+
+# ---- robust: path problems, non-finite numbers, settings-file keys, generate --force ----------
+
+ROBUST_CASES = [
+    # every path problem is one line and exit 2, before any work
+    ("plan --out under a file", ["plan", "--out", "{plan}/sub"], 2, "is a file, not a folder"),
+    ("plan --out under /proc", ["plan", "--out", "/proc/espin-out"], 2, "cannot write"),
+    ("plan --out under /sys", ["plan", "--out", "/sys/espin-out"], 2, "cannot write"),
+    ("plan --out 300-character name", ["plan", "--out", "{dir}/" + "n" * 300], 2, "shorter"),
+    ("plan --out 4443-character path", ["plan", "--out", "{dir}/" + "/".join(["p" * 200] * 22)], 2, "bytes long"),
+    ("execute --log under /proc", ["execute", "{plan}", "--port", "sim", "--yes", "--log", "/proc/run.jsonl"], 2,
+     "--log"),
+    ("execute --log under a file", ["execute", "{plan}", "--port", "sim", "--yes", "--log", "{plan}/run.jsonl"], 2,
+     "is a file"),
+    ("phantom generate --out under /proc", ["phantom", "generate", "--seed", "1", "--out", "/proc/g.stl"], 2,
+     "cannot write"),
+    ("phantom generate --out 300-character name", ["phantom", "generate", "--seed", "1", "--out",
+                                                   "{dir}/" + "g" * 300 + ".stl"], 2, "shorter"),
+    # generate never overwrites a mesh or its sidecar without --force
+    ("phantom generate over a mesh", ["phantom", "generate", "--seed", "1", "--out", "{unicode}"], 2, "--force"),
+    ("phantom generate over a sidecar", ["phantom", "generate", "--seed", "1", "--out", "{sidecar_only}"], 2,
+     "--force"),
+    # non-finite numbers in numeric options, refused by name
+    ("plan --fixed-roll-deg inf", ["plan", "--fixed-roll-deg", "inf"], 2, "--fixed-roll-deg"),
+    ("plan --fixed-roll-deg nan", ["plan", "--fixed-roll-deg", "nan"], 2, "--fixed-roll-deg"),
+    ("plan --tube-tilt-deg -inf", ["plan", "--tube-tilt-deg=-inf"], 2, "--tube-tilt-deg"),
+    ("plan --standoff-mm nan", ["plan", "--bench", "--standoff-mm", "nan"], 2, "--standoff-mm"),
+    ("plan --speed-mm-s inf", ["plan", "--bench", "--speed-mm-s", "inf"], 2, "--speed-mm-s"),
+    ("check --margin-mm nan", ["check", "{plan}", "--margin-mm", "nan"], 2, "--margin-mm"),
+    ("robot fk --theta1-deg inf", ["robot", "fk", "--theta1-deg", "inf"], 2, "--theta1-deg"),
+    ("robot profile --L-mm nan", ["robot", "profile", "--L-mm", "nan", "--no-figures"], 2, "--L-mm"),
+    ("phantom info --robot-diameter-mm inf", ["phantom", "info", "{DEFAULT}", "--robot-diameter-mm", "inf"], 2,
+     "--robot-diameter-mm"),
+    ("phantom generate --variation nan", ["phantom", "generate", "--seed", "1", "--variation", "nan",
+                                          "--out", "{dir}/v.stl"], 2, "--variation"),
+    ("batch --margin-mm inf", ["batch", "{dir}", "--margin-mm", "inf"], 2, "--margin-mm"),
+    ("batch --patch-mm inf,1", ["batch", "{dir}", "--patch-mm", "inf,1"], 2, "--patch-mm"),
+    ("design --tube-tilt-deg nan", ["design", "{dir}", "--vary", "bend_limit_deg=30", "--tube-tilt-deg", "nan"], 2,
+     "--tube-tilt-deg"),
+    ("calibrate --step-deg inf", ["calibrate", "--step-deg", "inf", "--out", "{dir}/r.toml"], 2, "--step-deg"),
+    # unknown keys in the settings files, with the nearest known key
+    ("robot info misspelt key", ["robot", "info", "--robot", "{misspelt_robot}"], 2,
+     "unknown key bend_limt_deg in [sections] of"),
+    ("plan misspelt robot key", ["plan", "--robot", "{misspelt_robot}"], 2, "did you mean bend_limit_deg?"),
+    ("execute unknown rig key", ["execute", "{plan}", "--port", "sim", "--dry-run", "--rig", "{unknown_rig}"], 2,
+     "unknown key rate_hx in [stream] of"),
+]
+
+
+@pytest.fixture(scope="module")
+def robust_files(files):
+    """The catalogue's inputs and a misspelt robot.toml, a rig.toml with an unknown key and a lone sidecar."""
+    d = files["dir"]
+    robot = (REPO / "planner" / "data" / "robot.toml").read_text()
+    (d / "misspelt_robot.toml").write_text(robot.replace("bend_limit_deg = 30.0", "bend_limit_deg = 30.0\n"
+                                                         "bend_limt_deg = 45", 1))
+    rig = (REPO / "hw" / "data" / "rig.toml").read_text()
+    (d / "unknown_rig.toml").write_text(rig.replace("[stream]\n", "[stream]\nrate_hx = 100\n", 1))
+    (d / "sidecar_only.json").write_text("{}")
+    return {**files, "misspelt_robot": d / "misspelt_robot.toml", "unknown_rig": d / "unknown_rig.toml",
+            "sidecar_only": d / "sidecar_only.stl"}
+
+
+@pytest.mark.parametrize("name, argv, code, words", ROBUST_CASES, ids=[c[0] for c in ROBUST_CASES])
+def test_robust_bad_input_is_one_line_with_the_right_exit_code(robust_files, name, argv, code, words, capsys,
+                                                               tmp_path):
+    before = {p.name: p.stat().st_mtime_ns for p in robust_files["dir"].iterdir()}
+    test_bad_input_is_one_line_with_the_right_exit_code(robust_files, name, argv, code, words, capsys, tmp_path)
+    assert {p.name: p.stat().st_mtime_ns for p in robust_files["dir"].iterdir()} == before  # nothing written
+
+
+# ---- robust: a batch row for every mesh-like entry -------------------------------------------
+
+def test_batch_gives_a_mesh_row_to_every_entry_it_cannot_read(tmp_path, capsys):
+    folder = tmp_path / "links"
+    folder.mkdir()
+    (folder / "dangling.stl").symlink_to(tmp_path / "nowhere" / "x.stl")
+    (folder / "loop.stl").symlink_to(folder / "loop.stl")
+    (folder / "a folder.obj").mkdir()
+    code, err = _run(["batch", folder, "--out", tmp_path / "out", "--no-report", "--no-progress", "--workers", "1"],
+                     capsys)
+    assert code == 0, err
+    rows = (tmp_path / "out" / "summary.csv").read_text().splitlines()[1:]
+    got = {r.split(",")[0]: r.split(",")[3] for r in rows}
+    assert got == {"a folder.obj": "mesh", "dangling.stl": "mesh", "loop.stl": "mesh"}, rows
+
+
+# ---- robust: two runs into one --out ---------------------------------------------------------
+
+def test_a_second_run_into_the_same_out_is_refused_while_the_first_runs(files, tmp_path, capsys):
+    out = tmp_path / "out"
+    shutil.copytree(files["plan"].parent, out)
+    before = _tree(out)
+    first, master = _espin(["plan", "--out", out, "--no-figures"])
+    try:
+        _read(master, until="loading")  # the first run holds the folder from before its first progress line
+        code, err = _run(["plan", "--out", out, "--no-figures"], capsys)
+        first.send_signal(signal.SIGINT)
+        _read(master)
+        assert first.wait() == 130
+    finally:
+        os.close(master)
+        if first.poll() is None:
+            first.kill()
+    assert code == 2, err
+    _one_line(err)
+    assert "another espin run is writing" in err[0], err
+    assert _tree(out) == before
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["out"]  # the lock went with the first run
+
+
+# ---- robust: coordinates that begin with a minus sign ----------------------------------------
+
+def test_options_take_coordinates_that_begin_with_a_minus_sign():
+    argv = ["plan", "--entry", "-12.5,160,-480:0,0.1,-1", "--target", "-3,40,-120", "--ellipse-centre-mm", "-5,3",
+            "--points", "-1,2;3,-4", "--fixed-roll-deg", "-20", "--no-figures"]
+    args = build_parser(argv).parse_args(join_negative_values(build_parser(argv), argv))
+    assert args.entry == "-12.5,160,-480:0,0.1,-1" and args.target == "-3,40,-120"
+    assert args.ellipse_centre_mm == (-5.0, 3.0) and args.points == ((-1.0, 2.0), (3.0, -4.0))
+    assert args.fixed_roll_deg == -20.0 and args.no_figures
+
+
+def test_the_documented_entry_form_works(capsys):
+    code, err = _run(["phantom", "info", DEFAULT, "--entry", "-0.0,0,0:0.001,0.1025,-0.9947", "--json"], capsys)
+    assert code == 0, err
+
+
+# ---- robust: the in-airway patch at least the jet's spot; axes said one way -------------------
+
+def test_the_default_wall_patch_is_at_least_the_jet_spot(files):
+    plan = json.loads(files["plan"].read_text())  # espin plan with every default
+    patch = plan["target"]["patch"]
+    tip = np.asarray(plan["segments"][0]["knots"]["tip_mm"][-1], float)
+    flight_mm = float(np.linalg.norm(np.asarray(patch["centre_mm"]) - tip))
+    spot_radius_mm = flight_mm * math.tan(DepositionModel().cone_half_angle_rad)
+    assert patch["a_mm"] == patch["b_mm"] == pytest.approx(spot_radius_mm, rel=0.15)
+    assert 2 * patch["a_mm"] > 3.0  # a spot a few mm across, not the 2 x 1.5 mm patch inside it
+
+
+def test_patches_are_printed_as_full_axes():
+    assert _patch_words(1.0, 0.75) == "a 2 x 1.5 mm wall patch (full axes)"
+    assert "spot" in _patch_words(0.0, 0.0)

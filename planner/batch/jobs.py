@@ -15,12 +15,13 @@ from pathlib import Path
 from planner.core.errors import ConfigError
 from planner.core.hashing import settings_fields, sha256_file, sha256_json, sha256_text
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
+from planner.planning.phantom_sweep import DEFAULT_PATCH_MM, SPOT_SIZED
 from planner.planning.pipeline import PlanSettings, insertion_settings
 from planner.problems.sweep import SweepSettings
 from planner.world.mesh.readers import is_mesh_file, supported_suffixes
 from planner.world.mesh.sidecar import sidecar_path
 
-BATCH_VERSION = 1
+BATCH_VERSION = 2
 """Part of every input key: bump when the rows a batch computes would change for the same inputs."""
 
 SWEEP_MODES = ("trace", "fill", "none")
@@ -40,10 +41,11 @@ class BatchSettings:
     sweep_mode: str = "trace"
     """Sweep after each reachable insertion: 'trace' (the patch boundary: coverage, uniformity,
     overspray and tracking), 'fill' (no tracking figure) or 'none' (insertion only)."""
-    patch_a_mm: float = 1.0
-    """Semi-axis of the wall patch the jet sweeps, along its u axis, mm."""
-    patch_b_mm: float = 0.75
-    """Semi-axis of the wall patch along v, mm."""
+    patch_a_mm: float = DEFAULT_PATCH_MM[0]
+    """Semi-axis of the wall patch the jet sweeps, along its u axis, mm (0: the jet's spot radius
+    where it lands, planner.planning.phantom_sweep.DEFAULT_PATCH_MM)."""
+    patch_b_mm: float = DEFAULT_PATCH_MM[1]
+    """Semi-axis of the wall patch along v, mm (0: the jet's spot radius)."""
     sweep_speed_mm_s: float = 5.0
     """Footprint speed of the sweep on the wall, mm/s."""
     tube_tilt_deg: float = 0.0
@@ -57,6 +59,8 @@ class BatchSettings:
         for k, lo, hi in (("margin_mm", 0.0, 5.0), ("patch_a_mm", 0.1, 50.0), ("patch_b_mm", 0.1, 50.0),
                           ("sweep_speed_mm_s", 0.1, 500.0)):
             v = getattr(self, k)
+            if k.startswith("patch_") and v == SPOT_SIZED:
+                continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
                 raise ConfigError(f"{k} must be in [{lo}, {hi}], got {v!r}")
         if not (isinstance(self.tube_tilt_deg, (int, float)) and 0.0 <= self.tube_tilt_deg <= MAX_TUBE_TILT_DEG):
@@ -98,11 +102,29 @@ def find_meshes(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise ConfigError(f"{folder} is not a folder; give the folder that holds the phantom meshes")
-    meshes = sorted(p for p in folder.iterdir() if p.is_file() and is_mesh_file(p))
+    # a mesh-like name that cannot be read (a dangling or looping link, a folder) is kept: its
+    # phantom gets a row with reason 'mesh' instead of vanishing from the table
+    meshes = sorted(p for p in folder.iterdir() if is_mesh_file(p))
     if not meshes:
         raise ConfigError(f"no mesh files ({', '.join(supported_suffixes())}) in {folder}; put the phantoms there or "
                           f"make some with 'espin phantom generate --seed 1..5 --out {folder}'")
     return meshes
+
+
+def absolute_mesh_path(path: Path) -> str:
+    """``path`` with its links resolved, or made absolute where they cannot be (a link loop)."""
+    try:
+        return str(path.resolve())
+    except (OSError, RuntimeError):
+        return str(path.absolute())
+
+
+def mesh_bytes(path: str | Path) -> int:
+    """The size of a mesh file, 0 when it cannot be read."""
+    try:
+        return Path(path).stat().st_size
+    except OSError:
+        return 0
 
 
 def safe_name(text: str) -> str:
@@ -118,12 +140,20 @@ def input_key(mesh_path: Path, robot_sha256: str, settings: BatchSettings) -> st
     side = sidecar_path(mesh_path)
     asked = settings_fields(settings, omit_if_default=("tube_tilt_deg",))
     return sha256_json({
-        "mesh": sha256_file(mesh_path),
+        "mesh": _sha256_or_error(mesh_path),
         "sidecar": sha256_file(side) if side.is_file() else None,
         "robot": robot_sha256,
         "settings": asked,
         "batch_version": BATCH_VERSION,
     })
+
+
+def _sha256_or_error(path: Path) -> str:
+    """sha256 of a file, or what stops it being read (its job then ends in a 'mesh' row)."""
+    try:
+        return sha256_file(path)
+    except OSError as e:
+        return f"unreadable: {e.strerror or e}"
 
 
 def item_key(phantom_key: str, target_spec: str) -> str:

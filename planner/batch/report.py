@@ -43,7 +43,7 @@ REASON_TEXT = {
 """One phrase per reason, for legends and tables."""
 
 TABLE_COLUMNS = (("target", "target"), ("generation", "gen"), ("reachable", "reachable"), ("reason", "reason"),
-                 ("min_clearance_mm", "min clearance (mm)"), ("depth_mm", "depth (mm)"),
+                 ("insertion_clearance_mm", "insertion clearance (mm)"), ("plan_clearance_mm", "plan clearance (mm)"), ("depth_mm", "depth (mm)"),
                  ("plan_time_s", "plan time (s)"), ("iterations", "iterations"), ("coverage", "coverage"),
                  ("uniformity_cv", "uniformity CV"), ("overspray", "overspray"),
                  ("tracking_rms_mm", "tracking RMS (mm)"), ("sweep_reason", "sweep"))
@@ -97,7 +97,7 @@ def _stats(rows: list[dict]) -> dict:
         return np.array([r[col] for r in rs if r.get(col) is not None], float)
 
     reach = [r for r in rows if r["reachable"]]
-    clr, pt, cov = vals("min_clearance_mm", reach), vals("plan_time_s", rows), vals("coverage", rows)
+    clr, pt, cov = vals("insertion_clearance_mm", reach), vals("plan_time_s", rows), vals("coverage", rows)
     return {
         "items": len(rows), "reachable": len(reach),
         "phantoms": len({r["phantom"] for r in rows}),
@@ -122,7 +122,7 @@ def write_report(out_dir: str | Path, rows: list[dict], phantoms: dict, meta: di
     by_ph: dict[str, list] = {}
     for r in rows:
         by_ph.setdefault(r["phantom"], []).append(r)
-    clr = [r["min_clearance_mm"] for r in rows if r["reachable"] and r.get("min_clearance_mm") is not None]
+    clr = [r["insertion_clearance_mm"] for r in rows if r["reachable"] and r.get("insertion_clearance_mm") is not None]
     crange = (min(clr), max(clr)) if clr else (0.0, 1.0)
     figures = {}
     for name, rs in by_ph.items():
@@ -140,8 +140,15 @@ def write_report(out_dir: str | Path, rows: list[dict], phantoms: dict, meta: di
 def _settings_line(meta: dict) -> str:
     s = meta.get("settings", {})
     tg = ", ".join(s.get("targets") or ()) or f"every branch the robot fits, generations 1-{s.get('max_generation')}"
-    return (f"targets: {tg}; margin {s.get('margin_mm')} mm; sweep {s.get('sweep_mode')} over a "
-            f"{s.get('patch_a_mm')} x {s.get('patch_b_mm')} mm wall patch (semi-axes) at {s.get('sweep_speed_mm_s')} mm/s")
+    return (f"targets: {tg}; margin {s.get('margin_mm')} mm; sweep {s.get('sweep_mode')} over "
+            f"{_patch_words(s.get('patch_a_mm'), s.get('patch_b_mm'))} at {s.get('sweep_speed_mm_s')} mm/s")
+
+
+def _patch_words(a_mm, b_mm) -> str:
+    """The wall patch of a batch's settings in words, full axes (0 semi-axes: the jet's spot)."""
+    if not a_mm or not b_mm:
+        return "a wall patch the size of the jet's spot"
+    return f"a {2 * float(a_mm):g} x {2 * float(b_mm):g} mm wall patch (full axes)"
 
 
 def _headline(st: dict, meta: dict) -> list[str]:

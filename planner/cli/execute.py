@@ -19,6 +19,7 @@ from hw.run.progress import Progress
 from hw.run.runlog import default_log_path
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
+from planner.core.out_folder import check_writable
 from planner.model.robot import load_robot
 from planner.plan import load_plan
 
@@ -99,6 +100,8 @@ def run(args) -> int:
     rig = rig_from_args(args)
     robot = load_robot()
     log_path = None if args.dry_run else Path(args.log) if args.log else default_log_path(args.plan)
+    if log_path is not None:
+        check_writable(log_path, "--log")  # before the port is opened or anything moves
     # the plan is checked (its digest required: a file changed since it was certified never
     # reaches the rig) before the port is opened, even to ping it
     ping = None if args.port == "sim" else (lambda: check_port(args.port, rig))

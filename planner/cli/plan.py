@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from planner.cli.common import add_robot_option, print_json, robot_from_args
+from planner.cli.common import add_robot_option, finite_float, print_json, robot_from_args
 from planner.cli.sweep_options import add_sweep_arguments, problem_from_args, settings_from_args
 from planner.core.atomic import atomic_write_json
 from planner.core.errors import ConfigError, SweepLeftOut
@@ -42,17 +42,17 @@ def add_arguments(p) -> None:
     p.add_argument("--entry", metavar="X,Y,Z[:AX,AY,AZ]", default=None,
                    help="where the robot enters, mm (the centre of the trachea's end) and optionally the direction "
                         "into the trachea; overrides the detected entry and the sidecar's")
-    p.add_argument("--margin-mm", metavar="MM", type=float, default=None, help="least clearance of every body part, mm (default 0.3)")
-    p.add_argument("--fixed-roll-deg", metavar="DEG", type=float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
+    p.add_argument("--margin-mm", metavar="MM", type=finite_float, default=None, help="least clearance of every body part, mm (default 0.3)")
+    p.add_argument("--fixed-roll-deg", metavar="DEG", type=finite_float, default=None, help="hold the tube's roll at this angle, deg (default: optimised)")
     p.add_argument("--knots", metavar="N", type=int, default=None, help="optimiser knots along the insertion (default 24)")
-    p.add_argument("--tube-tilt-deg", metavar="DEG", type=float, default=0.0,
+    p.add_argument("--tube-tilt-deg", metavar="DEG", type=finite_float, default=0.0,
                    help="let the rigid tube pivot about the entry point by up to DEG degrees (default 0: on the entry "
                         "axis); the plan says how to set the tilt, by hand, before pushing")
     p.add_argument("--out", metavar="DIR", default=None, help=f"where plan.json, figures and summary.json go (default {DEFAULT_OUT}/)")
     p.add_argument("--patch", metavar="NAME|auto", default="auto",
                    help="wall patch the jet sweeps after the insertion: a sidecar target name, or 'auto' (default) = "
-                        "where the needle points at the end of the insertion; its size is --ellipse (default 2,1.5 "
-                        "in a phantom: 1,0.75)")
+                        "where the needle points at the end of the insertion; its semi-axes are --ellipse (default in a "
+                        "phantom: the jet's spot radius where it lands)")
     p.add_argument("--no-sweep", action="store_true", help="plan the insertion alone")
     p.add_argument("--no-figures", action="store_true", help="skip the figures (faster)")
     p.add_argument("--json", action="store_true", help="print one JSON object: plan_path, certificate, metrics, solver (or error)")
@@ -239,7 +239,7 @@ def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_ti
         print(f"  tube tilt (limit {m['tube_tilt_limit_deg']:g}°): {tilt_instruction(done.plan)}")
     if done.sweep is not None:
         sm, patch = done.sweep.metrics, done.patch
-        print(f"  sweep over a {patch.a_mm:g} x {patch.b_mm:g} mm wall patch: coverage {sm['coverage']:.2f}, "
+        print(f"  sweep over a {2 * patch.a_mm:.2g} x {2 * patch.b_mm:.2g} mm wall patch (full axes): coverage {sm['coverage']:.2f}, "
               f"uniformity CV {sm['uniformity_cv']:.2f}, overspray {sm['overspray']:.2f}, {sm['duration_s']:.1f} s, "
               f"body clearance {sm['min_clearance_mm']:.2f} mm")
     if figures:
