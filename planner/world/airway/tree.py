@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planner.core.errors import ConfigError, MeshError
+from planner.world.airway.lobar_names import confidence_level
 from planner.world.airway.version import AIRWAY_VERSION
 
 
@@ -76,9 +77,18 @@ class Branch:
     """Names of the child branches."""
     core: tuple = (0, 0)
     """Index range [start, stop) of ``points_mm`` used for the statistics."""
+    name_confidence: float = 1.0
+    """How sure the name is, 0..1 (how clearly the anatomical cues agreed; 1 for a ground-truth
+    name); :func:`planner.world.airway.lobar_names.confidence_level` gives high/medium/low."""
+
+    @property
+    def confidence_level(self) -> str:
+        """'high', 'medium' or 'low': ``name_confidence`` in words."""
+        return confidence_level(self.name_confidence)
 
     def summary(self) -> dict:
-        """The ``espin phantom info --json`` branch object (contract) plus direction/angle."""
+        """The ``espin phantom info --json`` branch object (contract) plus direction/angle and the
+        name's confidence."""
         return {
             "name": self.name, "parent": self.parent, "generation": self.generation,
             "length_mm": round(self.length_mm, 3), "min_radius_mm": round(self.min_radius_mm, 3),
@@ -86,6 +96,7 @@ class Branch:
             "direction": [round(float(v), 5) for v in self.direction],
             "branching_angle_deg": None if self.branching_angle_rad is None
             else round(math.degrees(self.branching_angle_rad), 2),
+            "confidence": round(float(self.name_confidence), 3), "confidence_level": self.confidence_level,
         }
 
 
@@ -135,7 +146,7 @@ class AirwayTree:
         path from the entry is wider than ``robot_diameter_mm`` (core minimum radius). Each is
         {'name', 'branch', 'generation', 'point_mm' (the wall point ahead of the branch end, else the
         centreline end), 'normal' (inward, or None), 'approach_mm' (centreline end), 'min_diameter_mm'
-        (narrowest core diameter on the way)}."""
+        (narrowest core diameter on the way), 'name_confidence', 'confidence_level'}."""
         if robot_diameter_mm <= 0:
             raise ConfigError(f"robot_diameter_mm must be positive, got {robot_diameter_mm!r}")
         out = []
@@ -152,6 +163,7 @@ class AirwayTree:
                 "normal": None if not tp or tp.get("normal") is None else np.asarray(tp["normal"]).tolist(),
                 "approach_mm": b.points_mm[b.core[1] - 1].tolist(),
                 "min_diameter_mm": round(float(narrowest), 3),
+                "name_confidence": round(float(b.name_confidence), 3), "confidence_level": b.confidence_level,
             })
         return out
 
@@ -169,7 +181,8 @@ class AirwayTree:
                 "points_mm": b.points_mm.tolist(), "radius_mm": b.radius_mm.tolist(),
                 "length_mm": b.length_mm, "min_radius_mm": b.min_radius_mm, "mean_radius_mm": b.mean_radius_mm,
                 "direction": b.direction.tolist(), "branching_angle_rad": b.branching_angle_rad,
-                "children": list(b.children), "core": list(b.core)} for b in self.branches],
+                "children": list(b.children), "core": list(b.core), "name_confidence": b.name_confidence}
+                for b in self.branches],
         }
 
     @classmethod
@@ -178,7 +191,8 @@ class AirwayTree:
                       points_mm=np.asarray(b["points_mm"], float), radius_mm=np.asarray(b["radius_mm"], float),
                       length_mm=b["length_mm"], min_radius_mm=b["min_radius_mm"], mean_radius_mm=b["mean_radius_mm"],
                       direction=np.asarray(b["direction"], float), branching_angle_rad=b["branching_angle_rad"],
-                      children=tuple(b["children"]), core=tuple(b["core"])) for b in d["branches"]]
+                      children=tuple(b["children"]), core=tuple(b["core"]),
+                      name_confidence=float(b["name_confidence"])) for b in d["branches"]]
         tps = {k: {"point_mm": np.asarray(v["point_mm"], float),
                    "normal": None if v["normal"] is None else np.asarray(v["normal"], float)}
                for k, v in d.get("target_points", {}).items()}
