@@ -23,7 +23,7 @@ from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch
 from planner.world.mesh.entry import parse_entry
 from planner.world.mesh.readers import formats_help
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
-from planner.world.targets import resolve_target
+from planner.world.targets import resolve_target, target_name_warnings
 
 EXAMPLE = ("espin plan                                  # default phantom, target RMB\n"
            "  espin plan --phantom airway.stl --target LMB@0.8 --margin-mm 0.5\n"
@@ -113,6 +113,8 @@ def run_phantom(args, folder: OutputFolder | None = None) -> int:
     for w in phantom.warnings + phantom.tree.warnings:
         _note(args, w)
     goal = resolve_target(phantom, args.target or default_target(phantom, robot, args))
+    for w in target_name_warnings(phantom, goal):  # a low-confidence name is never planned to silently
+        _note(args, w)
     if settings.sweep is not None and settings.patch != "auto":
         goal = aim_at_patch(phantom, goal, settings.patch)
     t_loaded = time.perf_counter()

@@ -22,6 +22,7 @@ from matplotlib.lines import Line2D
 from planner.core.errors import MeshError
 from planner.figures.canvas import figure, save_png
 from planner.world.airway.lobar_names import superior_axis
+from planner.world.airway.patient_frame import decide_frame
 from planner.world.geometry.polyline import unit
 from planner.world.mesh.organ_wall import organ_sections
 from planner.world.phantom import read_surface
@@ -47,18 +48,11 @@ class View:
 
 
 def figure_frame(phantom, tree) -> tuple[str, str]:
-    """(patient frame the labels use, a note for the axis labels): the phantom's, when a sidecar
-    or an image header declared it; when it is only the default (LPS), the one the anatomy says
-    (the right main bronchus on the patient's right: a RAS file read without a sidecar gets RAS
-    labels, noted "by the bronchi")."""
-    frame = phantom.frame.upper()
-    if phantom.frame_source != "default" or not {"RMB", "LMB"} <= set(tree.names()):
-        return frame, ""
-    superior = -unit(tree.branches[0].direction)
-    lateral = tree.branch("LMB").points_mm[-1] - tree.branch("RMB").points_mm[-1]  # towards the left
-    lateral -= (lateral @ superior) * superior
-    anatomy = "LPS" if lateral[0] > 0 else "RAS"
-    return anatomy, ("" if anatomy == frame else "by the bronchi")
+    """(patient frame the labels use, a note for the axis labels): the declared frame (no note),
+    the one decided from the anatomy (noted "by the bronchi": a RAS file read without a sidecar
+    gets RAS labels) or the assumed one (noted "assumed")."""
+    pf = decide_frame(tree, phantom.frame, phantom.frame_source)
+    return pf.name, {"anatomy": "by the bronchi", "assumed": "assumed"}.get(pf.source, "")
 
 
 def anatomical_views(frame: str, superior: np.ndarray, note: str = "") -> list[View]:
@@ -126,7 +120,8 @@ def _draw_view(ax, v: View, phantom, tree, tri: np.ndarray, targets: list, bronc
         if b.generation <= 3 and v.zoom:
             # mid-branch for the long ones; the tip for segmental stubs, which crowd at their junction
             m = b.points_mm[-1] if b.generation >= 3 else b.points_mm[len(b.points_mm) // 2]
-            ax.annotate(b.name, (m[i], m[j]), fontsize=7, color=c, xytext=(3, 2), textcoords="offset points")
+            label = b.name + ("?" if b.confidence_level == "low" else "")  # a name espin is not sure of
+            ax.annotate(label, (m[i], m[j]), fontsize=7, color=c, xytext=(3, 2), textcoords="offset points")
     e = phantom.entry
     ax.plot([e.origin_mm[i]], [e.origin_mm[j]], "o", color="k", ms=6)
     ax.annotate("", xy=(e.origin_mm[i] + 20 * e.axis[i], e.origin_mm[j] + 20 * e.axis[j]),

@@ -37,6 +37,7 @@ from planner.planning.insertion import InsertionPlanner, InsertionResult, routes
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM, WallPatch, auto_patch, sweep_after
 from planner.problems.insertion import InsertionSettings
 from planner.problems.sweep import SweepSettings
+from planner.world.airway.patient_frame import patient_frame
 from planner.world.targets import ResolvedTarget
 
 
@@ -160,9 +161,9 @@ class PhantomPlanner:
         plan = assemble_plan(self.robot, self.phantom, self.insertion_planner, target, result, sweep, patch,
                              self.display_path)
         if result.solution.tilt_rad is not None:
-            # the patient's words for the tilt only when the frame is known (a header or sidecar):
-            # an STL says nothing, and LIDC-IDRI 0066's, assumed LPS, is RAS by its provenance
-            known = self.phantom.frame if self.phantom.frame_source != "default" else None
+            # the patient's words for the tilt only when the frame is known: declared (a header or
+            # sidecar) or decided from the anatomy; an assumed frame gives none
+            known = patient_frame(self.phantom).known
             record_tilt(plan, result.solution.tilt_rad, self.settings.insertion.max_tilt_rad, known)
         timings["assemble_s"] = time.perf_counter() - t0
         return PhantomPlan(target, result, sweep, patch, error, plan, sweep_time, timings)

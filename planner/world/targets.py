@@ -143,6 +143,19 @@ def resolve_target(phantom, spec: str) -> ResolvedTarget:
     )
 
 
+def target_name_warnings(phantom, target: ResolvedTarget) -> list[str]:
+    """One sentence when ``target`` was given by a branch name espin is not sure of (low
+    confidence: the anatomical cues disagreed), saying so and how to check it; else []."""
+    if target.spec.strip().partition("@")[0] != target.branch or target.branch not in phantom.tree.names():
+        return []  # a point or a sidecar target: no branch name was taken on trust
+    b = phantom.tree.branch(target.branch)
+    if b.confidence_level != "low":
+        return []
+    return [f"the target {target.branch} is a name espin is not sure of (confidence {b.name_confidence:.2f}, low): "
+            f"the branch planned to may not be the {target.branch}; check it with `espin phantom info "
+            f"{phantom.path.name} --locate=X,Y,Z` or give the target as a point X,Y,Z (mm)"]
+
+
 def nearest_names(text: str, names: list[str], n: int = 10) -> list[str]:
     """The ``n`` names most like ``text``: letters swapped (RBM for RMB) count as the same name,
     then by difflib's similarity, ties in the tree's own order."""

@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.world.airway.name_tables import CHILD_NAMES
 from planner.world.geometry.polyline import unit
 
 TRACHEA_DIAMETER_MM = (13.0, 25.0)
@@ -195,17 +196,19 @@ def _by_superior(kids: list[dict], superior: np.ndarray) -> list[dict]:
     return sorted(kids, key=lambda k: -float(unit(k["direction"]) @ superior))
 
 
-# Lobar bifurcations: parent -> (side branch, continuation, the side branch's direction score).
-# The continuation is the largest subtree pointing inferiorly; the side branch the best scored
-# of the rest.
+# Lobar bifurcations: parent -> (side branch, continuation, the side branch's direction score),
+# the names from the generator's table (its first child is the side branch). The continuation is
+# the largest subtree pointing inferiorly; the side branch the best scored of the rest.
 _LOBAR = {
-    "RMB": ("RUL", "BI", lambda u, ax: u @ ax.superior + 0.5 * (u @ ax.right)),
-    "BI": ("RML", "RLL", lambda u, ax: u @ ax.anterior),
-    "LMB": ("LUL", "LLL", lambda u, ax: u @ ax.superior + u @ ax.anterior),
-    "LLL": ("LLL_superior", "LLL_basal", lambda u, ax: -(u @ ax.anterior) + 0.5 * (u @ ax.superior)),
+    "RMB": (*CHILD_NAMES["RMB"], lambda u, ax: u @ ax.superior + 0.5 * (u @ ax.right)),
+    "BI": (*CHILD_NAMES["BI"], lambda u, ax: u @ ax.anterior),
+    "LMB": (*CHILD_NAMES["LMB"], lambda u, ax: u @ ax.superior + u @ ax.anterior),
+    "LLL": (*CHILD_NAMES["LLL"], lambda u, ax: -(u @ ax.anterior) + 0.5 * (u @ ax.superior)),
 }
-_RUL_SEGMENTS = (("RUL_apical", lambda u, ax: u @ ax.superior),
-                 ("RUL_anterior", lambda u, ax: u @ ax.anterior),
+LUL_NAMES = CHILD_NAMES["LUL"]
+"""(upper division, lingula)."""
+_RUL_SEGMENTS = ((CHILD_NAMES["RUL"][0], lambda u, ax: u @ ax.superior),
+                 (CHILD_NAMES["RUL"][1], lambda u, ax: u @ ax.anterior),
                  ("RUL_posterior", lambda u, ax: -(u @ ax.anterior)))
 """RUL segment names and the direction each must point (score >= SEGMENT_MIN_SCORE)."""
 SEGMENT_MIN_SCORE = 0.45
@@ -267,7 +270,7 @@ def _lul_pair(kids: list[dict], names: dict, conf: dict, ax: Axes) -> list[dict]
                               (0.5, float(u[lingula["key"]] @ ax.anterior), 0.5)]))
     if len(ranked) > 2:
         c = min(c, to_confidence(math.tanh((ling(lingula) - ling(ranked[1])) / 0.3)))
-    names[upper["key"]], names[lingula["key"]] = "LUL_upper", "Lingula"
+    names[upper["key"]], names[lingula["key"]] = LUL_NAMES
     conf[upper["key"]] = conf[lingula["key"]] = c
     return [upper, lingula]
 

@@ -1,7 +1,9 @@
 """The branch-name table shared by real-mesh naming (``lobar_names``) and the phantom generator.
 
 ``CHILD_NAMES``: parent -> (upper/first child, lower/second child) for the first generations
-below the main bronchi. The "upper" child is the one whose direction points more superiorly (+z).
+below the main bronchi. The generator makes the "upper" child the one whose direction points more
+superiorly (+z); real-tree naming gives the first name to the side branch (RUL, RML, LUL, B6 of the
+LLL, the upper division) and the second to the continuation, by subtree size and direction.
 """
 
 CHILD_NAMES = {

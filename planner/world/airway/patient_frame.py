@@ -64,9 +64,10 @@ def decide_frame(tree, frame: str = "LPS", frame_source: str = "default") -> Pat
     ('header', 'sidecar'; anything else: not declared)."""
     anatomy, evidence = anatomy_frame(tree)
     if frame_source in DECLARED:
-        agree = "" if anatomy is None else (f"; the anatomy agrees ({evidence})" if anatomy == frame.upper()
-                                             else f"; the anatomy says {anatomy} ({evidence})")
-        return PatientFrame(frame.upper(), frame_source, f"{DECLARED[frame_source]}{agree}")
+        said = (f"the anatomy cannot check it ({evidence})" if anatomy is None else
+                f"the anatomy agrees ({evidence})" if anatomy == frame.upper() else
+                f"the anatomy says {anatomy} ({evidence})")
+        return PatientFrame(frame.upper(), frame_source, said)
     if anatomy is None:
         return PatientFrame(frame.upper() if frame.upper() in RIGHT_X else "LPS", "assumed",
                             f"the file declares no frame and the anatomy cannot tell: {evidence}")
