@@ -24,6 +24,7 @@ from realdata import (
 from planner.core.cache import using_cache_dir
 from planner.figures.phantom import figure_frame
 from planner.world.airway.lobar_names import TRACHEA_DIAMETER_MM, TRACHEA_LENGTH_MM
+from planner.world.airway.patient_frame import patient_frame
 from planner.world.phantom import load_phantom
 
 NAMED = {"Trachea", "RMB", "LMB", "RUL", "BI", "LUL", "LLL"}
@@ -70,11 +71,12 @@ def test_full_patient_tree_entry_trachea_and_names(lidc_full):
     assert TRACHEA_LENGTH_MM[0] <= t.length_mm <= TRACHEA_LENGTH_MM[1]
     assert NAMED | {"RML", "RLL"} <= set(tree.names())
     # the file is RAS (NIfTI world) but nothing says so: the anatomy puts the right main bronchus
-    # at +x (the shorter, wider one) and a warning says the default frame disagreed
+    # at +x (the shorter, wider one), so the frame is decided as RAS, without a warning
     rmb, lmb = tree.branch("RMB"), tree.branch("LMB")
     assert rmb.points_mm[-1][0] > lmb.points_mm[-1][0]
     assert rmb.length_mm < lmb.length_mm and rmb.mean_radius_mm > lmb.mean_radius_mm
-    assert any("patient frame is LPS" in w and "RAS" in w for w in tree.warnings)
+    assert (patient_frame(ph).name, patient_frame(ph).source) == ("RAS", "anatomy")
+    assert not any("patient frame is" in w for w in tree.warnings)
     # deeper branches keep systematic ids under their named parent
     deep = [b for b in tree.branches if b.generation >= 4]
     assert deep and all(b.name.startswith(b.parent + ".") for b in deep)
@@ -133,7 +135,8 @@ def test_degraded_copies_say_what_was_done(degraded):
     assert any("hollow phantom" in w for w in degraded["hollow_wall"][0].warnings)
     assert any("open boundary" in w for w in degraded["open_end"][0].warnings)
     assert degraded["metres"][0].units == "m"
-    # in LPS the right main bronchus is at -x as the default frame expects: no frame warning
+    # in LPS the right main bronchus is at -x: the frame is decided as LPS, no frame warning
     assert not any("patient frame" in w for w in degraded["lps"][0].tree.warnings)
+    assert patient_frame(degraded["lps"][0]).name == "LPS"
     # a lumen, however degraded (the hollow phantom's outer wall is a separate surface), is no organ wall
     assert not any("organ-wall" in w for ph, _ in degraded.values() for w in ph.warnings)
