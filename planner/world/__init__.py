@@ -10,7 +10,8 @@ Rooms (each imports only the rooms named; tests/test_architecture.py holds it):
   ``units``, ``repair``, ``organ_wall``, ``ends``, ``entry``, ``sidecar``. Imports geometry.
 - ``airway``: skeleton to rooted, named tree: ``airway`` (``build_tree``, ``airway_tree``),
   ``branches``, ``sections``, ``junctions``, ``naming``, ``lobar_names``, ``name_tables``
-  (``CHILD_NAMES``), ``tree`` (the data types), ``version`` (the tree cache key from the source).
+  (``CHILD_NAMES``), ``tree`` (the data types), ``version`` (the tree cache key from the source),
+  ``patient_frame`` (the frame and how it was decided), ``locate`` (which branch holds a point).
   Imports geometry.
 - ``clearance``: ``collision`` (FCL ``CollisionModel``), ``sdf`` (B-spline SDF; ``sdf_spline``
   evaluates it in numpy with its derivatives), ``certify`` (certified motions). Imports geometry.
