@@ -278,3 +278,12 @@ def test_phantom_info_locate_json_takes_negative_coordinates():
 def test_skip_reason_names_the_variable():
     if find_real_file(_rel("patient1", "landmarks.json")) is None:
         assert "ESPIN_REAL_DATA" in skip_reason(_rel("patient1", "landmarks.json"))
+
+
+def test_a_declared_frame_the_anatomy_contradicts_is_said_in_one_line():
+    bs = _lps_tree([("basal", (-0.2, 0.3, -0.9), 30, 5.0), ("rml", (-0.4, -0.9, -0.3), 15, 3.0)])
+    names, conf, warns = anatomical_names(bs, "RAS", "sidecar")  # an LPS tree declared RAS
+    said = [w for w in warns if "patient frame is RAS (from the sidecar)" in w]
+    assert len(said) == 1 and "-x" in said[0] and names["r"] == "RMB"
+    assert conf["r"] <= anatomical_names(bs, "LPS", "sidecar")[1]["r"]  # the frame cue counted against
+    assert not any("patient frame" in w for w in anatomical_names(bs, "LPS", "sidecar")[2])
