@@ -37,6 +37,8 @@ REASON_TEXT = {
     "no_target": "no such target in this phantom",
     "outside_airway": "the target point lies outside the lumen",
     "no_targets": "no branch wide enough for the robot",
+    "implausible_tree": "the airway tree is not anatomical (rooted wrong?)",
+    "tube_outside_entry": "reached only with the rigid tube outside the entry",
     "worker_failed": "the worker process failed",
     "error": "unexpected error (see message)",
 }

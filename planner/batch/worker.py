@@ -22,6 +22,7 @@ from planner.core.errors import EspinError
 from planner.model.robot import load_robot
 from planner.plan import validate_plan_dict
 from planner.planning.pipeline import PhantomPlan, PhantomPlanner
+from planner.world.airway.plausibility import ENTRY_SIDECAR, Verdict, assess, check_target, refusal
 from planner.world.phantom import load_phantom
 from planner.world.targets import resolve_target
 
@@ -91,15 +92,18 @@ def _plan_phantom(job: PhantomJob, out: dict) -> dict:
         out["entry"] = {"origin_mm": np.asarray(phantom.entry.origin_mm).tolist(),
                         "axis": np.asarray(phantom.entry.axis).tolist(), "source": phantom.entry.source}
         specs = target_specs(phantom, st, robot)
+        verdict = assess(phantom.tree)
     except EspinError as e:
         return _fail_all(job, out, e.reason, str(e))
     except Exception as e:  # a mesh that breaks the loader in an unforeseen way must not stop the batch
         return _fail_all(job, out, "error", _first_line(e))
+    if not verdict.ok and phantom.entry.source not in ("option", "sidecar"):
+        return _implausible(job, out, specs, refusal(verdict, job.name, phantom.entry.origin_mm, ENTRY_SIDECAR))
     if not specs:
         return _fail_all(job, out, "no_targets", f"no branch of generation 1..{st.max_generation} is wider than the "
                                                  f"{robot.outer_diameter_mm:g} mm robot along its whole path")
     out["targets"] = [s for s, _g in specs]
-    rows = _resolve(job, phantom, specs)
+    rows = _resolve(job, phantom, specs, verdict)
     goals = [goal for _row, goal in rows if goal is not None]
     if goals:
         _plan_goals(job, phantom, robot, rows, goals, out)
@@ -107,9 +111,22 @@ def _plan_phantom(job: PhantomJob, out: dict) -> dict:
     return out
 
 
-def _resolve(job: PhantomJob, phantom, specs) -> list[tuple[dict, object]]:
-    """(row, goal or None) per target spec, the goal its ResolvedTarget: None for a resumed target
-    or one that is not there."""
+def _implausible(job: PhantomJob, out: dict, specs, message: str) -> dict:
+    """The tree failed the plausibility gate: every target's row (one row with an empty target
+    when there are none) has reason ``implausible_tree`` and says why."""
+    out["rows"] = []
+    for spec, _gen in specs or [("", None)]:
+        row = empty_row(job.name, spec)
+        row.update(reason="implausible_tree", message=message)
+        out["rows"].append(row)
+    out["error"] = "implausible_tree"
+    return out
+
+
+def _resolve(job: PhantomJob, phantom, specs, verdict: Verdict) -> list[tuple[dict, object]]:
+    """(row, goal or None) per target spec, the goal its ResolvedTarget: None for a resumed target,
+    one that is not there, or one the plausibility ``verdict`` refuses (under a name espin is not
+    sure of)."""
     gens = {b.name: b.generation for b in phantom.tree.branches}
     rows = []
     for spec, gen in specs:
@@ -121,6 +138,7 @@ def _resolve(job: PhantomJob, phantom, specs) -> list[tuple[dict, object]]:
             continue
         try:
             goal = resolve_target(phantom, spec)
+            check_target(phantom.tree, verdict, goal.branch, spec, goal.point_mm)
         except EspinError as e:
             row.update(reason="no_target" if e.reason in ("mesh", "config") else e.reason, message=str(e))
             rows.append((row, None))

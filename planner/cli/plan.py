@@ -20,6 +20,7 @@ from planner.plan import save_plan
 from planner.planning.bench import plan_bench
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
 from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch, insertion_settings
+from planner.world.airway.plausibility import ImplausibleTreeError, Verdict, assess, check_target, refusal
 from planner.world.mesh.entry import parse_entry
 from planner.world.mesh.readers import formats_help
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
@@ -112,7 +113,9 @@ def run_phantom(args, folder: OutputFolder | None = None) -> int:
     phantom = load_phantom(phantom_path, entry=parse_entry(args.entry) if args.entry else None)
     for w in phantom.warnings + phantom.tree.warnings:
         _note(args, w)
+    verdict = gate_tree(args, phantom)
     goal = resolve_target(phantom, args.target or default_target(phantom, robot, args))
+    check_target(phantom.tree, verdict, goal.branch, goal.spec, goal.point_mm)
     if settings.sweep is not None and settings.patch != "auto":
         goal = aim_at_patch(phantom, goal, settings.patch)
     t_loaded = time.perf_counter()
@@ -146,6 +149,19 @@ def run_phantom(args, folder: OutputFolder | None = None) -> int:
         print(f"espin plan: {left_out}", file=sys.stderr)
         return left_out.exit_code
     return 0
+
+
+def gate_tree(args, phantom) -> Verdict:
+    """The plausibility gate's verdict on the phantom's tree; ImplausibleTreeError (exit 3, one
+    line saying what is wrong and how to give --entry) when it is not anatomical and the entry was
+    found by espin. An entry the user gave (--entry, a sidecar) is theirs: the verdict is a note."""
+    verdict = assess(phantom.tree)
+    if verdict.ok:
+        return verdict
+    if phantom.entry.source in ("option", "sidecar"):
+        _note(args, f"the airway tree is {verdict.line()}; planning from the entry given ({phantom.entry.source})")
+        return verdict
+    raise ImplausibleTreeError(refusal(verdict, phantom.path.name, phantom.entry.origin_mm), tree=verdict.to_json())
 
 
 def default_target(phantom, robot, args) -> str:

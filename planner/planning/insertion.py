@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.core.casadi_buffer import Chunked
-from planner.core.errors import CertificationError
+from planner.core.errors import CertificationError, InfeasibleError
 from planner.model.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
 from planner.model.body import body_model_for
 from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics_for, tube2phantom
@@ -193,7 +193,10 @@ class InsertionPlanner:
         margin = st.margin_mm
         attempts = []
         for _attempt in range(st.certify_retries + 1):
-            sol = self.nlp.solve(scene, goal, margin_mm=margin)
+            try:
+                sol = self.nlp.solve(scene, goal, margin_mm=margin)
+            except InfeasibleError as e:
+                raise e if not attempts else raised_margin_refusal(e, st.margin_mm, margin, attempts) from e
             clock.laps["final_pose_s"] = clock.laps.get("final_pose_s", 0.0) + sol.stats["final_pose_s"]
             clock.lap("nlp_s")
             clock.laps["nlp_s"] -= sol.stats["final_pose_s"]
@@ -207,10 +210,13 @@ class InsertionPlanner:
                 return sol, knots, cert, attempts
             # The smooth model was optimistic by (margin - found): ask for that much more.
             margin = margin + max(0.1, st.margin_mm - cert.min_clearance_mm + 0.1)
+        last = attempts[-1]["margin_mm"]
+        raised = f", solved with the margin raised up to {last:.2f} mm for the exact check" if last > st.margin_mm else ""
         raise CertificationError(
             f"no insertion to {target.name} passed exact collision certification after {len(attempts)} solves "
-            f"(best clearance {max(a['min_clearance_mm'] for a in attempts):.2f} mm, need {st.margin_mm:.2f} mm at "
-            f"{cert.where()}); the lumen is too tight for this margin",
+            f"(best clearance {max(a['min_clearance_mm'] for a in attempts):.2f} mm, need {st.margin_mm:.2f} mm "
+            f"(the margin asked) at {cert.where()}{raised}); the lumen is too tight for this margin",
+            margin_mm=st.margin_mm, raised_margin_mm=last if last > st.margin_mm else None,
         )
 
     def _segment(self, knots: dict, tick_maps: tuple[TickMap, TickMap], tilt_rad=None) -> Segment:
@@ -236,6 +242,20 @@ class InsertionPlanner:
         if tilt_rad is not None:
             columns.update(tilt_x_rad=knots["tilt_x_rad"], tilt_y_rad=knots["tilt_y_rad"])
         return Segment("insertion", columns)
+
+
+def raised_margin_refusal(e: InfeasibleError, asked_mm: float, raised_mm: float, attempts: list[dict]) -> InfeasibleError:
+    """The refusal ``e`` of a solve with the margin raised for the exact check (to ``raised_mm``
+    after the solves in ``attempts`` failed it) told as such: the margin the user asked
+    (``asked_mm``) and the raised one, apart, in the words and as ``margin_mm`` and
+    ``raised_margin_mm``."""
+    raised = f"{raised_mm:.2f} mm"
+    said = (f"{raised} (the margin raised for the exact check after solve {len(attempts)} came "
+            f"{attempts[-1]['min_clearance_mm']:.2f} mm from the wall; {asked_mm:.2f} mm asked)")
+    text = str(e)
+    # the solver's own words quote the margin it was given: say which one that is
+    text = text.replace(raised, said, 1) if raised in text else f"{text} (margin {asked_mm:.2f} mm asked, raised to {raised} for the exact check)"
+    return InfeasibleError(text, e.reason, **{**e.details, "margin_mm": float(asked_mm), "raised_margin_mm": float(raised_mm)})
 
 
 def routes_for(targets: list[ResolvedTarget]) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from planner.core.errors import ConfigError, EspinError
+from planner.core.errors import ConfigError, EspinError, InfeasibleError
 from planner.model.robot import Robot
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG, TILT_COLUMNS
 from planner.plan import Plan
@@ -120,6 +120,25 @@ def record_tilt(plan: Plan, tilt_rad, limit_rad: float, frame: str | None) -> No
     plan.phantom = {**plan.phantom, "tube_tilt_limit_rad": float(limit_rad), **({"frame": str(frame)} if frame else {})}
 
 
+def refuse_tube_outside_entry(phantom, target: ResolvedTarget, result: InsertionResult) -> None:
+    """InfeasibleError (reason ``tube_outside_entry``) when the certified insertion to a target in a
+    bronchus ends with the rigid tube's end (the base) still outside the entry (depth < 0): the
+    bending sections alone reached it, so the airway from the entry to the target is shorter than
+    the robot's bending part, which a bronchus beyond a real trachea never is: the tree is rooted
+    wrong, and this is no plan into that bronchus."""
+    depth = float(result.metrics["depth_mm"])
+    if depth >= 0.0:
+        return
+    tree = phantom.tree
+    if target.branch not in tree.names() or tree.branch(target.branch).parent is None:
+        return  # a goal in the trachea itself may be reached from outside the entry
+    raise InfeasibleError(
+        f"target {target.name}: the insertion reaches it with the rigid tube's end {-depth:.1f} mm outside the entry "
+        f"(the tube never enters), so {target.branch} is not beyond a trachea; the tree is rooted wrong: check it "
+        "with `espin phantom info` and give the entry with --entry=X,Y,Z (mm)",
+        reason="tube_outside_entry", depth_mm=depth)
+
+
 class PhantomPlanner:
     """Plans targets in one phantom. Build once with every target it will be asked (the smooth
     SDF must cover their routes); call :meth:`plan` per target."""
@@ -146,6 +165,7 @@ class PhantomPlanner:
         """The certified insertion to ``target`` and the sweep after it, as one plan document.
         InfeasibleError / CertificationError when the insertion is refused."""
         result = self.insertion_planner.plan(target)
+        refuse_tube_outside_entry(self.phantom, target, result)
         timings = dict(result.solver.get("timings", {}))
         sweep = patch = error = None
         sweep_time = None

@@ -37,7 +37,7 @@ from planner.world.airway.lobar_names import trachea_warnings
 from planner.world.airway.naming import name_branches
 from planner.world.airway.tree import AIRWAY_VERSION, AirwayTree, Branch, TreeSettings
 from planner.world.geometry.caps import flat_caps
-from planner.world.geometry.polyline import resample, smooth, unit
+from planner.world.geometry.polyline import chord_turn_deg, resample, smooth, unit
 from planner.world.geometry.skeleton import anchored_skeleton, segments, skeleton_graph
 from planner.world.geometry.topology import SkeletonGrid, tree_edges
 from planner.world.geometry.voxels import voxelize_interior
@@ -81,6 +81,7 @@ def build_tree(mesh, entry_origin_mm=None, entry_axis=None, ground_truth: dict |
                        keep=anchored)
     if not edges:
         raise MeshError("the airway skeleton has a single end; the mesh is not a tube-like airway")
+    _trachea_to_carina(edges, root, SkeletonGrid(S, node_vox, node_pos, h, lo), wall, warns)
     raw, raw_by_key, kids = _smoothed_paths(edges, root, node_pos, lo, h, s.smooth_window)
     # The root's own edge is the trachea: the root leaf is its start.
     if len(kids.get(root, [])) != 1:
@@ -138,6 +139,75 @@ def _root(S, node_pos: dict, entry_origin_mm, wall: Wall, lo: np.ndarray, h: flo
         return float(np.median(wall.vertex_distance(pts)))
 
     return max(leaves, key=width)
+
+
+LUMP_RADII = 2.5
+"""A side piece of the trachea whose skeleton is at most this many lumen radii long (all its
+branches together) is a lump of the wall (a blob, a recess of the larynx), not a branch..."""
+LUMP_VOLUME = 0.1
+"""...when it also holds at most this fraction of the lumen volume of the tube that continues."""
+THROUGH_DEG = 40.0
+"""The trachea runs on through such a junction when the tube beyond turns less than this, deg."""
+
+
+def _trachea_to_carina(edges: dict, root, grid: SkeletonGrid, wall: Wall, warns: list) -> None:
+    """Extend the root's edge (the trachea) in place through every junction where the only
+    branch that is not a lump of the wall (:data:`LUMP_RADII`, :data:`LUMP_VOLUME`) continues
+    the tube (:data:`THROUGH_DEG`), so that the trachea runs from the entry through a larynx,
+    its glottis and any blob near the cut down to the carina, the first junction of two real
+    branches; the lumps are left out of the tree (said in ``warns``)."""
+    kids: dict = {}
+    for c, (p, _path) in edges.items():
+        kids.setdefault(p, []).append(c)
+    if len(kids.get(root, [])) != 1:
+        return
+    lo, h = grid.lo, grid.h
+    mm = {}  # edge key -> its points, mm (computed on demand)
+
+    def pts(c):
+        if c not in mm:
+            mm[c] = lo + h * np.asarray(edges[c][1], float)
+        return mm[c]
+
+    def size(c):  # (skeleton length mm, lumen volume mm^3) of the subtree below edge c
+        p = pts(c)
+        seg = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+        r = float(np.median(wall.vertex_distance(p))) if len(p) else 0.0
+        sub = [size(k) for k in kids.get(c, [])]
+        return seg + sum(a for a, _ in sub), seg * np.pi * r * r + sum(v for _, v in sub)
+
+    lumps = 0
+    trunk = kids[root][0]
+    while len(kids.get(trunk, [])) >= 2:
+        junction = grid.node_pos[trunk]
+        r = float(wall.vertex_distance(junction[None])[0])
+        sizes = {k: size(k) for k in kids[trunk]}
+        main = max(sizes, key=lambda k: sizes[k][1])
+        side = [k for k in sizes if k != main]
+        if any(sizes[k][0] > LUMP_RADII * r or sizes[k][1] > LUMP_VOLUME * sizes[main][1] for k in side) \
+                or chord_turn_deg(pts(trunk), pts(main), 2.0 * r) > THROUGH_DEG:
+            break
+        path = list(edges[trunk][1]) + list(edges[main][1])[1:]
+        for k in side:
+            _drop_subtree(edges, kids, k)
+        del edges[trunk]
+        edges[main] = (root, path)
+        mm.pop(main, None)
+        kids[root] = [main]
+        lumps += len(side)
+        trunk = main
+    if lumps:
+        warns.append(f"{lumps} lump(s) of the wall beside the trachea (a blob near the cut, a recess of the larynx) "
+                     "are not branches: left out of the tree")
+
+
+def _drop_subtree(edges: dict, kids: dict, c) -> None:
+    """Remove edge ``c`` and every edge below it from ``edges`` (and ``kids``)."""
+    stack = [c]
+    while stack:
+        k = stack.pop()
+        stack.extend(kids.pop(k, []))
+        edges.pop(k, None)
 
 
 def _smoothed_paths(edges: dict, root, node_pos: dict, lo: np.ndarray, h: float, window: int):

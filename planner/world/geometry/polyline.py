@@ -26,6 +26,21 @@ def path_length(points: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
 
+def chord_turn_deg(before: np.ndarray, after: np.ndarray, reach_mm: float) -> float:
+    """How far a path turns where ``before`` (M, 3) ends and ``after`` (K, 3) begins (at the same
+    point): the angle between the chord over the last ``reach_mm`` of ``before`` and the chord
+    over the first ``reach_mm`` of ``after`` (each the whole path when shorter), deg; 180 for a
+    path of no length."""
+    j = np.asarray(before[-1], float)
+    back = before[np.linalg.norm(before - j, axis=1) >= reach_mm]
+    ahead = after[np.linalg.norm(after - j, axis=1) >= reach_mm]
+    a = j - (back[-1] if len(back) else before[0])
+    b = (ahead[0] if len(ahead) else after[-1]) - j
+    if np.linalg.norm(a) < 1e-9 or np.linalg.norm(b) < 1e-9:
+        return 180.0
+    return math.degrees(math.acos(float(np.clip(unit(a) @ unit(b), -1.0, 1.0))))
+
+
 def smooth(p: np.ndarray, window: int) -> np.ndarray:
     """Moving average along a path (M, 3), end points kept fixed, window shrinking at the ends."""
     if window <= 1 or len(p) < 3:

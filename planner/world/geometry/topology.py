@@ -59,10 +59,11 @@ def tree_edges(grid: SkeletonGrid, dist_fn, root, spur_mm: float, warns: list, k
     return edges
 
 
-def prune_spurs(S, node_pos, dist_fn, root, spur_mm: float, h: float, keep, lo=None) -> int:
+def prune_spurs(S, node_pos, dist_fn, root, spur_mm: float, h: float, keep, lo=None,
+                protect=frozenset()) -> int:
     """Remove spur leaves from ``S`` in place (iterated: removing a spur can turn a junction into
     a chain) and the nodes left without edges. ``lo``: grid corner, mm, for the whisker test (see
-    :func:`tree_edges`). Returns how many spurs went."""
+    :func:`tree_edges`); ``protect``: leaves never pruned, as the root. Returns how many spurs went."""
 
     def radius_at(key):
         return float(dist_fn(node_pos[key][None])[0])
@@ -76,7 +77,7 @@ def prune_spurs(S, node_pos, dist_fn, root, spur_mm: float, h: float, keep, lo=N
             if (du == 1) == (dv == 1):
                 continue  # not a leaf edge (or an isolated segment: kept, handled below)
             leaf, junc = (u, v) if du == 1 else (v, u)
-            if leaf == root:
+            if leaf == root or leaf in protect:
                 continue
             length = edge_length(data["path"], h)
             rj = radius_at(junc)

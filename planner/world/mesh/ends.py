@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.world.geometry.polyline import path_length, unit
+from planner.world.geometry.polyline import chord_turn_deg, path_length, unit
 from planner.world.geometry.skeleton import anchored_skeleton, segments, skeleton_graph
 from planner.world.geometry.topology import prune_spurs
 from planner.world.geometry.voxels import voxelize_interior
@@ -72,10 +72,13 @@ def airway_ends(mesh, caps: list[dict], wall: Wall | None = None) -> list[Airway
         return []
     S, node_vox = segments(skeleton_graph(anchored_skeleton(inside, lo, h, big)))
     node_pos = {k: lo + h * np.mean(np.asarray(v, float), axis=0) for k, v in node_vox.items()}
-    prune_spurs(S, node_pos, wall.vertex_distance, None, 1.5, h, frozenset(), lo)
+    # a cut end stays an end even when a lump of the wall near it makes its stub look like a spur
+    prune_spurs(S, node_pos, wall.vertex_distance, None, 1.5, h, frozenset(), lo, protect=_cap_leaves(S, node_pos, big, h))
     ends = []
+    radius_at = {n: float(wall.vertex_distance(node_pos[n][None])[0]) for n in S.nodes if S.degree(n) > 2}
     for leaf in [n for n in S.nodes if S.degree(n) == 1]:
-        vox = _terminal_path(S, node_vox, leaf)
+        vox = _terminal_path(S, node_vox, leaf, lambda j, came, so_far: _through(
+            S, node_vox, (j, came), lo + h * np.asarray(so_far, float), lo, h, radius_at[j]))
         if len(vox) < 3:
             continue
         pts = lo + h * np.asarray(vox, float)
@@ -86,6 +89,19 @@ def airway_ends(mesh, caps: list[dict], wall: Wall | None = None) -> list[Airway
                               straightness=min(1.0, chord / max(L, 1e-9))))
     ends.sort(key=lambda e: -e.score)
     return _lone_tube_cut_first(ends, caps)
+
+
+def _cap_leaves(S, node_pos: dict, caps: list[dict], h: float) -> frozenset:
+    """The skeleton ends at a cap: for each cap, the end nearest its centre, within its radius
+    plus two voxels."""
+    leaves = [n for n in S.nodes if S.degree(n) == 1]
+    out = set()
+    for c in caps:
+        near = [(float(np.linalg.norm(node_pos[n] - c["centre_mm"])), n) for n in leaves]
+        near = [x for x in near if x[0] < c["radius_mm"] + 2 * h]
+        if near:
+            out.add(min(near, key=lambda x: x[0])[1])
+    return frozenset(out)
 
 
 def _lone_tube_cut_first(ends: list[AirwayEnd], caps: list[dict]) -> list[AirwayEnd]:
@@ -103,13 +119,18 @@ def _lone_tube_cut_first(ends: list[AirwayEnd], caps: list[dict]) -> list[Airway
     return sorted(ends, key=lambda e: -cut(e))
 
 
-def _terminal_path(S, node_vox: dict, leaf) -> list:
+def _terminal_path(S, node_vox: dict, leaf, through=None) -> list:
     """Voxel tuples from ``leaf`` through degree-2 key nodes to the first junction (or to the
-    other end of an unbranched tube)."""
+    other end of an unbranched tube). ``through(junction, came_from, path so far)``: the key node
+    the tube continues to when the junction is only a lump on its wall (else None: the path
+    ends there)."""
     out: list = []
     prev, cur = None, leaf
     while True:
         edges = [(v, d) for _u, v, d in S.edges(cur, data=True) if v != prev]
+        if len(edges) > 1:
+            nxt = through(cur, prev, out) if through is not None else None
+            edges = [(v, d) for v, d in edges if v == nxt][:1]
         if not edges:
             break
         nxt, data = edges[0]
@@ -118,6 +139,52 @@ def _terminal_path(S, node_vox: dict, leaf) -> list:
             path = path[::-1]  # stored from the other key node
         out.extend(path if not out else path[1:])
         prev, cur = cur, nxt
-        if S.degree(cur) != 2 or cur == leaf:
+        if S.degree(cur) == 1 or cur == leaf:
             break
     return out
+
+
+LUMP_RADII = 2.5
+"""An arm of a junction that ends blind within this many lumen radii is a lump of the wall (a
+blob near the cut, a recess of the larynx), not a branch."""
+THROUGH_DEG = 40.0
+"""A tube runs on through a junction of lumps when its one other arm turns less than this, deg."""
+
+
+def _through(S, node_vox: dict, arrival: tuple, before_mm: np.ndarray, lo: np.ndarray, h: float, radius_mm: float):
+    """The key node a tube arriving at a junction (``arrival``: (junction, the key node it came
+    from); ``before_mm`` (M, 3) its path so far, mm) continues to: the junction's one arm that is
+    not a lump (every other arm ends blind within :data:`LUMP_RADII` lumen radii ``radius_mm``),
+    when that arm turns less than :data:`THROUGH_DEG` from the way the tube came; else None."""
+    junction, came = arrival
+    real = []
+    for _u, v, data in S.edges(junction, data=True):
+        if v == came:
+            continue
+        end, path = _arm(S, node_vox, junction, v, data)
+        pts = lo + h * np.asarray(path, float)
+        if not (S.degree(end) == 1 and path_length(pts) <= LUMP_RADII * radius_mm):
+            real.append((v, pts))
+    if len(real) != 1 or len(before_mm) < 2:
+        return None
+    v, after = real[0]
+    return v if chord_turn_deg(before_mm, after, 2.0 * radius_mm) < THROUGH_DEG else None
+
+
+def _arm(S, node_vox: dict, junction, first, data) -> tuple:
+    """(the key node where the arm from ``junction`` over the edge to ``first`` (its ``data``)
+    ends: a leaf or another junction, its voxel path from the junction)."""
+    path = list(data["path"])
+    if path[0] not in set(node_vox[junction]):
+        path = path[::-1]
+    prev, cur = junction, first
+    while S.degree(cur) == 2:
+        (v, d), = [(v, d) for _u, v, d in S.edges(cur, data=True) if v != prev][:1] or [(None, None)]
+        if v is None or v == junction:
+            break
+        nxt = list(d["path"])
+        if nxt[0] not in set(node_vox[cur]):
+            nxt = nxt[::-1]
+        path.extend(nxt[1:])
+        prev, cur = cur, v
+    return cur, path
