@@ -33,10 +33,14 @@ def _piece(name: str, parent: str | None, pts, rad, u, round_end: bool = True) -
                        children=["(round end)"] if round_end else [])
 
 
-def with_larynx(branches: list[DrawnBranch], chamber_mm: float = 28.0, glottis_mm: float = 12.0) -> list[DrawnBranch]:
+def with_larynx(branches: list[DrawnBranch], chamber_mm: float = 28.0, glottis_mm: float = 12.0,
+                pouches_below_cut_mm: float = 7.0) -> list[DrawnBranch]:
     """``branches`` with a larynx above the trachea's cut: the trachea continues ``glottis_mm`` up
     into a narrowing (the glottis, 0.45 of its radius) and above it a chamber 1.5 times as wide and
-    ``chamber_mm`` long with a recess to one side (a ventricle), cut flat at the top."""
+    ``chamber_mm`` long, cut flat at the top, with a recess to one side (a ventricle) and two
+    pouches to both sides ``pouches_below_cut_mm`` below the cut (the piriform sinuses, where a
+    segmentation of the neck reaches them). Without the rooting through lumps, the tree was rooted
+    on a pouch 7 mm below the entry and the real trachea named LMB (what the patient scan showed)."""
     t = branches[0]
     r = float(t.radius_mm[0])
     up = -unit(t.points_mm[1] - t.points_mm[0])
@@ -50,9 +54,12 @@ def with_larynx(branches: list[DrawnBranch], chamber_mm: float = 28.0, glottis_m
     t.parent = "Larynx"
     larynx.children = [t.name]
     mid = t.points_mm[0] + (glottis_mm + 0.6 * chamber_mm) * up
-    recess = _piece("Recess", "Larynx", [mid, mid + 1.6 * r * side], [0.7 * r, 0.55 * r], up)
-    larynx.children.append("Recess")
-    return [larynx, *branches, recess]
+    pieces = [_piece("Recess", "Larynx", [mid, mid + 1.6 * r * side], [0.7 * r, 0.55 * r], up)]
+    at = pts[0] - pouches_below_cut_mm * up
+    for k, sign in enumerate((1.0, -1.0)):
+        pieces.append(_piece(f"Pouch{k}", "Larynx", [at, at + sign * 1.9 * r * side - 3.0 * up], [0.7 * r, 0.6 * r], up))
+    larynx.children += [b.name for b in pieces]
+    return [larynx, *branches, *pieces]
 
 
 def with_blob(branches: list[DrawnBranch], below_cut_mm: float = 12.0, radius_scale: float = 0.6) -> list[DrawnBranch]:

@@ -105,7 +105,9 @@ def _load(tmp_path_factory, name, branches):
 
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory):
-    return _load(tmp_path_factory, "clean", av.clean_branches())
+    """The drawn tree with an island beside its trachea: the loader drops the island, and what
+    is left is the clean tree (the reference of the other variants; one load fewer)."""
+    return _load(tmp_path_factory, "island", av.with_island(av.clean_branches()))
 
 
 def _carina(phantom):
@@ -147,12 +149,13 @@ def test_the_trachea_runs_down_through_a_larynx_to_the_carina(tmp_path_factory, 
     assert assess(larynx.tree).ok
 
 
-def test_an_island_beside_the_trachea_is_dropped_and_the_root_kept(tmp_path_factory, clean):
-    island = _load(tmp_path_factory, "island", av.with_island(av.clean_branches()))
-    assert any("separate components" in w for w in island.warnings)
-    assert np.linalg.norm(island.entry.origin_mm - clean.entry.origin_mm) < 1.0
-    assert np.linalg.norm(_carina(island) - _carina(clean)) < 1.0
-    _same_main_bronchi(island, clean, tol_mm=1.0)
+def test_an_island_beside_the_trachea_is_dropped_and_the_root_kept(clean):
+    drawn = av.mesh_of(av.clean_branches())
+    assert any("separate components" in w for w in clean.warnings)
+    assert any(f"kept the airway ({len(drawn.faces)} faces)" in w for w in clean.warnings)  # the tree is whole
+    assert np.linalg.norm(clean.entry.origin_mm - av.clean_branches()[0].points_mm[0]) < 1.0  # the drawn cut
+    assert 100.0 < clean.tree.branches[0].length_mm < 125.0  # the drawn trachea, 108 mm to the drawn carina
+    assert set(clean.tree.branches[0].children) == {"RMB", "LMB"} and assess(clean.tree).ok
 
 
 # ---- espin plan and batch on a real tree whose trachea was cut 10 mm above the carina
@@ -184,6 +187,12 @@ def test_plan_json_says_why_the_tree_is_refused(cut_lidc, tmp_path, capsys):
     error = json.loads(capsys.readouterr().out)["error"]
     assert rc == 3 and error["reason"] == "implausible_tree"
     assert error["tree"]["codes"] == ["short_trachea"] and error["tree"]["trachea_length_mm"] < 40.0
+
+
+def test_phantom_info_shows_the_verdict_in_one_line(cut_lidc, capsys):
+    assert main(["phantom", "info", str(cut_lidc)]) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.strip().startswith("tree:")]
+    assert len(lines) == 1 and "not anatomical: the trachea is" in lines[0]
 
 
 def test_batch_gives_the_cut_tree_rows_with_reason_implausible_tree(cut_lidc):

@@ -9,6 +9,7 @@ import numpy as np
 from planner.cli.common import print_json
 from planner.core.errors import ConfigError
 from planner.world.airway.naming import compare_with_ground_truth
+from planner.world.airway.plausibility import assess
 from planner.world.mesh.entry import parse_entry
 from planner.world.mesh.readers import formats_help
 from planner.world.phantom import load_phantom
@@ -45,6 +46,7 @@ def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3) ->
         "targets": [{k: (np.round(v, 4).tolist() if isinstance(v, (list, np.ndarray)) and k.endswith("mm") else v)
                      for k, v in t.items()} for t in targets],
         "warnings": list(ph.warnings) + list(tree.warnings),
+        "plausibility": assess(tree).to_json(),
     }
     gt = (ph.sidecar or {}).get("ground_truth")
     if gt:
@@ -85,6 +87,7 @@ def run(args) -> int:
               f"{b['min_radius_mm']:13.2f}  {b['mean_radius_mm']:14.2f}  {ang:>9s}")
     names = ", ".join(t["name"] for t in info["targets"]) or "none"
     print(f"  targets for a {args.robot_diameter_mm:g} mm robot: {names}")
+    print(f"  tree: {info['plausibility']['line']}")
     if "ground_truth_score" in info:
         g = info["ground_truth_score"]
         print(f"  vs the sidecar's ground truth (generation <= {args.max_generation}): missing "

@@ -145,7 +145,8 @@ LUMP_RADII = 2.5
 """A side piece of the trachea whose skeleton is at most this many lumen radii long (all its
 branches together) is a lump of the wall (a blob, a recess of the larynx), not a branch..."""
 LUMP_VOLUME = 0.1
-"""...when it also holds at most this fraction of the lumen volume of the tube that continues."""
+"""...and so is a longer blind pouch (no branches) holding at most this fraction of the lumen
+volume of the tube that continues (a recess of a larynx beside the whole bronchial tree)."""
 THROUGH_DEG = 40.0
 """The trachea runs on through such a junction when the tube beyond turns less than this, deg."""
 
@@ -184,8 +185,12 @@ def _trachea_to_carina(edges: dict, root, grid: SkeletonGrid, wall: Wall, warns:
         sizes = {k: size(k) for k in kids[trunk]}
         main = max(sizes, key=lambda k: sizes[k][1])
         side = [k for k in sizes if k != main]
-        if any(sizes[k][0] > LUMP_RADII * r or sizes[k][1] > LUMP_VOLUME * sizes[main][1] for k in side) \
-                or chord_turn_deg(pts(trunk), pts(main), 2.0 * r) > THROUGH_DEG:
+        # a lump: short (however it branched inside), or one blind pouch small beside the tree beyond
+        # a link shorter than the radius to another junction is the same wide junction: the turn
+        # is judged there
+        link = kids.get(main) and float(np.linalg.norm(np.diff(pts(main), axis=0), axis=1).sum()) < r
+        if any(sizes[k][0] > LUMP_RADII * r and (kids.get(k) or sizes[k][1] > LUMP_VOLUME * sizes[main][1])
+               for k in side) or (not link and chord_turn_deg(pts(trunk), pts(main), 2.0 * r) > THROUGH_DEG):
             break
         path = list(edges[trunk][1]) + list(edges[main][1])[1:]
         for k in side:

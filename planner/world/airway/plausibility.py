@@ -85,7 +85,8 @@ class Verdict:
         return ("not anatomical: " if not self.ok else "plausible tree; ") + "; ".join(parts)
 
     def to_json(self) -> dict:
-        return {"ok": self.ok, "reasons": list(self.reasons), "codes": list(self.codes),
+        """The verdict for ``--json``: ok, line, reasons, codes, unsure_names, trachea_length_mm."""
+        return {"ok": self.ok, "line": self.line(), "reasons": list(self.reasons), "codes": list(self.codes),
                 "unsure_names": {k: round(v, 3) for k, v in self.unsure_names.items()},
                 "trachea_length_mm": None if self.trachea_length_mm is None else round(self.trachea_length_mm, 2)}
 

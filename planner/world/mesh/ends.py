@@ -75,10 +75,9 @@ def airway_ends(mesh, caps: list[dict], wall: Wall | None = None) -> list[Airway
     # a cut end stays an end even when a lump of the wall near it makes its stub look like a spur
     prune_spurs(S, node_pos, wall.vertex_distance, None, 1.5, h, frozenset(), lo, protect=_cap_leaves(S, node_pos, big, h))
     ends = []
-    radius_at = {n: float(wall.vertex_distance(node_pos[n][None])[0]) for n in S.nodes if S.degree(n) > 2}
+    sk = _Coarse(S, node_vox, node_pos, lo, h, wall.vertex_distance)
     for leaf in [n for n in S.nodes if S.degree(n) == 1]:
-        vox = _terminal_path(S, node_vox, leaf, lambda j, came, so_far: _through(
-            S, node_vox, (j, came), lo + h * np.asarray(so_far, float), lo, h, radius_at[j]))
+        vox = _terminal_path(S, node_vox, leaf, sk.through)
         if len(vox) < 3:
             continue
         pts = lo + h * np.asarray(vox, float)
@@ -146,29 +145,70 @@ def _terminal_path(S, node_vox: dict, leaf, through=None) -> list:
 
 LUMP_RADII = 2.5
 """An arm of a junction that ends blind within this many lumen radii is a lump of the wall (a
-blob near the cut, a recess of the larynx), not a branch."""
+blob near the cut, a recess of the larynx), not a branch..."""
+LUMP_VOLUME = 0.1
+"""...and so is a longer blind arm holding at most this fraction of the lumen volume beyond the
+junction that the tube continues into (a pouch of the larynx beside the whole bronchial tree)."""
 THROUGH_DEG = 40.0
 """A tube runs on through a junction of lumps when its one other arm turns less than this, deg."""
 
 
-def _through(S, node_vox: dict, arrival: tuple, before_mm: np.ndarray, lo: np.ndarray, h: float, radius_mm: float):
-    """The key node a tube arriving at a junction (``arrival``: (junction, the key node it came
-    from); ``before_mm`` (M, 3) its path so far, mm) continues to: the junction's one arm that is
-    not a lump (every other arm ends blind within :data:`LUMP_RADII` lumen radii ``radius_mm``),
-    when that arm turns less than :data:`THROUGH_DEG` from the way the tube came; else None."""
-    junction, came = arrival
-    real = []
-    for _u, v, data in S.edges(junction, data=True):
-        if v == came:
-            continue
-        end, path = _arm(S, node_vox, junction, v, data)
-        pts = lo + h * np.asarray(path, float)
-        if not (S.degree(end) == 1 and path_length(pts) <= LUMP_RADII * radius_mm):
-            real.append((v, pts))
-    if len(real) != 1 or len(before_mm) < 2:
-        return None
-    v, after = real[0]
-    return v if chord_turn_deg(before_mm, after, 2.0 * radius_mm) < THROUGH_DEG else None
+@dataclass(frozen=True)
+class _Coarse:
+    """The pruned coarse skeleton: the graph of key nodes, their voxels and positions, the grid,
+    the wall distance (points (N, 3) mm -> (N,) mm)."""
+
+    S: object
+    node_vox: dict
+    node_pos: dict
+    lo: np.ndarray
+    h: float
+    dist: object
+
+    def mm(self, path) -> np.ndarray:
+        return self.lo + self.h * np.asarray(path, float)
+
+    def through(self, junction, came, so_far: list):
+        """The key node a tube arriving at ``junction`` from the key node ``came`` (voxel path
+        ``so_far``) continues to: the junction's one arm that is not a lump (:data:`LUMP_RADII`,
+        :data:`LUMP_VOLUME`), when it turns less than :data:`THROUGH_DEG` from the way the tube
+        came; else None."""
+        S = self.S
+        r = float(self.dist(self.node_pos[junction][None])[0])
+        arms = [(v, *_arm(S, self.node_vox, junction, v, d)) for _u, v, d in S.edges(junction, data=True) if v != came]
+        blind = [a for a in arms if S.degree(a[1]) == 1]
+        rest = [a for a in arms if S.degree(a[1]) != 1]
+        if len(rest) > 1 or not arms or len(so_far) < 2:
+            return None
+        if not rest:  # every arm ends blind: the tube continues into the biggest, if the others are lumps
+            rest = [max(blind, key=lambda a: self._volume(a[2]))]
+            blind = [a for a in blind if a is not rest[0]]
+        v, end, path = rest[0]
+        # a link shorter than the radius to another junction is the same wide junction: the turn is
+        # judged there, on the way the tube came and the arm after the link
+        link = S.degree(end) > 2 and path_length(self.mm(path)) < r
+        if not link and chord_turn_deg(self.mm(so_far), self.mm(path), 2.0 * r) >= THROUGH_DEG:
+            return None
+        long = [a for a in blind if path_length(self.mm(a[2])) > LUMP_RADII * r]
+        if long and max(self._volume(a[2]) for a in long) > LUMP_VOLUME * self._beyond(junction, v):
+            return None
+        return v
+
+    def _volume(self, path) -> float:
+        """Lumen volume along a voxel path (length x pi x median radius^2), mm^3."""
+        p = self.mm(path)
+        return path_length(p) * np.pi * float(np.median(self.dist(p))) ** 2 if len(p) > 1 else 0.0
+
+    def _beyond(self, junction, first) -> float:
+        """Lumen volume of the skeleton reached from ``junction`` through its neighbour ``first``
+        without passing the junction again (every edge of it once), mm^3."""
+        seen, stack = {first}, [first]
+        while stack:
+            for m in self.S.neighbors(stack.pop()):
+                if m != junction and m not in seen:
+                    seen.add(m)
+                    stack.append(m)
+        return sum(self._volume(d["path"]) for _u, _v, d in self.S.edges(seen, data=True))
 
 
 def _arm(S, node_vox: dict, junction, first, data) -> tuple:
