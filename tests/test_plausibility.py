@@ -21,12 +21,17 @@ from planner.batch.worker import plan_phantom
 from planner.cli import main
 from planner.core.errors import InfeasibleError
 from planner.planning.insertion import raised_margin_refusal
-from planner.world.airway.plausibility import GateSettings, ImplausibleTreeError, assess, check_target, confidence_of
+from planner.world.airway.plausibility import (
+    GateSettings,
+    ImplausibleTreeError,
+    assess,
+    check_target,
+    confidence_of,
+)
 from planner.world.airway.tree import AirwayTree, Branch
 from planner.world.geometry.caps import flat_caps
 from planner.world.mesh.ends import airway_ends
 from planner.world.phantom import PHANTOM_DIR, load_phantom
-
 
 # ---- the gate on trees made by hand (closed form)
 

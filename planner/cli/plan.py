@@ -20,7 +20,13 @@ from planner.plan import save_plan
 from planner.planning.bench import plan_bench
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
 from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch, insertion_settings
-from planner.world.airway.plausibility import ImplausibleTreeError, Verdict, assess, check_target, refusal
+from planner.world.airway.plausibility import (
+    ImplausibleTreeError,
+    Verdict,
+    assess,
+    check_target,
+    refusal,
+)
 from planner.world.mesh.entry import parse_entry
 from planner.world.mesh.readers import formats_help
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom

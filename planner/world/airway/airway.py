@@ -170,26 +170,30 @@ def _trachea_to_carina(edges: dict, root, grid: SkeletonGrid, wall: Wall, warns:
             mm[c] = lo + h * np.asarray(edges[c][1], float)
         return mm[c]
 
+    sizes: dict = {}
+
     def size(c):  # (skeleton length mm, lumen volume mm^3) of the subtree below edge c
-        p = pts(c)
-        seg = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
-        r = float(np.median(wall.vertex_distance(p))) if len(p) else 0.0
-        sub = [size(k) for k in kids.get(c, [])]
-        return seg + sum(a for a, _ in sub), seg * np.pi * r * r + sum(v for _, v in sub)
+        if c not in sizes:
+            p = pts(c)
+            seg = float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+            r = float(np.median(wall.vertex_distance(p))) if len(p) else 0.0
+            sub = [size(k) for k in kids.get(c, [])]
+            sizes[c] = (seg + sum(a for a, _ in sub), seg * np.pi * r * r + sum(v for _, v in sub))
+        return sizes[c]
 
     lumps = 0
     trunk = kids[root][0]
     while len(kids.get(trunk, [])) >= 2:
         junction = grid.node_pos[trunk]
         r = float(wall.vertex_distance(junction[None])[0])
-        sizes = {k: size(k) for k in kids[trunk]}
-        main = max(sizes, key=lambda k: sizes[k][1])
-        side = [k for k in sizes if k != main]
-        # a lump: short (however it branched inside), or one blind pouch small beside the tree beyond
+        arms = {k: size(k) for k in kids[trunk]}
+        main = max(arms, key=lambda k: arms[k][1])
+        side = [k for k in arms if k != main]
+        # a lump: short (however it branched inside), or one blind pouch small beside the tree beyond;
         # a link shorter than the radius to another junction is the same wide junction: the turn
         # is judged there
         link = kids.get(main) and float(np.linalg.norm(np.diff(pts(main), axis=0), axis=1).sum()) < r
-        if any(sizes[k][0] > LUMP_RADII * r and (kids.get(k) or sizes[k][1] > LUMP_VOLUME * sizes[main][1])
+        if any(arms[k][0] > LUMP_RADII * r and (kids.get(k) or arms[k][1] > LUMP_VOLUME * arms[main][1])
                for k in side) or (not link and chord_turn_deg(pts(trunk), pts(main), 2.0 * r) > THROUGH_DEG):
             break
         path = list(edges[trunk][1]) + list(edges[main][1])[1:]

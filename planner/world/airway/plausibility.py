@@ -80,7 +80,7 @@ class Verdict:
         if self.unsure_names:
             parts.append("names not sure: " + ", ".join(f"{n} ({c:.2f})" for n, c in self.unsure_names.items()))
         if not parts:
-            return "plausible (trachea {:.0f} mm, main bronchi to both sides)".format(self.trachea_length_mm) \
+            return f"plausible (trachea {self.trachea_length_mm:.0f} mm, main bronchi to both sides)" \
                 if self.trachea_length_mm is not None else "plausible (an unbranched lumen: no carina to check)"
         return ("not anatomical: " if not self.ok else "plausible tree; ") + "; ".join(parts)
 
