@@ -112,14 +112,16 @@ def _plan_phantom(job: PhantomJob, out: dict) -> dict:
 
 
 def _implausible(job: PhantomJob, out: dict, specs, message: str) -> dict:
-    """The tree failed the plausibility gate: every target's row (one row with an empty target
-    when there are none) has reason ``implausible_tree`` and says why."""
+    """The tree failed the plausibility gate: every target's row has reason ``implausible_tree``
+    and says why (one row with an empty target when there are no targets)."""
+    if not specs:
+        return _fail_all(job, out, "implausible_tree", message)
+    out["targets"] = [s for s, _g in specs]
     out["rows"] = []
-    for spec, _gen in specs or [("", None)]:
+    for spec, _gen in specs:
         row = empty_row(job.name, spec)
-        row.update(reason="implausible_tree", message=message)
+        row.update(reason="_resumed" if spec in job.skip_targets else "implausible_tree", message=message)
         out["rows"].append(row)
-    out["error"] = "implausible_tree"
     return out
 
 
