@@ -11,6 +11,7 @@ from planner.core.errors import ConfigError
 from planner.world.airway.locate import locate, parse_point
 from planner.world.airway.naming import compare_with_ground_truth
 from planner.world.airway.patient_frame import patient_frame
+from planner.world.airway.plausibility import assess
 from planner.world.mesh.entry import parse_entry
 from planner.world.mesh.readers import formats_help
 from planner.world.phantom import load_phantom
@@ -51,6 +52,7 @@ def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3, lo
         "targets": [{k: (np.round(v, 4).tolist() if isinstance(v, (list, np.ndarray)) and k.endswith("mm") else v)
                      for k, v in t.items()} for t in targets],
         "warnings": list(ph.warnings) + list(tree.warnings),
+        "plausibility": assess(tree).to_json(),
     }
     if located is not None and len(located):
         info["located"] = [x.to_dict() for x in locate(ph, located)]
@@ -101,6 +103,7 @@ def _print_text(info: dict, args) -> None:
     names = ", ".join(t["name"] + ("" if t["confidence_level"] != "low" else " (name: low confidence)")
                       for t in info["targets"]) or "none"
     print(f"  targets for a {args.robot_diameter_mm:g} mm robot: {names}")
+    print(f"  tree: {info['plausibility']['line']}")
     for x in info.get("located", []):
         where = "inside the lumen" if x["inside_lumen"] else "OUTSIDE the lumen"
         print(f"  point [{', '.join(f'{v:.2f}' for v in x['point_mm'])}] mm: in {x['branch']} (confidence "
