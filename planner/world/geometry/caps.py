@@ -176,14 +176,18 @@ def _face_neighbours(adj: np.ndarray, nf: int) -> np.ndarray:
 
 
 def _connected_part(member: np.ndarray, seed: np.ndarray, nbr: np.ndarray) -> np.ndarray:
-    """The faces of ``member`` edge-connected (within ``member``) to any face of ``seed``."""
-    mset = set(member.tolist())
-    todo = [f for f in seed.tolist() if f in mset]
-    seen = set(todo)
-    while todo:
-        f = todo.pop()
-        for g in nbr[f]:
-            if g >= 0 and g in mset and g not in seen:
-                seen.add(g)
-                todo.append(g)
-    return np.fromiter(seen, int, len(seen))
+    """The faces of ``member`` edge-connected (within ``member``) to any face of ``seed``, sorted:
+    connected components of the member faces' adjacency (a sparse graph of len(member) nodes)."""
+    member = np.unique(member)
+    m = len(member)
+    if m == 0:
+        return member
+    nb = nbr[member]
+    pos = np.clip(np.searchsorted(member, nb), 0, m - 1)
+    ok = (nb >= 0) & (member[pos] == nb)
+    rows = np.broadcast_to(np.arange(m)[:, None], nb.shape)[ok]
+    g = coo_matrix((np.ones(len(rows), np.int8), (rows, pos[ok])), shape=(m, m))
+    _n, labels = connected_components(g, directed=False)
+    at = np.clip(np.searchsorted(member, seed), 0, m - 1)
+    start = at[member[at] == seed]
+    return member[np.isin(labels, labels[start])]

@@ -31,6 +31,7 @@ from planner.world.geometry.closest import (
     VERT_C,
     closest_point_on_triangles,
 )
+from planner.world.geometry.disk_query import DiskQuery
 from planner.world.geometry.polyline import unit
 
 
@@ -99,6 +100,11 @@ class Wall:
     def centroid_tree(self) -> cKDTree:
         """KD-tree of the face centroids."""
         return cKDTree(self.centroids_mm)
+
+    @functools.cached_property
+    def centroid_disks(self) -> DiskQuery:
+        """The face centroids in cells of a few triangle sizes: the faces a plane's ray fan can hit."""
+        return DiskQuery(self.centroids_mm, max(4.0 * self.triangle_reach_mm, 3.0))
 
     @functools.cached_property
     def _edges(self):
@@ -196,14 +202,13 @@ class Wall:
         only: trimesh's ray engine tests every triangle in each ray's bounding box, which for long
         diagonal rays is most of the mesh. With ``plane_normal`` (all rays in the plane through
         ``origin`` normal to it) only the triangles crossing that plane are tested."""
-        idx = self.centroid_tree.query_ball_point(origin, reach_mm + self.triangle_reach_mm)
-        if not idx:
-            return np.full(len(dirs), np.inf)
-        idx = np.asarray(idx)
         if plane_normal is not None:
-            idx = idx[np.abs((self.centroids_mm[idx] - origin) @ plane_normal) <= self.triangle_reach_mm]
-            if not len(idx):
-                return np.full(len(dirs), np.inf)
+            idx = self.centroid_disks.in_disk(origin, plane_normal, reach_mm + self.triangle_reach_mm,
+                                              self.triangle_reach_mm)
+        else:
+            idx = np.asarray(self.centroid_tree.query_ball_point(origin, reach_mm + self.triangle_reach_mm), np.int64)
+        if not len(idx):
+            return np.full(len(dirs), np.inf)
         v0, e1, e2 = (x[idx] for x in self._edges)
         P = np.cross(dirs[:, None, :], e2[None])  # (k, m, 3)
         det = np.einsum("mj,kmj->km", e1, P)
