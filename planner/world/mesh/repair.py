@@ -15,6 +15,8 @@ from __future__ import annotations
 import networkx as nx
 import numpy as np
 import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from planner.core.errors import MeshError
 
@@ -71,6 +73,8 @@ def _fan_cap(mesh: trimesh.Trimesh, faces: np.ndarray) -> dict:
 def _largest_component(mesh: trimesh.Trimesh, name: str, warns: list[str]) -> trimesh.Trimesh:
     """The component of largest area (the airway), or the lumen inside it when it is the outer
     wall of a hollow phantom; a warning when others are dropped."""
+    if edge_components(mesh.faces) <= 1:
+        return mesh  # what split would say, without copying the mesh into its one part
     parts = mesh.split(only_watertight=False)
     if len(parts) <= 1:
         return mesh
@@ -108,11 +112,12 @@ def _inner_surface(parts: list, order: np.ndarray) -> int | None:
 
 def boundary_loops(mesh: trimesh.Trimesh) -> list[np.ndarray]:
     """Open boundary loops as vertex index arrays (edges used by exactly one face)."""
-    edges = mesh.edges_sorted
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
-    boundary = uniq[counts == 1]
-    if len(boundary) == 0:
+    key, nv = _edge_keys(mesh.faces)
+    uniq, counts = np.unique(key, return_counts=True)
+    lone = uniq[counts == 1]  # sorted keys: the edges in the lexicographic order of (low, high)
+    if len(lone) == 0:
         return []
+    boundary = np.column_stack([lone // nv, lone % nv])
     g = nx.Graph()
     g.add_edges_from(map(tuple, boundary))
     loops = []
@@ -122,6 +127,30 @@ def boundary_loops(mesh: trimesh.Trimesh) -> list[np.ndarray]:
             cyc = [u for u, _ in nx.find_cycle(sub)]
             loops.append(np.asarray(cyc))
     return loops
+
+
+def _edge_keys(faces: np.ndarray) -> tuple[np.ndarray, int]:
+    """((3F,) int64 key low * V + high of every face's edges ab, bc, ca, in that order; V)."""
+    f = np.asarray(faces, np.int64)
+    nv = int(f.max()) + 1 if len(f) else 1
+    a = f[:, [0, 1, 2]].ravel()
+    b = f[:, [1, 2, 0]].ravel()
+    return np.minimum(a, b) * nv + np.maximum(a, b), nv
+
+
+def edge_components(faces: np.ndarray) -> int:
+    """How many pieces the faces (F, 3) form when faces sharing an edge of exactly two faces
+    are joined (trimesh's ``split``, counted through a face-edge graph without building meshes)."""
+    if len(faces) == 0:
+        return 0
+    key, _nv = _edge_keys(faces)
+    uniq, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    nf = len(faces)
+    shared = counts[inv] == 2
+    face = np.repeat(np.arange(nf), 3)[shared]
+    g = coo_matrix((np.ones(len(face), np.int8), (face, nf + inv[shared])), shape=(nf + len(uniq),) * 2)
+    n, labels = connected_components(g, directed=False)
+    return len(np.unique(labels[:nf]))
 
 
 def close_loops(mesh: trimesh.Trimesh, loops: list[np.ndarray]) -> trimesh.Trimesh:
