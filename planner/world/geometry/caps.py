@@ -16,6 +16,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from planner.world.geometry.disk_query import DiskQuery
+
 
 @dataclass(frozen=True)
 class _Faces:
@@ -38,6 +40,8 @@ class _Faces:
     """(F, 3) edge-neighbour faces (-1 where fewer)."""
     centre_tree: cKDTree
     """KD-tree of ``centre``."""
+    centre_disks: DiskQuery
+    """``centre`` in cells: the faces near a plane."""
 
     @classmethod
     def of(cls, mesh: trimesh.Trimesh) -> _Faces:
@@ -45,7 +49,8 @@ class _Faces:
         faces = np.array(mesh.faces)
         centre = np.array(mesh.triangles_center)
         return cls(adj, np.array(mesh.area_faces), np.array(mesh.face_normals), centre,
-                   np.array(mesh.vertices), faces, _face_neighbours(adj, len(faces)), cKDTree(centre))
+                   np.array(mesh.vertices), faces, _face_neighbours(adj, len(faces)), cKDTree(centre),
+                   DiskQuery(centre, 3.0))
 
 
 def flat_caps(mesh: trimesh.Trimesh, min_radius_mm: float = 0.75, plane_tol_mm: float = 0.25,
@@ -126,7 +131,7 @@ def _grow_into_plane(fd: _Faces, seed: np.ndarray, centre: np.ndarray, nrm: np.n
     Returns (faces, centre (3,), normal (3,), equivalent radius mm), or None when fewer than 3
     faces are left."""
     for _ in range(2):
-        near = np.asarray(fd.centre_tree.query_ball_point(centre, 3.0 * r0 + 2.0))
+        near = fd.centre_disks.in_disk(centre, nrm, 3.0 * r0 + 2.0, plane_tol_mm)
         d = (fd.centre[near] - centre) @ nrm
         member = near[(np.abs(d) < plane_tol_mm) & (fd.normal[near] @ nrm > np.cos(np.radians(tilt_deg)))]
         member = _connected_part(member, seed, fd.neighbours)
@@ -177,17 +182,17 @@ def _face_neighbours(adj: np.ndarray, nf: int) -> np.ndarray:
 
 def _connected_part(member: np.ndarray, seed: np.ndarray, nbr: np.ndarray) -> np.ndarray:
     """The faces of ``member`` edge-connected (within ``member``) to any face of ``seed``, sorted:
-    connected components of the member faces' adjacency (a sparse graph of len(member) nodes)."""
+    a breadth-first search a whole front at a time."""
+    inside = np.zeros(len(nbr), bool)
+    inside[member] = True
+    seen = np.zeros(len(nbr), bool)
+    front = np.unique(seed[inside[seed]])
+    seen[front] = True
+    while len(front):
+        nb = nbr[front].ravel()
+        nb = nb[nb >= 0]
+        nb = np.unique(nb[inside[nb] & ~seen[nb]])
+        seen[nb] = True
+        front = nb
     member = np.unique(member)
-    m = len(member)
-    if m == 0:
-        return member
-    nb = nbr[member]
-    pos = np.clip(np.searchsorted(member, nb), 0, m - 1)
-    ok = (nb >= 0) & (member[pos] == nb)
-    rows = np.broadcast_to(np.arange(m)[:, None], nb.shape)[ok]
-    g = coo_matrix((np.ones(len(rows), np.int8), (rows, pos[ok])), shape=(m, m))
-    _n, labels = connected_components(g, directed=False)
-    at = np.clip(np.searchsorted(member, seed), 0, m - 1)
-    start = at[member[at] == seed]
-    return member[np.isin(labels, labels[start])]
+    return member[seen[member]]
