@@ -51,6 +51,11 @@ def voxelize_interior(mesh, pitch_mm: float, max_voxels: int = 120_000_000,
     kz = np.clip(np.ceil((z - lo[2]) / h).astype(np.int64), 0, shape[2] - 1)
     flat = (ix[ok] * shape[1] + iy[ok]) * shape[2] + kz
     # Each crossing toggles inside/outside for every voxel above it: parity of a running count.
-    acc = np.bincount(flat, minlength=int(np.prod(shape))).astype(np.uint8).reshape(shape)
-    inside = (np.cumsum(acc, axis=2, dtype=np.uint8) & 1).astype(bool)
+    # Only the parity of each voxel's crossings counts: a uint8 grid, not an int64 bincount.
+    uniq, n = np.unique(flat, return_counts=True)
+    acc = np.zeros(int(np.prod(shape)), np.uint8)
+    acc[uniq[(n & 1) == 1]] = 1
+    acc = np.cumsum(acc.reshape(shape), axis=2, dtype=np.uint8)
+    acc &= 1
+    inside = acc.view(bool)
     return inside, lo
