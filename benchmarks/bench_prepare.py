@@ -1,20 +1,42 @@
-"""Phantom preparation: load + airway tree for a 75k-face "3D Slicer export", cold and cached.
+"""Phantom preparation: load + airway tree for a 75k-face "3D Slicer export", cold and cached;
+and the whole cold ``phantom info`` command on real CT label maps and big STLs, against the
+loader of a pinned earlier commit in the same run.
 
 Cold: a fresh cache folder, so the loader repairs the mesh and finds the entry, and the tree is
 extracted (voxels, skeleton, graph, radii). Cached: the same file again with the caches of the cold
 run (keyed by the mesh sha256). The alternative a user would pick for the voxel stage is
 trimesh's own ``voxelized(pitch).fill()``; it is timed on the same mesh and pitch for the ratio.
 The SDF part of preparation belongs to the collision benchmark.
+
+Real data (``real``, when ``$ESPIN_REAL_DATA`` holds ``med-mpd-lidc``): each patient's
+``bronchialTree.nii.gz`` (512 x ~400 x ~450 voxels) and an STL of about 350k faces meshed from it
+by marching cubes at a finer pitch, each through ``python -m planner.cli phantom info FILE`` in a
+subprocess with a fresh cache: wall and CPU seconds and peak resident memory (the child's
+``ru_maxrss``), for this tree and for the code of :data:`BASELINE_COMMIT` (extracted with
+``git archive`` into a temporary folder), one after the other, so both see the same machine load.
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from benchmarks.output import bench_out_dir
 from planner.core.cache import using_cache_dir
+
+
+BASELINE_COMMIT = "753ba3f262be2ddfd397b39863dacc0c2e39f471"
+"""The loader before the label-map crop, the slab reader and the cell-grid ray fans."""
+REPO_ROOT = Path(__file__).resolve().parent.parent
+STL_FACES = 350_000
+"""About how many faces the big STLs get."""
+GOALS = {"label_map_cold_s": 10.0, "label_map_peak_mb": 600.0, "stl_cold_s": 5.0}
 
 
 def _timed(fn):
@@ -71,7 +93,88 @@ def run(quick: bool = False) -> dict:
         "goal_cached_s": 0.2,
     }
     _figure(out)
+    out["real"] = real_data(quick)
     return out
+
+
+def real_data(quick: bool) -> dict:
+    """Cold ``phantom info`` of the real label maps and their big STLs, this tree against
+    :data:`BASELINE_COMMIT` (``{"skipped": why}`` without the data)."""
+    root = Path(os.environ.get("ESPIN_REAL_DATA", "")) / "med-mpd-lidc"
+    maps = sorted(root.glob("patient*/bronchialTree.nii.gz")) if os.environ.get("ESPIN_REAL_DATA") else []
+    if not maps:
+        return {"skipped": "no med-mpd-lidc label maps under $ESPIN_REAL_DATA"}
+    maps = maps[:1] if quick else maps
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="espin-bench-real-") as tmp:
+        tmp = Path(tmp)
+        base = _baseline_tree(tmp / "baseline")
+        for lm in maps:
+            stl = tmp / f"{lm.parent.name}.stl"
+            faces = _big_stl(lm, stl)
+            for kind, path in (("label_map", lm), ("stl", stl)):
+                row = {"patient": lm.parent.name, "kind": kind, "faces": faces if kind == "stl" else None,
+                       "espin": _cold_info(REPO_ROOT, path, tmp)}
+                if base is not None:
+                    row["baseline"] = _cold_info(base, path, tmp)
+                    row["time_ratio"] = round(row["baseline"]["wall_s"] / max(row["espin"]["wall_s"], 1e-9), 2)
+                    row["cpu_ratio"] = round(row["baseline"]["cpu_s"] / max(row["espin"]["cpu_s"], 1e-9), 2)
+                    row["memory_ratio"] = round(row["baseline"]["peak_mb"] / max(row["espin"]["peak_mb"], 1e-9), 2)
+                rows.append(row)
+                print(f"prepare real: {row}", file=sys.stderr, flush=True)
+    return {"baseline_commit": BASELINE_COMMIT if base is not None else None, "goals": GOALS, "rows": rows,
+            "cpus": os.cpu_count(), "load_avg": [round(x, 2) for x in os.getloadavg()]}
+
+
+def _baseline_tree(dest: Path) -> Path | None:
+    """The source tree of :data:`BASELINE_COMMIT` extracted into ``dest`` (None without git or
+    the commit)."""
+    dest.mkdir(parents=True)
+    try:
+        archive = subprocess.run(["git", "-C", str(REPO_ROOT), "archive", BASELINE_COMMIT], capture_output=True,
+                                 check=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return dest
+
+
+def _cold_info(tree: Path, path: Path, tmp: Path) -> dict:
+    """Wall s, CPU s and peak MB of ``phantom info path`` run from source ``tree``, fresh cache."""
+    cache = Path(tempfile.mkdtemp(prefix="cache-", dir=tmp))
+    env = dict(os.environ, PYTHONPATH=str(tree), ESPIN_CACHE_DIR=str(cache))
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "phantom", "info", str(path)], cwd=tree, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    _pid, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return {"wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
+            "peak_mb": round(usage.ru_maxrss / 1024, 1), "rc": proc.returncode}
+
+
+def _big_stl(label_map: Path, out: Path) -> int:
+    """Write an STL of about :data:`STL_FACES` faces meshed from ``label_map`` (its airway label
+    resampled at a pitch chosen for that, smoothed, marching cubes); returns its face count."""
+    import trimesh
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    from planner.world.mesh import label_map as lm
+
+    av = lm.read_airway_voxels(label_map, ".nii.gz")
+    vox2phys = av.vox2phys
+    spacing = np.linalg.norm(vox2phys[:3, :3], axis=0)
+    crop = np.pad(av.mask.astype(np.float32), 2)
+    pitch = 0.8
+    for _ in range(2):  # faces go as 1 / pitch^2: a coarse try, then the pitch for STL_FACES
+        step = pitch / spacing
+        shape = tuple(np.floor((np.asarray(crop.shape) - 1) / step).astype(int) + 1)
+        fine = np.pad(ndimage.gaussian_filter(lm.resample_linear(crop, step, shape), 0.6), 1)
+        verts, faces, _n, _v = marching_cubes(fine, 0.5)
+        pitch *= float(np.sqrt(len(faces) / STL_FACES))
+    phys = (av.offset_ijk - 2 + (verts - 1.0) * step) @ vox2phys[:3, :3].T + vox2phys[:3, 3]
+    trimesh.Trimesh(phys, faces, process=False).export(out)
+    return int(len(faces))
 
 
 def _figure(fig: dict) -> None:

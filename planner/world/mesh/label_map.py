@@ -4,11 +4,13 @@ and NRRD (``.nrrd``, and 3D Slicer's ``.seg.nrrd``), meshed into the lumen surfa
 1. the airway label is chosen: the only non-zero value; else the ``label`` given (a sidecar's
    ``"label": N``); else, in a ``.seg.nrrd``, the segment named like an airway (airway, trachea,
    bronch...). Several labels and no way to tell: MeshError asking for ``"label"``;
-2. the airway is its largest 26-connected component (others dropped, with a warning);
-3. the mask, cropped to it, is resampled to an isotropic grid (the finest voxel spacing, at least
-   0.5 mm, coarser if the grid would pass 16 M voxels) by trilinear interpolation, smoothed by a
-   Gaussian of 0.6 grid steps (so 3 mm CT slices do not leave terraces that would read as caps) and
-   meshed by marching cubes at the 0.5 level;
+2. the airway is its largest 26-connected component (others dropped, with a warning), searched
+   for in the box of the labelled voxels only (a CT volume is mostly zero; a NIfTI whose values
+   are all 0..255 is read a slab at a time into uint8);
+3. the mask, cropped to it with 2 voxels around, is resampled to an isotropic grid (the finest
+   voxel spacing, at least 0.5 mm, coarser if the grid would pass 16 M voxels) by trilinear
+   interpolation (three 1-D passes), smoothed by a Gaussian of 0.6 grid steps (so 3 mm CT slices
+   do not leave terraces that would read as caps) and meshed by marching cubes at the 0.5 level;
 4. vertices are mapped through the image's voxel-to-physical transform (spacing, origin and
    direction): NIfTI's world frame is RAS+ by its convention, NRRD's is its ``space`` field (LPS for
    Slicer). The frame is returned so the names can say which side is the patient's right.
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import re
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import nibabel
@@ -36,20 +39,43 @@ _AIRWAY_NAME = re.compile(r"airway|trachea|bronch", re.IGNORECASE)
 _SPACES = {"left-posterior-superior": "LPS", "right-anterior-superior": "RAS", "lps": "LPS", "ras": "RAS"}
 
 
+@dataclass(frozen=True)
+class AirwayVoxels:
+    """The airway of a label map as voxels: its largest 26-connected component, cropped."""
+
+    mask: np.ndarray
+    """(nx, ny, nz) bool, the component's bounding box."""
+    offset_ijk: np.ndarray
+    """(3,) int: the image voxel of ``mask[0, 0, 0]``."""
+    vox2phys: np.ndarray
+    """(4, 4): image voxel (i, j, k, 1) -> physical mm."""
+    image_shape: tuple
+    """The whole image's (nx, ny, nz)."""
+    frame: str | None
+    """'LPS', 'RAS' or None, as the header declares."""
+    warnings: list
+    """What the reader noted, one sentence each."""
+
+
 def read_label_map(path: Path, fmt: str, label: int | None = None):
     """(vertices (N, 3) mm, faces (F, 3), frame 'LPS'|'RAS'|None, warnings) of the airway surface of
     the label map at ``path`` (``fmt``: its suffix, '.nii', '.nii.gz', '.nrrd' or '.seg.nrrd').
     MeshError, saying what to do, when it cannot be read or holds no airway."""
+    av = read_airway_voxels(path, fmt, label)
+    verts, faces = mesh_mask(av.mask, av.vox2phys, path.name, av.warnings, av.offset_ijk, av.image_shape)
+    return verts, faces, av.frame, av.warnings
+
+
+def read_airway_voxels(path: Path, fmt: str, label: int | None = None) -> AirwayVoxels:
+    """The airway component of the label map at ``path`` (steps 1-2 above); MeshError as
+    :func:`read_label_map`."""
     if fmt in (".nii", ".nii.gz"):
         data, vox2phys, frame, names = _read_nifti(path)
     else:
         data, vox2phys, frame, names = _read_nrrd(path)
     warns: list[str] = []
     mask, offset = _airway_mask(data, label, names, path.name, warns)
-    shape = data.shape
-    del data
-    verts, faces = mesh_mask(mask, vox2phys, path.name, warns, offset, shape)
-    return verts, faces, frame, warns
+    return AirwayVoxels(mask, offset, vox2phys, tuple(data.shape), frame, warns)
 
 
 def _read_nifti(path: Path):
