@@ -30,7 +30,6 @@ import numpy as np
 from benchmarks.output import bench_out_dir
 from planner.core.cache import using_cache_dir
 
-
 BASELINE_COMMIT = "753ba3f262be2ddfd397b39863dacc0c2e39f471"
 """The loader before the label-map crop, the slab reader and the cell-grid ray fans."""
 REPO_ROOT = Path(__file__).resolve().parent.parent
