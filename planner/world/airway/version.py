@@ -10,7 +10,7 @@ from pathlib import Path
 
 TREE_MODULES = tuple(f"planner.world.airway.{m}" for m in (
     "airway", "branches", "junctions", "lobar_names", "name_tables", "naming", "sections", "tree")) + tuple(
-    f"planner.world.geometry.{m}" for m in ("caps", "closest", "polyline", "skeleton", "topology", "voxels", "wall"))
+    f"planner.world.geometry.{m}" for m in ("caps", "closest", "disk_query", "polyline", "skeleton", "topology", "voxels", "wall"))
 """Every project module the tree is built by (dotted)."""
 
 
