@@ -18,6 +18,7 @@ subprocess with a fresh cache: wall and CPU seconds and peak resident memory (th
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -138,17 +139,25 @@ def _baseline_tree(dest: Path) -> Path | None:
     return dest
 
 
+_MEASURE = """import json, os, subprocess, sys, time
+t0 = time.perf_counter()
+p = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+_pid, status, usage = os.wait4(p.pid, 0)
+print(json.dumps({"wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
+                  "peak_mb": round(usage.ru_maxrss / 1024, 1), "rc": os.waitstatus_to_exitcode(status)}))
+"""
+"""Runs a command and prints its wall s, CPU s and peak MB: started from this small process, the
+command's ``ru_maxrss`` is its own (Linux counts the memory of the process a child was forked
+from before its exec, here the benchmark's hundreds of MB)."""
+
+
 def _cold_info(tree: Path, path: Path, tmp: Path) -> dict:
     """Wall s, CPU s and peak MB of ``phantom info path`` run from source ``tree``, fresh cache."""
     cache = Path(tempfile.mkdtemp(prefix="cache-", dir=tmp))
     env = dict(os.environ, PYTHONPATH=str(tree), ESPIN_CACHE_DIR=str(cache))
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "planner.cli", "phantom", "info", str(path)], cwd=tree, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    _pid, status, usage = os.wait4(proc.pid, 0)
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    return {"wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(usage.ru_utime + usage.ru_stime, 2),
-            "peak_mb": round(usage.ru_maxrss / 1024, 1), "rc": proc.returncode}
+    cmd = [sys.executable, "-c", _MEASURE, sys.executable, "-m", "planner.cli", "phantom", "info", str(path)]
+    out = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def _big_stl(label_map: Path, out: Path) -> int:
