@@ -219,6 +219,19 @@ class FinalPoseNLP:
         Q = Q[np.argsort(np.max(np.abs(Q[:, 2:4]), axis=1), kind="stable")]
         return [_pose(q, 0) for q in distinct(Q, count)]
 
+    def ranked_poses(self, scene: Scene, target: InsertionTarget, margin: float, depth_range_mm: tuple[float, float],
+                     sdf: LocalSDF, count: int = 6) -> list[FinalPose]:
+        """The library's ``count`` best distinct poses with the tip on the target, clear or not (the
+        clearest first among those that are not): the rolls and tilts a search over the push tries
+        first. Empty with a fixed roll."""
+        if self.settings.fixed_roll_rad is not None:
+            return []
+        d0, dmax = depth_range_mm
+        ask = self.query(scene, target, margin, (d0, dmax), sdf)
+        Q = self._candidates(ask, target.point_mm, d0 + 1.0, dmax)
+        Q, _, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
+        return [_pose(q, 0) for q in distinct(Q, count)]
+
     def _candidates(self, ask: PoseQuery, point_mm, lo: float, hi: float) -> np.ndarray:
         """The library's candidates with the tip on ``point_mm``: (C, 4), or (C, 6) over the tilts of
         :func:`~planner.problems.insertion_tube.library_tilts`, each no deeper than its tube allows."""

@@ -100,7 +100,7 @@ class PushSearchSettings:
     closed-form lumen)."""
     max_depth_step_mm: float = 1.0
     """Largest depth layer step, mm (the layers are ``h / rate`` apart when that is less)."""
-    max_states: int = 4_000_000
+    max_states: int = 1_000_000
     """Budget of evaluated states over one search (deterministic); beyond it no refusal is claimed."""
 
     def __post_init__(self):
@@ -336,11 +336,17 @@ class PushSearch:
         return out
 
     def bounds(self, h_rad: float) -> dict:
+        """The bounds of the module docstring at step ``h_rad``, mm: ``clear_extra_mm`` (the most a
+        clear state adds to the margin), ``claim_extra_mm`` (a refusal's Delta + eps at the distal
+        body), ``roll_extra_mm`` (how far the distal body moves between two rolls of the grid, half
+        a step: a refusal is for the grid's rolls)."""
         delta, Delta = self._deltas(h_rad)
         body = self.body.s_mm <= self.robot.body_length_mm + 1e-9
-        return {"clear_extra_mm": round(float(delta.max() + self.settings.body_step_mm / 2 + 2 * self.body.sag_mm
-                                              + self.settings.sdf_error_mm), 4),
-                "claim_extra_mm": round(float(Delta[body].max() + self.settings.sdf_error_mm), 4)}
+        st = self.settings
+        return {"clear_extra_mm": round(float(delta.max() + st.body_step_mm / 2 + 2 * self.body.sag_mm
+                                              + st.sdf_error_mm), 4),
+                "claim_extra_mm": round(float(Delta[body].max() + st.sdf_error_mm), 4),
+                "roll_extra_mm": round(float(self.body.lateral_mm[body].max()) * math.radians(st.roll_step_deg) / 2, 4)}
 
     def orientations(self, scene: Scene, library_rolls=()) -> list[Orientation]:
         """The library's rolls first (in their order), then the roll grid; every tilt of the grid."""
@@ -473,17 +479,19 @@ class _Run:
                       self.dmax(o.tilt_rad))
 
     # -- the two tests of the module docstring --
-    def classify(self, fr: _Frame, h_rad: float, d_mm: float, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def classify(self, fr: _Frame, h_rad: float, d_mm, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(possible (C,) bool, clear margin (C,) mm: the clear test's left side minus ``margin +
-        eps``, >= 0 when clear) of the states ``idx`` (C, 2) grid indices at depth ``d_mm``.
+        eps``, >= 0 when clear) of the states ``idx`` (C, 2) grid indices at depth ``d_mm`` (a
+        number, or (C,) one per state).
 
         First on every fourth sample (:attr:`SearchBody.sub`): a state is blocked when one of them
         is, clear when their pairs' bound is (it covers the samples between them); only the others
         are tested on every sample."""
         body = self.s.body
         self.states += len(idx)
-        pts = fr.rot_points[idx[:, 0], idx[:, 1]] + (fr.origin + d_mm * fr.axis)  # (C, P, 3)
-        ax = fr.axial[idx[:, 0], idx[:, 1]] + d_mm * fr.axis_dot  # (C, P)
+        d = np.broadcast_to(np.asarray(d_mm, float), (len(idx),))[:, None]
+        pts = fr.rot_points[idx[:, 0], idx[:, 1]] + (fr.origin + d[:, :, None] * fr.axis)  # (C, P, 3)
+        ax = fr.axial[idx[:, 0], idx[:, 1]] + d * fr.axis_dot  # (C, P)
         sub = body.sub
         possible, clear = self._tests(pts[:, sub], ax[:, sub], h_rad, sub, body.sub_r_mm)
         rest = np.nonzero(possible & (clear < 0))[0]
@@ -514,18 +522,15 @@ class _Run:
         return possible, clear
 
     def straight(self, fr: _Frame, g: BendGrid, h_rad: float, layers: int) -> tuple[np.ndarray, np.ndarray]:
-        """(possible prefix (K,), clear prefix (K,)): whether the straight robot is possible / clear
+        """(clear prefix (K,), possible prefix (K,)): whether the straight robot is clear / possible
         at every layer up to k (the straight body does not depend on the roll: one per tilt and grid)."""
         key = (fr.o.tilt_rad, round(h_rad, 12), layers)
         if key not in self._straight:
             dd = self.s.depth_step_mm(h_rad)
-            P = np.zeros(layers, bool)
-            C = np.zeros(layers, bool)
-            idx = np.array([[g.centre, g.centre]])
-            for k in range(layers):
-                p, c = self.classify(fr, h_rad, self.q.d0_mm + k * dd, idx)
-                P[k], C[k] = p[0], c[0] >= 0
-            self._straight[key] = (np.logical_and.accumulate(P), np.logical_and.accumulate(P & C))
+            idx = np.full((layers, 2), g.centre)
+            P, clear = self.classify(fr, h_rad, self.q.d0_mm + dd * np.arange(layers), idx)
+            C = clear >= 0
+            self._straight[key] = (np.logical_and.accumulate(P & C), np.logical_and.accumulate(P))
         return self._straight[key]
 
     def goals(self, fr: _Frame, h_rad: float, d_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -536,119 +541,37 @@ class _Run:
         return err <= self.q.tol_mm, err <= self.q.tol_mm + self.loose_extra(h_rad)
 
     def loose_extra(self, h_rad: float) -> float:
-        """How far beyond the tolerance a refusal's goal reaches, mm: a layer, a cell of the tip's
-        lever, half a roll step (and half a tilt step) of the tip's lever arm."""
+        """How far beyond the tolerance a refusal's goal reaches, mm: a layer and one cell of the
+        tip's lever (the state rounded onto the lattice)."""
         s = self.s
-        tip_lever = float(s.body.lever_mm[:, -1].sum())
-        extra = s.depth_step_mm(h_rad) + tip_lever * h_rad
-        extra += float(s.body.lateral_mm[-1]) * math.radians(s.settings.roll_step_deg) / 2
-        if s.insertion.max_tilt_rad > 0:
-            extra += (self.q.dmax_mm + s.robot.total_length_mm) * math.radians(s.settings.tilt_step_deg) / 2
-        return extra
+        return s.depth_step_mm(h_rad) + float(s.body.lever_mm[:, -1].sum()) * h_rad
 
 
-    # -- one orientation --
-    def one(self, o: Orientation, h_rad: float, claim: bool = False) -> _Found:
-        """The backward search of the module docstring for orientation ``o`` on the grid of step
-        ``h_rad``; with ``claim`` its frontier enters the digest (a refusal rests on it)."""
-        s = self.s
-        g = bend_grid(s.robot, s.settings.body_step_mm, math.degrees(h_rad))
-        fr = self.frame(o, g)
-        dd = s.depth_step_mm(h_rad)
-        top = int(math.floor((fr.dmax_mm - self.q.d0_mm) / dd + 1e-9))
-        if top < 1:
-            return self._record(claim, o, h_rad, [], _Found("refused", None, o.tilt_rad))
-        along = fr.rot_tip @ fr.axis
-        zt = float((self.q.target.point_mm - fr.origin) @ fr.axis)
-        reach = self.q.tol_mm + self.loose_extra(h_rad)
-        k_hi = min(top, int(math.floor((zt - along.min() + reach - self.q.d0_mm) / dd)))
-        k_lo = max(0, int(math.ceil((zt - along.max() - reach - self.q.d0_mm) / dd)))
-        if k_hi < k_lo:
-            return self._record(claim, o, h_rad, [], _Found("refused", None, o.tilt_rad))
-        self.orientations += 1
-        straight_possible, straight_clear = self.straight(fr, g, h_rad, k_hi + 1)
-        n = len(g.theta)
-        Bm, Bc = np.zeros((n, n), bool), np.zeros((n, n), bool)
-        layers: dict[int, tuple] = {}
-        frontier = []
-        reached_m = reached_c = None
-        any_pose = False
-        for k in range(k_hi, -1, -1):
-            d = self.q.d0_mm + k * dd
-            strict, loose = self.goals(fr, h_rad, d) if k >= k_lo else (None, None)
-            cand_c = _dilate(Bc) | (strict if strict is not None else False)
-            cand_m = cand_c if reached_m is not None else _dilate(Bm) | (loose if loose is not None else False)
-            if cand_m.any():
-                idx = np.argwhere(cand_m)
-                possible, clear = self.classify(fr, h_rad, d, idx)
-                P = np.zeros((n, n), bool)
-                P[idx[:, 0], idx[:, 1]] = possible
-                M = np.full((n, n), -np.inf)
-                M[idx[:, 0], idx[:, 1]] = clear
-                if loose is not None:
-                    any_pose = any_pose or bool((loose & P).any())
-                Bm = cand_m & P
-                Bc = cand_c & P & (M >= 0)
-            else:
-                Bm, Bc, M = np.zeros((n, n), bool), np.zeros((n, n), bool), None
-            layers[k] = (Bc, Bm, M, strict, loose)
-            if reached_m is None:
-                frontier.append((k, np.packbits(Bm).tobytes()))
-            c = g.centre
-            if Bc[c, c] and straight_clear[k]:
-                reached_c = k
-                break
-            if reached_m is None and Bm[c, c] and straight_possible[k]:
-                reached_m = k
-            if k < k_lo and not Bc.any() and (reached_m is not None or not Bm.any()):
-                break
-            if self.over_budget:
-                break
-        self.any_pose = self.any_pose or any_pose
-        return self._record(claim, o, h_rad, frontier, self._answer(fr, g, dd, layers, (reached_c, reached_m)))
+@dataclass
+class _Lattice:
+    """One orientation on one grid: its frame, the grid, bend step ``h`` rad, layer step ``dd`` mm,
+    the straight push's (possible prefix, clear prefix) per layer."""
 
-    def _answer(self, fr: _Frame, g: BendGrid, dd: float, layers: dict, reached) -> _Found:
-        """The orientation's answer from its layers: the clear chain, else the possible one, else refused."""
-        reached_c, reached_m = reached
-        tilt = fr.o.tilt_rad
-        if reached_c is not None:
-            return _Found("clear", self._chain(fr, g, dd, layers, reached_c, 0), tilt)
-        if reached_m is not None:
-            return _Found("tight", self._chain(fr, g, dd, layers, reached_m, 1), tilt)
-        if self.over_budget:
-            return _Found("tight", None, tilt)
-        return _Found("refused", None, tilt)
+    fr: _Frame
+    g: BendGrid
+    h: float
+    dd: float
+    straight: tuple = ()
 
-    def _chain(self, fr: _Frame, g: BendGrid, dd: float, layers: dict, k0: int, which: int) -> np.ndarray:
-        """(M, 4) the straight push to layer ``k0`` then, layer by layer, the successor in the set
-        (``which`` 0: clear, 1: possible) with the most room, until a goal state."""
-        d0, roll, c = self.q.d0_mm, fr.o.roll_rad, g.centre
-        rows = [(d0, 0.0, 0.0)] + ([(d0 + k0 * dd, 0.0, 0.0)] if k0 > 0 else [])
-        i, j, k = c, c, k0
-        n = len(g.theta)
-        while True:
-            goal = layers[k][3 + which]
-            if goal is not None and goal[i, j] and (which == 1 or layers[k][2][i, j] >= 0):
-                break
-            if k + 1 not in layers:
-                break
-            B, M = layers[k + 1][which], layers[k + 1][2]
-            lo_i, hi_i, lo_j, hi_j = max(i - 1, 0), min(i + 2, n), max(j - 1, 0), min(j + 2, n)
-            room = np.where(B[lo_i:hi_i, lo_j:hi_j], M[lo_i:hi_i, lo_j:hi_j], -np.inf)
-            a, b = np.unravel_index(int(np.argmax(room)), room.shape)
-            i, j, k = lo_i + a, lo_j + b, k + 1
-            rows.append((d0 + k * dd, g.theta[i], g.theta[j]))
-        R = np.array(rows)
-        return np.column_stack([R[:, 0], np.full(len(R), roll), R[:, 1], R[:, 2]])
 
-    def _record(self, claim: bool, o: Orientation, h_rad: float, frontier: list, found: _Found) -> _Found:
-        """Add the orientation's frontier to the digest (when it counts for a claim); return ``found``."""
-        if claim:
-            self.digest.update(repr((round(o.roll_rad, 12), tuple(round(t, 12) for t in o.tilt_rad),
-                                     round(h_rad, 12), found.status)).encode())
-            for k, bits in frontier:
-                self.digest.update(k.to_bytes(4, "little") + bits)
-        return found
+class _Walk:
+    """The backward search's sets: clear ``Bc`` and possible ``Bm`` (n, n) of the last layer, every
+    layer's (Bc, Bm, clear margin, strict goals, loose goals), the frontier for the digest, and
+    where the start was reached (clear, possible): (layer, state, approach rows) or None."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.Bc = np.zeros((n, n), bool)
+        self.Bm = np.zeros((n, n), bool)
+        self.layers: dict[int, tuple] = {}
+        self.frontier: list[tuple[int, bytes]] = []
+        self.reached: list = [None, None]
+        self.any_pose = False
 
 
 def _tube_depth(q: _Question, robot: Robot, tilt) -> float:
