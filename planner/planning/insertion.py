@@ -20,18 +20,23 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
 from planner.core.casadi_buffer import Chunked
-from planner.core.errors import CertificationError
+from planner.core.errors import CertificationError, InfeasibleError
 from planner.model.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
 from planner.model.body import body_model_for
 from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics_for, tube2phantom
 from planner.model.robot import Robot
 from planner.model.tube_tilt import tilt_angle_rad
 from planner.plan import Segment
+from planner.planning import refusal
+from planner.planning.seeds import guess_from_path
+from planner.planning.seeds.pose_search import search_final_pose
+from planner.planning.seeds.push_search import PushSearch, PushSearchSettings, SDFValues
 from planner.problems.insertion import (
     ENTRY_SKIP_MM,
     InsertionSettings,
@@ -97,8 +102,11 @@ class InsertionPlanner:
     """
 
     def __init__(self, phantom, robot: Robot, settings: InsertionSettings = InsertionSettings(),
-                 routes: list[tuple[np.ndarray, np.ndarray]] | None = None, use_cache: bool = True):
+                 routes: list[tuple[np.ndarray, np.ndarray]] | None = None, use_cache: bool = True,
+                 search: PushSearchSettings = PushSearchSettings()):
         clock = _Clock()
+        self.route_names = tuple(getattr(r, "name", "") for r in routes or [])
+        """The targets whose routes the smooth SDF covers (what a refusal certificate rebuilds it from)."""
         self.phantom = phantom
         self.robot = robot
         self.settings = settings
@@ -121,6 +129,9 @@ class InsertionPlanner:
             self.tube_free_depth_mm, self.tube_tilt_rad = self._deepest_tube(settings)
         clock.lap("tube_free_s")
         self.nlp = insertion_nlp_for(robot, settings)
+        self.search = PushSearch(robot, settings, search)
+        """The push search, run only where the NLP fails (:meth:`_searched`)."""
+        self._sdf_sha256 = None
         self._tips = Chunked(self.nlp.tip_fn, 64)  # the plan's tip_mm column, any knot count
         body_model_for(self.kin)  # the certificate's capsules, built here rather than in the first plan
         clock.lap("problem_s")
@@ -176,13 +187,19 @@ class InsertionPlanner:
                   "solve_time_s": sol.solve_time_s, "attempts": attempts, "optimiser_knots": st.knots,
                   "timings": dict(clock.laps),
                   "method": f"{self.nlp.solver.label}, B-spline SDF, FCL certification"}
+        if "search" in sol.stats:  # the push search seeded this plan (the NLP alone had failed)
+            solver["search"] = sol.stats["search"]
+            solver["method"] += ", seeded by the push search" if sol.status != "push_search_path" else \
+                ", the push search's path"
         certificate = {**cert.to_dict(), "margin_mm": st.margin_mm}
         return InsertionResult(segment, certificate, metrics, solver, sol, target)
 
     def _certified(self, target: ResolvedTarget, clock: _Clock):
         """(solution, plan knots, certificate, attempts) of the first solve whose resampled plan
         passes certification, raising the margin by the shortfall after each failure; the time of
-        the final-pose problem, the insertion NLP and certification goes to ``clock``."""
+        the final-pose problem, the insertion NLP and certification goes to ``clock``. Where the NLP
+        fails (no convergence, no clear pose from the library, no certificate) the push search
+        takes over (:meth:`_searched`)."""
         st = self.settings
         # No refusal on the centreline's measured width before trying: the body need not follow
         # the centreline, and RRT-Connect found paths to two targets of a real airway (HuBMAP VH
@@ -193,25 +210,134 @@ class InsertionPlanner:
         margin = st.margin_mm
         attempts = []
         for _attempt in range(st.certify_retries + 1):
-            sol = self.nlp.solve(scene, goal, margin_mm=margin)
+            try:
+                sol = self.nlp.solve(scene, goal, margin_mm=margin)
+            except InfeasibleError as e:
+                if e.reason not in SEARCHED_REASONS:
+                    raise
+                clock.lap("nlp_s")
+                return self._searched(target, scene, goal, clock, e)
             clock.laps["final_pose_s"] = clock.laps.get("final_pose_s", 0.0) + sol.stats["final_pose_s"]
             clock.lap("nlp_s")
             clock.laps["nlp_s"] -= sol.stats["final_pose_s"]
-            knots = sol.sample(st.plan_step_mm)
-            Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]])
-            cert = certify_motion(self.collision, self.kin, Q, self.entry2phantom, margin_mm=st.margin_mm,
-                                  tilt_rad=sol.tilt_rad or (0.0, 0.0))
+            knots, cert = self._certify(sol)
             clock.lap("certify_s")
             attempts.append({"margin_mm": margin, "min_clearance_mm": cert.min_clearance_mm, "ok": cert.ok})
             if cert.ok:
                 return sol, knots, cert, attempts
             # The smooth model was optimistic by (margin - found): ask for that much more.
             margin = margin + max(0.1, st.margin_mm - cert.min_clearance_mm + 0.1)
-        raise CertificationError(
+        failure = CertificationError(
             f"no insertion to {target.name} passed exact collision certification after {len(attempts)} solves "
             f"(best clearance {max(a['min_clearance_mm'] for a in attempts):.2f} mm, need {st.margin_mm:.2f} mm at "
             f"{cert.where()}); the lumen is too tight for this margin",
         )
+        return self._searched(target, scene, goal, clock, failure, attempts)
+
+    def _certify(self, sol: InsertionSolution):
+        """(plan knots, certificate) of a solution: resampled every ``plan_step_mm``, certified by FCL."""
+        st = self.settings
+        knots = sol.sample(st.plan_step_mm)
+        Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]])
+        cert = certify_motion(self.collision, self.kin, Q, self.entry2phantom, margin_mm=st.margin_mm,
+                              tilt_rad=sol.tilt_rad or (0.0, 0.0))
+        return knots, cert
+
+    def _searched(self, target: ResolvedTarget, scene: Scene, goal: InsertionTarget, clock: _Clock,
+                  failure: Exception, attempts: list | None = None):
+        """Where the NLP failed with ``failure``: the final pose and the push searched at the search's
+        resolution. A refusal raises InfeasibleError 'no_clear_pose' / 'no_push_at_resolution' with
+        its certificate (``refusal``); a path seeds the NLP, and when that fails the path itself (if
+        clear) is smoothed and certified; else 'tight_at_resolution' (or ``failure`` itself after
+        failed certificates). Returns what :meth:`_certified` returns."""
+        attempts = list(attempts or [])
+        rolls = self.library_rolls(scene, goal)
+        if getattr(failure, "reason", "") == "no_clear_pose":
+            pose = search_final_pose(self.search, scene, goal, self.settings.margin_mm, rolls)
+            clock.lap("search_s")
+            if pose.status == "refused":
+                raise self._refusal(target, "pose", pose, failure)
+            if pose.status == "clear":
+                rolls = [float(pose.q[1])] + rolls
+        found = self.search.run(scene, goal, self.settings.margin_mm, rolls)
+        clock.lap("search_s")
+        if found.status == "refused":
+            raise self._refusal(target, "pose" if found.no_pose else "push", found, failure)
+        for sol in self._from_path(scene, goal, found):
+            knots, cert = self._certify(sol)
+            clock.lap("certify_s")
+            attempts.append({"margin_mm": self.settings.margin_mm, "min_clearance_mm": cert.min_clearance_mm,
+                             "ok": cert.ok, "seed": "push_search"})
+            if cert.ok:
+                sol.stats["search"] = _search_summary(found)
+                return sol, knots, cert, attempts
+        if isinstance(failure, CertificationError):
+            raise failure
+        raise InfeasibleError(
+            f"target {target.name}: no certified push at resolution {_resolution_words(found.resolution)}: "
+            f"{'the search found pushes only within its bounds of the wall' if found.path is not None else 'the search was inconclusive'}"
+            f", and the optimiser found none from them ({failure}); try a smaller --margin-mm",
+            reason="tight_at_resolution", resolution=found.resolution, search=_search_summary(found),
+        )
+
+    def _from_path(self, scene: Scene, goal: InsertionTarget, found):
+        """Solutions to certify from the search's path: the NLP started from it, then (a clear path
+        only) the path itself, smoothed and as it is. A generator: each is tried in turn."""
+        if found.path is None:
+            return
+        st = self.settings
+        tilted = st.max_tilt_rad > 0
+        guess = guess_from_path(found.path, st.knots, tilted)
+        if tilted:
+            guess = replace(guess, tilt_rad=tuple(found.tilt_rad))
+        try:
+            yield self.nlp.solve(scene, goal, margin_mm=st.margin_mm, initial_guess=guess)
+        except InfeasibleError:
+            pass
+        if found.status == "clear":
+            for Q in (_smoothed(found.path), found.path):
+                yield _path_solution(Q, found, goal, self, tilted)
+
+    def _refusal(self, target: ResolvedTarget, kind: str, outcome, failure: Exception) -> InfeasibleError:
+        """The InfeasibleError of a refusal at the search's resolution, its certificate under ``refusal``."""
+        words = _resolution_words(outcome.resolution)
+        bounds = outcome.bounds_mm
+        if kind == "pose":
+            what = (f"no final pose at resolution {words} clears the wall by the margin (every one that reaches "
+                    f"the target comes within the margin by the smooth SDF)")
+            reason = "no_clear_pose"
+        else:
+            what = (f"no push at resolution {words} keeps the body clear of the wall by the margin on its way to a "
+                    "clear final pose")
+            reason = "no_push_at_resolution"
+        return InfeasibleError(
+            f"target {target.name}: {what}; the proof covers pushes whose body keeps "
+            f"{self.settings.margin_mm + bounds.get('claim_extra_mm', 0.0):.2f} mm from the wall (espin check "
+            f"--refusal re-runs it); {str(failure).split('; try')[0]}; try a point nearer the branch's start, a "
+            "smaller --margin-mm, or larger bend limits",
+            reason=reason, resolution=outcome.resolution, refusal=refusal.certificate(self, target, kind, outcome),
+        )
+
+    # ---- what the search and its certificates need ---------------------------------------------
+    def search_scene(self, goal) -> Scene:
+        """The scene of the push search for ``goal`` (no route: the search does not follow one)."""
+        return Scene(self.entry2phantom, self.sdf, np.zeros((0, 3)), np.zeros(0),
+                     tube_free_depth_mm=self.tube_free_depth_mm, tube_tilt_rad=self.tube_tilt_rad)
+
+    def library_rolls(self, scene: Scene, goal: InsertionTarget) -> list[float]:
+        """The rolls of the final-pose library's best poses for ``goal``, the push search's first."""
+        d0 = -self.robot.total_length_mm - self.settings.start_clearance_mm
+        # the NLP's own final-pose problem (its library), built once with it
+        poses = self.nlp._final_nlp.ranked_poses(scene, goal, self.settings.margin_mm,
+                                                    (d0, min(scene.tube_free_depth_mm, 1e4)), scene.clearance_fn)
+        return [float(p.roll_rad) for p in poses]
+
+    @property
+    def search_sdf_sha256(self) -> str:
+        """sha256 of the smooth SDF's coefficients (a refusal certificate names the SDF it was proved on)."""
+        if self._sdf_sha256 is None:
+            self._sdf_sha256 = SDFValues(self.sdf).digest
+        return self._sdf_sha256
 
     def _segment(self, knots: dict, tick_maps: tuple[TickMap, TickMap], tilt_rad=None) -> Segment:
         """The plan's insertion segment: every column of the contract, times from the push speed
@@ -238,7 +364,55 @@ class InsertionPlanner:
         return Segment("insertion", columns)
 
 
-def routes_for(targets: list[ResolvedTarget]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The routes the smooth SDF must cover for ``targets``."""
-    return [(t.route_points_mm, t.route_radius_mm) for t in targets]
+SEARCHED_REASONS = ("solver_failed", "no_clear_pose")
+"""The NLP's failures after which the push search runs (and after failed certificates)."""
 
+
+class Route(NamedTuple):
+    """A route the smooth SDF must cover: centreline points (P, 3) mm, lumen radius (P,) mm, and the
+    target it leads to (its name, as ``--target`` resolves it)."""
+
+    points_mm: np.ndarray
+    radius_mm: np.ndarray
+    name: str = ""
+
+
+def routes_for(targets: list[ResolvedTarget]) -> list[Route]:
+    """The routes the smooth SDF must cover for ``targets``."""
+    return [Route(t.route_points_mm, t.route_radius_mm, t.name) for t in targets]
+
+
+def _resolution_words(res: dict) -> str:
+    """'1° bends, 0.25 mm depth, rolls every 5°' (and tilts)."""
+    out = f"{res['bend_step_deg']:g}° bends, {res['depth_step_mm']:g} mm depth, rolls every {res['roll_step_deg']:g}°"
+    return out + (f", tilts every {res['tilt_step_deg']:g}°" if "tilt_step_deg" in res else "")
+
+
+def _search_summary(found) -> dict:
+    """What a plan or a row says of the push search: its answer, resolution, counts and time."""
+    return {"status": found.status, "resolution": found.resolution, "orientations": found.orientations,
+            "states": found.states, "time_s": round(found.time_s, 4), "frontier_sha256": found.frontier_sha256}
+
+
+def _smoothed(Q: np.ndarray, width: int = 9) -> np.ndarray:
+    """The lattice path ``Q`` (M, 4) with its bends averaged over ``width`` rows (a convex
+    combination of rate-limited rows stays rate-limited; the ends are held)."""
+    if len(Q) < width + 2:
+        return Q
+    out = Q.copy()
+    k = np.ones(width) / width
+    for c in (2, 3):
+        pad = np.r_[np.full(width // 2, Q[0, c]), Q[:, c], np.full(width // 2, Q[-1, c])]
+        out[1:-1, c] = np.convolve(pad, k, mode="valid")[1:-1]
+    return out
+
+
+def _path_solution(Q: np.ndarray, found, goal: InsertionTarget, planner, tilted: bool) -> InsertionSolution:
+    """The search's path ``Q`` (M, 4) as an InsertionSolution (its rows the knots)."""
+    frame = tube2phantom(planner.entry2phantom, *found.tilt_rad) if tilted else planner.entry2phantom
+    tip = np.asarray(planner.nlp.tip_fn(Q[-1], frame)[0]).ravel()
+    return InsertionSolution(
+        depth_mm=Q[:, 0].copy(), roll_rad=float(Q[0, 1]), theta1_rad=Q[:, 2].copy(), theta2_rad=Q[:, 3].copy(),
+        status="push_search_path", iterations=0, solve_time_s=found.time_s, min_sdf_clearance_mm=math.nan,
+        tip_error_mm=float(np.linalg.norm(tip - goal.point_mm)), stats={"final_pose_iterations": 0, "final_pose_s": 0.0},
+        tilt_rad=tuple(found.tilt_rad) if tilted else None)

@@ -547,6 +547,119 @@ class _Run:
         return s.depth_step_mm(h_rad) + float(s.body.lever_mm[:, -1].sum()) * h_rad
 
 
+    # -- one orientation --
+    def one(self, o: Orientation, h_rad: float, claim: bool = False) -> _Found:
+        """The backward search of the module docstring for orientation ``o`` on the grid of step
+        ``h_rad``; with ``claim`` its frontier enters the digest (a refusal rests on it)."""
+        s = self.s
+        g = bend_grid(s.robot, s.settings.body_step_mm, math.degrees(h_rad))
+        lat = _Lattice(self.frame(o, g), g, h_rad, s.depth_step_mm(h_rad))
+        top = int(math.floor((lat.fr.dmax_mm - self.q.d0_mm) / lat.dd + 1e-9))
+        along = lat.fr.rot_tip @ lat.fr.axis
+        zt = float((self.q.target.point_mm - lat.fr.origin) @ lat.fr.axis)
+        reach = self.q.tol_mm + self.loose_extra(h_rad)
+        k_hi = min(top, int(math.floor((zt - along.min() + reach - self.q.d0_mm) / lat.dd)))
+        k_lo = max(0, int(math.ceil((zt - along.max() - reach - self.q.d0_mm) / lat.dd)))
+        if top < 1 or k_hi < k_lo:
+            return self._record(claim, o, h_rad, [], _Found("refused", None, o.tilt_rad))
+        self.orientations += 1
+        lat.straight = self.straight(lat.fr, g, h_rad, k_hi + 1)
+        walk = _Walk(len(g.theta))
+        for k in range(k_hi, -1, -1):
+            self._layer(lat, walk, k, k >= k_lo)
+            if walk.reached[0] is not None or self.over_budget:
+                break
+            if k < k_lo and not walk.Bc.any() and (walk.reached[1] is not None or not walk.Bm.any()):
+                break
+        self.any_pose = self.any_pose or walk.any_pose
+        return self._record(claim, o, h_rad, walk.frontier, self._answer(lat, walk))
+
+    def _layer(self, lat: _Lattice, walk: _Walk, k: int, goal_layer: bool) -> None:
+        """One layer of the backward search: its candidates (the next layer's sets grown by one cell,
+        and its goal states) classified, the sets of ``walk`` updated, the start looked for."""
+        d = self.q.d0_mm + k * lat.dd
+        n = walk.n
+        strict, loose = self.goals(lat.fr, lat.h, d) if goal_layer else (None, None)
+        cand_c = _dilate(walk.Bc) | (strict if strict is not None else False)
+        searching_m = walk.reached[1] is None
+        cand_m = _dilate(walk.Bm) | (loose if loose is not None else False) if searching_m else cand_c
+        M = np.full((n, n), -np.inf)
+        P = np.zeros((n, n), bool)
+        if cand_m.any():
+            idx = np.argwhere(cand_m)
+            P[idx[:, 0], idx[:, 1]], M[idx[:, 0], idx[:, 1]] = self.classify(lat.fr, lat.h, d, idx)
+        if loose is not None and searching_m:
+            walk.any_pose = walk.any_pose or bool((loose & P).any())
+        walk.Bm, walk.Bc = cand_m & P, cand_c & P & (M >= 0)
+        walk.layers[k] = (walk.Bc, walk.Bm, M, strict, loose)
+        if searching_m:
+            walk.frontier.append((k, np.packbits(walk.Bm).tobytes()))
+        for which, B in ((0, walk.Bc), (1, walk.Bm)):
+            if walk.reached[which] is None and B.any():
+                walk.reached[which] = self._approach(lat, k, B, M, which)
+
+    def _approach(self, lat: _Lattice, k: int, B: np.ndarray, M: np.ndarray, which: int):
+        """(k, state, rows) when the start reaches state (i, j) of ``B`` at layer ``k``: the straight
+        push, then a ramp of one cell per layer into the state (tried for the state nearest the
+        straight robot, every fourth layer and at the start), all clear (``which`` 0) or possible (1);
+        None otherwise. ``rows`` (R, 3) (depth, theta1, theta2) of the approach, up to the state."""
+        g, c, dd, d0 = lat.g, lat.g.centre, lat.dd, self.q.d0_mm
+        idx = np.argwhere(B)
+        cheb = np.max(np.abs(idx - c), axis=1)
+        best = idx[int(np.argmin(cheb * 1e3 - np.clip(M[idx[:, 0], idx[:, 1]], -1e2, 1e2)))]
+        m = int(max(abs(best[0] - c), abs(best[1] - c)))
+        if k - m < 0 or not lat.straight[which][k - m] or (m > 0 and k % 4 and k - m > 0):
+            return None
+        t = np.arange(1, m + 1)
+        ramp = np.column_stack([c + np.round((best[0] - c) * t / m), c + np.round((best[1] - c) * t / m)]).astype(int) \
+            if m else np.zeros((0, 2), int)
+        if m:
+            possible, clear = self.classify(lat.fr, lat.h, d0 + (k - m + t) * dd, ramp)
+            if not (possible.all() if which else (clear >= 0).all()):
+                return None
+        rows = [(d0, 0.0, 0.0)] + ([(d0 + (k - m) * dd, 0.0, 0.0)] if k - m > 0 else [])
+        rows += [(d0 + (k - m + tt) * dd, g.theta[a], g.theta[b]) for tt, (a, b) in zip(t, ramp)]
+        return k, (int(best[0]), int(best[1])), rows
+
+    def _answer(self, lat: _Lattice, walk: _Walk) -> _Found:
+        """The orientation's answer from its layers: the clear chain, else the possible one, else refused."""
+        tilt = lat.fr.o.tilt_rad
+        for which, status in ((0, "clear"), (1, "tight")):
+            if walk.reached[which] is not None:
+                return _Found(status, self._chain(lat, walk, which), tilt)
+        return _Found("tight" if self.over_budget else "refused", None, tilt)
+
+    def _chain(self, lat: _Lattice, walk: _Walk, which: int) -> np.ndarray:
+        """(M, 4) the approach to the reached state then, layer by layer, the successor in the set
+        (``which`` 0: clear, 1: possible) with the most room, until a goal state."""
+        k, (i, j), rows = walk.reached[which]
+        rows = list(rows)
+        if not rows or rows[-1][0] < self.q.d0_mm + k * lat.dd - 1e-9:
+            rows.append((self.q.d0_mm + k * lat.dd, lat.g.theta[i], lat.g.theta[j]))
+        n, layers = walk.n, walk.layers
+        while True:
+            goal = layers[k][3 + which]
+            if goal is not None and goal[i, j] or k + 1 not in layers:
+                break
+            B, M = layers[k + 1][which], layers[k + 1][2]
+            lo_i, hi_i, lo_j, hi_j = max(i - 1, 0), min(i + 2, n), max(j - 1, 0), min(j + 2, n)
+            room = np.where(B[lo_i:hi_i, lo_j:hi_j], M[lo_i:hi_i, lo_j:hi_j], -np.inf)
+            a, b = np.unravel_index(int(np.argmax(room)), room.shape)
+            i, j, k = lo_i + a, lo_j + b, k + 1
+            rows.append((self.q.d0_mm + k * lat.dd, lat.g.theta[i], lat.g.theta[j]))
+        R = np.array(rows)
+        return np.column_stack([R[:, 0], np.full(len(R), lat.fr.o.roll_rad), R[:, 1], R[:, 2]])
+
+    def _record(self, claim: bool, o: Orientation, h_rad: float, frontier: list, found: _Found) -> _Found:
+        """Add the orientation's frontier to the digest (when it counts for a claim); return ``found``."""
+        if claim:
+            self.digest.update(repr((round(o.roll_rad, 12), tuple(round(t, 12) for t in o.tilt_rad),
+                                     round(h_rad, 12), found.status)).encode())
+            for k, bits in frontier:
+                self.digest.update(k.to_bytes(4, "little") + bits)
+        return found
+
+
 @dataclass
 class _Lattice:
     """One orientation on one grid: its frame, the grid, bend step ``h`` rad, layer step ``dd`` mm,
