@@ -8,20 +8,27 @@ from planner.cli.common import print_json
 from planner.core.errors import CertificationError, PlanFileError
 from planner.model.robot import load_robot
 from planner.plan import load_plan
+from planner.planning.refusal_check import check_refusal
 from planner.planning.verify import check_plan
 
 EXAMPLE = "espin check results/plan/plan.json"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("plan", metavar="PLAN", help="plan file (espin.plan/1 JSON)")
+    p.add_argument("plan", metavar="PLAN", nargs="?", default=None, help="plan file (espin.plan/1 JSON)")
     p.add_argument("--phantom", metavar="MESH", default=None, help="the phantom mesh, if it moved since planning")
     p.add_argument("--robot", metavar="ROBOT_TOML", default=None, help="robot.toml to check against (default: shipped)")
     p.add_argument("--margin-mm", type=float, default=None, help="clearance required, mm (default: the plan's own)")
     p.add_argument("--json", action="store_true", help="print one JSON object with ok and the findings")
+    p.add_argument("--refusal", metavar="FILE", default=None,
+                   help="re-run a refusal certificate (a plan --json error, a batch row's refusal) instead of a plan")
 
 
 def run(args) -> int:
+    if args.refusal:
+        return run_refusal(args)
+    if not args.plan:
+        raise PlanFileError("espin check needs a PLAN file (or --refusal FILE)")
     plan = load_plan(args.plan)
     result = check_plan(plan, load_robot(args.robot), args.phantom, args.margin_mm)
     name = Path(args.plan).name
@@ -47,3 +54,16 @@ def run(args) -> int:
         return error.exit_code
     first = (result["plan_file_findings"] or result["findings"])[0]
     raise error(f"{name} failed {len(result['findings'])} check(s): {first}")
+
+
+def run_refusal(args) -> int:
+    """``--refusal FILE``: re-run the certificate; 0 when it reproduces, 6 when it does not."""
+    result = check_refusal(args.refusal, load_robot(args.robot), args.phantom)
+    if args.json:
+        print_json(result)
+    else:
+        verdict = "reproduces" if result["ok"] else "does NOT reproduce"
+        print(f"{args.refusal}: refusal ({result.get('kind')}) {verdict}")
+        for f in result["findings"]:
+            print(f"{args.refusal}: FAIL {f}")
+    return 0 if result["ok"] else CertificationError.exit_code

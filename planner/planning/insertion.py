@@ -252,17 +252,19 @@ class InsertionPlanner:
         failed certificates). Returns what :meth:`_certified` returns."""
         attempts = list(attempts or [])
         rolls = self.library_rolls(scene, goal)
+        pose = None
         if getattr(failure, "reason", "") == "no_clear_pose":
             pose = search_final_pose(self.search, scene, goal, self.settings.margin_mm, rolls)
             clock.lap("search_s")
             if pose.status == "refused":
-                raise self._refusal(target, "pose", pose, failure)
+                raise self._refusal(target, ("pose", "pose", True), pose, failure)
             if pose.status == "clear":
                 rolls = [float(pose.q[1])] + rolls
-        found = self.search.run(scene, goal, self.settings.margin_mm, rolls)
+        clear_pose = pose.status == "clear" if pose is not None else True
+        found = self.search.run(scene, goal, self.settings.margin_mm, rolls, clear=clear_pose)
         clock.lap("search_s")
         if found.status == "refused":
-            raise self._refusal(target, "pose" if found.no_pose else "push", found, failure)
+            raise self._refusal(target, ("pose" if found.no_pose else "push", "push", clear_pose), found, failure)
         for sol in self._from_path(scene, goal, found):
             knots, cert = self._certify(sol)
             clock.lap("certify_s")
@@ -298,8 +300,10 @@ class InsertionPlanner:
             for Q in (_smoothed(found.path), found.path):
                 yield _path_solution(Q, found, goal, self, tilted)
 
-    def _refusal(self, target: ResolvedTarget, kind: str, outcome, failure: Exception) -> InfeasibleError:
-        """The InfeasibleError of a refusal at the search's resolution, its certificate under ``refusal``."""
+    def _refusal(self, target: ResolvedTarget, how: tuple, outcome, failure: Exception) -> InfeasibleError:
+        """The InfeasibleError of a refusal at the search's resolution, its certificate under ``refusal``;
+        ``how`` (kind, method, clear) as :func:`planner.planning.refusal.certificate` takes them."""
+        kind = how[0]
         words = _resolution_words(outcome.resolution)
         bounds = outcome.bounds_mm
         if kind == "pose":
@@ -315,7 +319,7 @@ class InsertionPlanner:
             f"{self.settings.margin_mm + bounds.get('claim_extra_mm', 0.0):.2f} mm from the wall (espin check "
             f"--refusal re-runs it); {str(failure).split('; try')[0]}; try a point nearer the branch's start, a "
             "smaller --margin-mm, or larger bend limits",
-            reason=reason, resolution=outcome.resolution, refusal=refusal.certificate(self, target, kind, outcome),
+            reason=reason, resolution=outcome.resolution, refusal=refusal.certificate(self, target, kind, outcome, how[1], how[2]),
         )
 
     # ---- what the search and its certificates need ---------------------------------------------

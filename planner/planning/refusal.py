@@ -32,21 +32,25 @@ KINDS = ("push", "pose")
 """What was refused: 'push' (no push, ``no_push_at_resolution``), 'pose' (no clear final pose)."""
 
 
-def certificate(planner, target, kind: str, outcome) -> dict:
+def certificate(planner, target, kind: str, outcome, method: str = "push", clear: bool = True) -> dict:
     """The sealed certificate of a refusal by ``planner`` (an InsertionPlanner) of ``target`` (a
-    ResolvedTarget): ``kind`` in :data:`KINDS`, ``outcome`` the search's Outcome / PoseOutcome."""
+    ResolvedTarget): ``kind`` in :data:`KINDS`, ``outcome`` the search's Outcome / PoseOutcome,
+    ``method`` the search that proved it ('push' or 'pose'), ``clear`` whether the push search
+    looked for clear chains too."""
     if kind not in KINDS:
         raise ValueError(f"refusal kind {kind!r} is not one of {KINDS}")
     phantom = planner.phantom
     body = {
         "format": FORMAT,
         "kind": kind,
+        "method": method,
+        "clear": bool(clear),
         "phantom": {"path": str(getattr(phantom, "path", "")), "sha256": phantom.sha256},
         "robot_sha256": planner.robot.sha256,
-        "target": {"name": target.name, "spec": target.spec, "point_mm": _rounded(target.point_mm),
-                   "direction": _rounded(target.direction)},
+        "target": {"name": target.name, "spec": target.spec, "point_mm": _exact(target.point_mm),
+                   "direction": _exact(target.direction)},
         "routes": list(planner.route_names),
-        "entry2phantom": _rounded(planner.entry2phantom),
+        "entry2phantom": _exact(planner.entry2phantom),
         "insertion": _plain(asdict(planner.settings)),
         "search": _plain(asdict(planner.search.settings)),
         "resolution": outcome.resolution,
@@ -87,7 +91,7 @@ def recheck(cert: dict, phantom, robot: Robot, build_planner) -> dict:
     ``build_planner(phantom, robot, insertion settings, search settings, route names)`` returns the
     InsertionPlanner to search with (the caller resolves the route names into routes)."""
     findings = []
-    if not sealed(cert):
+    if not sealed(cert):  # before anything is loaded or run
         return {"ok": False, "reproduced": False, "findings": ["the certificate's sha256 does not match its content "
                                                                "(it was changed after it was made)"]}
     if phantom.sha256 != cert["phantom"]["sha256"]:
@@ -103,7 +107,7 @@ def recheck(cert: dict, phantom, robot: Robot, build_planner) -> dict:
                                                                "certificate's"]}
     t = cert["target"]
     goal = InsertionTarget(t["name"], np.asarray(t["point_mm"], float), np.asarray(t["direction"], float))
-    outcome = run_search(planner, goal, cert["kind"])
+    outcome = run_search(planner, goal, cert["method"], cert["clear"])
     if outcome.status != "refused":
         findings.append(f"the search now answers '{outcome.status}', not a refusal")
     elif outcome.frontier_sha256 != cert["frontier_sha256"]:
@@ -112,13 +116,15 @@ def recheck(cert: dict, phantom, robot: Robot, build_planner) -> dict:
             "resolution": outcome.resolution, "frontier_sha256": outcome.frontier_sha256, "time_s": outcome.time_s}
 
 
-def run_search(planner, goal: InsertionTarget, kind: str):
-    """The search of a refusal of ``kind`` for ``goal`` as ``planner`` runs it (the same rolls)."""
+def run_search(planner, goal: InsertionTarget, method: str, clear: bool = True):
+    """The search ``method`` ('pose' or 'push') for ``goal`` as ``planner`` runs it (the same rolls)."""
+    if method not in KINDS:
+        raise ConfigError(f"refusal certificate: unknown search {method!r}")
     scene = planner.search_scene(goal)
     rolls = planner.library_rolls(scene, goal)
-    if kind == "pose":
+    if method == "pose":
         return search_final_pose(planner.search, scene, goal, planner.settings.margin_mm, rolls)
-    return planner.search.run(scene, goal, planner.settings.margin_mm, rolls)
+    return planner.search.run(scene, goal, planner.settings.margin_mm, rolls, clear=clear)
 
 
 def _settings(cls, values: dict):
@@ -140,5 +146,6 @@ def _plain(d: dict) -> dict:
     return out
 
 
-def _rounded(a) -> list:
-    return np.round(np.asarray(a, float), 9).tolist()
+def _exact(a) -> list:
+    """Floats as JSON numbers that read back to the same float64 (a re-run must see the same target)."""
+    return np.asarray(a, float).tolist()

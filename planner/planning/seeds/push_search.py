@@ -77,6 +77,8 @@ from planner.world.clearance.sdf import SmoothSDF
 from planner.world.clearance.sdf_spline import Tricubic
 
 FORMAT = "espin.push-search/1"
+REFINED_ORIENTATIONS = 3
+"""How many orientations tight at ``bend_step_deg`` are refined (the first, in the search's order)."""
 
 
 @dataclass(frozen=True)
@@ -100,7 +102,7 @@ class PushSearchSettings:
     closed-form lumen)."""
     max_depth_step_mm: float = 1.0
     """Largest depth layer step, mm (the layers are ``h / rate`` apart when that is less)."""
-    max_states: int = 1_000_000
+    max_states: int = 400_000
     """Budget of evaluated states over one search (deterministic); beyond it no refusal is claimed."""
 
     def __post_init__(self):
@@ -380,9 +382,11 @@ class PushSearch:
 
     # -- one target --
     def run(self, scene: Scene, target: InsertionTarget, margin_mm: float | None = None,
-            library_rolls=()) -> Outcome:
+            library_rolls=(), clear: bool = True) -> Outcome:
         """Search every orientation for a push to ``target`` (coarse first for a path, then at
-        ``bend_step_deg`` for every orientation, refined where tight); see the module docstring."""
+        ``bend_step_deg`` for every orientation, the first tight ones refined); see the module
+        docstring. ``clear=False`` looks for possible chains only (no clear final pose exists, so no
+        clear chain can): a refusal or a possible chain, sooner."""
         t0 = time.perf_counter()
         st, ins = self.settings, self.insertion
         margin = ins.margin_mm if margin_mm is None else float(margin_mm)
@@ -390,7 +394,8 @@ class PushSearch:
                       min(float(scene.tube_free_depth_mm), 1e4), SDFValues(scene.clearance_fn))
         orients = self.orientations(scene, library_rolls)
         run = _Run(self, q, t0)
-        if st.coarse_step_deg:
+        run.need_clear = clear
+        if st.coarse_step_deg and clear:
             for o in orients[:max(len(library_rolls), 1)]:
                 found = run.one(o, math.radians(st.coarse_step_deg))
                 if found.status == "clear":
@@ -406,13 +411,13 @@ class PushSearch:
         if tight and st.refine_step_deg and not run.over_budget:
             h_fine = math.radians(st.refine_step_deg)
             still = []
-            for o, coarse in tight:
+            for o, coarse in tight[:REFINED_ORIENTATIONS]:
                 found = run.one(o, h_fine, claim=True)
                 if found.status == "clear":
                     return run.outcome(found, h_fine)
                 if found.status != "refused":
                     still.append((o, found if found.path is not None else coarse))
-            tight = still
+            tight = still + tight[REFINED_ORIENTATIONS:]
         if tight or run.over_budget:
             best = next((f for _o, f in tight if f.path is not None), None)
             return run.outcome(best or _Found("tight", None, (0.0, 0.0)), h, status="tight")
@@ -441,6 +446,7 @@ class _Run:
         self.states = 0
         self.orientations = 0
         self.any_pose = False
+        self.need_clear = True
         self._straight: dict = {}
         self._dmax: dict = {}
 
@@ -569,6 +575,8 @@ class _Run:
             self._layer(lat, walk, k, k >= k_lo)
             if walk.reached[0] is not None or self.over_budget:
                 break
+            if not self.need_clear and walk.reached[1] is not None:
+                break
             if k < k_lo and not walk.Bc.any() and (walk.reached[1] is not None or not walk.Bm.any()):
                 break
         self.any_pose = self.any_pose or walk.any_pose
@@ -580,7 +588,7 @@ class _Run:
         d = self.q.d0_mm + k * lat.dd
         n = walk.n
         strict, loose = self.goals(lat.fr, lat.h, d) if goal_layer else (None, None)
-        cand_c = _dilate(walk.Bc) | (strict if strict is not None else False)
+        cand_c = _dilate(walk.Bc) | (strict if strict is not None and self.need_clear else False)
         searching_m = walk.reached[1] is None
         cand_m = _dilate(walk.Bm) | (loose if loose is not None else False) if searching_m else cand_c
         M = np.full((n, n), -np.inf)
