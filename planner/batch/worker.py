@@ -151,6 +151,8 @@ def _plan_goals(job: PhantomJob, phantom, robot, rows, goals, out: dict) -> None
             done = prepared.plan(goal)
         except EspinError as e:
             row.update(reason=e.reason, message=str(e), plan_time_s=time.perf_counter() - t0)
+            if "refusal" in e.details:  # a proof at the search's resolution: its certificate, for espin check --refusal
+                row["refusal"] = e.details["refusal"]  # kept in the item file (items/PHANTOM/TARGET.json), not the CSV
             continue
         except Exception as e:  # a solver crash on one target: report it, plan the next one
             row.update(reason="error", message=_first_line(e), plan_time_s=time.perf_counter() - t0)

@@ -69,13 +69,15 @@ def sealed(cert: dict) -> bool:
 
 
 def load_certificate(path: str | Path) -> dict:
-    """A refusal certificate from a file: the certificate itself, or an ``espin plan --json`` error
-    or a batch row that holds one under ``refusal``. ConfigError when there is none."""
+    """A refusal certificate from a file: the certificate itself, an ``espin plan --json`` error or a
+    batch item file (``items/PHANTOM/TARGET.json``, its row) that holds one under ``refusal``.
+    ConfigError when there is none."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError) as e:
         raise ConfigError(f"refusal certificate {path}: cannot be read ({e})") from e
-    for node in (data, data.get("error", {}) if isinstance(data, dict) else {}):
+    nodes = [data] + ([data.get("error"), data.get("row")] if isinstance(data, dict) else [])
+    for node in nodes:
         if isinstance(node, dict):
             cert = node.get("refusal", node)
             if isinstance(cert, str):
