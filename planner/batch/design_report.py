@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.batch.design_space import Design, joint_parameters
+from planner.batch.report import reason_counts
 from planner.batch.rows import format_cell
 from planner.core.atomic import atomic_write_json, atomic_write_text
 from planner.figures.design import front_figure, heatmap_figure, reach_by_field_figure
@@ -63,6 +64,7 @@ def design_summary(design: Design, rows: list[dict]) -> dict:
     clr = [r["min_clearance_mm"] for r in reach if r.get("min_clearance_mm") is not None]
     out["median_clearance_mm"] = float(np.median(clr)) if clr else None
     out["via_design"] = sum(1 for r in mine if r.get("via_design"))
+    out["reasons"] = reason_counts(mine)
     return out
 
 
@@ -144,7 +146,9 @@ def _html(fields, summaries, fronts, front_joints, gens, meta, figs, out_dir: Pa
     for s in summaries:
         cells = [e(format_cell(s.get(c))) if not c.startswith("reach") else _pct(s.get(c)) for c in cols]
         H.append(f"<tr{'' if s['buildable'] else ' class=no'}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-    H.append("</table><h2>Pareto fronts and how to print them</h2>")
+    H.append("</table>")
+    H += _reasons_table(summaries)
+    H.append("<h2>Pareto fronts and how to print them</h2>")
     for f, fr in fronts.items():
         H.append(f"<h3>reach against {e(f)}</h3><table><tr><th>design</th><th>{e(f)}</th><th>reach</th><th>N</th>"
                  "<th>S (mm)</th><th>closing angle (deg)</th><th>per-joint rotation (deg)</th><th>joints</th></tr>")
@@ -157,3 +161,16 @@ def _html(fields, summaries, fronts, front_joints, gens, meta, figs, out_dir: Pa
     H += ["<p>Each design's robot.toml is in <code>designs/&lt;id&gt;/robot.toml</code> "
           "(<code>espin plan --robot designs/ID/robot.toml</code>), with its whole batch beside it.</p></body></html>", ""]
     return "\n".join(H)
+
+
+def _reasons_table(summaries: list[dict]) -> list[str]:
+    """HTML rows per reason and design ('reachable' first): a refusal at the search's resolution
+    (no_clear_pose, no_push_at_resolution) is a proof, tight_at_resolution is not."""
+    e = html.escape
+    reasons = sorted({k for s in summaries for k in s.get("reasons", {})}, key=lambda k: (k != "", k))
+    H = ["<h2>Rows by reason</h2><table><tr><th class='t'>design</th>"
+         + "".join(f"<th>{e(k or 'reachable')}</th>" for k in reasons) + "</tr>"]
+    for s in summaries:
+        H.append(f"<tr><td class='t'>{e(s['design'])}</td>"
+                 + "".join(f"<td>{s.get('reasons', {}).get(k, 0)}</td>" for k in reasons) + "</tr>")
+    return H + ["</table>"]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import html
 import math
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +31,9 @@ REASON_TEXT = {
     "out_of_reach": "too far for the robot's length",
     "rigid_tube": "the rigid tube hits the wall first",
     "lumen_narrow": "the lumen is narrower than the robot",
-    "no_clear_pose": "no final pose clears the wall",
+    "no_clear_pose": "no final pose clears the wall, searched at the stated resolution (a proof: certificate in the item file)",
+    "no_push_at_resolution": "no push clears the wall at the stated resolution (a proof: certificate in the item file)",
+    "tight_at_resolution": "pushes only within the resolution's bounds of the wall; none certified",
     "solver_failed": "the optimiser did not converge",
     "certification": "failed exact collision certification",
     "mesh": "the mesh cannot be used",
@@ -168,6 +171,8 @@ def _markdown(rep: _Report) -> str:
           "- sweep figures are on the wall patch the final needle faces (in-phantom sweep, tangent-plane deposit, "
           "ray-cast tracking); clearances are exact FCL minima over the whole motion", ""]
     L += ["## Distributions", "", f"![distributions]({rep.rel(rep.distributions)})", "", f"![outcomes]({rep.rel(rep.reasons)})", ""]
+    L += ["## Rows by reason", "", "| reason | rows |", "|---|---|"]
+    L += [f"| {k or 'reachable'} | {v} |" for k, v in reason_counts(rows).items()] + [""]
     fails = [r for r in rows if not r["reachable"]]
     if fails:
         L += ["## Why targets failed", "", "| phantom | target | reason | message |", "|---|---|---|---|"]
@@ -191,6 +196,12 @@ def _markdown(rep: _Report) -> str:
     return "\n".join(L)
 
 
+def reason_counts(rows: list[dict]) -> dict[str, int]:
+    """Rows per reason ('' for the reachable first, then the most frequent reasons)."""
+    c = Counter("" if r["reachable"] else (r.get("reason") or "?") for r in rows)
+    return dict(sorted(c.items(), key=lambda kv: (kv[0] != "", -kv[1], kv[0])))
+
+
 def _md_cell(s: str) -> str:
     return str(s).replace("|", "\\|").replace("\n", " ")
 
@@ -211,6 +222,9 @@ def _html(rep: _Report) -> str:
           "ray-cast tracking); clearances are exact FCL minima over the whole motion</li></ul>"]
     H += ["<h2>Distributions</h2>", f"<img src='{e(rep.rel(rep.distributions))}' alt='distributions'>",
           f"<img src='{e(rep.rel(rep.reasons))}' alt='outcomes'>"]
+    H += ["<h2>Rows by reason</h2><table><tr><th class='t'>reason</th><th>rows</th></tr>"]
+    H += [f"<tr><td class='t'>{e(k or 'reachable')}</td><td>{v}</td></tr>" for k, v in reason_counts(rows).items()]
+    H.append("</table>")
     fails = [r for r in rows if not r["reachable"]]
     if fails:
         H += ["<h2>Why targets failed</h2><table><tr><th class='t'>phantom</th><th class='t'>target</th>"
