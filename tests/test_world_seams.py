@@ -10,7 +10,13 @@ import sys
 from pathlib import Path
 
 from planner.world.airway.version import TREE_MODULES, module_files, source_hash
-from planner.world.mesh.readers import READERS, is_mesh_file, mesh_format, reader_for, supported_suffixes
+from planner.world.mesh.readers import (
+    READERS,
+    is_mesh_file,
+    mesh_format,
+    reader_for,
+    supported_suffixes,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.cli.common import print_json
+from planner.cli.lesion_options import add_lesion_arguments, lesion_info, lesion_info_lines
 from planner.core.errors import ConfigError
 from planner.world.airway.naming import compare_with_ground_truth
 from planner.world.mesh.entry import parse_entry
@@ -25,6 +26,7 @@ def add_arguments(p) -> None:
     p.add_argument("--max-generation", type=int, default=3, help="deepest generation offered as a target (default 3)")
     p.add_argument("--out", metavar="DIR", default=None, help="also write a figure DIR/<name>_tree.png")
     p.add_argument("--json", action="store_true", help="print one JSON object (the contract)")
+    add_lesion_arguments(p, plan=False)
 
 
 def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3) -> dict:
@@ -63,6 +65,8 @@ def run(args) -> int:
         raise ConfigError(f"--robot-diameter-mm must be positive, got {args.robot_diameter_mm}")
     ph = load_phantom(args.mesh, entry=parse_entry(args.entry) if args.entry else None)
     info = phantom_info(ph, args.robot_diameter_mm, args.max_generation)
+    if getattr(args, "lesion", None):  # the lesion and the bronchi nearest to it
+        info["lesion"] = lesion_info(ph, args.lesion)
     fig = None
     if args.out:
         from planner.figures.phantom import render_phantom  # matplotlib only when drawing
@@ -90,6 +94,8 @@ def run(args) -> int:
         print(f"  vs the sidecar's ground truth (generation <= {args.max_generation}): missing "
               f"{', '.join(g['missing']) or 'none'}; centreline RMS {g['centreline_rms_mm']:.2f} mm "
               f"(max {g['centreline_max_mm']:.2f}); mean radii within {100 * g['max_radius_rel_err']:.1f} %")
+    if "lesion" in info:
+        print("\n".join(lesion_info_lines(info["lesion"])))
     for w in info["warnings"]:
         print(f"  warning: {w}")
     if fig:

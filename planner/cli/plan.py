@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from planner.cli.common import add_robot_option, print_json, robot_from_args
+from planner.cli.lesion_options import add_lesion_arguments, route_lines, route_settings_from_args
 from planner.cli.sweep_options import add_sweep_arguments, problem_from_args, settings_from_args
 from planner.core.atomic import atomic_write_json
 from planner.core.errors import ConfigError, SweepLeftOut
@@ -18,8 +19,10 @@ from planner.core.out_folder import OutputFolder
 from planner.model.tube_tilt import tilt_instruction
 from planner.plan import save_plan
 from planner.planning.bench import plan_bench
+from planner.planning.lesion_route import plan_lesion
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
 from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch, insertion_settings
+from planner.world.lesion import read_lesion
 from planner.world.mesh.entry import parse_entry
 from planner.world.mesh.readers import formats_help
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
@@ -58,10 +61,11 @@ def add_arguments(p) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object: plan_path, certificate, metrics, solver (or error)")
     add_robot_option(p)
     add_sweep_arguments(p)
+    add_lesion_arguments(p)
 
 
 PLAN_OUTPUTS = ("plan.json", "summary.json", "insertion.png", "insertion_bends.png", "sweep_deposition.png",
-                "sweep_timeseries.png")
+                "sweep_timeseries.png", "lesion.png")
 """Every file ``espin plan`` writes into --out (each run writes the folder whole: only its own files)."""
 
 
@@ -112,6 +116,8 @@ def run_phantom(args, folder: OutputFolder | None = None) -> int:
     phantom = load_phantom(phantom_path, entry=parse_entry(args.entry) if args.entry else None)
     for w in phantom.warnings + phantom.tree.warnings:
         _note(args, w)
+    if getattr(args, "lesion", None):
+        return run_lesion(args, folder, phantom, robot, settings, t_start)
     goal = resolve_target(phantom, args.target or default_target(phantom, robot, args))
     if settings.sweep is not None and settings.patch != "auto":
         goal = aim_at_patch(phantom, goal, settings.patch)
@@ -295,3 +301,51 @@ def _print_bench_summary(plan, mode: str, plan_path: Path, figs: dict) -> None:
     if figs:
         lines.append(f"  figures: {figs['deposition']}, {figs['timeseries']}")
     print("\n".join(lines))
+
+
+def run_lesion(args, folder: OutputFolder | None, phantom, robot, settings: PlanSettings, t_start: float) -> int:
+    """``espin plan --lesion``: the certified plan to the bronchus that ends closest to the lesion
+    (planner.planning.lesion_route), written and printed as ``run_phantom`` does, with the
+    ``lesion`` object in summary.json and --json and the figure lesion.png. Refusals raise before
+    anything is written."""
+    route = route_settings_from_args(args)
+    lesion = read_lesion(args.lesion, phantom)
+    for w in lesion.notes:
+        _note(args, w)
+    t_loaded = time.perf_counter()
+    _progress(args, f"planning to the bronchus closest to the lesion {args.lesion} ...")
+    lp, prepared = plan_lesion(phantom, robot, settings, lesion, route)
+    done = lp.done
+    folder = folder or output_folder(args)
+    out = folder.path
+    t_planned = time.perf_counter()
+    with folder as staging:
+        save_plan(done.plan, staging / "plan.json")
+        plan_path = out / "plan.json"
+        t_saved = time.perf_counter()
+        figures = {} if args.no_figures else _phantom_figures(phantom, prepared, done, staging, out)
+        if not args.no_figures:
+            # matplotlib only when drawing
+            from planner.figures.lesion import lesion_figure
+
+            lesion_figure(phantom, prepared.insertion_planner.kin, lp, staging / "lesion.png")
+            figures["lesion"] = str(out / "lesion.png")
+        timings = _timings(t_start, t_loaded, t_planned, t_saved, prepared, done)
+        summary = {"plan_path": str(plan_path), "certificate": done.plan.certificate, "metrics": done.plan.metrics,
+                   "solver": done.plan.solver, "target": done.plan.target, "phantom": done.plan.phantom,
+                   "lesion": lp.to_dict(), "figures": figures, "prepare_time_s": prepared.prepare_time_s,
+                   "wall_time_s": time.perf_counter() - t_start, "timings": timings}
+        left_out = _sweep_left_out(done, done.target)
+        if left_out is not None:
+            summary["sweep_error"] = {"reason": done.sweep_error.reason, "message": str(left_out)}
+        atomic_write_json(staging / "summary.json", summary)
+    if args.json:
+        print_json({k: summary[k] for k in ("plan_path", "certificate", "metrics", "solver", "lesion", "sweep_error",
+                                            "timings") if k in summary})
+    else:
+        _print_phantom_summary(done, Path(str(phantom.path)), plan_path, prepared.prepare_time_s, figures, timings)
+        print("\n".join(route_lines(lp)))
+    if left_out is not None:
+        print(f"espin plan: {left_out}", file=sys.stderr)
+        return left_out.exit_code
+    return 0
