@@ -73,10 +73,13 @@ def test_sphere_beside_the_tube_closed_form(tube):
     c = candidates(phantom, load_robot(), lesion, bronchi, 0.3)[0]
     assert c.needle_distance_mm == pytest.approx(15.0, abs=0.6)
     assert c.target.point_mm[2] == pytest.approx(150.0, abs=1.5)
-    np.testing.assert_allclose(c.wall_mm, [RADIUS_MM, 0, c.target.point_mm[2]], atol=0.3)
-    assert c.wall_thickness_mm == pytest.approx(7.0, abs=0.3)
-    np.testing.assert_allclose(c.target.direction, [1, 0, 0], atol=0.05)
-    assert c.standoff_mm == pytest.approx(RADIUS_MM, abs=0.2)
+    # the needle turned towards the sphere as far as the robot bends (0.8 of 2 x 30 deg off the
+    # axis), facing the wall 8 tan(42 deg) mm beyond the goal
+    turn = 0.8 * math.radians(60.0)
+    np.testing.assert_allclose(c.target.direction, [math.sin(turn), 0, math.cos(turn)], atol=0.02)
+    np.testing.assert_allclose(c.wall_mm, [RADIUS_MM, 0, c.target.point_mm[2] + RADIUS_MM / math.tan(turn)], atol=0.3)
+    assert c.standoff_mm == pytest.approx(RADIUS_MM / math.sin(turn), abs=0.2)
+    assert c.wall_thickness_mm == pytest.approx(math.hypot(12.0, c.wall_mm[2] - 150.0) - 5.0, abs=0.3)
 
 
 def test_lesion_inside_the_lumen(tube):
@@ -87,7 +90,9 @@ def test_lesion_inside_the_lumen(tube):
     assert dist == 0.0
     c = candidates(phantom, load_robot(), lesion, rank_bronchi(phantom, lesion), 0.3)[0]
     assert c.needle_distance_mm == pytest.approx(3.0, abs=0.6)
-    assert c.wall_thickness_mm == 0.0  # the wall the needle faces is under the tumour
+    # the needle turned as far as the robot bends faces the wall just beyond the tumour
+    turn = 0.8 * math.radians(60.0)
+    assert c.wall_thickness_mm == pytest.approx(math.hypot(2.0, RADIUS_MM / math.tan(turn)) - 3.0, abs=0.3)
 
 
 def test_point_lesion_and_spot_sized_patch(tube):
@@ -115,11 +120,13 @@ def test_plan_to_the_sphere_beside_the_tube(beside_plan, capsys):
     les = summary["lesion"]
     assert summary["certificate"]["ok"] is True
     assert les["closest_wall_distance_mm"] == pytest.approx(7.0, abs=0.15)
-    assert les["wall_thickness_mm"] == pytest.approx(7.0, abs=0.3)
+    assert les["nearest_bronchus_distance_mm"] == pytest.approx(7.0, abs=0.5)
     # the needle tip within the tip tolerance of the goal on the axis, 15 mm from the sphere
     assert les["needle_distance_mm"] == pytest.approx(15.0, abs=1.5)
+    # the patch holds the jet's spot; in a tube this narrow the robot cannot turn its needle to the
+    # side wall, so the jet lands ahead, never nearer the lesion than the closest wall
     assert les["landing"]["a_mm"] >= spot_radius_mm(RADIUS_MM - 1.5)
-    assert les["landing"]["lesion_distance_mm"] < 10.0  # the jet lands on the wall facing the sphere
+    assert les["landing"]["lesion_distance_mm"] >= les["closest_wall_distance_mm"] - 0.3
     assert (out / "lesion.png").is_file()
 
 

@@ -9,7 +9,9 @@ wall facing it, the jet swept over that wall.
                      first certified plan (at most ``LesionRouteSettings.candidates`` tried)
 
 The needle-to-lesion distance is measured from the planned needle tip to the lesion's boundary;
-the wall thickness crossed is the distance from the wall point the needle faces to the lesion. A
+the wall thickness crossed is the distance from the wall point the needle faces to the lesion.
+When the closest candidates are all refused, the trachea's point closest to the lesion is tried
+last, so that a refusal can name a bronchus the robot reaches and how far it stays. A
 plan whose needle stays farther than ``reached_within_mm`` from the lesion is refused
 (InfeasibleError 'lesion_out_of_reach'), naming the bronchus it reached and the distance; when no
 candidate is certified the refusal (``lesion_unreachable``) names each one tried and why.
@@ -44,7 +46,13 @@ class LesionRouteSettings:
     fit_clearance_mm: float = 0.5
     """The robot goes only where the lumen's radius exceeds its own by this much, mm."""
 
+    turn_share: float = 0.8
+    """The needle is aimed at the lesion at most this share of the robot's two bend limits off the
+    route's direction (a needle turned further than the sections bend faces no wall it can reach)."""
+
     def __post_init__(self):
+        if not 0.0 <= self.turn_share <= 1.0:
+            raise ConfigError(f"turn_share must be in [0, 1], got {self.turn_share!r}")
         if not (isinstance(self.candidates, int) and 1 <= self.candidates <= 50):
             raise ConfigError(f"lesion candidates must be an integer in 1..50, got {self.candidates!r}")
         if not (math.isfinite(self.reached_within_mm) and self.reached_within_mm > 0):
@@ -139,12 +147,12 @@ def closest_wall(phantom, lesion: Lesion) -> tuple[np.ndarray, float]:
     """(point (3,), distance mm) of the airway wall closest to the lesion; distance 0 when the
     lesion reaches into the lumen."""
     pts = np.asarray(lesion.boundary_mm, float)
-    inside = phantom.mesh.contains(pts)
     d, _ = phantom.wall.vertex_tree.query(pts)
     near = np.argsort(d)[: min(len(d), 32)]  # the vertex distance is within a vertex spacing of the true one
     q, dist, _ = phantom.mesh.nearest.on_surface(pts[near])
     k = int(np.argmin(dist))
-    if inside.any():
+    # a lesion reaching into the lumen has its points nearest the wall, or its centre, inside it
+    if phantom.mesh.contains(np.vstack([pts[near], lesion.centre_mm])).any():
         return q[k], 0.0
     return np.asarray(q[k], float), float(max(dist[k] - lesion.pad_mm, 0.0))
 
@@ -154,9 +162,23 @@ def _branch_of(tree, point: np.ndarray, names: list[str]) -> str:
     return min(names, key=lambda n: float(np.min(np.linalg.norm(tree.branch(n).points_mm - point, axis=1))))
 
 
-def _candidate(phantom, lesion: Lesion, name: str, fit_mm: float) -> Candidate | None:
+def _aim(route_mm: np.ndarray, k: int, towards: np.ndarray, max_turn_rad: float) -> np.ndarray:
+    """(3,) unit needle direction at route point ``k``: ``towards`` (unit), turned back towards the
+    route's own direction there so that it is at most ``max_turn_rad`` from it."""
+    ahead = unit(route_mm[min(k + 1, len(route_mm) - 1)] - route_mm[max(k - 1, 0)])
+    angle = math.acos(float(np.clip(ahead @ towards, -1.0, 1.0)))
+    if angle <= max_turn_rad or not np.any(ahead):
+        return towards
+    side = unit(towards - ahead * (ahead @ towards))
+    if not np.any(side):
+        return ahead
+    return math.cos(max_turn_rad) * ahead + math.sin(max_turn_rad) * side
+
+
+def _candidate(phantom, lesion: Lesion, name: str, fit_mm: float, max_turn_rad: float) -> Candidate | None:
     """The goal on the route to branch ``name`` that the robot fits (radius >= ``fit_mm`` all the
-    way) closest to the lesion, aimed at the wall facing it; None when the robot fits none of it."""
+    way) closest to the lesion, the needle aimed at the lesion as far as the robot turns
+    (``max_turn_rad`` off the route) and the wall point it faces; None when the robot fits none of it."""
     tree = phantom.tree
     pts, rad = tree.path_to(name)
     narrow = np.flatnonzero(np.asarray(rad, float)[1:] < fit_mm)
@@ -166,7 +188,7 @@ def _candidate(phantom, lesion: Lesion, name: str, fit_mm: float) -> Candidate |
     d = lesion.distance_mm(pts[:end])
     k = int(np.argmin(d))
     goal = np.asarray(pts[k], float)
-    aim = unit(lesion.nearest_mm(goal[None])[0] - goal)
+    aim = _aim(pts, k, unit(lesion.nearest_mm(goal[None])[0] - goal), max_turn_rad)
     hit = phantom.wall.ray(goal, aim)
     if hit is None:
         return None
@@ -186,7 +208,7 @@ def candidates(phantom, robot: Robot, lesion: Lesion, bronchi: list[Bronchus], m
     fit = robot.radius_mm + max(margin_mm, 0.0) + settings.fit_clearance_mm
     out: list[Candidate] = []
     for b in bronchi:
-        c = _candidate(phantom, lesion, b.name, fit)
+        c = _candidate(phantom, lesion, b.name, fit, settings.turn_share * float(sum(robot.bend_limits_rad)))
         if c is None or any(np.linalg.norm(c.target.point_mm - o.target.point_mm) < 1.0 for o in out):
             continue
         out.append(c)
@@ -211,7 +233,13 @@ def plan_lesion(phantom, robot: Robot, settings: PlanSettings, lesion: Lesion,
     'lesion_out_of_reach' (one line, naming the bronchi) when there is none within reach."""
     bronchi = rank_bronchi(phantom, lesion)
     wall_pt, wall_d = closest_wall(phantom, lesion)
-    cands = candidates(phantom, robot, lesion, bronchi, settings.insertion.margin_mm, route)[: route.candidates]
+    ranked = candidates(phantom, robot, lesion, bronchi, settings.insertion.margin_mm, route)
+    cands = ranked[: route.candidates]
+    # the last resort when the closest ones are all refused: the trachea's point closest to the
+    # lesion, which the robot nearly always reaches, so the refusal can name a reachable bronchus
+    root = next((c for c in ranked if phantom.tree.branch(c.target.branch).parent is None), None)
+    if root is not None and root not in cands:
+        cands.append(root)
     near = bronchi[0]
     if not cands:
         raise InfeasibleError(f"the robot ({robot.outer_diameter_mm:g} mm) fits no bronchus on the way to the lesion; "
