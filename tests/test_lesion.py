@@ -13,6 +13,7 @@ import pytest
 import trimesh
 from lumens import straight_lumen
 
+from planner.batch.rows import read_summary
 from planner.cli import main
 from planner.core.errors import ConfigError, MeshError
 from planner.model.robot import load_robot
@@ -182,3 +183,22 @@ PATIENTS = {
 }
 """Two of the five patients in the suite (the others by hand, in docs/lesions.md): label maps are
 slow to load cold."""
+
+
+def test_batch_plans_the_sidecar_lesion(tmp_path):
+    """A sidecar's ``lesion`` (here a point 14 mm off the axis) gives the mesh a ``lesion`` row
+    with the lesion columns, and the report a lesion section."""
+    folder = tmp_path / "cohort"
+    folder.mkdir()
+    mesh = _write_tube(folder / "tube.stl")
+    side = json.loads(mesh.with_suffix(".json").read_text())
+    mesh.with_suffix(".json").write_text(json.dumps({**side, "lesion": [14.0, 0.0, 120.0]}))
+    out = tmp_path / "out"
+    assert main(["batch", str(folder), "--targets", "Trachea@0.5", "--sweep", "none", "--workers", "1",
+                 "--out", str(out), "--no-progress"]) == 0
+    rows = read_summary(out / "summary.csv")
+    row = next(r for r in rows if r["target"] == "lesion")
+    assert row["reachable"] is True and row["branch"] == "Trachea"
+    assert row["lesion_distance_mm"] == pytest.approx(14.0, abs=1.5)
+    assert row["lesion_reached_within_mm"] == 50.0 and row["lesion_nearest_bronchus"] == "Trachea"
+    assert "## Lesions" in (out / "report.md").read_text()

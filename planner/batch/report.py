@@ -33,6 +33,8 @@ REASON_TEXT = {
     "no_clear_pose": "no final pose clears the wall",
     "solver_failed": "the optimiser did not converge",
     "certification": "failed exact collision certification",
+    "lesion_out_of_reach": "the closest bronchus the robot reaches leaves the needle too far from the lesion",
+    "lesion_unreachable": "the robot reaches none of the bronchi tried towards the lesion",
     "mesh": "the mesh cannot be used",
     "no_target": "no such target in this phantom",
     "outside_airway": "the target point lies outside the lumen",
@@ -187,8 +189,24 @@ def _markdown(rep: _Report) -> str:
         for r in rs:
             L.append("| " + " | ".join(_md_cell(_fmt(r.get(c), c)) for c, _h in TABLE_COLUMNS) + " |")
         L.append("")
+    L += _lesion_section(rows)
     L += ["## Reasons", ""] + [f"- `{k}`: {v}" for k, v in REASON_TEXT.items()] + [""]
     return "\n".join(L)
+
+
+def _lesion_section(rows: list[dict]) -> list[str]:
+    """The lesion rows (target ``lesion``, from a sidecar's ``lesion``) as a markdown table; none without them."""
+    les = [r for r in rows if r.get("target") == "lesion"]
+    if not les:
+        return []
+    L = ["## Lesions", "", "| phantom | lesion (mm) | nearest bronchus | bronchus planned | needle to lesion (mm) | "
+         "wall (mm) | reached within (mm) | reason |", "|---|---|---|---|---|---|---|---|"]
+    for r in les:
+        cells = [r["phantom"], _fmt(r.get("lesion_diameter_mm")), r.get("lesion_nearest_bronchus") or "",
+                 r.get("branch") or "", _fmt(r.get("lesion_distance_mm")), _fmt(r.get("lesion_wall_mm")),
+                 _fmt(r.get("lesion_reached_within_mm")), r.get("reason") or "reached"]
+        L.append("| " + " | ".join(_md_cell(str(c)) for c in cells) + " |")
+    return L + [""]
 
 
 def _md_cell(s: str) -> str:

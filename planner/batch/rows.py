@@ -24,7 +24,15 @@ EXTRA_COLUMNS = (
 )
 """Columns after the contract ones: the reason in words, the sweep's own verdict, timings, the plan."""
 
-ALL_COLUMNS = SUMMARY_COLUMNS + EXTRA_COLUMNS
+LESION_COLUMNS = (
+    "lesion_distance_mm", "lesion_reached_within_mm", "lesion_wall_mm", "lesion_diameter_mm", "lesion_nearest_bronchus",
+)
+"""Columns of the lesion row (target ``lesion``, from a sidecar's ``lesion``): the planned needle's
+distance to the lesion, the distance within which it counts as reached, the wall thickness the
+needle faces, the lesion's volume-equivalent diameter and the bronchus nearest to it; empty
+on every other row."""
+
+ALL_COLUMNS = SUMMARY_COLUMNS + EXTRA_COLUMNS + LESION_COLUMNS
 
 
 def empty_row(phantom: str, target_spec: str) -> dict:
@@ -59,7 +67,8 @@ def read_summary(path: str | Path) -> list[dict]:
     """summary.csv back as dicts with types: reachable bool, numbers float (iterations, generation
     int), empty cells None."""
     ints = {"iterations", "generation"}
-    text_cols = {"phantom", "target", "reason", "message", "branch", "sweep_mode", "sweep_reason", "plan_file"}
+    text_cols = {"phantom", "target", "reason", "message", "branch", "sweep_mode", "sweep_reason", "plan_file",
+                 "lesion_nearest_bronchus"}
     rows = []
     with open(path, newline="") as f:
         for r in csv.DictReader(f):

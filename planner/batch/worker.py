@@ -17,6 +17,7 @@ import traceback
 import numpy as np
 
 from planner.batch.jobs import BatchSettings, PhantomJob
+from planner.batch.lesion_rows import LESION_TARGET, lesion_row
 from planner.batch.rows import empty_row
 from planner.core.errors import EspinError
 from planner.model.robot import load_robot
@@ -104,7 +105,22 @@ def _plan_phantom(job: PhantomJob, out: dict) -> dict:
     if goals:
         _plan_goals(job, phantom, robot, rows, goals, out)
     out["rows"] = [r for r, _goal in rows]
+    _add_lesion_row(job, phantom, robot, out)
     return out
+
+
+def _add_lesion_row(job: PhantomJob, phantom, robot, out: dict) -> None:
+    """The row (and plan) of the sidecar's lesion, when it names one (planner.batch.lesion_rows)."""
+    if LESION_TARGET in job.skip_targets:  # resumed: planned by an earlier run
+        out["targets"].append(LESION_TARGET)
+        out["rows"].append(empty_row(job.name, LESION_TARGET) | {"reason": "_resumed"})
+        return
+    found = lesion_row(job, phantom, robot)
+    if found is not None:
+        out["targets"].append(LESION_TARGET)
+        out["rows"].append(found[0])
+        if found[1] is not None:
+            out["plans"][LESION_TARGET] = found[1]
 
 
 def _resolve(job: PhantomJob, phantom, specs) -> list[tuple[dict, object]]:
