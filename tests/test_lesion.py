@@ -12,17 +12,22 @@ import numpy as np
 import pytest
 import trimesh
 from lumens import straight_lumen
+from realdata import find_real_file, skip_reason
 
 from planner.batch.rows import read_summary
 from planner.cli import main
-from planner.core.errors import ConfigError, MeshError
+from planner.core.errors import ConfigError, InfeasibleError, MeshError
 from planner.model.robot import load_robot
 from planner.planning.lesion_route import (
+    LesionRouteSettings,
     candidates,
+    check_reached,
     closest_wall,
+    plan_lesion,
     rank_bronchi,
     spot_radius_mm,
 )
+from planner.planning.pipeline import PlanSettings
 from planner.world.lesion import parse_point, read_lesion
 from planner.world.phantom import load_phantom
 
@@ -174,15 +179,54 @@ def test_cli_refuses_a_bad_lesion_with_nothing_written(tube, tmp_path, capsys):
     assert not out.exists()
 
 
-# ---- the five med-mpd-lidc patients -------------------------------------------------------
+# ---- the med-mpd-lidc patients -----------------------------------------------------------
 
 PATIENTS = {
-    # patient: (what espin gives with the shipped robot, the bronchus it names)
-    1: "refused",
-    2: "refused",
+    # patient: (nodule diameter mm, the bronchus nearest to it, its distance mm)
+    1: (2.8, "RML.2.1.2", 38.6),
+    2: (11.6, "RUL_anterior.2.2", 35.7),
 }
-"""Two of the five patients in the suite (the others by hand, in docs/lesions.md): label maps are
-slow to load cold."""
+"""Two of the five patients in the suite (label maps are slow to load cold); all five, with the
+shipped robot and the recommended design, are in docs/lesions.md."""
+
+
+@pytest.fixture(scope="module", params=sorted(PATIENTS))
+def patient(request):
+    rel = f"med-mpd-lidc/patient{request.param}"
+    tree, nodule = find_real_file(f"{rel}/bronchialTree.nii.gz"), find_real_file(f"{rel}/nodule.nii.gz")
+    if tree is None or nodule is None:
+        pytest.skip(skip_reason(f"{rel}/bronchialTree.nii.gz"))
+    phantom = load_phantom(tree)
+    return request.param, phantom, read_lesion(str(nodule), phantom), nodule
+
+
+def test_patient_nodule_and_nearest_bronchus(patient):
+    n, phantom, lesion, nodule = patient
+    diameter, nearest, distance = PATIENTS[n]
+    assert lesion.kind == "label map" and lesion.diameter_mm == pytest.approx(diameter, abs=0.1)
+    # target.txt is the nodule's point (RAS mm, the label map's frame): inside the lesion read
+    assert float(lesion.distance_mm(np.loadtxt(nodule.with_name("target.txt"))[None])[0]) < 0.5
+    bronchi = rank_bronchi(phantom, lesion)
+    assert bronchi[0].name == nearest and bronchi[0].distance_mm == pytest.approx(distance, abs=0.5)
+    _wall, d = closest_wall(phantom, lesion)
+    assert 30.0 < d < 50.0  # peripheral: 32-46 mm from the segmented airway
+
+
+def test_patient_plan_or_refusal_naming_the_closest_reachable(patient):
+    """The shipped robot reaches none of the bronchi near these nodules: the candidate nearest is
+    refused, the trachea is certified; a plan within 1000 mm is written, within 50 mm refused,
+    naming the trachea and the needle's distance."""
+    _n, phantom, lesion, _ = patient
+    robot = load_robot()
+    settings = PlanSettings(sweep=None)
+    lp, _ = plan_lesion(phantom, robot, settings, lesion, LesionRouteSettings(candidates=1, reached_within_mm=1000.0))
+    assert lp.done.plan.certificate["ok"] is True
+    assert lp.chosen.target.branch == "Trachea" and len(lp.tried) == 1
+    assert lp.needle_distance_mm > 80.0
+    with pytest.raises(InfeasibleError, match=r"closest reachable is Trachea, which leaves the needle \d+\.\d mm") as e:
+        check_reached(lp, LesionRouteSettings(reached_within_mm=50.0))
+    assert e.value.reason == "lesion_out_of_reach"
+    assert e.value.details["distance_mm"] == pytest.approx(lp.needle_distance_mm)
 
 
 def test_batch_plans_the_sidecar_lesion(tmp_path):

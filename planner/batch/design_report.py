@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.batch.design_space import Design, joint_parameters
-from planner.batch.rows import format_cell
+from planner.batch.rows import LESION_COLUMNS, format_cell
 from planner.core.atomic import atomic_write_json, atomic_write_text
 from planner.figures.design import front_figure, heatmap_figure, reach_by_field_figure
 
@@ -30,6 +30,12 @@ LOBAR = ("RUL", "RML", "RLL", "LUL", "LLL")
 HARDER_WHEN = {"bend_limit_deg": 1, "sections.bend_limit_deg": 1, "outer_diameter_mm": -1,
                "body.outer_diameter_mm": -1, "tube_tilt_deg": 1}
 """Fields that make a robot harder to build (or a procedure harder to do): +1 larger is harder."""
+
+
+def lesion_columns(rows) -> tuple:
+    """The lesion columns of designs.csv: :data:`planner.batch.rows.LESION_COLUMNS` when a row is a
+    lesion's (a sidecar's ``lesion``), else none."""
+    return LESION_COLUMNS if any(r.get("target") == "lesion" for r in rows) else ()
 
 
 def _csv(columns, rows) -> str:
@@ -92,7 +98,7 @@ def write_design_outputs(out_dir: Path, grid: list[Design], rows: list[dict], va
     sum_cols = ["design", *fields, "buildable", "refusal", "items", "reach", *gens, *lobar, *branches,
                 "median_clearance_mm", "via_design"]
     paths = {"designs_csv": atomic_write_text(out_dir / "designs.csv",
-                                              _csv(["design", *fields, *ROW_COLUMNS], rows)),
+                                              _csv(["design", *fields, *ROW_COLUMNS, *lesion_columns(rows)], rows)),
              "summary_csv": atomic_write_text(out_dir / "summary.csv", _csv(sum_cols, summaries))}
     fronts = {f: pareto_front(summaries, f) for f in fields if f in HARDER_WHEN}
     by_id = {d.id: d for d in grid}

@@ -29,10 +29,16 @@ LESION_COLUMNS = (
 )
 """Columns of the lesion row (target ``lesion``, from a sidecar's ``lesion``): the planned needle's
 distance to the lesion, the distance within which it counts as reached, the wall thickness the
-needle faces, the lesion's volume-equivalent diameter and the bronchus nearest to it; empty
-on every other row."""
+needle faces, the lesion's volume-equivalent diameter and the bronchus nearest to it. They follow
+:data:`ALL_COLUMNS` in a summary.csv with a lesion row, empty on every other row."""
 
-ALL_COLUMNS = SUMMARY_COLUMNS + EXTRA_COLUMNS + LESION_COLUMNS
+ALL_COLUMNS = SUMMARY_COLUMNS + EXTRA_COLUMNS
+
+
+def columns_for(rows: list[dict]) -> tuple:
+    """The columns of summary.csv for ``rows``: :data:`ALL_COLUMNS`, and :data:`LESION_COLUMNS`
+    when a row is a lesion's."""
+    return ALL_COLUMNS + (LESION_COLUMNS if any(r.get("target") == "lesion" for r in rows) else ())
 
 
 def empty_row(phantom: str, target_spec: str) -> dict:
@@ -52,14 +58,16 @@ def format_cell(v) -> str:
 
 
 def summary_csv_text(rows: list[dict]) -> str:
-    """summary.csv: the contract columns, then :data:`EXTRA_COLUMNS`; one row per phantom x target
+    """summary.csv: the contract columns, then :data:`EXTRA_COLUMNS` (and :data:`LESION_COLUMNS`
+    with a lesion row); one row per phantom x target
     (one row with an empty target for a phantom that could not be used). Booleans as true/false,
     missing values empty, floats to 6 significant digits."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(ALL_COLUMNS)
+    columns = columns_for(rows)
+    w.writerow(columns)
     for r in rows:
-        w.writerow([format_cell(r.get(c)) for c in ALL_COLUMNS])
+        w.writerow([format_cell(r.get(c)) for c in columns])
     return buf.getvalue()
 
 

@@ -255,7 +255,7 @@ def plan_lesion(phantom, robot: Robot, settings: PlanSettings, lesion: Lesion,
             tried.append((c, e))
             continue
         result = LesionPlan(lesion, bronchi, wall_pt, wall_d, c, done, tried)
-        _check_reached(result, near, route)
+        check_reached(result, route)
         return result, prepared
     listed = "; ".join(f"{c.target.branch} ({c.needle_distance_mm:.1f} mm): {getattr(e, 'reason', 'certification')}"
                        for c, e in tried)
@@ -265,10 +265,10 @@ def plan_lesion(phantom, robot: Robot, settings: PlanSettings, lesion: Lesion,
                           distance_mm=cands[0].needle_distance_mm)
 
 
-def _check_reached(result: LesionPlan, near: Bronchus, route: LesionRouteSettings) -> None:
+def check_reached(result: LesionPlan, route: LesionRouteSettings) -> None:
     """InfeasibleError 'lesion_out_of_reach' when the certified plan leaves the needle farther
     than ``route.reached_within_mm`` from the lesion."""
-    d = result.needle_distance_mm
+    d, near = result.needle_distance_mm, result.bronchi[0]
     if d <= route.reached_within_mm:
         return
     raise InfeasibleError(
