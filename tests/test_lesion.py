@@ -110,6 +110,15 @@ def test_point_lesion_and_spot_sized_patch(tube):
     assert spot_radius_mm(8.0) == pytest.approx(8.0 * math.tan(math.radians(8.0)))
 
 
+def test_phantom_info_reports_the_lesion(tube, capsys):
+    """``phantom info --lesion=X,Y,Z`` (a negative X): the wall 12 mm from the point, the tube nearest."""
+    _, path, _ = tube
+    assert main(["phantom", "info", str(path), "--lesion=-20,0,150", "--json"]) == 0
+    les = json.loads(capsys.readouterr().out)["lesion"]
+    assert les["kind"] == "point" and les["closest_wall_distance_mm"] == pytest.approx(12.0, abs=0.05)
+    assert les["nearest_bronchi"][0]["distance_mm"] == pytest.approx(12.0, abs=0.1)
+
+
 @pytest.fixture(scope="module")
 def beside_plan(tube, tmp_path_factory):
     d, path, _ = tube
