@@ -21,7 +21,16 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import rng
-from realdata import RAS2LPS, REPO, decimate, find_real_file, noisy, real_file, skip_reason, without_faces
+from realdata import (
+    RAS2LPS,
+    REPO,
+    decimate,
+    find_real_file,
+    noisy,
+    real_file,
+    skip_reason,
+    without_faces,
+)
 
 from planner.world.airway.lobar_names import anatomical_names, confidence_level
 from planner.world.airway.locate import branch_at, locate

@@ -24,11 +24,25 @@ EXTRA_COLUMNS = (
 )
 """Columns after the contract ones: the reason in words, the sweep's own verdict, timings, the plan."""
 
+LESION_COLUMNS = (
+    "lesion_distance_mm", "lesion_reached_within_mm", "lesion_wall_mm", "lesion_diameter_mm", "lesion_nearest_bronchus",
+)
+"""Columns of the lesion row (target ``lesion``, from a sidecar's ``lesion``): the planned needle's
+distance to the lesion, the distance within which it counts as reached, the wall thickness the
+needle faces, the lesion's volume-equivalent diameter and the bronchus nearest to it. They follow
+:data:`ALL_COLUMNS` in a summary.csv with a lesion row, empty on every other row."""
+
 ALL_COLUMNS = SUMMARY_COLUMNS + EXTRA_COLUMNS
 
 RENAMED_COLUMNS = {"min_clearance_mm": "insertion_clearance_mm"}
 """Older names of columns (a summary.csv written under them reads back under the new ones): the
 insertion's clearance was ``min_clearance_mm``, the name the plan file gives the whole plan's."""
+
+
+def columns_for(rows: list[dict]) -> tuple:
+    """The columns of summary.csv for ``rows``: :data:`ALL_COLUMNS`, and :data:`LESION_COLUMNS`
+    when a row is a lesion's."""
+    return ALL_COLUMNS + (LESION_COLUMNS if any(r.get("target") == "lesion" for r in rows) else ())
 
 
 def empty_row(phantom: str, target_spec: str) -> dict:
@@ -48,14 +62,16 @@ def format_cell(v) -> str:
 
 
 def summary_csv_text(rows: list[dict]) -> str:
-    """summary.csv: the contract columns, then :data:`EXTRA_COLUMNS`; one row per phantom x target
+    """summary.csv: the contract columns, then :data:`EXTRA_COLUMNS` (and :data:`LESION_COLUMNS`
+    with a lesion row); one row per phantom x target
     (one row with an empty target for a phantom that could not be used). Booleans as true/false,
     missing values empty, floats to 6 significant digits."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(ALL_COLUMNS)
+    columns = columns_for(rows)
+    w.writerow(columns)
     for r in rows:
-        w.writerow([format_cell(r.get(c)) for c in ALL_COLUMNS])
+        w.writerow([format_cell(r.get(c)) for c in columns])
     return buf.getvalue()
 
 
@@ -63,7 +79,8 @@ def read_summary(path: str | Path) -> list[dict]:
     """summary.csv back as dicts with types: reachable bool, numbers float (iterations, generation
     int), empty cells None."""
     ints = {"iterations", "generation"}
-    text_cols = {"phantom", "target", "reason", "message", "branch", "sweep_mode", "sweep_reason", "plan_file"}
+    text_cols = {"phantom", "target", "reason", "message", "branch", "sweep_mode", "sweep_reason", "plan_file",
+                 "lesion_nearest_bronchus"}
     rows = []
     with open(path, newline="") as f:
         for r in csv.DictReader(f):

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.cli.common import finite_float, print_json
+from planner.cli.lesion_options import add_lesion_arguments, lesion_info, lesion_info_lines
 from planner.core.errors import ConfigError
 from planner.world.airway.locate import locate, parse_point
 from planner.world.airway.naming import compare_with_ground_truth
@@ -31,6 +32,7 @@ def add_arguments(p) -> None:
                    help="which branch holds this point (mm, the file's own frame, as a CT viewer shows it); "
                         "repeatable; write --locate=X,Y,Z when X is negative")
     p.add_argument("--json", action="store_true", help="print one JSON object (the contract)")
+    add_lesion_arguments(p, plan=False)
 
 
 def phantom_info(ph, robot_diameter_mm: float = 5.0, max_generation: int = 3, located=None) -> dict:
@@ -74,6 +76,8 @@ def run(args) -> int:
     points = [parse_point(t) for t in args.locate]
     ph = load_phantom(args.mesh, entry=parse_entry(args.entry) if args.entry else None)
     info = phantom_info(ph, args.robot_diameter_mm, args.max_generation, points)
+    if getattr(args, "lesion", None):  # the lesion and the bronchi nearest to it
+        info["lesion"] = lesion_info(ph, args.lesion)
     if args.out:
         from planner.figures.phantom import render_phantom  # matplotlib only when drawing
 
@@ -114,6 +118,8 @@ def _print_text(info: dict, args) -> None:
         print(f"  vs the sidecar's ground truth (generation <= {args.max_generation}): missing "
               f"{', '.join(g['missing']) or 'none'}; centreline RMS {g['centreline_rms_mm']:.2f} mm "
               f"(max {g['centreline_max_mm']:.2f}); mean radii within {100 * g['max_radius_rel_err']:.1f} %")
+    if "lesion" in info:
+        print("\n".join(lesion_info_lines(info["lesion"])))
     for w in info["warnings"]:
         print(f"  warning: {w}")
     if info.get("figure"):

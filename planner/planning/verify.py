@@ -17,7 +17,12 @@ import numpy as np
 from planner.core.errors import PlanFileError
 from planner.core.hashing import sha256_file
 from planner.model.kinematics import kinematics_for
-from planner.model.limits import SERVO_TICK_RANGE, motion_findings, plan_entry2phantom, pose_findings
+from planner.model.limits import (
+    SERVO_TICK_RANGE,
+    motion_findings,
+    plan_entry2phantom,
+    pose_findings,
+)
 from planner.model.tube_tilt import segment_tilt
 from planner.plan import DIGEST_MISMATCH, digest_state
 from planner.world.clearance.certify import certify_motion
