@@ -29,6 +29,7 @@ SUBCOMMANDS: dict = {
                                    "and an HTML/Markdown report"),
     "design": ("planner.cli.design", "robot designs x phantoms x targets with the batch engine: which bend limits, "
                                      "section lengths and diameters reach which airways"),
+    "view": ("planner.cli.view", "the plan in 3D: one HTML file that opens offline (or --slicer DIR: files for 3D Slicer)"),
     "execute": ("planner.cli.execute",
                 "stream a certified plan to the servos (or the emulator) and stop safely on any fault"),
     "emulator": ("planner.cli.emulator",
