@@ -119,8 +119,8 @@ def decimate(mesh: trimesh.Trimesh, face_budget: int) -> tuple[np.ndarray, np.nd
     pts = vtkPoints()
     pts.SetData(numpy_to_vtk(np.ascontiguousarray(mesh.vertices, float), deep=True))
     cells = vtkCellArray()
-    cells.SetCells(len(faces), numpy_to_vtkIdTypeArray(np.hstack([np.full((len(faces), 1), 3), faces]).ravel(),
-                                                       deep=True))
+    cells.SetData(numpy_to_vtkIdTypeArray(np.arange(0, 3 * len(faces) + 1, 3, dtype=np.int64), deep=True),
+                  numpy_to_vtkIdTypeArray(np.ascontiguousarray(faces.ravel()), deep=True))
     poly = vtkPolyData()
     poly.SetPoints(pts)
     poly.SetPolys(cells)
@@ -398,7 +398,10 @@ def viewer_figure(sc: Scene, settings: ViewSettings = ViewSettings()) -> go.Figu
 ERROR_HOOK = """<script>
 window.espinErrors = [];
 window.addEventListener('error', function (e) { window.espinErrors.push(String(e.message || e)); });
-window.addEventListener('unhandledrejection', function (e) { window.espinErrors.push(String(e.reason)); });
+window.addEventListener('unhandledrejection', function (e) {
+  // plotly rejects a superseded animation with no reason: not an error
+  if (e.reason !== undefined) window.espinErrors.push(String(e.reason));
+});
 </script>"""
 """Put in the page's head: every uncaught error is kept, and shown in #espin-status."""
 
@@ -425,14 +428,21 @@ gd.on('plotly_buttonclicked', function (e) {
     setTimeout(function () { Plotly.relayout(gd, {'scene.camera': espinCameras[espinCurrent]}); }, 0);
   }
 });
-var k = espinKnot();
-var view = /view=tip/.test(window.location.hash);
-Plotly.animate(gd, [String(k)], {mode: 'immediate', frame: {duration: 0, redraw: true}, transition: {duration: 0}})
-  .then(function () { return Plotly.relayout(gd, {'sliders[0].active': k}); })
-  .then(function () { espinCurrent = k; return view ? Plotly.relayout(gd, {'scene.camera': espinCameras[k]}) : null; })
-  .then(function () { espinStatus('drawn knot=' + k); }, function (e) { window.espinErrors.push(String(e)); espinStatus('failed'); });
+function espinGo() {
+  var k = espinKnot();
+  var view = /view=tip/.test(window.location.hash);
+  espinStatus('drawing knot=' + k);
+  return Plotly.animate(gd, [String(k)], {mode: 'immediate', frame: {duration: 0, redraw: true}, transition: {duration: 0}})
+    .then(function () { return Plotly.relayout(gd, {'sliders[0].active': k}); })
+    .then(function () { espinCurrent = k; return view ? Plotly.relayout(gd, {'scene.camera': espinCameras[k]}) : null; })
+    .then(function () { espinStatus('drawn knot=' + k); },
+          function (e) { if (e !== undefined) window.espinErrors.push(String(e)); espinStatus('drawn knot=' + k); });
+}
+window.addEventListener('hashchange', espinGo);
+espinGo();
 """
-"""Run after the plot is made: open at ``#knot=N`` / ``#knot=last`` (and ``view=tip``), keep
+"""Run after the plot is made: open at ``#knot=N`` / ``#knot=last`` (and ``view=tip``; again
+on every change of the fragment), keep
 the tip-camera button on the current knot, and write what was drawn into #espin-status."""
 
 
