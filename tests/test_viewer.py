@@ -3,12 +3,15 @@ Chromium with the network off) and the 3D Slicer export."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-
 from browser import browser, colour_pixels  # noqa: F401  (browser: the module's Chromium fixture)
+from vtkmodules.util.numpy_support import vtk_to_numpy
+from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+
 from planner.cli import main
 from planner.cli.view import plan_phantom
 from planner.figures import view3d
@@ -87,3 +90,41 @@ def test_the_page_draws_in_chromium_without_errors_and_the_slider_moves_the_robo
     changed = np.abs(first[scene_box].astype(int) - last[scene_box].astype(int)).max(axis=-1) > 40
     assert changed.sum() > 300, "the robot did not move between the first and the last knot"
     assert browser.errors == []
+
+
+def _read_vtp(path: Path):
+    r = vtkXMLPolyDataReader()  # VTK's own reader, as Slicer reads .vtp
+    r.SetFileName(str(path))
+    r.Update()
+    poly = r.GetOutput()
+    space = poly.GetFieldData().GetAbstractArray("SPACE")
+    pts = vtk_to_numpy(poly.GetPoints().GetData()) if poly.GetNumberOfPoints() else np.zeros((0, 3))
+    return poly, pts, None if space is None else space.GetValue(0)
+
+
+def test_the_slicer_files_load_with_vtk_and_carry_the_frame_of_the_phantom(plan, tmp_path):
+    out = tmp_path / "slicer"
+    assert main(["view", str(PLAN), "--phantom", str(PHANTOM), "--slicer", str(out), "--knots", "0,60,last"]) == 0
+    frame = plan_phantom(plan, str(PHANTOM)).frame
+    n_all = sum(len(s) for s in plan.segments)
+    names = {p.name for p in out.iterdir()}
+    assert names == {"robot_knot_0.vtp", "robot_knot_60.vtp", f"robot_knot_{n_all - 1}.vtp", "needle_path.vtp",
+                     "centreline.vtp", "branches.mrk.json", "plan_points.mrk.json"}
+    poly, pts, space = _read_vtp(out / "needle_path.vtp")
+    assert space == frame and len(pts) == n_all
+    n_ins = len(plan.segment("insertion"))
+    assert np.allclose(pts[n_ins - 1], plan.segment("insertion").knots["tip_mm"][-1], atol=1e-6)
+    body, body_pts, body_space = _read_vtp(out / f"robot_knot_{n_all - 1}.vtp")
+    assert body_space == frame and body.GetNumberOfCells() > 0
+    clearance = vtk_to_numpy(body.GetPointData().GetArray("clearance_mm"))
+    assert clearance.min() >= plan.certificate["min_clearance_mm"] - 1e-6
+    doc = json.loads((out / "plan_points.mrk.json").read_text())
+    assert doc["@schema"].endswith("markups-schema-v1.0.3.json#")
+    fid = doc["markups"][0]
+    assert fid["type"] == "Fiducial" and fid["coordinateSystem"] == frame
+    target = next(c for c in fid["controlPoints"] if c["label"].startswith("target"))
+    assert np.allclose(target["position"], plan.target["point_mm"], atol=1e-9)
+    branches = json.loads((out / "branches.mrk.json").read_text())["markups"][0]["controlPoints"]
+    assert {"Trachea", "RMB", "LMB"} <= {c["label"] for c in branches}
+    line, _, line_space = _read_vtp(out / "centreline.vtp")
+    assert line_space == frame and line.GetNumberOfCells() == len(branches)

@@ -26,8 +26,8 @@ def add_arguments(p) -> None:
     p.add_argument("--faces", metavar="N", type=int, default=None,
                    help="most airway faces drawn (the wall is decimated to it; default 60000)")
     p.add_argument("--slicer", metavar="DIR", default=None,
-                   help="also write the robot at chosen knots and the needle path (.vtp) and the centreline, entry "
-                        "and target (.mrk.json) into DIR, in the frame of the phantom file")
+                   help="write the robot at chosen knots and the needle path (.vtp) and the centreline, entry "
+                        "and target (.mrk.json) into DIR, in the frame of the phantom file (and the HTML page only when --out is given)")
     p.add_argument("--knots", metavar="K,K,...", default=None,
                    help="with --slicer: the knots whose body is written (indices over the insertion then the sweep; "
                         "'last' for the final one; default: first, middle, last of the insertion)")
@@ -55,7 +55,7 @@ def plan_phantom(plan, phantom_path: str | None):
 
 def run(args) -> int:
     # plotly and VTK's decimation are imported only when a view is drawn
-    from planner.figures import view3d
+    from planner.figures import slicer, view3d
 
     plan = load_plan(args.plan)
     robot = robot_from_args(args)
@@ -63,6 +63,12 @@ def run(args) -> int:
         print(f"espin view: note: the plan was made for another robot.toml (sha256 {plan.robot.get('sha256', '')[:12]}); "
               "drawn with this one", file=sys.stderr)
     phantom = plan_phantom(plan, args.phantom)
+    if args.slicer:
+        written = slicer.write_slicer(plan, phantom, robot, Path(args.slicer), args.knots)
+        print(f"3D Slicer files of {Path(args.plan).name} ({phantom.frame} frame of {phantom.path.name}) in "
+              f"{args.slicer}: {', '.join(p.name for p in written)}")
+        if not args.out:
+            return 0
     settings = view3d.ViewSettings(**({} if args.faces is None else {"face_budget": args.faces}))
     sc = view3d.scene(plan, phantom, robot, settings)
     out = Path(args.out) if args.out else Path(args.plan).with_name("view.html")

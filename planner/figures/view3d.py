@@ -134,7 +134,7 @@ def decimate(mesh: trimesh.Trimesh, face_budget: int) -> tuple[np.ndarray, np.nd
     return v, f
 
 
-def _motion(plan) -> tuple[np.ndarray, tuple, list]:
+def motion(plan) -> tuple[np.ndarray, tuple, list]:
     """Configurations (K, 4) of every knot (insertion then sweep), the tube's tilt, and the labels."""
     rows, labels, tilt = [], [], (0.0, 0.0)
     for seg in plan.segments:
@@ -158,7 +158,7 @@ def _drawn_knots(plan, max_frames: int) -> np.ndarray:
     return np.concatenate([ins, np.arange(n_ins, n_all)]).astype(int)
 
 
-def _part_radius(robot, parts) -> np.ndarray:
+def part_radius(robot, parts) -> np.ndarray:
     r = {NEEDLE: robot.needle_diameter_mm / 2, RIGID_TUBE: robot.rigid_tube_diameter_mm / 2}
     return np.array([r.get(p, robot.radius_mm) for p in parts])
 
@@ -178,7 +178,7 @@ def _sweep_track(plan, kin, E, tilt) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return land, sweep.jet, ell
 
 
-def _tips(kin, Q: np.ndarray, E: np.ndarray, tilt) -> tuple[np.ndarray, np.ndarray]:
+def needle_tips(kin, Q: np.ndarray, E: np.ndarray, tilt) -> tuple[np.ndarray, np.ndarray]:
     """Needle tips (K, 3) and directions (K, 3) of configurations Q (K, 4), phantom frame."""
     B = base2phantom_batch(E, Q[:, 0], Q[:, 1], *tilt)
     tips, dirs = np.empty((len(Q), 3)), np.empty((len(Q), 3))
@@ -195,11 +195,11 @@ def scene(plan, phantom, robot, settings: ViewSettings = ViewSettings()) -> Scen
         raise ConfigError("a bench plan has no airway to show: view a plan made in a phantom")
     E = np.asarray(plan.phantom["entry2phantom"], float).reshape(4, 4)
     kin = kinematics_for(robot)
-    Q, tilt, labels = _motion(plan)
+    Q, tilt, labels = motion(plan)
     drawn = _drawn_knots(plan, settings.max_frames)
     caps = body_model_for(kin).capsules(Q[drawn], E, tilt_rad=tilt)
     clearance = CollisionModel.from_phantom(phantom).clearance(caps).clearance_mm
-    tips, dirs = _tips(kin, Q[drawn], E, tilt)
+    tips, dirs = needle_tips(kin, Q[drawn], E, tilt)
     land, jet, outline = _sweep_track(plan, kin, E, tilt)
     n_ins = len(Q) - len(land)
     jet_mm = np.full((len(drawn), 3), np.nan)
@@ -211,7 +211,7 @@ def scene(plan, phantom, robot, settings: ViewSettings = ViewSettings()) -> Scen
     target = plan.target or {}
     return Scene(v, f, branches, E[:3, 3].copy(), np.asarray(target.get("point_mm", E[:3, 3]), float),
                  str(target.get("name", "target")), [labels[k] for k in drawn], caps.p0_mm, caps.p1_mm,
-                 _part_radius(robot, caps.parts), np.where(caps.active, clearance, np.inf), tips, dirs, jet_mm,
+                 part_radius(robot, caps.parts), np.where(caps.active, clearance, np.inf), tips, dirs, jet_mm,
                  land[jet] if len(land) else land, outline, _lesion(plan),
                  f"{phantom.path.name} to {target.get('name', '?')}: min clearance "
                  f"{plan.certificate.get('min_clearance_mm', float('nan')):.2f} mm (certified "
