@@ -20,9 +20,9 @@ import pytest
 
 CHROMIUM = ("chromium", "chromium-browser", "google-chrome")
 
-NO_NETWORK = ("--proxy-server=127.0.0.1:9", "--host-resolver-rules=MAP * ~NOTFOUND")
-"""Every request that is not to loopback (which Chromium never proxies) goes to a closed port; no
-name resolves."""
+NO_NETWORK = ("--proxy-server=127.0.0.1:9", "--proxy-bypass-list=127.0.0.1",
+              "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1")
+"""Every request that is not to 127.0.0.1 goes to a closed port; no name resolves."""
 
 
 def chromium_path() -> str | None:

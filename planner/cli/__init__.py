@@ -30,6 +30,7 @@ SUBCOMMANDS: dict = {
     "design": ("planner.cli.design", "robot designs x phantoms x targets with the batch engine: which bend limits, "
                                      "section lengths and diameters reach which airways"),
     "view": ("planner.cli.view", "the plan in 3D: one HTML file that opens offline (or --slicer DIR: files for 3D Slicer)"),
+    "serve": ("planner.cli.serve", "a resident planner on loopback: the phantom in 3D in a browser, plan by clicking"),
     "execute": ("planner.cli.execute",
                 "stream a certified plan to the servos (or the emulator) and stop safely on any fault"),
     "emulator": ("planner.cli.emulator",

@@ -465,3 +465,29 @@ def json_dumps(obj) -> str:
 
 def _escape(text: str) -> str:
     return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+
+
+def airway_scene(phantom, settings: ViewSettings = ViewSettings()) -> Scene:
+    """The airway alone (wall, named centreline, entry) as a :class:`Scene` with no robot."""
+    v, f = decimate(phantom.wall_mesh, settings.face_budget)
+    branches = [(b.name, np.asarray(b.points_mm, float), getattr(b, "confidence", None)) for b in phantom.tree.branches]
+    none3 = np.zeros((0, 0, 3))
+    entry = np.asarray(phantom.entry.origin_mm, float)
+    return Scene(v, f, branches, entry, entry, "", [], none3, none3, np.zeros(0), np.zeros((0, 0)), np.zeros((0, 3)),
+                 np.zeros((0, 3)), np.zeros((0, 3)), title=f"{phantom.path.name}: click the wall to plan there")
+
+
+def airway_html(sc: Scene, body_html: str, script: str, settings: ViewSettings = ViewSettings()) -> str:
+    """A page with the airway of ``sc`` (plotly.js inline), ``body_html`` above it and ``script``
+    run once the plot exists (``{plot_id}`` is the plot's element id)."""
+    traces = [t for t in _static_traces(sc, settings) if not str(t.name).startswith("target")]
+    fig = go.Figure(data=traces)
+    lo, hi = _bounds(sc)
+    size = float(np.max(hi - lo))
+    fig.update_layout(title={"text": sc.title, "x": 0.5}, margin={"l": 0, "r": 0, "t": 40, "b": 0},
+                      scene={"aspectmode": "manual", "aspectratio": dict(zip("xyz", ((hi - lo) / size).tolist())),
+                             "camera": _overview_camera()}, legend={"x": 0.0, "y": 0.9})
+    html = fig.to_html(include_plotlyjs=True, full_html=True, post_script=script, div_id="espin-view",
+                       default_width="100%", default_height="85vh", config={"displaylogo": False})
+    html = html.replace("<head>", "<head>\n<meta charset=\"utf-8\">\n<title>espin serve</title>\n" + ERROR_HOOK, 1)
+    return html.replace("<body>", "<body style=\"margin:0;font-family:sans-serif\">\n" + body_html, 1)
