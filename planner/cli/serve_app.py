@@ -173,10 +173,9 @@ document.getElementById('espin-status').textContent = 'ready' +
 happened (for the browser test)."""
 
 
-def create_app(resident: Resident) -> FastAPI:
-    """The FastAPI app over ``resident`` (no docs pages: the API is this module's docstring)."""
-    app = FastAPI(title="espin serve", docs_url=None, redoc_url=None, openapi_url=None)
-    page: dict[str, str] = {}
+def _answer_errors_in_json(app: FastAPI) -> None:
+    """Oversized bodies (413, before they are read), bodies that are not a JSON object (422) and
+    unknown paths or methods (404, 405) as ``{"error": {"reason", "message"}}``."""
 
     @app.middleware("http")
     async def limit_body(request: Request, call_next):
@@ -195,6 +194,14 @@ def create_app(resident: Resident) -> FastAPI:
     @app.exception_handler(RequestValidationError)
     async def bad_body(request: Request, exc: RequestValidationError):
         return error(422, "bad_request", 'the body must be one JSON object, e.g. {"target": "RMB"}')
+
+
+def create_app(resident: Resident) -> FastAPI:
+    """The FastAPI app over ``resident`` (no docs pages: the API is this module's docstring)."""
+    app = FastAPI(title="espin serve", docs_url=None, redoc_url=None, openapi_url=None)
+    page: dict[str, str] = {}
+
+    _answer_errors_in_json(app)
 
     @app.get("/", response_class=HTMLResponse)
     def index():
