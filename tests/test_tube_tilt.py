@@ -118,7 +118,7 @@ def test_the_deepest_tilt_leans_the_tube_into_the_airway(oblique, limit_deg):
 def tilted_plan(tmp_path_factory):
     """``espin plan --tube-tilt-deg 5`` on the shipped default phantom (RMB), its --json summary."""
     out = tmp_path_factory.mktemp("tilted")
-    rc = main(["plan", "--tube-tilt-deg", "5", "--out", str(out), "--json"])
+    rc = main(["plan", "--tube-tilt-deg", "5", "--out", str(out), "--json", "--ellipse", "1,0.75"])  # a patch the tilted pose sweeps
     assert rc == 0
     return out
 
