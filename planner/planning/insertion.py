@@ -411,10 +411,10 @@ def _smoothed(Q: np.ndarray, width: int = 9) -> np.ndarray:
     return out
 
 
-def _path_solution(Q: np.ndarray, found, goal: InsertionTarget, planner, tilted: bool) -> InsertionSolution:
+def _path_solution(Q: np.ndarray, found, goal: InsertionTarget, owner, tilted: bool) -> InsertionSolution:
     """The search's path ``Q`` (M, 4) as an InsertionSolution (its rows the knots)."""
-    frame = tube2phantom(planner.entry2phantom, *found.tilt_rad) if tilted else planner.entry2phantom
-    tip = np.asarray(planner.nlp.tip_fn(Q[-1], frame)[0]).ravel()
+    frame = tube2phantom(owner.entry2phantom, *found.tilt_rad) if tilted else owner.entry2phantom
+    tip = np.asarray(owner.nlp.tip_fn(Q[-1], frame)[0]).ravel()
     return InsertionSolution(
         depth_mm=Q[:, 0].copy(), roll_rad=float(Q[0, 1]), theta1_rad=Q[:, 2].copy(), theta2_rad=Q[:, 3].copy(),
         status="push_search_path", iterations=0, solve_time_s=found.time_s, min_sdf_clearance_mm=math.nan,

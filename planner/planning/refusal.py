@@ -32,32 +32,32 @@ KINDS = ("push", "pose")
 """What was refused: 'push' (no push, ``no_push_at_resolution``), 'pose' (no clear final pose)."""
 
 
-def certificate(planner, target, kind: str, outcome, method: str = "push", clear: bool = True) -> dict:
-    """The sealed certificate of a refusal by ``planner`` (an InsertionPlanner) of ``target`` (a
+def certificate(owner, target, kind: str, outcome, method: str = "push", clear: bool = True) -> dict:
+    """The sealed certificate of a refusal by ``owner`` (an InsertionPlanner) of ``target`` (a
     ResolvedTarget): ``kind`` in :data:`KINDS`, ``outcome`` the search's Outcome / PoseOutcome,
     ``method`` the search that proved it ('push' or 'pose'), ``clear`` whether the push search
     looked for clear chains too."""
     if kind not in KINDS:
         raise ValueError(f"refusal kind {kind!r} is not one of {KINDS}")
-    phantom = planner.phantom
+    phantom = owner.phantom
     body = {
         "format": FORMAT,
         "kind": kind,
         "method": method,
         "clear": bool(clear),
         "phantom": {"path": str(getattr(phantom, "path", "")), "sha256": phantom.sha256},
-        "robot_sha256": planner.robot.sha256,
+        "robot_sha256": owner.robot.sha256,
         "target": {"name": target.name, "spec": target.spec, "point_mm": _exact(target.point_mm),
                    "direction": _exact(target.direction)},
-        "routes": list(planner.route_names),
-        "entry2phantom": _exact(planner.entry2phantom),
-        "insertion": _plain(asdict(planner.settings)),
-        "search": _plain(asdict(planner.search.settings)),
+        "routes": list(owner.route_names),
+        "entry2phantom": _exact(owner.entry2phantom),
+        "insertion": _plain(asdict(owner.settings)),
+        "search": _plain(asdict(owner.search.settings)),
         "resolution": outcome.resolution,
         "bounds_mm": outcome.bounds_mm,
         "orientations": int(outcome.orientations),
         "frontier_sha256": outcome.frontier_sha256,
-        "sdf_sha256": planner.search_sdf_sha256,
+        "sdf_sha256": owner.search_sdf_sha256,
     }
     return {**body, "sha256": sha256_json(body)}
 
@@ -102,14 +102,14 @@ def recheck(cert: dict, phantom, robot: Robot, build_planner) -> dict:
         findings.append("the robot is not the certificate's (its sha256 differs)")
     if findings:
         return {"ok": False, "reproduced": False, "findings": findings}
-    planner = build_planner(phantom, robot, _settings(InsertionSettings, cert["insertion"]),
+    owner = build_planner(phantom, robot, _settings(InsertionSettings, cert["insertion"]),
                             _settings(PushSearchSettings, cert["search"]), cert["routes"])
-    if planner.search_sdf_sha256 != cert["sdf_sha256"]:
+    if owner.search_sdf_sha256 != cert["sdf_sha256"]:
         return {"ok": False, "reproduced": False, "findings": ["the smooth SDF rebuilt from the routes differs from the "
                                                                "certificate's"]}
     t = cert["target"]
     goal = InsertionTarget(t["name"], np.asarray(t["point_mm"], float), np.asarray(t["direction"], float))
-    outcome = run_search(planner, goal, cert["method"], cert["clear"])
+    outcome = run_search(owner, goal, cert["method"], cert["clear"])
     if outcome.status != "refused":
         findings.append(f"the search now answers '{outcome.status}', not a refusal")
     elif outcome.frontier_sha256 != cert["frontier_sha256"]:
@@ -118,15 +118,15 @@ def recheck(cert: dict, phantom, robot: Robot, build_planner) -> dict:
             "resolution": outcome.resolution, "frontier_sha256": outcome.frontier_sha256, "time_s": outcome.time_s}
 
 
-def run_search(planner, goal: InsertionTarget, method: str, clear: bool = True):
-    """The search ``method`` ('pose' or 'push') for ``goal`` as ``planner`` runs it (the same rolls)."""
+def run_search(owner, goal: InsertionTarget, method: str, clear: bool = True):
+    """The search ``method`` ('pose' or 'push') for ``goal`` as ``owner`` runs it (the same rolls)."""
     if method not in KINDS:
         raise ConfigError(f"refusal certificate: unknown search {method!r}")
-    scene = planner.search_scene(goal)
-    rolls = planner.library_rolls(scene, goal)
+    scene = owner.search_scene(goal)
+    rolls = owner.library_rolls(scene, goal)
     if method == "pose":
-        return search_final_pose(planner.search, scene, goal, planner.settings.margin_mm, rolls)
-    return planner.search.run(scene, goal, planner.settings.margin_mm, rolls, clear=clear)
+        return search_final_pose(owner.search, scene, goal, owner.settings.margin_mm, rolls)
+    return owner.search.run(scene, goal, owner.settings.margin_mm, rolls, clear=clear)
 
 
 def _settings(cls, values: dict):
