@@ -107,10 +107,10 @@ class Resident:
         """(id, certified plan) for ``--target spec``, as ``espin plan`` makes it; EspinError when refused."""
         goal = resolve_target(self.phantom, spec)
         key = hashlib.sha256(np.ascontiguousarray(goal.route_points_mm).tobytes()).hexdigest()[:16]
-        planner = self.planners.get(key)
-        if planner is None:
-            planner = self.planners[key] = PhantomPlanner(self.phantom, self.robot, self.settings, [goal])
-        done = planner.plan(goal)
+        prepared = self.planners.get(key)
+        if prepared is None:
+            prepared = self.planners[key] = PhantomPlanner(self.phantom, self.robot, self.settings, [goal])
+        done = prepared.plan(goal)
         text = plan_text(done.plan)
         plan_id = hashlib.sha256(text.encode()).hexdigest()[:16]
         self.plans[plan_id] = done.plan
