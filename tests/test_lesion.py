@@ -193,7 +193,7 @@ def test_cli_refuses_a_bad_lesion_with_nothing_written(tube, tmp_path, capsys):
 PATIENTS = {
     # patient: (nodule diameter mm, the bronchus nearest to it, its distance mm)
     1: (2.8, "RML.2.1.2", 38.6),
-    2: (11.6, "RUL_anterior.2.2", 35.7),
+    2: (11.6, "RUL_posterior.2.2", 35.7),  # the nodule lies posterior (RAS y 120 against the carina's 165)
 }
 """Two of the five patients in the suite (label maps are slow to load cold); all five, with the
 shipped robot and the recommended design, are in docs/lesions.md."""

@@ -46,7 +46,7 @@ def test_batch_over_real_and_broken_files(folder):
     assert set(rows) == {"lidc_rough.stl", "corrupt.stl", "label.nii.gz"}  # a row per mesh, notes.txt ignored
     assert rows["corrupt.stl"]["reason"] == "mesh" and rows["label.nii.gz"]["reason"] == "mesh"
     rmb = rows["lidc_rough.stl"]
-    assert rmb["reachable"] == "true" and float(rmb["insertion_clearance_mm"]) >= 0.3
+    assert rmb["reachable"] == "true" and float(rmb["insertion_clearance_mm"]) >= 0.3, (rmb["reason"], rmb["message"])
     plan = load_plan(next((root / "out" / "plans").rglob("*.json")))
     assert plan.certificate["ok"]
     # the rigid tube passed through the entry plane: its base starts at the entry, inside the cap

@@ -52,7 +52,8 @@ def lesion_row(job, phantom, robot) -> tuple[dict, dict | None] | None:
         return row, None
     m = lp.done.insertion.metrics
     row.update(reachable=True, reason="", message="", branch=lp.chosen.target.branch,
-               min_clearance_mm=m["min_clearance_mm"], depth_mm=m["depth_mm"], plan_time_s=time.perf_counter() - t0,
+               insertion_clearance_mm=m["min_clearance_mm"], plan_clearance_mm=lp.done.plan.certificate["min_clearance_mm"],
+               depth_mm=m["depth_mm"], plan_time_s=time.perf_counter() - t0,
                iterations=int(lp.done.insertion.solver["iterations"]), tip_error_mm=m["tip_error_mm"],
                max_bend_deg=m["max_bend_deg"], lesion_distance_mm=lp.needle_distance_mm,
                lesion_wall_mm=lp.chosen.wall_thickness_mm, lesion_nearest_bronchus=lp.bronchi[0].name)

@@ -323,6 +323,7 @@ class InsertionPlanner:
             f"--refusal re-runs it); {str(failure).split('; try')[0]}; try a point nearer the branch's start, a "
             "smaller --margin-mm, or larger bend limits",
             reason=reason, resolution=outcome.resolution, refusal=refusal.certificate(self, target, kind, outcome, how[1], how[2]),
+            **_best_miss(failure),
         )
 
     # ---- what the search and its certificates need ---------------------------------------------
@@ -386,6 +387,13 @@ def raised_margin_refusal(e: InfeasibleError, asked_mm: float, raised_mm: float,
 
 
 SEARCHED_REASONS = ("solver_failed", "no_clear_pose")
+
+
+def _best_miss(failure: Exception) -> dict:
+    """The optimiser's closest miss from ``failure``'s details (best_clearance_mm, best_tip_error_mm,
+    the turn angles), kept on a refusal so --json says how near the best pose came."""
+    keep = ("best_clearance_mm", "best_tip_error_mm", "turn_deg", "max_turn_deg")
+    return {k: v for k, v in (getattr(failure, "details", None) or {}).items() if k in keep}
 """The NLP's failures after which the push search runs (and after failed certificates)."""
 
 

@@ -196,7 +196,9 @@ def _read_label_map(path: Path, ph_frame: str | None) -> Lesion:
         raise MeshError(f"--lesion {path.name} holds no labelled voxel (all zero); export the lesion label again")
     notes: list[str] = []
     # every labelled voxel is lesion (whatever its value); its largest 26-connected piece is kept
-    mask = label_map._airway_mask((data != 0).astype(np.uint8), None, {}, path.name, notes)
+    mask, offset_ijk = label_map._airway_mask((data != 0).astype(np.uint8), None, {}, path.name, notes)
+    vox2phys = vox2phys.copy()
+    vox2phys[:3, 3] += vox2phys[:3, :3] @ offset_ijk  # the mask is cropped: its voxel 0 is offset_ijk
     if frame and ph_frame and frame != ph_frame:
         vox2phys = np.diag([-1.0, -1.0, 1.0, 1.0]) @ vox2phys  # RAS and LPS differ by the sign of x and y
         notes.append(f"{path.name}: turned from its header's {frame} into the airway's {ph_frame}")

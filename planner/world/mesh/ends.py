@@ -183,6 +183,10 @@ class _Coarse:
         if not rest:  # every arm ends blind: the tube continues into the biggest, if the others are lumps
             rest = [max(blind, key=lambda a: self._volume(a[2]))]
             blind = [a for a in blind if a is not rest[0]]
+            # and only short ones: beside a tube that itself ends blind, a long arm is a bronchus
+            # (a two-bronchus tree), whatever its share of the volume
+            if any(path_length(self.mm(a[2])) > LUMP_RADII * r for a in blind):
+                return None
         v, end, path = rest[0]
         # a link shorter than the radius to another junction is the same wide junction: the turn is
         # judged there, on the way the tube came and the arm after the link
