@@ -44,9 +44,11 @@ SUBCOMMANDS: dict = {
                  "MX-28 servos on a pseudo-terminal: prints its /dev/pts path, runs until Ctrl-C"),
     "calibrate": ("planner.cli.calibrate", "fit zero, gain and backlash per section from (ticks, measured bend deg) "
                                            "pairs; write rig.toml"),
-    "phantom": ("generate bronchus phantoms; inspect an airway mesh (entry, branches, targets)", {
+    "phantom": ("generate bronchus phantoms; inspect an airway mesh (entry, branches, targets); measure trees", {
         "generate": ("planner.cli.phantom_generate", "write seeded bronchus phantom(s) (mesh + sidecar NAME.json)"),
         "info": ("planner.cli.phantom_info", "entry, branches and reachable targets of an airway mesh"),
+        "stats": ("planner.cli.phantom_stats", "morphometry of airway trees (bronchus angles, lengths, diameters, "
+                                               "trachea shape, straight-tube reach): tables, figures, realism table"),
     }),
     "robot": ("show the robot model: parameters, forward kinematics, joint profile", {
         "info": ("planner.cli.robot_info", "robot parameters, section layout and tick resolution"),
