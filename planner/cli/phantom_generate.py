@@ -19,6 +19,10 @@ def add_arguments(p) -> None:
     p.add_argument("--generations", type=int, default=3, help="deepest generation meshed, 0-7 (default 3: segmental)")
     p.add_argument("--pitch-mm", type=finite_float, default=None, help="marching-cubes grid spacing, mm (default 0.9)")
     p.add_argument("--variation", type=finite_float, default=1.0, help="scale of the anatomical variation, 0-3 (default 1)")
+    p.add_argument("--anatomy", choices=("weibel", "calibrated"), default="weibel",
+                   help="weibel: published morphometry (the paper-like teaching phantom, default); calibrated: "
+                        "generations 0-3 drawn from medians and spreads measured on six patient CT trees "
+                        "(planner/data/generator_anatomy.toml; the shipped cohort bronchus_s002..s008)")
     p.add_argument("--slicer-like", action="store_true",
                    help="a realistic 3D Slicer-style export instead: 6 generations, long trachea, LPS scanner "
                         "offset, ~75k faces (for benchmarks and batch tests; --generations/--pitch-mm ignored)")
@@ -77,13 +81,14 @@ def run(args) -> int:
             if args.slicer_like:
                 mesh, side = slicer_export_mesh(seed)
             else:
-                mesh, side = generate_phantom(seed, args.generations, variation=args.variation, **kw)
+                mesh, side = generate_phantom(seed, args.generations, variation=args.variation, anatomy=args.anatomy, **kw)
         except ConfigError as e:
             raise ConfigError(f"{e}; see espin phantom generate --help") from None
         cmd = f"espin phantom generate --seed {seed} " + (
             "--slicer-like" if args.slicer_like else f"--generations {args.generations}"
             + (f" --pitch-mm {args.pitch_mm:g}" if args.pitch_mm is not None else "")
-            + (f" --variation {args.variation:g}" if args.variation != 1.0 else "")) + f" --out {out}"
+            + (f" --variation {args.variation:g}" if args.variation != 1.0 else "")
+            + (f" --anatomy {args.anatomy}" if args.anatomy != "weibel" else "")) + f" --out {out}"
         side["provenance"]["command"] = cmd
         mp, jp = write_phantom(out, mesh, side)
         written.append({"seed": seed, "mesh": str(mp), "sidecar": str(jp), "faces": int(len(mesh.faces)),

@@ -27,11 +27,20 @@ from planner.core.atomic import atomic_write_bytes, atomic_write_json
 from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_bytes
 from planner.world.generator.anatomy import DrawnBranch, draw_tree
+from planner.world.generator.calibrated import draw_calibrated_tree
+from planner.world.generator.calibration import load_anatomy
 from planner.world.generator.lumen_mesh import mesh_from_sdf, sdf_grid
 from planner.world.geometry.polyline import arclength, unit
 from planner.world.mesh.sidecar import sidecar_path
 
 SIDECAR_FORMAT = "espin.phantom/1"
+ANATOMIES = ("weibel", "calibrated")
+"""The generator's sources of anatomy (``GeneratorSettings.anatomy``)."""
+MORPHOMETRY_SOURCES = {
+    "weibel": "Weibel 1963 / Horsfield 1994 (Tu et al. Tables 3.2-3.3); carinal angle 60+-8 deg",
+    "calibrated": "generations 0-3 calibrated on six patient CT trees (planner/data/generator_anatomy.toml), "
+                  "deeper ones Weibel 1963 / Horsfield 1994",
+}
 GENERATOR_VERSION = 1
 
 
@@ -53,6 +62,10 @@ class GeneratorSettings:
     """Extra trachea length above the morphometric one, mm (e.g. a cut just below the larynx)."""
     distal_length_scale: float = 1.0
     """Length multiplier for generations >= 4 (inflated lungs / a segmentation reaching the pleura)."""
+    anatomy: str = "weibel"
+    """Where the tree's numbers come from: 'weibel' (published morphometry, the paper-like teaching
+    phantom ``phantoms/default.stl``) or 'calibrated' (medians and spreads measured on six patient CT
+    trees, ``planner/data/generator_anatomy.toml``; the shipped cohort)."""
 
     def __post_init__(self):
         if not isinstance(self.generations, (int, np.integer)) or not 0 <= self.generations <= 7:
@@ -67,6 +80,8 @@ class GeneratorSettings:
             raise ConfigError(f"origin_mm must be three finite numbers, got {self.origin_mm!r}")
         if not 0.5 <= float(self.distal_length_scale) <= 4.0:
             raise ConfigError(f"distal_length_scale must be in 0.5..4, got {self.distal_length_scale!r}")
+        if self.anatomy not in ANATOMIES:
+            raise ConfigError(f"anatomy must be one of {', '.join(ANATOMIES)}, got {self.anatomy!r}")
         if not 0.0 <= float(self.trachea_extra_mm) <= 200.0:
             raise ConfigError(f"trachea_extra_mm must be in 0..200 mm, got {self.trachea_extra_mm!r}")
 
@@ -89,15 +104,18 @@ def generate_phantom(seed: int, generations: int = 3, settings: GeneratorSetting
     fields.update(overrides)
     fields["generations"] = generations
     s = GeneratorSettings(**fields)
-    branches = draw_tree(int(seed), s.generations, s.variation, s.trachea_extra_mm, s.distal_length_scale)
+    if s.anatomy == "calibrated":
+        branches = draw_calibrated_tree(int(seed), s.generations, load_anatomy(), s.variation, s.trachea_extra_mm,
+                                        s.distal_length_scale)
+    else:
+        branches = draw_tree(int(seed), s.generations, s.variation, s.trachea_extra_mm, s.distal_length_scale)
     sdf, lo = sdf_grid(branches, s.pitch_mm, s.blend)
     mesh = mesh_from_sdf(sdf, lo, float(s.pitch_mm))
     offset = np.asarray(s.origin_mm, float)
     mesh.apply_translation(offset)
     for b in branches:
         b.points_mm = b.points_mm + offset
-    entry_axis = branches[0].direction if len(branches[0].points_mm) < 3 else unit(
-        branches[0].points_mm[1] - branches[0].points_mm[0])
+    entry_axis = _entry_axis(branches[0], s.anatomy)
     sidecar = {
         "format": SIDECAR_FORMAT,
         "units": "mm",
@@ -111,11 +129,27 @@ def generate_phantom(seed: int, generations: int = 3, settings: GeneratorSetting
             "seed": int(seed),
             "settings": {f: (list(getattr(s, f)) if isinstance(getattr(s, f), tuple) else getattr(s, f))
                          for f in s.__dataclass_fields__},
-            "morphometry": "Weibel 1963 / Horsfield 1994 (Tu et al. Tables 3.2-3.3); carinal angle 60+-8 deg",
-            "command": f"espin phantom generate --seed {int(seed)} --generations {s.generations}",
+            "morphometry": MORPHOMETRY_SOURCES[s.anatomy],
+            "command": f"espin phantom generate --seed {int(seed)} --generations {s.generations}"
+                       + (f" --anatomy {s.anatomy}" if s.anatomy != "weibel" else ""),
         },
     }
     return mesh, sidecar
+
+
+def _entry_axis(trachea: DrawnBranch, anatomy: str) -> np.ndarray:
+    """(3,) unit inward axis of the sidecar's entry. A calibrated trachea curves, so it gets the
+    axis the entry detection gives a real one (:mod:`planner.world.mesh.entry`): from the cap
+    centre to the centreline 1.5 radii above the carina, the line a straight tube follows
+    deepest; the Weibel trachea (nearly straight) keeps its first tangent."""
+    p = trachea.points_mm
+    if len(p) < 3:
+        return trachea.direction
+    if anatomy != "calibrated":
+        return unit(p[1] - p[0])
+    s = arclength(p)
+    k = int(np.searchsorted(s, max(s[-1] - 1.5 * float(trachea.radius_mm[-1]), 0.5 * s[-1])))
+    return unit(p[min(k, len(p) - 1)] - p[0])
 
 
 def _branch_json(b: DrawnBranch) -> dict:
