@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from planner.cli.common import finite_float, print_json
+from planner.core.atomic import atomic_write_text
 from planner.core.errors import ConfigError
 from planner.figures.morphometry import draw_morphometry
 from planner.world.generator.calibration import fit_anatomy, write_anatomy
@@ -18,6 +19,7 @@ from planner.world.phantom import load_phantom
 from planner.world.realism import (
     features,
     lobar_angles_in_range,
+    markdown,
     read_csv,
     realism_table,
     spread,
@@ -27,8 +29,8 @@ from planner.world.realism import (
 
 EXAMPLE = ("espin phantom stats $ESPIN_REAL_DATA/med-mpd-lidc/*/bronchialTree.nii.gz "
            "$ESPIN_REAL_DATA/lidc-idri-0066/airway_label.nii.gz --name real --out results/morphometry\n"
-           "  espin phantom stats phantoms/bronchus_s00*.stl --name generated --real results/morphometry/real.csv "
-           "--out results/morphometry")
+           "  espin phantom stats phantoms/bronchus_s00*.stl --name calibrated --real results/morphometry/real.csv "
+           "--before results/morphometry/before.csv --out results/morphometry")
 
 
 def add_arguments(p) -> None:
@@ -38,7 +40,7 @@ def add_arguments(p) -> None:
     p.add_argument("--name", default="cohort", help="the cohort's name: the files NAME.csv, NAME_trees.csv (default cohort)")
     p.add_argument("--out", metavar="DIR", default="results/phantom_stats", help="where the tables and figures go")
     p.add_argument("--real", metavar="CSV", default=None,
-                   help="a real cohort's NAME.csv (its NAME_trees.csv beside it): also write realism.csv, this cohort "
+                   help="a real cohort's NAME.csv (its NAME_trees.csv beside it): also write realism.csv and .md, this cohort "
                         "against it, median, quartiles, range and the Kolmogorov-Smirnov statistic per feature")
     p.add_argument("--before", metavar="CSV", default=None,
                    help="with --real: an earlier cohort's NAME.csv shown beside this one (e.g. before calibration)")
@@ -118,11 +120,12 @@ def run(args) -> int:
     if args.real:
         real = _table(args.real)
         others = {"before": _table(args.before)} if args.before else {}
-        others["generated"] = (branches, trees)
+        others[args.name] = (branches, trees)
         table = realism_table(real, others)
         write_csv(out / "realism.csv", table)
+        atomic_write_text(out / "realism.md", markdown(table, list(others)))
         result["realism"] = table
-        result["lobar_angles_outside_real_range"] = lobar_angles_in_range(table, "generated")
+        result["lobar_angles_outside_real_range"] = lobar_angles_in_range(table, args.name)
         cohorts = {"real": real, **others}
     result["figures"] = [str(p) for p in draw_morphometry(cohorts, out)]
     if args.calibrate:

@@ -15,7 +15,7 @@ import numpy as np
 from planner.figures.canvas import figure, save_png
 from planner.world.realism import GROUPS, TREE_FEATURES, values
 
-COLOURS = {"real": "#1b1b1b", "before": "#c0392b", "generated": "#2874a6"}
+COLOURS = {"real": "#1b1b1b", "before": "#c0392b", "generated": "#2874a6", "calibrated": "#2874a6"}
 OTHER_COLOURS = ("#229954", "#b9770e", "#7d3c98")
 LABELS = {"angle_from_entry_deg": "angle from the entry axis, deg", "angle_from_parent_deg": "angle from parent, deg",
           "length_mm": "length, mm", "diameter_mm": "diameter, mm"}
@@ -41,7 +41,7 @@ def _strips(ax, cohorts: dict, groups: list, pick, column: str) -> None:
             ax.plot([x - width * 0.4, x + width * 0.4], [np.median(v)] * 2, color=c, lw=2.2,
                     label=name if j == 0 or not ax.get_legend_handles_labels()[1].count(name) else None)
     ax.set_xticks(range(len(groups)))
-    ax.set_xticklabels(groups, fontsize=8)
+    ax.set_xticklabels(groups, fontsize=8, rotation=30)
     ax.grid(axis="y", alpha=0.3)
 
 

@@ -127,3 +127,25 @@ def read_csv(path: str | Path) -> list[dict]:
         raise ConfigError(f"no table {p}: write it with espin phantom stats ... --out {p.parent}")
     with p.open(newline="") as f:
         return list(csv.DictReader(f))
+
+
+def markdown(table: list[dict], cohorts: list[str]) -> str:
+    """The realism table as a markdown table: per feature the real median, IQR and range, and per
+    cohort in ``cohorts`` its median (starred when outside the real range) and KS statistic."""
+    head = ["group", "feature", "real median", "real IQR", "real range"]
+    for c in cohorts:
+        head += [f"{c} median", f"{c} KS"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in table:
+        cells = [r["group"], r["feature"], _md(r["real_median"]), f"{_md(r['real_q25'])}-{_md(r['real_q75'])}",
+                 f"{_md(r['real_min'])}-{_md(r['real_max'])}"]
+        for c in cohorts:
+            star = "" if r.get(f"{c}_in_range") or not r.get(f"{c}_n") else " *"
+            cells += [_md(r.get(f"{c}_median")) + star, _md(r.get(f"{c}_ks"), 2)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _md(v, nd: int = 1) -> str:
+    x = _number(v)
+    return "" if x is None or not math.isfinite(x) else f"{x:.{nd}f}"

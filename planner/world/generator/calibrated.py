@@ -37,7 +37,7 @@ B6_DIRECTION_LPS = (-0.3, 0.9, -0.3)
 """The trifurcating BI's third daughter points posteriorly (B6), when the real trees give no direction."""
 B6_SPREAD_DEG = 15.0
 """... with this spread, deg."""
-STUB_MM = 2.0
+STUB_MM = 4.0
 """A daughter runs at least this far past its parent's wall and its own radius: a shorter one
 merges into the junction's blend, and the skeleton (of a real segmentation too) finds no branch."""
 

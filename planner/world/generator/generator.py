@@ -28,7 +28,7 @@ from planner.core.errors import ConfigError
 from planner.core.hashing import sha256_bytes
 from planner.world.generator.anatomy import DrawnBranch, draw_tree
 from planner.world.generator.calibrated import draw_calibrated_tree
-from planner.world.generator.calibration import load_anatomy
+from planner.world.generator.calibration import SHIPPED_ANATOMY, load_anatomy
 from planner.world.generator.lumen_mesh import mesh_from_sdf, sdf_grid
 from planner.world.geometry.polyline import arclength, unit
 from planner.world.mesh.sidecar import sidecar_path
@@ -130,6 +130,7 @@ def generate_phantom(seed: int, generations: int = 3, settings: GeneratorSetting
             "settings": {f: (list(getattr(s, f)) if isinstance(getattr(s, f), tuple) else getattr(s, f))
                          for f in s.__dataclass_fields__},
             "morphometry": MORPHOMETRY_SOURCES[s.anatomy],
+            **({"anatomy_sha256": sha256_bytes(SHIPPED_ANATOMY.read_bytes())} if s.anatomy == "calibrated" else {}),
             "command": f"espin phantom generate --seed {int(seed)} --generations {s.generations}"
                        + (f" --anatomy {s.anatomy}" if s.anatomy != "weibel" else ""),
         },
