@@ -17,6 +17,7 @@ from planner.batch.run import RunOptions, run_batch
 from planner.core.errors import ConfigError
 from planner.model.joint_profile import critical_N
 from planner.model.robot import load_robot
+from planner.world.generator.generator import generate_phantom, write_phantom
 
 REPO = Path(__file__).resolve().parent.parent
 SETTINGS = BatchSettings(targets=("RMB", "BI", "RUL"), sweep_mode="none")
@@ -170,12 +171,10 @@ def test_items_not_offered_to_a_design_become_its_narrow_rows():
 
 
 def test_tube_tilt_is_a_design_field_that_only_adds_reach(tmp_path):
-    """--vary tube_tilt_deg: each design plans with its own tilt; on bronchus_s004 the untilted tube
-    meets the wall at 90 mm before RMB and BI, tilted 5° it reaches them."""
+    """--vary tube_tilt_deg: each design plans with its own tilt; on the Weibel phantom of seed 4
+    the untilted tube meets the wall at 90 mm before RMB and BI, tilted 5° it reaches them."""
     d = tmp_path / "in"
-    d.mkdir()
-    for suffix in (".stl", ".json"):
-        shutil.copy(REPO / "phantoms" / f"bronchus_s004{suffix}", d)
+    write_phantom(d / "bronchus_s004.stl", *generate_phantom(4, 3, anatomy="weibel"))
     st = BatchSettings(targets=("RMB", "BI"), sweep_mode="none")
     res = run_design(d, tmp_path / "out", parse_vary(["tube_tilt_deg=0,5"]), st,
                      RunOptions(workers=1, progress=False, report=False))
