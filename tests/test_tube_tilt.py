@@ -40,6 +40,7 @@ from planner.problems.insertion_nlp import _final_words
 from planner.problems.insertion_tube import deepest_tilt
 from planner.world.clearance.collision import CollisionModel
 from planner.world.clearance.sdf import build_sdf
+from planner.world.generator.generator import generate_phantom, write_phantom
 from planner.world.phantom import load_phantom
 from planner.world.targets import resolve_target
 
@@ -227,14 +228,16 @@ def test_the_patients_words_only_when_the_frame_is_known():
     assert "patient" not in text and text.endswith("its inner end towards the phantom direction (+1.00, +0.00, +0.00)")
 
 
-def test_a_failed_push_says_which_final_pose_it_tried():
-    """The tilt sweep's best design (±60°, 35 mm, 4 mm, tilt <= 10°) on bronchus_s002's LUL: the
-    final pose clears the wall, the push to it is not found. Whatever IPOPT does there, the
-    outcome is a certified plan or a refusal that names the clear final pose it could not reach."""
+def test_a_failed_push_says_which_final_pose_it_tried(tmp_path):
+    """The tilt sweep's best design (±60°, 35 mm, 4 mm, tilt <= 10°) on the LUL of the Weibel
+    phantom of seed 2: the final pose clears the wall, the push to it is not found. Whatever IPOPT
+    does there, the outcome is a certified plan or a refusal that names the clear final pose it
+    could not reach."""
     assert _final_words(FinalPose(66.94, 0.1, math.radians(-39.3), math.radians(36.0), 3, 0.0, 0.0)) == \
         "the final pose (base at 66.9 mm, bent 39.3° and 36.0°)"
     (design,) = designs(parse_vary(["bend_limit_deg=60", "outer_diameter_mm=4", "section_length_mm=35"]))
-    phantom = load_phantom(REPO / "phantoms" / "bronchus_s002.stl")
+    mesh_path, _ = write_phantom(tmp_path / "bronchus_s002.stl", *generate_phantom(2, 3, anatomy="weibel"))
+    phantom = load_phantom(mesh_path)
     target = resolve_target(phantom, "LUL")
     planner = InsertionPlanner(phantom, design.robot, insertion_settings(0.3, 10.0), routes=routes_for([target]))
     try:
