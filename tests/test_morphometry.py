@@ -289,3 +289,20 @@ def test_the_shipped_calibrated_phantom_is_what_its_command_makes(tmp_path):
     mesh_path, _ = write_phantom(tmp_path / "bronchus_s002.stl", *generate_phantom(2, 3, anatomy="calibrated"))
     assert mesh_path.read_bytes() == (REPO / "phantoms" / "bronchus_s002.stl").read_bytes()
     assert shipped["anatomy_sha256"] == hashlib.sha256(SHIPPED_ANATOMY.read_bytes()).hexdigest()
+
+
+def test_stats_reads_tables_back_and_writes_the_realism_table(tmp_path):
+    """The committed generated tables read back (no mesh measured): the old cohort as the
+    reference, the calibrated one against it; realism.csv/.md and both figures written, and the
+    calibrated lobar angles flagged outside the old cohort's range (it turns far more)."""
+    res = tmp_path / "res"
+    p = subprocess.run([sys.executable, "-m", "planner.cli", "phantom", "stats",
+                        str(REPO / "results" / "morphometry" / "calibrated.csv"), "--name", "calibrated",
+                        "--real", str(REPO / "results" / "morphometry" / "before.csv"), "--out", str(res), "--json"],
+                       capture_output=True, text=True, cwd=REPO)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert len(out["trees"]) == 7 and "RUL angle_from_parent_deg" in out["lobar_angles_outside_real_range"]
+    names = {f.name for f in res.iterdir()}
+    assert {"realism.csv", "realism.md", "morphometry_branches.png", "morphometry_trees.png"} <= names
+    assert (res / "realism.md").read_text().startswith("| group | feature | real median")
