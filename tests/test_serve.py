@@ -21,6 +21,7 @@ from planner.cli import main
 from planner.cli.serve import loopback_host
 from planner.cli.serve_app import MAX_BODY_BYTES, Resident, create_app
 from planner.core.errors import ConfigError
+from planner.plan import MESH_PATH_KEYS, Plan, digest_state
 
 REPO = Path(__file__).resolve().parent.parent
 PHANTOM = REPO / "phantoms" / "default.stl"
@@ -58,8 +59,11 @@ def test_the_served_plan_is_the_plan_espin_plan_writes(client, served_rmb, tmp_p
     served = r.json()
     assert main(["plan", "--phantom", str(PHANTOM), "--target", "RMB", "--no-figures", "--out", str(tmp_path)]) == 0
     cli = json.loads((tmp_path / "plan.json").read_text())
-    assert _untimed(served["certificate"]) == _untimed(cli["certificate"])
-    assert served["target"] == cli["target"] and served["phantom"] == cli["phantom"]
+    # the same certificate but for its time and so its digest; each digest binds its own plan
+    assert _untimed(served["certificate"]) | {"digest": None} == _untimed(cli["certificate"]) | {"digest": None}
+    assert digest_state(Plan.from_dict(served)) == digest_state(Plan.from_dict(cli)) == "ok"
+    where = lambda ph: {k: v for k, v in ph.items() if k not in MESH_PATH_KEYS}  # noqa: E731 (a file's own paths)
+    assert served["target"] == cli["target"] and where(served["phantom"]) == where(cli["phantom"])
     assert [s["knots"] for s in served["segments"]] == [s["knots"] for s in cli["segments"]]
 
 
