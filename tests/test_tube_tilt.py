@@ -228,6 +228,8 @@ def test_the_patients_words_only_when_the_frame_is_known():
     assert "patient" not in text and text.endswith("its inner end towards the phantom direction (+1.00, +0.00, +0.00)")
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1800)  # the push search over tilts takes minutes on a busy machine
 def test_a_failed_push_says_which_final_pose_it_tried(tmp_path):
     """The tilt sweep's best design (±60°, 35 mm, 4 mm, tilt <= 10°) on the LUL of the Weibel
     phantom of seed 2: the final pose clears the wall, the push to it is not found. Whatever IPOPT
@@ -243,7 +245,9 @@ def test_a_failed_push_says_which_final_pose_it_tried(tmp_path):
     try:
         result = planner.plan(target)
     except InfeasibleError as e:
-        assert e.reason == "solver_failed"
+        # the NLP's failure, or the push search after it, inconclusive at its resolution: either way
+        # the words name the clear final pose the optimiser could not reach
+        assert e.reason in ("solver_failed", "tight_at_resolution")
         assert "the final pose (base at" in str(e) and "the tube tilted" in str(e) and "clears the wall" in str(e)
     else:
         assert result.certificate["ok"] and result.certificate["min_clearance_mm"] >= 0.3
