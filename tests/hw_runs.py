@@ -48,6 +48,19 @@ def cycles_to_stop(recs: list[dict], t_inject: float) -> int:
     return sum(1 for r in recs if r["event"] == "cycle" and abs_t(recs, r["t_s"]) > t_inject
                and r["t_s"] <= abort["detected_t_s"])
 
+def last_goals_taken(emu, servo_id: int, n: int = 2) -> list[int]:
+    """The last ``n`` goals servo ``servo_id`` took, in the order the bus delivered them (its own
+    goal log): a count of transactions on the servo's side, which no late cycle reorders."""
+    return [g for _, g in emu.servos[servo_id].goal_log[-n:]]
+
+
+def stop_latency_ms(recs: list[dict]) -> float:
+    """Milliseconds from the fault's detection to the bends' hold broadcast, on the executor's
+    clock (the abort record): a measurement to report, never to judge (a loaded machine runs late)."""
+    abort = next(r for r in recs if r["event"] == "abort")
+    return (abort.get("bends_held_t_s", abort["stopped_t_s"]) - abort["detected_t_s"]) * 1e3
+
+
 RETRIES: list[str] = []
 """Every re-run of this session, one line each (what stopped, and the stall that explains it)."""
 

@@ -1,7 +1,8 @@
 """The streaming executor against the emulator on a real pty: complete runs, connect-time checks,
-operator prompts, and every injected fault ending in a safe stop within the cycles that make
-100 ms on the shipped rig, with the right message and an intact log (no verdict on wall-clock
-time: tests/hw_runs.py)."""
+operator prompts, and every injected fault ending in a safe stop: the hold as the next goal every
+servo takes after the detecting cycle, within the cycles that make 100 ms on the shipped rig, with
+the right message and an intact log (milliseconds measured and printed, never judged:
+tests/hw_runs.py)."""
 
 from __future__ import annotations
 
@@ -19,8 +20,10 @@ from hw_runs import (
     clean_run,
     cycles_to_stop,
     emulator_rig,
+    last_goals_taken,
     note_retry,
     stall_explains_timeout,
+    stop_latency_ms,
 )
 from test_hw_plans import make_plan
 
@@ -140,29 +143,44 @@ def _fault_run(robot, tmp_path, rig, kind, sid, kw, attempt):
 
 def _servo_side_stop_s(recs, abort, rig, emu, kind) -> float:
     """When the stop reached the servos, on the emulator's clock: the time stamp of the hold goal
-    in each servo's own goal log (the last goal it took, equal to the held ticks). A vanished
-    device hears nothing: then the executor's detection time, on the same clock."""
+    in each servo's own goal log (the last goal it took). A vanished device hears nothing: then
+    the executor's detection time, on the same clock. For the printed latency only."""
     if kind == "vanish":
         return abs_t(recs, abort["detected_t_s"])
+    return max(emu.servos[servo.id].goal_log[-1][0] for servo in rig.servos)
+
+
+def _check_stop_is_the_next_goal(recs, abort, rig, emu, kind) -> None:
+    """On every servo's side, in the order the bus delivered them: the last goal it took is the
+    hold (its read-back position, the abort's ``held_ticks``), and the one before it is the plan
+    setpoint of the cycle that detected the fault (the last cycle logged): no other setpoint went
+    out between the detection and the stop, and none after it. Ctrl-C may land between a cycle's
+    write and its log line, so there only the hold is checked; a vanished device hears nothing."""
+    if kind == "vanish":
+        assert abort["held_ticks"] is None and "port gone" in abort["stop_action"]
+        return
     held = abort["held_ticks"]
     assert held is not None
-    times = []
-    for servo, h in zip(rig.servos, held, strict=True):  # every servo hears the broadcast, muted or not
-        t_goal, goal = emu.servos[servo.id].goal_log[-1]
-        assert goal == int(np.clip(h, servo.min_ticks, servo.max_ticks))
-        times.append(t_goal)
-    return max(times)
+    detecting = [r for r in recs if r["event"] == "cycle"][-1]
+    assert detecting["t_s"] <= abort["detected_t_s"]
+    for k, servo in enumerate(rig.servos):  # every servo hears the broadcast, muted or not
+        before, hold = last_goals_taken(emu, servo.id)
+        assert hold == int(np.clip(held[k], servo.min_ticks, servo.max_ticks)), servo.id
+        if kind != "interrupt":
+            assert before == detecting["sent"][k], (servo.id, before, detecting["sent"])
 
 
 @pytest.mark.parametrize("protocol", [1, 2])
 @pytest.mark.parametrize("case", FAULTS, ids=[f[0] for f in FAULTS])
-def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol, case, request):
-    """The stop comes within the cycles of :data:`CYCLES_TO_STOP` (100 ms on the shipped rig:
-    the test above), and its hold goal is the last goal every servo took (the emulator's goal
-    log); the milliseconds from injection to the hold goal are printed, not judged (a loaded
-    machine runs late cycles). A run is repeated only if it stopped *before* the injection on
-    timeouts that an emulator stall explains; a wrong class, message or a slow stop fails at
-    once. ``case``: (fault kind, servo id, injection options, expected message, expected fault)."""
+def test_every_fault_ends_in_a_safe_stop_as_the_next_goal_of_every_servo(robot, tmp_path, protocol, case, request):
+    """After the cycle that detects the fault, the next goal every servo takes is the hold, with
+    no plan setpoint in between or after (the emulator's goal logs); the stop comes within the
+    cycles of :data:`CYCLES_TO_STOP` (100 ms on the shipped rig: the test above). Milliseconds
+    (injection to the servos' hold goal, detection to the hold broadcast) are printed as
+    measurements, not judged: a loaded machine runs late cycles. A run is repeated only if it
+    stopped *before* the injection on timeouts that an emulator stall explains; a wrong class,
+    message, order or a stop after too many cycles fails at once. ``case``: (fault kind, servo
+    id, injection options, expected message, expected fault)."""
     kind, sid, kw, message, fault = case
     if kind == "interrupt":  # Ctrl-C as Python sees it, even where SIGINT is ignored (a background job)
         old = signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -179,13 +197,15 @@ def test_every_fault_ends_in_a_safe_stop_within_100ms(robot, tmp_path, protocol,
     assert re.search(message, str(err)), str(err)
     assert err.exit_code == (130 if kind == "interrupt" else 7)
     assert abort["fault"] == fault and recs[-1]["ok"] is False and recs[-1]["fault"] == fault
-    latency = _servo_side_stop_s(recs, abort, rig, emu, kind) - inject.t_inject
+    _check_stop_is_the_next_goal(recs, abort, rig, emu, kind)
     cycles = cycles_to_stop(recs, inject.t_inject)
-    print(f"safe stop after {kind} (P{protocol}): {cycles} cycles, {latency * 1e3:.1f} ms from injection to the "
-          "servos' hold goal")
-    assert latency >= 0.0 and cycles <= CYCLES_TO_STOP[kind]
+    assert cycles <= CYCLES_TO_STOP[kind]
     # nothing was streamed after the stop
     assert not [r for r in recs if r["event"] == "cycle" and r["t_s"] > abort["stopped_t_s"]]
+    latency = _servo_side_stop_s(recs, abort, rig, emu, kind) - inject.t_inject
+    reached = "its detection (nothing reaches a vanished device)" if kind == "vanish" else "the servos' hold goal"
+    print(f"safe stop after {kind} (P{protocol}): {cycles} cycles; measured {latency * 1e3:.1f} ms from injection "
+          f"to {reached}, {stop_latency_ms(recs):.2f} ms from detection to the hold broadcast")
 
 
 def test_torque_off_on_abort_when_configured(robot, tmp_path):

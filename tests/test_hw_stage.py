@@ -19,9 +19,11 @@ from hw_runs import (
     cycles_to_stop,
     emulator_rig,
     hv_switched_on,
+    last_goals_taken,
     note_retry,
     stage_pushed,
     stall_explains_timeout,
+    stop_latency_ms,
 )
 from test_hw_plans import make_plan
 
@@ -122,9 +124,11 @@ def test_stay_leaves_the_tube_in_and_retract_takes_it_out(robot, tmp_path):
 
 
 @pytest.mark.parametrize("protocol", [1, 2])
-def test_a_stalled_stage_stops_first_within_100ms_and_the_bends_hold(robot, tmp_path, protocol):
-    """The stop within :data:`STAGE_LOAD_CYCLES` cycles (100 ms on the shipped rig), the stage's
-    hold goal before the bends'."""
+def test_a_stalled_stage_stops_first_and_the_bends_hold_as_their_next_goals(robot, tmp_path, protocol):
+    """After the cycle that detects the stall, the next goal every axis takes is its hold (no
+    plan setpoint in between or after: the emulator's goal logs), the stage's before the bends',
+    within :data:`STAGE_LOAD_CYCLES` cycles (100 ms on the shipped rig); the milliseconds from
+    detection to the holds are printed as a measurement, not judged."""
     rig = emulator_rig(protocol=protocol)
     for attempt in (1, 2):
         # 2 mm into the 6 mm push: the plan's progress, not a count of goals a loaded machine spreads out
@@ -146,12 +150,17 @@ def test_a_stalled_stage_stops_first_within_100ms_and_the_bends_hold(robot, tmp_
     assert abort["fault"] == "stage_load" and abort["phase"] == "insertion"
     assert re.search(r"stage \(id 3\) pushes with 60 % of its torque, above its 40 % limit", str(ei.value))
     assert "to take the tube out: espin execute PLAN --retract" in str(ei.value)
-    # servo side: the stage's hold goal came first, then the bends', within the cycles of a stall
-    t_stage, g_stage = emu.servos[3].goal_log[-1]
-    t_bends = [emu.servos[i].goal_log[-1][0] for i in (1, 2)]
-    assert g_stage == abort["held_ticks"][2] and t_stage <= min(t_bends)
-    assert [emu.servos[i].goal_log[-1][1] for i in (1, 2)] == abort["held_ticks"][:2]
+    # servo side, in the order the bus delivered them: the goal before each axis's last is the
+    # detecting cycle's setpoint, the last is its hold; the stage's hold went out before the bends'
+    detecting = [r for r in recs if r["event"] == "cycle"][-1]
+    ids = [s.id for s in rig.servos] + [rig.stage.id]
+    for k, i in enumerate(ids):
+        assert last_goals_taken(emu, i) == [detecting["sent"][k], abort["held_ticks"][k]], i
+    t_stage = emu.servos[rig.stage.id].goal_log[-1][0]
+    t_bends = [emu.servos[s.id].goal_log[-1][0] for s in rig.servos]
+    assert t_stage <= min(t_bends) and abort["stage_stopped_t_s"] <= abort["bends_held_t_s"]
     assert max(t_bends) >= inject.t_inject and cycles_to_stop(recs, inject.t_inject) <= STAGE_LOAD_CYCLES
+    print(f"stage stall (P{protocol}): measured {stop_latency_ms(recs):.2f} ms from detection to the bends' hold")
     # the bends never ran ahead of the stalled tube
     assert max(r["bends_at_mm"] - r["measured_mm"] for r in _cycles(recs, "insertion")) <= rig.stage.mm_per_tick + LOG_MM
 
