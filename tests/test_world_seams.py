@@ -1,14 +1,18 @@
 """The world's seams: the one reader registry (the docs table lists exactly its formats) and the
-airway-tree cache key derived from the source of the modules that build a tree."""
+airway-tree cache key, derived from the source of the modules that build a tree and from the
+settings' fields."""
 
 from __future__ import annotations
 
 import ast
+import dataclasses
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+from planner.world.airway.airway import tree_cache_key
+from planner.world.airway.tree import TreeSettings
 from planner.world.airway.version import TREE_MODULES, module_files, source_hash
 from planner.world.mesh.readers import (
     READERS,
@@ -17,6 +21,7 @@ from planner.world.mesh.readers import (
     reader_for,
     supported_suffixes,
 )
+from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -77,3 +82,21 @@ def test_the_vtk_and_label_map_readers_load_only_when_such_a_file_is_read():
             "'planner.world.mesh.vtk_io', 'planner.world.mesh.label_map') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_tree_cache_key_follows_the_settings_fields_not_their_repr():
+    """The key takes the settings as ``settings_fields`` (names and values): the same settings give
+    the same key, any changed field another, and a repr that changes alone (a renamed class, a
+    reordered display) cannot bring back a tree built with other settings."""
+    ph = load_phantom(DEFAULT_PHANTOM)
+    base = tree_cache_key(ph, TreeSettings())
+    assert tree_cache_key(ph, TreeSettings()) == base
+    for change in ({"pitch_mm": 0.6}, {"spur_mm": 2.0}, {"smooth_window": 9}, {"target_voxels": 8_000_000},
+                   {"max_voxels": 60_000_000}):
+        assert tree_cache_key(ph, dataclasses.replace(TreeSettings(), **change)) != base, change
+    assert tree_cache_key(ph, TreeSettings(), frame=("RAS", "sidecar")) != base
+
+    @dataclasses.dataclass(frozen=True)
+    class Renamed(TreeSettings):  # another repr, the same fields and values
+        pass
+    assert repr(Renamed()) != repr(TreeSettings()) and tree_cache_key(ph, Renamed()) == base

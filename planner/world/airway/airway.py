@@ -30,7 +30,7 @@ import numpy as np
 
 from planner.core.cache import cache_path, load_json, store_json
 from planner.core.errors import MeshError
-from planner.core.hashing import sha256_json
+from planner.core.hashing import settings_fields, sha256_json
 from planner.world.airway.branches import Paths, make_branches
 from planner.world.airway.junctions import refine_junctions
 from planner.world.airway.lobar_names import trachea_warnings
@@ -257,16 +257,23 @@ def _target_points(branches: list[dict], wall: Wall) -> dict:
     return targets
 
 
+def tree_cache_key(phantom, settings: TreeSettings, frame: tuple = ("LPS", "default")) -> str:
+    """The disk-cache key of ``phantom``'s tree: its mesh (sha256), the tree code's version, the
+    settings' fields (by name and value, as every settings key), the entry, ground truth, units and
+    ``frame``."""
+    return sha256_json({
+        "mesh": phantom.sha256, "v": AIRWAY_VERSION, "settings": settings_fields(settings),
+        "entry": np.round(phantom.entry.origin_mm, 6).tolist(), "gt": (phantom.sidecar or {}).get("ground_truth"),
+        "units": phantom.units, "frame": list(frame), "axis": np.round(phantom.entry.axis, 6).tolist()})
+
+
 def airway_tree(phantom, settings: TreeSettings | None = None, use_cache: bool = True,
                 frame: tuple = ("LPS", "default")) -> AirwayTree:
     """The tree of a loaded Phantom, from the disk cache when this mesh (by sha256) was seen;
     ``frame``: (patient frame, where it came from) for the names."""
     s = settings or TreeSettings()
     gt = (phantom.sidecar or {}).get("ground_truth")
-    cp = cache_path("tree", sha256_json({
-        "mesh": phantom.sha256, "v": AIRWAY_VERSION, "settings": repr(s),
-        "entry": np.round(phantom.entry.origin_mm, 6).tolist(), "gt": gt, "units": phantom.units,
-        "frame": list(frame), "axis": np.round(phantom.entry.axis, 6).tolist()}), ".json")
+    cp = cache_path("tree", tree_cache_key(phantom, s, frame), ".json")
     cached = load_json(cp) if use_cache else None
     if cached is not None:
         try:
