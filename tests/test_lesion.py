@@ -124,7 +124,8 @@ def beside_plan(tube, tmp_path_factory):
     d, path, _ = tube
     out = tmp_path_factory.mktemp("lesion_plan") / "out"
     sphere = _write_sphere(d / "beside.stl", (20.0, 0.0, 150.0), 5.0)
-    code = main(["plan", "--phantom", str(path), "--lesion", str(sphere), "--out", str(out), "--json"])
+    code = main(["plan", "--phantom", str(path), "--lesion", str(sphere), "--out", str(out), "--json",
+                 "--figures"])
     return code, out
 
 

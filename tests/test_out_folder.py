@@ -60,9 +60,9 @@ def test_a_folder_that_is_not_a_runs_is_refused_before_any_work(tmp_path):
 def test_espin_plan_leaves_no_figure_of_an_earlier_plan(tmp_path, capsys):
     """A phantom plan's insertion.png beside a new --bench plan would be read as this plan's."""
     out = tmp_path / "plan"
-    assert main(["plan", "--bench", "--out", str(out), "--json"]) == 0
+    assert main(["plan", "--bench", "--out", str(out), "--json", "--figures"]) == 0
     (out / "insertion.png").write_bytes((out / "sweep_deposition.png").read_bytes())  # as a phantom plan left it
-    assert main(["plan", "--bench", "--out", str(out), "--json"]) == 0
+    assert main(["plan", "--bench", "--out", str(out), "--json", "--figures"]) == 0
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert sorted(p.name for p in out.iterdir()) == ["plan.json", "summary.json", "sweep_deposition.png",
                                                     "sweep_timeseries.png"]
@@ -73,3 +73,16 @@ def test_espin_plan_leaves_no_figure_of_an_earlier_plan(tmp_path, capsys):
     assert main(["plan", "--bench", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "mine.txt" in err[0] and (out / "mine.txt").read_text() == "keep"
+
+
+def test_espin_plan_draws_figures_only_when_asked(tmp_path, capsys):
+    """Figures cost more than the plan: plan.json and summary.json by default, the figures with
+    --figures; --figures with --no-figures is refused."""
+    out = tmp_path / "plan"
+    assert main(["plan", "--bench", "--out", str(out)]) == 0
+    assert "add --figures to draw them" in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == ["plan.json", "summary.json"]
+    assert json.loads((out / "summary.json").read_text())["figures"] == {}
+    with pytest.raises(SystemExit) as e:
+        main(["plan", "--bench", "--out", str(out), "--figures", "--no-figures"])
+    assert e.value.code == 2

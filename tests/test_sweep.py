@@ -266,6 +266,7 @@ def _parser():
     p = argparse.ArgumentParser(prog="espin plan")
     p.add_argument("--out")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--figures", action="store_true")
     p.add_argument("--robot")
     add_sweep_arguments(p)
     return p
@@ -273,7 +274,7 @@ def _parser():
 
 def test_run_bench_writes_a_certified_plan(robot, tmp_path, capsys):
     args = _parser().parse_args(["--bench", "--mode", "trace", "--ellipse", "30,20", "--speed-mm-s", "25",
-                                 "--out", str(tmp_path), "--json"])
+                                 "--out", str(tmp_path), "--json", "--figures"])
     assert run_bench(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out) == {"plan_path", "certificate", "metrics", "solver"}

@@ -1,6 +1,7 @@
 """``espin plan``: the main job. An insertion to a target in a phantom and the sweep after it (the
 one pipeline of planner.planning.pipeline, as ``espin batch``), or ``--bench``: the sweep alone
-at the paper's bench set-up. Writes plan.json, the figures and summary.json under --out."""
+at the paper's bench set-up. Writes plan.json and summary.json under --out, and the figures with
+--figures (they take longer to draw than the plan takes to make: only on request)."""
 
 from __future__ import annotations
 
@@ -58,13 +59,19 @@ def add_arguments(p) -> None:
     p.add_argument("--tube-tilt-deg", metavar="DEG", type=finite_float, default=0.0,
                    help="let the rigid tube pivot about the entry point by up to DEG degrees (default 0: on the entry "
                         "axis); the plan says how to set the tilt, by hand, before pushing")
-    p.add_argument("--out", metavar="DIR", default=None, help=f"where plan.json, figures and summary.json go (default {DEFAULT_OUT}/)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help=f"where plan.json, summary.json and any figures go (default {DEFAULT_OUT}/)")
     p.add_argument("--patch", metavar="NAME|auto", default="auto",
                    help="wall patch the jet sweeps after the insertion: a sidecar target name, or 'auto' (default) = "
                         "where the needle points at the end of the insertion; its semi-axes are --ellipse (default in a "
                         "phantom: the jet's spot radius where it lands)")
     p.add_argument("--no-sweep", action="store_true", help="plan the insertion alone")
-    p.add_argument("--no-figures", action="store_true", help="skip the figures (faster)")
+    figures = p.add_mutually_exclusive_group()
+    figures.add_argument("--figures", action="store_true",
+                         help="also draw the figures (insertion.png, insertion_bends.png, sweep_deposition.png, "
+                              "sweep_timeseries.png; a few seconds more); for the plan in 3D: espin view PLAN")
+    figures.add_argument("--no-figures", action="store_true",
+                         help="draw no figures (the default; kept for scripts that say so)")
     p.add_argument("--json", action="store_true", help="print one JSON object: plan_path, certificate, metrics, solver (or error)")
     add_robot_option(p)
     add_sweep_arguments(p)
@@ -88,6 +95,11 @@ def run(args) -> int:
             raise ConfigError("--bench plans the sweep on the bench fixture: drop --phantom/--target, or drop --bench")
         return run_bench(args, folder)
     return run_phantom(args, folder)
+
+
+def wants_figures(args) -> bool:
+    """--figures was given (figures are drawn only on request)."""
+    return bool(getattr(args, "figures", False)) and not getattr(args, "no_figures", False)
 
 
 def plan_settings_from_args(args) -> PlanSettings:
@@ -144,7 +156,7 @@ def run_phantom(args, folder: OutputFolder | None = None) -> int:
         save_plan(done.plan, staging / "plan.json")
         plan_path = out / "plan.json"
         t_saved = time.perf_counter()
-        figures = {} if args.no_figures else _phantom_figures(phantom, prepared, done, staging, out)
+        figures = _phantom_figures(phantom, prepared, done, staging, out) if wants_figures(args) else {}
         timings = _timings(t_start, t_loaded, t_planned, t_saved, prepared, done)
         summary = {"plan_path": str(plan_path), "certificate": done.plan.certificate, "metrics": done.plan.metrics,
                    "solver": done.plan.solver, "target": done.plan.target, "phantom": done.plan.phantom,
@@ -274,6 +286,8 @@ def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_ti
               f"body clearance {sm['min_clearance_mm']:.2f} mm")
     if figures:
         print(f"  figures: {', '.join(figures.values())}")
+    else:
+        print(f"  figures: add --figures to draw them; the plan in 3D: espin view {plan_path}")
     if timings:
         parts = [f"{TIMING_LABELS[k]} {timings[k]:.2f}" for k in TIMING_LABELS if timings.get(k) is not None]
         print(f"  time {timings['total_s']:.1f} s: {', '.join(parts)}")
@@ -290,7 +304,7 @@ def run_bench(args, folder: OutputFolder | None = None) -> int:
     out = folder.path
     figs = {}
     with folder as staging:
-        if not getattr(args, "no_figures", False):
+        if wants_figures(args):
             # matplotlib is imported only when figures are drawn
             from planner.figures import sweep as sweep_figures
 
@@ -324,6 +338,8 @@ def _print_bench_summary(plan, mode: str, plan_path: Path, figs: dict) -> None:
                  f"max bend rate {m['max_bend_rate_deg_s']:.1f} deg/s")
     if figs:
         lines.append(f"  figures: {figs['deposition']}, {figs['timeseries']}")
+    else:
+        lines.append("  figures: add --figures to draw them")
     print("\n".join(lines))
 
 
@@ -347,8 +363,8 @@ def run_lesion(args, folder: OutputFolder | None, phantom, robot, settings: Plan
         save_plan(done.plan, staging / "plan.json")
         plan_path = out / "plan.json"
         t_saved = time.perf_counter()
-        figures = {} if args.no_figures else _phantom_figures(phantom, prepared, done, staging, out)
-        if not args.no_figures:
+        figures = _phantom_figures(phantom, prepared, done, staging, out) if wants_figures(args) else {}
+        if wants_figures(args):
             # matplotlib only when drawing
             from planner.figures.lesion import lesion_figure
 

@@ -29,6 +29,7 @@ from planner.problems.sweep_problem import SweepProblem
 from planner.problems.sweep_result import SweepResult
 from planner.world.clearance.certify import certify_motion
 from planner.world.clearance.collision import CollisionModel
+from planner.world.geometry.ray_hit import first_ray_hit, first_ray_hits
 
 SPOT_SIZED = 0.0
 """A wall-patch semi-axis of 0: as large as the jet's spot where it lands (see :func:`spot_sized`)."""
@@ -138,7 +139,7 @@ class _WallCast:
         for k in range(K):
             p, d = self.jet.kin.tip(*res.theta_rad[k])
             tips[k], dirs[k] = B[:3, :3] @ p + B[:3, 3], B[:3, :3] @ d
-        loc, idx_ray, _ = self.wall.ray.intersects_location(tips, dirs, multiple_hits=False)
+        loc, idx_ray, _ = first_ray_hits(self.wall, tips, dirs)  # a few rays: no r-tree of the whole wall
         hits = np.full((K, 3), np.nan)
         hits[idx_ray] = loc
         plane_pts = (P_ph @ np.column_stack([res.footprint_mm, np.zeros(K), np.ones(K)]).T).T[:, :3]
@@ -326,12 +327,12 @@ def auto_patch(phantom, kin, segment: Segment, a_mm: float, b_mm: float) -> Wall
     B = segment.knots["base2phantom"][-1]
     tip = segment.knots["tip_mm"][-1]
     aim = B[:3, :3] @ kin.tip(q[2], q[3])[1]
-    loc, _, tri = phantom.wall_mesh.ray.intersects_location([tip], [aim], multiple_hits=False)
-    if len(loc) == 0:
+    hit = first_ray_hit(phantom.wall_mesh, tip, aim)  # one ray: no r-tree of the whole wall to build
+    if hit is None:
         raise InfeasibleError("the needle points out of the airway at the end of the insertion: no wall ahead to "
                               "spin onto; pick --patch NAME from the sidecar or another --target", reason="jet_misses")
-    n = -np.asarray(phantom.wall_mesh.face_normals[tri[0]], float)  # outward surface: inward is minus
-    return WallPatch(tuple(loc[0]), tuple(n / np.linalg.norm(n)), a_mm, b_mm)
+    n = -np.asarray(phantom.wall_mesh.face_normals[hit[1]], float)  # outward surface: inward is minus
+    return WallPatch(tuple(hit[0]), tuple(n / np.linalg.norm(n)), a_mm, b_mm)
 
 
 def sweep_after(robot, phantom, insertion_planner, result, patch: WallPatch, settings: SweepSettings) -> PhantomSweep:
