@@ -1,7 +1,5 @@
 """``python -m planner.cli``: the ``espin`` command."""
 
-import sys
+from planner.cli.console import console
 
-from planner.cli import main
-
-sys.exit(main())
+console()
