@@ -1,4 +1,5 @@
-"""Start-up of the ``espin`` command against the bare import of what it needs.
+"""Start-up of the ``espin`` command against the bare import of what it needs, and a warm
+``espin plan`` as a whole command before and after (:mod:`benchmarks.warm_plan`).
 
 A user's first contact with espin is ``espin --help``, ``espin robot info`` and ``espin robot fk``:
 they should cost little more than starting Python with CasADi and NumPy, the libraries the robot
@@ -14,6 +15,8 @@ import statistics
 import subprocess
 import sys
 import time
+
+from benchmarks import warm_plan
 
 BASELINE = ("bare import of casadi + numpy", [sys.executable, "-c", "import casadi, numpy"])
 COMMANDS = {
@@ -56,4 +59,5 @@ def run(quick: bool = False) -> dict:
         "goal_ratio": GOAL_RATIO,
         "all_goals_met": all(c["goal_met"] for c in commands.values()),
         "load_avg_1min": round(os.getloadavg()[0], 2),
+        "warm_plan": warm_plan.run(quick),
     }
