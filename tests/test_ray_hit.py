@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import trimesh
 
-from planner.world.geometry.ray_hit import first_ray_hit, first_ray_hits
+from planner.world.geometry.ray_hit import RayCaster, first_ray_hit, first_ray_hits
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom
 
 
@@ -53,3 +54,25 @@ def test_a_ray_into_empty_space_hits_nothing(wall):
     assert first_ray_hit(wall, far, np.array([1.0, 0.0, 0.0])) is None
     points, rays, faces = first_ray_hits(wall, far[None], np.array([[1.0, 0.0, 0.0]]))
     assert points.shape == (0, 3) and rays.shape == (0,) and faces.shape == (0,)
+
+
+def test_one_caster_serves_many_batches_as_trimesh_does(wall):
+    caster = RayCaster(wall)
+    for seed in (11, 12):
+        origins, directions = _random_rays(wall, 20, seed=seed)
+        want_loc, want_ray, want_face = wall.ray.intersects_location(origins, directions, multiple_hits=False)
+        got_loc, got_ray, got_face = caster.first_hits(origins, directions)
+        order = np.argsort(want_ray)
+        assert np.array_equal(got_ray, want_ray[order]) and np.array_equal(got_face, want_face[order])
+        assert np.allclose(got_loc, want_loc[order], atol=1e-9)
+
+
+def test_one_triangle_and_no_triangle():
+    """A ray along -z through (0.2, 0.3) meets the triangle z = 5 there; behind it, or beside it, no hit."""
+    tri = trimesh.Trimesh([[0, 0, 5], [1, 0, 5], [0, 1, 5]], [[0, 1, 2]], process=False)
+    point, face = first_ray_hit(tri, [0.2, 0.3, 20.0], [0.0, 0.0, -1.0])
+    assert np.allclose(point, [0.2, 0.3, 5.0]) and face == 0
+    assert first_ray_hit(tri, [0.2, 0.3, 20.0], [0.0, 0.0, 1.0]) is None
+    assert first_ray_hit(tri, [0.8, 0.8, 20.0], [0.0, 0.0, -1.0]) is None
+    empty = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), process=False)
+    assert first_ray_hit(empty, [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]) is None

@@ -29,7 +29,7 @@ from planner.problems.sweep_problem import SweepProblem
 from planner.problems.sweep_result import SweepResult
 from planner.world.clearance.certify import certify_motion
 from planner.world.clearance.collision import CollisionModel
-from planner.world.geometry.ray_hit import first_ray_hit, first_ray_hits
+from planner.world.geometry.ray_hit import RayCaster, first_ray_hit
 
 SPOT_SIZED = 0.0
 """A wall-patch semi-axis of 0: as large as the jet's spot where it lands (see :func:`spot_sized`)."""
@@ -122,8 +122,8 @@ class PhantomSweep:
 class _WallCast:
     """Casts each knot's jet onto the wall mesh, base held at ``base2phantom (4, 4)``."""
 
-    wall: object
-    """The phantom's wall mesh (trimesh.Trimesh, phantom frame)."""
+    wall: RayCaster
+    """The phantom's wall mesh (phantom frame), ready for the few rays of each cast (no r-tree)."""
     jet: Jet
     base2phantom: np.ndarray
     plane2phantom: np.ndarray
@@ -139,7 +139,7 @@ class _WallCast:
         for k in range(K):
             p, d = self.jet.kin.tip(*res.theta_rad[k])
             tips[k], dirs[k] = B[:3, :3] @ p + B[:3, 3], B[:3, :3] @ d
-        loc, idx_ray, _ = first_ray_hits(self.wall, tips, dirs)  # a few rays: no r-tree of the whole wall
+        loc, idx_ray, _ = self.wall.first_hits(tips, dirs)
         hits = np.full((K, 3), np.nan)
         hits[idx_ray] = loc
         plane_pts = (P_ph @ np.column_stack([res.footprint_mm, np.zeros(K), np.ones(K)]).T).T[:, :3]
@@ -296,7 +296,7 @@ def plan_sweep_in_phantom(robot: Robot, phantom, start: SweepStart, patch: WallP
     settings = _patch_settings(jet, q0, np.linalg.inv(B) @ P_ph, patch, settings)
     problem = SweepProblem(robot, checks.tick_maps)
     limit = checks.max_gap_mm if checks.max_gap_mm is not None else max(2.0, min(patch.a_mm, patch.b_mm))
-    cast = _WallCast(phantom.wall_mesh, jet, B, P_ph, limit)
+    cast = _WallCast(RayCaster(phantom.wall_mesh), jet, B, P_ph, limit)
     problem.check_target(settings)
     lead, main_settings = problem.lead_in(settings)  # jet off: aimed on the plane, not on the wall
     main, _, _, _ = _correct_aim(problem, main_settings, problem.solve_main(main_settings), cast)

@@ -2,10 +2,10 @@
 
 trimesh's ray queries build an r-tree of every triangle on their first call (about a second for a
 100 k-face airway wall) and then test the faces whose boxes a ray crosses. For a few rays (the
-sweep's aim and its knots' jets) it is faster to keep, for each ray, the faces whose centroid lies
-within the face's own reach (largest centroid-to-vertex distance) of the ray's line, a superset
-of the faces the line crosses, and to test those. The test is trimesh's own arithmetic
-(``trimesh.ray.ray_triangle.ray_triangle_id``): the ray meets each face's plane, the point is in
+sweep's aim and its knots' jets) it is faster to group the faces by the grid cell of their
+centroid, give each group a sphere that holds its faces, and test, for each ray, the faces of the
+groups whose sphere its line meets: a superset of the faces the line crosses. The test is
+trimesh's own arithmetic (``trimesh.ray.ray_triangle.ray_triangle_id``): the ray meets each face's plane, the point is in
 the face by barycentric coordinates within ``trimesh.constants.tol.zero``, hits up to 1e-6 mm
 behind the origin count, and the nearest hit wins; so points and faces are those trimesh returns.
 """
@@ -18,32 +18,42 @@ from trimesh import intersections
 from trimesh import triangles as triangle_ops
 from trimesh.constants import tol
 
-CHUNK = 4_000_000
-"""Most (ray, face) pairs screened at once (a few arrays of this many floats)."""
+CELL_MM = 8.0
+"""Edge of the grid cells that group faces into blocks for the screen, mm."""
+SCREEN_SLACK_MM = 1e-6
+"""How much wider than its faces' reach a block is screened, mm (rounding room; the exact test decides)."""
 
 
-def first_ray_hits(mesh: trimesh.Trimesh, origins_mm, directions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The first hit of each ray from ``origins_mm`` (K, 3) along ``directions`` (K, 3) on ``mesh``
-    (mesh frame): (points (H, 3) mm, ray index (H,), face index (H,)) for the H <= K rays that hit,
-    in ray order; the form of trimesh's ``intersects_location(..., multiple_hits=False)``."""
-    tri = np.asarray(mesh.triangles, dtype=np.float64)  # (F, 3, 3)
-    normals = np.asarray(mesh.face_normals, dtype=np.float64)
-    O = np.asarray(origins_mm, dtype=np.float64).reshape(-1, 3)
-    D = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
-    centre = tri.mean(axis=1)
-    reach = np.linalg.norm(tri - centre[:, None, :], axis=2).max(axis=1) * (1 + 1e-9) + 1e-6
-    out = [], [], []
-    step = max(1, CHUNK // max(1, len(tri)))
-    for k0 in range(0, len(O), step):
-        for k, faces in _candidates(centre, reach, O[k0:k0 + step], D[k0:k0 + step], k0):
-            hit = _nearest(tri, normals, O[k], D[k], faces)
+class RayCaster:
+    """The first hits of rays on one ``mesh`` (trimesh.Trimesh, its frame), its face blocks built
+    once (about 10 ms for 40 k faces) for every batch of rays cast on it."""
+
+    def __init__(self, mesh: trimesh.Trimesh):
+        self.tri = np.asarray(mesh.triangles, dtype=np.float64)  # (F, 3, 3)
+        self.normals = np.asarray(mesh.face_normals, dtype=np.float64)  # (F, 3)
+        self.blocks = _Blocks(self.tri)
+
+    def first_hits(self, origins_mm, directions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The first hit of each ray from ``origins_mm`` (K, 3) along ``directions`` (K, 3):
+        (points (H, 3) mm, ray index (H,), face index (H,)) for the H <= K rays that hit, in ray
+        order; the form of trimesh's ``intersects_location(..., multiple_hits=False)``."""
+        O = np.asarray(origins_mm, dtype=np.float64).reshape(-1, 3)
+        D = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        out = [], [], []
+        for k in range(len(O)):
+            hit = _nearest(self.tri, self.normals, O[k], D[k], self.blocks.near(O[k], D[k]))
             if hit is not None:
                 out[0].append(hit[0])
                 out[1].append(k)
                 out[2].append(hit[1])
-    if not out[1]:
-        return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return np.array(out[0]), np.array(out[1], np.int64), np.array(out[2], np.int64)
+        if not out[1]:
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return np.array(out[0]), np.array(out[1], np.int64), np.array(out[2], np.int64)
+
+
+def first_ray_hits(mesh: trimesh.Trimesh, origins_mm, directions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:meth:`RayCaster.first_hits` on ``mesh`` for one batch of rays."""
+    return RayCaster(mesh).first_hits(origins_mm, directions)
 
 
 def first_ray_hit(mesh: trimesh.Trimesh, origin_mm, direction) -> tuple[np.ndarray, int] | None:
@@ -52,19 +62,39 @@ def first_ray_hit(mesh: trimesh.Trimesh, origin_mm, direction) -> tuple[np.ndarr
     return (points[0], int(faces[0])) if len(faces) else None
 
 
-def _candidates(centre, reach, O, D, k0):
-    """Per ray of the chunk (index k0 + i): (i, faces whose centroid is within reach of its line),
-    by the squared distance |c - o|^2 - ((c - o).u)^2 summed coordinate by coordinate."""
-    u = D / np.linalg.norm(D, axis=1, keepdims=True)
-    along = np.zeros((len(O), len(centre)))
-    dist2 = np.zeros_like(along)
-    for j in range(3):
-        rel = centre[None, :, j] - O[:, j, None]  # (k, F)
-        along += rel * u[:, j, None]
-        dist2 += rel * rel
-    near = dist2 - along * along <= (reach * reach)[None, :]
-    for i in range(len(O)):
-        yield k0 + i, np.flatnonzero(near[i])
+class _Blocks:
+    """The faces of ``tri`` (F, 3, 3) grouped by the grid cell (:data:`CELL_MM`) of their centroid,
+    each block with a sphere that holds all its faces: a line that crosses a face crosses its
+    block's sphere, so the faces of the blocks a line's distance admits are a superset of the faces
+    it crosses."""
+
+    def __init__(self, tri: np.ndarray):
+        if len(tri) == 0:  # nothing to hit
+            self.order = self.start = self.stop = np.zeros(0, np.int64)
+            self.centre, self.radius = np.zeros((0, 3)), np.zeros(0)
+            return
+        centre = tri.mean(axis=1)  # (F, 3)
+        reach = np.linalg.norm(tri - centre[:, None, :], axis=2).max(axis=1)  # (F,) centroid to farthest vertex
+        cell = np.floor((centre - centre.min(axis=0)) / CELL_MM).astype(np.int64)
+        key = np.ravel_multi_index(cell.T, cell.max(axis=0) + 1)
+        self.order = np.argsort(key, kind="stable")  # faces, block by block
+        _, self.start, counts = np.unique(key[self.order], return_index=True, return_counts=True)
+        self.stop = self.start + counts
+        sorted_centre = centre[self.order]
+        self.centre = np.add.reduceat(sorted_centre, self.start, axis=0) / counts[:, None]  # (B, 3)
+        spread = np.linalg.norm(sorted_centre - np.repeat(self.centre, counts, axis=0), axis=1) + reach[self.order]
+        self.radius = np.maximum.reduceat(spread, self.start) + SCREEN_SLACK_MM  # (B,)
+
+    def near(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """The faces of every block whose sphere the line through ``o`` along ``d`` meets."""
+        u = d / np.linalg.norm(d)
+        rel = self.centre - o
+        along = rel @ u
+        dist2 = np.einsum("ij,ij->i", rel, rel) - along * along
+        hit = np.flatnonzero(dist2 <= self.radius * self.radius)
+        if len(hit) == 0:
+            return np.zeros(0, np.int64)
+        return np.concatenate([self.order[self.start[b]:self.stop[b]] for b in hit])
 
 
 def _nearest(tri, normals, o, d, faces) -> tuple[np.ndarray, int] | None:
