@@ -96,7 +96,7 @@ def _once(name: str, roots: dict, tmp: Path) -> dict:
     t = (read_json_or_none(out / "summary.json") or {}).get("timings", {})
     plan = sum(t.get(k) or 0.0 for k in PLAN_STAGES)
     return {"wall_s": wall, "import_s": t.get("start_s") or 0.0, "load_s": t.get("load_s", 0.0), "plan_s": plan,
-            "problem_build_s": t.get("problem_s", 0.0),
+            "problem_build_s": t.get("problem_s", 0.0), "sweep_s": t.get("sweep_s") or 0.0,
             "save_s": (t.get("write_s") or 0.0) + (t.get("figures_s") or 0.0), "figures_s": t.get("figures_s", 0.0),
             "exit_s": max(0.0, wall - t.get("total_s", wall))}
 
@@ -111,11 +111,15 @@ def _medians(rows: list[dict]) -> dict:
 
 def markdown(res: dict) -> str:
     """The figures as a Markdown table (results/bench/startup.md)."""
-    cols = ("wall_s", "import_s", "load_s", "plan_s", "problem_build_s", "save_s", "exit_s", "ratio_to_before")
+    cols = ("wall_s", "import_s", "load_s", "plan_s", "problem_build_s", "sweep_s", "save_s", "exit_s",
+            "ratio_to_before")
     lines = [f"# Warm `espin plan`, before ({res['before_ref']}) and after", "",
              f"Default phantom and target, insertion + sweep; fresh process, median of {res['rounds']} interleaved "
              f"rounds (s). Load average (1/5/15 min) {res['load_avg_1_5_15min']['start']} at the start, "
-             f"{res['load_avg_1_5_15min']['end']} at the end, on a 2-core machine shared with other jobs.", "",
+             f"{res['load_avg_1_5_15min']['end']} at the end, on a 2-core machine shared with other jobs. "
+             "`import`: the interpreter and the imports; `plan`: the collision model to the assembled plan, "
+             "`problem_build` and `sweep` included; `save`: plan.json and any figures; `exit`: after the last "
+             "timing to the process gone.", "",
              "| variant | " + " | ".join(c.removesuffix("_s") for c in cols) + " | wall min-max |",
              "|---|" + "---|" * (len(cols) + 1)]
     for name, v in res["variants"].items():
