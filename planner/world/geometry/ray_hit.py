@@ -4,7 +4,8 @@ trimesh's ray queries build an r-tree of every triangle on their first call (abo
 100 k-face airway wall) and then test the faces whose boxes a ray crosses. For a few rays (the
 sweep's aim and its knots' jets) it is faster to group the faces by the grid cell of their
 centroid, give each group a sphere that holds its faces, and test, for each ray, the faces of the
-groups whose sphere its line meets: a superset of the faces the line crosses. The test is
+groups whose sphere it meets, nearest group first, until the best hit lies before the groups left.
+The test is
 trimesh's own arithmetic (``trimesh.ray.ray_triangle.ray_triangle_id``): the ray meets each face's plane, the point is in
 the face by barycentric coordinates within ``trimesh.constants.tol.zero``, hits up to 1e-6 mm
 behind the origin count, and the nearest hit wins; so points and faces are those trimesh returns.
@@ -18,10 +19,13 @@ from trimesh import intersections
 from trimesh import triangles as triangle_ops
 from trimesh.constants import tol
 
-CELL_MM = 8.0
+CELL_MM = 4.0
 """Edge of the grid cells that group faces into blocks for the screen, mm."""
-SCREEN_SLACK_MM = 1e-6
-"""How much wider than its faces' reach a block is screened, mm (rounding room; the exact test decides)."""
+SCREEN_SLACK_MM = 1e-3
+"""How much wider than its faces' reach a block is screened, mm (rounding room, and the 1e-6 behind
+the origin that still counts as a hit; the exact test decides)."""
+BLOCKS_AT_ONCE = 4
+"""Blocks whose faces one exact test takes together (nearest first)."""
 
 
 class RayCaster:
@@ -41,7 +45,7 @@ class RayCaster:
         D = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
         out = [], [], []
         for k in range(len(O)):
-            hit = _nearest(self.tri, self.normals, O[k], D[k], self.blocks.near(O[k], D[k]))
+            hit = self._first(O[k], D[k])
             if hit is not None:
                 out[0].append(hit[0])
                 out[1].append(k)
@@ -49,6 +53,22 @@ class RayCaster:
         if not out[1]:
             return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
         return np.array(out[0]), np.array(out[1], np.int64), np.array(out[2], np.int64)
+
+
+    def _first(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, int, float] | None:
+        """The nearest hit of one ray (point, face, distance in units of |d|), testing its blocks
+        nearest first and stopping once the best hit lies before every block left: a hit at
+        distance t is in a block whose sphere the ray enters by t."""
+        blocks, enter_mm = self.blocks.near(o, d)
+        scale = float(np.linalg.norm(d))
+        best = None
+        for g in range(0, len(blocks), BLOCKS_AT_ONCE):
+            if best is not None and best[2] / scale < enter_mm[g]:
+                break
+            hit = _nearest(self.tri, self.normals, o, d, self.blocks.faces(blocks[g:g + BLOCKS_AT_ONCE]))
+            if hit is not None and (best is None or hit[2] < best[2]):
+                best = hit
+        return best
 
 
 def first_ray_hits(mesh: trimesh.Trimesh, origins_mm, directions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -85,20 +105,29 @@ class _Blocks:
         spread = np.linalg.norm(sorted_centre - np.repeat(self.centre, counts, axis=0), axis=1) + reach[self.order]
         self.radius = np.maximum.reduceat(spread, self.start) + SCREEN_SLACK_MM  # (B,)
 
-    def near(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """The faces of every block whose sphere the line through ``o`` along ``d`` meets."""
+    def near(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The blocks whose sphere the ray from ``o`` along ``d`` meets (the part of its line
+        ahead, or within SCREEN_SLACK_MM behind), ordered by where the ray may first enter them,
+        and those entry bounds (mm along the ray)."""
         u = d / np.linalg.norm(d)
         rel = self.centre - o
         along = rel @ u
         dist2 = np.einsum("ij,ij->i", rel, rel) - along * along
-        hit = np.flatnonzero(dist2 <= self.radius * self.radius)
-        if len(hit) == 0:
+        met = np.flatnonzero((dist2 <= self.radius * self.radius) & (along + self.radius >= -SCREEN_SLACK_MM))
+        enter = along[met] - self.radius[met]
+        order = np.argsort(enter, kind="stable")
+        return met[order], enter[order]
+
+    def faces(self, blocks: np.ndarray) -> np.ndarray:
+        """The faces of ``blocks``."""
+        if len(blocks) == 0:
             return np.zeros(0, np.int64)
-        return np.concatenate([self.order[self.start[b]:self.stop[b]] for b in hit])
+        return np.concatenate([self.order[self.start[b]:self.stop[b]] for b in blocks])
 
 
-def _nearest(tri, normals, o, d, faces) -> tuple[np.ndarray, int] | None:
-    """trimesh's test of one ray against ``faces``: the nearest hit (point, face) or None."""
+def _nearest(tri, normals, o, d, faces) -> tuple[np.ndarray, int, float] | None:
+    """trimesh's test of one ray against ``faces``: the nearest hit (point, face, distance in
+    units of |d|) or None."""
     if len(faces) == 0:
         return None
     n = len(faces)
@@ -117,4 +146,4 @@ def _nearest(tri, normals, o, d, faces) -> tuple[np.ndarray, int] | None:
         return None
     faces, location, distance = faces[ahead], location[ahead], distance[ahead]
     k = int(distance.argmin())
-    return location[k], int(faces[k])
+    return location[k], int(faces[k]), float(distance[k])
