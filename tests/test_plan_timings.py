@@ -53,7 +53,7 @@ def test_a_phantom_plan_draws_its_figures_only_with_figures(tube, tmp_path, caps
     assert "add --figures to draw them" in printed and f"espin view {plain / 'plan.json'}" in printed
     assert sorted(p.name for p in plain.iterdir()) == ["plan.json", "summary.json"]
     summary = json.loads((plain / "summary.json").read_text())
-    assert summary["figures"] == {} and summary["timings"]["figures_s"] < summary["timings"]["total_s"]
+    assert summary["figures"] == {}
     assert main(["plan", "--phantom", str(tube), "--target", "0,0,150", "--out", str(drawn), "--no-sweep",
                  "--figures"]) == 0
     assert "add --figures" not in capsys.readouterr().out

@@ -282,7 +282,9 @@ def test_run_bench_writes_a_certified_plan(robot, tmp_path, capsys):
     seg = plan.segment("sweep")
     k = seg.knots
     assert plan.bench == {"standoff_mm": 120.0}
-    assert plan.certificate == {"ok": True, "checker": "bench-limits", "min_clearance_mm": None, "samples": len(seg)}
+    cert = dict(plan.certificate)
+    assert len(cert.pop("digest")) == 64  # the certificate is bound to the plan's content
+    assert cert == {"ok": True, "checker": "bench-limits", "min_clearance_mm": None, "samples": len(seg)}
     assert np.all(k["depth_mm"] == 0) and np.all(k["roll_rad"] == 0)
     maps = default_tick_maps(robot)
     # Columns agree with each other: ticks are the rounded bends, footprints those of the ticks.
