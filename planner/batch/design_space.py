@@ -5,8 +5,10 @@ A *field* is a number in robot.toml, named by its dotted key (``body.outer_diame
 ``sections.bend_limit_deg`` for both sections, ``joint.N``, ...) or by one of the short names a
 designer uses (:data:`ALIASES`): ``bend_limit_deg`` (both sections), ``section_length_mm`` (both
 sections: a whole number of joints of the robot's pitch), ``outer_diameter_mm`` (the body, the
-rigid tube it rides on, and the tendon radius in proportion). ``tube_tilt_deg`` is a planning
-option, not a robot field (the rigid tube may pivot about the entry point).
+rigid tube it rides on, and the tendon radius in proportion), ``section_plane_offset_deg`` (the
+angle between consecutive sections' bending planes, 0 to 180: the later sections' ``plane`` keys
+are dropped so that the offset sets them). ``tube_tilt_deg`` is a planning option, not a robot
+field (the rigid tube may pivot about the entry point).
 
 A design the joint cannot build is refused with the reason, from the joint-profile equations
 (planner.model.joint_profile): each joint must turn its share of the section's bend within the
@@ -28,15 +30,19 @@ from planner.core.errors import ConfigError, EspinError
 from planner.core.hashing import sha256_json
 from planner.core.settings_file import read_toml
 from planner.model.joint_profile import closing_angle_rad, critical_N
-from planner.model.robot import DEFAULT_ROBOT_TOML, Robot, robot_from_dict
+from planner.model.robot import DEFAULT_ROBOT_TOML, PAPER_PLANE_OFFSET_DEG, Robot, robot_from_dict
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
 
 ALIASES = {
     "bend_limit_deg": "sections.bend_limit_deg",
     "section_length_mm": "sections.length_mm",
     "outer_diameter_mm": "body.outer_diameter_mm",
+    "section_plane_offset_deg": "body.section_plane_offset_deg",
 }
 """Short field names -> the robot.toml key they change (see the module docstring)."""
+
+OPTIONAL_FIELDS = {"body.section_plane_offset_deg": PAPER_PLANE_OFFSET_DEG}
+"""robot.toml keys a file may leave out (the robot then has this value): they can be varied anyway."""
 
 PLANNING_FIELDS = {"tube_tilt_deg": (0.0, MAX_TUBE_TILT_DEG)}
 """Fields that are planning options, not robot parameters, with their allowed range."""
@@ -116,6 +122,11 @@ def _set(table: dict, key: str, value: float, source: str) -> None:
         if not isinstance(node, dict):
             raise ConfigError(f"--vary {key}: no table {p!r} in {source}")
     leaf = parts[-1]
+    if leaf not in node and key in OPTIONAL_FIELDS:
+        node[leaf] = float(OPTIONAL_FIELDS[key])
+    if key == "body.section_plane_offset_deg":
+        for sec in table["sections"][1:]:  # the offset sets the later sections' planes
+            sec.pop("plane", None)
     if leaf not in node or isinstance(node[leaf], bool) or not isinstance(node[leaf], (int, float)):
         raise ConfigError(f"--vary {key}: not a numeric field of {source} (fields look like body.outer_diameter_mm)")
     node[leaf] = _like(node[leaf], value, key)
@@ -186,9 +197,11 @@ def check_fields(base: dict, vary: list[tuple[str, list[float]]], source: str) -
         node = base
         for p in parts:
             node = node.get(p) if isinstance(node, dict) else None
+        if node is None and key in OPTIONAL_FIELDS:
+            continue
         if node is None or isinstance(node, (bool, dict, list, str)):
             raise ConfigError(f"--vary {field}: {source} has no numeric field {key!r}; name one such as "
-                              f"bend_limit_deg, section_length_mm, outer_diameter_mm, joint.N, body.needle_length_mm "
+                              f"bend_limit_deg, section_length_mm, outer_diameter_mm, section_plane_offset_deg, joint.N, body.needle_length_mm "
                               f"or tube_tilt_deg")
 
 

@@ -32,6 +32,7 @@ def robot_info(robot) -> dict:
         "total_length_mm": robot.total_length_mm,
         "joint_pitch_mm": robot.joint_pitch_mm,
         "contact_distance_mm": robot.contact_distance_mm,
+        "section_plane_offset_deg": math.degrees(robot.section_plane_offset_rad),
         "sections": [
             {"name": s.name, "joints": s.joints, "arc_length_mm": s.arc_length_mm, "plane": s.plane,
              "bend_limit_deg": math.degrees(s.bend_limit_rad)}
@@ -57,11 +58,12 @@ def run(args) -> int:
     print(f"{info['name']}  ({info['source']}, sha256 {info['sha256'][:12]})")
     print(f"  body: {info['segments']} segments, outer diameter {info['outer_diameter_mm']:g} mm, "
           f"central lumen {info['lumen_diameter_mm']:g} mm, {info['body_length_mm']:.2f} mm long")
-    print(f"  from the tube end: base piece {info['base_length_mm']:g} mm")
+    print(f"  from the tube end: base piece {info['base_length_mm']:g} mm; each section's bending plane turned "
+          f"{info['section_plane_offset_deg']:g}° from the one before")
     for k, s in enumerate(info["sections"], 1):
         print(f"    section {k}: arc {s['arc_length_mm']:.2f} mm of {s['joints']} joints, "
               f"{PLANE_WORDS.get(s['plane'], s['plane'] + ' plane')}, up to ±{s['bend_limit_deg']:.0f}°")
-        if k == 1:
+        if k < len(info["sections"]):
             print(f"    connector {info['connector_length_mm']:g} mm")
     print(f"    needle {info['needle_length_mm']:g} mm; base to needle tip {info['total_length_mm']:.2f} mm")
     print(f"  tendons at {info['tendon_radius_mm']:g} mm from the axis, on a {info['wheel_radius_mm']:g} mm wheel: "

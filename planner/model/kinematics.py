@@ -1,8 +1,10 @@
-"""Forward kinematics of the two-section robot, written once in CasADi.
+"""Forward kinematics of the 2- or 3-section robot, written once in CasADi.
 
 Frames (a contract: plans and the rig rely on them): the base frame sits at the distal end of the rigid tube with z along
 the tube towards the tip. Section 1 bends in the y-z plane (theta1 > 0 towards +y), section 2 in
-its own x-z plane (theta2 > 0 towards +x). The straight robot's needle tip is at
+its own x-z plane (theta2 > 0 towards +x) with the paper's plane offset of 90 deg; in general
+each section's plane is the previous one's rotated about the local z by the robot's
+``section_plane_offset_rad`` (:mod:`planner.model.robot`). The straight robot's needle tip is at
 (0, 0, total_length_mm).
 
 Every number the planner uses (tips, body points, Jacobians) comes from these expressions through
@@ -19,7 +21,7 @@ import casadi as ca
 import numpy as np
 
 from planner.core.tolerances import tol
-from planner.model.robot import Robot
+from planner.model.robot import Robot, plane_angle_deg
 
 
 def sinc(x):
@@ -50,7 +52,9 @@ def rot_z(a):
 def arc_transform(plane: str, phi, a):
     """(4, 4) pose of the end of a circular arc of length ``a`` mm bent by ``phi`` rad.
 
-    ``plane='yz'``: bends towards +y (rotation about -x); ``'xz'``: towards +x (about +y).
+    ``plane='yz'``: bends towards +y (rotation about -x); ``'xz'``: towards +x (about +y); any other
+    plane (psi from +y towards +x, :func:`planner.model.robot.plane_angle_deg`) is the 'yz' arc
+    rotated about z: ``rot_z(-psi) @ arc_yz @ rot_z(psi)``, so the frame does not twist.
     Position (1 - cos phi) / phi * a = a * (phi/2) * sinc(phi/2)^2 lateral, a * sinc(phi) axial.
     """
     lateral = a * (phi / 2) * sinc(phi / 2) ** 2
@@ -58,18 +62,37 @@ def arc_transform(plane: str, phi, a):
     if plane == "yz":
         T = rot_x(-phi)
         T[1, 3] = lateral
-    else:
+    elif plane == "xz":
         T = rot_y(phi)
         T[0, 3] = lateral
+    else:
+        T = rot_x(-phi)
+        T[1, 3] = lateral
+        T[2, 3] = axial
+        return _rot_z_exact(-plane_angle_deg(plane)) @ T @ _rot_z_exact(plane_angle_deg(plane))
     T[2, 3] = axial
     return T
 
 
+def _rot_z_exact(psi_deg: float) -> ca.DM:
+    """(4, 4) numeric rotation about z by ``psi_deg``, with exact 0 and +-1 at multiples of 90 deg."""
+    q = psi_deg / 90.0
+    if abs(q - round(q)) < 1e-12:
+        c, s = [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)][int(round(q)) % 4]
+    else:
+        c, s = np.cos(np.radians(psi_deg)), np.sin(np.radians(psi_deg))
+    return ca.DM([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+
+
 def _pieces(robot: Robot) -> list[tuple[float, tuple[str, int] | None]]:
-    """The centreline, base to needle tip, as (length_mm, None for straight | (plane, section))."""
-    s1, s2 = robot.sections
-    return [(robot.base_length_mm, None), (s1.arc_length_mm, (s1.plane, 0)), (robot.connector_length_mm, None),
-            (s2.arc_length_mm, (s2.plane, 1)), (robot.needle_length_mm, None)]
+    """The centreline, base to needle tip, as (length_mm, None for straight | (plane, section)):
+    base piece, section 1, then a connector and the next section for each later one, needle."""
+    out = [(robot.base_length_mm, None)]
+    for k, sec in enumerate(robot.sections):
+        if k > 0:
+            out.append((robot.connector_length_mm, None))
+        out.append((sec.arc_length_mm, (sec.plane, k)))
+    return out + [(robot.needle_length_mm, None)]
 
 
 def _piece_step(length_mm: float, arc, a, theta):
@@ -80,18 +103,22 @@ def _piece_step(length_mm: float, arc, a, theta):
     return arc_transform(plane, theta[k] * (a / length_mm), a)
 
 
-def frame_at_arclength(robot: Robot, s_mm: float, theta1, theta2):
+def frame_at_arclength(robot: Robot, s_mm: float, *theta):
     """(4, 4) CasADi pose in the base frame of the centreline point at arclength ``s_mm``.
 
-    ``s_mm`` is a number in [0, total_length_mm]; theta1/theta2 may be symbols.
+    ``s_mm`` is a number in [0, total_length_mm]; ``theta`` the bends theta1, theta2[, theta3]
+    (one per section; numbers or symbols).
     """
+    if len(theta) != robot.n_sections:
+        raise ValueError(f"frame_at_arclength: {len(theta)} bends for a {robot.n_sections}-section robot")
+    theta1 = theta[0]
     T = ca.SX.eye(4) if isinstance(theta1, ca.SX) else ca.MX.eye(4)
     remaining = float(s_mm)
     for length, arc in _pieces(robot):
         if length <= 0:
             continue
         a = min(remaining, length)
-        T = T @ _piece_step(length, arc, a, (theta1, theta2))
+        T = T @ _piece_step(length, arc, a, theta)
         remaining -= a
         if remaining <= 0:
             break
@@ -111,14 +138,15 @@ def body_sample_arclengths(robot: Robot, spacing_mm: float = 1.0) -> np.ndarray:
 class Kinematics:
     """CasADi kinematics of one robot. Build with :func:`kinematics_for` (cached per robot).
 
-    Functions (all take ``theta`` = [theta1, theta2] rad as a (2,) vector), each built on first use
+    Functions (all take ``theta`` = [theta1, theta2(, theta3)] rad as an (n,) vector, n the robot's
+    sections), each built on first use
     (building the body's graphs takes ~0.1 s that ``espin robot fk`` need not pay):
 
     - ``tip_pose_fn(theta) -> tip2base (4, 4)``
     - ``tip_fn(theta) -> (tip_mm (3,), tip_dir (3,))`` needle tip position and unit direction
-    - ``tip_jac_fn(theta) -> (J_tip (3, 2), J_dir (3, 2))``
+    - ``tip_jac_fn(theta) -> (J_tip (3, n), J_dir (3, n))``
     - ``body_fn(theta) -> points_mm (3, K)`` centreline samples at ``self.body_s_mm``
-    - ``frames_fn(theta) -> 13 poses (4, 4)``: segment frames S0..S12 at their proximal origin
+    - ``frames_fn(theta) -> one pose (4, 4) a segment``: segment frames S0..S12 at their proximal origin
     """
 
     def __init__(self, robot: Robot, body_spacing_mm: float = 1.0):
@@ -127,12 +155,17 @@ class Kinematics:
 
     @functools.cached_property
     def _theta(self) -> ca.SX:
-        return ca.SX.sym("theta", 2)
+        return ca.SX.sym("theta", self.robot.n_sections)
+
+    def _bends(self) -> list:
+        """The entries of the symbolic theta, one a section."""
+        th = self._theta
+        return [th[k] for k in range(self.robot.n_sections)]
 
     @functools.cached_property
     def tip_pose_fn(self) -> ca.Function:
         th = self._theta
-        tip = frame_at_arclength(self.robot, self.robot.total_length_mm, th[0], th[1])
+        tip = frame_at_arclength(self.robot, self.robot.total_length_mm, *self._bends())
         return ca.Function("tip_pose", [th], [tip], ["theta"], ["tip2base"])
 
     @functools.cached_property
@@ -151,7 +184,7 @@ class Kinematics:
     @functools.cached_property
     def body_fn(self) -> ca.Function:
         th = self._theta
-        pts = [frame_at_arclength(self.robot, s, th[0], th[1])[:3, 3] for s in self.body_s_mm]
+        pts = [frame_at_arclength(self.robot, s, *self._bends())[:3, 3] for s in self.body_s_mm]
         return ca.Function("body", [th], [ca.horzcat(*pts)], ["theta"], ["points_mm"])
 
     @functools.cached_property
@@ -162,28 +195,29 @@ class Kinematics:
     @functools.cached_property
     def frames_fn(self) -> ca.Function:
         th = self._theta
-        frames = [frame_at_arclength(self.robot, s, th[0], th[1]) for s in self.robot.segment_arclengths_mm()]
+        frames = [frame_at_arclength(self.robot, s, *self._bends()) for s in self.robot.segment_arclengths_mm()]
         return ca.Function("frames", [th], frames)
 
     # ---- numeric wrappers ---------------------------------------------------------------
-    def tip(self, theta1: float, theta2: float) -> tuple[np.ndarray, np.ndarray]:
-        """Needle tip position (3,) mm and unit direction (3,) in the base frame."""
-        p, d = self.tip_fn([theta1, theta2])
+    def tip(self, *theta: float) -> tuple[np.ndarray, np.ndarray]:
+        """Needle tip position (3,) mm and unit direction (3,) in the base frame, for bends
+        theta1, theta2[, theta3] rad."""
+        p, d = self.tip_fn(list(theta))
         return np.asarray(p).ravel(), np.asarray(d).ravel()
 
-    def tip_pose(self, theta1: float, theta2: float) -> np.ndarray:
+    def tip_pose(self, *theta: float) -> np.ndarray:
         """tip2base (4, 4)."""
-        return np.asarray(self.tip_pose_fn([theta1, theta2]))
+        return np.asarray(self.tip_pose_fn(list(theta)))
 
-    def body_points(self, theta1: float, theta2: float) -> np.ndarray:
+    def body_points(self, *theta: float) -> np.ndarray:
         """Centreline samples (K, 3) mm in the base frame, base to needle tip."""
-        return np.asarray(self.body_fn([theta1, theta2])).T
+        return np.asarray(self.body_fn(list(theta))).T
 
-    def segment_frames(self, theta1: float, theta2: float) -> np.ndarray:
-        """Segment frames S0..S12 as (13, 4, 4) segment2base."""
-        return np.stack([np.asarray(F) for F in self.frames_fn([theta1, theta2])])
+    def segment_frames(self, *theta: float) -> np.ndarray:
+        """Segment frames S0..S12 (or more) as (segments, 4, 4) segment2base."""
+        return np.stack([np.asarray(F) for F in self.frames_fn(list(theta))])
 
-    def centreline_points(self, theta1: float, theta2: float, samples: int = 4001) -> np.ndarray:
+    def centreline_points(self, *theta: float, samples: int = 4001) -> np.ndarray:
         """(samples, 3) centreline points mm, evenly spaced in arclength from the base to the tip.
 
         One small Function per piece of the centreline, of (theta, distance into the piece),
@@ -192,13 +226,13 @@ class Kinematics:
         out = np.empty((samples, 3))
         start = 0.0
         prefix = np.eye(4)
-        theta = [float(theta1), float(theta2)]
+        theta = [float(t) for t in theta]
         for j, (length, arc) in enumerate(_pieces(self.robot)):
             if length <= 0:
                 continue
             end = start + length
             take = (s >= start) & (s <= end) if j == 0 else (s > start) & (s <= end)
-            step = _piece_step_fn(length, arc)
+            step = _piece_step_fn(length, arc, len(theta))
             if take.any():
                 n = int(take.sum())
                 ends = np.asarray(step.map(n)(theta, (s[take] - start)[None])).reshape(4, n, 4)[:, :, 3]  # (4, n)
@@ -207,16 +241,16 @@ class Kinematics:
             start = end
         return out
 
-    def centreline_length_mm(self, theta1: float, theta2: float, samples: int = 4001) -> float:
+    def centreline_length_mm(self, *theta: float, samples: int = 4001) -> float:
         """Length of the centreline, measured as the chord sum of a dense FK sampling (mm)."""
-        pts = self.centreline_points(theta1, theta2, samples)
+        pts = self.centreline_points(*theta, samples=samples)
         return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
 
 
 @lru_cache(maxsize=16)
-def _piece_step_fn(length_mm: float, arc) -> ca.Function:
-    """(theta (2,), a) -> (4, 4) motion ``a`` mm into one centreline piece of ``length_mm``."""
-    th, a = ca.SX.sym("theta", 2), ca.SX.sym("a")
+def _piece_step_fn(length_mm: float, arc, n_theta: int = 2) -> ca.Function:
+    """(theta (n_theta,), a) -> (4, 4) motion ``a`` mm into one centreline piece of ``length_mm``."""
+    th, a = ca.SX.sym("theta", n_theta), ca.SX.sym("a")
     return ca.Function("piece_step", [th, a], [_piece_step(length_mm, arc, a, th)])
 
 

@@ -5,8 +5,17 @@ would (``*_deg`` keys), converted on load. Geometry (centreline layout, base to 
 
     base piece -> section-1 arc (y-z plane) -> connector -> section-2 arc (x-z plane) -> needle
 
+with 2 or 3 sections (a third follows section 2 after another connector of the same length).
 Each section is a circular arc of fixed length ``joints * joint_pitch_mm``: the non-circular
 joints of the paper (eqs. 5-10) keep the centreline length constant under bending.
+
+Bending planes: a plane is named by the direction a positive bend moves the section, as an angle
+``psi`` from +y towards +x about the section's own z: 'yz' (psi = 0, towards +y), 'xz' (90, +x),
+'-yz' (180, -y), '-xz' (270, -x) or 'NNdeg' for any other angle. Section 1's plane is its
+``plane`` key; each later section's plane is the one before it rotated about z by
+``body.section_plane_offset_deg`` (90 in the paper: perpendicular planes; 0: all sections bend
+in one plane). A later section may still name its plane (the shipped file does); it must then be
+that rotation up to the sign of its bend (psi mod 180).
 """
 
 from __future__ import annotations
@@ -21,6 +30,36 @@ from planner.core.settings_file import read_toml
 from planner.model.servos import DEFAULT_SERVO, ServoModel, servo_model
 
 DEFAULT_ROBOT_TOML = "robot.toml"
+
+PLANE_ANGLES_DEG = {"yz": 0.0, "xz": 90.0, "-yz": 180.0, "-xz": 270.0}
+"""Named bending planes -> psi, deg: the direction of a positive bend from +y towards +x."""
+
+PAPER_PLANE_OFFSET_DEG = 90.0
+"""The angle between consecutive sections' bending planes in the paper (perpendicular)."""
+
+SECTION_COUNTS = (2, 3)
+"""How many bending sections a robot may have."""
+
+
+def plane_angle_deg(plane: str) -> float:
+    """psi (deg, in [0, 360)) of a plane name ('yz', 'xz', '-yz', '-xz', 'NNdeg'); ValueError if
+    it is none of them."""
+    if plane in PLANE_ANGLES_DEG:
+        return PLANE_ANGLES_DEG[plane]
+    if isinstance(plane, str) and plane.endswith("deg"):
+        v = float(plane[:-3])  # ValueError for a bad number
+        if math.isfinite(v):
+            return v % 360.0
+    raise ValueError(plane)
+
+
+def plane_for_angle(psi_deg: float) -> str:
+    """The plane name of a bend direction ``psi_deg`` (a named plane when it is one)."""
+    psi = psi_deg % 360.0
+    for name, a in PLANE_ANGLES_DEG.items():
+        if abs(psi - a) < 1e-9 or abs(psi - a - 360.0) < 1e-9:
+            return name
+    return f"{psi:g}deg"
 
 
 def _check_range(key: str, value, lo: float, hi: float, *, lo_open: bool = False) -> float:
@@ -41,9 +80,10 @@ class Section:
     """One tendon-driven bending section (a circular arc of fixed length)."""
 
     name: str
-    """'section1' (proximal) or 'section2' (distal)."""
+    """'section1' (proximal), 'section2', 'section3' (distal of three)."""
     plane: str
-    """Bending plane in the section's own base frame: 'yz' (bends to +y) or 'xz' (bends to +x)."""
+    """Bending plane in the section's own base frame: 'yz' (bends to +y), 'xz' (to +x), '-yz',
+    '-xz' or 'NNdeg' (towards the direction NN deg from +y towards +x); see the module docstring."""
     joints: int
     """Number of non-circular joints in the section."""
     bend_limit_rad: float
@@ -52,15 +92,18 @@ class Section:
     """Centreline length of the section, mm (constant under bending)."""
 
     def __post_init__(self):
-        if self.plane not in ("yz", "xz"):
-            raise ConfigError(f"robot.toml: section '{self.name}' plane must be 'yz' or 'xz', got {self.plane!r}")
+        try:
+            plane_angle_deg(self.plane)
+        except ValueError:
+            raise ConfigError(f"robot.toml: section '{self.name}' plane must be 'yz', 'xz', '-yz', '-xz' or an angle "
+                              f"such as '45deg', got {self.plane!r}") from None
         if self.joints < 1:
             raise ConfigError(f"robot.toml: section '{self.name}' joints must be >= 1, got {self.joints}")
 
 
 @dataclass(frozen=True)
 class Robot:
-    """Parameters of the two-section continuum robot. All lengths mm, all angles rad."""
+    """Parameters of the continuum robot (2 or 3 sections). All lengths mm, all angles rad."""
 
     name: str
     segments: int
@@ -81,7 +124,8 @@ class Robot:
     """Contact-line normalisation S = N * L, eq. (7)."""
     joint_limit_rad: float
     """Geometric rotation limit of one joint (paper: pi/4)."""
-    sections: tuple[Section, Section]
+    sections: tuple[Section, ...]
+    """The bending sections, base to tip (2 or 3)."""
     tendon_radius_mm: float
     """Radius at which the tendons pass through the segments."""
     wheel_radius_mm: float
@@ -94,11 +138,20 @@ class Robot:
     """Where the parameters came from (path), for messages only."""
     servo: str = DEFAULT_SERVO
     """The section servos' model (``actuation.servo``, a file of ``planner/data/servos/``)."""
+    section_plane_offset_rad: float = math.pi / 2
+    """Angle, rad in [0, pi], by which each section's bending plane is rotated about its own z from
+    the one before (``body.section_plane_offset_deg``; the paper's pi/2: perpendicular planes)."""
 
     def __post_init__(self):
+        if len(self.sections) not in SECTION_COUNTS:
+            raise ConfigError(f"robot.toml: {len(self.sections)} [[sections]] given; a robot has 2 or 3 bending sections")
+        if not (0.0 <= self.section_plane_offset_rad <= math.pi + 1e-12):
+            raise ConfigError(f"robot.toml: 'body.section_plane_offset_deg' = {math.degrees(self.section_plane_offset_rad):g} "
+                              f"is outside [0, 180]")
+        self._check_planes()
         if self.segments != 1 + sum(s.joints for s in self.sections):
             raise ConfigError(
-                f"robot.toml: 'segments' = {self.segments} must equal 1 + the joints of both sections "
+                f"robot.toml: 'segments' = {self.segments} must equal 1 + the joints of all sections "
                 f"({1 + sum(s.joints for s in self.sections)})"
             )
         for s in self.sections:
@@ -116,6 +169,22 @@ class Robot:
             raise ConfigError(f"robot.toml: actuation.ticks_per_rev = {self.ticks_per_rev} disagrees with the {model.name}'s "
                               f"{model.ticks_per_rev} ticks per turn (planner/data/servos/{model.key}.toml)")
 
+    def _check_planes(self) -> None:
+        """ConfigError unless each later section's plane is the previous one's rotated by the
+        offset, up to the sign of its bend (psi mod 180)."""
+        off = math.degrees(self.section_plane_offset_rad)
+        for prev, sec in zip(self.sections[:-1], self.sections[1:], strict=True):
+            gap = (plane_angle_deg(sec.plane) - plane_angle_deg(prev.plane) - off) % 180.0
+            if min(gap, 180.0 - gap) > 1e-6:
+                raise ConfigError(f"robot.toml: section '{sec.name}' plane {sec.plane!r} is not section '{prev.name}''s "
+                                  f"{prev.plane!r} rotated by section_plane_offset_deg = {off:g}; drop its 'plane' key "
+                                  f"(the offset sets it) or change the offset")
+
+    @property
+    def n_sections(self) -> int:
+        """How many bending sections (2 or 3): the length of every bend vector ``theta``."""
+        return len(self.sections)
+
     @property
     def servo_model(self) -> ServoModel:
         """The facts of the section servos' model (tick range, zero, ticks per turn, tables)."""
@@ -128,8 +197,11 @@ class Robot:
 
     @property
     def body_length_mm(self) -> float:
-        """Printed body from the tube end to the tip of section 2 (paper: 69.3 mm)."""
-        return self.base_length_mm + self.sections[0].arc_length_mm + self.connector_length_mm + self.sections[1].arc_length_mm
+        """Printed body from the tube end to the tip of the last section (paper: 69.3 mm)."""
+        length = self.base_length_mm + self.sections[0].arc_length_mm
+        for sec in self.sections[1:]:
+            length = length + self.connector_length_mm + sec.arc_length_mm
+        return length
 
     @property
     def total_length_mm(self) -> float:
@@ -137,8 +209,9 @@ class Robot:
         return self.body_length_mm + self.needle_length_mm
 
     @property
-    def bend_limits_rad(self) -> tuple[float, float]:
-        return (self.sections[0].bend_limit_rad, self.sections[1].bend_limit_rad)
+    def bend_limits_rad(self) -> tuple[float, ...]:
+        """Largest |bend| of each section, rad, base to tip."""
+        return tuple(s.bend_limit_rad for s in self.sections)
 
     @property
     def contact_distance_mm(self) -> float:
@@ -160,6 +233,8 @@ class Robot:
         d.pop("source")
         if d["servo"] == DEFAULT_SERVO:  # the shipped model leaves every robot's hash as it is
             d.pop("servo")
+        if d["section_plane_offset_rad"] == math.pi / 2:  # the paper's planes leave every robot's hash as it is
+            d.pop("section_plane_offset_rad")
         d["sections"] = [asdict(s) for s in self.sections]
         return d
 
@@ -175,30 +250,40 @@ def _get(table: dict, key: str, where: str):
     return table[key]
 
 
+def _section_from_dict(s: dict, i: int, pitch_mm: float, offset_deg: float, prev: Section | None) -> Section:
+    """Section ``i`` of the [[sections]] tables; a later section without a ``plane`` key gets the
+    previous one's rotated by ``offset_deg``."""
+    where = f"sections[{i}]."
+    joints = _get(s, "joints", where)
+    if not isinstance(joints, int) or not 1 <= joints <= 50:
+        raise ConfigError(f"robot.toml: '{where}joints' = {joints!r} must be an integer in [1, 50]")
+    if prev is None or "plane" in s:
+        plane = str(_get(s, "plane", where))
+    else:
+        plane = plane_for_angle(plane_angle_deg(prev.plane) + offset_deg)
+    return Section(
+        name=str(s.get("name", f"section{i + 1}")),
+        plane=plane,
+        joints=joints,
+        bend_limit_rad=math.radians(_check_range(where + "bend_limit_deg", _get(s, "bend_limit_deg", where), 0.0, 180.0, lo_open=True)),
+        arc_length_mm=joints * pitch_mm,
+    )
+
+
 def robot_from_dict(cfg: dict, source: str = "<dict>") -> Robot:
     """Build and validate a Robot from the parsed TOML structure (degrees in ``*_deg`` keys)."""
     body = _get(cfg, "body", "")
     joint = _get(cfg, "joint", "")
     act = _get(cfg, "actuation", "")
     secs = _get(cfg, "sections", "")
-    if not isinstance(secs, list) or len(secs) != 2:
-        raise ConfigError("robot.toml: exactly two [[sections]] tables are required (section1, section2)")
+    if not isinstance(secs, list) or len(secs) not in SECTION_COUNTS:
+        raise ConfigError("robot.toml: two or three [[sections]] tables are required (section1, section2[, section3])")
     pitch = _check_range("body.joint_pitch_mm", _get(body, "joint_pitch_mm", "body."), 0.5, 50.0)
+    offset_deg = _check_range("body.section_plane_offset_deg",
+                              body.get("section_plane_offset_deg", PAPER_PLANE_OFFSET_DEG), 0.0, 180.0)
     sections = []
     for i, s in enumerate(secs):
-        where = f"sections[{i}]."
-        joints = _get(s, "joints", where)
-        if not isinstance(joints, int) or not 1 <= joints <= 50:
-            raise ConfigError(f"robot.toml: '{where}joints' = {joints!r} must be an integer in [1, 50]")
-        sections.append(
-            Section(
-                name=str(s.get("name", f"section{i + 1}")),
-                plane=str(_get(s, "plane", where)),
-                joints=joints,
-                bend_limit_rad=math.radians(_check_range(where + "bend_limit_deg", _get(s, "bend_limit_deg", where), 0.0, 180.0, lo_open=True)),
-                arc_length_mm=joints * pitch,
-            )
-        )
+        sections.append(_section_from_dict(s, i, pitch, offset_deg, sections[-1] if sections else None))
     segments = _get(body, "segments", "body.")
     if not isinstance(segments, int):
         raise ConfigError(f"robot.toml: 'body.segments' must be an integer, got {segments!r}")
@@ -225,6 +310,7 @@ def robot_from_dict(cfg: dict, source: str = "<dict>") -> Robot:
         motor_max_accel_rad_s2=rng("actuation.motor_max_accel_rad_s2", _get(act, "motor_max_accel_rad_s2", "actuation."), 0.0, 1e5, lo_open=True),
         source=source,
         servo=str(act.get("servo", DEFAULT_SERVO)),
+        section_plane_offset_rad=math.radians(offset_deg),
     )
 
 

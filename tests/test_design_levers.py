@@ -1,0 +1,157 @@
+"""The design levers of robot.toml against closed forms: the angle between the sections' bending
+planes (``body.section_plane_offset_deg``), the tube tilt range, and a third bending section."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+
+from planner.batch.design_space import designs, parse_vary
+from planner.core.errors import ConfigError
+from planner.core.settings_file import read_toml
+from planner.model.body import body_model_for
+from planner.model.kinematics import kinematics_for
+from planner.model.robot import DEFAULT_ROBOT_TOML, load_robot, robot_from_dict
+from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
+from planner.planning.pipeline import insertion_settings
+
+
+def shipped_table() -> dict:
+    table, _ = read_toml(None, "planner", DEFAULT_ROBOT_TOML)
+    return copy.deepcopy(table)
+
+
+def robot_with(offset_deg: float | None = None, sections: int = 2, drop_planes: bool = True):
+    """The shipped robot with the plane offset and the number of sections changed (a third
+    section is a copy of the second)."""
+    t = shipped_table()
+    if offset_deg is not None:
+        t["body"]["section_plane_offset_deg"] = offset_deg
+    while len(t["sections"]) < sections:
+        t["sections"].append({**t["sections"][-1], "name": f"section{len(t['sections']) + 1}"})
+    if drop_planes:
+        for s in t["sections"][1:]:
+            s.pop("plane", None)
+    t["body"]["segments"] = 1 + sum(s["joints"] for s in t["sections"])
+    return robot_from_dict(t, source="test")
+
+
+def _axis_angle(axis, angle) -> np.ndarray:
+    k = np.asarray(axis, float)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def chain_oracle(robot, theta, psi_deg) -> tuple[np.ndarray, np.ndarray]:
+    """Tip (3,) and direction (3,) of base -> arcs (each bending towards psi from +y to +x, in its
+    own frame) with connectors between them -> needle, composed with numpy rotations."""
+    R, p = np.eye(3), np.array([0.0, 0.0, robot.base_length_mm])
+    for k, (sec, th, psi) in enumerate(zip(robot.sections, theta, np.radians(psi_deg), strict=True)):
+        if k > 0:
+            p = p + R[:, 2] * robot.connector_length_mm
+        u = np.array([math.sin(psi), math.cos(psi), 0.0])
+        rad = sec.arc_length_mm / th
+        p = p + R @ (rad * (1 - math.cos(th)) * u + rad * math.sin(th) * np.array([0.0, 0.0, 1.0]))
+        R = R @ _axis_angle(np.cross([0.0, 0.0, 1.0], u), th)
+    return p + R[:, 2] * robot.needle_length_mm, R[:, 2]
+
+
+# ---- the angle between the bending planes ------------------------------------------------------
+def test_default_offset_is_the_paper_and_leaves_the_robot_as_it_was(robot):
+    assert robot.section_plane_offset_rad == math.pi / 2
+    assert [s.plane for s in robot.sections] == ["yz", "xz"]
+    assert "section_plane_offset_rad" not in robot.to_dict()  # the hash of every existing plan holds
+    same = robot_with(90.0)
+    assert same.sha256 == robot.sha256 and [s.plane for s in same.sections] == ["yz", "xz"]
+
+
+def test_offset_zero_bends_both_sections_in_one_plane_closed_form():
+    robot = robot_with(0.0)
+    assert [s.plane for s in robot.sections] == ["yz", "yz"]
+    kin = kinematics_for(robot)
+    b, l1, c, l2, n = (robot.base_length_mm, robot.sections[0].arc_length_mm, robot.connector_length_mm,
+                       robot.sections[1].arc_length_mm, robot.needle_length_mm)
+    for t1, t2 in [(0.4, 0.3), (-0.5, 0.2), (0.52, 0.52)]:
+        # two coplanar arcs in the y-z plane: lateral y and axial z of each piece at heading phi
+        y = l1 / t1 * (1 - math.cos(t1)) + c * math.sin(t1) + l2 / t2 * (math.cos(t1) - math.cos(t1 + t2)) \
+            + n * math.sin(t1 + t2)
+        z = b + l1 / t1 * math.sin(t1) + c * math.cos(t1) + l2 / t2 * (math.sin(t1 + t2) - math.sin(t1)) \
+            + n * math.cos(t1 + t2)
+        p, d = kin.tip(t1, t2)
+        np.testing.assert_allclose(p, [0.0, y, z], atol=1e-9)
+        np.testing.assert_allclose(d, [0.0, math.sin(t1 + t2), math.cos(t1 + t2)], atol=1e-12)  # bends add
+
+
+@pytest.mark.parametrize("offset_deg", [90.0, 45.0, 120.0, 180.0])
+def test_offset_rotates_section2_plane_closed_form(offset_deg):
+    robot = robot_with(offset_deg)
+    kin = kinematics_for(robot)
+    for t1, t2 in [(0.3, -0.4), (-0.2, 0.5)]:
+        p, d = kin.tip(t1, t2)
+        q, e = chain_oracle(robot, (t1, t2), (0.0, offset_deg))
+        np.testing.assert_allclose(p, q, atol=1e-9)
+        np.testing.assert_allclose(d, e, atol=1e-12)
+    # from straight, section 2 moves the tip along (sin offset, cos offset) in x-y
+    p, _ = kin.tip(0.0, 0.3)
+    lateral = p[:2] / np.linalg.norm(p[:2])
+    np.testing.assert_allclose(lateral, [math.sin(math.radians(offset_deg)), math.cos(math.radians(offset_deg))],
+                               atol=1e-12)
+    assert kin.centreline_length_mm(0.4, -0.5, samples=2001) == pytest.approx(robot.total_length_mm, abs=1e-3)
+
+
+def test_offset_90_is_the_shipped_kinematics_exactly(kin):
+    other = kinematics_for(robot_with(90.0))
+    for th in [(0.3, -0.4), (0.52, 0.1)]:
+        assert np.array_equal(other.tip(*th)[0], kin.tip(*th)[0])
+        assert np.array_equal(other.body_points(*th), kin.body_points(*th))
+
+
+def test_body_points_of_a_coplanar_robot_stay_in_its_plane():
+    robot = robot_with(0.0)
+    kin = kinematics_for(robot)
+    bm = body_model_for(kin)
+    E = np.eye(4)
+    pts = bm.body_points([20.0, 0.0, 0.45, -0.3], E)
+    assert np.abs(pts[:, 0]).max() < 1e-9  # no x anywhere: both sections bend in y-z
+    caps = bm.capsules([20.0, 0.0, 0.45, 0.45], E)
+    tip, _ = kin.tip(0.45, 0.45)
+    body_end = caps.p1_mm[[i for i, part in enumerate(caps.parts) if part == "needle"][0]]
+    np.testing.assert_allclose(body_end, tip + [0.0, 0.0, 20.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("bad", [-10.0, 181.0, float("nan"), "ninety"])
+def test_bad_offset_is_a_one_line_error(bad):
+    with pytest.raises(ConfigError) as e:
+        robot_with(bad)
+    assert "section_plane_offset_deg" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_named_plane_that_disagrees_with_the_offset_is_refused():
+    with pytest.raises(ConfigError, match="section2.*drop its 'plane' key"):
+        robot_with(0.0, drop_planes=False)  # the shipped file names section 2 'xz'
+    swapped = shipped_table()  # x-z then y-z: perpendicular too, the offset holds
+    swapped["sections"][0]["plane"], swapped["sections"][1]["plane"] = "xz", "yz"
+    assert [s.plane for s in robot_from_dict(swapped).sections] == ["xz", "yz"]
+
+
+def test_design_sweep_varies_the_offset_and_refuses_a_bad_one():
+    grid = designs(parse_vary(["section_plane_offset_deg=0,45,90,200"]))
+    planes = [[s.plane for s in d.robot.sections] if d.robot else None for d in grid]
+    assert planes[:3] == [["yz", "yz"], ["yz", "45deg"], ["yz", "xz"]]
+    assert grid[2].robot.sha256 == load_robot().sha256  # 90 is the shipped robot
+    assert not grid[3].buildable and "section_plane_offset_deg" in grid[3].refusal
+
+
+# ---- the tube tilt range ----------------------------------------------------------------------
+def test_design_sweep_tilts_the_tube_up_to_20_deg_and_refuses_beyond_the_limit():
+    grid = designs(parse_vary(["tube_tilt_deg=0,10,20"]))
+    assert [d.tube_tilt_deg for d in grid] == [0.0, 10.0, 20.0] and all(d.buildable for d in grid)
+    assert insertion_settings(tube_tilt_deg=20.0).max_tilt_rad == pytest.approx(math.radians(20.0))
+    with pytest.raises(ConfigError) as e:
+        designs(parse_vary([f"tube_tilt_deg=10,{MAX_TUBE_TILT_DEG + 5:g}"]))
+    assert "tube_tilt_deg" in str(e.value) and f"{MAX_TUBE_TILT_DEG:g}" in str(e.value) and "\n" not in str(e.value)
+    with pytest.raises(ConfigError, match="--tube-tilt-deg"):
+        insertion_settings(tube_tilt_deg=MAX_TUBE_TILT_DEG + 1)
