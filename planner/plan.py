@@ -1,5 +1,10 @@
 """The plan file (contract ``espin.plan/1``): types, JSON schema validation, atomic load/save.
 
+A plan for a robot of three bending sections is ``espin.plan/2``: the same file with the columns
+``theta3_rad`` and ``ticks3`` on every segment and a ``section3`` tick map in its calibration
+block (:data:`FORMAT_3`). A plan without them is ``espin.plan/1``, written exactly as before, so
+every 2-section plan and reader is unchanged; a /1 reader refuses a /2 file by its format.
+
 A plan is a list of segments (``insertion`` then ``sweep``), each a table of equal-length knot
 columns (``t_s``, ``depth_mm``, ``roll_rad``, ``theta1_rad``, ``theta2_rad``, ``ticks1``,
 ``ticks2``, plus ``tip_mm``/``base2phantom`` for insertion and ``footprint_mm`` for sweep), and the
@@ -50,14 +55,19 @@ from planner.core.hashing import sha256_json
 from planner.core.version import __version__
 
 FORMAT = "espin.plan/1"
+FORMAT_3 = "espin.plan/2"
+"""The format of a plan for a 3-section robot (:data:`THIRD_SECTION_COLUMNS` on every segment)."""
+FORMATS = (FORMAT, FORMAT_3)
 SCALAR_COLUMNS = ("t_s", "depth_mm", "roll_rad", "theta1_rad", "theta2_rad")
-INT_COLUMNS = ("ticks1", "ticks2")
+INT_COLUMNS = ("ticks1", "ticks2", "ticks3")
+THIRD_SECTION_COLUMNS = ("theta3_rad", "ticks3")
+"""The columns a 3-section plan (``espin.plan/2``) adds to every segment."""
 BOOL_COLUMNS = ("jet",)
 TILT_COLUMNS = ("tilt_x_rad", "tilt_y_rad")
 """Optional constant columns of a plan whose tube is tilted about the entry point (absent: 0)."""
 JET_DEFAULT = {"insertion": False, "sweep": True}
 """Whether the jet is on at a knot of a segment that has no ``jet`` column, by kind."""
-REQUIRED_COLUMNS = SCALAR_COLUMNS + INT_COLUMNS
+REQUIRED_COLUMNS = SCALAR_COLUMNS + INT_COLUMNS[:2]
 KIND_COLUMNS = {"insertion": ("tip_mm", "base2phantom"), "sweep": ("footprint_mm",)}
 MESH_PATH_KEYS = ("path", "path_abs", "path_rel")
 """The phantom block's paths of the mesh: as given, absolute, relative to the plan file's folder.
@@ -146,9 +156,19 @@ class Plan:
         """The first segment of ``kind`` or None."""
         return next((s for s in self.segments if s.kind == kind), None)
 
+    @property
+    def n_sections(self) -> int:
+        """Bending sections the plan drives: 3 when its segments carry ``theta3_rad``, else 2."""
+        return 3 if any("theta3_rad" in s.knots for s in self.segments) else 2
+
+    @property
+    def format(self) -> str:
+        """``espin.plan/1`` for 2 sections, ``espin.plan/2`` for 3."""
+        return FORMAT_3 if self.n_sections == 3 else FORMAT
+
     def to_dict(self) -> dict:
         d = {
-            "format": FORMAT,
+            "format": self.format,
             "espin_version": __version__,
             "created_utc": self.created_utc,
             "robot": self.robot,
@@ -175,15 +195,15 @@ class Plan:
 
 
 def validate_plan_dict(d: dict) -> None:
-    """Raise PlanFileError (one line: where and what) unless ``d`` follows espin.plan/1."""
-    if not isinstance(d, dict) or d.get("format") != FORMAT:
+    """Raise PlanFileError (one line: where and what) unless ``d`` follows espin.plan/1 (or /2)."""
+    if not isinstance(d, dict) or d.get("format") not in FORMATS:
         got = d.get("format") if isinstance(d, dict) else type(d).__name__
-        raise PlanFileError(f"not an espin plan: format is {got!r}, expected {FORMAT!r}")
+        raise PlanFileError(f"not an espin plan: format is {got!r}, expected {FORMAT!r} (or {FORMAT_3!r})")
     validator = jsonschema.Draft202012Validator(plan_schema())
     err = jsonschema.exceptions.best_match(validator.iter_errors(d))
     if err is not None:
         where = "/".join(str(p) for p in err.absolute_path) or "<top>"
-        raise PlanFileError(f"plan does not match {FORMAT} at {where}: {err.message[:200]}")
+        raise PlanFileError(f"plan does not match {d['format']} at {where}: {err.message[:200]}")
     for i, s in enumerate(d["segments"]):
         lengths = {k: len(v) for k, v in s["knots"].items()}
         if len(set(lengths.values())) != 1:
@@ -194,7 +214,7 @@ def _digest_body(d: dict) -> dict:
     """What the digest covers, from a plan's ``to_dict()``."""
     phantom = d.get("phantom")
     return {
-        "format": FORMAT,
+        "format": d["format"],
         "robot": {k: d["robot"].get(k) for k in ("sha256", "parameters")},
         "segments": d["segments"],
         "phantom": None if phantom is None else {k: v for k, v in phantom.items() if k not in MESH_PATH_KEYS},

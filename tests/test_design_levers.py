@@ -155,3 +155,141 @@ def test_design_sweep_tilts_the_tube_up_to_20_deg_and_refuses_beyond_the_limit()
     assert "tube_tilt_deg" in str(e.value) and f"{MAX_TUBE_TILT_DEG:g}" in str(e.value) and "\n" not in str(e.value)
     with pytest.raises(ConfigError, match="--tube-tilt-deg"):
         insertion_settings(tube_tilt_deg=MAX_TUBE_TILT_DEG + 1)
+
+
+# ---- a third bending section ------------------------------------------------------------------
+def planar_chain(robot, theta) -> tuple[float, float, float]:
+    """(y, z, heading) of the needle tip of a robot whose sections all bend in the y-z plane:
+    base, then each arc (radius L/theta) and the connector after it, then the needle."""
+    y, z, h = 0.0, robot.base_length_mm, 0.0
+    for k, (sec, t) in enumerate(zip(robot.sections, theta, strict=True)):
+        if k > 0:
+            y, z = y + robot.connector_length_mm * math.sin(h), z + robot.connector_length_mm * math.cos(h)
+        rad = sec.arc_length_mm / t
+        y, z, h = y + rad * (math.cos(h) - math.cos(h + t)), z + rad * (math.sin(h + t) - math.sin(h)), h + t
+    n = robot.needle_length_mm
+    return y + n * math.sin(h), z + n * math.cos(h), h
+
+
+def test_three_sections_are_a_longer_robot_with_a_third_servo():
+    robot = robot_with(None, 3)
+    assert robot.n_sections == 3 and [s.plane for s in robot.sections] == ["yz", "xz", "-yz"]
+    assert robot.segments == 19 and len(robot.segment_arclengths_mm()) == 19
+    two = load_robot()
+    extra = robot.connector_length_mm + robot.sections[2].arc_length_mm
+    assert robot.total_length_mm == pytest.approx(two.total_length_mm + extra)
+    assert robot.segment_arclengths_mm()[:13] == two.segment_arclengths_mm()  # the first 13 origins hold
+    assert robot.sha256 != two.sha256
+
+
+def test_three_coplanar_sections_make_a_planar_arc_chain_closed_form():
+    robot = robot_with(0.0, 3)
+    kin = kinematics_for(robot)
+    for theta in [(0.3, 0.3, 0.3), (0.5, -0.2, 0.4), (-0.1, 0.25, -0.45)]:
+        y, z, h = planar_chain(robot, theta)
+        p, d = kin.tip(*theta)
+        np.testing.assert_allclose(p, [0.0, y, z], atol=1e-9)
+        np.testing.assert_allclose(d, [0.0, math.sin(h), math.cos(h)], atol=1e-12)
+    assert kin.centreline_length_mm(0.5, -0.2, 0.4, samples=3001) == pytest.approx(robot.total_length_mm, abs=1e-3)
+
+
+@pytest.mark.parametrize("offset_deg", [90.0, 60.0])
+def test_three_sections_at_an_offset_against_rotation_matrices(offset_deg):
+    robot = robot_with(offset_deg, 3)
+    kin = kinematics_for(robot)
+    for theta in [(0.3, -0.4, 0.5), (-0.2, 0.5, -0.35)]:
+        p, d = kin.tip(*theta)
+        q, e = chain_oracle(robot, theta, (0.0, offset_deg, 2 * offset_deg))
+        np.testing.assert_allclose(p, q, atol=1e-9)
+        np.testing.assert_allclose(d, e, atol=1e-12)
+
+
+def test_bending_only_the_third_section_is_one_circular_arc():
+    """theta = (0, 0, t): straight up to section 3, which is an arc of radius L3/t in its plane
+    (-y at the paper's offset, 180 deg from section 1's), then the straight needle."""
+    robot = robot_with(None, 3)
+    kin = kinematics_for(robot)
+    bm = body_model_for(kin)
+    t, depth = 0.45, 12.0
+    L3 = robot.sections[2].arc_length_mm
+    rad = L3 / t
+    z0 = robot.total_length_mm - robot.needle_length_mm - L3  # where section 3 starts
+    p, d = kin.tip(0.0, 0.0, t)
+    np.testing.assert_allclose(p, [0.0, -(rad * (1 - math.cos(t)) + 3.0 * math.sin(t)),
+                                   z0 + rad * math.sin(t) + 3.0 * math.cos(t)], atol=1e-9)
+    np.testing.assert_allclose(d, [0.0, -math.sin(t), math.cos(t)], atol=1e-12)
+    # the body model's dense points on section 3 lie on that circle (phantom = entry frame here)
+    pts = bm.body_points([depth, 0.0, 0.0, 0.0, t], np.eye(4))
+    on3 = (kin.body_s_mm > z0) & (kin.body_s_mm < z0 + L3)
+    u = kin.body_s_mm[on3] - z0
+    expect = np.c_[np.zeros_like(u), -rad * (1 - np.cos(u / rad)), depth + z0 + rad * np.sin(u / rad)]
+    np.testing.assert_allclose(pts[on3], expect, atol=1e-9)
+    assert on3.sum() >= L3 - 1 and np.abs(pts[kin.body_s_mm <= z0, :2]).max() < 1e-12  # straight before it
+    caps = bm.capsules([depth, 0.0, 0.0, 0.0, t], np.eye(4))
+    parts = list(caps.parts)
+    assert parts.count("S17") == 1 and "S18" not in parts and parts[-2:] == ["needle", "rigid_tube"]
+    np.testing.assert_allclose(caps.p1_mm[parts.index("needle")], p + [0.0, 0.0, depth], atol=1e-9)
+
+
+def test_a_two_section_configuration_is_refused_by_a_three_section_body():
+    bm = body_model_for(kinematics_for(robot_with(None, 3)))
+    with pytest.raises(ConfigError, match=r"\(K, 5\) = \(depth_mm, roll_rad, theta1_rad, theta2_rad, theta3_rad\)"):
+        bm.capsules([10.0, 0.0, 0.1, 0.2], np.eye(4))
+
+
+@pytest.fixture(scope="module")
+def wide_tube():
+    from lumens import straight_lumen
+
+    from planner.world.clearance.collision import CollisionModel
+    L = straight_lumen(radius_mm=15.0, length_mm=150.0, sections=48, step_mm=5.0)
+    return L, CollisionModel(L.wall, L.mesh)
+
+
+def test_three_section_certificate_in_a_straight_tube_closed_form(wide_tube):
+    """Three coplanar bends of one sign, held at depth 10 mm in a centred round tube of radius R:
+    the lateral offset grows monotonically to the tip, so the closest point is the body's distal
+    end (R - y_end - r) or the needle tip (R - y_tip - r_needle), from the planar chain."""
+    from planner.world.clearance.certify import certify_brute_force, certify_motion
+    L, cm = wide_tube
+    robot = robot_with(0.0, 3)
+    kin = kinematics_for(robot)
+    theta = (0.08, 0.06, 0.1)
+    y_tip, _, h = planar_chain(robot, theta)
+    y_end = y_tip - robot.needle_length_mm * math.sin(h)
+    expect = min(L.radius_mm - y_end - robot.radius_mm, L.radius_mm - y_tip - robot.needle_diameter_mm / 2)
+    Q = np.array([[10.0, 0.0, *theta], [10.0, 0.0, *theta]])
+    cert = certify_motion(cm, kin, Q, L.entry2phantom, margin_mm=1.0)
+    sagitta = max(s.arc_length_mm / s.joints * abs(t) / s.joints / 8 for s, t in zip(robot.sections, theta, strict=True))
+    assert cert.ok and expect - L.facet_mm - sagitta - 1e-9 <= cert.min_clearance_mm <= expect + 1e-9
+    assert not certify_motion(cm, kin, Q, L.entry2phantom, margin_mm=expect + 0.01).ok
+    # a motion of all five coordinates: branch and bound finds the brute-force minimum
+    Q = np.array([[0.0, 0.0, 0.0, 0.0, 0.0], [20.0, 0.4, 0.1, -0.12, 0.15], [25.0, -0.2, -0.1, 0.1, -0.08]])
+    cert = certify_motion(cm, kin, Q, L.entry2phantom)
+    C, S = certify_brute_force(cm, kin, Q, L.entry2phantom)
+    assert S.shape[1] == 5 and cert.samples == len(S) and np.isclose(cert.min_clearance_mm, C.min(), atol=1e-12)
+
+
+def test_design_sweep_varies_the_section_count():
+    grid = designs(parse_vary(["n_sections=2,3"]))
+    assert [d.robot.n_sections for d in grid] == [2, 3] and all(d.buildable for d in grid)
+    assert grid[0].robot.sha256 == load_robot().sha256  # 2 is the shipped robot
+    three = grid[1].robot
+    assert [s.plane for s in three.sections] == ["yz", "xz", "-yz"] and three.segments == 19
+    assert three.sections[2].joints == three.sections[1].joints
+    # with the offset varied too, the third plane follows it; with the bend limit, every section has it
+    grid = designs(parse_vary(["n_sections=3", "section_plane_offset_deg=0", "bend_limit_deg=50"]))
+    assert [s.plane for s in grid[0].robot.sections] == ["yz", "yz", "yz"]
+    assert grid[0].robot.bend_limits_rad == pytest.approx((math.radians(50),) * 3)
+
+
+def test_a_three_section_design_is_not_planned_but_said_so():
+    from planner.batch.design_run import _plannable, _unplanned_row
+    from planner.planning.insertion import check_plannable
+    grid = designs(parse_vary(["n_sections=2,3"]))
+    assert [_plannable(d) for d in grid] == [True, False]
+    row = _unplanned_row(grid[1])
+    assert row["reason"] == "unplanned" and not row["reachable"] and "2 sections" in row["message"]
+    with pytest.raises(ConfigError, match="plans 2-section robots") as e:
+        check_plannable(grid[1].robot)
+    assert "\n" not in str(e.value)

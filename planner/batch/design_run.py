@@ -32,6 +32,7 @@ from planner.core.atomic import atomic_write_text
 from planner.core.errors import ConfigError, EspinError
 from planner.model.kinematics import kinematics_for
 from planner.model.tube_tilt import plan_tilt, segment_tilt, tilt_angle_rad
+from planner.planning.insertion import PLANNED_SECTION_COUNTS
 from planner.plan import load_plan
 from planner.world.clearance.certify import certify_motion
 from planner.world.clearance.collision import CollisionModel
@@ -85,6 +86,17 @@ def _refused_row(design: Design) -> dict:
             "reachable": False, "reason": "unbuildable", "message": design.refusal, "via_design": ""}
 
 
+def _plannable(design: Design) -> bool:
+    """Whether the insertion planner plans ``design`` (buildable, and a section count it is written for)."""
+    return design.buildable and design.robot.n_sections in PLANNED_SECTION_COUNTS
+
+
+def _unplanned_row(design: Design) -> dict:
+    return {"design": design.id, **{f: v for f, v in design.values}, "phantom": "", "target": "",
+            "reachable": False, "reason": "unplanned", "via_design": "",
+            "message": f"a {design.robot.n_sections}-section robot can be built but the insertion planner plans 2 sections"}
+
+
 def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, list[float]]],
                settings: BatchSettings = BatchSettings(sweep_mode="none"),
                options: RunOptions = RunOptions()) -> DesignResult:
@@ -96,11 +108,17 @@ def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, li
     grid = designs(vary, options.robot_toml)
     if not any(d.buildable for d in grid):
         raise ConfigError(f"no design of the grid can be built ({grid[0].refusal}); change the --vary values")
+    if not any(_plannable(d) for d in grid):
+        raise ConfigError("no design of the grid can be planned: the insertion planner plans 2-section robots; "
+                          "vary n_sections=2 too")
     out_dir = Path(out_dir)
     rows, executor, items_run = [], "serial", 0
     for n, d in enumerate(grid, 1):
         if not d.buildable:
             rows.append(_refused_row(d))
+            continue
+        if not _plannable(d):
+            rows.append(_unplanned_row(d))
             continue
         ddir = out_dir / "designs" / d.id
         toml = atomic_write_text(ddir / "robot.toml", robot_toml_text(d))
@@ -136,7 +154,7 @@ def unoffered_rows(grid: list[Design], rows: list[dict]) -> list[dict]:
             offered.setdefault(r["design"], set()).add((r["phantom"], r["target"]))
     extra = []
     for d in grid:
-        if not d.buildable:
+        if not _plannable(d):
             continue
         for (phantom, target), like in items.items():
             if (phantom, target) in offered.get(d.id, set()):

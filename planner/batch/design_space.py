@@ -7,8 +7,10 @@ designer uses (:data:`ALIASES`): ``bend_limit_deg`` (both sections), ``section_l
 sections: a whole number of joints of the robot's pitch), ``outer_diameter_mm`` (the body, the
 rigid tube it rides on, and the tendon radius in proportion), ``section_plane_offset_deg`` (the
 angle between consecutive sections' bending planes, 0 to 180: the later sections' ``plane`` keys
-are dropped so that the offset sets them). ``tube_tilt_deg`` is a planning option, not a robot
-field (the rigid tube may pivot about the entry point).
+are dropped so that the offset sets them), ``n_sections`` (2 or 3 bending sections: a third is a
+copy of the last one, its plane set by the offset, after another connector; one servo each).
+``tube_tilt_deg`` is a planning option, not a robot field (the rigid tube may pivot about the entry
+point).
 
 A design the joint cannot build is refused with the reason, from the joint-profile equations
 (planner.model.joint_profile): each joint must turn its share of the section's bend within the
@@ -30,7 +32,7 @@ from planner.core.errors import ConfigError, EspinError
 from planner.core.hashing import sha256_json
 from planner.core.settings_file import read_toml
 from planner.model.joint_profile import closing_angle_rad, critical_N
-from planner.model.robot import DEFAULT_ROBOT_TOML, PAPER_PLANE_OFFSET_DEG, Robot, robot_from_dict
+from planner.model.robot import DEFAULT_ROBOT_TOML, PAPER_PLANE_OFFSET_DEG, SECTION_COUNTS, Robot, robot_from_dict
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
 
 ALIASES = {
@@ -43,6 +45,9 @@ ALIASES = {
 
 OPTIONAL_FIELDS = {"body.section_plane_offset_deg": PAPER_PLANE_OFFSET_DEG}
 """robot.toml keys a file may leave out (the robot then has this value): they can be varied anyway."""
+
+SECTION_COUNT_FIELD = "n_sections"
+"""The field that sets how many [[sections]] the robot has (not a key of robot.toml: its tables)."""
 
 PLANNING_FIELDS = {"tube_tilt_deg": (0.0, MAX_TUBE_TILT_DEG)}
 """Fields that are planning options, not robot parameters, with their allowed range."""
@@ -132,6 +137,19 @@ def _set(table: dict, key: str, value: float, source: str) -> None:
     node[leaf] = _like(node[leaf], value, key)
 
 
+def _set_section_count(table: dict, value: float) -> None:
+    """Give ``table`` ``value`` [[sections]]: drop the distal ones, or append copies of the last
+    (named sectionK, no ``plane`` key so that the plane offset sets its plane)."""
+    if value != int(value) or int(value) not in SECTION_COUNTS:
+        raise ConfigError(f"n_sections = {value:g}: a robot has 2 or 3 bending sections (one servo each at the rig)")
+    secs = table["sections"]
+    del secs[int(value):]
+    while len(secs) < int(value):
+        extra = {k: v for k, v in secs[-1].items() if k != "plane"}
+        secs.append({**extra, "name": f"section{len(secs) + 1}"})
+    table["body"]["segments"] = 1 + sum(s["joints"] for s in secs)
+
+
 def _like(old, value: float, key: str):
     """``value`` as the type the file holds (an integer field stays an integer)."""
     if isinstance(old, int):
@@ -145,6 +163,9 @@ def apply(base: dict, changes: list[tuple[str, float]], source: str) -> dict:
     """A copy of robot.toml table ``base`` with ``changes`` (field, value) made."""
     table = copy.deepcopy(base)
     for field, value in changes:
+        if field == SECTION_COUNT_FIELD:
+            _set_section_count(table, value)
+            continue
         key = ALIASES.get(field, field)
         _set(table, key, value, source)
         if key == "body.outer_diameter_mm":
@@ -186,7 +207,7 @@ def joint_parameters(robot: Robot) -> dict:
 def check_fields(base: dict, vary: list[tuple[str, list[float]]], source: str) -> None:
     """ConfigError for a field that robot.toml does not have (a typo is the user's, not a design's)."""
     for field, _values in vary:
-        if field in PLANNING_FIELDS:
+        if field in PLANNING_FIELDS or field == SECTION_COUNT_FIELD:
             continue
         key = ALIASES.get(field, field)
         parts = key.split(".")
@@ -201,7 +222,8 @@ def check_fields(base: dict, vary: list[tuple[str, list[float]]], source: str) -
             continue
         if node is None or isinstance(node, (bool, dict, list, str)):
             raise ConfigError(f"--vary {field}: {source} has no numeric field {key!r}; name one such as "
-                              f"bend_limit_deg, section_length_mm, outer_diameter_mm, section_plane_offset_deg, joint.N, body.needle_length_mm "
+                              f"bend_limit_deg, section_length_mm, outer_diameter_mm, section_plane_offset_deg, n_sections, joint.N, "
+                              f"body.needle_length_mm "
                               f"or tube_tilt_deg")
 
 

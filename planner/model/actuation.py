@@ -95,7 +95,7 @@ class TickMap:
                 "direction": self.direction, "backlash_ticks": self.backlash_ticks}
 
 
-def default_tick_maps(robot: Robot) -> tuple[TickMap, TickMap]:
-    """Nominal tick maps for both sections (the servo's zero, positive direction), used by the planner
-    when no rig calibration is given."""
-    return TickMap.for_robot(robot), TickMap.for_robot(robot)
+def default_tick_maps(robot: Robot) -> tuple[TickMap, ...]:
+    """Nominal tick maps for every section (the servo's zero, positive direction), used by the
+    planner when no rig calibration is given: one a section (2 or 3)."""
+    return tuple(TickMap.for_robot(robot) for _ in robot.sections)

@@ -1,6 +1,7 @@
 """The robot body as capsules in the phantom frame (numbers for FCL, symbols for the optimiser).
 
-A configuration is ``q = (depth_mm, roll_rad, theta1_rad, theta2_rad)``; the base frame sits in the
+A configuration is ``q = (depth_mm, roll_rad, theta1_rad, theta2_rad)`` (a 3-section robot adds
+``theta3_rad``: ``q`` has 2 + n entries, n the robot's sections); the base frame sits in the
 phantom at ``base2phantom = entry2phantom @ base2entry(depth_mm, roll_rad)`` (planner.model.kinematics).
 A tilted tube (``tilt_rad = (tilt_x_rad, tilt_y_rad)``, one for a whole motion) pivots about the
 entry origin: ``base2entry(depth_mm, roll_rad, tilt_x_rad, tilt_y_rad)``.
@@ -74,22 +75,20 @@ class _Piece:
     part: str
     radius_mm: float
     section: int | None
-    """0/1 for a piece of bending section 1/2 (its chord gets a sagitta), None for straight."""
+    """0, 1, 2 for a piece of bending section 1, 2, 3 (its chord gets a sagitta), None for straight."""
     arc_length_mm: float
 
 
 def _pieces(robot: Robot) -> list[_Piece]:
     """Centreline pieces base -> needle tip, one capsule each (see module docstring)."""
-    s1, s2 = robot.sections
     seg_s = robot.segment_arclengths_mm()
     raw: list[tuple[float, float, int | None, float]] = []
     a = 0.0
-    layout = [
-        (robot.base_length_mm, None, 1),
-        (s1.arc_length_mm, 0, s1.joints),
-        (robot.connector_length_mm, None, 1),
-        (s2.arc_length_mm, 1, s2.joints),
-    ]
+    layout = [(robot.base_length_mm, None, 1)]
+    for k, sec in enumerate(robot.sections):
+        if k > 0:
+            layout.append((robot.connector_length_mm, None, 1))
+        layout.append((sec.arc_length_mm, k, sec.joints))
     for length, section, n in layout:
         if length <= 0:
             continue
@@ -116,12 +115,15 @@ def body_radius_mm(robot: Robot, s_mm) -> np.ndarray:
 
 
 def centreline_in_phantom_fn(robot: Robot, arclengths_mm) -> ca.Function:
-    """CasADi Function (q (4,) = [depth_mm, roll_rad, theta1_rad, theta2_rad], entry2phantom (4, 4))
-    -> (points_mm (3, N) the centreline at ``arclengths_mm (N,)`` in the phantom frame, axial_mm
-    (1, N) their coordinate along the entry axis, > 0 ahead of the entry plane)."""
-    q = ca.SX.sym("q", 4)
+    """CasADi Function (q (2 + n,) = [depth_mm, roll_rad, theta1_rad, theta2_rad(, theta3_rad)],
+    entry2phantom (4, 4)) -> (points_mm (3, N) the centreline at ``arclengths_mm (N,)`` in the
+    phantom frame, axial_mm (1, N) their coordinate along the entry axis, > 0 ahead of the entry
+    plane)."""
+    n = robot.n_sections
+    q = ca.SX.sym("q", 2 + n)
     E = ca.SX.sym("entry2phantom", 4, 4)
-    base = ca.horzcat(*[frame_at_arclength(robot, float(s), q[2], q[3])[:, 3] for s in arclengths_mm])  # (4, N)
+    bends = [q[2 + k] for k in range(n)]
+    base = ca.horzcat(*[frame_at_arclength(robot, float(s), *bends)[:, 3] for s in arclengths_mm])  # (4, N)
     entry = base2entry(q[0], q[1]) @ base  # homogeneous points in the entry frame
     return ca.Function("centreline_in_phantom", [q, E], [(E @ entry)[:3, :], entry[2, :]], ["q", "entry2phantom"],
                        ["points_mm", "axial_mm"])
@@ -137,13 +139,15 @@ def _check_entry2phantom(entry2phantom) -> np.ndarray:
     return T
 
 
-def check_configurations(q) -> np.ndarray:
-    """``q`` (4,) or (K, 4) as a float (K, 4) array; raise ConfigError naming what is wrong."""
+def check_configurations(q, n_sections: int = 2) -> np.ndarray:
+    """``q`` (2 + n,) or (K, 2 + n) as a float (K, 2 + n) array (n = ``n_sections``); raise
+    ConfigError naming what is wrong."""
     Q = np.asarray(q, float)
     if Q.ndim == 1:
         Q = Q[None, :]
-    if Q.ndim != 2 or Q.shape[1] != 4:
-        raise ConfigError(f"configurations must be (K, 4) = (depth_mm, roll_rad, theta1_rad, theta2_rad), got shape {Q.shape}")
+    if Q.ndim != 2 or Q.shape[1] != 2 + n_sections:
+        bends = ", ".join(f"theta{k + 1}_rad" for k in range(n_sections))
+        raise ConfigError(f"configurations must be (K, {2 + n_sections}) = (depth_mm, roll_rad, {bends}), got shape {Q.shape}")
     if not np.all(np.isfinite(Q)):
         raise ConfigError("configurations contain NaN or infinity")
     return Q
@@ -151,6 +155,8 @@ def check_configurations(q) -> np.ndarray:
 
 class BodyModel:
     """Capsule and point models of one robot's body. Build with :func:`body_model_for` (cached).
+
+    ``q`` has 2 + n entries (depth, roll, one bend a section); 4 for the paper's two sections.
 
     - :meth:`capsules` ``(q (4,) or (K, 4), entry2phantom (4, 4), tilt_rad=(0, 0)) -> Capsules``
     - :attr:`points_fn` CasADi ``(q (4,), entry2phantom (4, 4)) -> points_mm (3, P)``: the dense
@@ -167,13 +173,15 @@ class BodyModel:
         self._pieces = _pieces(robot)
         s_knots = [p.s0_mm for p in self._pieces] + [self._pieces[-1].s1_mm]
         self.knot_s_mm = np.array(s_knots)
-        th = ca.SX.sym("theta", 2)
-        pts = ca.horzcat(*[frame_at_arclength(robot, s, th[0], th[1])[:3, 3] for s in s_knots])
-        q = ca.SX.sym("q", 4)
+        n = robot.n_sections
+        self.n_q = 2 + n  # entries of a configuration: depth, roll and one bend a section
+        th = ca.SX.sym("theta", n)
+        pts = ca.horzcat(*[frame_at_arclength(robot, s, *[th[k] for k in range(n)])[:3, 3] for s in s_knots])
+        q = ca.SX.sym("q", 2 + n)
         E = ca.SX.sym("entry2phantom", 4, 4)
         B2E = base2entry(q[0], q[1])
         # Knot points and the base z axis, in the entry frame and in the phantom frame.
-        base_knots = ca.Function("knots_base", [th], [pts])(q[2:4])
+        base_knots = ca.Function("knots_base", [th], [pts])(q[2:2 + n])
         hom = ca.vertcat(base_knots, ca.DM.ones(1, len(s_knots)))
         knots_entry = (B2E @ hom)[:3, :]
         self._knots_fn = ca.Function("knots_entry", [q], [knots_entry, B2E[:3, 2], B2E[:3, 3]])
@@ -203,7 +211,7 @@ class BodyModel:
         Returns a single-configuration :class:`Capsules` for ``q`` of shape (4,), a batch otherwise.
         """
         single = np.asarray(q).ndim == 1
-        Q = check_configurations(q)
+        Q = check_configurations(q, self.n_q - 2)
         E = _check_entry2phantom(entry2phantom)
         tilt = check_tilt(tilt_rad)
         K = len(Q)
@@ -260,14 +268,14 @@ class BodyModel:
     def body_points(self, q, entry2phantom, tilt_rad=(0.0, 0.0)) -> np.ndarray:
         """Dense centreline samples (P, 3) mm in the phantom frame for one configuration ``q`` (4,),
         the tube tilted by ``tilt_rad``."""
-        Q = check_configurations(q)
+        Q = check_configurations(q, self.n_q - 2)
         E = _tube_frame(_check_entry2phantom(entry2phantom), check_tilt(tilt_rad))
         return self._numeric(self.points_fn)(Q[0], E)[0].T
 
     def points_batch(self, Q: np.ndarray, entry2phantom, tilt_rad=(0.0, 0.0)) -> np.ndarray:
         """Dense centreline samples (K, P, 3) mm in the phantom frame for configurations (K, 4), the
         tube tilted by ``tilt_rad`` (tilt_x_rad, tilt_y_rad)."""
-        Q = check_configurations(Q)
+        Q = check_configurations(Q, self.n_q - 2)
         E = _tube_frame(_check_entry2phantom(entry2phantom), check_tilt(tilt_rad))
         out = self._numeric(self.points_fn)(Q.T, E)[0]
         return out.reshape(3, len(Q), -1).transpose(1, 2, 0)

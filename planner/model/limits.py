@@ -61,15 +61,17 @@ MAX_SEGMENT_S = 2 * 3600.0
 its setpoints at the stream rate would not fit in memory)."""
 
 
-def plan_tick_maps(plan: Plan, robot: Robot) -> tuple[TickMap, TickMap]:
-    """The tick maps the plan's ``ticks1/ticks2`` were made with (its calibration block, else the
-    robot's nominal maps). PlanFileError for an incomplete or invalid block."""
+def plan_tick_maps(plan: Plan, robot: Robot) -> tuple[TickMap, ...]:
+    """The tick maps the plan's ``ticks1/ticks2(/ticks3)`` were made with (its calibration block,
+    else the robot's nominal maps), one a section of ``robot``. PlanFileError for an incomplete or
+    invalid block."""
     cal = plan.calibration
     if not cal:
         return default_tick_maps(robot)
+    names = [f"section{k + 1}" for k in range(robot.n_sections)]
     try:
         return tuple(TickMap(**{k: cal[s][k] for k in ("ticks_per_rad", "zero_ticks", "direction")},
-                             backlash_ticks=cal[s].get("backlash_ticks", 0.0)) for s in ("section1", "section2"))
+                             backlash_ticks=cal[s].get("backlash_ticks", 0.0)) for s in names)
     except (KeyError, TypeError) as e:
         raise PlanFileError(f"plan file: calibration block is incomplete ({e}); plan again") from None
     except PlanFileError:
@@ -116,6 +118,9 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
         i = int(far[0])
         out.append(f"{kind} depth_mm[{i}] = {depth[i]:g} mm is beyond the {robot.rigid_tube_length_mm:g} mm rigid "
                    "tube and the robot on it")
+    missing = [f"theta{k + 1}_rad" for k in range(robot.n_sections) if f"theta{k + 1}_rad" not in knots]
+    if missing:
+        return out + [f"{kind} has no {missing[0]} column: the plan is not for this {robot.n_sections}-section robot"]
     for k, sec in enumerate(robot.sections):
         theta = np.asarray(knots[f"theta{k + 1}_rad"], float)
         over = np.nonzero(np.abs(theta) > sec.bend_limit_rad + 1e-9)[0]
@@ -125,7 +130,8 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
                        f"±{math.degrees(sec.bend_limit_rad):.1f}° bend limit of {sec.name}")
         ticks = np.asarray(knots[f"ticks{k + 1}"], np.int64)
         servo_lo, servo_hi = robot.servo_model.tick_range
-        lo, hi = max(tick_ranges[k][0], servo_lo), min(tick_ranges[k][1], servo_hi)
+        rig_lo, rig_hi = tick_ranges[k] if k < len(tick_ranges) else (servo_lo, servo_hi)
+        lo, hi = max(rig_lo, servo_lo), min(rig_hi, servo_hi)
         outside = np.nonzero((ticks < lo) | (ticks > hi))[0]
         if len(outside):
             i = int(outside[0])
@@ -221,10 +227,11 @@ def plan_entry2phantom(plan: Plan) -> np.ndarray:
     return np.asarray(ph.get("entry2phantom", np.eye(4).ravel()), float).reshape(4, 4)
 
 
-def _tips_mm(base2phantom: np.ndarray, theta1_rad, theta2_rad, kin: Kinematics) -> np.ndarray:
-    """(K, 3) the tip in the phantom's frame at each knot: the kinematics of its bends in its frame."""
-    return np.stack([(Bk @ np.append(kin.tip(a, b)[0], 1.0))[:3]
-                     for Bk, a, b in zip(base2phantom, theta1_rad, theta2_rad, strict=True)])
+def _tips_mm(base2phantom: np.ndarray, knots: dict, kin: Kinematics) -> np.ndarray:
+    """(K, 3) the tip in the phantom's frame at each knot: the kinematics of its bends
+    (``theta1_rad``, ``theta2_rad``[, ``theta3_rad``] of ``knots``) in its frame."""
+    bends = zip(*[knots[f"theta{k + 1}_rad"] for k in range(kin.robot.n_sections)], strict=True)
+    return np.stack([(Bk @ np.append(kin.tip(*th)[0], 1.0))[:3] for Bk, th in zip(base2phantom, bends, strict=True)])
 
 
 def insertion_poses(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> tuple[np.ndarray, np.ndarray]:
@@ -232,7 +239,7 @@ def insertion_poses(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> 
     ``roll_rad`` and the tilt columns in ``entry2phantom``, tip_mm (K, 3) in the phantom's frame
     from the bends)."""
     B = base2phantom_batch(entry2phantom, knots["depth_mm"], knots["roll_rad"], *segment_tilt(knots))
-    return B, _tips_mm(B, knots["theta1_rad"], knots["theta2_rad"], kin)
+    return B, _tips_mm(B, knots, kin)
 
 
 def pose_findings(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> list[str]:
@@ -247,7 +254,7 @@ def pose_findings(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> li
         findings.append("insertion: base2phantom does not match depth_mm/roll_rad" +
                         ("/tilt_x_rad/tilt_y_rad" if any(tilt) else ""))
     # the tip from the recorded frames: a wrong frame is named above, not twice
-    tips = _tips_mm(knots["base2phantom"], knots["theta1_rad"], knots["theta2_rad"], kin)
+    tips = _tips_mm(knots["base2phantom"], knots, kin)
     err = np.linalg.norm(tips - knots["tip_mm"], axis=1)
     if err.max(initial=0.0) > POSE_TOL_MM:
         i = int(np.argmax(err))

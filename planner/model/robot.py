@@ -219,13 +219,14 @@ class Robot:
         return self.N * self.joint_pitch_mm
 
     def segment_arclengths_mm(self) -> list[float]:
-        """Centreline arclength (mm, from the base frame) of the proximal origin of each segment S0..S12."""
-        s1, s2 = self.sections
+        """Centreline arclength (mm, from the base frame) of the proximal origin of each segment
+        S0..S12 (S0..S18 with a third section): S0, then one a joint of each section."""
         out = [0.0]
-        a0 = self.base_length_mm
-        out += [a0 + (j + 1) * s1.arc_length_mm / s1.joints for j in range(s1.joints)]
-        a1 = a0 + s1.arc_length_mm + self.connector_length_mm
-        out += [a1 + (j + 1) * s2.arc_length_mm / s2.joints for j in range(s2.joints)]
+        start = self.base_length_mm
+        for k, sec in enumerate(self.sections):
+            if k > 0:  # past the section before and the connector after it
+                start = start + self.sections[k - 1].arc_length_mm + self.connector_length_mm
+            out += [start + (j + 1) * sec.arc_length_mm / sec.joints for j in range(sec.joints)]
         return out
 
     def to_dict(self) -> dict:

@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from planner.core.casadi_buffer import Chunked
-from planner.core.errors import CertificationError, InfeasibleError
+from planner.core.errors import CertificationError, ConfigError, InfeasibleError
 from planner.model.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
 from planner.model.body import body_model_for
 from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics_for, tube2phantom
@@ -93,6 +93,18 @@ def _tube_free_depth_mm(collision, entry2phantom: np.ndarray, robot: Robot, marg
     return float(a[bad[0]] - 0.5) if len(bad) else float(a[-1])
 
 
+PLANNED_SECTION_COUNTS = (2,)
+"""Bending sections the insertion optimiser is written for; a 3-section robot's model, body,
+certificate, plan file and rig exist, its optimiser not yet."""
+
+
+def check_plannable(robot: Robot) -> None:
+    """ConfigError (one line) unless the insertion planner can plan for ``robot``."""
+    if robot.n_sections not in PLANNED_SECTION_COUNTS:
+        raise ConfigError(f"the insertion planner plans 2-section robots; {robot.source} has {robot.n_sections} "
+                          "sections (its kinematics, body model, certificate, plan format and rig are supported)")
+
+
 class InsertionPlanner:
     """Plans insertions into one phantom. Build once per phantom; call :meth:`plan` per target.
 
@@ -104,6 +116,7 @@ class InsertionPlanner:
     def __init__(self, phantom, robot: Robot, settings: InsertionSettings = InsertionSettings(),
                  routes: list[tuple[np.ndarray, np.ndarray]] | None = None, use_cache: bool = True,
                  search: PushSearchSettings = PushSearchSettings()):
+        check_plannable(robot)
         clock = _Clock()
         self.route_names = tuple(getattr(r, "name", "") for r in routes or [])
         """The targets whose routes the smooth SDF covers (what a refusal certificate rebuilds it from)."""

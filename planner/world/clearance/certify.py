@@ -93,7 +93,7 @@ class Certificate:
 
 
 def interpolate(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, step_mm: float, tilt_rad=(0.0, 0.0)):
-    """Fine interpolation of knots ``Q`` (K, 4): samples (S, 4), their knot index (S,) and
+    """Fine interpolation of knots ``Q`` (K, 2 + n): samples (S, 2 + n), their knot index (S,) and
     parameter t (S,), such that no body point moves more than ``step_mm`` between samples (the
     tube tilted by ``tilt_rad`` (tilt_x_rad, tilt_y_rad) about the entry origin throughout).
 
@@ -118,7 +118,10 @@ def interpolate(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, step_
         pts = bm.points_batch(S, entry2phantom, tilt_rad).transpose(2, 0, 1)  # (3, S, P)
         move = np.linalg.norm(np.diff(pts, axis=1), axis=0).max(axis=1)
         dq = np.abs(np.diff(S, axis=0))
-        move = np.maximum(move, dq[:, 0]) + r_max * (dq[:, 1] + dq[:, 2] + dq[:, 3])
+        turn = dq[:, 1]  # roll and every bend, summed in order
+        for k in range(2, dq.shape[1]):
+            turn = turn + dq[:, k]
+        move = np.maximum(move, dq[:, 0]) + r_max * turn
         # Worst step within each knot interval; refine the intervals that are too coarse.
         worst = np.zeros(K - 1)
         np.maximum.at(worst, knot[:-1], move)
@@ -130,7 +133,8 @@ def interpolate(kin: Kinematics, Q: np.ndarray, entry2phantom: np.ndarray, step_
 
 def certify_motion(model: CollisionModel, kin: Kinematics, Q, entry2phantom, margin_mm: float = 0.0,
                    step_mm: float = tol.certify_step_mm, tilt_rad=(0.0, 0.0)) -> Certificate:
-    """Certify the motion through configurations ``Q`` (K, 4) in the phantom of ``model``.
+    """Certify the motion through configurations ``Q`` (K, 4), or (K, 5) for a 3-section robot,
+    in the phantom of ``model``.
 
     ``entry2phantom`` (4, 4) places the entry frame; ``margin_mm`` is the clearance the verdict
     requires (ok means min clearance >= margin_mm); ``step_mm`` bounds body-point motion between
@@ -139,7 +143,7 @@ def certify_motion(model: CollisionModel, kin: Kinematics, Q, entry2phantom, mar
     :class:`Certificate`.
     """
     t0 = time.perf_counter()
-    Q = check_configurations(Q)
+    Q = check_configurations(Q, kin.robot.n_sections)
     if not (math.isfinite(margin_mm)):
         raise ConfigError(f"margin_mm must be finite, got {margin_mm}")
     if not (0 < step_mm <= 5.0):
@@ -264,7 +268,7 @@ def motion_clears(model: CollisionModel, kin: Kinematics, Q, entry2phantom, marg
     yes/no version of :func:`certify_motion` (same samples, same bounds), which stops at the first
     sample closer than the margin and never refines an interval that cannot be. For sampling
     planners that ask this of many short motions."""
-    Q = check_configurations(Q)
+    Q = check_configurations(Q, kin.robot.n_sections)
     E = np.asarray(entry2phantom, float)
     S, _, _ = interpolate(kin, Q, E, step_mm, tilt_rad)
     search = _MinimumSearch(model, body_model_for(kin).capsules(S, E, tilt_rad))
@@ -276,7 +280,7 @@ def certify_brute_force(model: CollisionModel, kin: Kinematics, Q, entry2phantom
                         tilt_rad=(0.0, 0.0)):
     """Reference: exact clearance of every capsule at every sample (S, M) and the samples (S, 4).
     Slow; for tests and benchmarks of :func:`certify_motion`."""
-    Q = check_configurations(Q)
+    Q = check_configurations(Q, kin.robot.n_sections)
     E = np.asarray(entry2phantom, float)
     S, _, _ = interpolate(kin, Q, E, step_mm, tilt_rad)
     return model.clearance(body_model_for(kin).capsules(S, E, tilt_rad)).clearance_mm, S
