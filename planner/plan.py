@@ -92,6 +92,9 @@ class Segment:
         if self.kind not in KIND_COLUMNS:
             raise PlanFileError(f"segment kind must be 'insertion' or 'sweep', got {self.kind!r}")
         missing = [c for c in REQUIRED_COLUMNS + KIND_COLUMNS[self.kind] if c not in self.knots]
+        third = [c for c in THIRD_SECTION_COLUMNS if c in self.knots]
+        if third:
+            missing += [c for c in THIRD_SECTION_COLUMNS if c not in self.knots]
         if missing:
             raise PlanFileError(f"{self.kind} segment lacks knot columns {missing}")
         self.knots = {k: np.asarray(v) for k, v in self.knots.items()}
@@ -103,6 +106,15 @@ class Segment:
 
     def __len__(self) -> int:
         return len(self.knots["t_s"])
+
+    @property
+    def n_sections(self) -> int:
+        """Bending sections the segment drives: 3 with ``theta3_rad``, else 2."""
+        return 3 if "theta3_rad" in self.knots else 2
+
+    def bends(self) -> np.ndarray:
+        """(K, n) float: the bends ``theta1_rad``, ``theta2_rad`` (, ``theta3_rad``) at each knot, rad."""
+        return np.column_stack([np.asarray(self.knots[f"theta{k + 1}_rad"], float) for k in range(self.n_sections)])
 
     @property
     def jet(self) -> np.ndarray:
@@ -156,10 +168,15 @@ class Plan:
         """The first segment of ``kind`` or None."""
         return next((s for s in self.segments if s.kind == kind), None)
 
+    def __post_init__(self):
+        counts = {s.n_sections for s in self.segments}
+        if len(counts) > 1:
+            raise PlanFileError("plan segments disagree on the bending sections: some carry theta3_rad, some do not")
+
     @property
     def n_sections(self) -> int:
         """Bending sections the plan drives: 3 when its segments carry ``theta3_rad``, else 2."""
-        return 3 if any("theta3_rad" in s.knots for s in self.segments) else 2
+        return self.segments[0].n_sections if self.segments else 2
 
     @property
     def format(self) -> str:

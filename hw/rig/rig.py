@@ -7,6 +7,9 @@ robot (or the plan's robot) differs.
 
 Bend angle <-> ticks for section k is a :class:`planner.model.actuation.TickMap` with
 ``ticks_per_rad = gain * (tendon_radius_mm / wheel_radius_mm) * ticks_per_rev / (2 pi)``.
+
+A rig has one servo a bending section: two for the paper's robot, three for a 3-section robot
+(``hw/data/rig-3section.toml``, its third servo on its own ID beside the stage's).
 """
 
 from __future__ import annotations
@@ -24,7 +27,10 @@ from planner.core.settings_file import read_toml, tomllib
 from planner.model.actuation import TickMap
 from planner.model.robot import Robot
 
-SECTIONS = ("section1", "section2")
+SECTIONS = ("section1", "section2", "section3")
+"""The section names of the servos, in order; a rig has the first 2 or 3 of them."""
+SERVO_COUNTS = (2, 3)
+"""How many section servos a rig may have (one a bending section of its robot)."""
 
 
 @dataclass(frozen=True)
@@ -32,7 +38,7 @@ class ServoConfig:
     """One section's servo and its calibration."""
 
     section: str
-    """'section1' or 'section2'."""
+    """'section1', 'section2' or 'section3'."""
     id: int
     """Dynamixel ID on the bus (0..252)."""
     zero_ticks: int
@@ -72,8 +78,8 @@ class Rig:
 
     robot_sha256: str
     """sha256 of the Robot (planner.model.robot.Robot.sha256) this rig was calibrated for."""
-    servos: tuple[ServoConfig, ServoConfig]
-    """Servo of section 1, servo of section 2 (in this order)."""
+    servos: tuple[ServoConfig, ...]
+    """Servo of section 1, of section 2 (and of section 3), in this order."""
     port: str = "/dev/ttyACM0"
     """Serial device of the OpenCM 9.04 (overridden by --port)."""
     baud: int = 1_000_000
@@ -114,11 +120,14 @@ class Rig:
     def __post_init__(self):
         if len(self.robot_sha256) != 64 or any(c not in "0123456789abcdef" for c in self.robot_sha256):
             raise ConfigError(f"rig.toml: robot_sha256 must be 64 hex digits, got {self.robot_sha256!r}")
-        if tuple(s.section for s in self.servos) != SECTIONS:
-            raise ConfigError(f"rig.toml: need exactly two [[servos]], section1 then section2; got "
+        if len(self.servos) not in SERVO_COUNTS or tuple(s.section for s in self.servos) != SECTIONS[:len(self.servos)]:
+            raise ConfigError(f"rig.toml: need two or three [[servos]], section1, section2 (, section3) in order; got "
                               f"{[s.section for s in self.servos]}")
-        if self.servos[0].id == self.servos[1].id:
-            raise ConfigError(f"rig.toml: both servos have id {self.servos[0].id}; give each section its own ID")
+        ids = [s.id for s in self.servos]
+        if len(set(ids)) != len(ids):
+            twice = next(i for i in ids if ids.count(i) > 1)
+            which = "both servos" if len(ids) == 2 else "two servos"
+            raise ConfigError(f"rig.toml: {which} have id {twice}; give each section its own ID")
         if self.protocol not in (1, 2):
             raise ConfigError(f"rig.toml: bus.protocol = {self.protocol!r} must be 1 or 2")
         if not 9600 <= self.baud <= 4_500_000:
@@ -155,16 +164,21 @@ class Rig:
         return self.ids + ([self.stage.id] if self.stage else []) + ([self.hv.board_id] if self.hv.output else [])
 
     def tick_map(self, robot: Robot, k: int) -> TickMap:
-        """TickMap of section ``k`` (0 or 1) for ``robot``."""
+        """TickMap of section ``k`` (0, 1 or 2) for ``robot``."""
         s = self.servos[k]
         return TickMap.for_robot(robot, s.zero_ticks, s.direction, s.gain, s.backlash_ticks,
                                  wheel_radius_mm=self.wheel_radius_mm)
 
-    def tick_maps(self, robot: Robot) -> tuple[TickMap, TickMap]:
-        return self.tick_map(robot, 0), self.tick_map(robot, 1)
+    def tick_maps(self, robot: Robot) -> tuple[TickMap, ...]:
+        """The TickMap of every section servo, section 1 first."""
+        return tuple(self.tick_map(robot, k) for k in range(len(self.servos)))
 
     def check_robot(self, robot: Robot) -> None:
-        """ConfigError unless this rig was calibrated for ``robot``."""
+        """ConfigError unless this rig was calibrated for ``robot`` (and has a servo a section)."""
+        if len(self.servos) != robot.n_sections:
+            raise ConfigError(f"{self.source} has {len(self.servos)} section servos but the robot model "
+                              f"({robot.source}) has {robot.n_sections} bending sections; pass the matching --rig and --robot "
+                              "(hw/data/rig-3section.toml and planner/data/robot-3section.toml for three)")
         if robot.sha256 != self.robot_sha256:
             raise ConfigError(
                 f"{self.source} was calibrated for robot {self.robot_sha256[:12]}, but the robot model is "
@@ -203,8 +217,8 @@ def rig_from_dict(cfg: dict, source: str = "<dict>") -> Rig:
     safety = cfg.get("safety", {})
     ins = cfg.get("insertion", {})
     servos = cfg.get("servos")
-    if not isinstance(servos, list) or len(servos) != 2:
-        raise ConfigError("rig.toml: exactly two [[servos]] tables are required (section1, section2)")
+    if not isinstance(servos, list) or len(servos) not in SERVO_COUNTS:
+        raise ConfigError("rig.toml: two or three [[servos]] tables are required (section1, section2[, section3])")
     svs = []
     for i, s in enumerate(servos):
         w = f"servos[{i}]."

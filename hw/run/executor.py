@@ -156,7 +156,7 @@ class Executor:
 
     def _describe(self, sp: Setpoints) -> dict:
         rate = np.abs(np.diff(sp.theta_rad, axis=0)) / np.maximum(np.diff(sp.t_s), 1e-12)[:, None] \
-            if len(sp) > 1 else np.zeros((1, 2))
+            if len(sp) > 1 else np.zeros((1, sp.theta_rad.shape[1]))
         manual = sp.kind != "sweep" and not self.with_stage
         return {"kind": sp.kind, "jet": sp.jet, "part": list(sp.part), "setpoints": len(sp),
                 "duration_s": sp.duration_s, "ticks_min": sp.sent_ticks.min(axis=0).tolist(),

@@ -32,13 +32,14 @@ def jet_runs(jet: np.ndarray) -> list[tuple[int, int, bool]]:
 
 
 def _phase(kind: str, t, theta, depth, rig: Rig, robot: Robot, home: tuple[float, bool], **kw) -> Setpoints:
-    """One phase of knots ``t (K,)``, ``theta (K, 2)``, ``depth (K,)`` on the stream grid; ``home``
-    = (the depth where the tube's mark reads 0, whether the stage drives the tube)."""
+    """One phase of knots ``t (K,)``, ``theta (K, n)`` (n sections), ``depth (K,)`` on the stream
+    grid; ``home`` = (the depth where the tube's mark reads 0, whether the stage drives the tube)."""
     maps = rig.tick_maps(robot)
+    n = theta.shape[1]
     tg, vals = resample(t, np.column_stack([theta, depth]), rig.stream_rate_hz)
-    th = vals[:, :2]
-    goal = np.stack([maps[k].to_ticks(th[:, k]) for k in range(2)], axis=1)
-    return Setpoints(kind, tg, th, vals[:, 2], goal, tick_maps=maps, stage=rig.stage if home[1] else None,
+    th = vals[:, :n]
+    goal = np.stack([maps[k].to_ticks(th[:, k]) for k in range(n)], axis=1)
+    return Setpoints(kind, tg, th, vals[:, n], goal, tick_maps=maps, stage=rig.stage if home[1] else None,
                      home_depth_mm=home[0], **kw)
 
 
@@ -46,7 +47,7 @@ def segment_phases(seg: Segment, index: int, rig: Rig, robot: Robot, home: tuple
     """The phases of one plan segment (``home`` as in :func:`_phase`)."""
     kn = seg.knots
     t = np.asarray(kn["t_s"], float)
-    theta = np.column_stack([np.asarray(kn["theta1_rad"], float), np.asarray(kn["theta2_rad"], float)])
+    theta = seg.bends()
     depth = np.asarray(kn["depth_mm"], float)
     runs = jet_runs(seg.jet)
     return [_phase(seg.kind, t[a:b + 1], theta[a:b + 1], depth[a:b + 1], rig, robot, home, jet=on, segment=index,
@@ -61,7 +62,7 @@ def retraction_phase(plan: Plan, rig: Rig, robot: Robot, home: tuple[float, bool
         raise PlanFileError("the plan has no insertion segment, so there is nothing to retract")
     kn = seg.knots
     t = np.asarray(kn["t_s"], float)
-    theta = np.column_stack([np.asarray(kn["theta1_rad"], float), np.asarray(kn["theta2_rad"], float)])[::-1]
+    theta = seg.bends()[::-1]
     return _phase("retraction", (t[-1] - t)[::-1], theta, np.asarray(kn["depth_mm"], float)[::-1], rig, robot, home,
                   segment=index)
 
@@ -73,7 +74,7 @@ def calibration_warnings(plan: Plan, rig: Rig, robot: Robot, kinds) -> list[str]
     for seg in plan.segments:
         if seg.kind not in kinds:
             continue
-        for k in range(2):
+        for k in range(seg.n_sections):
             theta = np.asarray(seg.knots[f"theta{k + 1}_rad"], float)
             diff = int(np.max(np.abs(maps[k].to_ticks(theta) - np.asarray(seg.knots[f"ticks{k + 1}"]))))
             if diff > 0:

@@ -65,13 +65,13 @@ class Setpoints:
     t_s: np.ndarray
     """(M,) time of each setpoint from the phase's start, s."""
     theta_rad: np.ndarray
-    """(M, 2) section bends, rad."""
+    """(M, n) section bends, rad (n = 2 or 3 sections)."""
     depth_mm: np.ndarray
     """(M,) insertion depth of the tube (the plan's depth_mm), mm."""
     goal_ticks: np.ndarray
-    """(M, 2) goal ticks from the rig's tick maps (before backlash compensation)."""
+    """(M, n) goal ticks from the rig's tick maps (before backlash compensation)."""
     sent_ticks: np.ndarray | None = None
-    """(M, 2) ticks actually sent (goal + backlash compensation); filled by apply_backlash()."""
+    """(M, n) ticks actually sent (goal + backlash compensation); filled by apply_backlash()."""
     jet: bool = False
     """Whether the jet (high voltage) is on during this phase."""
     segment: int = 0
@@ -211,7 +211,7 @@ def apply_backlash(setpoints: list[Setpoints], rig: Rig) -> None:
     start = [s.zero_ticks for s in rig.servos]
     for sp in setpoints:
         sp.sent_ticks = np.stack([compensate_backlash(sp.goal_ticks[:, k], rig.servos[k].backlash_ticks, start[k])
-                                  for k in range(2)], axis=1)
+                                  for k in range(len(rig.servos))], axis=1)
         start = list(sp.goal_ticks[-1])
 
 

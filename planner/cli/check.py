@@ -23,7 +23,7 @@ EXAMPLE = "espin check results/plan/plan.json"
 
 
 def add_arguments(p) -> None:
-    p.add_argument("plan", metavar="PLAN", nargs="?", default=None, help="plan file (espin.plan/1 JSON)")
+    p.add_argument("plan", metavar="PLAN", nargs="?", default=None, help="plan file (espin.plan/1 JSON, /2 for 3 sections)")
     p.add_argument("--phantom", metavar="MESH", default=None, help="the phantom mesh, if it moved since planning")
     p.add_argument("--robot", metavar="ROBOT_TOML", default=None, help="robot.toml to check against (default: shipped)")
     p.add_argument("--margin-mm", type=finite_float, default=None, help="clearance required, mm (default: the plan's own)")

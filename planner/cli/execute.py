@@ -33,7 +33,8 @@ COMMON_BAUDS = (1_000_000, 57_600, 115_200, 2_000_000, 3_000_000)
 
 
 def add_arguments(p) -> None:
-    p.add_argument("plan", metavar="PLAN", help="plan file (espin.plan/1 JSON) made by 'espin plan'")
+    p.add_argument("plan", metavar="PLAN", help="plan file (espin.plan/1 JSON, or /2 for a 3-section robot) made by "
+                                                "'espin plan'")
     p.add_argument("--port", required=True, metavar="DEV|sim",
                    help="serial device of the OpenCM 9.04 (e.g. /dev/ttyACM0, a /dev/pts/N of 'espin emulator'), "
                         "or 'sim' for an in-process emulator")
@@ -41,6 +42,9 @@ def add_arguments(p) -> None:
                    help="Dynamixel protocol of the servos (default: rig.toml, shipped 1)")
     p.add_argument("--baud", type=int, default=None, help="bus baud rate (default: rig.toml, shipped 1000000)")
     p.add_argument("--rig", metavar="RIG_TOML", default=None, help="rig configuration (default: the shipped hw/data/rig.toml)")
+    p.add_argument("--robot", metavar="ROBOT_TOML", default=None,
+                   help="robot.toml the plan was made for (default: the shipped 2-section robot; a 3-section plan "
+                        "needs its own, e.g. planner/data/robot-3section.toml with hw/data/rig-3section.toml)")
     p.add_argument("--segments", default="insertion,sweep",
                    help="segment kinds to run, comma-separated (default insertion,sweep)")
     p.add_argument("--yes", action="store_true",
@@ -98,7 +102,7 @@ def run(args) -> int:
     kinds = tuple(s.strip() for s in args.segments.split(",") if s.strip())
     plan = load_plan(args.plan)
     rig = rig_from_args(args)
-    robot = load_robot()
+    robot = load_robot(args.robot)
     log_path = None if args.dry_run else Path(args.log) if args.log else default_log_path(args.plan)
     if log_path is not None:
         check_writable(log_path, "--log")  # before the port is opened or anything moves

@@ -166,6 +166,9 @@ def motion_findings(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SER
                     kinds: tuple[str, ...] | None = None, depth_range_mm=None) -> list[str]:
     """Every limit the plan's segments (of ``kinds``, default all) break, one line each;
     ``depth_range_mm`` as in :func:`segment_findings`."""
+    if plan.n_sections != robot.n_sections:  # every bend and tick column would be off by a section
+        return [f"the plan ({plan.format}) drives {plan.n_sections} bending sections but the robot model "
+                f"({robot.source}) has {robot.n_sections}; pass the robot.toml it was made for with --robot"]
     maps = plan_tick_maps(plan, robot)
     out: list[str] = []
     for seg in plan.segments:

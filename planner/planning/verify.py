@@ -80,7 +80,7 @@ def _certify_segments(plan, phantom, kin, E, margin_mm, findings: list[str]):
     worst, segments = None, []
     for seg in plan.segments:  # insertion, and the sweep that holds its final depth, roll and tilt
         k = seg.knots
-        Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
+        Q = np.column_stack([k["depth_mm"], k["roll_rad"], seg.bends()])
         c = certify_motion(model, kin, Q, E, margin_mm=margin, tilt_rad=segment_tilt(k))
         segments.append({"kind": seg.kind, "samples": c.samples, "min_clearance_mm": c.min_clearance_mm, "ok": c.ok})
         if not c.ok:
