@@ -293,3 +293,44 @@ def test_a_three_section_design_is_not_planned_but_said_so():
     with pytest.raises(ConfigError, match="plans 2-section robots") as e:
         check_plannable(grid[1].robot)
     assert "\n" not in str(e.value)
+
+
+# ---- a refused design along each new field -------------------------------------------------------
+def _one_line(reason: str) -> bool:
+    return bool(reason) and "\n" not in reason
+
+
+def test_a_third_section_the_joint_cannot_bend_is_refused_by_the_joint_equations(tmp_path):
+    """A base robot whose third section has 2 joints for +-30 deg: 15 deg a joint. With N = 0.1
+    the contour closes at 11.4 deg (planner.model.joint_profile), so the 3-section design is
+    refused naming section 3 and the critical N, and the same robot with 2 sections is built."""
+    import tomli_w
+    t, _ = read_toml(None, "planner", "robot-3section.toml")
+    t["sections"][2]["joints"] = 2
+    t["body"]["segments"] = 1 + 6 + 6 + 2
+    path = tmp_path / "robot.toml"
+    path.write_text(tomli_w.dumps(t))
+    grid = designs(parse_vary(["n_sections=2,3", "joint.N=0.1"]), path)
+    assert grid[0].buildable and grid[0].robot.n_sections == 2
+    assert not grid[1].buildable and _one_line(grid[1].refusal)
+    assert grid[1].refusal.startswith("section3 needs 15.0° a joint for ±30° over 2 joints, beyond the ±11.4°")
+    assert "N >= 0.13" in grid[1].refusal
+
+
+@pytest.mark.parametrize("vary, words", [
+    (["n_sections=4"], "n_sections = 4: a robot has 2 or 3 bending sections"),
+    (["n_sections=2.5"], "n_sections = 2.5: a robot has 2 or 3 bending sections"),
+    (["section_plane_offset_deg=-5"], "section_plane_offset_deg"),
+    (["section_plane_offset_deg=190"], "= 190.0 is outside the allowed range [0.0, 180.0]"),
+    (["n_sections=3", "bend_limit_deg=300"], "bend_limit_deg"),
+])
+def test_each_new_field_has_refused_designs_with_a_one_line_reason(vary, words):
+    (d,) = designs(parse_vary(vary))
+    assert not d.buildable and _one_line(d.refusal) and words in d.refusal
+
+
+def test_a_tilt_beyond_the_tubes_range_is_refused_before_any_design_runs():
+    over = MAX_TUBE_TILT_DEG + 0.5
+    with pytest.raises(ConfigError) as e:
+        designs(parse_vary([f"tube_tilt_deg=20,{over:g}"]))
+    assert _one_line(str(e.value)) and f"tube_tilt_deg: {over:g} is outside [0, {MAX_TUBE_TILT_DEG:g}]" in str(e.value)

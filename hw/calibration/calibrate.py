@@ -119,7 +119,7 @@ def read_pairs_csv(path: str | Path) -> dict[str, tuple[list[float], list[float]
     for n, r in enumerate(rows, start=2):
         sec = r["section"].strip()
         if sec not in SECTIONS:
-            raise ConfigError(f"{p}:{n}: section must be section1 or section2, got {sec!r}")
+            raise ConfigError(f"{p}:{n}: section must be section1 or section2 (or section3), got {sec!r}")
         try:
             tk, deg = float(r["ticks"]), float(r["bend_deg"])
             ap = float(r["approach"]) if r.get("approach") not in (None, "") else None

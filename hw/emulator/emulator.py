@@ -282,7 +282,8 @@ def main(argv=None) -> int:
 def add_emulator_arguments(ap) -> None:
     ap.add_argument("--protocol", type=int, choices=(1, 2), default=1, help="Dynamixel protocol (default 1)")
     ap.add_argument("--ids", default="1,2,3",
-                    help="servo IDs, comma-separated (default 1,2,3: the two sections and the insertion stage)")
+                    help="servo IDs, comma-separated (default 1,2,3: the two sections and the insertion stage; "
+                         "1,2,4,3 for hw/data/rig-3section.toml)")
     ap.add_argument("--board-id", type=int, default=200,
                     help="ID of the espin sketch's own device, the high-voltage output (default 200; -1: none)")
     ap.add_argument("--baud", type=int, default=1_000_000, help="bus baud rate (default 1000000)")

@@ -41,7 +41,7 @@ def add_arguments(p) -> None:
     g.add_argument("--step", action="store_true", help="step the axes through their ticks and ask for each measurement")
     g.add_argument("--port", metavar="DEV|sim", default=None, help="serial device of the OpenCM (needed with --step)")
     g.add_argument("--axes", default=None,
-                   help="which axes to step, comma-separated (default: section1,section2 and stage if rig.toml has one)")
+                   help="which axes to step, comma-separated (default: every section's servo and stage if rig.toml has one)")
     g.add_argument("--range-deg", type=finite_float, default=25.0, help="largest bend stepped to, deg (default 25)")
     g.add_argument("--step-deg", type=finite_float, default=5.0, help="bend between steps, deg (default 5)")
     g.add_argument("--travel-mm", type=finite_float, default=40.0, help="how far the stage is stepped out, mm (default 40)")
@@ -88,19 +88,20 @@ def _typed_measurement(axis: str, step: int, of: int, ticks: int) -> float:
 
 
 def _step_plans(args, rig, robot) -> dict:
-    axes = [a.strip() for a in (args.axes or ",".join(["section1", "section2"] + (["stage"] if rig.stage else []))).split(",")]
+    sections = [s.section for s in rig.servos]  # section1, section2 (, section3)
+    axes = [a.strip() for a in (args.axes or ",".join(sections + (["stage"] if rig.stage else []))).split(",")]
     plans = {}
     for a in axes:
         if a == "stage":
             if rig.stage is None:
                 raise ConfigError("--axes stage: the rig has no [stage]; add one to rig.toml first")
             plans[a] = stage_steps(rig.stage.home_ticks, rig.stage.mm_per_tick, args.travel_mm, args.step_mm)
-        elif a in ("section1", "section2"):
-            k = 0 if a == "section1" else 1
+        elif a in sections:
+            k = sections.index(a)
             plans[a] = section_steps(rig.servos[k].zero_ticks, rig.tick_map(robot, k).ticks_per_rad, args.range_deg,
                                      args.step_deg)
         else:
-            raise ConfigError(f"--axes {a!r}: choose from section1, section2, stage")
+            raise ConfigError(f"--axes {a!r}: choose from {', '.join(sections)}, stage")
     return plans
 
 
