@@ -334,3 +334,58 @@ def test_a_tilt_beyond_the_tubes_range_is_refused_before_any_design_runs():
     with pytest.raises(ConfigError) as e:
         designs(parse_vary([f"tube_tilt_deg=20,{over:g}"]))
     assert _one_line(str(e.value)) and f"tube_tilt_deg: {over:g} is outside [0, {MAX_TUBE_TILT_DEG:g}]" in str(e.value)
+
+
+# ---- the tendons of one section run through the sections before it ---------------------------------
+def _tendon_length_mm(robot, theta, k: int, samples: int = 401) -> float:
+    """Length of section k's pull tendon, from the base to the end of section k: the curve at
+    tendon_radius_mm from the centreline in direction psi_k of every frame on the way (from the
+    FK's frames, chord-summed)."""
+    import casadi as ca
+
+    from planner.model.kinematics import frame_at_arclength
+    from planner.model.robot import plane_angle_deg
+    end = robot.base_length_mm + sum(s.arc_length_mm for s in robot.sections[:k + 1]) + k * robot.connector_length_mm
+    S = np.linspace(0.0, end, samples)
+    th = ca.SX.sym("t", robot.n_sections)
+    F = ca.Function("f", [th], [ca.horzcat(*[frame_at_arclength(robot, float(s), *[th[i] for i in range(robot.n_sections)])
+                                            for s in S])])
+    T = np.asarray(F(list(theta))).reshape(4, samples, 4).transpose(1, 0, 2)  # (S, 4, 4)
+    psi = math.radians(plane_angle_deg(robot.sections[k].plane))
+    offset = robot.tendon_radius_mm * np.array([math.sin(psi), math.cos(psi), 0.0])
+    pts = T[:, :3, 3] + T[:, :3, :3] @ offset
+    return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+
+
+@pytest.mark.parametrize("offset_deg, sections, C", [
+    (90.0, 2, [[1, 0], [0, 1]]),
+    (0.0, 2, [[1, 0], [1, 1]]),
+    (90.0, 3, [[1, 0, 0], [0, 1, 0], [-1, 0, 1]]),
+    (60.0, 3, [[1, 0, 0], [0.5, 1, 0], [-0.5, 0.5, 1]]),
+])
+def test_each_servo_winds_its_tendon_through_the_sections_before_it(offset_deg, sections, C):
+    """The wheel bend phi = C theta (planner.model.tendon_coupling) against the tendon's length
+    measured on the FK: bending shortens section k's pull tendon by tendon_radius_mm * phi_k."""
+    from planner.model.tendon_coupling import bends_from_wheel, coupling_matrix, is_uncoupled, wheel_bends
+    robot = robot_with(offset_deg, sections)
+    np.testing.assert_allclose(coupling_matrix(robot), C, atol=1e-15)
+    assert is_uncoupled(robot) == (np.array(C) == np.eye(sections)).all()
+    theta = np.array([0.35, -0.25, 0.3][:sections])
+    phi = wheel_bends(robot, theta)
+    np.testing.assert_allclose(bends_from_wheel(robot, phi), theta, atol=1e-15)
+    straight = np.zeros(sections)
+    for k in range(sections):
+        pull = _tendon_length_mm(robot, straight, k) - _tendon_length_mm(robot, theta, k)
+        assert pull == pytest.approx(robot.tendon_radius_mm * phi[k], abs=2e-3)
+
+
+def test_the_paper_robot_ticks_are_each_sections_own():
+    from planner.model.actuation import default_tick_maps
+    from planner.model.tendon_coupling import section_ticks
+    robot = load_robot()
+    maps = default_tick_maps(robot)
+    th = np.array([[0.3, -0.2], [-0.5, 0.51]])
+    assert np.array_equal(section_ticks(robot, maps, th), np.column_stack([maps[0].to_ticks(th[:, 0]),
+                                                                         maps[1].to_ticks(th[:, 1])]))
+    coplanar = robot_with(0.0)
+    assert np.array_equal(section_ticks(coplanar, maps, th)[:, 1], maps[1].to_ticks(th[:, 0] + th[:, 1]))

@@ -25,6 +25,7 @@ from planner.model.actuation import default_tick_maps
 from planner.model.kinematics import entry_frame, kinematics_for
 from planner.model.limits import insertion_poses
 from planner.model.robot import load_robot
+from planner.model.tendon_coupling import section_ticks
 from planner.plan import FORMAT, FORMAT_3, Plan, Segment, load_plan, robot_block, save_plan, seal, validate_plan_dict
 from planner.world.clearance.certify import certify_motion
 from planner.world.clearance.collision import CollisionModel
@@ -41,12 +42,12 @@ def robot3():
 
 def knots3(robot, kind: str, t, depth, amp_rad: float, E=np.eye(4)) -> dict:
     """Knot columns of one segment: the three sections bend along sin, (1 - cos)/2 and -sin/2 of
-    ``amp_rad`` over the segment, ticks from the nominal maps."""
+    ``amp_rad`` over the segment, ticks from the nominal maps of the coupled tendons."""
     ph = 2 * np.pi * (t - t[0]) / (t[-1] - t[0])
     th = [amp_rad * np.sin(ph), amp_rad * (1 - np.cos(ph)) / 2, -amp_rad * np.sin(ph) / 2]
-    maps = default_tick_maps(robot)
+    ticks = section_ticks(robot, default_tick_maps(robot), np.column_stack(th))  # ticks3 winds theta3 - theta1
     kn = {"t_s": t, "depth_mm": depth, "roll_rad": np.zeros(len(t)),
-          **{f"theta{k + 1}_rad": th[k] for k in range(3)}, **{f"ticks{k + 1}": maps[k].to_ticks(th[k]) for k in range(3)}}
+          **{f"theta{k + 1}_rad": th[k] for k in range(3)}, **{f"ticks{k + 1}": ticks[:, k] for k in range(3)}}
     if kind == "insertion":
         kn["base2phantom"], kn["tip_mm"] = insertion_poses(kn, E, kinematics_for(robot))
     else:
@@ -169,8 +170,9 @@ def test_execute_streams_three_goals_to_an_emulator_on_a_pty(robot3, tmp_path):
     cyc = [r for r in read_log(log) if r["event"] == "cycle" and r["phase"] == "sweep"]
     assert cyc and all(len(r["sent"]) == 3 for r in cyc)
     maps = rig.tick_maps(robot3)
-    last = [int(maps[k].to_ticks(plan.segments[0].knots[f"theta{k + 1}_rad"][-1])) for k in range(3)]
-    assert cyc[-1]["sent"] == last
+    th = plan.segments[0].bends()[-1]
+    last = [int(maps[0].to_ticks(th[0])), int(maps[1].to_ticks(th[1])), int(maps[2].to_ticks(th[2] - th[0]))]
+    assert cyc[-1]["sent"] == last  # section 3's tendons run through section 1's plane the other way round
     emu = seen["emu"]
     for servo, goal in zip(rig.servos, last, strict=True):
         goals = [g for _, g in emu.servos[servo.id].goal_log]

@@ -16,6 +16,7 @@ from hw.rig.rig import Rig
 from hw.run.setpoints import Setpoints, home_depth_mm, resample
 from planner.core.errors import PlanFileError
 from planner.model.robot import Robot
+from planner.model.tendon_coupling import coupling_matrix, is_uncoupled, section_ticks
 from planner.plan import Plan, Segment
 
 
@@ -38,9 +39,9 @@ def _phase(kind: str, t, theta, depth, rig: Rig, robot: Robot, home: tuple[float
     n = theta.shape[1]
     tg, vals = resample(t, np.column_stack([theta, depth]), rig.stream_rate_hz)
     th = vals[:, :n]
-    goal = np.stack([maps[k].to_ticks(th[:, k]) for k in range(n)], axis=1)
+    goal = section_ticks(robot, maps, th)  # each servo winds its section's coupled tendons
     return Setpoints(kind, tg, th, vals[:, n], goal, tick_maps=maps, stage=rig.stage if home[1] else None,
-                     home_depth_mm=home[0], **kw)
+                     home_depth_mm=home[0], coupling=None if is_uncoupled(robot) else coupling_matrix(robot), **kw)
 
 
 def segment_phases(seg: Segment, index: int, rig: Rig, robot: Robot, home: tuple[float, bool]) -> list[Setpoints]:
@@ -74,9 +75,9 @@ def calibration_warnings(plan: Plan, rig: Rig, robot: Robot, kinds) -> list[str]
     for seg in plan.segments:
         if seg.kind not in kinds:
             continue
+        rig_ticks = section_ticks(robot, maps, seg.bends())
         for k in range(seg.n_sections):
-            theta = np.asarray(seg.knots[f"theta{k + 1}_rad"], float)
-            diff = int(np.max(np.abs(maps[k].to_ticks(theta) - np.asarray(seg.knots[f"ticks{k + 1}"]))))
+            diff = int(np.max(np.abs(rig_ticks[:, k] - np.asarray(seg.knots[f"ticks{k + 1}"]))))
             if diff > 0:
                 out.append(f"{seg.kind} segment: the plan's ticks{k + 1} were made with another calibration "
                            f"(up to {diff} ticks off the rig's); using the rig's calibration of the bend angles")

@@ -12,7 +12,8 @@
 2. **Phases** (:mod:`hw.run.phases`): each segment is cut where its ``jet`` column changes, and the
    retraction is the insertion reversed; each phase becomes a :class:`Setpoints` whose bends,
    interpolated linearly between knots on a grid of ``rig.stream_rate_hz``, are goal ticks
-   through the *rig's* calibration (``rig.tick_map(k).to_ticks(theta_k)``), and whose depth is
+   through the *rig's* calibration (``rig.tick_map(k).to_ticks(phi_k)``, phi the wheel bends of
+   the coupled tendons, :mod:`planner.model.tendon_coupling`; phi = theta for the paper's robot), and whose depth is
    the stage's ticks. The plan's own ``ticks1/ticks2`` are only compared: made with another
    calibration, they give a warning and the rig's ticks are used.
 3. **Backlash** (:func:`compensate_backlash`): the ticks sent land on the goal from either side.
@@ -86,6 +87,9 @@ class Setpoints:
     """The insertion stage, or None (the stage is not driven in this run)."""
     home_depth_mm: float = 0.0
     """The depth at which the stage is home (its tube mark reads 0), mm."""
+    coupling: np.ndarray | None = None
+    """(n, n) the robot's tendon coupling C (planner.model.tendon_coupling): a servo's map takes
+    the wheel bend C @ theta; None: each servo alone."""
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -124,7 +128,8 @@ class Setpoints:
                         [int(v) for v in self.sent_ticks[k]], stage)
         theta = self.theta_rad[k] + a * (self.theta_rad[k + 1] - self.theta_rad[k])
         depth = float(self.depth_mm[k] + a * (self.depth_mm[k + 1] - self.depth_mm[k]))
-        goal = [int(m.to_ticks(x)) for m, x in zip(self.tick_maps, theta, strict=True)]
+        phi = theta if self.coupling is None else self.coupling @ theta
+        goal = [int(m.to_ticks(x)) for m, x in zip(self.tick_maps, phi, strict=True)]
         comp = self.sent_ticks[k + 1] - self.goal_ticks[k + 1]
         stage = None if self.stage is None else int(self.stage.ticks(depth - self.home_depth_mm))
         return Goal(theta, depth, goal, [int(g + c) for g, c in zip(goal, comp, strict=True)], stage)

@@ -36,6 +36,7 @@ from planner.model.actuation import TickMap, default_tick_maps
 from planner.model.kinematics import Kinematics, base2phantom_batch, kinematics_for
 from planner.model.robot import Robot
 from planner.model.servos import servo_model
+from planner.model.tendon_coupling import section_ticks
 from planner.model.tube_tilt import (
     MAX_TUBE_TILT_DEG,
     plan_tilt_limit_rad,
@@ -121,6 +122,9 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
     missing = [f"theta{k + 1}_rad" for k in range(robot.n_sections) if f"theta{k + 1}_rad" not in knots]
     if missing:
         return out + [f"{kind} has no {missing[0]} column: the plan is not for this {robot.n_sections}-section robot"]
+    bends = np.column_stack([np.asarray(knots[f"theta{k + 1}_rad"], float) for k in range(robot.n_sections)])
+    with np.errstate(invalid="ignore"):  # a NaN bend is named below; its ticks are not compared
+        expected = section_ticks(robot, maps, bends)  # each servo winds its section's coupled tendons
     for k, sec in enumerate(robot.sections):
         theta = np.asarray(knots[f"theta{k + 1}_rad"], float)
         over = np.nonzero(np.abs(theta) > sec.bend_limit_rad + 1e-9)[0]
@@ -136,11 +140,11 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
         if len(outside):
             i = int(outside[0])
             out.append(f"{kind} ticks{k + 1}[{i}] = {int(ticks[i])} is outside {lo}..{hi}")
-        off = np.abs(maps[k].to_ticks(theta) - ticks)
+        off = np.abs(expected[:, k] - ticks)
         if off.max(initial=0) > TICK_SLACK:
             i = int(np.argmax(off))
             out.append(f"{kind} ticks{k + 1}[{i}] = {int(ticks[i])} does not match theta{k + 1}_rad under the "
-                       f"plan's calibration ({int(maps[k].to_ticks(theta[i]))} expected)")
+                       f"plan's calibration ({int(expected[i, k])} expected)")
     return out + _jet_and_depth_findings(kind, knots, depth_range_mm)
 
 

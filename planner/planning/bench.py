@@ -9,6 +9,7 @@ import numpy as np
 
 from planner.core.errors import InfeasibleError
 from planner.model.robot import Robot
+from planner.model.tendon_coupling import held_bends
 from planner.plan import Plan, robot_block, seal
 from planner.planning.assemble import sweep_segment
 from planner.problems.sweep import SweepSettings, limit_violations
@@ -22,7 +23,7 @@ BENCH_CHECKER = "bench-limits"
 def bench_certificate(problem: SweepProblem, result: SweepResult) -> dict:
     """Check every limit again on the held (whole-tick) knots; certificate or InfeasibleError."""
     # Recompute the bends from the integer ticks the plan carries: what the servos will hold.
-    held = np.column_stack([problem.tick_maps[i].to_bend(result.ticks[:, i]) for i in range(2)])
+    held = held_bends(problem.robot, problem.tick_maps, result.ticks)
     bad = limit_violations(result.t_s, held, problem.limits, result.settings.start_theta_rad)
     if bad:
         raise InfeasibleError(f"the rounded sweep breaks a limit ({bad[0]}); lower --speed-mm-s or raise --knot-dt-s",

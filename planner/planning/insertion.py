@@ -31,6 +31,7 @@ from planner.model.actuation import TickMap, bend_rate_limit_rad_s, default_tick
 from planner.model.body import body_model_for
 from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics_for, tube2phantom
 from planner.model.robot import Robot
+from planner.model.tendon_coupling import section_ticks
 from planner.model.tube_tilt import tilt_angle_rad
 from planner.plan import Segment
 from planner.planning import refusal
@@ -374,9 +375,10 @@ class InsertionPlanner:
         # All knots in mapped calls (a Python loop of CasADi calls cost ~0.25 s a plan).
         B = base2phantom_batch(self.entry2phantom, d, roll, *tilt)
         tips = self._tips(np.vstack([d, roll, t1, t2]), tube2phantom(self.entry2phantom, *tilt))[0].T
+        ticks = section_ticks(robot, tick_maps, np.column_stack([t1, t2]))  # the servos wind coupled tendons
         columns = {
             "t_s": t, "depth_mm": d, "roll_rad": roll, "theta1_rad": t1, "theta2_rad": t2,
-            "ticks1": tick_maps[0].to_ticks(t1), "ticks2": tick_maps[1].to_ticks(t2),
+            "ticks1": ticks[:, 0], "ticks2": ticks[:, 1],
             "tip_mm": tips, "base2phantom": B,
         }
         if tilt_rad is not None:

@@ -24,6 +24,8 @@ import numpy as np
 
 from planner.core.errors import ConfigError
 from planner.model.actuation import TickMap
+from planner.model.robot import Robot
+from planner.model.tendon_coupling import held_bends, section_ticks
 from planner.problems.sweep import Limits, limit_violations
 
 
@@ -75,15 +77,15 @@ def rest_to_rest_position(distance: float, duration: float, accel: float, t) -> 
 
 
 def plan_lead_in(start_rad, end_rad, limits: Limits, tick_maps: tuple[TickMap, TickMap],
-                 dt_s: float) -> LeadIn | None:
+                 dt_s: float, robot: Robot | None = None) -> LeadIn | None:
     """The time-optimal jet-off move from the bends ``start_rad (2,)`` (at rest) to ``end_rad (2,)``
     on knots ``dt_s`` apart; None when the two poses hold the same ticks (nothing to move).
 
     Each section's limits are tightened by one tick of rounding on a step and two on a second
-    difference, so the rounded knots keep the limits (the caller checks them again)."""
+    difference, so the rounded knots keep the limits (the caller checks them again). ``robot``:
+    whose tendon coupling the ticks follow (None: each servo alone)."""
     start, end = np.asarray(start_rad, float), np.asarray(end_rad, float)
-    ticks_start = np.array([m.to_ticks(x) for m, x in zip(tick_maps, start, strict=True)])
-    ticks_end = np.array([m.to_ticks(x) for m, x in zip(tick_maps, end, strict=True)])
+    ticks_start, ticks_end = _ticks(robot, tick_maps, start[None])[0], _ticks(robot, tick_maps, end[None])[0]
     if np.array_equal(ticks_start, ticks_end):
         return None
     q = 1.01 * np.asarray(limits.bend_per_tick_rad)
@@ -100,9 +102,17 @@ def plan_lead_in(start_rad, end_rad, limits: Limits, tick_maps: tuple[TickMap, T
     cont = np.column_stack([start[i] + np.sign(end[i] - start[i]) * rest_to_rest_position(dist[i], T, accel[i], t)
                             for i in range(2)])
     cont[-2:] = end  # land exactly (the profile ends there; this removes float round-off)
-    ticks = np.column_stack([tick_maps[i].to_ticks(cont[:, i]) for i in range(2)])
-    held = np.column_stack([tick_maps[i].to_bend(ticks[:, i]) for i in range(2)])
+    ticks = _ticks(robot, tick_maps, cont)
+    held = np.column_stack([tick_maps[i].to_bend(ticks[:, i]) for i in range(2)]) if robot is None \
+        else held_bends(robot, tick_maps, ticks)
     return LeadIn(t, held, ticks, cont)
+
+
+def _ticks(robot: Robot | None, tick_maps, theta_rad) -> np.ndarray:
+    """(K, 2) ticks of bends (K, 2): through ``robot``'s tendon coupling, or each servo alone (None)."""
+    if robot is None:
+        return np.column_stack([tick_maps[i].to_ticks(theta_rad[:, i]) for i in range(2)])
+    return section_ticks(robot, tick_maps, theta_rad)
 
 
 

@@ -23,6 +23,7 @@ from planner.model.actuation import TickMap, default_tick_maps
 from planner.model.deposition import Grid, deposit_map, deposition_metrics
 from planner.model.jet import Jet, jet_for, tick_footprint_mm
 from planner.model.robot import Robot
+from planner.model.tendon_coupling import held_bends, section_ticks, wheel_bends
 from planner.problems import solver as solvers
 from planner.problems.sweep import Ellipse, Limits, SweepSettings, limit_violations
 from planner.problems.sweep_lead_in import LeadIn, join_lead_in, plan_lead_in
@@ -289,7 +290,8 @@ class SweepProblem:
             return None, settings
         th, _ = self.inverse(settings, target[None, :])
         dt = dt_s or (self.fill_dt_max_s(settings) if settings.mode == "fill" else settings.knot_dt_s)
-        lead = plan_lead_in(settings.start_theta_rad, th[0], self._lead_in_limits(settings), self.tick_maps, dt)
+        lead = plan_lead_in(settings.start_theta_rad, th[0], self._lead_in_limits(settings), self.tick_maps, dt,
+                            self.robot)
         if lead is None:
             return None, settings
         return lead, replace(settings, start_theta_rad=lead.end_theta_rad)
@@ -303,29 +305,30 @@ class SweepProblem:
         if lead is not None and len(main.t_s) > 1:
             dt = float(main.t_s[1] - main.t_s[0])
             target = self.inverse(settings, self.lead_in_target_mm(settings)[None, :])[0][0]
-            lead = plan_lead_in(settings.start_theta_rad, target, self._lead_in_limits(settings), self.tick_maps, dt)
+            lead = plan_lead_in(settings.start_theta_rad, target, self._lead_in_limits(settings), self.tick_maps, dt,
+                                self.robot)
         return join_lead_in(settings, lead, main, self.limits, lambda th: self.jet.footprint(th, self.plane(settings))[0])
 
     # -- rounding and metrics ------------------------------------------------------------------
     def quantise(self, theta_rad) -> tuple[np.ndarray, np.ndarray]:
         """``(ticks (K, 2) int64, theta_held_rad (K, 2))`` for continuous bends (K, 2)."""
         th = np.asarray(theta_rad, float)
-        ticks = np.column_stack([self.tick_maps[i].to_ticks(th[:, i]) for i in range(2)])
-        held = np.column_stack([self.tick_maps[i].to_bend(ticks[:, i]) for i in range(2)])
-        return ticks, held
+        ticks = section_ticks(self.robot, self.tick_maps, th)
+        return ticks, held_bends(self.robot, self.tick_maps, ticks)
 
     def tick_limit_error_mm(self, settings: SweepSettings, ref_uv_mm) -> np.ndarray:
         """(K,) the smallest footprint error any whole-tick pose can have for each reference point:
         the exact inverse bends rounded down or up in each section, best of the four."""
         th, _ = self.inverse(settings, ref_uv_mm)
+        phi = wheel_bends(self.robot, th)  # what each servo's ticks round
         best = np.full(len(th), np.inf)
         for c1 in (np.floor, np.ceil):
             for c2 in (np.floor, np.ceil):
                 ticks = []
                 for i, c in enumerate((c1, c2)):
                     m = self.tick_maps[i]
-                    ticks.append(m.zero_ticks + c(m.direction * th[:, i] * m.ticks_per_rad) * m.direction)
-                held = np.column_stack([self.tick_maps[i].to_bend(ticks[i]) for i in range(2)])
+                    ticks.append(m.zero_ticks + c(m.direction * phi[:, i] * m.ticks_per_rad) * m.direction)
+                held = held_bends(self.robot, self.tick_maps, np.column_stack(ticks))
                 uv, _, _ = self.jet.footprint(held, self.plane(settings))
                 best = np.minimum(best, np.linalg.norm(uv - ref_uv_mm, axis=1))
         return best
