@@ -389,3 +389,21 @@ def test_the_paper_robot_ticks_are_each_sections_own():
                                                                          maps[1].to_ticks(th[:, 1])]))
     coplanar = robot_with(0.0)
     assert np.array_equal(section_ticks(coplanar, maps, th)[:, 1], maps[1].to_ticks(th[:, 0] + th[:, 1]))
+
+
+def test_robot_fk_takes_a_third_bend_for_a_three_section_robot(capsys):
+    import json
+
+    from importlib import resources
+
+    from planner.cli import main
+    path = str(resources.files("planner").joinpath("data").joinpath("robot-3section.toml"))
+    assert main(["robot", "fk", "--robot", path, "--theta1-deg", "10", "--theta2-deg", "-15", "--theta3-deg", "20",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    robot = load_robot(path)
+    p, d = chain_oracle(robot, np.radians([10.0, -15.0, 20.0]), (0.0, 90.0, 180.0))
+    np.testing.assert_allclose(out["tip_mm"], p, atol=1e-9)
+    np.testing.assert_allclose(out["tip_dir"], d, atol=1e-12)
+    assert main(["robot", "fk", "--theta3-deg", "5"]) == 2
+    assert "has 2 sections" in capsys.readouterr().err

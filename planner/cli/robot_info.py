@@ -46,7 +46,8 @@ def robot_info(robot) -> dict:
     }
 
 
-PLANE_WORDS = {"yz": "bends up and down (y-z plane)", "xz": "bends left and right (x-z plane)"}
+PLANE_WORDS = {"yz": "bends up and down (y-z plane)", "xz": "bends left and right (x-z plane)",
+               "-yz": "bends down and up (y-z plane, + towards -y)", "-xz": "bends right and left (x-z plane, + towards -x)"}
 
 
 def run(args) -> int:
