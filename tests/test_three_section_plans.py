@@ -16,7 +16,7 @@ from test_hw_plans import make_plan
 from hw.bus.bus import Bus
 from hw.emulator.emulator import Emulator
 from hw.rig.rig import load_rig
-from hw.run.executor import Executor
+from hw.run.executor import Executor, execute
 from hw.run.runlog import read_log
 from hw.run.setpoints import check_plan_for_rig
 from planner.cli import main
@@ -55,14 +55,16 @@ def knots3(robot, kind: str, t, depth, amp_rad: float, E=np.eye(4)) -> dict:
     return kn
 
 
-def bench_plan3(robot, duration_s: float = 0.3, knots: int = 21) -> Plan:
-    """A certified bench sweep of the 3-section robot, its peak bend rate 60 deg/s (the rig allows 90)."""
+def bench_plan3(robot, duration_s: float = 0.3, knots: int = 21, kinds=("sweep",), depth_mm=(0.0, 20.0)) -> Plan:
+    """A certified bench plan of the 3-section robot (segments of ``kinds``, an insertion from
+    ``depth_mm[0]`` to ``depth_mm[1]``, a sweep there), its peak bend rate 60 deg/s (the rig allows 90)."""
     t = np.linspace(0.0, duration_s, knots)
     amp = math.radians(60.0) * duration_s / (2 * np.pi)
-    seg = Segment("sweep", knots3(robot, "sweep", t, np.full(knots, 20.0), amp))
+    segs = [Segment(kind, knots3(robot, kind, t, np.linspace(*depth_mm, knots) if kind == "insertion"
+                                 else np.full(knots, depth_mm[1]), amp)) for kind in kinds]
     cal = {f"section{k + 1}": m.to_dict() for k, m in enumerate(default_tick_maps(robot))}
-    return Plan(robot=robot_block(robot), target={"name": "test"}, segments=[seg],
-                certificate={"ok": True, "checker": "test", "min_clearance_mm": 1.0, "samples": knots},
+    return Plan(robot=robot_block(robot), target={"name": "test"}, segments=segs,
+                certificate={"ok": True, "checker": "test", "min_clearance_mm": 1.0, "samples": knots * len(kinds)},
                 bench={"standoff_mm": 120.0}, calibration=cal)
 
 
@@ -193,3 +195,27 @@ def test_espin_execute_runs_a_three_section_plan_file_in_sim(robot3, tmp_path, c
     assert cyc and all(len(r["sent"]) == 3 for r in cyc)
     assert main(["execute", str(path), "--port", "sim", "--yes", "--dry-run"]) == 2  # the shipped 2-section robot and rig
     assert "calibrated for robot" in capsys.readouterr().err
+
+
+def test_the_stage_pushes_a_three_section_insertion_and_retracts_it(robot3, tmp_path):
+    """Insertion (the stage pushes the tube 6 mm, the bends follow), sweep and retraction of a
+    3-section plan in sim: the stage's axis comes after the three sections', and every servo ends
+    where the retraction ends (the insertion's start)."""
+    rig = emulator_rig().with_changes(**{k: getattr(load_rig(RIG3), k) for k in ("robot_sha256", "servos")})
+    plan = seal(bench_plan3(robot3, duration_s=1.0, kinds=("insertion", "sweep"), depth_mm=(-73.3, -67.3)))
+    log = tmp_path / "stage.jsonl"
+    seen = {}
+    s = clean_run(lambda: execute(plan, rig, robot3, "sim", yes=True, log_path=log, emulator_hook=lambda e: seen.update(emu=e)),
+                  log, rig.timeout_s, "a 3-section stage run")
+    assert s["ok"] and s["reason"] == "completed"
+    recs = read_log(log)
+    phases = {r["phase"] for r in recs if r["event"] == "cycle"}
+    assert {"insertion", "sweep", "retraction"} <= phases
+    ins = [r for r in recs if r["event"] == "cycle" and r["phase"] == "insertion"]
+    assert all(len(r["sent"]) == 4 for r in ins)  # three sections and the stage
+    assert max(r["goal_mm"] for r in ins) == pytest.approx(6.0, abs=1e-3)
+    emu = seen["emu"]
+    start = section_ticks(robot3, rig.tick_maps(robot3), plan.segments[0].bends()[:1])[0]
+    for servo, goal in zip(rig.servos, start, strict=True):
+        assert emu.servos[servo.id].goal_log[-1][1] == goal
+    assert emu.servos[rig.stage.id].goal_log[-1][1] == int(rig.stage.ticks(0.0))

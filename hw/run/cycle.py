@@ -83,7 +83,8 @@ class Cycler:
 
     def goals_packet(self, sent) -> bytes:
         """Check ``sent`` (ticks per axis) one last time; the SYNC_WRITE that sends it to every axis."""
-        check_goal(sent[:2], self.rig, sent[2] if self.has_stage else None)
+        n = len(self.rig.servos)  # the sections' axes come first, the stage's after them
+        check_goal(sent[:n], self.rig, sent[n] if self.has_stage else None)
         self.st.last_sent = [int(v) for v in sent]
         return self.bus.sync_write_packet(self.goal_field.address, self.goal_field.size,
                                           {a.id: int(v) for a, v in zip(self.axes, sent, strict=True)})

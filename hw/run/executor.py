@@ -321,7 +321,7 @@ class Executor:
     def _retraction_start(self, sp: Setpoints) -> float:
         """Where along the retraction the tube is (the stage's reading): start there, not at the
         insertion's end, so a retraction after an abort takes the tube out from where it stopped."""
-        measured = float(self.rig.stage.pushed_mm(self._st.present[2]))
+        measured = float(self.rig.stage.pushed_mm(self._st.present[len(self.rig.servos)]))  # after the sections
         pushed = sp.pushed_mm()
         i = int(np.argmax(pushed <= measured + self.rig.stage.tracking_tolerance_mm))  # the first point at or behind it
         return float(sp.t_s[i])

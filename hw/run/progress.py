@@ -50,7 +50,7 @@ class Progress:
         if sp.kind != "sweep" or sp.stage is not None:
             pushed = sp.at(s).depth_mm - sp.home_depth_mm
             parts.append(f"mark {pushed:.1f} mm")
-        err = max(rb.err_ticks[:2]) if rb.err_ticks else None
+        err = max(rb.err_ticks[:sp.theta_rad.shape[1]]) if rb.err_ticks else None  # the sections' axes
         parts += [f"{pct:3.0f}%", f"{_clock(self.total_s - done)} left",
                   "tracking " + ("-" if err is None else f"{err} ticks"), f"late {st.late}"]
         return "  ".join(parts)

@@ -70,11 +70,12 @@ class Mover:
         rig, st = self.rig, self.c.st
         target = [int(v) for v in target]
         cur = st.present or target
-        bend_s = max(abs(t - c) / m.ticks_per_rad for t, c, m in zip(target[:2], cur[:2], self.maps, strict=False))
+        n = len(self.maps)  # the sections' axes, then the stage's
+        bend_s = max(abs(t - c) / m.ticks_per_rad for t, c, m in zip(target[:n], cur[:n], self.maps, strict=True))
         budget = 2.0 * bend_s / rig.start_speed_rad_s + 1.0
         if self.stage:
             stage_mm_s = self.stage.max_speed_mm_s / 2
-            budget = max(budget, 2.0 * abs(target[2] - cur[2]) * self.stage.mm_per_tick / stage_mm_s + 1.0)
+            budget = max(budget, 2.0 * abs(target[n] - cur[n]) * self.stage.mm_per_tick / stage_mm_s + 1.0)
         self.c.set_speeds(self.motor_speeds(rig.start_speed_rad_s, self.stage.max_speed_mm_s / 2 if self.stage else 0))
         t_end = time.monotonic() + budget
         k, write = 0, True
@@ -105,7 +106,7 @@ class Mover:
         measured = float(sp.at(s0).depth_mm)
         t_start = time.monotonic() - s0
         ref = TrackingReference(np.asarray(self._sent(sp.at(s0), sp.at(s0))), caps, time.monotonic())
-        allowance = (1, 1) + ((2,) if self.stage else ())
+        allowance = (1,) * len(self.maps) + ((2,) if self.stage else ())
         n = int(math.floor(s0 / period))
         last = int(math.ceil(sp.duration_s / period - 1e-9))  # the deadline at (or just after) the phase's end
         arrive_by = None
@@ -124,7 +125,7 @@ class Mover:
                          tracking_ref=(ref.step(time.monotonic(), np.asarray(sent)), allowance), extra=extra)
             self._count(late, period)
             if self.stage and rb.fresh:
-                measured = sp.home_depth_mm + float(self.stage.pushed_mm(rb.present[2]))
+                measured = sp.home_depth_mm + float(self.stage.pushed_mm(rb.present[len(self.maps)]))
             if follower is not None:
                 st.max_lead_mm = max(st.max_lead_mm, follower.lead_mm(measured))
             self.progress.update(st, sp, s_bend, rb)
