@@ -219,3 +219,12 @@ def test_the_stage_pushes_a_three_section_insertion_and_retracts_it(robot3, tmp_
     for servo, goal in zip(rig.servos, start, strict=True):
         assert emu.servos[servo.id].goal_log[-1][1] == goal
     assert emu.servos[rig.stage.id].goal_log[-1][1] == int(rig.stage.ticks(0.0))
+
+
+def test_the_viewer_draws_a_three_section_plan_where_it_records_the_tips(robot3, phantom_plan3):
+    from planner.figures.view3d import motion, needle_tips
+    plan = load_plan(phantom_plan3[0])
+    Q, tilt, labels = motion(plan)
+    assert Q.shape == (21, 5) and len(labels) == 21
+    tips, _ = needle_tips(kinematics_for(robot3), Q, np.asarray(plan.phantom["entry2phantom"]).reshape(4, 4), tilt)
+    np.testing.assert_allclose(tips, plan.segments[0].knots["tip_mm"], atol=1e-9)

@@ -20,7 +20,7 @@ EXAMPLE = ("espin view results/plan/plan.json                  # writes results/
 
 
 def add_arguments(p) -> None:
-    p.add_argument("plan", metavar="PLAN", help="plan file (espin.plan/1 JSON) made in a phantom")
+    p.add_argument("plan", metavar="PLAN", help="plan file (espin.plan/1 JSON, /2 for 3 sections: pass its --robot) made in a phantom")
     p.add_argument("--out", metavar="FILE.html", default=None, help="the viewer page (default: view.html beside PLAN)")
     p.add_argument("--phantom", metavar="MESH", default=None, help="the phantom mesh, if it moved since planning")
     p.add_argument("--faces", metavar="N", type=int, default=None,

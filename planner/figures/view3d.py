@@ -135,11 +135,12 @@ def decimate(mesh: trimesh.Trimesh, face_budget: int) -> tuple[np.ndarray, np.nd
 
 
 def motion(plan) -> tuple[np.ndarray, tuple, list]:
-    """Configurations (K, 4) of every knot (insertion then sweep), the tube's tilt, and the labels."""
+    """Configurations (K, 2 + n) of every knot (insertion then sweep; n bends), the tube's tilt, and
+    the labels."""
     rows, labels, tilt = [], [], (0.0, 0.0)
     for seg in plan.segments:
         k = seg.knots
-        rows.append(np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]]))
+        rows.append(np.column_stack([k["depth_mm"], k["roll_rad"], seg.bends()]))
         tilt = segment_tilt(k)
         jet = seg.jet
         labels += [f"{seg.kind} {i}" + (f", jet {'on' if jet[i] else 'off'}" if seg.kind == "sweep" else "")
@@ -179,11 +180,11 @@ def _sweep_track(plan, kin, E, tilt) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
 
 def needle_tips(kin, Q: np.ndarray, E: np.ndarray, tilt) -> tuple[np.ndarray, np.ndarray]:
-    """Needle tips (K, 3) and directions (K, 3) of configurations Q (K, 4), phantom frame."""
+    """Needle tips (K, 3) and directions (K, 3) of configurations Q (K, 2 + n), phantom frame."""
     B = base2phantom_batch(E, Q[:, 0], Q[:, 1], *tilt)
     tips, dirs = np.empty((len(Q), 3)), np.empty((len(Q), 3))
     for i, (Bk, q) in enumerate(zip(B, Q)):
-        p, d = kin.tip(q[2], q[3])
+        p, d = kin.tip(*q[2:])
         tips[i], dirs[i] = Bk[:3, :3] @ p + Bk[:3, 3], Bk[:3, :3] @ d
     return tips, dirs
 
