@@ -407,3 +407,27 @@ def test_robot_fk_takes_a_third_bend_for_a_three_section_robot(capsys):
     np.testing.assert_allclose(out["tip_dir"], d, atol=1e-12)
     assert main(["robot", "fk", "--theta3-deg", "5"]) == 2
     assert "has 2 sections" in capsys.readouterr().err
+
+
+def test_espin_design_over_the_section_count_plans_two_and_records_three_as_unplanned(tmp_path):
+    """One phantom, one target: the 2-section design is planned, the 3-section one is a row
+    'unplanned' that says why, and the report and summary are written for both."""
+    import shutil
+    from pathlib import Path
+
+    from planner.batch.design_run import run_design
+    from planner.batch.jobs import BatchSettings
+    from planner.batch.run import RunOptions
+    src = Path(__file__).resolve().parent.parent / "phantoms"
+    d = tmp_path / "in"
+    d.mkdir()
+    for suffix in (".stl", ".json"):
+        shutil.copy(src / f"bronchus_s005{suffix}", d)
+    res = run_design(d, tmp_path / "out", parse_vary(["n_sections=2,3"]), BatchSettings(targets=("RMB",), sweep_mode="none"),
+                     RunOptions(workers=1, progress=False))
+    two, three = res.designs
+    rows2 = [r for r in res.rows if r["design"] == two.id]
+    rows3 = [r for r in res.rows if r["design"] == three.id]
+    assert [r["target"] for r in rows2] == ["RMB"] and rows2[0]["reason"] != "unplanned"
+    assert len(rows3) == 1 and rows3[0]["reason"] == "unplanned" and not rows3[0]["reachable"]
+    assert res.paths["summary_csv"].is_file() and "unplanned" in res.paths["designs_csv"].read_text()
