@@ -23,8 +23,10 @@ def add_arguments(p) -> None:
     p.add_argument("--vary", action="append", default=[], metavar="FIELD=V1,V2,...",
                    help="a robot.toml field and its values; repeat for a grid. Short names: bend_limit_deg (both "
                         "sections, deg), section_length_mm (both sections: whole joints of the robot's pitch), "
-                        "outer_diameter_mm (body, rigid tube, tendon radius in proportion); any numeric field by "
-                        "its dotted key (joint.N, body.needle_length_mm, ...)")
+                        "outer_diameter_mm (body, rigid tube, tendon radius in proportion), "
+                        "section_plane_offset_deg (angle between the sections' bending planes, 0..180), n_sections "
+                        "(2 or 3), tube_tilt_deg (a planning option); any numeric field by its dotted key (joint.N, "
+                        "body.needle_length_mm, ...)")
     p.add_argument("--targets", metavar="all|NAME,...", default="all",
                    help="'all' (default): every branch the robot fits, generations 1..--max-generation; or names")
     p.add_argument("--max-generation", type=int, default=3, metavar="G", help="deepest generation offered (default 3)")
