@@ -143,6 +143,8 @@ def _set_section_count(table: dict, value: float) -> None:
     if value != int(value) or int(value) not in SECTION_COUNTS:
         raise ConfigError(f"n_sections = {value:g}: a robot has 2 or 3 bending sections (one servo each at the rig)")
     secs = table["sections"]
+    if int(value) != len(secs):  # the design's robot.toml says what it is
+        table["name"] = f"{table.get('name', 'robot')} ({int(value)} sections)"
     del secs[int(value):]
     while len(secs) < int(value):
         extra = {k: v for k, v in secs[-1].items() if k != "plane"}

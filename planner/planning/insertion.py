@@ -95,8 +95,8 @@ def _tube_free_depth_mm(collision, entry2phantom: np.ndarray, robot: Robot, marg
 
 
 PLANNED_SECTION_COUNTS = (2,)
-"""Bending sections the insertion optimiser is written for; a 3-section robot's model, body,
-certificate, plan file and rig exist, its optimiser not yet."""
+"""Bending sections the insertion optimiser is written for (its seeds, NLP and sweep take two
+bends); the kinematics, body model, certificate, plan file and rig take 2 or 3."""
 
 
 def check_plannable(robot: Robot) -> None:
