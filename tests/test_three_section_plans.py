@@ -228,3 +228,14 @@ def test_the_viewer_draws_a_three_section_plan_where_it_records_the_tips(robot3,
     assert Q.shape == (21, 5) and len(labels) == 21
     tips, _ = needle_tips(kinematics_for(robot3), Q, np.asarray(plan.phantom["entry2phantom"]).reshape(4, 4), tilt)
     np.testing.assert_allclose(tips, plan.segments[0].knots["tip_mm"], atol=1e-9)
+
+
+def test_the_third_servos_range_holds_both_bends_it_winds(robot3):
+    """Section 3's servo winds theta3 - theta1: bending sections 1 and 3 to opposite limits
+    (+-30 deg each) stays inside its rig range, and one tick beyond that would not."""
+    rig = load_rig(RIG3)
+    lim = robot3.sections[0].bend_limit_rad
+    worst = section_ticks(robot3, rig.tick_maps(robot3), np.array([[lim, 0.0, -lim], [-lim, 0.0, lim]]))[:, 2]
+    s3 = rig.servos[2]
+    assert s3.min_ticks <= worst.min() and worst.max() <= s3.max_ticks
+    assert worst.min() - s3.min_ticks <= 2 and s3.max_ticks - worst.max() <= 2  # the same 2-tick margin as the others
