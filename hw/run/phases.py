@@ -16,6 +16,7 @@ from hw.rig.rig import Rig
 from hw.run.setpoints import Setpoints, home_depth_mm, resample
 from planner.core.errors import PlanFileError
 from planner.model.robot import Robot
+from planner.model.tendon_coupling import coupling_matrix, is_uncoupled, section_ticks
 from planner.plan import Plan, Segment
 
 
@@ -32,21 +33,22 @@ def jet_runs(jet: np.ndarray) -> list[tuple[int, int, bool]]:
 
 
 def _phase(kind: str, t, theta, depth, rig: Rig, robot: Robot, home: tuple[float, bool], **kw) -> Setpoints:
-    """One phase of knots ``t (K,)``, ``theta (K, 2)``, ``depth (K,)`` on the stream grid; ``home``
-    = (the depth where the tube's mark reads 0, whether the stage drives the tube)."""
+    """One phase of knots ``t (K,)``, ``theta (K, n)`` (n sections), ``depth (K,)`` on the stream
+    grid; ``home`` = (the depth where the tube's mark reads 0, whether the stage drives the tube)."""
     maps = rig.tick_maps(robot)
+    n = theta.shape[1]
     tg, vals = resample(t, np.column_stack([theta, depth]), rig.stream_rate_hz)
-    th = vals[:, :2]
-    goal = np.stack([maps[k].to_ticks(th[:, k]) for k in range(2)], axis=1)
-    return Setpoints(kind, tg, th, vals[:, 2], goal, tick_maps=maps, stage=rig.stage if home[1] else None,
-                     home_depth_mm=home[0], **kw)
+    th = vals[:, :n]
+    goal = section_ticks(robot, maps, th)  # each servo winds its section's coupled tendons
+    return Setpoints(kind, tg, th, vals[:, n], goal, tick_maps=maps, stage=rig.stage if home[1] else None,
+                     home_depth_mm=home[0], coupling=None if is_uncoupled(robot) else coupling_matrix(robot), **kw)
 
 
 def segment_phases(seg: Segment, index: int, rig: Rig, robot: Robot, home: tuple[float, bool]) -> list[Setpoints]:
     """The phases of one plan segment (``home`` as in :func:`_phase`)."""
     kn = seg.knots
     t = np.asarray(kn["t_s"], float)
-    theta = np.column_stack([np.asarray(kn["theta1_rad"], float), np.asarray(kn["theta2_rad"], float)])
+    theta = seg.bends()
     depth = np.asarray(kn["depth_mm"], float)
     runs = jet_runs(seg.jet)
     return [_phase(seg.kind, t[a:b + 1], theta[a:b + 1], depth[a:b + 1], rig, robot, home, jet=on, segment=index,
@@ -61,7 +63,7 @@ def retraction_phase(plan: Plan, rig: Rig, robot: Robot, home: tuple[float, bool
         raise PlanFileError("the plan has no insertion segment, so there is nothing to retract")
     kn = seg.knots
     t = np.asarray(kn["t_s"], float)
-    theta = np.column_stack([np.asarray(kn["theta1_rad"], float), np.asarray(kn["theta2_rad"], float)])[::-1]
+    theta = seg.bends()[::-1]
     return _phase("retraction", (t[-1] - t)[::-1], theta, np.asarray(kn["depth_mm"], float)[::-1], rig, robot, home,
                   segment=index)
 
@@ -73,9 +75,9 @@ def calibration_warnings(plan: Plan, rig: Rig, robot: Robot, kinds) -> list[str]
     for seg in plan.segments:
         if seg.kind not in kinds:
             continue
-        for k in range(2):
-            theta = np.asarray(seg.knots[f"theta{k + 1}_rad"], float)
-            diff = int(np.max(np.abs(maps[k].to_ticks(theta) - np.asarray(seg.knots[f"ticks{k + 1}"]))))
+        rig_ticks = section_ticks(robot, maps, seg.bends())
+        for k in range(seg.n_sections):
+            diff = int(np.max(np.abs(rig_ticks[:, k] - np.asarray(seg.knots[f"ticks{k + 1}"]))))
             if diff > 0:
                 out.append(f"{seg.kind} segment: the plan's ticks{k + 1} were made with another calibration "
                            f"(up to {diff} ticks off the rig's); using the rig's calibration of the bend angles")

@@ -12,7 +12,8 @@
 2. **Phases** (:mod:`hw.run.phases`): each segment is cut where its ``jet`` column changes, and the
    retraction is the insertion reversed; each phase becomes a :class:`Setpoints` whose bends,
    interpolated linearly between knots on a grid of ``rig.stream_rate_hz``, are goal ticks
-   through the *rig's* calibration (``rig.tick_map(k).to_ticks(theta_k)``), and whose depth is
+   through the *rig's* calibration (``rig.tick_map(k).to_ticks(phi_k)``, phi the wheel bends of
+   the coupled tendons, :mod:`planner.model.tendon_coupling`; phi = theta for the paper's robot), and whose depth is
    the stage's ticks. The plan's own ``ticks1/ticks2`` are only compared: made with another
    calibration, they give a warning and the rig's ticks are used.
 3. **Backlash** (:func:`compensate_backlash`): the ticks sent land on the goal from either side.
@@ -65,13 +66,13 @@ class Setpoints:
     t_s: np.ndarray
     """(M,) time of each setpoint from the phase's start, s."""
     theta_rad: np.ndarray
-    """(M, 2) section bends, rad."""
+    """(M, n) section bends, rad (n = 2 or 3 sections)."""
     depth_mm: np.ndarray
     """(M,) insertion depth of the tube (the plan's depth_mm), mm."""
     goal_ticks: np.ndarray
-    """(M, 2) goal ticks from the rig's tick maps (before backlash compensation)."""
+    """(M, n) goal ticks from the rig's tick maps (before backlash compensation)."""
     sent_ticks: np.ndarray | None = None
-    """(M, 2) ticks actually sent (goal + backlash compensation); filled by apply_backlash()."""
+    """(M, n) ticks actually sent (goal + backlash compensation); filled by apply_backlash()."""
     jet: bool = False
     """Whether the jet (high voltage) is on during this phase."""
     segment: int = 0
@@ -86,6 +87,9 @@ class Setpoints:
     """The insertion stage, or None (the stage is not driven in this run)."""
     home_depth_mm: float = 0.0
     """The depth at which the stage is home (its tube mark reads 0), mm."""
+    coupling: np.ndarray | None = None
+    """(n, n) the robot's tendon coupling C (planner.model.tendon_coupling): a servo's map takes
+    the wheel bend C @ theta; None: each servo alone."""
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -124,7 +128,8 @@ class Setpoints:
                         [int(v) for v in self.sent_ticks[k]], stage)
         theta = self.theta_rad[k] + a * (self.theta_rad[k + 1] - self.theta_rad[k])
         depth = float(self.depth_mm[k] + a * (self.depth_mm[k + 1] - self.depth_mm[k]))
-        goal = [int(m.to_ticks(x)) for m, x in zip(self.tick_maps, theta, strict=True)]
+        phi = theta if self.coupling is None else self.coupling @ theta
+        goal = [int(m.to_ticks(x)) for m, x in zip(self.tick_maps, phi, strict=True)]
         comp = self.sent_ticks[k + 1] - self.goal_ticks[k + 1]
         stage = None if self.stage is None else int(self.stage.ticks(depth - self.home_depth_mm))
         return Goal(theta, depth, goal, [int(g + c) for g, c in zip(goal, comp, strict=True)], stage)
@@ -211,7 +216,7 @@ def apply_backlash(setpoints: list[Setpoints], rig: Rig) -> None:
     start = [s.zero_ticks for s in rig.servos]
     for sp in setpoints:
         sp.sent_ticks = np.stack([compensate_backlash(sp.goal_ticks[:, k], rig.servos[k].backlash_ticks, start[k])
-                                  for k in range(2)], axis=1)
+                                  for k in range(len(rig.servos))], axis=1)
         start = list(sp.goal_ticks[-1])
 
 

@@ -36,6 +36,7 @@ from planner.model.actuation import TickMap, default_tick_maps
 from planner.model.kinematics import Kinematics, base2phantom_batch, kinematics_for
 from planner.model.robot import Robot
 from planner.model.servos import servo_model
+from planner.model.tendon_coupling import section_ticks
 from planner.model.tube_tilt import (
     MAX_TUBE_TILT_DEG,
     plan_tilt_limit_rad,
@@ -61,15 +62,17 @@ MAX_SEGMENT_S = 2 * 3600.0
 its setpoints at the stream rate would not fit in memory)."""
 
 
-def plan_tick_maps(plan: Plan, robot: Robot) -> tuple[TickMap, TickMap]:
-    """The tick maps the plan's ``ticks1/ticks2`` were made with (its calibration block, else the
-    robot's nominal maps). PlanFileError for an incomplete or invalid block."""
+def plan_tick_maps(plan: Plan, robot: Robot) -> tuple[TickMap, ...]:
+    """The tick maps the plan's ``ticks1/ticks2(/ticks3)`` were made with (its calibration block,
+    else the robot's nominal maps), one a section of ``robot``. PlanFileError for an incomplete or
+    invalid block."""
     cal = plan.calibration
     if not cal:
         return default_tick_maps(robot)
+    names = [f"section{k + 1}" for k in range(robot.n_sections)]
     try:
         return tuple(TickMap(**{k: cal[s][k] for k in ("ticks_per_rad", "zero_ticks", "direction")},
-                             backlash_ticks=cal[s].get("backlash_ticks", 0.0)) for s in ("section1", "section2"))
+                             backlash_ticks=cal[s].get("backlash_ticks", 0.0)) for s in names)
     except (KeyError, TypeError) as e:
         raise PlanFileError(f"plan file: calibration block is incomplete ({e}); plan again") from None
     except PlanFileError:
@@ -116,6 +119,12 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
         i = int(far[0])
         out.append(f"{kind} depth_mm[{i}] = {depth[i]:g} mm is beyond the {robot.rigid_tube_length_mm:g} mm rigid "
                    "tube and the robot on it")
+    missing = [f"theta{k + 1}_rad" for k in range(robot.n_sections) if f"theta{k + 1}_rad" not in knots]
+    if missing:
+        return out + [f"{kind} has no {missing[0]} column: the plan is not for this {robot.n_sections}-section robot"]
+    bends = np.column_stack([np.asarray(knots[f"theta{k + 1}_rad"], float) for k in range(robot.n_sections)])
+    with np.errstate(invalid="ignore"):  # a NaN bend is named below; its ticks are not compared
+        expected = section_ticks(robot, maps, bends)  # each servo winds its section's coupled tendons
     for k, sec in enumerate(robot.sections):
         theta = np.asarray(knots[f"theta{k + 1}_rad"], float)
         over = np.nonzero(np.abs(theta) > sec.bend_limit_rad + 1e-9)[0]
@@ -125,16 +134,17 @@ def segment_findings(kind: str, knots: dict, robot: Robot, maps: tuple[TickMap, 
                        f"±{math.degrees(sec.bend_limit_rad):.1f}° bend limit of {sec.name}")
         ticks = np.asarray(knots[f"ticks{k + 1}"], np.int64)
         servo_lo, servo_hi = robot.servo_model.tick_range
-        lo, hi = max(tick_ranges[k][0], servo_lo), min(tick_ranges[k][1], servo_hi)
+        rig_lo, rig_hi = tick_ranges[k] if k < len(tick_ranges) else (servo_lo, servo_hi)
+        lo, hi = max(rig_lo, servo_lo), min(rig_hi, servo_hi)
         outside = np.nonzero((ticks < lo) | (ticks > hi))[0]
         if len(outside):
             i = int(outside[0])
             out.append(f"{kind} ticks{k + 1}[{i}] = {int(ticks[i])} is outside {lo}..{hi}")
-        off = np.abs(maps[k].to_ticks(theta) - ticks)
+        off = np.abs(expected[:, k] - ticks)
         if off.max(initial=0) > TICK_SLACK:
             i = int(np.argmax(off))
             out.append(f"{kind} ticks{k + 1}[{i}] = {int(ticks[i])} does not match theta{k + 1}_rad under the "
-                       f"plan's calibration ({int(maps[k].to_ticks(theta[i]))} expected)")
+                       f"plan's calibration ({int(expected[i, k])} expected)")
     return out + _jet_and_depth_findings(kind, knots, depth_range_mm)
 
 
@@ -160,6 +170,9 @@ def motion_findings(plan: Plan, robot: Robot, tick_ranges=(SERVO_TICK_RANGE, SER
                     kinds: tuple[str, ...] | None = None, depth_range_mm=None) -> list[str]:
     """Every limit the plan's segments (of ``kinds``, default all) break, one line each;
     ``depth_range_mm`` as in :func:`segment_findings`."""
+    if plan.n_sections != robot.n_sections:  # every bend and tick column would be off by a section
+        return [f"the plan ({plan.format}) drives {plan.n_sections} bending sections but the robot model "
+                f"({robot.source}) has {robot.n_sections}; pass the robot.toml it was made for with --robot"]
     maps = plan_tick_maps(plan, robot)
     out: list[str] = []
     for seg in plan.segments:
@@ -221,10 +234,11 @@ def plan_entry2phantom(plan: Plan) -> np.ndarray:
     return np.asarray(ph.get("entry2phantom", np.eye(4).ravel()), float).reshape(4, 4)
 
 
-def _tips_mm(base2phantom: np.ndarray, theta1_rad, theta2_rad, kin: Kinematics) -> np.ndarray:
-    """(K, 3) the tip in the phantom's frame at each knot: the kinematics of its bends in its frame."""
-    return np.stack([(Bk @ np.append(kin.tip(a, b)[0], 1.0))[:3]
-                     for Bk, a, b in zip(base2phantom, theta1_rad, theta2_rad, strict=True)])
+def _tips_mm(base2phantom: np.ndarray, knots: dict, kin: Kinematics) -> np.ndarray:
+    """(K, 3) the tip in the phantom's frame at each knot: the kinematics of its bends
+    (``theta1_rad``, ``theta2_rad``[, ``theta3_rad``] of ``knots``) in its frame."""
+    bends = zip(*[knots[f"theta{k + 1}_rad"] for k in range(kin.robot.n_sections)], strict=True)
+    return np.stack([(Bk @ np.append(kin.tip(*th)[0], 1.0))[:3] for Bk, th in zip(base2phantom, bends, strict=True)])
 
 
 def insertion_poses(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> tuple[np.ndarray, np.ndarray]:
@@ -232,7 +246,7 @@ def insertion_poses(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> 
     ``roll_rad`` and the tilt columns in ``entry2phantom``, tip_mm (K, 3) in the phantom's frame
     from the bends)."""
     B = base2phantom_batch(entry2phantom, knots["depth_mm"], knots["roll_rad"], *segment_tilt(knots))
-    return B, _tips_mm(B, knots["theta1_rad"], knots["theta2_rad"], kin)
+    return B, _tips_mm(B, knots, kin)
 
 
 def pose_findings(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> list[str]:
@@ -247,7 +261,7 @@ def pose_findings(knots: dict, entry2phantom: np.ndarray, kin: Kinematics) -> li
         findings.append("insertion: base2phantom does not match depth_mm/roll_rad" +
                         ("/tilt_x_rad/tilt_y_rad" if any(tilt) else ""))
     # the tip from the recorded frames: a wrong frame is named above, not twice
-    tips = _tips_mm(knots["base2phantom"], knots["theta1_rad"], knots["theta2_rad"], kin)
+    tips = _tips_mm(knots["base2phantom"], knots, kin)
     err = np.linalg.norm(tips - knots["tip_mm"], axis=1)
     if err.max(initial=0.0) > POSE_TOL_MM:
         i = int(np.argmax(err))

@@ -26,11 +26,12 @@ from typing import NamedTuple
 import numpy as np
 
 from planner.core.casadi_buffer import Chunked
-from planner.core.errors import CertificationError, InfeasibleError
+from planner.core.errors import CertificationError, ConfigError, InfeasibleError
 from planner.model.actuation import TickMap, bend_rate_limit_rad_s, default_tick_maps
 from planner.model.body import body_model_for
 from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics_for, tube2phantom
 from planner.model.robot import Robot
+from planner.model.tendon_coupling import section_ticks
 from planner.model.tube_tilt import tilt_angle_rad
 from planner.plan import Segment
 from planner.planning import refusal
@@ -93,6 +94,18 @@ def _tube_free_depth_mm(collision, entry2phantom: np.ndarray, robot: Robot, marg
     return float(a[bad[0]] - 0.5) if len(bad) else float(a[-1])
 
 
+PLANNED_SECTION_COUNTS = (2,)
+"""Bending sections the insertion optimiser is written for (its seeds, NLP and sweep take two
+bends); the kinematics, body model, certificate, plan file and rig take 2 or 3."""
+
+
+def check_plannable(robot: Robot) -> None:
+    """ConfigError (one line) unless the insertion planner can plan for ``robot``."""
+    if robot.n_sections not in PLANNED_SECTION_COUNTS:
+        raise ConfigError(f"the insertion planner plans 2-section robots; {robot.source} has {robot.n_sections} "
+                          "sections (its kinematics, body model, certificate, plan format and rig are supported)")
+
+
 class InsertionPlanner:
     """Plans insertions into one phantom. Build once per phantom; call :meth:`plan` per target.
 
@@ -104,6 +117,7 @@ class InsertionPlanner:
     def __init__(self, phantom, robot: Robot, settings: InsertionSettings = InsertionSettings(),
                  routes: list[tuple[np.ndarray, np.ndarray]] | None = None, use_cache: bool = True,
                  search: PushSearchSettings = PushSearchSettings()):
+        check_plannable(robot)
         clock = _Clock()
         self.route_names = tuple(getattr(r, "name", "") for r in routes or [])
         """The targets whose routes the smooth SDF covers (what a refusal certificate rebuilds it from)."""
@@ -362,9 +376,10 @@ class InsertionPlanner:
         # All knots in mapped calls (a Python loop of CasADi calls cost ~0.25 s a plan).
         B = base2phantom_batch(self.entry2phantom, d, roll, *tilt)
         tips = self._tips(np.vstack([d, roll, t1, t2]), tube2phantom(self.entry2phantom, *tilt))[0].T
+        ticks = section_ticks(robot, tick_maps, np.column_stack([t1, t2]))  # the servos wind coupled tendons
         columns = {
             "t_s": t, "depth_mm": d, "roll_rad": roll, "theta1_rad": t1, "theta2_rad": t2,
-            "ticks1": tick_maps[0].to_ticks(t1), "ticks2": tick_maps[1].to_ticks(t2),
+            "ticks1": ticks[:, 0], "ticks2": ticks[:, 1],
             "tip_mm": tips, "base2phantom": B,
         }
         if tilt_rad is not None:
