@@ -27,14 +27,14 @@ plan must keep at least this much."""
 
 def whole_command(runs: int = 2) -> dict:
     """Warm ``espin plan`` (the default phantom and target, insertion + sweep), as a user runs it:
-    one run to warm the disk caches, then ``runs`` as it is (no figures) and ``runs`` with
-    ``--figures``; the fastest of each (wall, outside the process) and its ``timings`` from
+    one run to warm the disk caches, then ``runs`` as it is (figures drawn) and ``runs`` with
+    ``--no-figures``; the fastest of each (wall, outside the process) and its ``timings`` from
     summary.json. (:mod:`benchmarks.warm_plan` measures the same command before and after, as medians.)"""
     out: dict = {}
     with tempfile.TemporaryDirectory(prefix="espin-bench-plan-") as tmp:
         cmd = [sys.executable, "-m", "planner.cli", "plan", "--out", tmp]
         subprocess.run(cmd, check=True, capture_output=True)
-        for key, extra in (("figures", ["--figures"]), ("no_figures", [])):
+        for key, extra in (("figures", []), ("no_figures", ["--no-figures"])):
             best = None
             for _ in range(runs):
                 t0 = time.perf_counter()
@@ -78,8 +78,8 @@ def _speed(out: dict, rows: list[dict]) -> list[dict]:
 def _whole(out: dict) -> list[dict]:
     w = out.get("whole_command") or {}
     fig, nofig = w.get("figures"), w.get("no_figures")
-    rows = [_row("warm `espin plan` (insertion + sweep; figures only on request) <= 1.5 s",
-                 f"{nofig['wall_s']:.2f} s ({fig['wall_s']:.2f} s with --figures)" if fig and nofig else "not run",
+    rows = [_row("warm `espin plan` (insertion + sweep; --no-figures) <= 1.5 s",
+                 f"{nofig['wall_s']:.2f} s ({fig['wall_s']:.2f} s with the figures)" if fig and nofig else "not run",
                  bool(nofig) and nofig["wall_s"] <= 1.5)]
     if nofig:
         c = nofig["certificate_min_clearance_mm"]

@@ -38,9 +38,9 @@ PLAN_STAGES = ("collision_s", "sdf_s", "tube_free_s", "problem_s", "final_pose_s
 VARIANTS = {  # name: (which code, extra arguments, cached byte-code)
     "before (figures drawn, the default then)": ("before", [], True),
     "before --no-figures": ("before", ["--no-figures"], True),
-    "after (no figures, the default now)": ("after", [], True),
-    "after --figures": ("after", ["--figures"], True),
-    "after, byte-code not cached": ("after", [], False),
+    "after --no-figures": ("after", ["--no-figures"], True),
+    "after (figures drawn, the default)": ("after", [], True),
+    "after --no-figures, byte-code not cached": ("after", ["--no-figures"], False),
 }
 
 
@@ -62,7 +62,7 @@ def run(quick: bool = False) -> dict:
     base = variants["before (figures drawn, the default then)"]["wall_s"]
     for v in variants.values():
         v["ratio_to_before"] = round(v["wall_s"] / base, 3)
-    after = variants["after (no figures, the default now)"]["wall_s"]
+    after = variants["after --no-figures"]["wall_s"]
     out = {"what": "warm `espin plan` (default phantom and target, insertion + sweep), fresh process, median wall s",
            "before_ref": ref, "rounds": rounds, "variants": variants, "goal_s": GOAL_S,
            "goal_met": after <= GOAL_S,

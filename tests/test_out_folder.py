@@ -75,12 +75,12 @@ def test_espin_plan_leaves_no_figure_of_an_earlier_plan(tmp_path, capsys):
     assert len(err) == 1 and "mine.txt" in err[0] and (out / "mine.txt").read_text() == "keep"
 
 
-def test_espin_plan_draws_figures_only_when_asked(tmp_path, capsys):
-    """Figures cost more than the plan: plan.json and summary.json by default, the figures with
-    --figures; --figures with --no-figures is refused."""
+def test_espin_plan_draws_figures_unless_told_not_to(tmp_path, capsys):
+    """--no-figures: plan.json and summary.json only, said in the summary; --figures with
+    --no-figures is refused."""
     out = tmp_path / "plan"
-    assert main(["plan", "--bench", "--out", str(out)]) == 0
-    assert "add --figures to draw them" in capsys.readouterr().out
+    assert main(["plan", "--bench", "--out", str(out), "--no-figures"]) == 0
+    assert "figures: none (--no-figures)" in capsys.readouterr().out
     assert sorted(p.name for p in out.iterdir()) == ["plan.json", "summary.json"]
     assert json.loads((out / "summary.json").read_text())["figures"] == {}
     with pytest.raises(SystemExit) as e:

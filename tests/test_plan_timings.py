@@ -44,19 +44,19 @@ def test_the_summary_prints_one_line_of_timings(tube, tmp_path, capsys):
     assert len(lines) == 1 and "solve" in lines[0] and "certify" in lines[0] and "problem build" in lines[0]
 
 
-def test_a_phantom_plan_draws_its_figures_only_with_figures(tube, tmp_path, capsys):
-    """Without --figures: plan.json and summary.json only, and the hint naming --figures and the 3D
-    view; with --figures the two insertion figures beside them (the sweep's too when it runs)."""
+def test_a_phantom_plan_draws_its_figures_unless_told_not_to(tube, tmp_path, capsys):
+    """With --no-figures: plan.json and summary.json only, and a line naming the 3D view; by default
+    the two insertion figures beside them (the sweep's too when it runs)."""
     plain, drawn = tmp_path / "plain", tmp_path / "drawn"
-    assert main(["plan", "--phantom", str(tube), "--target", "0,0,150", "--out", str(plain), "--no-sweep"]) == 0
+    assert main(["plan", "--phantom", str(tube), "--target", "0,0,150", "--out", str(plain), "--no-sweep",
+                 "--no-figures"]) == 0
     printed = capsys.readouterr().out
-    assert "add --figures to draw them" in printed and f"espin view {plain / 'plan.json'}" in printed
+    assert "figures: none (--no-figures)" in printed and f"espin view {plain / 'plan.json'}" in printed
     assert sorted(p.name for p in plain.iterdir()) == ["plan.json", "summary.json"]
     summary = json.loads((plain / "summary.json").read_text())
     assert summary["figures"] == {}
-    assert main(["plan", "--phantom", str(tube), "--target", "0,0,150", "--out", str(drawn), "--no-sweep",
-                 "--figures"]) == 0
-    assert "add --figures" not in capsys.readouterr().out
+    assert main(["plan", "--phantom", str(tube), "--target", "0,0,150", "--out", str(drawn), "--no-sweep"]) == 0
+    assert "figures: none" not in capsys.readouterr().out
     assert sorted(p.name for p in drawn.iterdir()) == ["insertion.png", "insertion_bends.png", "plan.json",
                                                       "summary.json"]
     assert all((drawn / p).stat().st_size > 0 for p in ("insertion.png", "insertion_bends.png"))

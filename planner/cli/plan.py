@@ -1,7 +1,7 @@
 """``espin plan``: the main job. An insertion to a target in a phantom and the sweep after it (the
 one pipeline of planner.planning.pipeline, as ``espin batch``), or ``--bench``: the sweep alone
-at the paper's bench set-up. Writes plan.json and summary.json under --out, and the figures with
---figures (they take longer to draw than the plan takes to make: only on request)."""
+at the paper's bench set-up. Writes plan.json, summary.json and the figures under --out (the
+figures after the plan is saved; --no-figures skips them, the fast path for scripts)."""
 
 from __future__ import annotations
 
@@ -68,10 +68,10 @@ def add_arguments(p) -> None:
     p.add_argument("--no-sweep", action="store_true", help="plan the insertion alone")
     figures = p.add_mutually_exclusive_group()
     figures.add_argument("--figures", action="store_true",
-                         help="also draw the figures (insertion.png, insertion_bends.png, sweep_deposition.png, "
-                              "sweep_timeseries.png; a few seconds more); for the plan in 3D: espin view PLAN")
+                         help="draw the figures (the default: insertion.png, insertion_bends.png, "
+                              "sweep_deposition.png, sweep_timeseries.png); for the plan in 3D: espin view PLAN")
     figures.add_argument("--no-figures", action="store_true",
-                         help="draw no figures (the default; kept for scripts that say so)")
+                         help="draw no figures (about a second faster: the plan and summary only)")
     p.add_argument("--json", action="store_true", help="print one JSON object: plan_path, certificate, metrics, solver (or error)")
     add_robot_option(p)
     add_sweep_arguments(p)
@@ -98,8 +98,8 @@ def run(args) -> int:
 
 
 def wants_figures(args) -> bool:
-    """--figures was given (figures are drawn only on request)."""
-    return bool(getattr(args, "figures", False)) and not getattr(args, "no_figures", False)
+    """Figures are drawn unless --no-figures says not to."""
+    return not getattr(args, "no_figures", False)
 
 
 def plan_settings_from_args(args) -> PlanSettings:
@@ -287,7 +287,7 @@ def _print_phantom_summary(done, phantom_path: Path, plan_path: Path, prepare_ti
     if figures:
         print(f"  figures: {', '.join(figures.values())}")
     else:
-        print(f"  figures: add --figures to draw them; the plan in 3D: espin view {plan_path}")
+        print(f"  figures: none (--no-figures); the plan in 3D: espin view {plan_path}")
     if timings:
         parts = [f"{TIMING_LABELS[k]} {timings[k]:.2f}" for k in TIMING_LABELS if timings.get(k) is not None]
         print(f"  time {timings['total_s']:.1f} s: {', '.join(parts)}")
@@ -339,7 +339,7 @@ def _print_bench_summary(plan, mode: str, plan_path: Path, figs: dict) -> None:
     if figs:
         lines.append(f"  figures: {figs['deposition']}, {figs['timeseries']}")
     else:
-        lines.append("  figures: add --figures to draw them")
+        lines.append("  figures: none (--no-figures)")
     print("\n".join(lines))
 
 
