@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parent.parent
 REFERENCE = REPO / "results" / "batch"
 
 INSERTION_REASONS = {"bend_limit", "out_of_reach", "rigid_tube", "lumen_narrow", "no_clear_pose", "solver_failed",
-                     "certification"}
+                     "certification", "no_push_at_resolution", "tight_at_resolution"}
 SWEEP_REASONS = {"jet_misses", "jet_blocked", "unreachable", "limits", "certification", "error"}
 SETTINGS = BatchSettings(max_generation=1)  # the main bronchi: two targets a phantom keeps the suite fast
 DETERMINISTIC = ("phantom", "target", "reachable", "reason", "insertion_clearance_mm", "depth_mm", "iterations",
