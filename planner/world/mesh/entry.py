@@ -124,6 +124,9 @@ def detect_entry(mesh: trimesh.Trimesh, caps: list[dict], wall: Wall | None = No
     end = ends[0]
     a0 = end.inward
     cap = _cap_at_end(end, caps, a0)
+    # The entry cap is opened in the frame of the tube's axis, the entry's: the plane the robot
+    # passes through (and the smooth SDF mirrors across) is normal to it, not to the fitted tangent
+    # (10 deg apart on LIDC-IDRI 0066), else faces crossing that plane near the axis stay in the wall.
     if cap is not None:
         origin, r = cap["centre_mm"], float(cap["radius_mm"])
         axis = fit_axis(mesh, origin, -np.asarray(cap["normal"]), r)
@@ -132,12 +135,13 @@ def detect_entry(mesh: trimesh.Trimesh, caps: list[dict], wall: Wall | None = No
         if np.isfinite(r_lumen) and r < 0.85 * r_lumen:
             # only part of a rough cap is flat: centre it on the trachea's axis, open all of it
             origin, r = _on_axis(mesh, origin, axis, cap["normal"], r_lumen), r_lumen
-            axis = fit_axis(mesh, origin, axis, r)
+            axis = _tube_axis(origin, end, fit_axis(mesh, origin, axis, r))
             faces = np.union1d(faces, entry_cap_faces(mesh, origin, axis, r))
+            return Entry(origin, axis, r, "cap"), faces, end
         return Entry(origin, _tube_axis(origin, end, axis), r, "cap"), faces, end
     origin, r = _end_of_tube(wall, end, a0)
-    axis = fit_axis(mesh, origin, a0, r)
-    return Entry(origin, _tube_axis(origin, end, axis), r, "end"), entry_cap_faces(mesh, origin, axis, r), end
+    axis = _tube_axis(origin, end, fit_axis(mesh, origin, a0, r))
+    return Entry(origin, axis, r, "end"), entry_cap_faces(mesh, origin, axis, r), end
 
 
 def _tube_axis(origin: np.ndarray, end: AirwayEnd, fitted: np.ndarray) -> np.ndarray:
