@@ -366,7 +366,12 @@ def _tendon_length_mm(robot, theta, k: int, samples: int = 401) -> float:
 def test_each_servo_winds_its_tendon_through_the_sections_before_it(offset_deg, sections, C):
     """The wheel bend phi = C theta (planner.model.tendon_coupling) against the tendon's length
     measured on the FK: bending shortens section k's pull tendon by tendon_radius_mm * phi_k."""
-    from planner.model.tendon_coupling import bends_from_wheel, coupling_matrix, is_uncoupled, wheel_bends
+    from planner.model.tendon_coupling import (
+        bends_from_wheel,
+        coupling_matrix,
+        is_uncoupled,
+        wheel_bends,
+    )
     robot = robot_with(offset_deg, sections)
     np.testing.assert_allclose(coupling_matrix(robot), C, atol=1e-15)
     assert is_uncoupled(robot) == (np.array(C) == np.eye(sections)).all()
@@ -393,7 +398,6 @@ def test_the_paper_robot_ticks_are_each_sections_own():
 
 def test_robot_fk_takes_a_third_bend_for_a_three_section_robot(capsys):
     import json
-
     from importlib import resources
 
     from planner.cli import main

@@ -26,7 +26,17 @@ from planner.model.kinematics import entry_frame, kinematics_for
 from planner.model.limits import insertion_poses
 from planner.model.robot import load_robot
 from planner.model.tendon_coupling import section_ticks
-from planner.plan import FORMAT, FORMAT_3, Plan, Segment, load_plan, robot_block, save_plan, seal, validate_plan_dict
+from planner.plan import (
+    FORMAT,
+    FORMAT_3,
+    Plan,
+    Segment,
+    load_plan,
+    robot_block,
+    save_plan,
+    seal,
+    validate_plan_dict,
+)
 from planner.world.clearance.certify import certify_motion
 from planner.world.clearance.collision import CollisionModel
 from planner.world.phantom import DEFAULT_PHANTOM, load_phantom

@@ -69,7 +69,6 @@ from planner.model.robot import Robot
 from planner.model.tube_tilt import tilt_direction, tilt_instruction
 from planner.plan import Plan
 
-
 SIM_TIMEOUT_S = 0.05
 """Shortest read-back timeout of a run on the in-process emulator (``port='sim'``), s: it shares
 this computer's CPUs with the executor, and a busy OS can pause it for tens of ms, which real

@@ -32,7 +32,6 @@ from hw.errors import BusChecksumError, BusTimeout, PortVanished, StopRun
 from hw.rig.axes import Axis, decode, read_items
 from hw.rig.rig import Rig
 
-
 HARDWARE_STATUS_TIMEOUT_S = 0.1
 """Deadline of each read of a Protocol 2.0 servo's Hardware Error Status after its alert, s. It is
 read after the safe stop, when nothing waits on it: ten times the rig's read-back timeout, so a

@@ -32,8 +32,8 @@ from planner.core.atomic import atomic_write_text
 from planner.core.errors import ConfigError, EspinError
 from planner.model.kinematics import kinematics_for
 from planner.model.tube_tilt import plan_tilt, segment_tilt, tilt_angle_rad
-from planner.planning.insertion import PLANNED_SECTION_COUNTS
 from planner.plan import load_plan
+from planner.planning.insertion import PLANNED_SECTION_COUNTS
 from planner.world.clearance.certify import certify_motion
 from planner.world.clearance.collision import CollisionModel
 from planner.world.phantom import load_phantom

@@ -32,7 +32,13 @@ from planner.core.errors import ConfigError, EspinError
 from planner.core.hashing import sha256_json
 from planner.core.settings_file import read_toml
 from planner.model.joint_profile import closing_angle_rad, critical_N
-from planner.model.robot import DEFAULT_ROBOT_TOML, PAPER_PLANE_OFFSET_DEG, SECTION_COUNTS, Robot, robot_from_dict
+from planner.model.robot import (
+    DEFAULT_ROBOT_TOML,
+    PAPER_PLANE_OFFSET_DEG,
+    SECTION_COUNTS,
+    Robot,
+    robot_from_dict,
+)
 from planner.model.tube_tilt import MAX_TUBE_TILT_DEG
 
 ALIASES = {

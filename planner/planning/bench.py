@@ -5,8 +5,6 @@ certificate is the check of every servo limit on the whole-tick knots the plan c
 
 from __future__ import annotations
 
-import numpy as np
-
 from planner.core.errors import InfeasibleError
 from planner.model.robot import Robot
 from planner.model.tendon_coupling import held_bends

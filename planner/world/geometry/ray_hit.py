@@ -41,11 +41,11 @@ class RayCaster:
         """The first hit of each ray from ``origins_mm`` (K, 3) along ``directions`` (K, 3):
         (points (H, 3) mm, ray index (H,), face index (H,)) for the H <= K rays that hit, in ray
         order; the form of trimesh's ``intersects_location(..., multiple_hits=False)``."""
-        O = np.asarray(origins_mm, dtype=np.float64).reshape(-1, 3)
-        D = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        origins = np.asarray(origins_mm, dtype=np.float64).reshape(-1, 3)
+        dirs = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
         out = [], [], []
-        for k in range(len(O)):
-            hit = self._first(O[k], D[k])
+        for k in range(len(origins)):
+            hit = self._first(origins[k], dirs[k])
             if hit is not None:
                 out[0].append(hit[0])
                 out[1].append(k)
