@@ -38,6 +38,7 @@ from planner.planning.phantom_sweep import DEFAULT_PATCH_MM, WallPatch, auto_pat
 from planner.problems.insertion import InsertionSettings
 from planner.problems.sweep import SweepSettings
 from planner.world.airway.patient_frame import patient_frame
+from planner.world.airway.plausibility import GateSettings
 from planner.world.targets import ResolvedTarget
 
 
@@ -123,16 +124,21 @@ def record_tilt(plan: Plan, tilt_rad, limit_rad: float, frame: str | None) -> No
 
 def refuse_tube_outside_entry(phantom, target: ResolvedTarget, result: InsertionResult) -> None:
     """InfeasibleError (reason ``tube_outside_entry``) when the certified insertion to a target in a
-    bronchus ends with the rigid tube's end (the base) still outside the entry (depth < 0): the
-    bending sections alone reached it, so the airway from the entry to the target is shorter than
-    the robot's bending part, which a bronchus beyond a real trachea never is: the tree is rooted
-    wrong, and this is no plan into that bronchus."""
+    bronchus ends with the rigid tube's end (the base) still outside the entry (depth < 0) and the
+    tree's trachea, from the entry to the carina, is shorter than the plausibility gate's least
+    (:class:`~planner.world.airway.plausibility.GateSettings`): the bending sections alone reached a
+    'bronchus' that no real trachea leads to, so the tree is rooted wrong and this is no plan into
+    it. Beyond a trachea of plausible length, a robot longer than it may reach a main bronchus with
+    the tube still outside the entry (a design with 35 mm sections is 100 mm long; a short real
+    trachea 72 mm): that is a plan."""
     depth = float(result.metrics["depth_mm"])
     if depth >= 0.0:
         return
     tree = phantom.tree
     if target.branch not in tree.names() or tree.branch(target.branch).parent is None:
         return  # a goal in the trachea itself may be reached from outside the entry
+    if tree.branches[0].length_mm >= GateSettings().min_trachea_mm:
+        return
     raise InfeasibleError(
         f"target {target.name}: the insertion reaches it with the rigid tube's end {-depth:.1f} mm outside the entry "
         f"(the tube never enters), so {target.branch} is not beyond a trachea; the tree is rooted wrong: check it "
