@@ -21,6 +21,7 @@ from planner.batch.worker import plan_phantom
 from planner.cli import main
 from planner.core.errors import InfeasibleError
 from planner.planning.insertion import raised_margin_refusal
+from planner.planning.pipeline import refuse_tube_outside_entry
 from planner.world.airway.plausibility import (
     GateSettings,
     ImplausibleTreeError,
@@ -233,6 +234,31 @@ def test_a_bronchus_reached_with_the_tube_outside_the_entry_is_refused(cut_drawn
     assert rc == 5 and error["reason"] == "tube_outside_entry", error
     assert error["depth_mm"] < 0.0 and "outside the entry" in error["message"]
     assert not (tmp_path / "plan.json").exists()
+
+
+def _tree_with_trachea(length_mm: float):
+    """A trachea of ``length_mm`` and its two main bronchi, as the refusal reads a tree."""
+    trachea = SimpleNamespace(name="Trachea", parent=None, length_mm=length_mm)
+    rmb = SimpleNamespace(name="RMB", parent="Trachea", length_mm=25.0)
+    by = {"Trachea": trachea, "RMB": rmb}
+    return SimpleNamespace(branches=[trachea, rmb], names=lambda: list(by), branch=by.__getitem__)
+
+
+@pytest.mark.parametrize("trachea_mm, refused", [(20.0, True), (39.9, True), (40.0, False), (72.0, False)])
+def test_the_tube_outside_the_entry_is_refused_only_beyond_an_implausible_trachea(trachea_mm, refused):
+    """A robot longer than a short real trachea (two 35 mm sections: 100 mm) reaches a main bronchus
+    with the tube's end 14 mm outside the entry: a plan. Beyond a trachea shorter than the gate's
+    40 mm the same insertion is the sign of a tree rooted wrong."""
+    phantom = SimpleNamespace(tree=_tree_with_trachea(trachea_mm))
+    result = SimpleNamespace(metrics={"depth_mm": -14.0})
+    target = SimpleNamespace(name="RMB", branch="RMB")
+    if refused:
+        with pytest.raises(InfeasibleError) as e:
+            refuse_tube_outside_entry(phantom, target, result)
+        assert e.value.reason == "tube_outside_entry" and e.value.details["depth_mm"] == -14.0
+    else:
+        refuse_tube_outside_entry(phantom, target, result)
+    refuse_tube_outside_entry(phantom, target, SimpleNamespace(metrics={"depth_mm": 0.0}))  # the tube entered
 
 
 # ---- the margin asked and the margin raised for the exact check
