@@ -45,7 +45,7 @@ from planner.world.mesh import load
 from planner.world.mesh.entry import Entry
 from planner.world.mesh.sidecar import sidecar_targets
 
-LOADER_VERSION = 9
+LOADER_VERSION = 10
 """Bump when the repair or entry detection changes: it is part of the cache key."""
 
 REPO_ROOT = Path(__file__).resolve().parents[2]

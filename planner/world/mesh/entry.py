@@ -141,7 +141,26 @@ def detect_entry(mesh: trimesh.Trimesh, caps: list[dict], wall: Wall | None = No
         return Entry(origin, _tube_axis(origin, end, axis), r, "cap"), faces, end
     origin, r = _end_of_tube(wall, end, a0)
     axis = _tube_axis(origin, end, fit_axis(mesh, origin, a0, r))
+    # the walk out ran along the skeleton's end, which a rough or oblique end bends off the lumen's
+    # middle (a patient's origin sat 2.2 mm from the wall in a 7.6 mm lumen, so no tube could
+    # enter): also try the origin on the line through the sections below, in the entry plane, and
+    # keep whichever leaves the tube more room over its first millimetres
+    centred = _on_axis(mesh, origin, axis, -axis, r)
+    centred_axis = _tube_axis(centred, end, fit_axis(mesh, centred, axis, r))
+    if _room_mm(wall, centred, centred_axis) > _room_mm(wall, origin, axis):
+        origin, axis = centred, centred_axis
     return Entry(origin, axis, r, "end"), entry_cap_faces(mesh, origin, axis, r), end
+
+
+def _room_mm(wall: Wall, origin: np.ndarray, axis: np.ndarray) -> float:
+    """The least distance from the axis to the wall across it, 1-5 mm inside the entry, mm: how wide
+    a straight tube entering there may be."""
+    a = unit(axis)
+    u = unit(np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0]))
+    v = np.cross(a, u)
+    ang = 2 * np.pi * np.arange(24) / 24
+    dirs = np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v
+    return min(float(np.min(wall.cast(origin + d * a, dirs, 60.0, a))) for d in (1.0, 2.0, 3.0, 5.0))
 
 
 def _tube_axis(origin: np.ndarray, end: AirwayEnd, fitted: np.ndarray) -> np.ndarray:
