@@ -122,8 +122,8 @@ def test_degraded_copy_same_entry_and_names(small, degraded, name):
         o, a = back @ o, back @ a
     d = o - clean.entry.origin_mm
     along = float(d @ clean.entry.axis)
-    # the same tube's centre within 2 mm; the entry plane along it within 2.5 mm (a rough cut,
-    # 1.5 mm deep, moves where the lumen stops being a full tube)
+    # the same tube's centre within 2 mm; the entry plane along it within 2.5 mm (a rough cut
+    # moves where the lumen stops being a full tube)
     assert np.linalg.norm(d - along * clean.entry.axis) < 2.0 and abs(along) < 2.5
     assert _angle_deg(a, clean.entry.axis) < 10.0
     got, want = _gen2(ph), _gen2(clean)
