@@ -18,9 +18,9 @@ from planner.figures import view3d
 from planner.plan import load_plan
 
 REPO = Path(__file__).resolve().parent.parent
-PLAN = REPO / "results" / "batch" / "plans" / "default.stl" / "RMB.json"
-"""A committed plan (insertion and sweep) on the default phantom."""
-PHANTOM = REPO / "phantoms" / "default.stl"
+PLAN = REPO / "results" / "batch" / "plans" / "bronchus_s003.stl" / "RMB.json"
+"""A committed plan of the reference batch with an insertion and a sweep."""
+PHANTOM = REPO / "phantoms" / "bronchus_s003.stl"
 STATUS = "(document.getElementById('espin-status') || {textContent: ''}).textContent"
 
 
