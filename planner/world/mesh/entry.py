@@ -100,12 +100,16 @@ def lumen_radius(wall: Wall, point: np.ndarray, axis: np.ndarray, rays: int = 12
     """Median distance from ``point`` to the wall along ``rays`` directions across ``axis``, mm
     (inf when most rays escape)."""
     a = unit(axis)
-    u = unit(np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0]))
-    v = np.cross(a, u)
-    ang = 2 * np.pi * np.arange(rays) / rays
-    dirs = np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v
     reach = 4.0 * float(wall.vertex_distance(point[None])[0]) + 20.0
-    return float(np.median(wall.cast(point, dirs, reach, a)))
+    return float(np.median(wall.cast(point, _across(a, rays), reach, a)))
+
+
+def _across(axis: np.ndarray, rays: int) -> np.ndarray:
+    """(rays, 3) unit directions evenly around the unit ``axis``, at right angles to it."""
+    u = unit(np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0]))
+    v = np.cross(axis, u)
+    ang = 2 * np.pi * np.arange(rays) / rays
+    return np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v
 
 
 def detect_entry(mesh: trimesh.Trimesh, caps: list[dict], wall: Wall | None = None,
@@ -156,10 +160,7 @@ def _room_mm(wall: Wall, origin: np.ndarray, axis: np.ndarray) -> float:
     """The least distance from the axis to the wall across it, 1-5 mm inside the entry, mm: how wide
     a straight tube entering there may be."""
     a = unit(axis)
-    u = unit(np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0]))
-    v = np.cross(a, u)
-    ang = 2 * np.pi * np.arange(24) / 24
-    dirs = np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v
+    dirs = _across(a, 24)
     return min(float(np.min(wall.cast(origin + d * a, dirs, 60.0, a))) for d in (1.0, 2.0, 3.0, 5.0))
 
 
