@@ -295,19 +295,44 @@ class _Question:
 
 @dataclass
 class _Frame:
-    """An orientation on one grid: the body's samples rotated into the phantom (without depth)."""
+    """An orientation on one grid: the rotation of the body's samples into the phantom (without
+    depth), applied only to the states a test asks for (most of the grid is never tested)."""
 
     o: Orientation
-    rot_points: np.ndarray
-    """(n, n, P, 3) R @ points (phantom axes; add ``origin + d axis``)."""
+    R: np.ndarray
+    """(3, 3) base axes at roll ``o.roll_rad`` and tilt ``o.tilt_rad`` in the phantom."""
+    points: np.ndarray
+    """(n, n, P, 3) the grid's body samples in the base frame (:attr:`BendGrid.points`)."""
     rot_tip: np.ndarray
-    """(n, n, 3)."""
-    axial: np.ndarray
-    """(n, n, P) the samples' coordinate along the entry axis at depth 0 (add ``d axis_dot``)."""
+    """(n, n, 3) R @ tip (phantom axes; add ``origin + d axis``)."""
     axis: np.ndarray
     origin: np.ndarray
     axis_dot: float
     dmax_mm: float
+    entry_axis: np.ndarray
+    """(3,) the entry axis (the axial coordinate's direction)."""
+    axial0: float
+    """The base's coordinate along the entry axis at depth 0, mm."""
+
+    def points_at(self, idx: np.ndarray) -> np.ndarray:
+        """(C, P, 3) the samples of the states ``idx`` (C, 2) rotated into the phantom (no depth)."""
+        return self.points[idx[:, 0], idx[:, 1]] @ self.R.T
+
+    def axial_at(self, rot: np.ndarray) -> np.ndarray:
+        """(C, P) the entry-axis coordinate at depth 0 of rotated samples ``rot`` (C, P, 3)."""
+        return rot @ self.entry_axis + self.axial0
+
+    _tip_terms: tuple | None = None
+
+    def tip_error_sq(self, target_mm: np.ndarray, d_mm: float) -> np.ndarray:
+        """(n, n) squared distance, mm^2, from the tip at base depth ``d_mm`` to ``target_mm`` (the
+        same target at every call): |rel + d axis|^2 = |rel|^2 + 2 d rel.axis + d^2, the two grid
+        terms computed once (the axis is a unit vector)."""
+        if self._tip_terms is None:
+            rel = self.rot_tip + (self.origin - np.asarray(target_mm, float))
+            self._tip_terms = (np.einsum("ijk,ijk->ij", rel, rel), rel @ self.axis)
+        a, b = self._tip_terms
+        return a + (2.0 * d_mm) * b + d_mm * d_mm
 
 
 class PushSearch:
@@ -478,11 +503,9 @@ class _Run:
         F = tube2phantom(E, *o.tilt_rad) if any(o.tilt_rad) else E
         c, sn = math.cos(o.roll_rad), math.sin(o.roll_rad)
         R = F[:3, :3] @ np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-        rot = g.points @ R.T
         e, eo = E[:3, 2], E[:3, 3]
-        axial = (rot + (F[:3, 3] - eo)) @ e
-        return _Frame(o, rot, g.tip @ R.T, axial, F[:3, 2].copy(), F[:3, 3].copy(), float(F[:3, 2] @ e),
-                      self.dmax(o.tilt_rad))
+        return _Frame(o, R, g.points, g.tip @ R.T, F[:3, 2].copy(), F[:3, 3].copy(), float(F[:3, 2] @ e),
+                      self.dmax(o.tilt_rad), e.copy(), float((F[:3, 3] - eo) @ e))
 
     # -- the two tests of the module docstring --
     def classify(self, fr: _Frame, h_rad: float, d_mm, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -496,8 +519,9 @@ class _Run:
         body = self.s.body
         self.states += len(idx)
         d = np.broadcast_to(np.asarray(d_mm, float), (len(idx),))[:, None]
-        pts = fr.rot_points[idx[:, 0], idx[:, 1]] + (fr.origin + d[:, :, None] * fr.axis)  # (C, P, 3)
-        ax = fr.axial[idx[:, 0], idx[:, 1]] + d * fr.axis_dot  # (C, P)
+        rot = fr.points_at(idx)
+        pts = rot + (fr.origin + d[:, :, None] * fr.axis)  # (C, P, 3)
+        ax = fr.axial_at(rot) + d * fr.axis_dot  # (C, P)
         sub = body.sub
         possible, clear = self._tests(pts[:, sub], ax[:, sub], h_rad, sub, body.sub_r_mm)
         rest = np.nonzero(possible & (clear < 0))[0]
@@ -542,9 +566,9 @@ class _Run:
     def goals(self, fr: _Frame, h_rad: float, d_mm: float) -> tuple[np.ndarray, np.ndarray]:
         """(strict (n, n), loose (n, n)) goal masks at depth ``d_mm``: the tip within the tolerance;
         within the refusal's widened tolerance (module docstring)."""
-        tip = fr.rot_tip + (fr.origin + d_mm * fr.axis)
-        err = np.linalg.norm(tip - self.q.target.point_mm, axis=-1)
-        return err <= self.q.tol_mm, err <= self.q.tol_mm + self.loose_extra(h_rad)
+        err_sq = fr.tip_error_sq(self.q.target.point_mm, d_mm)
+        tol, loose = self.q.tol_mm, self.q.tol_mm + self.loose_extra(h_rad)
+        return err_sq <= tol * tol, err_sq <= loose * loose
 
     def loose_extra(self, h_rad: float) -> float:
         """How far beyond the tolerance a refusal's goal reaches, mm: a layer and one cell of the
