@@ -33,7 +33,6 @@ from planner.core.errors import ConfigError, EspinError
 from planner.model.kinematics import kinematics_for
 from planner.model.tube_tilt import plan_tilt, segment_tilt, tilt_angle_rad
 from planner.plan import load_plan
-from planner.planning.insertion import PLANNED_SECTION_COUNTS
 from planner.world.clearance.certify import certify_motion
 from planner.world.clearance.collision import CollisionModel
 from planner.world.phantom import load_phantom
@@ -86,17 +85,6 @@ def _refused_row(design: Design) -> dict:
             "reachable": False, "reason": "unbuildable", "message": design.refusal, "via_design": ""}
 
 
-def _plannable(design: Design) -> bool:
-    """Whether the insertion planner plans ``design`` (buildable, and a section count it is written for)."""
-    return design.buildable and design.robot.n_sections in PLANNED_SECTION_COUNTS
-
-
-def _unplanned_row(design: Design) -> dict:
-    return {"design": design.id, **{f: v for f, v in design.values}, "phantom": "", "target": "",
-            "reachable": False, "reason": "unplanned", "via_design": "",
-            "message": f"a {design.robot.n_sections}-section robot can be built but the insertion planner plans 2 sections"}
-
-
 def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, list[float]]],
                settings: BatchSettings = BatchSettings(sweep_mode="none"),
                options: RunOptions = RunOptions()) -> DesignResult:
@@ -108,17 +96,11 @@ def run_design(folder: str | Path, out_dir: str | Path, vary: list[tuple[str, li
     grid = designs(vary, options.robot_toml)
     if not any(d.buildable for d in grid):
         raise ConfigError(f"no design of the grid can be built ({grid[0].refusal}); change the --vary values")
-    if not any(_plannable(d) for d in grid):
-        raise ConfigError("no design of the grid can be planned: the insertion planner plans 2-section robots; "
-                          "vary n_sections=2 too")
     out_dir = Path(out_dir)
     rows, executor, items_run = [], "serial", 0
     for n, d in enumerate(grid, 1):
         if not d.buildable:
             rows.append(_refused_row(d))
-            continue
-        if not _plannable(d):
-            rows.append(_unplanned_row(d))
             continue
         ddir = out_dir / "designs" / d.id
         toml = atomic_write_text(ddir / "robot.toml", robot_toml_text(d))
@@ -154,7 +136,7 @@ def unoffered_rows(grid: list[Design], rows: list[dict]) -> list[dict]:
             offered.setdefault(r["design"], set()).add((r["phantom"], r["target"]))
     extra = []
     for d in grid:
-        if not _plannable(d):
+        if not d.buildable:
             continue
         for (phantom, target), like in items.items():
             if (phantom, target) in offered.get(d.id, set()):
@@ -219,7 +201,9 @@ def _recertify(plan_path: Path, design: Design, margin_mm: float, models: dict, 
             return None  # the other design's tube leans further than this one may
         for seg in plan.segments:
             k = seg.knots
-            Q = np.column_stack([k["depth_mm"], k["roll_rad"], k["theta1_rad"], k["theta2_rad"]])
+            if seg.n_sections != design.robot.n_sections:
+                return None  # another section count's motion is no motion of this robot
+            Q = np.column_stack([k["depth_mm"], k["roll_rad"], seg.bends()])
             if np.any(np.abs(Q[:, 2:]) > np.asarray(design.robot.bend_limits_rad) + 1e-9):
                 return None
             c = certify_motion(models[key], kin, Q, E, margin_mm=margin_mm, tilt_rad=segment_tilt(k))

@@ -22,7 +22,13 @@ from planner.plan import save_plan
 from planner.planning.bench import plan_bench
 from planner.planning.lesion_route import plan_lesion
 from planner.planning.phantom_sweep import DEFAULT_PATCH_MM
-from planner.planning.pipeline import PhantomPlanner, PlanSettings, aim_at_patch, insertion_settings
+from planner.planning.pipeline import (
+    SWEEP_SECTIONS_REASON,
+    PhantomPlanner,
+    PlanSettings,
+    aim_at_patch,
+    insertion_settings,
+)
 from planner.world.airway.plausibility import (
     ImplausibleTreeError,
     Verdict,
@@ -211,6 +217,9 @@ def _sweep_left_out(done, goal) -> SweepLeftOut | None:
     certified but its sweep was refused."""
     if done.sweep_error is None:
         return None
+    if done.sweep_error.reason == SWEEP_SECTIONS_REASON:  # its own words say what to do
+        return SweepLeftOut(f"the certified insertion to {goal.name} was written without a sweep: "
+                            f"{done.sweep_error}")
     return SweepLeftOut(f"the certified insertion to {goal.name} was written without a sweep: "
                         f"{str(done.sweep_error).rstrip('.')} ({done.sweep_error.reason}); "
                         "try --patch NAME or a smaller --ellipse, or --no-sweep")

@@ -66,7 +66,7 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
     ``segment``: the plan's insertion Segment; ``target``: a ResolvedTarget; ``plan_name``: the
     plan file named in the title."""
     B = segment.knots["base2phantom"]
-    t1, t2, depth = segment.knots["theta1_rad"], segment.knots["theta2_rad"], segment.knots["depth_mm"]
+    bends, depth = segment.bends(), segment.knots["depth_mm"]  # (K, n) rad, (K,) mm
     E = B[0] @ np.linalg.inv(base2phantom_batch(np.eye(4), depth[0], segment.knots["roll_rad"][0])[0])
     tips = np.asarray(segment.knots["tip_mm"])
     x, y, z = _view_basis(E, tips[-1])
@@ -85,13 +85,14 @@ def insertion_figure(phantom, kin, segment, target, path: Path, n_snapshots: int
         r = target.route_points_mm - o
         ax.plot(r @ u, r @ v, "--", color="0.45", lw=0.9, label="airway centreline to the target")
         for j, (k, c) in enumerate(zip(ks, colours)):
-            pts = kin.body_points(t1[k], t2[k])
+            pts = kin.body_points(*bends[k])
             P = (B[k] @ np.c_[pts, np.ones(len(pts))].T).T[:, :3] - o
             keep = (P @ z) > -1.0  # the part inside the airway
             last = j == len(ks) - 1
             ax.plot(P[keep] @ u, P[keep] @ v, "-", color=c, lw=3.0 if last else 2.2, alpha=1.0 if last else 0.75,
                     solid_capstyle="round", label=f"pushed {depth[k] - depth[0]:.0f} mm: "
-                                                  f"θ1 {math.degrees(t1[k]):+.0f}°, θ2 {math.degrees(t2[k]):+.0f}°")
+                                                  + ", ".join(f"θ{i + 1} {math.degrees(b):+.0f}°"
+                                                              for i, b in enumerate(bends[k])))
             tube_end = B[k][:3, 3] - o
             if tube_end @ z > 0:
                 ax.plot([0.0, tube_end @ u], [0.0, tube_end @ v], "-", color="#b08d57", lw=3.2, alpha=0.5)
@@ -126,7 +127,7 @@ def _legend_and_title(fig, heading: str, certificate: dict | None, plan_name: st
 
 
 def bends_figure(segment, path: Path, heading: str | None = None) -> Path:
-    """θ1, θ2 (deg) and the servo ticks against how far the tube has been pushed (mm);
+    """θ1, θ2 (, θ3) (deg) and the servo ticks against how far the tube has been pushed (mm);
     ``heading`` names what it is (phantom, target, plan)."""
     d = segment.knots["depth_mm"] - segment.knots["depth_mm"][0]
     fig = figure((8, 4.6), dpi=110)
@@ -135,12 +136,16 @@ def bends_figure(segment, path: Path, heading: str | None = None) -> Path:
     ax = fig.add_subplot(2, 1, 1)
     ax.plot(d, np.degrees(segment.knots["theta1_rad"]), label="θ1 (section 1, up/down)")
     ax.plot(d, np.degrees(segment.knots["theta2_rad"]), label="θ2 (section 2, left/right)")
+    if "theta3_rad" in segment.knots:
+        ax.plot(d, np.degrees(segment.knots["theta3_rad"]), label="θ3 (section 3)")
     ax.set_ylabel("bend, deg")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     ax2 = fig.add_subplot(2, 1, 2, sharex=ax)
     ax2.step(d, segment.knots["ticks1"], where="post", label="ticks1")
     ax2.step(d, segment.knots["ticks2"], where="post", label="ticks2")
+    if "ticks3" in segment.knots:
+        ax2.step(d, segment.knots["ticks3"], where="post", label="ticks3")
     ax2.set_xlabel("pushed, mm (how far the tube has gone in since the start)")
     ax2.set_ylabel("servo ticks")
     ax2.legend(fontsize=8)

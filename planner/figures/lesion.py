@@ -23,11 +23,10 @@ def lesion_figure(phantom, kin, lp, path: Path) -> Path:
     point and the jet's landing patch; two projections, mm from the entry. ``lp``: a LesionPlan."""
     seg = lp.done.insertion.segment
     B = seg.knots["base2phantom"]
-    t1, t2 = seg.knots["theta1_rad"], seg.knots["theta2_rad"]
     o = np.asarray(phantom.entry.origin_mm, float)
     E = np.eye(4)  # only the entry point and axis matter to the view
     E[:3, 3], E[:3, 2] = o, np.asarray(phantom.entry.axis, float) / np.linalg.norm(phantom.entry.axis)
-    pts = kin.body_points(t1[-1], t2[-1])
+    pts = kin.body_points(*seg.bends()[-1])
     body = (B[-1] @ np.c_[pts, np.ones(len(pts))].T).T[:, :3] - o
     les = np.asarray(lp.lesion.boundary_mm, float) - o
     route = np.asarray(lp.chosen.target.route_points_mm, float) - o

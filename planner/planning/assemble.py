@@ -47,7 +47,8 @@ def patch_dict(patch) -> dict:
 
 
 def assemble_plan(robot, phantom, insertion_planner, target, result, sweep=None, patch=None, display_path: str = "") -> Plan:
-    """The espin.plan/1 document: insertion (``result``), then the sweep if there is one.
+    """The espin.plan/1 document (espin.plan/2 for a 3-section robot, whose sweep the pipeline
+    refuses): insertion (``result``), then the sweep if there is one.
 
     Top-level metrics are the insertion's, the sweep's under ``sweep_*`` and its contract names
     (coverage, uniformity_cv, ...), and the whole plan's ``min_clearance_mm``. Sealed: whoever
@@ -70,12 +71,11 @@ def assemble_plan(robot, phantom, insertion_planner, target, result, sweep=None,
             target_block["patch"] = patch_dict(patch)
     metrics["min_clearance_mm"] = certificate["min_clearance_mm"]
     metrics["by_segment"] = by_metrics
-    a, b = default_tick_maps(robot)
     return seal(Plan(
         robot=robot_block(robot), target=target_block, segments=segments, certificate=certificate,
         metrics=metrics, solver={**result.solver, "by_segment": by_solver},
         phantom={"path": display_path or str(phantom.path), "path_abs": str(Path(phantom.path).absolute()),
                  "sha256": phantom.sha256, "units": phantom.units,
                  "entry2phantom": insertion_planner.entry2phantom.ravel().tolist()},
-        calibration={"section1": a.to_dict(), "section2": b.to_dict()},
+        calibration={f"section{k + 1}": m.to_dict() for k, m in enumerate(default_tick_maps(robot))},
     ))

@@ -10,6 +10,12 @@ insertion NLP, how deep the straight rigid tube may go) and then plans any numbe
 A segment is returned only with an ok certificate; otherwise InfeasibleError/CertificationError
 says why.
 
+A robot of 2 or 3 bending sections is planned by the same NLP (n bends a knot). Where the NLP
+fails, the push search (2 sections only) decides a 2-section robot's target: a path, or a refusal
+proved at its resolution. A 3-section robot gets no search: its refusal is the optimiser's
+``solver_failed``, which says that no complete search was run (:func:`unsearched_refusal`), never
+a proof.
+
 With ``InsertionSettings.max_tilt_rad > 0`` the rigid tube may pivot about the entry point: the
 problem chooses its tilt (planner.problems.insertion_tube), the segment carries it as the constant
 knot columns ``tilt_x_rad``/``tilt_y_rad`` with ``base2phantom`` tilted accordingly, and the whole
@@ -94,16 +100,19 @@ def _tube_free_depth_mm(collision, entry2phantom: np.ndarray, robot: Robot, marg
     return float(a[bad[0]] - 0.5) if len(bad) else float(a[-1])
 
 
-PLANNED_SECTION_COUNTS = (2,)
-"""Bending sections the insertion optimiser is written for (its seeds, NLP and sweep take two
-bends); the kinematics, body model, certificate, plan file and rig take 2 or 3."""
+PLANNED_SECTION_COUNTS = (2, 3)
+"""Bending sections the insertion NLP plans (n bends a knot)."""
+
+SEARCHED_SECTION_COUNTS = (2,)
+"""Bending sections the push search (and the final-pose search, RRT-Connect) covers: only there
+does a failed NLP lead to a complete search, and a refusal to a proof."""
 
 
 def check_plannable(robot: Robot) -> None:
     """ConfigError (one line) unless the insertion planner can plan for ``robot``."""
     if robot.n_sections not in PLANNED_SECTION_COUNTS:
-        raise ConfigError(f"the insertion planner plans 2-section robots; {robot.source} has {robot.n_sections} "
-                          "sections (its kinematics, body model, certificate, plan format and rig are supported)")
+        raise ConfigError(f"the insertion planner plans 2- or 3-section robots; {robot.source} has "
+                          f"{robot.n_sections} sections")
 
 
 class InsertionPlanner:
@@ -143,8 +152,9 @@ class InsertionPlanner:
             self.tube_free_depth_mm, self.tube_tilt_rad = self._deepest_tube(settings)
         clock.lap("tube_free_s")
         self.nlp = insertion_nlp_for(robot, settings)
-        self.search = PushSearch(robot, settings, search)
-        """The push search, run only where the NLP fails (:meth:`_searched`)."""
+        self.search = PushSearch(robot, settings, search) if robot.n_sections in SEARCHED_SECTION_COUNTS else None
+        """The push search, run only where the NLP fails (:meth:`_searched`); None for a robot it
+        does not cover (3 sections)."""
         self._sdf_sha256 = None
         self._tips = Chunked(self.nlp.tip_fn, 64)  # the plan's tip_mm column, any knot count
         body_model_for(self.kin)  # the certificate's capsules, built here rather than in the first plan
@@ -170,7 +180,7 @@ class InsertionPlanner:
         return Scene(self.entry2phantom, self.sdf, target.route_points_mm, target.route_radius_mm,
                      tube_free_depth_mm=self.tube_free_depth_mm, tube_tilt_rad=self.tube_tilt_rad)
 
-    def plan(self, target: ResolvedTarget, tick_maps: tuple[TickMap, TickMap] | None = None) -> InsertionResult:
+    def plan(self, target: ResolvedTarget, tick_maps: tuple[TickMap, ...] | None = None) -> InsertionResult:
         """Solve, resample, certify; raise the margin and retry if the certificate fails."""
         st = self.settings
         tick_maps = tick_maps or default_tick_maps(self.robot)
@@ -180,7 +190,8 @@ class InsertionPlanner:
         segment = self._segment(knots, tick_maps, sol.tilt_rad)
         clock.lap("segment_s")
         tip_end = segment.knots["tip_mm"][-1]
-        tip_dir = (segment.knots["base2phantom"][-1] @ self.kin.tip_pose(knots["theta1_rad"][-1], knots["theta2_rad"][-1]))[:3, 2]
+        bends = _bends(knots, self.robot.n_sections)  # (n, M)
+        tip_dir = (segment.knots["base2phantom"][-1] @ self.kin.tip_pose(*bends[:, -1]))[:3, 2]
         metrics = {
             "min_clearance_mm": cert.min_clearance_mm,
             "min_clearance_part": cert.part,
@@ -188,7 +199,7 @@ class InsertionPlanner:
             "roll_deg": math.degrees(float(knots["roll_rad"][-1])),
             "tip_error_mm": float(np.linalg.norm(tip_end - target.point_mm)),
             "tip_angle_to_branch_deg": math.degrees(math.acos(float(np.clip(tip_dir @ target.direction, -1, 1)))),
-            "max_bend_deg": math.degrees(float(np.max(np.abs(np.r_[knots["theta1_rad"], knots["theta2_rad"]])))),
+            "max_bend_deg": math.degrees(float(np.max(np.abs(bends)))),
             "duration_s": float(segment.knots["t_s"][-1]),
             "knots": len(segment),
             "plan_time_s": elapsed,
@@ -255,7 +266,7 @@ class InsertionPlanner:
         """(plan knots, certificate) of a solution: resampled every ``plan_step_mm``, certified by FCL."""
         st = self.settings
         knots = sol.sample(st.plan_step_mm)
-        Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]])
+        Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], *_bends(knots, self.robot.n_sections)])
         cert = certify_motion(self.collision, self.kin, Q, self.entry2phantom, margin_mm=st.margin_mm,
                               tilt_rad=sol.tilt_rad or (0.0, 0.0))
         return knots, cert
@@ -266,7 +277,11 @@ class InsertionPlanner:
         resolution. A refusal raises InfeasibleError 'no_clear_pose' / 'no_push_at_resolution' with
         its certificate (``refusal``); a path seeds the NLP, and when that fails the path itself (if
         clear) is smoothed and certified; else 'tight_at_resolution' (or ``failure`` itself after
-        failed certificates). Returns what :meth:`_certified` returns."""
+        failed certificates). A robot the search does not cover (3 sections) gets
+        :func:`unsearched_refusal` instead (or ``failure`` itself after failed certificates).
+        Returns what :meth:`_certified` returns."""
+        if self.search is None:
+            raise failure if isinstance(failure, CertificationError) else unsearched_refusal(target, self.robot, failure)
         attempts = list(attempts or [])
         rolls = self.library_rolls(scene, goal)
         pose = None
@@ -361,27 +376,29 @@ class InsertionPlanner:
             self._sdf_sha256 = SDFValues(self.sdf).digest
         return self._sdf_sha256
 
-    def _segment(self, knots: dict, tick_maps: tuple[TickMap, TickMap], tilt_rad=None) -> Segment:
-        """The plan's insertion segment: every column of the contract, times from the push speed
-        (and the constant ``tilt_x_rad``/``tilt_y_rad`` of a tube allowed to tilt, ``tilt_rad``)."""
+    def _segment(self, knots: dict, tick_maps: tuple[TickMap, ...], tilt_rad=None) -> Segment:
+        """The plan's insertion segment: every column of the contract (``theta3_rad``/``ticks3`` too
+        for a 3-section robot), times from the push speed (and the constant ``tilt_x_rad``/
+        ``tilt_y_rad`` of a tube allowed to tilt, ``tilt_rad``)."""
         st = self.settings
         robot = self.robot
-        d, roll, t1, t2 = knots["depth_mm"], knots["roll_rad"], knots["theta1_rad"], knots["theta2_rad"]
+        n = robot.n_sections
+        d, roll = knots["depth_mm"], knots["roll_rad"]
+        bends = _bends(knots, n)  # (n, M)
         # Time: the push at the nominal speed, slowed where a bend change needs longer at the
         # motor's rate limit (it never does with the default rates, but a user's robot may).
         rate = bend_rate_limit_rad_s(robot)
-        dt = np.maximum(np.diff(d) / st.insertion_speed_mm_s, np.maximum(np.abs(np.diff(t1)), np.abs(np.diff(t2))) / rate)
+        dt = np.maximum(np.diff(d) / st.insertion_speed_mm_s, np.max(np.abs(np.diff(bends, axis=1)), axis=0) / rate)
         t = np.concatenate([[0.0], np.cumsum(dt)])
         tilt = (0.0, 0.0) if tilt_rad is None else tuple(float(a) for a in tilt_rad)
         # All knots in mapped calls (a Python loop of CasADi calls cost ~0.25 s a plan).
         B = base2phantom_batch(self.entry2phantom, d, roll, *tilt)
-        tips = self._tips(np.vstack([d, roll, t1, t2]), tube2phantom(self.entry2phantom, *tilt))[0].T
-        ticks = section_ticks(robot, tick_maps, np.column_stack([t1, t2]))  # the servos wind coupled tendons
-        columns = {
-            "t_s": t, "depth_mm": d, "roll_rad": roll, "theta1_rad": t1, "theta2_rad": t2,
-            "ticks1": ticks[:, 0], "ticks2": ticks[:, 1],
-            "tip_mm": tips, "base2phantom": B,
-        }
+        tips = self._tips(np.vstack([d, roll, bends]), tube2phantom(self.entry2phantom, *tilt))[0].T
+        ticks = section_ticks(robot, tick_maps, bends.T)  # the servos wind coupled tendons
+        columns = {"t_s": t, "depth_mm": d, "roll_rad": roll}
+        columns.update({f"theta{k + 1}_rad": knots[f"theta{k + 1}_rad"] for k in range(n)})
+        columns.update({f"ticks{k + 1}": ticks[:, k] for k in range(n)})
+        columns.update(tip_mm=tips, base2phantom=B)
         if tilt_rad is not None:
             columns.update(tilt_x_rad=knots["tilt_x_rad"], tilt_y_rad=knots["tilt_y_rad"])
         return Segment("insertion", columns)
@@ -402,6 +419,20 @@ def raised_margin_refusal(e: InfeasibleError, asked_mm: float, raised_mm: float,
 
 
 SEARCHED_REASONS = ("solver_failed", "no_clear_pose")
+"""The NLP's failures after which the push search runs (and after failed certificates)."""
+
+
+def unsearched_refusal(target: ResolvedTarget, robot: Robot, failure: Exception) -> InfeasibleError:
+    """The refusal where the NLP failed (``failure``) for a robot the push search does not cover:
+    reason ``solver_failed`` (an optimiser's miss, not a proof), saying that no complete search
+    was run; the NLP's own reason as ``nlp_reason`` and its closest miss kept."""
+    said = str(failure).split("; try")[0]
+    return InfeasibleError(
+        f"target {target.name}: the optimiser found no insertion for this {robot.n_sections}-section robot ({said}); "
+        f"no complete search was run (the push search covers {' and '.join(map(str, SEARCHED_SECTION_COUNTS))}-section "
+        "robots only), so this is no proof that none exists; try a point nearer the branch's start or a smaller --margin-mm",
+        reason="solver_failed", nlp_reason=getattr(failure, "reason", "error"), searched=False, **_best_miss(failure),
+    )
 
 
 def _best_miss(failure: Exception) -> dict:
@@ -409,7 +440,11 @@ def _best_miss(failure: Exception) -> dict:
     the turn angles), kept on a refusal so --json says how near the best pose came."""
     keep = ("best_clearance_mm", "best_tip_error_mm", "turn_deg", "max_turn_deg")
     return {k: v for k, v in (getattr(failure, "details", None) or {}).items() if k in keep}
-"""The NLP's failures after which the push search runs (and after failed certificates)."""
+
+
+def _bends(knots: dict, n_sections: int) -> np.ndarray:
+    """(n, M) the columns theta1_rad .. theta{n}_rad of ``knots``, rad."""
+    return np.vstack([knots[f"theta{k + 1}_rad"] for k in range(n_sections)])
 
 
 class Route(NamedTuple):

@@ -11,7 +11,9 @@ so a target planned by either gives the same plan document for the same settings
 
 A refused insertion raises InfeasibleError / CertificationError (the reason is the caller's row or
 exit code); a refused sweep does not: the certified insertion stands on its own and the caller
-decides what to do with ``sweep_error``.
+decides what to do with ``sweep_error``. The sweep maps two bends to the jet's footprint on the
+wall, so a 3-section robot's insertion is planned and its sweep refused (reason
+:data:`SWEEP_SECTIONS_REASON`).
 
 The rigid tube's tilt (``PlanSettings.tube_tilt_deg``, i.e. ``InsertionSettings.max_tilt_rad``):
 with a tilt allowed, every segment of the plan carries the tube's tilt as the constant knot
@@ -99,6 +101,18 @@ class PhantomPlan:
     timings: dict = field(default_factory=dict)
     """Where this plan's time went, s: final_pose_s, nlp_s, certify_s, segment_s (the insertion,
     :attr:`InsertionResult.solver` ``timings``), sweep_s, assemble_s."""
+
+
+SWEEP_SECTIONS_REASON = "sections"
+"""The sweep's refusal of a robot that is not 2-section (the sweep problem is written for two bends)."""
+
+
+def check_sweepable(robot: Robot) -> None:
+    """InfeasibleError (reason :data:`SWEEP_SECTIONS_REASON`) unless the sweep can be planned for ``robot``."""
+    if robot.n_sections != 2:
+        raise InfeasibleError(f"the sweep plans 2-section robots (two bends to the jet's footprint on the wall) and "
+                              f"this robot has {robot.n_sections}; plan the insertion alone with --no-sweep",
+                              reason=SWEEP_SECTIONS_REASON)
 
 
 def aim_at_patch(phantom, target: ResolvedTarget, name: str) -> ResolvedTarget:
@@ -196,6 +210,7 @@ class PhantomPlanner:
         return PhantomPlan(target, result, sweep, patch, error, plan, sweep_time, timings)
 
     def _sweep(self, result: InsertionResult):
+        check_sweepable(self.robot)
         st = self.settings
         a, b = st.patch_a_mm, st.patch_b_mm
         if st.patch == "auto":

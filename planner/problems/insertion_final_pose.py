@@ -1,8 +1,9 @@
 """The last knot alone: can the needle tip reach the target, clear of the wall? And if not, why?
 
-A small NLP in one configuration ``q = (depth_mm, roll_rad, theta1_rad, theta2_rad)`` (and, when the
-tube may tilt, ``tilt_x_rad, tilt_y_rad``: q (6,), the straight tube from the entry to the base
-kept clear of the wall too, :mod:`planner.problems.insertion_tube`), solved from
+A small NLP in one configuration ``q = (depth_mm, roll_rad, theta1_rad, theta2_rad)`` (2 + n,
+with ``theta3_rad`` for a 3-section robot; and, when the tube may tilt, ``tilt_x_rad, tilt_y_rad``
+last: q (4 + n,), the straight tube from the entry to the base kept clear of the wall too,
+:mod:`planner.problems.insertion_tube`), solved from
 several starts before the full insertion (:mod:`planner.problems.insertion_nlp`): its answer is the
 final depth of the push and the warm start of the bends. When no start reaches the target clear of
 the wall, the same problem, with the walls switched off and the bend limits relaxed, tells the
@@ -55,13 +56,20 @@ class FinalPose:
     tilt_x_rad: float = 0.0
     """The tube's tilt about the entry point (0 when it may not tilt)."""
     tilt_y_rad: float = 0.0
+    theta3_rad: float | None = None
+    """The third section's bend, rad (None for a 2-section robot)."""
+
+    @property
+    def bends_rad(self) -> tuple[float, ...]:
+        """(theta1_rad, theta2_rad(, theta3_rad)): one bend a section."""
+        return (self.theta1_rad, self.theta2_rad) + (() if self.theta3_rad is None else (self.theta3_rad,))
 
 
 @dataclass(frozen=True)
 class PoseQuery:
     """One final-pose question: reach ``target`` in ``scene`` with every body point ``margin_mm``
     clear of the wall of ``sdf``, the base between ``d0_mm`` and ``dmax_mm`` deep, the bends within
-    ``limits_rad`` (2,) (relaxed to diagnose how much bend a target needs)."""
+    ``limits_rad`` (n,) (relaxed to diagnose how much bend a target needs)."""
 
     scene: Scene
     target: InsertionTarget
@@ -72,26 +80,32 @@ class PoseQuery:
     limits_rad: np.ndarray
 
 
-def _pose(q: np.ndarray, iterations: int) -> FinalPose:
-    """A FinalPose of q (4,) or (6,), its roll within (-pi, pi]."""
+def _pose(q: np.ndarray, iterations: int, n_sections: int = 2) -> FinalPose:
+    """A FinalPose of q (2 + n,) or (4 + n,) (n = ``n_sections``), its roll within (-pi, pi]."""
     roll = wrap_angle(q[1])
-    tilt = (float(q[4]), float(q[5])) if len(q) == 6 else (0.0, 0.0)
-    return FinalPose(q[0], roll, q[2], q[3], iterations, *tilt)
+    nq = 2 + n_sections
+    tilt = (float(q[nq]), float(q[nq + 1])) if len(q) == nq + 2 else (0.0, 0.0)
+    return FinalPose(q[0], roll, q[2], q[3], iterations, *tilt, theta3_rad=q[4] if n_sections == 3 else None)
 
 
 class FinalPoseNLP:
     """The final-pose NLP for one robot and clearance model, built once.
 
     ``sdf`` the signed distance of the lumen (:class:`~planner.problems.taylor_nlp.LocalSDF`);
-    ``body_fn`` and ``tip_fn`` are the insertion's CasADi Functions (q (4,), entry2phantom (4, 4))
-    -> (points_mm (3, N), axial_mm (1, N)) and -> (tip_mm (3,), tip_dir (3,)), phantom frame;
-    ``r_body (N,)`` the body radius at each point, mm. With ``st.max_tilt_rad > 0`` the
-    configuration is q (6,): the tube's tilt last, the tube itself constrained like the body.
+    ``body_fn`` and ``tip_fn`` are the insertion's CasADi Functions (q (2 + n,), entry2phantom
+    (4, 4)) -> (points_mm (3, N), axial_mm (1, N)) and -> (tip_mm (3,), tip_dir (3,)), phantom
+    frame (n the robot's sections); ``r_body (N,)`` the body radius at each point, mm. With
+    ``st.max_tilt_rad > 0`` the configuration is q (4 + n,): the tube's tilt last, the tube itself
+    constrained like the body.
     """
 
     def __init__(self, robot: Robot, body_fn: ca.Function, tip_fn: ca.Function, r_body: np.ndarray,
                  st: InsertionSettings, solver: SolverSettings = solvers.FINAL_POSE):
         self.robot = robot
+        self.n = robot.n_sections
+        """Bends of the configuration: q = (depth, roll, the n bends[, tilt_x, tilt_y])."""
+        self.nq = 2 + self.n
+        """The configuration's entries before the tilt."""
         self.solver = solver
         self.tip_fn = tip_fn
         self.tol = st.tip_tolerance_mm
@@ -106,8 +120,9 @@ class FinalPoseNLP:
                                         lambda v, axial: self._clearance(v, axial, np.exp))
 
     def _transcribe(self, body_fn, st: InsertionSettings) -> TaylorNLP:
-        """The NLP: parameters (entry2phantom, target, direction, margin, d0, dmax, limits (2,),
-        use_walls), variable q (4,) (or (6,) with the tube's tilt)."""
+        """The NLP: parameters (entry2phantom, target, direction, margin, d0, dmax, limits (n,),
+        use_walls), variable q (2 + n,) (or (4 + n,) with the tube's tilt)."""
+        nq = self.nq
         opti = ca.Opti()
         p_E = opti.parameter(4, 4)  # entry2phantom
         p_target = opti.parameter(3)  # needle tip goal, phantom frame, mm
@@ -115,13 +130,13 @@ class FinalPoseNLP:
         p_margin = opti.parameter()  # clearance bound, mm
         p_d0 = opti.parameter()  # start depth of the push (robot outside), mm
         p_dmax = opti.parameter()  # deepest base depth the straight rigid tube allows, mm
-        p_limit = opti.parameter(2)  # bend limits, rad (relaxed to diagnose how much is needed)
+        p_limit = opti.parameter(self.n)  # bend limits, rad (relaxed to diagnose how much is needed)
         p_use_walls = opti.parameter()  # 1: clearance constraints on, 0: off
         n_tube = TUBE_POINTS if self.tilted else 0
         model = SDFModel(opti, len(self.r_body) + n_tube)  # the SDF's Taylor model (last parameters)
-        q = opti.variable(6 if self.tilted else 4)  # depth_mm, roll_rad, theta1_rad, theta2_rad[, tilt_x, tilt_y]
-        frame = tilted_frame(p_E, q[4:6]) if self.tilted else p_E  # the tube's frame at the pivot
-        pts, axial = body_fn(q[:4], frame)
+        q = opti.variable(nq + 2 if self.tilted else nq)  # depth_mm, roll_rad, the bends[, tilt_x, tilt_y]
+        frame = tilted_frame(p_E, q[nq:nq + 2]) if self.tilted else p_E  # the tube's frame at the pivot
+        pts, axial = body_fn(q[:nq], frame)
         if self.tilted:
             # Ahead of the entry plane is the anatomy's: measured along the entry axis, not the tube's.
             axial = p_E[:3, 2].T @ (pts - ca.repmat(p_E[:3, 3], 1, pts.shape[1]))
@@ -135,15 +150,15 @@ class FinalPoseNLP:
         else:
             clearance = self._clearance(model.value(pts), axial)
             points = pts
-        tip, tip_dir = self.tip_fn(q[:4], frame)
+        tip, tip_dir = self.tip_fn(q[:nq], frame)
         objective = (100 * ca.sumsqr(tip - p_target) + st.w_direction * (1 - ca.dot(tip_dir, p_dir))
-                     + 0.01 * ca.sumsqr(q[2:4]) + 0.1 * ca.sumsqr(ca.fmax(0, st.comfort_mm - clearance)))
+                     + 0.01 * ca.sumsqr(q[2:nq]) + 0.1 * ca.sumsqr(ca.fmax(0, st.comfort_mm - clearance)))
         if self.tilted:
-            objective = objective + st.w_tilt * ca.sumsqr(q[4:6])
+            objective = objective + st.w_tilt * ca.sumsqr(q[nq:nq + 2])
             # Within the limit of the entry axis: cos(angle) = cos(tilt_x) cos(tilt_y).
-            opti.subject_to(ca.cos(q[4]) * ca.cos(q[5]) >= math.cos(st.max_tilt_rad))
+            opti.subject_to(ca.cos(q[nq]) * ca.cos(q[nq + 1]) >= math.cos(st.max_tilt_rad))
         opti.minimize(objective)
-        opti.subject_to(opti.bounded(-p_limit, q[2:4], p_limit))  # bend limits (possibly relaxed)
+        opti.subject_to(opti.bounded(-p_limit, q[2:nq], p_limit))  # bend limits (possibly relaxed)
         opti.subject_to(p_use_walls * (clearance - p_margin) >= 0)  # every body point clears the wall
         opti.subject_to(q[0] >= p_d0 + 1.0)  # at least 1 mm pushed beyond the start
         opti.subject_to(q[0] <= p_dmax)  # no deeper than the straight rigid tube allows
@@ -159,14 +174,16 @@ class FinalPoseNLP:
         return w_in * (sdf - self.r_body[None, :]) + (1 - w_in) * 50.0
 
     def frame(self, scene: Scene, q: np.ndarray) -> np.ndarray:
-        """(4, 4) the tube's frame at the pivot for configuration ``q`` (4,) or (6,) (the entry frame
-        without a tilt)."""
-        return tube2phantom(scene.entry2phantom, float(q[4]), float(q[5])) if len(q) == 6 else scene.entry2phantom
+        """(4, 4) the tube's frame at the pivot for configuration ``q`` (2 + n,) or (4 + n,) (the
+        entry frame without a tilt)."""
+        nq = self.nq
+        return tube2phantom(scene.entry2phantom, float(q[nq]), float(q[nq + 1])) if len(q) == nq + 2 \
+            else scene.entry2phantom
 
     def _least_clearance(self, scene: Scene, q: np.ndarray, sdf: LocalSDF) -> float:
         """The smallest clearance (mm) of the problem's body points, and of the tube when it tilts."""
         frame = self.frame(scene, q)
-        pts, axial = self._body(q[:4], frame)
+        pts, axial = self._body(q[:self.nq], frame)
         if not self.tilted:
             v, _, _ = sdf.evaluate(pts.T)
             return float(np.min(self._clearance(v[None, :], axial, np.exp)))
@@ -180,7 +197,7 @@ class FinalPoseNLP:
         return least
 
     def _run(self, ask: PoseQuery, walls: bool, q0):
-        """One solve from ``q0`` (4,) (or (6,)): (q, smallest clearance mm, iterations)."""
+        """One solve from ``q0`` (2 + n,) (or (4 + n,)): (q, smallest clearance mm, iterations)."""
         p = np.concatenate([np.asarray(ask.scene.entry2phantom, float).ravel(order="F"), ask.target.point_mm,
                             ask.target.direction, [ask.margin_mm, ask.d0_mm, ask.dmax_mm], ask.limits_rad,
                             [1.0 if walls else 0.0]])
@@ -196,7 +213,7 @@ class FinalPoseNLP:
         q, err, cl, iters = self._best(ask, walls=True)
         if err > self.tol or cl < margin - 1e-3:
             self._diagnose(ask, (q, err, cl))
-        return _pose(q, iters)
+        return _pose(q, iters, self.n)
 
     def query(self, scene: Scene, target: InsertionTarget, margin: float, depth_range_mm: tuple[float, float],
               sdf: LocalSDF) -> PoseQuery:
@@ -216,8 +233,8 @@ class FinalPoseNLP:
         Q = self._candidates(ask, target.point_mm, d0 + 1.0, dmax)
         Q, least, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
         Q = Q[least >= margin]
-        Q = Q[np.argsort(np.max(np.abs(Q[:, 2:4]), axis=1), kind="stable")]
-        return [_pose(q, 0) for q in distinct(Q, count)]
+        Q = Q[np.argsort(np.max(np.abs(Q[:, 2:self.nq]), axis=1), kind="stable")]
+        return [_pose(q, 0, self.n) for q in distinct(Q, count)]
 
     def ranked_poses(self, scene: Scene, target: InsertionTarget, margin: float, depth_range_mm: tuple[float, float],
                      sdf: LocalSDF, count: int = 6) -> list[FinalPose]:
@@ -230,10 +247,10 @@ class FinalPoseNLP:
         ask = self.query(scene, target, margin, (d0, dmax), sdf)
         Q = self._candidates(ask, target.point_mm, d0 + 1.0, dmax)
         Q, _, _ = self.library.rank(scene, target, Q, sdf, margin, self.settings)
-        return [_pose(q, 0) for q in distinct(Q, count)]
+        return [_pose(q, 0, self.n) for q in distinct(Q, count)]
 
     def _candidates(self, ask: PoseQuery, point_mm, lo: float, hi: float) -> np.ndarray:
-        """The library's candidates with the tip on ``point_mm``: (C, 4), or (C, 6) over the tilts of
+        """The library's candidates with the tip on ``point_mm``: (C, 2 + n), or (C, 4 + n) over the tilts of
         :func:`~planner.problems.insertion_tube.library_tilts`, each no deeper than its tube allows."""
         if not self.tilted:
             return self.library.candidates(ask.scene, point_mm, lo, hi)
@@ -243,7 +260,7 @@ class FinalPoseNLP:
         return self.library.candidates_tilted(ask.scene, point_mm, lo, np.minimum(hi, deepest), tilts)
 
     def _starts(self, ask: PoseQuery, walls: bool) -> list[np.ndarray]:
-        """Initial configurations (4,) (or (6,)) of the multi-start, in the order they are tried:
+        """Initial configurations (2 + n,) (or (4 + n,)) of the multi-start, in the order they are tried:
         the best distinct clear poses of the library (:mod:`planner.problems.final_pose_library`)
         when the walls count, then the fixed guesses (only the library's when it has no clear pose)."""
         scene, target, d0, dmax = ask.scene, ask.target, ask.d0_mm, ask.dmax_mm
@@ -266,11 +283,11 @@ class FinalPoseNLP:
         guesses = [(0.0, 0.05, 0.0), (math.pi / 2, 0.05, 0.0), (-math.pi / 2, 0.05, 0.0), (math.pi, 0.05, 0.0),
                    (0.0, big, 10.0), (math.pi / 2, big, 10.0), (-math.pi / 2, big, 10.0), (math.pi, big, 10.0)]
         tilt = list(scene.tube_tilt_rad) if self.tilted else []  # the tube that goes deepest
-        return starts + [np.array([min(d_init + deeper, dmax), roll_guess + droll, bend, bend] + tilt)
+        return starts + [np.array([min(d_init + deeper, dmax), roll_guess + droll] + [bend] * self.n + tilt)
                          for droll, bend, deeper in guesses]
 
     def _library_starts(self, ask: PoseQuery, count: int = 3):
-        """(the ``count`` best distinct library poses (4,) (or (6,)), whether the best is clear): the
+        """(the ``count`` best distinct library poses (2 + n,) (or (4 + n,)), whether the best is clear): the
         tip on the target; if none is clear, the tip anywhere on a shell at 0.9 x the tolerance
         around it (a pose there is still admissible). Empty with a fixed roll (the library chooses
         the roll)."""
@@ -294,7 +311,7 @@ class FinalPoseNLP:
         return distinct(Q, count), bool(len(Q)) and bool(least[0] >= margin)
 
     def _best(self, ask: PoseQuery, walls: bool):
-        """Best of the multi-start: ``(q (4,) or (6,), tip error mm, smallest clearance mm,
+        """Best of the multi-start: ``(q (2 + n,) or (4 + n,), tip error mm, smallest clearance mm,
         iterations)``, preferring poses clear of the wall (when ``walls``), then the smallest tip
         error; stops at the first start that meets both."""
         best = None
@@ -302,7 +319,7 @@ class FinalPoseNLP:
         for q0 in self._starts(ask, walls):
             q, cl, n = self._run(ask, walls, q0)
             iters += n
-            tip, _ = self.tip_fn(q[:4], self.frame(ask.scene, q))
+            tip, _ = self.tip_fn(q[:self.nq], self.frame(ask.scene, q))
             err = float(np.linalg.norm(np.asarray(tip).ravel() - ask.target.point_mm))
             ok_walls = (not walls) or cl >= ask.margin_mm - 1e-3
             key = (not ok_walls, err)
@@ -311,7 +328,7 @@ class FinalPoseNLP:
             if ok_walls and err <= self.tol:
                 break
         if best is None:  # no start at all: nothing reaches the target (the diagnosis says why)
-            return np.full(6 if self.tilted else 4, np.nan), math.inf, -math.inf, iters
+            return np.full(self.nq + 2 if self.tilted else self.nq, np.nan), math.inf, -math.inf, iters
         return best[1], best[2], best[3], iters
 
     def _diagnose(self, ask: PoseQuery, best=None):
@@ -325,12 +342,9 @@ class FinalPoseNLP:
         q_free, err_free, _, _ = self._best(ask, walls=False)
         if err_free > self.tol:
             self._raise_out_of_reach(ask, q_free, err_free)
-        # 3. Reachable without walls but not with them: no clear pose.
-        # The needle can turn at most acos(cos(l1) cos(l2)) away from the tube's axis (both
-        # sections at their limits in perpendicular planes); a branch that turns more is entered
-        # only with the body pressed against the carina.
-        l1, l2 = limits
-        reach = math.degrees(math.acos(math.cos(l1) * math.cos(l2)))
+        # 3. Reachable without walls but not with them: no clear pose. A branch that turns more
+        # than the needle can is entered only with the body pressed against the carina.
+        reach = math.degrees(self._max_turn_rad(limits))
         turn = math.degrees(math.acos(float(np.clip(target.direction @ scene.entry_axis, -1.0, 1.0))))
         tilt = math.degrees(self.settings.max_tilt_rad)
         # A tilted tube turns the needle that much further (the tilt and the bends add up at most).
@@ -338,11 +352,20 @@ class FinalPoseNLP:
         raise InfeasibleError(
             f"target {target.name}: every final pose that reaches it comes closer than {margin:.2f} mm to the wall"
             f"{self._best_words(best, margin, limits)}; the airway there turns {turn:.1f}° from the tube's axis and "
-            f"the two sections turn the needle at most {reach:.1f}°{also}; try a point nearer the branch's start, "
+            f"the {_SECTION_WORDS[self.n]} sections turn the needle at most {reach:.1f}°{also}; try a point nearer the branch's start, "
             "a smaller --margin-mm, or larger bend limits",
             reason="no_clear_pose", turn_deg=turn, max_turn_deg=reach + (tilt if self.tilted else 0.0),
             **self._best_numbers(best),
         )
+
+    def _max_turn_rad(self, limits) -> float:
+        """How far the needle can turn from the tube's axis within the bend ``limits`` (n,) rad: two
+        sections at most acos(cos(l1) cos(l2)) (both at their limits in perpendicular planes); more
+        sections, the largest turn of the library's grid over the robot's limits."""
+        if self.n == 2:
+            l1, l2 = limits
+            return math.acos(math.cos(l1) * math.cos(l2))
+        return self.library.max_turn_rad
 
     def _best_words(self, best, margin: float, limits) -> str:
         """' (the best: 0.12 mm from the wall, bent 27.4° and 18.1° of ±30°)': what the closest
@@ -350,9 +373,9 @@ class FinalPoseNLP:
         if best is None or not np.all(np.isfinite(best[0])) or not math.isfinite(best[2]):
             return ""
         q, err, cl = best
-        b1, b2 = (math.degrees(abs(float(v))) for v in q[2:4])
+        bends = bend_words(q[2:self.nq])
         near = f"{cl:.2f} mm from the wall" if cl < margin - 1e-3 else f"clear, but the needle {err:.1f} mm from the goal"
-        return f" (the best: {near}, bent {b1:.1f}° and {b2:.1f}° of ±{math.degrees(float(np.max(limits))):.0f}°)"
+        return f" (the best: {near}, bent {bends} of ±{math.degrees(float(np.max(limits))):.0f}°)"
 
     @staticmethod
     def _best_numbers(best) -> dict:
@@ -366,9 +389,9 @@ class FinalPoseNLP:
         the robot's length is what stops it."""
         # How much bend would it need? Relax the limits to the joints' geometric range.
         target, dmax, limits = ask.target, ask.dmax_mm, ask.limits_rad
-        wide = np.full(2, math.radians(89.0))
+        wide = np.full(self.n, math.radians(89.0))
         q_wide, err_wide, _, _ = self._best(replace(ask, limits_rad=wide), walls=False)
-        need = math.degrees(max(abs(q_wide[2]), abs(q_wide[3])))
+        need = math.degrees(max(abs(float(v)) for v in q_wide[2:self.nq]))
         if math.isfinite(dmax) and dmax < 1e3 and q_free[0] >= dmax - 0.5:
             # The base is pushed as deep as the straight tube allows: the tube is what stops us.
             how = (f"from there it needs {need:.0f}° of bend (limit ±{math.degrees(limits.max()):.0f}°)"
@@ -391,3 +414,12 @@ class FinalPoseNLP:
             f"±{math.degrees(wide[0]):.0f}° (the joints' geometric range; closest tip approach {err_wide:.1f} mm)",
             reason="out_of_reach", distance_mm=err_wide,
         )
+
+
+_SECTION_WORDS = {2: "two", 3: "three"}
+
+
+def bend_words(bends_rad) -> str:
+    """'27.4° and 18.1°' (or '27.4°, 18.1° and 3.0°'): the magnitudes of the bends (n,) rad."""
+    words = [f"{math.degrees(abs(float(v))):.1f}°" for v in bends_rad]
+    return ", ".join(words[:-1]) + " and " + words[-1]

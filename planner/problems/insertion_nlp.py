@@ -6,7 +6,8 @@ start depth ``d0`` has the needle tip ``start_clearance_mm`` behind the entry pl
 also warm-starts the bends. With the depths fixed, which body samples are ahead of the entry plane
 is known, and enters as a 0/1 mask.
 
-Variables: one tube roll ``v_roll`` (rad) and the bends ``v_theta (2, K)`` (rad). Parameters:
+Variables: one tube roll ``v_roll`` (rad) and the bends ``v_theta (n, K)`` (rad), n the robot's
+sections (2 or 3; the rows in section order, so a 2-section problem is the same NLP). Parameters:
 entry2phantom, the target point and direction, the margin, the knot depths, the inside mask and
 the largest bend change between knots, so the problem is built once per robot and settings
 (:func:`insertion_nlp_for`) and re-solved for every target of every phantom. Body samples
@@ -57,7 +58,7 @@ from planner.problems.insertion import (
     Scene,
     wrap_angle,
 )
-from planner.problems.insertion_final_pose import FinalPose, FinalPoseNLP
+from planner.problems.insertion_final_pose import FinalPose, FinalPoseNLP, bend_words
 from planner.problems.insertion_solution import InitialGuess, InsertionSolution
 from planner.problems.insertion_tube import TUBE_POINTS, tilted_frame, tube_axis_points
 from planner.problems.solver import SolverSettings
@@ -81,10 +82,12 @@ def body_samples(robot: Robot, spacing_mm: float) -> tuple[np.ndarray, np.ndarra
 
 
 def tip_in_phantom_fn(robot: Robot) -> ca.Function:
-    """CasADi Function (q (4,), entry2phantom (4, 4)) -> (tip_mm (3,), tip_dir (3,)) in the phantom frame."""
-    q = ca.SX.sym("q", 4)
+    """CasADi Function (q (2 + n,) = (depth_mm, roll_rad, the n bends rad), entry2phantom (4, 4)) ->
+    (tip_mm (3,), tip_dir (3,)) in the phantom frame."""
+    n = robot.n_sections
+    q = ca.SX.sym("q", 2 + n)
     E = ca.SX.sym("entry2phantom", 4, 4)
-    T = base2phantom(E, q[0], q[1]) @ frame_at_arclength(robot, robot.total_length_mm, q[2], q[3])
+    T = base2phantom(E, q[0], q[1]) @ frame_at_arclength(robot, robot.total_length_mm, *[q[2 + k] for k in range(n)])
     return ca.Function("tip_in_phantom", [q, E], [T[:3, 3], T[:3, 2]], ["q", "entry2phantom"], ["tip_mm", "tip_dir"])
 
 
@@ -100,6 +103,8 @@ class InsertionNLP:
     def __init__(self, robot: Robot, settings: InsertionSettings = InsertionSettings(),
                  solver: SolverSettings = solvers.INSERTION):
         self.robot = robot
+        self.n = robot.n_sections
+        """Bends a knot: one a section."""
         self.settings = settings
         self.solver = solver.with_max_iter(settings.max_iter)
         self.kin = kinematics_for(robot)
@@ -122,7 +127,7 @@ class InsertionNLP:
     # ---- the transcription -------------------------------------------------------------------
     def _transcribe(self, r_body: np.ndarray) -> TaylorNLP:
         """The NLP: parameters (entry2phantom (4, 4), target (3,), direction (3,), margin, depth
-        (1, K), inside (1, N*K), step (1, K-1)[, tube_on]), variables (roll[, tilt (2,)], theta (2, K))."""
+        (1, K), inside (1, N*K), step (1, K-1)[, tube_on]), variables (roll[, tilt (2,)], theta (n, K))."""
         st = self.settings
         K = st.knots
         n_body = len(self._s_body)
@@ -145,9 +150,9 @@ class InsertionNLP:
         # -- decision variables --
         v_roll = opti.variable()  # tube roll for the whole insertion, rad
         v_tilt = opti.variable(2) if self.tilted else None  # tube tilt about the entry point, rad
-        v_theta = opti.variable(2, K)  # bends at each knot, rad
+        v_theta = opti.variable(self.n, K)  # bends at each knot, rad
         frame = tilted_frame(p_E, v_tilt) if self.tilted else p_E  # the tube's frame at the pivot
-        Q = ca.vertcat(p_depth, ca.repmat(v_roll, 1, K), v_theta)  # (4, K) configurations
+        Q = ca.vertcat(p_depth, ca.repmat(v_roll, 1, K), v_theta)  # (2 + n, K) configurations
         pts, _ = self._body_map(Q, ca.repmat(frame, 1, K))  # (3, N*K) body samples, phantom frame
         radius = ca.DM(np.tile(r_body, K)).T
         tube = None
@@ -161,8 +166,8 @@ class InsertionNLP:
         else:
             clearance = model.value(pts) - radius  # (1, N*K), body surface to wall, mm
             points = pts
-        dth = v_theta[:, 1:] - v_theta[:, :-1]  # bend change between knots (2, K-1), rad
-        d2th = v_theta[:, 2:] - 2 * v_theta[:, 1:-1] + v_theta[:, :-2]  # second differences (2, K-2)
+        dth = v_theta[:, 1:] - v_theta[:, :-1]  # bend change between knots (n, K-1), rad
+        d2th = v_theta[:, 2:] - 2 * v_theta[:, 1:-1] + v_theta[:, :-2]  # second differences (n, K-2)
         tip, tip_dir = self.tip_fn(Q[:, -1], frame)  # needle tip and direction at the last knot
         sym = _Symbols(v_theta, v_roll, dth, d2th, clearance, p_inside, p_margin, p_step, tip, tip_dir, p_target, p_dir)
         objective = self._objective(sym)
@@ -200,10 +205,9 @@ class InsertionNLP:
     def _constrain(self, opti, sym: _Symbols):
         """Every constraint of the insertion, one line each."""
         st = self.settings
-        lim1, lim2 = self.robot.bend_limits_rad
-        opti.subject_to(opti.bounded(-lim1, sym.theta[0, :], lim1))  # section-1 bend limit
-        opti.subject_to(opti.bounded(-lim2, sym.theta[1, :], lim2))  # section-2 bend limit
-        step = ca.repmat(sym.step, 2, 1)
+        for k, lim in enumerate(self.robot.bend_limits_rad):
+            opti.subject_to(opti.bounded(-lim, sym.theta[k, :], lim))  # section k+1's bend limit
+        step = ca.repmat(sym.step, self.n, 1)
         opti.subject_to(opti.bounded(-step, sym.dtheta, step))  # bend change per mm pushed
         # Every body sample inside clears the wall. Samples outside get a constant slack of 10 mm, so
         # their rows are strictly inactive (a 0 >= 0 row would be degenerate and stall the solver).
@@ -229,12 +233,12 @@ class InsertionNLP:
         return ahead.astype(float).reshape(1, -1)
 
     def _warm_bends(self, final: FinalPose, depth_mm: np.ndarray) -> np.ndarray:
-        """(2, K) initial bends: straight until the needle nears the target, then a smoothstep
+        """(n, K) initial bends: straight until the needle nears the target, then a smoothstep
         blend into the final pose's bends."""
         ramp_len = self.robot.total_length_mm
         ramp = np.clip((depth_mm - (final.depth_mm - ramp_len)) / ramp_len, 0.0, 1.0)
         ramp = ramp * ramp * (3 - 2 * ramp)  # smoothstep
-        return np.vstack([final.theta1_rad * ramp, final.theta2_rad * ramp])
+        return np.vstack([theta * ramp for theta in final.bends_rad])
 
     def _steps(self, depth: np.ndarray, free_in_air: bool) -> np.ndarray:
         """(K-1,) largest bend change between knots, rad: ``max_bend_change_deg_per_mm`` times the
@@ -248,7 +252,7 @@ class InsertionNLP:
 
     def _admissible(self, th: np.ndarray, steps: np.ndarray, clearance: np.ndarray, tip: np.ndarray,
                     target: InsertionTarget, margin: float) -> bool:
-        """Whether bends (2, K) satisfy every constraint of the problem (``steps`` (K-1,) the
+        """Whether bends (n, K) satisfy every constraint of the problem (``steps`` (K-1,) the
         largest bend change between knots; ``clearance`` the body's, and the tube's when it tilts)."""
         st = self.settings
         lim = np.asarray(self.robot.bend_limits_rad)[:, None]
@@ -270,7 +274,7 @@ class InsertionNLP:
         without one."""
         st = self.settings
         if initial_guess is not None:
-            initial_guess.check(st.knots, self.tilted)
+            initial_guess.check(st.knots, self.tilted, self.n)
         margin = st.margin_mm if margin_mm is None else margin_mm
         d0 = -self.robot.total_length_mm - st.start_clearance_mm
         dmax = min(scene.tube_free_depth_mm, 1e4)
@@ -324,7 +328,7 @@ class InsertionNLP:
         p = [np.asarray(ask.scene.entry2phantom, float).ravel(order="F"), ask.target.point_mm,
              ask.target.direction, [ask.margin_mm], depth, inside.ravel(), steps]
         g = start.guess
-        bends = self._warm_bends(final, depth) if g is None else np.vstack([g.theta1_rad, g.theta2_rad])
+        bends = self._warm_bends(final, depth) if g is None else g.bends_rad
         x0 = [[final.roll_rad], np.asarray(bends, float).ravel(order="F")]
         if self.tilted:
             p.append([1.0 if depth[-1] > ENTRY_SKIP_MM + 1.0 else 0.0])  # the tube reaches past the cap's rim
@@ -334,12 +338,12 @@ class InsertionNLP:
         return self._solution(ask, _Knots(depth, steps, inside), final, out, stats)
 
     def _outputs(self, x: np.ndarray, scene: Scene, depth: np.ndarray, sdf: LocalSDF):
-        """(roll, theta (2, K), clearance (1, N*K) mm, tilt (2,) or None, the tube's least
+        """(roll, theta (n, K), clearance (1, N*K) mm, tilt (2,) or None, the tube's least
         clearance mm or None) at the solver's answer ``x``."""
         K = self.settings.knots
         roll = float(x[0])
         tilt = x[1:3].copy() if self.tilted else None
-        th = x[3:].reshape(2, K, order="F") if self.tilted else x[1:].reshape(2, K, order="F")
+        th = x[3:].reshape(self.n, K, order="F") if self.tilted else x[1:].reshape(self.n, K, order="F")
         Q = np.vstack([depth, np.full(K, roll), th])
         frame = scene.entry2phantom if tilt is None else tube2phantom(scene.entry2phantom, *map(float, tilt))
         pts = self._body_numbers(Q, frame)[0]
@@ -361,10 +365,10 @@ class InsertionNLP:
         # The roll enters only through its sine and cosine; where nothing fixes it (a straight
         # tube) the solver lets it drift by turns (68 rad seen): report it within (-pi, pi].
         roll = wrap_angle(float(out[0]))
-        th = np.asarray(out[1]).reshape(2, self.settings.knots)
+        th = np.asarray(out[1]).reshape(self.n, self.settings.knots)
         clearance = np.asarray(out[2]).ravel()[inside.ravel() > 0]
         tilt, tube = out[3], out[4]
-        q_end = np.array([depth[-1], roll, th[0, -1], th[1, -1]])
+        q_end = np.concatenate([[depth[-1], roll], th[:, -1]])
         frame = scene.entry2phantom if tilt is None else tube2phantom(scene.entry2phantom, *map(float, tilt))
         tip = np.asarray(self.tip_fn(q_end, frame)[0]).ravel()
         if tilt is not None:  # the tube's rows and the tilt's bound are constraints too
@@ -392,6 +396,7 @@ class InsertionNLP:
             tip_error_mm=float(np.linalg.norm(tip - target.point_mm)),
             stats={"final_pose_iterations": final.iterations, "final_pose_s": ask.t_final_s},
             tilt_rad=None if tilt is None else (float(tilt[0]), float(tilt[1])),
+            theta3_rad=th[2] if self.n == 3 else None,
         )
 
 
@@ -399,13 +404,13 @@ class _Symbols(NamedTuple):
     """The insertion NLP's symbols that its objective and constraints read."""
 
     theta: ca.MX
-    """(2, K) bends, rad (variables)."""
+    """(n, K) bends, rad (variables)."""
     roll: ca.MX
     """The tube's roll, rad (variable)."""
     dtheta: ca.MX
-    """(2, K-1) bend changes between knots, rad."""
+    """(n, K-1) bend changes between knots, rad."""
     d2theta: ca.MX
-    """(2, K-2) second differences of the bends, rad."""
+    """(n, K-2) second differences of the bends, rad."""
     clearance: ca.MX
     """(1, N*K) body surface to wall, mm."""
     inside: ca.MX
@@ -457,8 +462,9 @@ class _Knots(NamedTuple):
 def _guess_pose(guess: InitialGuess) -> FinalPose:
     """The final pose of an initial guess (its last knot; no iterations spent on it)."""
     tilt = guess.tilt_rad or (0.0, 0.0)
+    third = None if guess.theta3_rad is None else float(guess.theta3_rad[-1])
     return FinalPose(float(guess.depth_mm[-1]), float(guess.roll_rad), float(guess.theta1_rad[-1]),
-                     float(guess.theta2_rad[-1]), 0, float(tilt[0]), float(tilt[1]))
+                     float(guess.theta2_rad[-1]), 0, float(tilt[0]), float(tilt[1]), third)
 
 
 @lru_cache(maxsize=4)
@@ -472,5 +478,4 @@ def _final_words(final: FinalPose) -> str:
     """'the final pose (base at 66.9 mm, bent 39.3° and 36.0°, the tube tilted 5.3°)'."""
     tilt = math.degrees(float(tilt_angle_rad(final.tilt_x_rad, final.tilt_y_rad)))
     tilted = f", the tube tilted {tilt:.1f}°" if tilt > 0.05 else ""
-    return (f"the final pose (base at {final.depth_mm:.1f} mm, bent {math.degrees(abs(final.theta1_rad)):.1f}° and "
-            f"{math.degrees(abs(final.theta2_rad)):.1f}°{tilted})")
+    return f"the final pose (base at {final.depth_mm:.1f} mm, bent {bend_words(final.bends_rad)}{tilted})"
