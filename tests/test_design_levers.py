@@ -283,16 +283,10 @@ def test_design_sweep_varies_the_section_count():
     assert grid[0].robot.bend_limits_rad == pytest.approx((math.radians(50),) * 3)
 
 
-def test_a_three_section_design_is_not_planned_but_said_so():
-    from planner.batch.design_run import _plannable, _unplanned_row
+def test_both_section_counts_of_a_design_grid_are_plannable():
     from planner.planning.insertion import check_plannable
-    grid = designs(parse_vary(["n_sections=2,3"]))
-    assert [_plannable(d) for d in grid] == [True, False]
-    row = _unplanned_row(grid[1])
-    assert row["reason"] == "unplanned" and not row["reachable"] and "2 sections" in row["message"]
-    with pytest.raises(ConfigError, match="plans 2-section robots") as e:
-        check_plannable(grid[1].robot)
-    assert "\n" not in str(e.value)
+    for d in designs(parse_vary(["n_sections=2,3"])):
+        check_plannable(d.robot)  # raises for a section count the insertion planner does not plan
 
 
 # ---- a refused design along each new field -------------------------------------------------------
@@ -413,9 +407,9 @@ def test_robot_fk_takes_a_third_bend_for_a_three_section_robot(capsys):
     assert "has 2 sections" in capsys.readouterr().err
 
 
-def test_espin_design_over_the_section_count_plans_two_and_records_three_as_unplanned(tmp_path):
-    """One phantom, one target: the 2-section design is planned, the 3-section one is a row
-    'unplanned' that says why, and the report and summary are written for both."""
+def test_espin_design_over_the_section_count_plans_both(tmp_path):
+    """One phantom, one target: both designs are planned (the 3-section one by the same NLP), each
+    row a measured answer, and the report and summary are written for both."""
     import shutil
     from pathlib import Path
 
@@ -430,8 +424,13 @@ def test_espin_design_over_the_section_count_plans_two_and_records_three_as_unpl
     res = run_design(d, tmp_path / "out", parse_vary(["n_sections=2,3"]), BatchSettings(targets=("RMB",), sweep_mode="none"),
                      RunOptions(workers=1, progress=False))
     two, three = res.designs
-    rows2 = [r for r in res.rows if r["design"] == two.id]
-    rows3 = [r for r in res.rows if r["design"] == three.id]
-    assert [r["target"] for r in rows2] == ["RMB"] and rows2[0]["reason"] != "unplanned"
-    assert len(rows3) == 1 and rows3[0]["reason"] == "unplanned" and not rows3[0]["reachable"]
-    assert res.paths["summary_csv"].is_file() and "unplanned" in res.paths["designs_csv"].read_text()
+    for design in (two, three):
+        rows = [r for r in res.rows if r["design"] == design.id]
+        assert [r["target"] for r in rows] == ["RMB"]
+        assert rows[0]["reachable"] or rows[0]["reason"] in ("solver_failed", "no_clear_pose", "bend_limit",
+                                                             "out_of_reach", "rigid_tube", "lumen_narrow")
+    import csv
+    with open(res.paths["summary_csv"]) as f:
+        summary = list(csv.DictReader(f))
+    assert [r["n_sections"] for r in summary] == ["2", "3"] and all(r["reach"] != "" for r in summary)
+    assert res.paths["report_html"].is_file()

@@ -171,7 +171,8 @@ def _html(fields, summaries, fronts, front_joints, gens, meta, figs, out_dir: Pa
 
 def _reasons_table(summaries: list[dict]) -> list[str]:
     """HTML rows per reason and design ('reachable' first): a refusal at the search's resolution
-    (no_clear_pose, no_push_at_resolution) is a proof, tight_at_resolution is not."""
+    (no_clear_pose, no_push_at_resolution) is a proof, tight_at_resolution is not, and neither is
+    solver_failed (no complete search was run: a 3-section design where its optimiser fails)."""
     e = html.escape
     reasons = sorted({k for s in summaries for k in s.get("reasons", {})}, key=lambda k: (k != "", k))
     H = ["<h2>Rows by reason</h2><table><tr><th class='t'>design</th>"

@@ -34,7 +34,7 @@ REASON_TEXT = {
     "no_clear_pose": "no final pose clears the wall, searched at the stated resolution (a proof: certificate in the item file)",
     "no_push_at_resolution": "no push clears the wall at the stated resolution (a proof: certificate in the item file)",
     "tight_at_resolution": "pushes only within the resolution's bounds of the wall; none certified",
-    "solver_failed": "the optimiser did not converge",
+    "solver_failed": "the optimiser found none and no complete search was run (not a proof: a 3-section robot where its optimiser fails)",
     "certification": "failed exact collision certification",
     "lesion_out_of_reach": "the closest bronchus the robot reaches leaves the needle too far from the lesion",
     "lesion_unreachable": "the robot reaches none of the bronchi tried towards the lesion",

@@ -238,8 +238,8 @@ class InsertionPlanner:
             try:
                 sol = self.nlp.solve(scene, goal, margin_mm=margin)
             except InfeasibleError as e:
-                if e.reason not in SEARCHED_REASONS:
-                    raise e if not attempts else raised_margin_refusal(e, st.margin_mm, margin, attempts) from e
+                if e.reason not in SEARCHED_REASONS or self.search is None:
+                    raise self._nlp_refusal(target, e, margin, attempts) from e
                 clock.lap("nlp_s")
                 return self._searched(target, scene, goal, clock, e, attempts)
             clock.laps["final_pose_s"] = clock.laps.get("final_pose_s", 0.0) + sol.stats["final_pose_s"]
@@ -261,6 +261,13 @@ class InsertionPlanner:
             margin_mm=st.margin_mm, raised_margin_mm=last if last > st.margin_mm else None,
         )
         return self._searched(target, scene, goal, clock, failure, attempts)
+
+    def _nlp_refusal(self, target: ResolvedTarget, e: InfeasibleError, margin: float, attempts: list) -> InfeasibleError:
+        """The refusal of the failed solve ``e`` (at ``margin``, after the certified ``attempts``) where
+        no search follows: the NLP's own, the raised margin told apart; for a robot the push search
+        does not cover, :func:`unsearched_refusal` of it."""
+        told = e if not attempts else raised_margin_refusal(e, self.settings.margin_mm, margin, attempts)
+        return told if e.reason not in SEARCHED_REASONS else unsearched_refusal(target, self.robot, told)
 
     def _certify(self, sol: InsertionSolution):
         """(plan knots, certificate) of a solution: resampled every ``plan_step_mm``, certified by FCL."""
@@ -425,13 +432,15 @@ SEARCHED_REASONS = ("solver_failed", "no_clear_pose")
 def unsearched_refusal(target: ResolvedTarget, robot: Robot, failure: Exception) -> InfeasibleError:
     """The refusal where the NLP failed (``failure``) for a robot the push search does not cover:
     reason ``solver_failed`` (an optimiser's miss, not a proof), saying that no complete search
-    was run; the NLP's own reason as ``nlp_reason`` and its closest miss kept."""
+    was run; the NLP's own reason as ``nlp_reason``, its closest miss and any raised margin kept."""
     said = str(failure).split("; try")[0]
+    margins = {k: v for k, v in (getattr(failure, "details", None) or {}).items() if k in ("margin_mm", "raised_margin_mm")}
     return InfeasibleError(
         f"target {target.name}: the optimiser found no insertion for this {robot.n_sections}-section robot ({said}); "
         f"no complete search was run (the push search covers {' and '.join(map(str, SEARCHED_SECTION_COUNTS))}-section "
         "robots only), so this is no proof that none exists; try a point nearer the branch's start or a smaller --margin-mm",
         reason="solver_failed", nlp_reason=getattr(failure, "reason", "error"), searched=False, **_best_miss(failure),
+        **margins,
     )
 
 
