@@ -2,12 +2,13 @@
 needle tip can be put on the target by the push and the roll alone, ranked by how clear of the
 wall the body is there.
 
-In the entry frame the needle tip of configuration q = (depth, roll, theta1, theta2) is
+In the entry frame the needle tip of configuration q = (depth, roll, theta1, theta2(, theta3)) is
 ``Rz(roll) tip_base(theta) + (0, 0, depth)``. So a target at distance rho from the entry axis is
 reached exactly by any bends whose tip (in the base frame) is at distance rho from the base's
 z axis, with a closed-form roll and depth: the level set of rho over a table of ``tip_base`` on a
-grid of the bend limits (a curve of bend pairs for two sections, a surface of triples for three) (the goal sampler of RRT-Connect, planner.planning.seeds.rrt_connect,
-uses the same inverse kinematics). For one target that is a few hundred candidate final poses; the
+grid of the bend limits, a curve of bend pairs for two sections, a surface of triples for three
+(the goal sampler of RRT-Connect, planner.planning.seeds.rrt_connect, uses the same inverse
+kinematics for two). For one target that is a few hundred candidate final poses; the
 SDF at their body samples, for all of them in one numpy pass, ranks them by the final-pose
 problem's own objective (needle direction, bends, clearance below the comfortable band) among
 those clear by the margin.

@@ -11,9 +11,10 @@ What is asked (stated in CasADi; the NLP solver is chosen in :mod:`planner.probl
   like the roll, within ``max_tilt_rad`` of the entry axis, and the straight tube from the entry
   to the base must clear the wall by the margin too (:mod:`planner.problems.insertion_tube`).
   With ``max_tilt_rad = 0`` (the default) the problem is the untilted one, unchanged.
-- At every knot the two section bends (theta1_k, theta2_k) are free within the bend limits, change
-  by at most ``max_bend_change_deg_per_mm`` per mm of insertion, and keep every body sample at
-  least ``margin_mm`` from the wall (smooth B-spline SDF of the lumen; FCL certifies afterwards).
+- At every knot the section bends (theta1_k, theta2_k, and theta3_k for a 3-section robot) are
+  free within the bend limits, change by at most ``max_bend_change_deg_per_mm`` per mm of
+  insertion, and keep every body sample at least ``margin_mm`` from the wall (smooth B-spline
+  SDF of the lumen; FCL certifies afterwards).
 - At the last knot the needle tip is within ``tip_tolerance_mm`` of the target.
 - Objective: a squared hinge below a comfortable clearance, smooth bends (first and second
   differences), a little tendon effort, and the needle pointing along the target direction.
