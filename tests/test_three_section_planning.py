@@ -167,3 +167,28 @@ def test_espin_plan_with_a_three_section_robot_writes_the_insertion_and_refuses_
     assert len(err) == 1 and "the sweep plans 2-section robots" in err[0] and "--no-sweep" in err[0]
     plan = load_plan(tmp_path / "plan.json")
     assert [s.kind for s in plan.segments] == ["insertion"] and plan.certificate["ok"]
+
+
+def test_a_batch_counts_a_three_section_miss_as_unproven(tmp_path):
+    """`espin batch` with the 3-section robot: RMB reached with its sweep refused ('sections'), LMB
+    an optimiser's miss (solver_failed, no refusal certificate in its item file), and the report
+    says that solver_failed is no proof."""
+    import shutil
+
+    from planner.batch.jobs import BatchSettings
+    from planner.batch.report import REASON_TEXT
+    from planner.batch.run import RunOptions, run_batch
+    src = tmp_path / "in"
+    src.mkdir()
+    for suffix in (".stl", ".json"):
+        shutil.copy(DEFAULT_PHANTOM.with_suffix(suffix), src)
+    res = run_batch(src, tmp_path / "out", BatchSettings(targets=("RMB", "LMB")),
+                    RunOptions(workers=1, progress=False, robot_toml=ROBOT3))
+    rows = {r["target"]: r for r in res.rows}
+    assert rows["RMB"]["reachable"] and rows["RMB"]["sweep_reason"] == "sections"
+    lmb = rows["LMB"]
+    assert not lmb["reachable"] and lmb["reason"] == "solver_failed" and "no complete search was run" in lmb["message"]
+    item = json.loads((tmp_path / "out" / "items" / DEFAULT_PHANTOM.name / "LMB.json").read_text())
+    assert "refusal" not in item["row"]
+    assert "not a proof" in REASON_TEXT["solver_failed"]
+    assert "| solver_failed | 1 |" in (tmp_path / "out" / "report.md").read_text()

@@ -111,7 +111,8 @@ def check_sweepable(robot: Robot) -> None:
     """InfeasibleError (reason :data:`SWEEP_SECTIONS_REASON`) unless the sweep can be planned for ``robot``."""
     if robot.n_sections != 2:
         raise InfeasibleError(f"the sweep plans 2-section robots (two bends to the jet's footprint on the wall) and "
-                              f"this robot has {robot.n_sections}; plan the insertion alone with --no-sweep",
+                              f"this robot has {robot.n_sections}; plan the insertion alone (espin plan --no-sweep, "
+                              "espin batch --sweep none)",
                               reason=SWEEP_SECTIONS_REASON)
 
 
