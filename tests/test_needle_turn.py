@@ -3,13 +3,17 @@ against the forward kinematics."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 
+from planner.cli import main
 from planner.model.kinematics import kinematics_for
 from planner.model.needle_turn import max_needle_turn_rad, two_section_turn_rad
+from planner.model.robot import DEFAULT_ROBOT_TOML
+from planner.world.phantom import PHANTOM_DIR
 from tests.test_design_levers import robot_with
 
 
@@ -44,3 +48,21 @@ def test_the_turn_is_the_forward_kinematics_at_its_maximiser(offset_deg, section
     answer = max_needle_turn_rad(robot)
     assert max(turns) <= answer + 1e-9
     assert best_corner == pytest.approx(answer, abs=1e-6)
+
+
+@pytest.mark.parametrize("offset_deg, quoted", [(90.0, "41.4°"), (0.0, "60.0°")])
+def test_a_refusal_quotes_the_turn_of_the_robots_own_planes(tmp_path, capsys, offset_deg, quoted):
+    # The shipped default phantom's LMB turns 41° from the entry axis; no final pose of the
+    # shipped ±30° robot clears its wall, whichever way its planes lie. The refusal says how far
+    # this robot can turn the needle: 41.4° in perpendicular planes, 60° in one plane.
+    text = (PHANTOM_DIR.parent / "planner" / "data" / DEFAULT_ROBOT_TOML).read_text()
+    text = text.replace("section_plane_offset_deg = 90.0", f"section_plane_offset_deg = {offset_deg}")
+    if offset_deg == 0.0:
+        text = text.replace('plane = "xz"', 'plane = "yz"')
+    robot = tmp_path / "robot.toml"
+    robot.write_text(text)
+    rc = main(["plan", "--target", "LMB", "--robot", str(robot), "--no-sweep", "--no-figures", "--json",
+               "--out", str(tmp_path / "out")])
+    error = json.loads(capsys.readouterr().out)["error"]
+    assert rc != 0 and error["reason"] == "no_clear_pose"
+    assert f"the two sections turn the needle at most {quoted}" in error["message"]

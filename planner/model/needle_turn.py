@@ -30,11 +30,12 @@ def _rotations(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * K + (1 - c) * (K @ K)
 
 
-def max_needle_turn_rad(robot: Robot, points: int = GRID_POINTS) -> float:
+def max_needle_turn_rad(robot: Robot, limits_rad=None, points: int = GRID_POINTS) -> float:
     """Largest angle, rad in [0, pi], between the needle and the tube's axis (+z of the base frame)
-    over every bend within the limits (module docstring)."""
+    over every bend within ``limits_rad`` (n,) (default the robot's bend limits; module docstring)."""
+    limits = robot.bend_limits_rad if limits_rad is None else limits_rad
     per_section = []
-    for sec, limit in zip(robot.sections, robot.bend_limits_rad, strict=True):
+    for sec, limit in zip(robot.sections, limits, strict=True):
         psi = math.radians(plane_angle_deg(sec.plane))
         u = np.array([math.sin(psi), math.cos(psi), 0.0])
         per_section.append(_rotations(np.cross([0.0, 0.0, 1.0], u), np.linspace(-limit, limit, points)))

@@ -64,10 +64,8 @@ class FinalPoseLibrary:
         mesh = np.meshgrid(*self.axes, indexing="ij")
         self._tip = Chunked(kin_tip, 128)  # numbers, any count, no map per count
         self._body = Chunked(body_fn, 128)
-        tip, tip_dir = self._tip(np.vstack([T.ravel() for T in mesh]))  # (3, G^n) each
+        tip, _ = self._tip(np.vstack([T.ravel() for T in mesh]))  # (3, G^n) tip points
         self.rho = np.hypot(tip[0], tip[1]).reshape((grid,) * self.n)
-        self.max_turn_rad = float(np.max(np.arccos(np.clip(tip_dir[2], -1.0, 1.0))))
-        """The largest angle of the needle from the base's z axis over the grid, rad."""
         self.clearance = clearance
 
     def bend_pairs(self, rho: float) -> np.ndarray:

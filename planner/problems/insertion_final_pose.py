@@ -22,6 +22,7 @@ import numpy as np
 from planner.core.casadi_buffer import Buffered
 from planner.core.errors import InfeasibleError
 from planner.model.kinematics import kinematics_for, tube2phantom
+from planner.model.needle_turn import max_needle_turn_rad
 from planner.model.robot import Robot
 from planner.problems import solver as solvers
 from planner.problems.final_pose_library import FinalPoseLibrary, distinct
@@ -344,7 +345,7 @@ class FinalPoseNLP:
             self._raise_out_of_reach(ask, q_free, err_free)
         # 3. Reachable without walls but not with them: no clear pose. A branch that turns more
         # than the needle can is entered only with the body pressed against the carina.
-        reach = math.degrees(self._max_turn_rad(limits))
+        reach = math.degrees(max_needle_turn_rad(self.robot, limits))
         turn = math.degrees(math.acos(float(np.clip(target.direction @ scene.entry_axis, -1.0, 1.0))))
         tilt = math.degrees(self.settings.max_tilt_rad)
         # A tilted tube turns the needle that much further (the tilt and the bends add up at most).
@@ -357,15 +358,6 @@ class FinalPoseNLP:
             reason="no_clear_pose", turn_deg=turn, max_turn_deg=reach + (tilt if self.tilted else 0.0),
             **self._best_numbers(best),
         )
-
-    def _max_turn_rad(self, limits) -> float:
-        """How far the needle can turn from the tube's axis within the bend ``limits`` (n,) rad: two
-        sections at most acos(cos(l1) cos(l2)) (both at their limits in perpendicular planes); more
-        sections, the largest turn of the library's grid over the robot's limits."""
-        if self.n == 2:
-            l1, l2 = limits
-            return math.acos(math.cos(l1) * math.cos(l2))
-        return self.library.max_turn_rad
 
     def _best_words(self, best, margin: float, limits) -> str:
         """' (the best: 0.12 mm from the wall, bent 27.4° and 18.1° of ±30°)': what the closest
