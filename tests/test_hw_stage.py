@@ -177,7 +177,8 @@ def test_a_dragging_stage_holds_the_bends_back_then_stops_on_tracking(robot, tmp
     finally:
         inject.finish()
     off_mm = float(re.search(r"the tube is ([0-9.]+) mm off", str(e.value)).group(1))
-    assert off_mm > rig.stage.tracking_tolerance_mm  # how far beyond depends on when the cycles ran
+    # beyond the tolerance (how far depends on when the cycles ran); the message rounds to 0.1 mm
+    assert off_mm >= rig.stage.tracking_tolerance_mm
     ins = _cycles(read_log(tmp_path / "d.jsonl"), "insertion")
     lag = [r["goal_mm"] - r["measured_mm"] for r in ins]
     assert max(lag) > 0.9  # the tube fell behind the clock ...
