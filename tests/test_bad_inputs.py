@@ -445,6 +445,41 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def test_a_stop_while_the_workers_start_is_held_until_they_have_started(tmp_path):
+    """SIGTERM between two worker starts is not raised inside the pool's start of a worker (which
+    would leave one the pool cannot end, bootstrapping from a parent that is gone): the jobs are
+    all handed over, then the stop ends the workers and the batch."""
+    import multiprocessing as mp
+
+    from planner.batch.executors import run_processes
+    from planner.batch.jobs import BatchSettings, PhantomJob
+    from planner.core import interrupt
+
+    job = PhantomJob(str(DEFAULT), DEFAULT.name, "k", None, BatchSettings(max_generation=1, targets=("RMB",)))
+    handed_over = []
+
+    def jobs():
+        yield job
+        os.kill(os.getpid(), signal.SIGTERM)  # arrives between two submits (two worker starts)
+        handed_over.append("after the signal")
+        yield job
+
+    old = {s: signal.getsignal(s) for s in interrupt.SIGNALS}
+    interrupt.install()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            run_processes(jobs(), 2, lambda *a: pytest.fail("no phantom may finish after the stop"))
+        assert interrupt.requested() == signal.SIGTERM
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        interrupt.reset()
+    assert handed_over == ["after the signal"]
+    for proc in mp.active_children():  # ended by the stop: reaped here, none left running
+        proc.join(timeout=60)
+    assert not [p for p in mp.active_children() if p.is_alive()]
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM], ids=["SIGTERM"])  # SIGINT: test_batch's Ctrl-C test
 def test_batch_workers_end_with_their_parent(tmp_path, sig):
     folder = tmp_path / "cohort"

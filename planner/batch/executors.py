@@ -17,6 +17,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 
 from planner.batch.jobs import safe_name
 from planner.batch.worker import ONE_THREAD, plan_phantom
+from planner.core import interrupt
 from planner.core.errors import ConfigError
 
 
@@ -81,7 +82,12 @@ def run_processes(jobs, workers: int, on_done):
         ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                  initializer=_ignore_interrupts, initargs=(os.getpid(),))
         try:
-            futs = {ex.submit(plan_phantom, j): j for j in jobs}
+            # submit() starts the workers: a stop that cut one start in two would leave a worker the
+            # pool does not know, bootstrapping from a parent that is gone (a traceback on the
+            # user's terminal). So a stop there is held until every worker has started.
+            with interrupt.deferred():
+                futs = {ex.submit(plan_phantom, j): j for j in jobs}
+            interrupt.check()
             for fut in as_completed(futs):
                 try:
                     out, err = fut.result(), None
