@@ -15,12 +15,11 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-import matplotlib
+from matplotlib import colormaps
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from planner.core.atomic import atomic_write_text  # noqa: E402
+from planner.core.atomic import atomic_write_text
+from planner.figures.canvas import figure as new_figure
+from planner.figures.canvas import save_png
 
 TARGETS = ("RMB", "LMB", "BI", "RUL", "RML", "RLL", "LUL", "LLL")
 LOBAR = ("RUL", "RML", "RLL", "LUL", "LLL")
@@ -63,9 +62,10 @@ def markdown(table: list[dict]) -> str:
 def figure(table: list[dict], path: Path) -> None:
     """Grouped bars: the share of each target (and of the lobar bronchi) reached, one bar per (cohort, design)."""
     names = list(TARGETS) + ["lobar"]
-    fig, ax = plt.subplots(figsize=(10, 5.6))
+    fig = new_figure((10, 5.6), dpi=110)
+    ax = fig.add_subplot()
     width = 0.8 / max(len(table), 1)
-    colours = plt.get_cmap("tab10")
+    colours = colormaps["tab10"]
     for k, e in enumerate(table):
         fr = [a / b if b else 0.0 for a, b in (list(e["per"][t] for t in TARGETS) + [e["lobar"]])]
         x = [i + (k - (len(table) - 1) / 2) * width for i in range(len(names))]
@@ -79,10 +79,7 @@ def figure(table: list[dict], path: Path) -> None:
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2, frameon=False)
     ax.set_title("reach per target: real trees beside generated phantoms")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
+    save_png(fig, path)
 
 
 def main(argv: list[str] | None = None) -> int:
