@@ -80,6 +80,10 @@ def plan_schema() -> dict:
     return json.loads(resources.files("planner").joinpath("data").joinpath("plan.schema.json").read_text())
 
 
+def bend_columns(knots: dict, n_sections: int) -> np.ndarray:
+    """(K, n) float: the columns ``theta1_rad`` .. ``theta{n}_rad`` of a knot table ``knots``, rad."""
+    return np.column_stack([np.asarray(knots[f"theta{k + 1}_rad"], float) for k in range(n_sections)])
+
 @dataclass
 class Segment:
     """One motion segment. ``knots`` maps column name -> numpy array with the knot index first:
@@ -114,7 +118,7 @@ class Segment:
 
     def bends(self) -> np.ndarray:
         """(K, n) float: the bends ``theta1_rad``, ``theta2_rad`` (, ``theta3_rad``) at each knot, rad."""
-        return np.column_stack([np.asarray(self.knots[f"theta{k + 1}_rad"], float) for k in range(self.n_sections)])
+        return bend_columns(self.knots, self.n_sections)
 
     @property
     def jet(self) -> np.ndarray:

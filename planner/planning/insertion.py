@@ -39,7 +39,7 @@ from planner.model.kinematics import base2phantom_batch, entry_frame, kinematics
 from planner.model.robot import Robot
 from planner.model.tendon_coupling import section_ticks
 from planner.model.tube_tilt import tilt_angle_rad
-from planner.plan import Segment
+from planner.plan import Segment, bend_columns
 from planner.planning import refusal
 from planner.planning.seeds import guess_from_path
 from planner.planning.seeds.pose_search import search_final_pose
@@ -190,7 +190,7 @@ class InsertionPlanner:
         segment = self._segment(knots, tick_maps, sol.tilt_rad)
         clock.lap("segment_s")
         tip_end = segment.knots["tip_mm"][-1]
-        bends = _bends(knots, self.robot.n_sections)  # (n, M)
+        bends = bend_columns(knots, self.robot.n_sections).T  # (n, M)
         tip_dir = (segment.knots["base2phantom"][-1] @ self.kin.tip_pose(*bends[:, -1]))[:3, 2]
         metrics = {
             "min_clearance_mm": cert.min_clearance_mm,
@@ -273,7 +273,7 @@ class InsertionPlanner:
         """(plan knots, certificate) of a solution: resampled every ``plan_step_mm``, certified by FCL."""
         st = self.settings
         knots = sol.sample(st.plan_step_mm)
-        Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], *_bends(knots, self.robot.n_sections)])
+        Q = np.column_stack([knots["depth_mm"], knots["roll_rad"], bend_columns(knots, self.robot.n_sections)])
         cert = certify_motion(self.collision, self.kin, Q, self.entry2phantom, margin_mm=st.margin_mm,
                               tilt_rad=sol.tilt_rad or (0.0, 0.0))
         return knots, cert
@@ -391,7 +391,7 @@ class InsertionPlanner:
         robot = self.robot
         n = robot.n_sections
         d, roll = knots["depth_mm"], knots["roll_rad"]
-        bends = _bends(knots, n)  # (n, M)
+        bends = bend_columns(knots, n).T  # (n, M)
         # Time: the push at the nominal speed, slowed where a bend change needs longer at the
         # motor's rate limit (it never does with the default rates, but a user's robot may).
         rate = bend_rate_limit_rad_s(robot)
@@ -449,11 +449,6 @@ def _best_miss(failure: Exception) -> dict:
     the turn angles), kept on a refusal so --json says how near the best pose came."""
     keep = ("best_clearance_mm", "best_tip_error_mm", "turn_deg", "max_turn_deg")
     return {k: v for k, v in (getattr(failure, "details", None) or {}).items() if k in keep}
-
-
-def _bends(knots: dict, n_sections: int) -> np.ndarray:
-    """(n, M) the columns theta1_rad .. theta{n}_rad of ``knots``, rad."""
-    return np.vstack([knots[f"theta{k + 1}_rad"] for k in range(n_sections)])
 
 
 class Route(NamedTuple):
